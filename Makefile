@@ -1,0 +1,18 @@
+# Two commands a course needs: `make demo` (the whole loop) and `make test` (the test suite).
+PY := .venv/bin/python
+
+.PHONY: demo test paper clean
+
+.venv/.installed: requirements.txt
+	test -d .venv || python3 -m venv .venv
+	$(PY) -m pip install -q -r requirements.txt
+	touch .venv/.installed
+
+demo: .venv/.installed
+	$(PY) 05_rollout.py --policy expert --split id --episodes 10 --seed 0 --gif runs/expert.gif
+
+test: .venv/.installed
+	$(PY) -m pytest -q tests
+
+clean:
+	rm -rf runs
