@@ -1,0 +1,504 @@
+"""Stage 1: the System 2 planner of VP-VLA (paper Sec. 3.2, Eq. 2-3, appendix "System 2 Planner Prompt Details").
+
+The planner turns one instruction into an ordered list of atomic subtasks and then, while the
+robot runs, decides when the current subtask is finished and which object / location the next
+one is about. It is *event driven* (Eq. 2): it is invoked at t = 0 and whenever the gripper state
+changes, never on the other control steps, so it costs almost nothing inside a 10 Hz loop.
+
+    t:        0 . . . . g . . . . . . . r . .        g = gripper closes, r = gripper opens
+    planner:  K         K               K            K = planner invoked (VLM call)
+    subtask:  0 pick    1 place ------- done
+
+Pieces, in the order of Sec. 3.2 and its appendix:
+    decompose()            rule-based split of the instruction (the paper's data preparation)
+    EventDetector          Eq. 2: phi = gripper state (default) or end-effector height rise
+    decomposition_prompt() / completion_prompt()   the two prompt tables of the appendix
+    StubVLM, OpenAIVLM     Eq. 3's VLM as vlm(prompt, images) -> str; the stub answers offline
+    first_json_object()    robust parsing of what a VLM writes back
+    Planner                Eq. 2 decides when, Eq. 3 decides what; one .step() per control step
+
+Run:  python 01_planner.py "put the red cube in the blue tray, then put the yellow cube in the green tray"
+      python 01_planner.py --vlm openai --base-url http://127.0.0.1:8000/v1 --model Qwen/Qwen3-VL-4B-Instruct
+      python 01_planner.py --bench 2000      # latency per planner call with the stub
+"""
+import argparse
+import base64
+import json
+import os
+import re
+import sys
+import time
+import urllib.error
+import urllib.request
+import warnings
+from dataclasses import dataclass, field, fields
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class Config:
+    instruction: str = "pick up the red cube and place it in the blue tray"  # positional on the CLI
+    vlm: str = field(default="stub", metadata={"choices": ("stub", "openai")})
+    # "stub" answers offline and deterministically; "openai" talks to any /v1/chat/completions server
+    base_url: str = "http://127.0.0.1:8000/v1"  # e.g. vLLM or Ollama serving Qwen3-VL
+    model: str = "Qwen/Qwen3-VL-4B-Instruct"  # the paper's System 2 VLM (Sec. 4.1)
+    event: str = field(default="gripper", metadata={"choices": ("gripper", "z_rise")})
+    # phi in Eq. 2: gripper state (tabletop pick-and-place) or end-effector rise (tool use, appendix)
+    debounce: int = 2  # steps a new state must hold: 2 = 0.1 s late at 10 Hz, and one-step flicker is ignored
+    retries: int = 2  # extra attempts after an invalid answer / failed request, then the rule-based answer
+    timeout_s: float = 30.0  # per HTTP request; the paper measured 0.78 s per VLM call
+    bench: int = 0  # if > 0: time this many planner calls and print the latency per call
+
+
+# --- Data preparation: rule-based decomposition ----------------------------------------------
+# The released code splits on ", and", "," and " and "; we split there too, but only when a verb
+# follows, so "the salt and pepper shaker" stays one object.
+PICK_VERBS = r"pick up|pick|grab|grasp|lift up|lift|take|get"
+PLACE_VERBS = r"put|place|set|drop|move|bring|transfer|carry|stack|take"
+OTHER_VERBS = r"open|close|shut|push|pull|turn on|turn off|turn|press|slide|rotate|flip|wipe|pour|scoop|stir"
+ALL_VERBS = "|".join(sorted({*PICK_VERBS.split("|"), *PLACE_VERBS.split("|"), *OTHER_VERBS.split("|")}))
+SPLIT_RE = re.compile(rf"(?:\s*[,;]\s*(?:and\s+)?|\.\s+|\s+and\s+)(?:then\s+)?(?=(?:{ALL_VERBS})\b)"
+                      r"|\s*[,;]?\s+(?:and\s+)?then\s+")  # "..., then ..." splits whatever follows
+PREPS = r"into|in to|inside|in|onto|on top of|on|to|next to|near|at"
+PLACE_RE = re.compile(rf"^(?:{PLACE_VERBS})\s+(?:(?P<obj>.+?)\s+)?(?P<prep>{PREPS})\s+(?P<loc>.+)$")
+PICK_RE = re.compile(rf"^(?:{PICK_VERBS})\s+(?P<obj>.+?)(?:\s+up)?$")
+OTHER_RE = re.compile(rf"^(?P<verb>{OTHER_VERBS})\s+(?P<rest>.+)$")
+PRONOUNS = {"it", "them", "that", "this", "this one", "that one"}
+CONTAINERS = {"tray", "bowl", "basket", "box", "bin", "drawer", "pot", "pan", "sink", "jar", "cup", "mug", "bag",
+              "cabinet", "container", "microwave", "oven", "bucket"}
+FORMS = ('"pick up the X and place it in the Y", "put the X in the Y", "move the X to the Y", '
+         '"open/close the X", chained with ", then" or " and "')
+
+
+def _clean(text):
+    """Lower case, single spaces, no trailing full stop, no leading "please"/"first"."""
+    text = " ".join(text.lower().replace("\u2019", "'").split()).rstrip(".!")
+    return re.sub(r"^(?:please|first|now)\s+", "", text)
+
+
+def _noun(phrase):
+    """'the red cube' -> 'red cube': the grounder looks names up without articles."""
+    return re.sub(r"^(?:the|a|an)\s+", "", phrase.strip()).strip() if phrase else None
+
+
+def _preposition(prep, location):
+    """'into'/'to' become 'in' for containers, 'onto'/'to' become 'on' for surfaces: subtasks read alike."""
+    if prep == "to":
+        return "in" if location.split()[-1] in CONTAINERS else "on"
+    return {"into": "in", "in to": "in", "inside": "in", "onto": "on", "on top of": "on"}.get(prep, prep)
+
+
+def decompose(instruction: str) -> list[str]:
+    """Split an instruction into atomic subtasks; a place subtask names its object, never "it"."""
+    subtasks, held, last_object = [], None, None
+    clauses = [c for c in SPLIT_RE.split(_clean(instruction)) if c]
+    for clause in clauses:
+        if m := PLACE_RE.match(clause):
+            obj = _noun(re.sub(r"\s+(?:down|up|back)$", "", m["obj"] or "it"))
+            if obj in PRONOUNS:
+                obj = held or last_object
+            if obj is None:
+                raise ValueError(f"'{clause}' says 'it' before naming an object; understood forms: {FORMS}")
+            loc = _noun(m["loc"])
+            if held != obj:  # "put the X in the Y" implies picking X up first
+                subtasks.append(f"pick up the {obj}")
+            subtasks.append(f"place the {obj} {_preposition(m['prep'], loc)} the {loc}")
+            held, last_object = None, obj
+        elif m := PICK_RE.match(clause):
+            held = last_object = _noun(re.sub(r"^up\s+", "", m["obj"]))
+            subtasks.append(f"pick up the {held}")
+        elif OTHER_RE.match(clause):
+            subtasks.append(clause)  # manipulation verbs stay as written ("close the drawer")
+        else:
+            raise ValueError(f"cannot parse '{clause}' in {instruction!r}; understood forms: {FORMS}")
+    if not subtasks:
+        raise ValueError(f"empty instruction; understood forms: {FORMS}")
+    return subtasks
+
+
+def subtask_targets(subtask: str) -> tuple[str, str | None, str | None]:
+    """(kind, target_object, target_location) of one subtask, by the paper's output rules:
+    PICK names only the object, PLACE the object and the location, OTHER actions only the object."""
+    s = _clean(subtask)
+    if m := PLACE_RE.match(s):
+        return "place", _noun(m["obj"]) or _noun(m["loc"]), _noun(m["loc"])
+    if m := PICK_RE.match(s):
+        return "pick", _noun(re.sub(r"^up\s+", "", m["obj"])), None
+    rest = OTHER_RE.match(s)["rest"] if OTHER_RE.match(s) else s
+    parts = re.split(rf"\s+(?:{PREPS}|from|with)\s+", rest)
+    obj = _noun(parts[0]) if parts[0] not in PRONOUNS or len(parts) == 1 else _noun(parts[-1])
+    return "other", obj, None
+
+
+# --- Eq. 2: the event detector --------------------------------------------------------------
+class EventDetector:
+    """E_t = 1(|phi(S_t) - phi(S_{t-1})| > eps), debounced.
+
+    gripper: phi = measured gripper state (0/1). A new value must differ from the accepted one by
+             more than eps for `debounce` consecutive steps; it then becomes the accepted state and
+             E_t = 1 once. A flicker shorter than `debounce` steps never fires.
+    z_rise:  phi = end-effector height. Fires once when z has stayed more than eps (metres) above
+             its lowest point for `debounce` steps; re-arms only after z falls eps below its peak,
+             so one long lift fires once.
+    """
+
+    def __init__(self, mode="gripper", eps=None, debounce=2):
+        if mode not in ("gripper", "z_rise"):
+            raise ValueError(f"event mode must be 'gripper' or 'z_rise', got {mode!r}")
+        self.mode, self.debounce = mode, max(1, int(debounce))
+        self.eps = eps if eps is not None else (0.5 if mode == "gripper" else 0.04)  # 4 cm: a lift, not noise
+        self.reset()
+
+    def reset(self):
+        self.reference, self.count, self.armed = None, 0, True
+
+    def update(self, gripper_closed: float, ee_z: float) -> bool:
+        phi = float(gripper_closed if self.mode == "gripper" else ee_z)
+        if self.reference is None:  # t = 0: nothing to compare with
+            self.reference = phi
+            return False
+        if self.mode == "gripper" or self.armed:
+            if self.mode == "z_rise":
+                self.reference = min(self.reference, phi)
+            self.count = self.count + 1 if abs(phi - self.reference) > self.eps else 0
+            if self.count >= self.debounce:
+                self.reference, self.count, self.armed = phi, 0, self.mode == "gripper"
+                return True
+        else:  # z_rise after a fire: follow the peak until the arm comes down again
+            self.reference = max(self.reference, phi)
+            if self.reference - phi > self.eps:
+                self.reference, self.armed = phi, True
+        return False
+
+
+# --- Appendix, Table "task decomposition": the first prompt -----------------------------------
+def decomposition_prompt(instruction: str) -> str:
+    return f"""Task description: {" ".join(instruction.split())}
+
+Instruction: break this robot manipulation task into an ordered list of atomic subtasks.
+
+Subtask types:
+- pick: grasp and lift one object (e.g. "pick up the cup")
+- place: put the held object somewhere (e.g. "place the cup on the table")
+- manipulation: act on an object in place (e.g. "close the drawer", "open the microwave")
+
+Rules:
+- Keep each subtask short and plain.
+- Use the object and location names exactly as the task description spells them.
+
+Output format (one JSON object, nothing else):
+{{"subtasks": ["subtask 1", "subtask 2", ...]}}"""
+
+
+# --- Appendix, Table "subtask completion detection": the prompt at every event -----------------
+# Our robot has one gripper: it is LEFT, and RIGHT is marked absent (the paper's template has two
+# lines because it also serves bimanual robots).
+COMPLETION_PROMPT = """Task: {task}
+Current subtask: {current}
+Next subtask: {next_subtask}
+
+Images:
+- Image A: the scene when the current subtask began.
+- Image B: the scene now.
+Compare Image A with Image B to judge whether the current subtask is finished.
+
+Gripper state:
+LEFT_GRIPPER = {state}
+RIGHT_GRIPPER = absent (single-arm robot)
+{notices}
+Decision:
+- "continue" if "{current}" is still under way;
+- "proceed" if it is finished and the robot should move on to the next subtask.
+Proceed only when the images and the gripper state both say the subtask is finished.
+
+Answer rules:
+- target_object: the noun phrase of the object, with its colour (e.g. "red cube", "drawer").
+- target_location: a noun phrase for where it goes (e.g. "blue tray"), else null.
+- The targets describe the subtask worked on after your decision: the next one if you proceed
+  (the current one if it was the last), the current one if you continue.
+- pick: target_object only. place: target_object and target_location.
+- other actions (open, close, push, ...): target_object only.
+
+Output format (one JSON object, nothing else):
+{{"reasoning": "...", "decision": "continue" or "proceed", "target_object": "...", "target_location": "..." or null}}"""
+
+
+def completion_prompt(task, current, next_subtask, gripper_closed, change=None, rise_m=None) -> str:
+    """change = (previous, current) gripper words if the state changed since the last call;
+    rise_m = how far the end effector rose (the z_rise event of the tool-use appendix)."""
+    notices = ""
+    if change is not None:
+        notices += (f"\nGRIPPER STATE CHANGE DETECTED:\nLEFT_GRIPPER: {change[0]} -> {change[1]}\n"
+                    "A change like this often means the current subtask has just been finished;\n"
+                    "weigh it together with the images before you decide.\n")
+    if rise_m is not None:
+        notices += f"\nEND EFFECTOR RISE DETECTED: the gripper rose {rise_m:.3f} m since the last check.\n"
+    return COMPLETION_PROMPT.format(task=" ".join(task.split()), current=current, notices=notices,
+                                    next_subtask=next_subtask or "None (this is the last subtask)",
+                                    state="closed" if gripper_closed else "open")
+
+
+def rule_based_answer(current, next_subtask, change=None, rose=False) -> dict:
+    """What a good VLM concludes from the gripper alone: a pick ends when the gripper closes,
+    a place (or other action) ends when it opens; in the z_rise variant a rise ends a phase."""
+    kind = subtask_targets(current)[0]
+    if change is not None:
+        finished = change == (("open", "closed") if kind == "pick" else ("closed", "open"))
+        why = f"gripper {change[0]} -> {change[1]} {'ends' if finished else 'does not end'} '{current}'"
+    else:
+        finished, why = rose, ("the arm rose after" if rose else "no state change yet in") + f" '{current}'"
+    _, obj, loc = subtask_targets(next_subtask if finished and next_subtask else current)
+    return {"reasoning": why, "decision": "proceed" if finished else "continue",
+            "target_object": obj, "target_location": loc}
+
+
+# --- Eq. 3: the VLM, as vlm(prompt, images) -> str ------------------------------------------
+class StubVLM:
+    """Offline VLM: reads the prompt text (nothing else) and answers in the paper's JSON formats."""
+
+    def __call__(self, prompt: str, images: list) -> str:
+        if m := re.search(r"^Task description: (.*)$", prompt, re.M):  # decomposition prompt
+            try:
+                return json.dumps({"subtasks": decompose(m[1])})
+            except ValueError:
+                return json.dumps({"subtasks": []})
+        field_of = lambda label: re.search(rf"^{label}: (.*)$", prompt, re.M)[1]
+        nxt = field_of("Next subtask")
+        change = re.search(r"^LEFT_GRIPPER: (\w+) -> (\w+)$", prompt, re.M)
+        return json.dumps(rule_based_answer(field_of("Current subtask"), None if nxt.startswith("None (") else nxt,
+                                            change.groups() if change else None,
+                                            "END EFFECTOR RISE DETECTED" in prompt))
+
+
+class OpenAIVLM:
+    """Client for any OpenAI-compatible /v1/chat/completions server, standard library only.
+    Images go as base64 PNG image_url parts; 5xx, 429 and network errors are retried."""
+
+    def __init__(self, base_url="http://127.0.0.1:8000/v1", model="Qwen/Qwen3-VL-4B-Instruct",
+                 timeout_s=30.0, retries=2, backoff_s=0.5, api_key_env=("VP_VLA_API_KEY", "OPENAI_API_KEY")):
+        base = base_url.rstrip("/")
+        self.url = (base if base.endswith("/v1") else base + "/v1") + "/chat/completions"
+        self.model, self.timeout_s, self.retries, self.backoff_s = model, timeout_s, retries, backoff_s
+        self.api_key = next((os.environ[k] for k in api_key_env if os.environ.get(k)), None)
+
+    @staticmethod
+    def png_data_url(rgb: np.ndarray) -> str:
+        ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))  # cv2 wants BGR
+        return "data:image/png;base64," + base64.b64encode(png.tobytes()).decode("ascii")
+
+    def __call__(self, prompt: str, images: list) -> str:
+        content = [{"type": "text", "text": prompt}] + [
+            {"type": "image_url", "image_url": {"url": self.png_data_url(im)}} for im in images]
+        body = json.dumps({"model": self.model, "messages": [{"role": "user", "content": content}],
+                           "temperature": 0.0, "max_tokens": 512}).encode()
+        headers = {"Content-Type": "application/json"} | (
+            {"Authorization": f"Bearer {self.api_key}"} if self.api_key else {})  # local servers need no key
+        error = None
+        for attempt in range(self.retries + 1):
+            if attempt:
+                time.sleep(self.backoff_s * attempt)
+            try:
+                request = urllib.request.Request(self.url, data=body, headers=headers, method="POST")
+                with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
+                    message = json.loads(response.read())["choices"][0]["message"]["content"]
+                if isinstance(message, list):  # some servers return content parts
+                    message = "".join(part.get("text", "") for part in message)
+                return message or ""
+            except urllib.error.HTTPError as e:
+                error = f"HTTP {e.code} from {self.url}"
+                if e.code < 500 and e.code != 429:
+                    break  # a wrong model name or key will not fix itself
+            except (urllib.error.URLError, TimeoutError, OSError, ValueError, KeyError, IndexError) as e:
+                error = f"{type(e).__name__}: {e} ({self.url})"
+        raise RuntimeError(f"VLM request failed after {attempt + 1} attempt(s): {error}")
+
+
+# --- Parsing what a VLM writes back ---------------------------------------------------------
+def first_json_object(text: str) -> dict | None:
+    """The first JSON object in text that may carry prose, code fences or a <think> block."""
+    text = re.sub(r"<think>.*?</think>", "", text or "", flags=re.S)
+    decoder = json.JSONDecoder()
+    for start in (i for i, ch in enumerate(text) if ch == "{"):
+        try:
+            value = decoder.raw_decode(text, start)[0]
+        except ValueError:
+            continue
+        if isinstance(value, dict):
+            return value
+    return None
+
+
+def parse_subtasks(text):
+    subtasks = (first_json_object(text) or {}).get("subtasks")
+    ok = isinstance(subtasks, list) and subtasks and all(isinstance(s, str) and s.strip() for s in subtasks)
+    return [" ".join(s.split()) for s in subtasks] if ok else None
+
+
+def parse_completion(text, kinds):
+    """Validated completion answer, or None. kinds maps each decision to the kind ("pick", "place",
+    "other") of the subtask its targets describe: a place needs a location, the others drop it.
+    "reasoning" may be missing (it is never used); the other three keys must be there."""
+    answer = first_json_object(text) or {}
+    decision = str(answer.get("decision", "")).strip().lower()
+    obj, loc = answer.get("target_object"), answer.get("target_location")
+    if decision not in kinds or "target_location" not in answer or not isinstance(obj, str) or not _noun(obj):
+        return None
+    loc = None if loc is None or str(loc).strip().lower() in ("", "null", "none", "n/a") else loc
+    if not (loc is None or isinstance(loc, str)) or (kinds[decision] == "place" and loc is None):
+        return None
+    name = lambda phrase: _noun(" ".join(phrase.lower().split()))  # registry names are lower case
+    return {"reasoning": str(answer.get("reasoning", "")), "decision": decision, "target_object": name(obj),
+            "target_location": name(loc) if kinds[decision] == "place" else None}
+
+
+# --- The planner: Eq. 2 decides when, Eq. 3 decides what ---------------------------------------
+@dataclass
+class PlannerOutput:
+    subtask_index: int
+    subtask: str
+    target_object: str | None
+    target_location: str | None  # None while picking (the paper's PICK rule)
+    advanced: bool  # this invocation moved on to the next subtask (or finished the task)
+    done: bool  # the last subtask is complete
+
+
+class Planner:
+    """Call .step() once per control step; the VLM runs only at t = 0 and on events.
+
+    .calls counts planner invocations (VLM retries not included); .log keeps one dict per call.
+    An invalid answer is retried `retries` times, a VLM error falls back at once (the HTTP client
+    already retried); the fallback is rule_based_answer() with a warning. .step() never raises.
+    """
+
+    def __init__(self, instruction, vlm=None, event="gripper", debounce=2, retries=2):
+        self.instruction, self.vlm, self.retries = instruction, vlm or StubVLM(), retries
+        self.detector = EventDetector(event, debounce=debounce)
+        self.subtasks, problem = self._ask(decomposition_prompt(instruction), [], parse_subtasks)
+        self.decomposition_source = "vlm" if self.subtasks else "rule"
+        if not self.subtasks:
+            self.subtasks = decompose(instruction)  # raises ValueError: bad input, before any rollout
+            warnings.warn(f"planner: {problem} for the decomposition; using the rule-based split")
+        self.reset()
+
+    def reset(self):
+        self.detector.reset()
+        self.index, self.t, self.calls, self.log = 0, 0, 0, []
+        self.current, self.image_a, self.last_gripper, self.z_low = None, None, None, np.inf
+        self.last_event = False  # E_t of the latest step (shown by the demo trace)
+
+    def _ask(self, prompt, images, parse):
+        """(parsed answer, None) or (None, what went wrong) after at most 1 + retries attempts."""
+        problem = None
+        for _ in range(self.retries + 1):
+            try:
+                text = self.vlm(prompt, images)
+            except Exception as e:  # a rollout must survive a dead server
+                return None, f"VLM error: {e}"
+            if (parsed := parse(text)) is not None:
+                return parsed, None
+            problem = f"{self.retries + 1} invalid answers, the last {str(text)[:60]!r}"
+        return None, problem
+
+    def step(self, frame: np.ndarray, gripper_closed: float, ee_z: float) -> PlannerOutput | None:
+        event = self.last_event = self.detector.update(gripper_closed, ee_z)
+        self.t, self.z_low = self.t + 1, min(self.z_low, float(ee_z))
+        if (self.t > 1 and not event) or (self.current is not None and self.current.done):
+            return None  # the cheap path: no event, keep the previous output
+        closed = float(gripper_closed) > 0.5
+        if self.image_a is None:
+            self.image_a = np.array(frame, copy=True)
+        change = None if self.last_gripper in (None, closed) else \
+            tuple("closed" if c else "open" for c in (self.last_gripper, closed))
+        rise_m = float(ee_z) - self.z_low if event and self.detector.mode == "z_rise" else None
+        current = self.subtasks[self.index]
+        nxt = self.subtasks[self.index + 1] if self.index + 1 < len(self.subtasks) else None
+        prompt = completion_prompt(self.instruction, current, nxt, closed, change, rise_m)
+        kinds = {"continue": subtask_targets(current)[0], "proceed": subtask_targets(nxt or current)[0]}
+        answer, problem = self._ask(prompt, [self.image_a, frame], lambda text: parse_completion(text, kinds))
+        source = "vlm" if answer else "rule"
+        if answer is None:
+            warnings.warn(f"planner: {problem} at step {self.t - 1}; using the rule-based answer")
+            answer = rule_based_answer(current, nxt, change, rise_m is not None)
+        advanced = answer["decision"] == "proceed"
+        done = advanced and nxt is None
+        if advanced and not done:
+            self.index, self.image_a = self.index + 1, np.array(frame, copy=True)  # new Image A
+        self.calls, self.last_gripper, self.z_low = self.calls + 1, closed, float(ee_z)
+        self.log.append({"t": self.t - 1, "source": source, **answer})
+        self.current = PlannerOutput(self.index, self.subtasks[self.index], answer["target_object"],
+                                     answer["target_location"], advanced, done)
+        return self.current
+
+
+# --- Demo: a simulated gripper trace (no simulator needed) ------------------------------------
+def simulated_trace(subtasks):
+    """(gripper_closed, ee_z) per step: descend, toggle the gripper at the bottom, lift.
+    The first place phase starts with a one-step gripper flicker to show the debounce."""
+    rows, grip, flickered = [(0.0, 0.20, "")], 0.0, False
+    for s in subtasks:
+        kind = subtask_targets(s)[0]
+        if kind == "place" and not flickered:
+            rows += [(0.0, 0.20, "one-step flicker"), (1.0, 0.20, "")]
+            flickered = True
+        toggles = [1.0] if kind == "pick" else [0.0] if kind == "place" else [1.0, 0.0]
+        rows += [(grip, 0.12, ""), (grip, 0.05, "")]
+        for grip in toggles:
+            rows += [(grip, 0.05, ""), (grip, 0.05, "")]
+        rows += [(grip, 0.12, ""), (grip, 0.20, "")]
+    return rows
+
+
+def time_planner(planner, frame, n):
+    """Mean seconds per planner invocation (t = 0 always invokes) and per step without an event."""
+    start = time.perf_counter()
+    for _ in range(n):
+        planner.reset()
+        planner.step(frame, 0.0, 0.2)
+    per_call_s, start = (time.perf_counter() - start) / n, time.perf_counter()
+    for _ in range(n):
+        planner.step(frame, 0.0, 0.2)
+    return per_call_s, (time.perf_counter() - start) / n
+
+
+def main(cfg: Config) -> int:
+    vlm = OpenAIVLM(cfg.base_url, cfg.model, cfg.timeout_s, cfg.retries) if cfg.vlm == "openai" else StubVLM()
+    try:
+        planner = Planner(cfg.instruction, vlm, cfg.event, cfg.debounce, cfg.retries)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"subtasks": planner.subtasks}, indent=2))
+    frame = np.full((224, 224, 3), 128, np.uint8)  # no simulator here: a grey stand-in frame
+    print(f"trace (event={cfg.event}, debounce={cfg.debounce} steps at 10 Hz, vlm={cfg.vlm}):")
+    print("   t  gripper  z_m   E  planner")
+    for t, (grip, z, note) in enumerate(simulated_trace(planner.subtasks)):
+        out = planner.step(frame, grip, z)
+        what = "-" if out is None else (f"{planner.log[-1]['decision']:8s} -> "
+                                        + ("DONE" if out.done else f"[{out.subtask_index}] {out.subtask}")
+                                        + f"  (object={out.target_object}, location={out.target_location})")
+        event = "-" if t == 0 else "1" if planner.last_event else "."
+        note = f"  <- {note}" if note else ""
+        print(f"  {t:2d}  {'closed' if grip else 'open':7s}  {z:.2f}  {event}  {what}{note}")
+    print(f"planner invoked {planner.calls} times in {t + 1} steps; done={planner.current.done}")
+    if cfg.bench > 0:
+        per_call_s, per_step_s = time_planner(planner, frame, cfg.bench)
+        print(f"bench: {per_call_s * 1e3:.3f} ms per planner call, {per_step_s * 1e6:.2f} us per step without "
+              f"an event ({cfg.bench} calls, vlm={cfg.vlm}; the paper's VLM takes 780 ms per call)")
+    return 0
+
+
+def parse_config(config_cls, argv=None):
+    """One --flag per Config field (the instruction is positional); bad flags exit with code 2."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("instruction", nargs="?", default=config_cls.instruction)
+    for f in fields(config_cls):
+        if f.name != "instruction":
+            parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
+                                choices=f.metadata.get("choices"))
+    return config_cls(**vars(parser.parse_args(argv)))
+
+
+if __name__ == "__main__":
+    sys.exit(main(parse_config(Config)))
