@@ -1,0 +1,468 @@
+"""Stage 2: visual prompts. Names -> masks -> crosshair and box -> binned JSON grounding targets.
+
+The paper's spatial grounding and visual prompt generation (VP-VLA Sec. 3.2, Eq. 4) and the
+grounding targets and data preparation of Sec. 3.3:
+
+    names from the planner ("red cube", "blue tray")
+      -> grounder G (Eq. 4): a mask per name          (the paper: SAM3; here: pybullet's
+                                                        segmentation buffer, or colour from pixels)
+      -> interaction anchor C = centroid of the object mask   (drawn as a crosshair)
+         spatial constraint B = box of the container mask     (drawn as a box)
+      -> the prompt image I_vp, and the JSON target the policy's VLM learns to emit:
+         [{"point_2d": [x, y], "label": "target_object"}, {"bbox_2d": [x1, y1, x2, y2], "label": "target_location"}]
+
+Pixel convention everywhere: x is the column, y the row, pixel centres at integers (OpenCV's);
+geometry is stored in 224-pixel third-person coordinates.
+
+Run:  python 02_prompts.py --seed 0 --out runs/prompts.png      (figure of both phases)
+      python 02_prompts.py --bench 100                            (grounding error and time)
+"""
+import dataclasses
+import importlib
+import json
+import os
+import re
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class Config:
+    seed: int = 0  # scene seed of the demo figure (05_rollout.World)
+    out: str = "runs/prompts.png"  # where the figure goes
+    style: str = "crosshair"  # "crosshair" | "point": the paper's "w/ point" ablation draws a dot
+    overlay: str = "separate"  # "separate": prompts on a copy | "direct": on the observation itself
+    grounder: str = "sim"  # "sim": segmentation buffer (exact) | "color": OpenCV from RGB pixels only
+    bench: int = 0  # > 0: measure grounding error over this many seeded scenes instead of the figure
+
+
+N_BINS = 1000  # Qwen3-VL's grid: coordinates are predicted as integers 0..999
+IMAGE_SIZE = 224  # the third-person camera; all stored geometry is in these pixels
+
+
+# --- Sec. 3.3: coordinates binned the Qwen3-VL way ----------------------------------------
+def to_bin(v, size=IMAGE_SIZE):
+    """Pixel coordinate(s) in [0, size) -> bin index 0..999 (values outside are clipped)."""
+    b = np.clip(np.floor(np.asarray(v, dtype=np.float64) / size * N_BINS), 0, N_BINS - 1).astype(int)
+    return int(b) if b.ndim == 0 else b
+
+
+def from_bin(b, size=IMAGE_SIZE):
+    """Bin index -> the pixel coordinate of the bin's centre (so the round trip errs <= size/2000)."""
+    v = (np.asarray(b, dtype=np.float64) + 0.5) * size / N_BINS
+    return float(v) if v.ndim == 0 else v
+
+
+def _json_from_bins(point_bins=None, box_bins=None):
+    """The exact string the released code emits; json.dumps gives its ", " and ": " spacing."""
+    entries = []
+    if point_bins is not None:
+        entries.append({"point_2d": [int(b) for b in point_bins], "label": "target_object"})
+    if box_bins is not None:
+        entries.append({"bbox_2d": [int(b) for b in box_bins], "label": "target_location"})
+    return json.dumps(entries)
+
+
+def grounding_json(crosshair_xy=None, box=None, size=IMAGE_SIZE):
+    """Prompt geometry in pixels -> the paper's JSON grounding target with binned integers."""
+    return _json_from_bins(None if crosshair_xy is None else to_bin(crosshair_xy, size),
+                           None if box is None else to_bin(box, size))
+
+
+def parse_grounding_json(json_str, size=IMAGE_SIZE):
+    """The inverse, for reading a policy's answer: -> (crosshair_xy | None, box | None) in pixels."""
+    crosshair_xy = box = None
+    for entry in json.loads(json_str):
+        if "point_2d" in entry:
+            crosshair_xy = tuple(from_bin(entry["point_2d"], size).tolist())
+        if "bbox_2d" in entry:
+            box = tuple(from_bin(entry["bbox_2d"], size).tolist())
+    return crosshair_xy, box
+
+
+class GroundingTokenizer:
+    """Grounding JSON <-> token ids, for the tiny decoder in 03_policy.py.
+
+    Whole pieces of JSON syntax are single tokens, so the longest target is 19 ids:
+      <bos> [ {"point_2d": [ x , y ], "label": "target_object"} , {"bbox_2d": [ x1 , y1 , x2 , y2 ], "label": "target_location"} ] <eos>
+    ids: 0 <pad>, 1 <bos>, 2 <eos>, then the structural tokens, then one token per bin 0..999.
+    """
+    SPECIAL = ["<pad>", "<bos>", "<eos>"]
+    STRUCTURE = {"[": "[", "]": "]", ", ": ",", '{"point_2d": [': "P", '{"bbox_2d": [': "B",
+                 '], "label": "target_object"}': "O", '], "label": "target_location"}': "L"}  # -> grammar letter
+    # Every string grounding_json can write, with n for a bin token: nothing, a point, a box, or both.
+    GRAMMAR = re.compile(r"\[(Pn,nO(,Bn,n,n,nL)?|Bn,n,n,nL)?\]")
+
+    def __init__(self):
+        self.tokens = self.SPECIAL + list(self.STRUCTURE) + [str(b) for b in range(N_BINS)]
+        self.ids = {t: i for i, t in enumerate(self.tokens)}
+        self.pad_id, self.bos_id, self.eos_id = 0, 1, 2
+        self.vocab_size = len(self.tokens)  # 1010
+        self.first_bin_id = len(self.SPECIAL) + len(self.STRUCTURE)
+        self.max_len = 19  # the longest target above, bos and eos included
+        pieces = sorted(self.STRUCTURE, key=len, reverse=True)  # '], "label": ...' before ']'
+        self._split = re.compile("|".join([r"[1-9][0-9]*|0"] + [re.escape(p) for p in pieces]))
+
+    def encode(self, json_str):
+        pieces = self._split.findall(json_str)
+        if "".join(pieces) != json_str or not all(p in self.ids for p in pieces):
+            raise ValueError(f"not a grounding JSON string: {json_str!r}")  # e.g. "07" or 1234
+        ids = [self.bos_id] + [self.ids[p] for p in pieces] + [self.eos_id]
+        if self.decode(ids) is None:
+            raise ValueError(f"not a grounding JSON string: {json_str!r}")
+        return ids
+
+    def decode(self, ids):
+        """ids (a leading <bos> optional, everything from <eos> on ignored) -> JSON string, or None
+        when the ids do not spell a grounding target (a half-trained decoder produces such ids)."""
+        ids = [int(i) for i in ids]
+        if ids and ids[0] == self.bos_id:
+            ids = ids[1:]
+        if self.eos_id in ids:
+            ids = ids[:ids.index(self.eos_id)]
+        if any(not len(self.SPECIAL) <= i < self.vocab_size for i in ids):
+            return None
+        letters = "".join("n" if i >= self.first_bin_id else self.STRUCTURE[self.tokens[i]] for i in ids)
+        return "".join(self.tokens[i] for i in ids) if self.GRAMMAR.fullmatch(letters) else None
+
+
+# --- Eq. (4): spatial grounding G, names -> masks --------------------------------------------
+def ground_sim(name, seg, registry):
+    """Simulator grounder, the stand-in for SAM3: the exact mask of a body in the segmentation
+    buffer. -> (mask bool (H, W) | None, score); None if the name is not in the scene or not visible."""
+    if name not in registry:
+        return None, 0.0
+    mask = np.asarray(seg) == registry[name]  # (H, W)
+    return (mask, 1.0) if mask.any() else (None, 0.0)
+
+
+def _hsv(rgb):
+    """uint8 RGB (..., 3) -> float H in [0, 1) (a circle), S and V in [0, 1]."""
+    hsv = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8).reshape(-1, 1, 3), cv2.COLOR_RGB2HSV)
+    hsv = hsv.reshape(np.shape(rgb)).astype(np.float32)
+    return hsv[..., 0] / 180.0, hsv[..., 1] / 255.0, hsv[..., 2] / 255.0
+
+
+def _hsv_distance(h, s, v, ref_h, ref_s, ref_v):
+    """Shading-tolerant distance from pixels to one reference colour. The renderer's shading
+    scales RGB (05_rollout's faces show 0.60 and 0.94 of the colour), which leaves H and S exactly
+    alone, so those two decide; V costs nothing inside a shading range of 0.45..1.1 of the
+    reference. Hue counts only as far as both colours are saturated (a grey pixel's hue is noise)."""
+    dh = np.abs(h - ref_h)
+    dh = np.minimum(dh, 1.0 - dh) * np.minimum(s, ref_s)  # fraction of the hue circle, 0 .. 0.5
+    log_ratio = np.log((v + 1e-3) / (ref_v + 1e-3))
+    dv = np.maximum(0.0, np.maximum(log_ratio - np.log(1.1), np.log(0.45) - log_ratio))
+    return np.sqrt((8.0 * dh) ** 2 + (s - ref_s) ** 2 + dv ** 2)  # 8: 8 degrees of hue ~ 0.15
+
+
+def ground_color(name, rgb, colors, max_dist=0.3, min_area_px=4):
+    """Colour grounder from RGB pixels alone (OpenCV): what grounding without a simulator involves.
+
+    The colour word of the name picks a reference from the colour table. A pixel belongs to it
+    when that reference is the nearest table colour (so the thresholds are the midpoints between
+    table colours in HSV, which is what separates e.g. blue from navy) and it is within max_dist
+    (the table, the robot and shadows are near no entry). Connected components of those pixels
+    are scored by area x mean closeness and the best one is kept, as the paper keeps the
+    highest-scoring SAM3 mask. It needs no training, so it grounds colours the policy never saw.
+    -> (mask bool (H, W) | None, score in [0, 1])."""
+    word = next((c for c in sorted(colors, key=len, reverse=True) if name.startswith(c + " ")), None)
+    if word is None:
+        return None, 0.0
+    h, s, v = _hsv(rgb)  # (H, W) each
+    names = list(colors)
+    refs = _hsv(np.array([colors[c] for c in names], dtype=np.uint8))  # 3 x (n_colors,)
+    dist = np.stack([_hsv_distance(h, s, v, *(r[i] for r in refs)) for i in range(len(names))])  # (n, H, W)
+    own = dist[names.index(word)]  # (H, W)
+    pixels = (dist.argmin(0) == names.index(word)) & (own < max_dist) & (v > 0.1)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(pixels.astype(np.uint8), connectivity=8)
+    best, best_score, closeness = None, 0.0, 0.0
+    for k in range(1, n):  # label 0 is everything else
+        if stats[k, cv2.CC_STAT_AREA] < min_area_px:
+            continue  # speckle on edges between two colours
+        component = labels == k
+        mean_close = float(1.0 - own[component].mean() / max_dist)
+        if stats[k, cv2.CC_STAT_AREA] * mean_close > best_score:
+            best, best_score, closeness = component, stats[k, cv2.CC_STAT_AREA] * mean_close, mean_close
+    return best, closeness
+
+
+def mask_centroid(mask):
+    """-> (x, y) float pixels: the interaction anchor C of Sec. 3.2."""
+    ys, xs = np.nonzero(mask)
+    return float(xs.mean()), float(ys.mean())
+
+
+def mask_box(mask):
+    """-> (x1, y1, x2, y2) int pixels, inclusive: the spatial constraint B of Sec. 3.2."""
+    ys, xs = np.nonzero(mask)
+    return int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())
+
+
+def user_box(x1, y1, x2, y2, size=IMAGE_SIZE):
+    """A box the user draws (the paper's egg-carton experiment) instead of a grounded container."""
+    if not (x1 < x2 and y1 < y2):
+        raise ValueError(f"user box needs x1 < x2 and y1 < y2, got ({x1}, {y1}, {x2}, {y2})")
+    if min(x1, y1) < 0 or max(x2, y2) > size - 1:
+        raise ValueError(f"user box ({x1}, {y1}, {x2}, {y2}) must lie inside 0..{size - 1} pixels")
+    return int(x1), int(y1), int(x2), int(y2)
+
+
+# --- Sec. 3.2: the visual interface image I_vp ------------------------------------------------
+# White with a black outline: no scene entity is white or black, and one of the two contrasts with
+# any colour. Sizes follow the image, because the policy draws on its own 64 or 96 px copy:
+# u = W // 64 px is both the line width and the outline width; arms are ~3W/64 long and start
+# ~3W/64 from the centre, so a 3x3 window at 64 px (about one cube) keeps the object's colour.
+# At 64 px:                                   (# black outline, o white, . image unchanged,
+#       . . . . . # # # . . . . .              x the centroid, unchanged)
+#       . . . . . # o # . . . . .
+#       . . . . . # o # . . . . .
+#       . . . . . # o # . . . . .
+#       . . . . . # # # . . . . .
+#       # # # # # . . . # # # # #
+#       # o o o # . x . # o o o #
+#       # # # # # . . . # # # # #      ...and mirrored below. At 224 px: 3 px lines, span 45 px.
+# The released code's red dot, green arms and 2 px lines, drawn at full size and then resized,
+# would blur to a few tinted pixels at 64 px and could pass for a red or green object.
+WHITE, BLACK = 255, 0
+
+
+def _rect(layer, x1, y1, x2, y2, value):
+    """Fill the inclusive pixel rectangle, clipped to the image."""
+    h, w = layer.shape[:2]
+    x1, y1, x2, y2 = max(x1, 0), max(y1, 0), min(x2, w - 1), min(y2, h - 1)
+    if x1 <= x2 and y1 <= y2:
+        layer[y1:y2 + 1, x1:x2 + 1] = value
+
+
+def _crosshair_rects(cx, cy, size_px):
+    """The four white arms as inclusive rectangles; outlines are these grown by u on every side."""
+    u, gap, arm = max(1, size_px // 64), round(3 * size_px / 64), round(3 * size_px / 64)
+    lo = -(u // 2)  # the line's cross-section: offsets lo .. lo + u - 1 around the centre line
+    across = (lo, lo + u - 1)
+    rects = []
+    for sign in (-1, 1):
+        a, b = sorted((sign * gap, sign * (gap + arm - 1)))
+        rects.append((cx + a, cy + across[0], cx + b, cy + across[1]))  # horizontal arm
+        rects.append((cx + across[0], cy + a, cx + across[1], cy + b))  # vertical arm
+    return rects, u
+
+
+def _box_rects(x1, y1, x2, y2, size_px):
+    """The box's four white edges, centred on the box's extent."""
+    u = max(1, size_px // 64)
+    lo, hi = -(u // 2), -(u // 2) + u - 1
+    return [(x1 + lo, y1 + lo, x2 + hi, y1 + hi), (x1 + lo, y2 + lo, x2 + hi, y2 + hi),
+            (x1 + lo, y1 + lo, x1 + hi, y2 + hi), (x2 + lo, y1 + lo, x2 + hi, y2 + hi)], u
+
+
+def draw_prompts(rgb, crosshair_xy=None, box=None, style="crosshair", scale=None):
+    """Draw the prompts on a copy of rgb (any size; geometry in 224-px coordinates, scaled by
+    W/224 unless scale is given). style "point" draws a filled dot (the paper's "w/ point")."""
+    if style not in ("crosshair", "point"):
+        raise ValueError(f'style must be "crosshair" or "point", got {style!r}')
+    out = np.array(rgb, dtype=np.uint8, copy=True)
+    size_px = out.shape[1]
+    scale = size_px / IMAGE_SIZE if scale is None else scale
+    to_px = lambda v: int(round((v + 0.5) * scale - 0.5))  # pixel centres map to pixel centres
+    white = []  # (rect, u) pairs, drawn after all outlines so no outline cuts a white line
+    if box is not None:
+        white.append(_box_rects(*(to_px(v) for v in box), size_px))
+    disc = None
+    if crosshair_xy is not None and style == "crosshair":
+        white.append(_crosshair_rects(to_px(crosshair_xy[0]), to_px(crosshair_xy[1]), size_px))
+    elif crosshair_xy is not None:
+        cx, cy, radius = to_px(crosshair_xy[0]), to_px(crosshair_xy[1]), round(2 * size_px / 64)
+        yy, xx = np.mgrid[:out.shape[0], :size_px]
+        r2 = (xx - cx) ** 2 + (yy - cy) ** 2  # (H, W)
+        u = max(1, size_px // 64)
+        out[r2 <= (radius + u) ** 2] = BLACK
+        disc = r2 <= radius ** 2
+    for rects, u in white:
+        for x1, y1, x2, y2 in rects:
+            _rect(out, x1 - u, y1 - u, x2 + u, y2 + u, BLACK)
+    for rects, _ in white:
+        for rect in rects:
+            _rect(out, *rect, WHITE)
+    if disc is not None:
+        out[disc] = WHITE
+    return out
+
+
+def prompt_image(rgb, frame_prompts, variant_style="crosshair", decomposition=True, size=None):
+    """The one drawing function for training and rollout: stored geometry -> I_vp. With
+    decomposition only the current phase's prompt is drawn (crosshair while picking, box while
+    placing); without it both (the ablation). size: resize first, then draw, so lines stay crisp."""
+    if size is not None and rgb.shape[:2] != (size, size):
+        rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+    phase = frame_prompts.get("phase")
+    crosshair_xy = frame_prompts.get("crosshair") if not decomposition or phase == "pick" else None
+    box = frame_prompts.get("box") if not decomposition or phase == "place" else None
+    return draw_prompts(rgb, crosshair_xy, box, style=variant_style)
+
+
+def prompt_views(rgb, frame_prompts, overlay="separate", **kwargs):
+    """The overlay ablation as one argument: "separate" -> [observation, prompt image] (the paper's
+    choice), "direct" -> [observation with the prompts drawn on it]."""
+    if overlay not in ("separate", "direct"):
+        raise ValueError(f'overlay must be "separate" or "direct", got {overlay!r}')
+    drawn = prompt_image(rgb, frame_prompts, **kwargs)
+    if overlay == "direct":
+        return [drawn]
+    size = kwargs.get("size")
+    plain = rgb if size is None else cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+    return [plain, drawn]
+
+
+def frame_json(frame_prompts, decomposition=True):
+    """The grounding target of one annotated frame: the prompts that prompt_image draws."""
+    phase = frame_prompts.get("phase")
+    return grounding_json(frame_prompts["crosshair"] if not decomposition or phase == "pick" else None,
+                          frame_prompts["box"] if not decomposition or phase == "place" else None)
+
+
+# --- Sec. 3.3, data preparation: annotate a recorded episode ---------------------------------
+def annotate(episode, planner_factory=None, grounder="sim", colors=None):
+    """Per-frame prompts for a recorded episode (the paper's data preparation).
+
+    Key frames are the first frame and every frame where the planner's event detector fires; there
+    the planner (stub VLM) names the subtask and its targets. Every frame is then grounded with the
+    current names, because the object moves while it is carried:
+
+        gripper:  open . . . . . . closed . . . . . . . open . . .
+        key:      K                 K                    K        (K one step after each change:
+        subtask:  0 pick ---------- 1 place ------------ done      01_planner's debounce)
+        drawn:    crosshair         box ------------------------- (the last targets stay)
+
+    The box of the pick phase and the crosshair of the place phase are stored too (no_decomposition
+    draws both); "phase" says which one the decomposed prompt image shows.
+    """
+    planner_mod = importlib.import_module("01_planner")
+    planner = (planner_factory or planner_mod.Planner)(episode["instruction"])
+    if grounder == "sim":
+        ground = lambda name, t: ground_sim(name, episode["seg"][t], episode["registry"])
+    elif grounder == "color" and colors is not None:
+        ground = lambda name, t: ground_color(name, episode["third"][t], colors)
+    else:
+        raise ValueError('grounder must be "sim", or "color" with the colour table passed as colors=')
+    # The planner runs once per control step, as in a rollout; None means "not invoked, keep the last".
+    frames, warned, plan = [], set(), None
+    for t in range(len(episode["third"])):
+        out = planner.step(episode["third"][t], float(episode["gripper_closed"][t]), float(episode["ee_pos"][t][2]))
+        plan = out or plan
+        location = plan.target_location
+        if location is None and plan.subtask_index + 1 < len(planner.subtasks):
+            # a pick names no location; its box (for no_decomposition) is the next place subtask's
+            next_kind, _, next_location = planner_mod.subtask_targets(planner.subtasks[plan.subtask_index + 1])
+            location = next_location if next_kind == "place" else None
+        geometry = {}
+        for kind, name in (("crosshair", plan.target_object), ("box", location)):
+            mask = ground(name, t)[0] if name is not None else None
+            if name is not None and mask is None and name not in warned:
+                warned.add(name)  # once per name: a carried object may hide for many frames
+                warnings.warn(f"annotate: could not ground {name!r} (frame {t}); no prompt drawn for it")
+            geometry[kind] = None if mask is None else (
+                mask_centroid(mask) if kind == "crosshair" else mask_box(mask))
+        frame = {"crosshair": geometry["crosshair"], "box": geometry["box"], "key_frame": out is not None,
+                 "subtask_index": plan.subtask_index, "subtask": plan.subtask,
+                 "target_object": plan.target_object, "target_location": plan.target_location,
+                 "phase": "place" if plan.target_location is not None else "pick"}
+        frame["json"] = frame_json(frame)
+        frames.append(frame)
+    return frames
+
+
+# --- Demo and benchmark (the demo borrows 05_rollout's simulator; the functions above don't) ----
+def parse_config(argv):
+    """--field value for every Config field; bad input exits with code 2 and one line."""
+    cfg = Config()
+    try:
+        args = dict(zip(argv[::2], argv[1::2], strict=True))
+        for flag, value in args.items():
+            field = {f.name: f for f in dataclasses.fields(Config)}[flag.lstrip("-").replace("-", "_")]
+            setattr(cfg, field.name, type(field.default)(value))
+    except (ValueError, KeyError) as e:
+        fail(f"usage: python 02_prompts.py [--{' X] [--'.join(f.name for f in dataclasses.fields(Config))} X] ({e})")
+    if cfg.style not in ("crosshair", "point") or cfg.overlay not in ("separate", "direct") \
+            or cfg.grounder not in ("sim", "color"):
+        fail("expected --style crosshair|point, --overlay separate|direct, --grounder sim|color")
+    return cfg
+
+
+def fail(message):
+    print(f"02_prompts.py: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def bench(cfg, rollout):
+    """Grounding error of both grounders against pybullet's projection of each object's 3D centre,
+    and the time per grounding call (the paper's SAM3 server: 0.36 s per call)."""
+    world, errors, seconds = rollout.World(), {"sim": [], "color": []}, {"sim": [], "color": []}
+    box_px = []  # colour box vs exact box of the trays: the largest corner difference
+    for seed in range(cfg.bench):
+        obs = world.reset(rollout.sample_scene("id", rollout.episode_rng(seed, 0)))
+        for name in world.registry:
+            results = {}
+            for kind, ground in (("sim", lambda: ground_sim(name, obs["seg"], world.registry)),
+                                 ("color", lambda: ground_color(name, obs["third"], rollout.COLORS))):
+                start = time.perf_counter()
+                results[kind] = ground()[0]
+                seconds[kind].append(time.perf_counter() - start)
+            if name.endswith("tray"):
+                color_box = mask_box(results["color"]) if results["color"] is not None else (999,) * 4
+                box_px.append(np.abs(np.subtract(color_box, mask_box(results["sim"]))).max())
+                continue
+            # project() gives continuous coordinates (pixel j spans [j, j+1)); ours put centres on j
+            uv = rollout.project(world.body_pos(name), world.third_view, world.third_proj) - 0.5
+            for kind, mask in results.items():
+                errors[kind].append(np.inf if mask is None else np.linalg.norm(np.subtract(mask_centroid(mask), uv)))
+    for kind in errors:
+        e, ms = np.array(errors[kind]), 1000 * np.mean(seconds[kind])
+        print(f"{kind:5s} grounder: centroid error mean {e.mean():.2f} px, max {e.max():.2f} px over "
+              f"{len(e)} objects in {cfg.bench} scenes; {ms:.2f} ms per call")
+    print(f"color grounder: tray box corners within {max(box_px)} px of the exact box ({len(box_px)} trays)")
+
+
+def main(cfg):
+    # The demo borrows the simulator of 05_rollout.py to have a scene; nothing above needs it.
+    rollout = importlib.import_module("05_rollout")
+    if cfg.bench:
+        return bench(cfg, rollout)
+    world = rollout.World()
+    scene = rollout.sample_scene("id", rollout.episode_rng(cfg.seed, 0))
+    result = rollout.run_episode(world, scene, rollout.ExpertAgent(), max_steps=120, keep_data=True)
+    episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
+    frames = annotate(episode, grounder=cfg.grounder, colors=rollout.COLORS)
+    place_ts = [t for t, f in enumerate(frames) if f["phase"] == "place"]
+    pick_t, place_t = 0, place_ts[len(place_ts) // 2]  # the start, and mid-carry
+    draw = lambda t, size=None: prompt_views(episode["third"][t], frames[t], cfg.overlay,
+                                             variant_style=cfg.style, size=size)[-1]
+    small = cv2.resize(draw(pick_t, size=64), (IMAGE_SIZE, IMAGE_SIZE), interpolation=cv2.INTER_NEAREST)
+    panels = [(episode["third"][pick_t], f"third-person, t={pick_t}"), (draw(pick_t), f"pick prompt, t={pick_t}"),
+              (draw(place_t), f"place prompt, t={place_t}"), (small, "pick prompt at 64 px"),
+              (episode["wrist"][place_t], f"wrist, t={place_t}")]
+    if cfg.overlay == "direct":  # the policy never sees the clean observation
+        panels = panels[1:]
+    strip = np.concatenate([p for p, _ in panels], axis=1)  # (224, 224 * n, 3)
+    text = [f"{scene['instruction']}   (grounder {cfg.grounder}, style {cfg.style}, overlay {cfg.overlay})",
+            f"t={pick_t} {frames[pick_t]['subtask']}: {frames[pick_t]['json']}",
+            f"t={place_t} {frames[place_t]['subtask']}: {frames[place_t]['json']}"]
+    canvas = np.full((20 + IMAGE_SIZE + 18 * len(text) + 6, strip.shape[1], 3), 255, np.uint8)
+    canvas[20:20 + IMAGE_SIZE] = strip
+    for i, (_, title) in enumerate(panels):
+        cv2.putText(canvas, title, (4 + IMAGE_SIZE * i, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    for i, line in enumerate(text):
+        cv2.putText(canvas, line, (4, 20 + IMAGE_SIZE + 16 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    os.makedirs(os.path.dirname(os.path.abspath(cfg.out)), exist_ok=True)
+    cv2.imwrite(cfg.out, cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
+    print("\n".join(text[1:]))
+    print(f"key frames {[t for t, f in enumerate(frames) if f['key_frame']]} of {len(frames)}; figure: {cfg.out}")
+
+
+if __name__ == "__main__":
+    main(parse_config(sys.argv[1:]))
