@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+planner_lib = importlib.import_module("01_planner")  # annotate() runs the System 2 planner
+
 
 @dataclass
 class Config:
@@ -169,7 +171,9 @@ def ground_color(name, rgb, colors, max_dist=0.3, min_area_px=4):
     (the table, the robot and shadows are near no entry). Connected components of those pixels
     are scored by area x mean closeness and the best one is kept, as the paper keeps the
     highest-scoring SAM3 mask. It needs no training, so it grounds colours the policy never saw.
-    -> (mask bool (H, W) | None, score in [0, 1])."""
+    Where it fails: keeping one component means that when the arm cuts a tray in two, only the
+    bigger half is boxed (seen mid-episode: ~5 px off); a colour the scene's lighting pushes across
+    a midpoint, or two same-coloured entities, would fool it. -> (mask bool (H, W) | None, score in [0, 1])."""
     word = next((c for c in sorted(colors, key=len, reverse=True) if name.startswith(c + " ")), None)
     if word is None:
         return None, 0.0
@@ -230,34 +234,9 @@ def user_box(x1, y1, x2, y2, size=IMAGE_SIZE):
 # would blur to a few tinted pixels at 64 px and could pass for a red or green object.
 WHITE, BLACK = 255, 0
 
-
-def _rect(layer, x1, y1, x2, y2, value):
-    """Fill the inclusive pixel rectangle, clipped to the image."""
-    h, w = layer.shape[:2]
-    x1, y1, x2, y2 = max(x1, 0), max(y1, 0), min(x2, w - 1), min(y2, h - 1)
-    if x1 <= x2 and y1 <= y2:
-        layer[y1:y2 + 1, x1:x2 + 1] = value
-
-
-def _crosshair_rects(cx, cy, size_px):
-    """The four white arms as inclusive rectangles; outlines are these grown by u on every side."""
-    u, gap, arm = max(1, size_px // 64), round(3 * size_px / 64), round(3 * size_px / 64)
-    lo = -(u // 2)  # the line's cross-section: offsets lo .. lo + u - 1 around the centre line
-    across = (lo, lo + u - 1)
-    rects = []
-    for sign in (-1, 1):
-        a, b = sorted((sign * gap, sign * (gap + arm - 1)))
-        rects.append((cx + a, cy + across[0], cx + b, cy + across[1]))  # horizontal arm
-        rects.append((cx + across[0], cy + a, cx + across[1], cy + b))  # vertical arm
-    return rects, u
-
-
-def _box_rects(x1, y1, x2, y2, size_px):
-    """The box's four white edges, centred on the box's extent."""
-    u = max(1, size_px // 64)
-    lo, hi = -(u // 2), -(u // 2) + u - 1
-    return [(x1 + lo, y1 + lo, x2 + hi, y1 + hi), (x1 + lo, y2 + lo, x2 + hi, y2 + hi),
-            (x1 + lo, y1 + lo, x1 + hi, y2 + hi), (x2 + lo, y1 + lo, x2 + hi, y2 + hi)], u
+def _rect(mask, x1, y1, x2, y2):
+    """Set the inclusive pixel rectangle, clipped to the mask."""
+    mask[max(y1, 0):max(y2 + 1, 0), max(x1, 0):max(x2 + 1, 0)] = True
 
 
 def draw_prompts(rgb, crosshair_xy=None, box=None, style="crosshair", scale=None):
@@ -266,30 +245,34 @@ def draw_prompts(rgb, crosshair_xy=None, box=None, style="crosshair", scale=None
     if style not in ("crosshair", "point"):
         raise ValueError(f'style must be "crosshair" or "point", got {style!r}')
     out = np.array(rgb, dtype=np.uint8, copy=True)
-    size_px = out.shape[1]
-    scale = size_px / IMAGE_SIZE if scale is None else scale
-    to_px = lambda v: int(round((v + 0.5) * scale - 0.5))  # pixel centres map to pixel centres
-    white = []  # (rect, u) pairs, drawn after all outlines so no outline cuts a white line
+    h, w = out.shape[:2]
+    scale = w / IMAGE_SIZE if scale is None else scale
+    u = max(1, w // 64)  # line width = outline width
+    lo, hi = -(u // 2), -(u // 2) + u - 1  # a line's cross-section around its centre pixel
+    # The white pixels go on a canvas padded by u, so prompts just off the image still get an outline.
+    to_px = lambda v: int(round((v + 0.5) * scale - 0.5)) + u  # pixel centres map to pixel centres
+    white = np.zeros((h + 2 * u, w + 2 * u), bool)
     if box is not None:
-        white.append(_box_rects(*(to_px(v) for v in box), size_px))
-    disc = None
-    if crosshair_xy is not None and style == "crosshair":
-        white.append(_crosshair_rects(to_px(crosshair_xy[0]), to_px(crosshair_xy[1]), size_px))
-    elif crosshair_xy is not None:
-        cx, cy, radius = to_px(crosshair_xy[0]), to_px(crosshair_xy[1]), round(2 * size_px / 64)
-        yy, xx = np.mgrid[:out.shape[0], :size_px]
-        r2 = (xx - cx) ** 2 + (yy - cy) ** 2  # (H, W)
-        u = max(1, size_px // 64)
-        out[r2 <= (radius + u) ** 2] = BLACK
-        disc = r2 <= radius ** 2
-    for rects, u in white:
-        for x1, y1, x2, y2 in rects:
-            _rect(out, x1 - u, y1 - u, x2 + u, y2 + u, BLACK)
-    for rects, _ in white:
-        for rect in rects:
-            _rect(out, *rect, WHITE)
-    if disc is not None:
-        out[disc] = WHITE
+        x1, y1, x2, y2 = (to_px(v) for v in box)
+        for rect in ((x1 + lo, y1 + lo, x2 + hi, y1 + hi), (x1 + lo, y2 + lo, x2 + hi, y2 + hi),
+                     (x1 + lo, y1 + lo, x1 + hi, y2 + hi), (x2 + lo, y1 + lo, x2 + hi, y2 + hi)):
+            _rect(white, *rect)  # the four edges, centred on the box's extent
+    if crosshair_xy is not None:
+        cx, cy = to_px(crosshair_xy[0]), to_px(crosshair_xy[1])
+        if style == "crosshair":
+            gap, arm = round(3 * w / 64), round(3 * w / 64)
+            for sign in (-1, 1):
+                a, b = sorted((sign * gap, sign * (gap + arm - 1)))
+                _rect(white, cx + a, cy + lo, cx + b, cy + hi)  # horizontal arm
+                _rect(white, cx + lo, cy + a, cx + hi, cy + b)  # vertical arm
+        else:
+            yy, xx = np.mgrid[:h + 2 * u, :w + 2 * u]
+            white |= (xx - cx) ** 2 + (yy - cy) ** 2 <= round(2 * w / 64) ** 2  # a disc of radius ~W/32
+    # The outline is the white grown by u in every direction: all outlines go down before any white
+    # line, so where prompts cross, white stays on top.
+    black = cv2.dilate(white.astype(np.uint8), np.ones((2 * u + 1, 2 * u + 1), np.uint8)).astype(bool)
+    out[black[u:-u, u:-u]] = BLACK
+    out[white[u:-u, u:-u]] = WHITE
     return out
 
 
@@ -326,6 +309,21 @@ def frame_json(frame_prompts, decomposition=True):
 
 
 # --- Sec. 3.3, data preparation: annotate a recorded episode ---------------------------------
+def ground_plan(plan, subtasks, ground):
+    """One planner output (01_planner.PlannerOutput) -> {"crosshair", "box", "phase"} on one frame.
+    ground(name) -> (mask | None, score) is either grounder bound to the frame. A pick subtask
+    names no location; its box (drawn only by no_decomposition) is the next place subtask's."""
+    location = plan.target_location
+    if location is None and plan.subtask_index + 1 < len(subtasks):
+        next_kind, _, next_location = planner_lib.subtask_targets(subtasks[plan.subtask_index + 1])
+        location = next_location if next_kind == "place" else None
+    object_mask = ground(plan.target_object)[0] if plan.target_object else None
+    location_mask = ground(location)[0] if location else None
+    return {"crosshair": None if object_mask is None else mask_centroid(object_mask),
+            "box": None if location_mask is None else mask_box(location_mask),
+            "phase": "place" if plan.target_location is not None else "pick"}
+
+
 def annotate(episode, planner_factory=None, grounder="sim", colors=None):
     """Per-frame prompts for a recorded episode (the paper's data preparation).
 
@@ -341,36 +339,24 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None):
     The box of the pick phase and the crosshair of the place phase are stored too (no_decomposition
     draws both); "phase" says which one the decomposed prompt image shows.
     """
-    planner_mod = importlib.import_module("01_planner")
-    planner = (planner_factory or planner_mod.Planner)(episode["instruction"])
-    if grounder == "sim":
-        ground = lambda name, t: ground_sim(name, episode["seg"][t], episode["registry"])
-    elif grounder == "color" and colors is not None:
-        ground = lambda name, t: ground_color(name, episode["third"][t], colors)
-    else:
+    planner = (planner_factory or planner_lib.Planner)(episode["instruction"])
+    if grounder not in ("sim", "color") or (grounder == "color" and colors is None):
         raise ValueError('grounder must be "sim", or "color" with the colour table passed as colors=')
-    # The planner runs once per control step, as in a rollout; None means "not invoked, keep the last".
     frames, warned, plan = [], set(), None
     for t in range(len(episode["third"])):
+        def ground(name):
+            mask, score = (ground_sim(name, episode["seg"][t], episode["registry"]) if grounder == "sim"
+                           else ground_color(name, episode["third"][t], colors))
+            if mask is None and name not in warned:  # once per name: a carried object may hide for long
+                warned.add(name)
+                warnings.warn(f"annotate: could not ground {name!r} (frame {t}); no prompt drawn for it")
+            return mask, score
+        # once per control step, as in a rollout; None means "not invoked, keep the last output"
         out = planner.step(episode["third"][t], float(episode["gripper_closed"][t]), float(episode["ee_pos"][t][2]))
         plan = out or plan
-        location = plan.target_location
-        if location is None and plan.subtask_index + 1 < len(planner.subtasks):
-            # a pick names no location; its box (for no_decomposition) is the next place subtask's
-            next_kind, _, next_location = planner_mod.subtask_targets(planner.subtasks[plan.subtask_index + 1])
-            location = next_location if next_kind == "place" else None
-        geometry = {}
-        for kind, name in (("crosshair", plan.target_object), ("box", location)):
-            mask = ground(name, t)[0] if name is not None else None
-            if name is not None and mask is None and name not in warned:
-                warned.add(name)  # once per name: a carried object may hide for many frames
-                warnings.warn(f"annotate: could not ground {name!r} (frame {t}); no prompt drawn for it")
-            geometry[kind] = None if mask is None else (
-                mask_centroid(mask) if kind == "crosshair" else mask_box(mask))
-        frame = {"crosshair": geometry["crosshair"], "box": geometry["box"], "key_frame": out is not None,
-                 "subtask_index": plan.subtask_index, "subtask": plan.subtask,
-                 "target_object": plan.target_object, "target_location": plan.target_location,
-                 "phase": "place" if plan.target_location is not None else "pick"}
+        frame = dict(ground_plan(plan, planner.subtasks, ground), key_frame=out is not None,
+                     subtask_index=plan.subtask_index, subtask=plan.subtask,
+                     target_object=plan.target_object, target_location=plan.target_location)
         frame["json"] = frame_json(frame)
         frames.append(frame)
     return frames
@@ -399,32 +385,37 @@ def fail(message):
 
 
 def bench(cfg, rollout):
-    """Grounding error of both grounders against pybullet's projection of each object's 3D centre,
-    and the time per grounding call (the paper's SAM3 server: 0.36 s per call)."""
-    world, errors, seconds = rollout.World(), {"sim": [], "color": []}, {"sim": [], "color": []}
-    box_px = []  # colour box vs exact box of the trays: the largest corner difference
+    """Centroid error of both grounders against pybullet's projection of each object's 3D centre,
+    on the rendered frames and on their JPEG copies (what recorded demos store), and the time per
+    grounding call (the paper's SAM3 server: 0.36 s per call)."""
+    world = rollout.World()
+    jpeg = lambda rgb: cv2.cvtColor(cv2.imdecode(cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [
+        cv2.IMWRITE_JPEG_QUALITY, 90])[1], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)  # as 05_rollout.save_episode
+    errors, seconds, box_px = {"sim": [], "color": [], "color, jpeg q90": []}, {"sim": [], "color": []}, []
     for seed in range(cfg.bench):
         obs = world.reset(rollout.sample_scene("id", rollout.episode_rng(seed, 0)))
+        images = {"color": obs["third"], "color, jpeg q90": jpeg(obs["third"])}
         for name in world.registry:
-            results = {}
-            for kind, ground in (("sim", lambda: ground_sim(name, obs["seg"], world.registry)),
-                                 ("color", lambda: ground_color(name, obs["third"], rollout.COLORS))):
+            masks = {}
+            for kind in errors:
                 start = time.perf_counter()
-                results[kind] = ground()[0]
-                seconds[kind].append(time.perf_counter() - start)
-            if name.endswith("tray"):
-                color_box = mask_box(results["color"]) if results["color"] is not None else (999,) * 4
-                box_px.append(np.abs(np.subtract(color_box, mask_box(results["sim"]))).max())
+                masks[kind] = (ground_sim(name, obs["seg"], world.registry) if kind == "sim"
+                               else ground_color(name, images[kind], rollout.COLORS))[0]
+                seconds.get(kind, []).append(time.perf_counter() - start)
+            if name.endswith("tray"):  # a tray's 3D centre is its floor; compare boxes instead
+                found = masks["color"] is not None
+                box_px.append(np.abs(np.subtract(mask_box(masks["color"]), mask_box(masks["sim"]))).max()
+                              if found else np.inf)
                 continue
             # project() gives continuous coordinates (pixel j spans [j, j+1)); ours put centres on j
             uv = rollout.project(world.body_pos(name), world.third_view, world.third_proj) - 0.5
-            for kind, mask in results.items():
+            for kind, mask in masks.items():
                 errors[kind].append(np.inf if mask is None else np.linalg.norm(np.subtract(mask_centroid(mask), uv)))
-    for kind in errors:
-        e, ms = np.array(errors[kind]), 1000 * np.mean(seconds[kind])
-        print(f"{kind:5s} grounder: centroid error mean {e.mean():.2f} px, max {e.max():.2f} px over "
-              f"{len(e)} objects in {cfg.bench} scenes; {ms:.2f} ms per call")
-    print(f"color grounder: tray box corners within {max(box_px)} px of the exact box ({len(box_px)} trays)")
+    for kind, e in errors.items():
+        timing = f"; {1000 * np.mean(seconds[kind]):.2f} ms per call" if kind in seconds else ""
+        print(f"{kind:16s} centroid error mean {np.mean(e):.2f} px, max {np.max(e):.2f} px over "
+              f"{len(e)} objects in {cfg.bench} scenes{timing}")
+    print(f"color tray boxes: corners within {np.max(box_px)} px of the exact box ({len(box_px)} trays)")
 
 
 def main(cfg):
@@ -438,6 +429,8 @@ def main(cfg):
     episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
     frames = annotate(episode, grounder=cfg.grounder, colors=rollout.COLORS)
     place_ts = [t for t, f in enumerate(frames) if f["phase"] == "place"]
+    if not place_ts:
+        fail(f"the expert never grasped in scene {cfg.seed}; try another --seed")
     pick_t, place_t = 0, place_ts[len(place_ts) // 2]  # the start, and mid-carry
     draw = lambda t, size=None: prompt_views(episode["third"][t], frames[t], cfg.overlay,
                                              variant_style=cfg.style, size=size)[-1]
@@ -447,17 +440,13 @@ def main(cfg):
               (episode["wrist"][place_t], f"wrist, t={place_t}")]
     if cfg.overlay == "direct":  # the policy never sees the clean observation
         panels = panels[1:]
-    strip = np.concatenate([p for p, _ in panels], axis=1)  # (224, 224 * n, 3)
-    text = [f"{scene['instruction']}   (grounder {cfg.grounder}, style {cfg.style}, overlay {cfg.overlay})",
-            f"t={pick_t} {frames[pick_t]['subtask']}: {frames[pick_t]['json']}",
-            f"t={place_t} {frames[place_t]['subtask']}: {frames[place_t]['json']}"]
-    canvas = np.full((20 + IMAGE_SIZE + 18 * len(text) + 6, strip.shape[1], 3), 255, np.uint8)
-    canvas[20:20 + IMAGE_SIZE] = strip
-    for i, (_, title) in enumerate(panels):
-        cv2.putText(canvas, title, (4 + IMAGE_SIZE * i, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-    for i, line in enumerate(text):
-        cv2.putText(canvas, line, (4, 20 + IMAGE_SIZE + 16 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
-                    cv2.LINE_AA)
+    text = [f"{scene['instruction']}   (grounder {cfg.grounder}, style {cfg.style}, overlay {cfg.overlay})"] + [
+        f"t={t} {frames[t]['subtask']}: {frames[t]['json']}" for t in (pick_t, place_t)]
+    canvas = np.full((IMAGE_SIZE + 26 + 18 * len(text), IMAGE_SIZE * len(panels), 3), 255, np.uint8)
+    canvas[20:20 + IMAGE_SIZE] = np.concatenate([p for p, _ in panels], axis=1)  # (224, 224 * n, 3)
+    lines = [(title, 4 + IMAGE_SIZE * i, 14) for i, (_, title) in enumerate(panels)]
+    for line, x, y in lines + [(line, 4, IMAGE_SIZE + 36 + 18 * i) for i, line in enumerate(text)]:
+        cv2.putText(canvas, line, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     os.makedirs(os.path.dirname(os.path.abspath(cfg.out)), exist_ok=True)
     cv2.imwrite(cfg.out, cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
     print("\n".join(text[1:]))

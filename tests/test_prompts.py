@@ -158,13 +158,13 @@ CROSSHAIR_64 = """
 . . . . . # # # . . . . .
 """
 POINT_64 = """
-. . . # . . .
+. . # # # . .
 . # # o # # .
-. # o o o # .
+# # o o o # #
 # o o o o o #
-. # o o o # .
+# # o o o # #
 . # # o # # .
-. . . # . . .
+. . # # # . .
 """
 
 
@@ -316,7 +316,30 @@ def test_cli_figure_bench_and_bad_flags(root, tmp_path):
     figure = cv2.imread(str(out))
     assert figure is not None and figure.shape[1] == 5 * 224 and '"point_2d"' in r.stdout
     r = run(root, "--bench", "2")
-    assert r.returncode == 0 and "color grounder: centroid error" in r.stdout, r.stderr
+    assert r.returncode == 0 and "color, jpeg q90" in r.stdout and "centroid error mean" in r.stdout, r.stderr
     for bad in (["--style", "star"], ["--colour", "red"], ["--seed"]):
         r = run(root, *bad)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (bad, r.stderr)
+
+
+def test_annotate_a_recorded_expert_episode():
+    rollout = importlib.import_module("05_rollout")
+    world = rollout.World()
+    scene = rollout.sample_scene("id", rollout.episode_rng(3, 0))
+    result = rollout.run_episode(world, scene, rollout.ExpertAgent(), 120, keep_data=True)
+    episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
+    frames = P.annotate(episode)
+    g = episode["gripper_closed"]
+    # oracle from the gripper trace alone: a new state counts on its second frame (debounce 2)
+    changes = [t for t in range(1, len(g)) if g[t] != g[t - 1]]
+    expected = [0] + [c + 1 for c in changes if c + 1 < len(g) and g[c + 1] == g[c]]
+    assert len(expected) >= 2 and [t for t, f in enumerate(frames) if f["key_frame"]] == expected
+    grasp = expected[1]
+    assert all(f["phase"] == "pick" and '"point_2d"' in f["json"] for f in frames[:grasp])
+    assert all(f["phase"] == "place" and '"bbox_2d"' in f["json"] for f in frames[grasp:])
+    assert frames[0]["target_object"] == scene["target_object"]
+    assert frames[-1]["target_location"] == scene["target_location"]
+    tray = P.mask_box(episode["seg"][0] == world.registry[scene["target_location"]])
+    assert frames[0]["box"] == tray  # stored in the pick phase too, for no_decomposition
+    carried = [f["crosshair"][1] for f in frames[grasp:] if f["crosshair"] is not None]
+    assert max(carried) - min(carried) > 5  # the crosshair follows the lifted object
