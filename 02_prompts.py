@@ -309,19 +309,24 @@ def frame_json(frame_prompts, decomposition=True):
 
 
 # --- Sec. 3.3, data preparation: annotate a recorded episode ---------------------------------
-def ground_plan(plan, subtasks, ground):
+def ground_plan(plan, subtasks, ground, last_seen=None):
     """One planner output (01_planner.PlannerOutput) -> {"crosshair", "box", "phase"} on one frame.
     ground(name) -> (mask | None, score) is either grounder bound to the frame. A pick subtask
-    names no location; its box (drawn only by no_decomposition) is the next place subtask's."""
+    names no location; its box (drawn only by no_decomposition) is the next place subtask's.
+    last_seen (a dict kept across frames): a name the grounder cannot find on this frame, e.g. a
+    tray the arm hides for a moment, keeps the geometry of the last frame where it was found."""
+    last_seen = {} if last_seen is None else last_seen
     location = plan.target_location
     if location is None and plan.subtask_index + 1 < len(subtasks):
         next_kind, _, next_location = planner_lib.subtask_targets(subtasks[plan.subtask_index + 1])
         location = next_location if next_kind == "place" else None
-    object_mask = ground(plan.target_object)[0] if plan.target_object else None
-    location_mask = ground(location)[0] if location else None
-    return {"crosshair": None if object_mask is None else mask_centroid(object_mask),
-            "box": None if location_mask is None else mask_box(location_mask),
-            "phase": "place" if plan.target_location is not None else "pick"}
+    geometry = {}
+    for kind, name, measure in (("crosshair", plan.target_object, mask_centroid), ("box", location, mask_box)):
+        mask = ground(name)[0] if name else None
+        if mask is not None:
+            last_seen[name] = measure(mask)
+        geometry[kind] = last_seen.get(name) if name else None
+    return dict(geometry, phase="place" if plan.target_location is not None else "pick")
 
 
 def annotate(episode, planner_factory=None, grounder="sim", colors=None):
@@ -342,19 +347,19 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None):
     planner = (planner_factory or planner_lib.Planner)(episode["instruction"])
     if grounder not in ("sim", "color") or (grounder == "color" and colors is None):
         raise ValueError('grounder must be "sim", or "color" with the colour table passed as colors=')
-    frames, warned, plan = [], set(), None
+    frames, warned, plan, last_seen = [], set(), None, {}
     for t in range(len(episode["third"])):
         def ground(name):
             mask, score = (ground_sim(name, episode["seg"][t], episode["registry"]) if grounder == "sim"
                            else ground_color(name, episode["third"][t], colors))
             if mask is None and name not in warned:  # once per name: a carried object may hide for long
                 warned.add(name)
-                warnings.warn(f"annotate: could not ground {name!r} (frame {t}); no prompt drawn for it")
+                warnings.warn(f"annotate: could not ground {name!r} (frame {t}); keeping where it was last seen")
             return mask, score
         # once per control step, as in a rollout; None means "not invoked, keep the last output"
         out = planner.step(episode["third"][t], float(episode["gripper_closed"][t]), float(episode["ee_pos"][t][2]))
         plan = out or plan
-        frame = dict(ground_plan(plan, planner.subtasks, ground), key_frame=out is not None,
+        frame = dict(ground_plan(plan, planner.subtasks, ground, last_seen), key_frame=out is not None,
                      subtask_index=plan.subtask_index, subtask=plan.subtask,
                      target_object=plan.target_object, target_location=plan.target_location)
         frame["json"] = frame_json(frame)

@@ -18,6 +18,7 @@ Run it (inside the venv):
 """
 import dataclasses
 import glob
+import importlib
 import json
 import math
 import os
@@ -30,6 +31,10 @@ import numpy as np
 import pybullet as pb
 import pybullet_data
 from tqdm import tqdm
+
+planner_lib = importlib.import_module("01_planner")  # System 2 (Sec. 3.2)
+prompts_lib = importlib.import_module("02_prompts")  # grounding and drawing (Sec. 3.2, Eq. 4)
+policy_lib = importlib.import_module("03_policy")  # System 1 (Sec. 3.3)
 
 
 @dataclass
@@ -45,6 +50,10 @@ class Config:
     max_steps: int = 120  # control steps before an episode counts as a timeout (the expert needs ~50)
     gui: bool = False  # open a pybullet window instead of rendering off-screen
     out: str = "data/demos"  # `record`: where the episode files go
+    vlm: str = "stub"  # System 2's VLM: "stub" (offline, default) or "openai" (any /v1/chat/completions server)
+    base_url: str = "http://127.0.0.1:8000/v1"  # --vlm openai: the server
+    model: str = "Qwen/Qwen3-VL-4B-Instruct"  # --vlm openai: the model it serves
+    user_box: str = ""  # "x1,y1,x2,y2" third-person pixels: a user-drawn placement box replaces the planner's
 
 
 # --- The colour table and the splits ------------------------------------------------------------
@@ -505,9 +514,71 @@ def evaluate(cfg, agent, world=None):
     seconds = time.perf_counter() - start
     if cfg.gif and frames:
         write_gif(cfg.gif, frames)
-    return dict(policy=cfg.policy, split=cfg.split, episodes=cfg.episodes, successes=successes,
-                success_rate=round(successes / max(cfg.episodes, 1), 4), ci95=wilson_interval(successes, cfg.episodes),
-                control_steps_per_s=round(steps / seconds, 1), failures=failures)
+    result = dict(policy=cfg.policy, variant=getattr(agent, "policy", None) and agent.policy.cfg.variant,
+                  split=cfg.split, episodes=cfg.episodes, successes=successes,
+                  success_rate=round(successes / max(cfg.episodes, 1), 4),
+                  ci95=wilson_interval(successes, cfg.episodes), control_steps_per_s=round(steps / seconds, 1),
+                  failures=failures)
+    if isinstance(agent, VPVLAAgent):
+        result.update(planner_calls_per_episode=round(agent.planner_calls / max(cfg.episodes, 1), 2),
+                      policy_ms_per_chunk=round(1e3 * float(np.median(agent.chunk_seconds or [0])), 2))
+    return result
+
+
+class VPVLAAgent:
+    """The closed loop of VP-VLA (Sec. 3): System 2 on events, grounding, prompts, System 1 chunks.
+
+        every step:   obs -> event detector (Eq. 2) -> planner (only at t=0 and on events, Eq. 3)
+        every chunk:  names -> masks (Eq. 4) -> crosshair / box -> I_vp -> policy -> K actions (Eq. 5)
+
+    An event also drops the rest of the current chunk: the prompt has just changed (object -> tray),
+    and the old chunk was planned for the old one.
+    """
+
+    def __init__(self, policy, vlm=None, user_box=None, name="policy"):
+        self.policy, self.vlm, self.user_box, self.name = policy, vlm, user_box, name
+        self.variant = policy.variant
+        self.planner_calls = 0
+        self.chunk_seconds = []
+
+    def reset(self, world):
+        self.world, self.chunk, self.last_seen = world, [], {}
+        self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm)
+        self.policy.reset()
+
+    def ground(self, plan, obs):
+        """The current plan's names -> {"crosshair", "box", "phase"} on this frame (Eq. 4)."""
+        ground = lambda name: prompts_lib.ground_sim(name, obs["seg"], self.world.registry)
+        frame = prompts_lib.ground_plan(plan, self.planner.subtasks, ground, self.last_seen)
+        if self.user_box is not None:
+            frame["box"] = self.user_box  # the user's box replaces the planner's (the egg-carton test)
+        return frame
+
+    def act(self, obs):
+        out = self.planner.step(obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]))
+        plan, event = self.planner.current, out is not None
+        self.planner_calls += event
+        info = {"phase": f"{plan.subtask_index + 1}/{len(self.planner.subtasks)} {plan.subtask}"
+                         + (" (done)" if plan.done else ""), "event": event, "prompt_image": None}
+        if event:
+            self.chunk = []
+        if not self.chunk:
+            prompt_image = None
+            if "prompt" in self.variant["images"]:
+                frame = self.ground(plan, obs)
+                needed = "box" if frame["phase"] == "place" else "crosshair"
+                if frame[needed] is None:
+                    info["failure"] = "grounding_failed"
+                    return np.zeros(4, np.float32), info
+                prompt_image = prompts_lib.prompt_image(
+                    obs["third"], frame, variant_style=self.variant["style"],
+                    decomposition=self.variant["decomposition"], size=self.policy.resolution)
+            start = time.perf_counter()
+            self.chunk = list(self.policy.predict_chunk(obs, obs["instruction"], prompt_image))
+            self.chunk_seconds.append(time.perf_counter() - start)
+            self.last_prompt = prompt_image
+        info["prompt_image"] = getattr(self, "last_prompt", None)
+        return self.chunk.pop(0), info
 
 
 # --- Recording demonstrations ------------------------------------------------------------------
@@ -585,6 +656,28 @@ def parse_config(argv):
     return command, cfg
 
 
+def make_agent(cfg):
+    """--policy expert, or a checkpoint (its variant decides which images and prompts it gets)."""
+    if cfg.policy == "expert":
+        return ExpertAgent()
+    try:
+        policy, _ = policy_lib.load_checkpoint(cfg.policy)
+    except policy_lib.CheckpointError as error:
+        raise UserError(str(error)) from None
+    vlm = None
+    if cfg.vlm == "openai":
+        vlm = planner_lib.OpenAIVLM(base_url=cfg.base_url, model=cfg.model)
+    elif cfg.vlm != "stub":
+        raise UserError(f"--vlm must be stub or openai, got {cfg.vlm!r}")
+    box = None
+    if cfg.user_box:
+        try:
+            box = prompts_lib.user_box(*[float(v) for v in cfg.user_box.split(",")])
+        except (TypeError, ValueError) as error:
+            raise UserError(f"--user-box wants x1,y1,x2,y2 in pixels of the 224x224 image ({error})") from None
+    return VPVLAAgent(policy, vlm=vlm, user_box=box, name=cfg.policy)
+
+
 def main(argv=None):
     try:
         command, cfg = parse_config(sys.argv[1:] if argv is None else argv)
@@ -592,9 +685,7 @@ def main(argv=None):
             saved = record(cfg)
             print(json.dumps(dict(recorded=saved, out=cfg.out, split=cfg.split)))
             return 0
-        if cfg.policy != "expert":
-            raise UserError(f"no learned policy support yet: {cfg.policy}")
-        result = evaluate(cfg, ExpertAgent())
+        result = evaluate(cfg, make_agent(cfg))
     except UserError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
