@@ -41,13 +41,14 @@ policy_lib = importlib.import_module("03_policy")  # System 1 (Sec. 3.3)
 class Config:
     policy: str = "expert"  # "expert" or the path of a checkpoint written by 04_train.py
     split: str = "id"  # id | ood_color | ood_position (see SPLITS below)
+    task: str = "one_step"  # one_step ("put the red cube in the blue tray") | two_step (", then put ...")
     episodes: int = 50  # episodes to evaluate (or to record with the `record` command)
     seed: int = 0  # episode i of seed s always builds the same scene
     gif: str = ""  # write the first episodes as an animated GIF here ("" = no GIF)
     gif_episodes: int = 2  # how many episodes go into the GIF (each frame costs memory)
     colors: str = ""  # comma-separated colour names for the objects, overriding the split's
     shapes: str = ""  # comma-separated shapes for the objects (cube, cylinder), default all cubes
-    max_steps: int = 120  # control steps before an episode counts as a timeout (the expert needs ~50)
+    max_steps: int = 120  # control steps per (object, tray) pair before a timeout (the expert needs ~35)
     gui: bool = False  # open a pybullet window instead of rendering off-screen
     out: str = "data/demos"  # `record`: where the episode files go
     vlm: str = "stub"  # System 2's VLM: "stub" (offline, default) or "openai" (any /v1/chat/completions server)
@@ -301,8 +302,9 @@ class UserError(Exception):
     """A mistake in what the user asked for: printed as one line, exit code 2."""
 
 
-def sample_scene(split, rng, colors=None, shapes=None):
-    """A scene as plain data: 3 objects on grid cells, 2 trays, the target pair and an instruction.
+def sample_scene(split, rng, colors=None, shapes=None, task="one_step"):
+    """A scene as plain data: 3 objects on grid cells, 2 trays, the (object, tray) pairs to place and
+    an instruction. task "two_step" chains two pairs ("put A in X, then put B in Y", issue 7).
 
     The target object takes a colour from the split's target colours, the distractors and trays from
     the training colours; all five colours differ so a colour name always means one thing.
@@ -334,12 +336,16 @@ def sample_scene(split, rng, colors=None, shapes=None):
     containers = [dict(name=f"{color} tray", color=color,
                        xy=(0.50 + rng.uniform(-0.06, 0.06), y + rng.uniform(-0.02, 0.02)))
                   for color, y in zip(tray_colors, TRAY_SLOTS_Y_M)]
-    target_container = containers[int(rng.integers(2))]["name"]
+    first_tray = int(rng.integers(2))
     template = INSTRUCTION_TEMPLATES[int(rng.integers(len(INSTRUCTION_TEMPLATES)))]
-    instruction = template.format(obj=objects[0]["name"], loc=target_container)
+    pairs = [[objects[0]["name"], containers[first_tray]["name"]]]
+    instruction = template.format(obj=pairs[0][0], loc=pairs[0][1])
+    if task == "two_step":  # the second object goes to the other tray
+        pairs.append([objects[1]["name"], containers[1 - first_tray]["name"]])
+        instruction = "put the {} in the {}, then put the {} in the {}".format(*pairs[0], *pairs[1])
     order = rng.permutation(3)  # the target is not always the first body created
-    return dict(split=split, objects=[objects[i] for i in order], containers=containers,
-                target_object=objects[0]["name"], target_location=target_container, instruction=instruction)
+    return dict(split=split, task=task, objects=[objects[i] for i in order], containers=containers,
+                pairs=pairs, target_object=pairs[0][0], target_location=pairs[0][1], instruction=instruction)
 
 
 def episode_rng(seed, episode):
@@ -354,19 +360,24 @@ def in_tray(world, obj_name, tray_name):
     return bool(inside and obj[2] < 0.06)
 
 
-def episode_status(world):
-    """(done, success, reason): success = target resting in the target tray, released."""
-    scene = world.scene
-    obj = world.body_pos(scene["target_object"])
-    touching = pb.getContactPoints(world.robot, world.registry[scene["target_object"]], physicsClientId=world.client)
+def placed(world, obj_name, tray_name):
+    """Resting in the tray and let go: no finger touches it and the gripper is open."""
+    touching = pb.getContactPoints(world.robot, world.registry[obj_name], physicsClientId=world.client)
     released = world.finger_width_m() > GRIPPER_CLOSED_BELOW_M and not touching
-    if obj[2] < -0.05 or np.any(np.abs(obj[:2] - [0.35, 0.0]) > [0.55, 0.6]):
-        return True, False, "dropped_off_table"
-    if released and in_tray(world, scene["target_object"], scene["target_location"]):
+    return released and in_tray(world, obj_name, tray_name)
+
+
+def episode_status(world):
+    """(done, success, reason): success = every target resting in its tray, released."""
+    scene, trays = world.scene, [c["name"] for c in world.scene["containers"]]
+    for obj_name, tray_name in scene["pairs"]:
+        obj = world.body_pos(obj_name)
+        if obj[2] < -0.05 or np.any(np.abs(obj[:2] - [0.35, 0.0]) > [0.55, 0.6]):
+            return True, False, "dropped_off_table"
+        if any(placed(world, obj_name, t) for t in trays if t != tray_name):
+            return True, False, "wrong_container"
+    if all(placed(world, *pair) for pair in scene["pairs"]):
         return True, True, "success"
-    others = [c["name"] for c in scene["containers"] if c["name"] != scene["target_location"]]
-    if released and any(in_tray(world, scene["target_object"], t) for t in others):
-        return True, False, "wrong_container"
     if np.linalg.norm(world.ee_pos() - world.ee_target) > 0.08:
         return True, False, "arm_stuck"  # the hand is pinned against something it cannot pass
     return False, False, ""
@@ -387,12 +398,11 @@ class Expert:
         self.reset()
 
     def reset(self):
-        self.phase, self.wait = 0, 0
+        self.pair, self.phase, self.wait = 0, 0, 0
 
     def plan(self):
-        """The waypoint list of the current scene: (name, xyz, gripper command, settle steps)."""
-        w = self.world
-        obj, tray = w.body_pos(w.scene["target_object"]), w.body_pos(w.scene["target_location"])
+        """The waypoints of the current (object, tray) pair: (name, xyz, gripper command, settle steps)."""
+        obj, tray = (self.world.body_pos(name) for name in self.world.scene["pairs"][self.pair])
         return [("reach", [obj[0], obj[1], self.HOVER_Z_M], 0.0, 0),
                 ("descend", [obj[0], obj[1], self.GRASP_Z_M], 0.0, 0),
                 ("grasp", [obj[0], obj[1], self.GRASP_Z_M], 1.0, self.SETTLE_STEPS),
@@ -417,6 +427,8 @@ class Expert:
             reached = False
         if reached and self.phase < len(waypoints) - 1:
             self.phase, self.wait = self.phase + 1, 0
+        elif reached and self.pair + 1 < len(self.world.scene["pairs"]):
+            self.pair, self.phase, self.wait = self.pair + 1, 0, 0  # two-step task: on to the next pair
         self.phase_name = name
         return np.array([*delta, grip], dtype=np.float32)
 
@@ -441,7 +453,7 @@ def run_episode(world, scene, agent, max_steps, keep_frames=False, keep_data=Fal
     agent.reset(world)
     frames, data = [], {k: [] for k in ("third", "wrist", "seg", "actions", "ee_pos", "gripper_closed")}
     success, reason = False, "timeout"
-    for _ in range(max_steps):
+    for _ in range(max_steps * len(scene["pairs"])):
         action, info = agent.act(obs)
         if info.get("failure"):  # a piece of the agent gave up (grounding, planner): a failure, not a crash
             reason = info["failure"]
@@ -458,7 +470,7 @@ def run_episode(world, scene, agent, max_steps, keep_frames=False, keep_data=Fal
         if done:
             reason = why
             break
-    result = dict(success=success, reason=reason, steps=world.t)
+    result = dict(success=success, reason=reason, steps=world.t, first_half=success or placed(world, *scene["pairs"][0]))
     if keep_data:
         result["data"] = {k: np.stack(v) for k, v in data.items()} if data["actions"] else None
     result["frames"] = frames
@@ -500,13 +512,14 @@ def evaluate(cfg, agent, world=None):
     world = world or World(gui=cfg.gui)
     colors = parse_names(cfg.colors, COLORS, "colour") if cfg.colors else None
     shapes = parse_names(cfg.shapes, SHAPES, "shape") if cfg.shapes else None
-    successes, steps, frames, failures = 0, 0, [], {}
+    successes, first_halves, steps, frames, failures = 0, 0, 0, [], {}
     start = time.perf_counter()
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr):
-        scene = sample_scene(cfg.split, episode_rng(cfg.seed, episode), colors, shapes)
+        scene = sample_scene(cfg.split, episode_rng(cfg.seed, episode), colors, shapes, cfg.task)
         keep = bool(cfg.gif) and episode < cfg.gif_episodes
         result = run_episode(world, scene, agent, cfg.max_steps, keep_frames=keep)
         successes += result["success"]
+        first_halves += result["first_half"]
         steps += result["steps"]
         frames += result["frames"]
         if not result["success"]:
@@ -519,6 +532,8 @@ def evaluate(cfg, agent, world=None):
                   success_rate=round(successes / max(cfg.episodes, 1), 4),
                   ci95=wilson_interval(successes, cfg.episodes), control_steps_per_s=round(steps / seconds, 1),
                   failures=failures)
+    if cfg.task == "two_step":
+        result["first_half_rate"] = round(first_halves / max(cfg.episodes, 1), 4)
     if isinstance(agent, VPVLAAgent):
         result.update(planner_calls_per_episode=round(agent.planner_calls / max(cfg.episodes, 1), 2),
                       policy_ms_per_chunk=round(1e3 * float(np.median(agent.chunk_seconds or [0])), 2))
@@ -626,7 +641,7 @@ def record(cfg):
             attempt += 1
             if os.path.exists(path):
                 continue
-            scene = sample_scene(cfg.split, episode_rng(cfg.seed, attempt - 1))
+            scene = sample_scene(cfg.split, episode_rng(cfg.seed, attempt - 1), task=cfg.task)
             result = run_episode(world, scene, agent, cfg.max_steps, keep_data=True)
             if not result["success"]:
                 continue  # train on successes only (the expert fails rarely; README lists how often)
@@ -644,13 +659,16 @@ def parse_config(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("command", nargs="?", default="evaluate", choices=["evaluate", "record"])
     for field in dataclasses.fields(Config):
-        if field.type is bool or isinstance(field.default, bool):
-            parser.add_argument(f"--{field.name}", action="store_true")
+        flag = "--" + field.name.replace("_", "-")
+        if isinstance(field.default, bool):
+            parser.add_argument(flag, action="store_true")
         else:
-            parser.add_argument(f"--{field.name}", type=type(field.default), default=field.default)
+            parser.add_argument(flag, type=type(field.default), default=field.default)
     args = vars(parser.parse_args(argv))  # argparse exits with code 2 on a bad flag
     command = args.pop("command")
     cfg = Config(**args)
+    if cfg.task not in ("one_step", "two_step"):
+        raise UserError(f"unknown task {cfg.task!r}; known tasks: one_step, two_step")
     if cfg.split not in SPLITS:
         raise UserError(f"unknown split {cfg.split!r}; known splits: {', '.join(SPLITS)}")
     return command, cfg

@@ -117,3 +117,13 @@ def test_wilson_interval_against_the_formula():
     lo, hi = rollout.wilson_interval(40, 50)
     assert lo == pytest.approx(0.6696, abs=1e-3) and hi == pytest.approx(0.8876, abs=1e-3)
     assert rollout.wilson_interval(0, 10)[0] == 0.0
+
+
+def test_two_step_task_expert_places_both_objects(world):
+    agent = rollout.ExpertAgent()
+    for i in range(2):
+        scene = rollout.sample_scene("id", rollout.episode_rng(11, i), task="two_step")
+        assert len(scene["pairs"]) == 2 and scene["pairs"][0][1] != scene["pairs"][1][1]
+        assert ", then put the" in scene["instruction"]
+        result = rollout.run_episode(world, scene, agent, 120)
+        assert result["success"] and result["first_half"]
