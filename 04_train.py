@@ -1,0 +1,275 @@
+"""04_train.py: joint training of System 1, L = L1(actions) + lambda * 1_event * CE(grounding) (Eq. 6).
+
+The paper (Sec. 3.3) trains the VLA on demonstrations whose frames carry visual prompts, and adds an
+auxiliary grounding task on key frames only (the first frame and every frame where the event detector
+fires): the VLM must write the binned JSON of the prompts it sees. That loss reaches only the VLM's
+parameters omega; the action head psi learns from the L1 action loss alone.
+
+    data/demos/*.npz --(02_prompts.annotate)--> per-frame crosshair / box / key flag / JSON
+        --(02_prompts.prompt_image, drawn from stored geometry)--> the images of the variant
+        --(03_policy.VPPolicy)--> K actions + grounding logits --> Eq. 6 --> AdamW (omega, psi)
+
+    frame t:    o_t ...................  one sample: the chunk a_t .. a_{t+K-1} (K = 8)
+    key frames: K . . . . . . K . . . .  (first frame, gripper events): + lambda * CE(JSON)
+
+Run:
+    python 04_train.py --variant full --out runs/full       # records demos first if data/demos is short
+    python 04_train.py --variant no_prompt --out runs/no_prompt
+    python 04_train.py --demos 4 --steps 20 --out runs/tiny  # seconds: what the tests run
+    torchrun --nproc_per_node=2 04_train.py --variant full --out runs/full_ddp
+"""
+import argparse
+import csv
+import dataclasses
+import glob
+import importlib
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+prompts = importlib.import_module("02_prompts")
+policy_lib = importlib.import_module("03_policy")
+rollout = importlib.import_module("05_rollout")  # the one exception to the import order: demos come from the simulator
+
+
+@dataclass
+class Config:
+    variant: str = "full"  # a key of 03_policy.VARIANTS: which images, prompt style, grounding weight
+    out: str = "runs/full"  # run folder: policy.pt, loss.csv, loss.png, log.txt
+    demos_dir: str = "data/demos"  # recorded expert episodes (05_rollout.py record); shared by all variants
+    demos: int = 200  # episodes to train on; recorded first if the folder holds fewer
+    demo_seed: int = 1000  # scene seed of the recordings: evaluation uses seed 0, so no test scene is a training scene
+    steps: int = 4000  # optimiser steps (~7 min on 2 CPU cores for the full variant)
+    batch: int = 32  # action samples per step (the released code: 32)
+    key_batch: int = 8  # key-frame samples per step for the grounding loss (the released code: 8)
+    lr_omega: float = 5e-4  # the VLM; the paper uses 1e-5 for a pretrained one, ours starts from scratch
+    lr_psi: float = 1e-3  # the action head (the paper: 1e-4, ten times omega's; we keep a larger head rate)
+    warmup: int = 200  # linear warm-up steps, then cosine decay to 10%
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0  # as the paper's recipe
+    resolution: int = 64  # R: the policy's image size (cameras stay 224)
+    chunk: int = 8  # K: actions per chunk
+    seed: int = 0  # model initialisation and batch sampling
+    log_every: int = 100  # one log line every N steps
+    save_every_s: float = 120.0  # checkpoint at least this often, so an interruption loses little
+    resume: bool = False  # continue from out/policy.pt (weights, optimiser, step)
+
+
+# --- Data: demos -> annotated, drawn, tensorised samples ------------------------------------------
+def ensure_demos(cfg):
+    """Record expert demos with 05_rollout.py if the folder holds fewer than cfg.demos."""
+    have = len(glob.glob(os.path.join(cfg.demos_dir, "episode_*.npz")))
+    if have < cfg.demos:
+        print(f"recording {cfg.demos - have} expert demos into {cfg.demos_dir}", flush=True)
+        rollout.record(rollout.Config(episodes=cfg.demos, out=cfg.demos_dir, seed=cfg.demo_seed, split="id"))
+    return sorted(glob.glob(os.path.join(cfg.demos_dir, "episode_*.npz")))[:cfg.demos]
+
+
+def chunk_targets(actions, K):
+    """(T, 4) actions -> (T, K, 4): the K actions from each frame on. Past the end the arm holds
+    still with the last gripper command, which is what the episode's end looks like."""
+    hold = np.concatenate([np.zeros(3, np.float32), actions[-1, 3:]])
+    padded = np.concatenate([actions, np.tile(hold, (K - 1, 1))])  # (T + K - 1, 4)
+    return np.stack([padded[t:t + K] for t in range(len(actions))])  # (T, K, 4)
+
+
+def build_dataset(cfg, files, variant, vocab=None):
+    """All frames of all episodes as tensors, with the variant's images drawn from stored geometry."""
+    tokenizer = prompts.GroundingTokenizer()
+    episodes, columns = [], {k: [] for k in ("images", "proprio", "chunks", "answers", "key", "episode")}
+    for index, path in enumerate(tqdm(files, desc="annotating demos", file=sys.stderr)):
+        episode = rollout.load_episode(path)
+        frames = prompts.annotate(episode)  # the paper's data preparation (02_prompts.py)
+        episodes.append(episode["instruction"])
+        for t, frame in enumerate(frames):
+            views = {"third": episode["third"][t], "wrist": episode["wrist"][t]}
+            if variant["style"] is not None:
+                views["prompt"] = prompts.prompt_image(episode["third"][t], frame, variant["style"],
+                                                       variant["decomposition"], size=cfg.resolution)
+            images = policy_lib.images_to_tensor([views[n] for n in variant["images"]], cfg.resolution)
+            columns["images"].append(images)  # (n_img, 3, R, R) uint8
+            columns["proprio"].append([*episode["ee_pos"][t], episode["gripper_closed"][t]])
+            json_target = prompts.frame_json(frame, decomposition=variant["decomposition"])
+            columns["answers"].append(tokenizer.encode(json_target))
+            columns["key"].append(frame["key_frame"])
+            columns["episode"].append(index)
+        columns["chunks"].append(chunk_targets(episode["actions"], cfg.chunk))
+    vocab = vocab or policy_lib.Vocab.build(episodes)
+    longest = max(len(a) for a in columns["answers"])
+    answers = torch.full((len(columns["answers"]), longest), tokenizer.pad_id, dtype=torch.long)
+    for i, ids in enumerate(columns["answers"]):
+        answers[i, :len(ids)] = torch.tensor(ids)
+    max_len = policy_lib.Config.max_text_len
+    text = torch.tensor([vocab.encode(instruction, max_len) for instruction in episodes])  # (E, L)
+    episode_of = torch.tensor(columns["episode"])
+    return dict(images=torch.stack(columns["images"]), text=text[episode_of],
+                proprio=torch.tensor(np.asarray(columns["proprio"], np.float32)),
+                chunks=torch.from_numpy(np.concatenate(columns["chunks"])), answers=answers,
+                key=torch.tensor(columns["key"]), vocab=vocab)
+
+
+# --- Eq. (6): one optimisation step ----------------------------------------------------------------
+def training_step(model, policy, data, action_idx, key_idx, lambda_ground):
+    """L = L1(action chunk) + lambda * CE(grounding JSON on key frames); returns the two terms.
+
+    The grounding batch runs through `policy` (the bare module) and its answer tokens never reach the
+    action queries, so the CE term has no path to psi: Eq. 6's "only through omega" (tested)."""
+    actions, _ = model(data["images"][action_idx], data["text"][action_idx], data["proprio"][action_idx])
+    target = policy.normalize_actions(data["chunks"][action_idx])  # (B, K, 4)
+    action_loss = policy_lib.action_l1(actions, target)
+    ground_loss = torch.zeros(())
+    if lambda_ground > 0:
+        answers = data["answers"][key_idx]  # (B_key, A)
+        _, logits = policy(data["images"][key_idx], data["text"][key_idx], data["proprio"][key_idx], answers)
+        ground_loss = policy_lib.grounding_ce(logits, answers, policy.tokenizer.pad_id)
+    return action_loss, ground_loss
+
+
+def learning_rate_factor(step, cfg):
+    if step < cfg.warmup:
+        return (step + 1) / cfg.warmup
+    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+
+
+def save(cfg, policy, optimizer, step, history, data_stats):
+    extra = dict(step=step, optimizer=optimizer.state_dict(), history=history, train_config=dataclasses.asdict(cfg),
+                 **data_stats)
+    policy_lib.save_checkpoint(os.path.join(cfg.out, "policy.pt"), policy, extra)
+
+
+def write_loss_curve(cfg, history):
+    with open(os.path.join(cfg.out, "loss.csv"), "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["step", "action_l1", "ground_ce", "samples_per_s"])
+        writer.writerows(history)
+    if len(history) < 2:
+        return
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    h = np.array(history, dtype=float)
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    ax.plot(h[:, 0], h[:, 1], label="action L1 (normalised)")
+    if np.any(h[:, 2] > 0):
+        ax.plot(h[:, 0], h[:, 2], label="grounding CE (key frames)")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_title(f"04_train.py --variant {cfg.variant}")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(cfg.out, "loss.png"), dpi=100)
+    plt.close(fig)
+
+
+def main(cfg):
+    distributed = "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1
+    rank = 0
+    if distributed:  # torchrun --nproc_per_node=2: one process per core, gradients averaged by DDP
+        dist.init_process_group("gloo")
+        rank = dist.get_rank()
+        torch.set_num_threads(1)
+    is_main = rank == 0
+    torch.manual_seed(cfg.seed)
+    variant = policy_lib.VARIANTS[cfg.variant]
+    os.makedirs(cfg.out, exist_ok=True)
+    files = ensure_demos(cfg) if is_main else None
+    if distributed:
+        dist.barrier()  # rank 0 records; the others wait and then read the same files
+        files = files or sorted(glob.glob(os.path.join(cfg.demos_dir, "episode_*.npz")))[:cfg.demos]
+    data = build_dataset(cfg, files, variant)
+    n_frames, n_key = len(data["key"]), int(data["key"].sum())
+    key_pool = torch.arange(n_frames) if not variant["key_frames_only"] else torch.nonzero(data["key"])[:, 0]
+
+    policy = policy_lib.VPPolicy(policy_lib.Config(variant=cfg.variant, resolution=cfg.resolution,
+                                                   chunk=cfg.chunk), data["vocab"])
+    flat = data["chunks"].reshape(-1, 4)
+    policy.set_normalization(flat.mean(0), flat.std(0), data["proprio"].mean(0), data["proprio"].std(0))
+    optimizer = torch.optim.AdamW([dict(params=policy.omega_parameters(), lr=cfg.lr_omega),
+                                   dict(params=policy.psi_parameters(), lr=cfg.lr_psi)],
+                                  weight_decay=cfg.weight_decay)
+    start_step, history = 0, []
+    if cfg.resume and os.path.exists(os.path.join(cfg.out, "policy.pt")):
+        loaded, extra = policy_lib.load_checkpoint(os.path.join(cfg.out, "policy.pt"))
+        policy.load_state_dict(loaded.state_dict())
+        optimizer.load_state_dict(extra["optimizer"])
+        start_step, history = extra["step"], extra["history"]
+        print(f"resumed from step {start_step}", flush=True)
+    model = torch.nn.parallel.DistributedDataParallel(policy) if distributed else policy
+    data_stats = dict(demos=len(files), frames=n_frames, key_frames=n_key)
+    if is_main:
+        print(f"variant {cfg.variant}: {len(files)} demos, {n_frames} frames ({n_key} key frames), "
+              f"images {list(variant['images'])} at {cfg.resolution} px, lambda {variant['lambda_ground']}", flush=True)
+
+    interrupted = []
+    signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))  # Ctrl-C: finish the step, save, exit
+    generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank + start_step)
+    last_save, window_start, window = time.time(), time.time(), []
+    train_start, steps_done = time.time(), 0
+    bar = tqdm(range(start_step, cfg.steps), desc=f"training {cfg.variant}", file=sys.stderr, disable=not is_main)
+    policy.train()
+    for step in bar:
+        for group, base in zip(optimizer.param_groups, (cfg.lr_omega, cfg.lr_psi)):
+            group["lr"] = base * learning_rate_factor(step, cfg)
+        action_idx = torch.randint(n_frames, (cfg.batch,), generator=generator)
+        key_idx = key_pool[torch.randint(len(key_pool), (cfg.key_batch,), generator=generator)]
+        action_loss, ground_loss = training_step(model, policy, data, action_idx, key_idx, variant["lambda_ground"])
+        loss = action_loss + variant["lambda_ground"] * ground_loss
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        optimizer.step()
+        window.append((action_loss.item(), ground_loss.item()))
+        steps_done += 1
+        if is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps):
+            seconds = time.time() - window_start
+            rate = len(window) * cfg.batch * (dist.get_world_size() if distributed else 1) / seconds
+            a, g = np.mean(window, axis=0)
+            history.append([step + 1, round(float(a), 5), round(float(g), 5), round(rate, 1)])
+            tqdm.write(f"step {step + 1} | action_l1 {a:.4f} | ground_ce {g:.3f} | {rate:.0f} samples/s")
+            window, window_start = [], time.time()
+        if is_main and (time.time() - last_save > cfg.save_every_s or interrupted):
+            save(cfg, policy, optimizer, step + 1, history, data_stats)
+            last_save = time.time()
+        if interrupted:
+            break
+    bar.close()
+    if is_main:
+        minutes = (time.time() - train_start) / 60
+        data_stats.update(train_minutes=round(minutes, 2),
+                          samples_per_s=round(steps_done * cfg.batch / max(1e-9, minutes * 60), 1))
+        save(cfg, policy, optimizer, start_step + steps_done, history, data_stats)
+        write_loss_curve(cfg, history)
+        print(f"saved {os.path.join(cfg.out, 'policy.pt')} after {start_step + steps_done} steps "
+              f"({minutes:.1f} min{', interrupted' if interrupted else ''})", flush=True)
+    if distributed:
+        dist.destroy_process_group()
+
+
+def parse_config(argv):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for field in dataclasses.fields(Config):
+        if isinstance(field.default, bool):
+            parser.add_argument(f"--{field.name.replace('_', '-')}", action="store_true")
+        else:
+            parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
+    cfg = Config(**vars(parser.parse_args(argv)))
+    if cfg.variant not in policy_lib.VARIANTS:
+        print(f"error: --variant must be one of {', '.join(policy_lib.VARIANTS)}, got {cfg.variant!r}", file=sys.stderr)
+        sys.exit(2)
+    if cfg.demos < 1 or cfg.steps < 1 or cfg.batch < 1:
+        print("error: --demos, --steps and --batch must be positive", file=sys.stderr)
+        sys.exit(2)
+    return cfg
+
+
+if __name__ == "__main__":
+    main(parse_config(sys.argv[1:]))

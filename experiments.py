@@ -1,0 +1,147 @@
+"""experiments.py: the driver behind `make demo` and `make paper`. It runs the numbered scripts as a
+user would (one subprocess per training or evaluation), keeps every result as a JSON file, skips what
+is already done (so an interrupted run resumes), and writes a RESULTS.md table from the JSON files.
+
+    python experiments.py demo            # full + no_prompt, 3 splits, 50 episodes: runs/demo/RESULTS.md
+    python experiments.py paper           # every ablation, + two-step and user-box: results/RESULTS.md
+    python experiments.py paper --dry-run # list the commands without running them
+"""
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+
+PY = sys.executable
+SPLITS = ("id", "ood_color", "ood_position")
+PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "point", "direct_overlay",
+                  "no_decomposition")
+# The paper's numbers, for reference beside ours: real-robot egg task (ID / novel colour / novel
+# position, Fig. 5) and the RoboCasa ablation averages (Table 3).
+PAPER_EGG = {"full": (77.1, 75.0, 75.0), "no_prompt": (58.3, 29.2, 54.2)}
+PAPER_ABLATION = {"no_grounding": 49.4, "all_frame_grounding": 49.5, "point": 47.3, "direct_overlay": 50.8,
+                  "full": 53.8}
+LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (QwenOFT-style baseline)",
+          "no_grounding": "w/o grounding", "all_frame_grounding": "w/ all-frame grounding",
+          "point": "w/ point", "direct_overlay": "w/ direct overlay", "no_decomposition": "w/o decomposition"}
+
+
+def plan(name, episodes, seeds):
+    """The jobs of a plan: dicts of kind, result path, command. Training comes before the evaluations that need it."""
+    root = "runs/demo" if name == "demo" else "results"
+    variants = ("full", "no_prompt") if name == "demo" else PAPER_VARIANTS
+    jobs = []
+    for variant in variants:
+        for seed in (seeds if variant in ("full", "no_prompt") else seeds[:1]):
+            run = f"runs/{name}/{variant}_s{seed}"
+            jobs.append(dict(kind="train", result=f"{run}/policy.pt",
+                             command=[PY, "04_train.py", "--variant", variant, "--out", run, "--seed", str(seed)]))
+            splits = SPLITS + (("two_step",) if name == "paper" else ())
+            for split in splits:
+                task = ["--task", "two_step", "--split", "id"] if split == "two_step" else ["--split", split]
+                gif = [] if seed != seeds[0] else ["--gif", f"{root}/gifs/{variant}_{split}.gif", "--gif-episodes", "1"]
+                jobs.append(dict(kind="eval", result=f"runs/{name}/eval/{variant}_s{seed}_{split}.json",
+                                 key=dict(variant=variant, train_seed=seed, cell=split),
+                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt", *task,
+                                          "--episodes", str(episodes), "--seed", "0", *gif]))
+    return root, jobs
+
+
+def run_jobs(jobs, dry_run):
+    for i, job in enumerate(jobs, 1):
+        kind, result, command = job["kind"], job["result"], job["command"]
+        done = os.path.exists(result)
+        print(f"[{i}/{len(jobs)}] {'done ' if done else ''}{' '.join(command[1:])}", flush=True)
+        if done or dry_run:
+            continue
+        start = time.time()
+        if kind == "train":
+            subprocess.run(command, check=True)
+        else:
+            out = subprocess.run(command, check=True, stdout=subprocess.PIPE, text=True).stdout
+            record = json.loads(out.strip().splitlines()[-1])
+            record.update(job["key"], wall_s=round(time.time() - start, 1))
+            os.makedirs(os.path.dirname(result), exist_ok=True)
+            with open(result + ".tmp", "w") as f:
+                json.dump(record, f)
+            os.replace(result + ".tmp", result)  # a result file exists only when the run finished
+        print(f"      {time.time() - start:.0f} s", flush=True)
+
+
+# --- Results ---------------------------------------------------------------------------------------
+def load_records(folder):
+    """eval/*.json -> {(variant, train seed, cell): record}."""
+    records = {}
+    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
+        if name.endswith(".json"):
+            with open(os.path.join(folder, name)) as f:
+                record = json.load(f)
+            records[(record["variant"], record["train_seed"], record["cell"])] = record
+    return records
+
+
+def cell(record):
+    lo, hi = record["ci95"]
+    return f"{100 * record['success_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def results_markdown(records, title, splits):
+    variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
+    lines = [f"# {title}", "", "Success rate over 50 seeded episodes per cell (seed 0), with its 95% Wilson "
+             "interval. Seed = training seed of the policy.", "",
+             "| method | train seed | " + " | ".join(splits) + " |", "|---|---|" + "---|" * len(splits)]
+    for variant in variants:
+        for seed in sorted({k[1] for k in records if k[0] == variant}):
+            row = [cell(records[(variant, seed, s)]) if (variant, seed, s) in records else "-" for s in splits]
+            lines.append(f"| {LABELS[variant]} | {seed} | " + " | ".join(row) + " |")
+    spread = []
+    for variant in variants:
+        seeds = sorted({k[1] for k in records if k[0] == variant})
+        if len(seeds) > 1:
+            for split in splits:
+                rates = [100 * records[(variant, s, split)]["success_rate"] for s in seeds if (variant, s, split) in records]
+                if len(rates) > 1:
+                    mean = sum(rates) / len(rates)
+                    sd = math.sqrt(sum((r - mean) ** 2 for r in rates) / (len(rates) - 1))
+                    spread.append(f"| {LABELS[variant]} | {split} | {len(rates)} | {mean:.1f} | {sd:.1f} |")
+    if spread:
+        lines += ["", "Spread over training seeds:", "", "| method | split | seeds | mean % | sd (points) |",
+                  "|---|---|---|---|---|"] + spread
+    if any(v in PAPER_EGG for v in variants):
+        lines += ["", "For reference, the paper's real-robot egg task (in-domain / novel colour / novel position): "
+                  + "; ".join(f"{LABELS[v]} {a} / {b} / {c}" for v, (a, b, c) in PAPER_EGG.items()) + "."]
+    timing = [(v, r) for (v, seed, s), r in records.items() if s == "id" and seed == min(k[1] for k in records)]
+    if timing:
+        lines += ["", "| method | policy ms per chunk | control steps per s | planner calls per episode |",
+                  "|---|---|---|---|"]
+        lines += [f"| {LABELS[v]} | {r.get('policy_ms_per_chunk', '-')} | {r.get('control_steps_per_s', '-')} | "
+                  f"{r.get('planner_calls_per_episode', '-')} |" for v, r in sorted(timing, key=lambda x: PAPER_VARIANTS.index(x[0]))]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("plan", choices=["demo", "paper"])
+    parser.add_argument("--dry-run", action="store_true", help="list the commands, run nothing")
+    parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell")
+    parser.add_argument("--seeds", default="0", help="training seeds, comma-separated (paper: 0,1,2)")
+    args = parser.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    root, jobs = plan(args.plan, args.episodes, seeds)
+    start = time.time()
+    run_jobs(jobs, args.dry_run)
+    if args.dry_run:
+        return 0
+    records = load_records(f"runs/{args.plan}/eval")
+    splits = SPLITS + (("two_step",) if args.plan == "paper" else ())
+    os.makedirs(root, exist_ok=True)
+    with open(os.path.join(root, "RESULTS.md"), "w") as f:
+        f.write(results_markdown(records, f"vp-vla-mini: {args.plan} results", splits))
+    print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
