@@ -85,7 +85,7 @@ def build_dataset(cfg, files, variant, vocab=None):
     """All frames of all episodes as tensors, with the variant's images drawn from stored geometry."""
     tokenizer = prompts.GroundingTokenizer()
     episodes, columns = [], {k: [] for k in ("images", "proprio", "chunks", "answers", "key", "episode")}
-    for index, path in enumerate(tqdm(files, desc="annotating demos", file=sys.stderr)):
+    for index, path in enumerate(tqdm(files, desc="annotating demos", file=sys.stderr, disable=None)):
         episode = rollout.load_episode(path)
         frames = prompts.annotate(episode)  # the paper's data preparation (02_prompts.py)
         episodes.append(episode["instruction"])
@@ -214,7 +214,8 @@ def main(cfg):
     generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank + start_step)
     last_save, window_start, window = time.time(), time.time(), []
     train_start, steps_done = time.time(), 0
-    bar = tqdm(range(start_step, cfg.steps), desc=f"training {cfg.variant}", file=sys.stderr, disable=not is_main)
+    bar = tqdm(range(start_step, cfg.steps), desc=f"training {cfg.variant}", file=sys.stderr,
+               disable=None if is_main else True)  # None: off when stderr is not a terminal
     policy.train()
     for step in bar:
         for group, base in zip(optimizer.param_groups, (cfg.lr_omega, cfg.lr_psi)):

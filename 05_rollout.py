@@ -514,7 +514,7 @@ def evaluate(cfg, agent, world=None):
     shapes = parse_names(cfg.shapes, SHAPES, "shape") if cfg.shapes else None
     successes, first_halves, steps, frames, failures = 0, 0, 0, [], {}
     start = time.perf_counter()
-    for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr):
+    for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
         scene = sample_scene(cfg.split, episode_rng(cfg.seed, episode), colors, shapes, cfg.task)
         keep = bool(cfg.gif) and episode < cfg.gif_episodes
         result = run_episode(world, scene, agent, cfg.max_steps, keep_frames=keep)
@@ -635,7 +635,8 @@ def record(cfg):
     world, agent = World(gui=cfg.gui), ExpertAgent()
     saved = len(glob.glob(os.path.join(cfg.out, "episode_*.npz")))
     attempt = 0
-    with tqdm(total=cfg.episodes, initial=min(saved, cfg.episodes), desc="recording", file=sys.stderr) as bar:
+    with tqdm(total=cfg.episodes, initial=min(saved, cfg.episodes), desc="recording", file=sys.stderr,
+              disable=None) as bar:
         while saved < cfg.episodes:
             path = os.path.join(cfg.out, f"episode_{attempt:05d}.npz")
             attempt += 1

@@ -9,10 +9,13 @@ PY := .venv/bin/python
 	touch .venv/.installed
 
 demo: .venv/.installed
-	$(PY) 05_rollout.py --policy expert --split id --episodes 10 --seed 0 --gif runs/expert.gif
+	$(PY) experiments.py demo
 
 test: .venv/.installed
 	$(PY) -m pytest -q tests
 
 clean:
 	rm -rf runs
+
+paper: .venv/.installed
+	$(PY) experiments.py paper --seeds 0,1,2
