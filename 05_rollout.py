@@ -138,6 +138,20 @@ def project(point_xyz, view, proj, size=IMAGE_SIZE):
     return np.array([(ndc[0] + 1) / 2 * size, (1 - ndc[1]) / 2 * size])
 
 
+def table_region(box, view, proj, size=IMAGE_SIZE):
+    """A pixel box (x1, y1, x2, y2) of a camera -> the table area (x1, y1, x2, y2 metres) it covers:
+    each corner's viewing ray is cut with the table plane z = 0 (the inverse of `project`)."""
+    unproject = np.linalg.inv(proj @ view)
+    corners = []
+    for u, v in [(box[0], box[1]), (box[2], box[1]), (box[0], box[3]), (box[2], box[3])]:
+        ndc_x, ndc_y = 2 * u / size - 1, 1 - 2 * v / size
+        near, far = (unproject @ [ndc_x, ndc_y, d, 1.0] for d in (-1.0, 1.0))
+        near, far = near[:3] / near[3], far[:3] / far[3]
+        corners.append(near + (0.0 - near[2]) / (far[2] - near[2]) * (far - near))  # on z = 0
+    corners = np.array(corners)
+    return [*corners[:, :2].min(0).round(4).tolist(), *corners[:, :2].max(0).round(4).tolist()]
+
+
 class World:
     """One pybullet world: the robot and table persist, objects and trays are rebuilt per episode."""
 
@@ -364,12 +378,21 @@ def placed(world, obj_name, tray_name):
     """Resting in the tray and let go: no finger touches it and the gripper is open."""
     touching = pb.getContactPoints(world.robot, world.registry[obj_name], physicsClientId=world.client)
     released = world.finger_width_m() > GRIPPER_CLOSED_BELOW_M and not touching
+    if tray_name is None:  # a user-drawn region: resting low, anywhere
+        return released and world.body_pos(obj_name)[2] < 0.06
     return released and in_tray(world, obj_name, tray_name)
 
 
 def episode_status(world):
-    """(done, success, reason): success = every target resting in its tray, released."""
+    """(done, success, reason): success = every target resting in its tray, released. With a user-drawn
+    box (scene["user_region"], metres on the table) the target must rest inside that region instead."""
     scene, trays = world.scene, [c["name"] for c in world.scene["containers"]]
+    if scene.get("user_region"):
+        x1, y1, x2, y2 = scene["user_region"]
+        obj = world.body_pos(scene["target_object"])
+        if placed(world, scene["target_object"], None) and x1 <= obj[0] <= x2 and y1 <= obj[1] <= y2:
+            return True, True, "success"
+        trays = []  # a tray is just a place on the table now: no "wrong container"
     for obj_name, tray_name in scene["pairs"]:
         obj = world.body_pos(obj_name)
         if obj[2] < -0.05 or np.any(np.abs(obj[:2] - [0.35, 0.0]) > [0.55, 0.6]):
@@ -516,6 +539,8 @@ def evaluate(cfg, agent, world=None):
     start = time.perf_counter()
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
         scene = sample_scene(cfg.split, episode_rng(cfg.seed, episode), colors, shapes, cfg.task)
+        if getattr(agent, "user_box", None) is not None:
+            scene["user_region"] = table_region(agent.user_box, world.third_view, world.third_proj)
         keep = bool(cfg.gif) and episode < cfg.gif_episodes
         result = run_episode(world, scene, agent, cfg.max_steps, keep_frames=keep)
         successes += result["success"]
