@@ -25,6 +25,7 @@ import glob
 import importlib
 import math
 import os
+import resource
 import signal
 import sys
 import time
@@ -203,7 +204,9 @@ def main(cfg):
         optimizer.load_state_dict(extra["optimizer"])
         start_step, history = extra["step"], extra["history"]
         print(f"resumed from step {start_step}", flush=True)
-    model = torch.nn.parallel.DistributedDataParallel(policy) if distributed else policy
+    # lambda = 0 variants never use the LM head: DDP must be told, or step 2 fails waiting for its gradients
+    model = (torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=variant["lambda_ground"] == 0)
+             if distributed else policy)
     data_stats = dict(demos=len(files), frames=n_frames, key_frames=n_key)
     if is_main:
         print(f"variant {cfg.variant}: {len(files)} demos, {n_frames} frames ({n_key} key frames), "
@@ -236,6 +239,7 @@ def main(cfg):
             a, g = np.mean(window, axis=0)
             history.append([step + 1, round(float(a), 5), round(float(g), 5), round(rate, 1)])
             tqdm.write(f"step {step + 1} | action_l1 {a:.4f} | ground_ce {g:.3f} | {rate:.0f} samples/s")
+            sys.stdout.flush()  # shows up in a log file too, not only on a terminal
             window, window_start = [], time.time()
         if is_main and (time.time() - last_save > cfg.save_every_s or interrupted):
             save(cfg, policy, optimizer, step + 1, history, data_stats)
@@ -245,12 +249,14 @@ def main(cfg):
     bar.close()
     if is_main:
         minutes = (time.time() - train_start) / 60
-        data_stats.update(train_minutes=round(minutes, 2),
+        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+        data_stats.update(train_minutes=round(minutes, 2), peak_memory_mb=round(peak_mb),
                           samples_per_s=round(steps_done * cfg.batch / max(1e-9, minutes * 60), 1))
         save(cfg, policy, optimizer, start_step + steps_done, history, data_stats)
         write_loss_curve(cfg, history)
         print(f"saved {os.path.join(cfg.out, 'policy.pt')} after {start_step + steps_done} steps "
-              f"({minutes:.1f} min{', interrupted' if interrupted else ''})", flush=True)
+              f"({minutes:.1f} min training, {data_stats['samples_per_s']} samples/s, peak memory {peak_mb:.0f} MB"
+              f"{', interrupted' if interrupted else ''})", flush=True)
     if distributed:
         dist.destroy_process_group()
 
