@@ -1,0 +1,231 @@
+"""Tests of experiments.py, the driver of `make demo` and `make paper` (issues 6 and 7): the dry runs
+list the right commands in the right order and run nothing, the results writer puts values in the
+right cells, and an interrupted run resumes without redoing finished jobs (fake commands, no training)."""
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT, load
+
+experiments = load("experiments")
+
+LINE = re.compile(r"^\[(\d+)/(\d+)\] (done )?(\S+)(.*)$")
+
+
+def parse_listing(stdout):
+    """run_jobs' lines "[i/N] script --flag value ..." -> [(script, {flag: value}, done)]."""
+    jobs = []
+    for line in stdout.splitlines():
+        match = LINE.match(line)
+        if not match:
+            continue
+        words, flags = match.group(5).split(), {}
+        for i, word in enumerate(words):
+            if word.startswith("--"):  # "--flag value", or a switch such as "--resume"
+                has_value = i + 1 < len(words) and not words[i + 1].startswith("--")
+                flags[word] = words[i + 1] if has_value else True
+        jobs.append((match.group(4), flags, bool(match.group(3))))
+    assert jobs and all(int(LINE.match(l).group(2)) == len(jobs) for l in stdout.splitlines() if LINE.match(l))
+    return jobs
+
+
+def check_plan(jobs, name, variants, seeds_of, cells):
+    """Training before every evaluation that needs it; every (variant, seed, cell) evaluated once."""
+    trained, evaluated = set(), []
+    for script, flags, done in jobs:
+        assert not done  # a fresh folder: nothing is finished
+        if script == "04_train.py":
+            assert flags["--out"] == f"runs/{name}/{flags['--variant']}_s{flags['--seed']}"
+            trained.add(flags["--out"] + "/policy.pt")
+        else:
+            assert script == "05_rollout.py"
+            assert flags["--policy"] in trained, f"{flags['--policy']} is evaluated before it is trained"
+            assert flags["--episodes"] == "50" and flags["--seed"] == "0"  # fixed evaluation seeds
+            variant, seed = re.match(rf"runs/{name}/(\w+)_s(\d+)/policy.pt", flags["--policy"]).groups()
+            cell = "two_step" if flags.get("--task") == "two_step" else flags["--split"]
+            evaluated.append((variant, int(seed), cell))
+    assert len(evaluated) == len(set(evaluated))
+    expected = {(v, s, c) for v in variants for s in seeds_of(v) for c in cells}
+    assert set(evaluated) == expected
+    assert len(trained) == sum(len(seeds_of(v)) for v in variants)
+
+
+def test_demo_dry_run_lists_train_then_eval_and_runs_nothing(tmp_path):
+    done = subprocess.run([sys.executable, os.path.join(ROOT, "experiments.py"), "demo", "--dry-run"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    jobs = parse_listing(done.stdout)
+    assert len(jobs) == 2 * (1 + 3)
+    check_plan(jobs, "demo", ("full", "no_prompt"), lambda v: [0], ("id", "ood_color", "ood_position"))
+    assert "two_step" not in done.stdout  # the two-step task belongs to `make paper`
+    assert os.listdir(tmp_path) == []  # no run folder, no RESULTS.md: nothing ran
+
+
+def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_path, monkeypatch, capsys):
+    def no_subprocess(*args, **kwargs):
+        raise AssertionError(f"a dry run started {args[0]}")
+    monkeypatch.setattr(experiments.subprocess, "run", no_subprocess)
+    monkeypatch.chdir(tmp_path)
+    assert experiments.main(["paper", "--dry-run", "--seeds", "0,1,2"]) == 0
+    jobs = parse_listing(capsys.readouterr().out)
+    seeds_of = lambda v: [0, 1, 2] if v in ("full", "no_prompt") else [0]  # three seeds for the spread
+    check_plan(jobs, "paper", experiments.PAPER_VARIANTS, seeds_of,
+               ("id", "ood_color", "ood_position", "two_step"))
+    assert len(experiments.PAPER_VARIANTS) == 7
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.xfail(strict=True, reason="issue 7: `make paper` must run the user-box test for full and "
+                   "no_prompt; experiments.plan has no --user-box job yet. Remove this mark with it.")
+def test_paper_plan_runs_the_user_box_test_for_full_and_no_prompt():
+    _, jobs = experiments.plan("paper", 50, [0])
+    boxed = {job["key"]["variant"] for job in jobs if "--user-box" in job["command"]}
+    assert boxed == {"full", "no_prompt"}
+
+
+# --- RESULTS.md from a tiny fake set of run records ------------------------------------------------
+def record(rate, lo, hi, ms=None, steps_per_s=None, calls=None):
+    r = dict(success_rate=rate, ci95=[lo, hi])
+    if ms is not None:
+        r.update(policy_ms_per_chunk=ms, control_steps_per_s=steps_per_s, planner_calls_per_episode=calls)
+    return r
+
+
+FAKE = {
+    ("full", 0, "id"): record(0.84, 0.7138, 0.9166, ms=4.48, steps_per_s=78.9, calls=3.02),
+    ("full", 0, "ood_color"): record(0.72, 0.5833, 0.8253),
+    ("full", 0, "ood_position"): record(0.60, 0.4618, 0.7239),
+    ("full", 1, "id"): record(0.80, 0.6696, 0.8876),
+    ("full", 2, "id"): record(0.76, 0.6245, 0.8567),
+    ("no_prompt", 0, "id"): record(0.50, 0.3664, 0.6336, ms=3.1, steps_per_s=90.2, calls=3.0),
+    ("no_prompt", 0, "ood_color"): record(0.0, 0.0, 0.0713),
+    ("point", 0, "id"): record(0.66, 0.5215, 0.7756, ms=4.5, steps_per_s=77.0, calls=3.1),
+}
+SPLITS = ("id", "ood_color", "ood_position", "two_step")
+
+
+def table(markdown, header_start):
+    """The markdown table whose header row starts with header_start -> (header cells, body rows)."""
+    lines = markdown.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(header_start))
+    rows = []
+    for line in lines[start + 2:]:  # skip the |---| line
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+    return [c.strip() for c in lines[start].strip().strip("|").split("|")], rows
+
+
+def test_results_markdown_puts_each_value_in_its_cell():
+    md = experiments.results_markdown(FAKE, "fake results", SPLITS)
+    assert md.startswith("# fake results\n")
+    header, rows = table(md, "| method | train seed |")
+    assert header == ["method", "train seed", *SPLITS]
+    cells = {(row[0], row[1]): dict(zip(SPLITS, row[2:])) for row in rows}
+    full, baseline = experiments.LABELS["full"], experiments.LABELS["no_prompt"]
+    assert cells[(full, "0")] == {"id": "84% [71, 92]", "ood_color": "72% [58, 83]",
+                                  "ood_position": "60% [46, 72]", "two_step": "-"}
+    assert cells[(full, "1")] == {"id": "80% [67, 89]", "ood_color": "-", "ood_position": "-", "two_step": "-"}
+    assert cells[(baseline, "0")]["ood_color"] == "0% [0, 7]"  # an empty cell: 0 and its interval
+    assert cells[(experiments.LABELS["point"], "0")]["id"] == "66% [52, 78]"
+    assert [row[0] for row in rows] == [full] * 3 + [baseline, experiments.LABELS["point"]]  # paper order
+    assert len(rows) == 5
+
+
+def test_results_markdown_seed_spread_and_reference_numbers():
+    md = experiments.results_markdown(FAKE, "fake", SPLITS)
+    header, rows = table(md, "| method | split | seeds |")
+    assert header == ["method", "split", "seeds", "mean %", "sd (points)"]
+    mean, sd = statistics.mean([84, 80, 76]), statistics.stdev([84, 80, 76])  # 80.0, 4.0
+    assert rows == [[experiments.LABELS["full"], "id", "3", f"{mean:.1f}", f"{sd:.1f}"]]  # one seed: no row
+    assert "77.1 / 75.0 / 75.0" in md and "58.3 / 29.2 / 54.2" in md  # the paper's egg task beside ours
+    _, timing = table(md, "| method | policy ms per chunk |")
+    assert [experiments.LABELS["full"], "4.48", "78.9", "3.02"] in timing  # seed 0, split id
+    # a single training seed: no spread table at all
+    single = experiments.results_markdown({k: v for k, v in FAKE.items() if k[1] == 0}, "fake", SPLITS)
+    assert "Spread over training seeds" not in single and "Spread over training seeds" in md
+
+
+@pytest.mark.xfail(strict=True, reason="issue 7: the ablation table with the paper's Table 3 numbers "
+                   "(experiments.PAPER_ABLATION) is defined but never written. Remove this mark with it.")
+def test_results_markdown_has_the_ablation_table_with_the_papers_numbers():
+    md = experiments.results_markdown(FAKE, "fake", SPLITS)
+    assert "53.8" in md and "47.3" in md  # full and point, as in the paper's Table 3
+
+
+# --- resume: finished jobs are skipped ------------------------------------------------------------
+def fake_command(text):
+    return [sys.executable, "-c", text]
+
+
+def fake_eval(result, variant, rate, marker=None):
+    printed = json.dumps(dict(policy="fake.pt", variant=variant, split="id", episodes=4, successes=int(4 * rate),
+                              success_rate=rate, ci95=[0.1, 0.9]))
+    touch = f"open({str(marker)!r}, 'w');" if marker else ""
+    return dict(kind="eval", result=str(result), key=dict(variant=variant, train_seed=0, cell="id"),
+                command=fake_command(f"{touch}print('progress noise'); print({printed!r})"))
+
+
+def test_run_jobs_skips_finished_jobs_and_writes_results_atomically(tmp_path, capsys):
+    ran_train, ran_eval = tmp_path / "ran_train", tmp_path / "ran_eval"
+    finished = tmp_path / "eval" / "done.json"
+    finished.parent.mkdir()
+    finished.write_text('{"kept": true}')
+    (tmp_path / "trained.pt").write_text("weights")
+    jobs = [
+        dict(kind="train", result=str(tmp_path / "trained.pt"),
+             command=fake_command(f"open({str(ran_train)!r}, 'w')")),
+        fake_eval(finished, "full", 0.5, marker=ran_eval),
+        fake_eval(tmp_path / "eval" / "new.json", "no_prompt", 0.25),
+    ]
+    experiments.run_jobs(jobs, dry_run=True)  # a dry run writes nothing
+    assert not (tmp_path / "eval" / "new.json").exists()
+    experiments.run_jobs(jobs, dry_run=False)
+    out = capsys.readouterr().out
+    assert not ran_train.exists() and not ran_eval.exists()  # the two finished jobs did not run again
+    assert finished.read_text() == '{"kept": true}'
+    assert re.search(r"^\[1/3\] done ", out, re.M) and re.search(r"^\[2/3\] done ", out, re.M)
+    new = json.loads((tmp_path / "eval" / "new.json").read_text())
+    assert new["success_rate"] == 0.25 and new["variant"] == "no_prompt"  # the last stdout line
+    assert new["train_seed"] == 0 and new["cell"] == "id" and "wall_s" in new  # + the job's key
+    # a second pass finds everything done; a failing job leaves no result file behind
+    jobs[2]["command"] = fake_command("raise SystemExit(3)")
+    experiments.run_jobs(jobs, dry_run=False)
+    broken = dict(fake_eval(tmp_path / "eval" / "broken.json", "point", 0.5),
+                  command=fake_command("raise SystemExit(3)"))
+    with pytest.raises(subprocess.CalledProcessError):
+        experiments.run_jobs([broken], dry_run=False)
+    assert sorted(os.listdir(tmp_path / "eval")) == ["done.json", "new.json"]
+
+
+def test_main_writes_results_md_from_the_records_of_its_jobs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    jobs = [fake_eval("runs/demo/eval/full_s0_id.json", "full", 0.75),
+            fake_eval("runs/demo/eval/no_prompt_s0_id.json", "no_prompt", 0.25)]
+    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("runs/demo", jobs))
+    assert experiments.main(["demo"]) == 0
+    md = (tmp_path / "runs" / "demo" / "RESULTS.md").read_text()
+    _, rows = table(md, "| method | train seed |")
+    assert rows[0][:3] == [experiments.LABELS["full"], "0", "75% [10, 90]"]
+    assert rows[1][:3] == [experiments.LABELS["no_prompt"], "0", "25% [10, 90]"]
+
+
+@pytest.mark.xfail(strict=True, reason="04_train.py writes policy.pt every save_every_s and on Ctrl-C, and "
+                   "run_jobs counts a train job done when policy.pt exists: a resumed `make paper` evaluates a "
+                   "half-trained policy. Remove this mark with the fix (a completion marker).")
+def test_an_interrupted_training_is_not_skipped_on_resume(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    _, jobs = experiments.plan("demo", 50, [0])
+    train = jobs[0]
+    assert train["kind"] == "train"
+    os.makedirs("runs/demo/full_s0")
+    with open("runs/demo/full_s0/policy.pt", "wb") as f:  # what an interrupted 04_train.py leaves
+        f.write(b"checkpoint of step 1200 of 4000")
+    marker = tmp_path / "trained"
+    experiments.run_jobs([dict(train, command=fake_command(f"open({str(marker)!r}, 'w')"))], dry_run=False)
+    assert marker.exists()

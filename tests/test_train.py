@@ -1,0 +1,227 @@
+"""Tests of 04_train.py: the script as a subprocess with tiny flags (full, no_prompt, --resume, a bad
+flag, two-process DDP), chunk targets against a hand-computed example, Eq. (6)'s gradient isolation on
+real annotated demos, and the learning-rate schedule against its formula.
+
+One module fixture records 2 expert demos (by running the `full` training, which records what it is
+missing) and every other test reuses them, so the file runs in well under a minute."""
+import csv
+import importlib.util
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import ROOT, load
+
+train = load("04_train")
+policy_lib = load("03_policy")
+
+TINY = ["--demos", "2", "--steps", "6", "--log-every", "2"]
+
+
+def env():
+    """One thread per process: the machine has 2 cores, and DDP starts two processes."""
+    return dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1")
+
+
+def run_train(*args, timeout=300):
+    return subprocess.run([sys.executable, "04_train.py", *args], cwd=ROOT, env=env(), capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def error_lines(stderr):
+    """stderr without pybullet's import banner ("pybullet build time: ..."), which is not ours."""
+    return [line for line in stderr.strip().splitlines() if not line.startswith("pybullet build time")]
+
+
+def read_csv(path):
+    with open(path) as f:
+        rows = list(csv.reader(f))
+    return rows[0], [[float(v) for v in row] for row in rows[1:]]
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """`04_train.py --variant full` with an empty demos folder: it records 2 demos, then trains 6 steps."""
+    base = tmp_path_factory.mktemp("train")
+    demos, out = base / "demos", base / "full"
+    done = run_train("--variant", "full", *TINY, "--demos-dir", str(demos), "--out", str(out))
+    assert done.returncode == 0, done.stderr[-3000:]
+    return dict(demos=demos, out=out, stdout=done.stdout)
+
+
+@pytest.fixture(scope="module")
+def dataset(full_run):
+    """build_dataset on the 2 recorded demos, as 04_train.main builds it for the `full` variant."""
+    cfg = train.Config(demos_dir=str(full_run["demos"]), demos=2)
+    files = sorted(str(p) for p in full_run["demos"].glob("episode_*.npz"))
+    return train.build_dataset(cfg, files, policy_lib.VARIANTS["full"]), cfg
+
+
+# --- the script as a user runs it -----------------------------------------------------------------
+def test_full_records_demos_trains_and_writes_the_run_folder(full_run):
+    assert len(list(full_run["demos"].glob("episode_*.npz"))) == 2  # recorded what was missing
+    assert "recording 2 expert demos" in full_run["stdout"]
+    out = full_run["out"]
+    header, rows = read_csv(out / "loss.csv")
+    assert header == ["step", "action_l1", "ground_ce", "samples_per_s"]
+    assert [row[0] for row in rows] == [2, 4, 6]  # one row every --log-every steps
+    assert all(row[1] > 0 and row[2] > 0 for row in rows)  # full: both terms of Eq. (6) are trained
+    assert (out / "loss.png").stat().st_size > 0  # >= 2 log rows: the curve is drawn
+    policy, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
+    assert isinstance(policy, policy_lib.VPPolicy)
+    assert policy.cfg.variant == "full" and policy.image_names == ("third", "prompt", "wrist")
+    assert extra["step"] == 6 and extra["demos"] == 2
+    assert [row[0] for row in extra["history"]] == [2, 4, 6]
+    assert extra["train_config"]["variant"] == "full"
+    # the normalisation came from the data, not the defaults (mean 0, std 1)
+    assert not torch.allclose(policy.action_std, torch.ones(4))
+
+
+def test_no_prompt_trains_without_grounding_and_skips_the_curve_for_one_row(full_run, tmp_path):
+    out = tmp_path / "no_prompt"
+    done = run_train("--variant", "no_prompt", "--demos", "2", "--steps", "2", "--log-every", "5",
+                     "--demos-dir", str(full_run["demos"]), "--out", str(out))
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "recording" not in done.stdout  # the demos on disk are enough
+    policy, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
+    assert policy.cfg.variant == "no_prompt" and policy.image_names == ("third", "wrist")
+    _, rows = read_csv(out / "loss.csv")
+    assert [row[0] for row in rows] == [2]  # the last step is always logged
+    assert rows[0][2] == 0.0  # lambda = 0: no grounding loss is computed
+    assert not (out / "loss.png").exists()  # a single point is no curve
+
+
+def test_resume_continues_from_the_saved_step_and_keeps_the_history(full_run, tmp_path):
+    out = tmp_path / "resumed"
+    shutil.copytree(full_run["out"], out)
+    _, before = policy_lib.load_checkpoint(str(out / "policy.pt"))
+    done = run_train("--variant", "full", "--demos", "2", "--steps", "10", "--log-every", "2", "--resume",
+                     "--demos-dir", str(full_run["demos"]), "--out", str(out))
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "resumed from step 6" in done.stdout
+    _, after = policy_lib.load_checkpoint(str(out / "policy.pt"))
+    assert after["step"] == 10  # 4 more steps, not 10 new ones
+    assert after["history"][:3] == before["history"]  # the old rows are kept ...
+    assert [row[0] for row in after["history"]] == [2, 4, 6, 8, 10]  # ... and the new ones appended
+    _, rows = read_csv(out / "loss.csv")
+    assert [row[0] for row in rows] == [2, 4, 6, 8, 10]
+
+
+def test_a_bad_variant_exits_2_with_one_line():
+    done = run_train("--variant", "nope", "--steps", "1")
+    assert done.returncode == 2
+    lines = error_lines(done.stderr)
+    assert len(lines) == 1 and "Traceback" not in done.stderr
+    assert "full" in lines[0] and "no_prompt" in lines[0] and "'nope'" in lines[0]  # says what is expected
+
+
+# --- the pieces, against oracles ------------------------------------------------------------------
+def test_chunk_targets_hand_computed_example():
+    actions = np.array([[0.01, 0.00, 0.00, 0.0],
+                        [0.00, 0.02, 0.00, 1.0],
+                        [0.00, 0.00, -0.03, 1.0]], np.float32)
+    hold = [0.0, 0.0, 0.0, 1.0]  # past the end: no motion, the last grip command
+    expected = np.array([
+        [actions[0], actions[1], actions[2], hold],
+        [actions[1], actions[2], hold, hold],
+        [actions[2], hold, hold, hold],
+    ], np.float32)
+    got = train.chunk_targets(actions, 4)
+    assert got.shape == (3, 4, 4)
+    np.testing.assert_array_equal(got, expected)
+    # an open gripper at the end holds open
+    opened = actions.copy()
+    opened[-1, 3] = 0.0
+    np.testing.assert_array_equal(train.chunk_targets(opened, 2)[-1], [opened[-1], [0, 0, 0, 0]])
+
+
+def test_dataset_from_recorded_demos_has_the_contract_shapes(dataset):
+    data, cfg = dataset
+    n = len(data["key"])
+    assert data["images"].shape == (n, 3, 3, cfg.resolution, cfg.resolution)  # third, prompt, wrist
+    assert data["images"].dtype == torch.uint8
+    assert data["chunks"].shape == (n, cfg.chunk, 4) and data["proprio"].shape == (n, 4)
+    assert data["text"].shape[0] == n and data["answers"].shape[0] == n
+    assert data["key"][0]  # the first frame of the first episode is a key frame
+    assert 2 <= int(data["key"].sum()) < n // 4  # the first frames and the events: few
+
+
+def test_grounding_term_reaches_omega_only(dataset):
+    """Eq. (6): lambda * CE(grounding) is back-propagated only through omega. On real annotated
+    frames the CE term gives psi exactly zero gradient and omega (LM head and the image encoder,
+    which must learn to read the prompt) a non-zero one, while the L1 term does reach psi."""
+    data, cfg = dataset
+    torch.manual_seed(0)
+    policy = policy_lib.VPPolicy(policy_lib.Config(variant="full", resolution=cfg.resolution, chunk=cfg.chunk),
+                                 data["vocab"])
+    action_idx = torch.arange(8)
+    key_idx = torch.nonzero(data["key"])[:, 0]
+    action_loss, ground_loss = train.training_step(policy, policy, data, action_idx, key_idx, 0.1)
+    assert ground_loss.item() > 0
+    psi, omega = policy.psi_parameters(), policy.omega_parameters()
+    assert psi and omega and len(psi) + len(omega) == len(list(policy.parameters()))
+    psi_grads = torch.autograd.grad(ground_loss, psi, retain_graph=True, allow_unused=True)
+    assert all(g is None or torch.count_nonzero(g) == 0 for g in psi_grads)
+    named = dict(zip([id(p) for p in omega],
+                     torch.autograd.grad(ground_loss, omega, retain_graph=True, allow_unused=True)))
+    assert id(policy.lm_head.weight) in named and named[id(policy.lm_head.weight)] is not None
+    assert torch.count_nonzero(named[id(policy.lm_head.weight)]) > 0
+    encoder_grads = [named[id(p)] for p in policy.encoder.parameters()]
+    assert any(g is not None and torch.count_nonzero(g) > 0 for g in encoder_grads)
+    # the check above could pass for a psi cut off from everything; the action term must reach it
+    action_psi = torch.autograd.grad(action_loss, psi, allow_unused=True)
+    assert all(g is not None and torch.count_nonzero(g) > 0 for g in action_psi)
+
+
+def test_learning_rate_factor_warmup_then_cosine_to_ten_percent():
+    cfg = train.Config(warmup=10, steps=110)
+
+    def formula(step):  # linear warm-up over 10 steps, then 0.1 + 0.9 * (1 + cos(pi * p)) / 2
+        if step < 10:
+            return (step + 1) / 10
+        p = min((step - 10) / 100, 1.0)
+        return 0.1 + 0.45 * (1 + math.cos(math.pi * p))
+
+    for step in (0, 1, 4, 9, 10, 11, 35, 60, 85, 109, 110, 500):
+        assert train.learning_rate_factor(step, cfg) == pytest.approx(formula(step), abs=1e-12), step
+    assert train.learning_rate_factor(0, cfg) == pytest.approx(0.1)  # hand values
+    assert train.learning_rate_factor(9, cfg) == pytest.approx(1.0)
+    assert train.learning_rate_factor(60, cfg) == pytest.approx(0.55)  # half way: half of the 0.9 left
+    assert train.learning_rate_factor(110, cfg) == pytest.approx(0.1)
+    assert train.learning_rate_factor(10_000, cfg) == pytest.approx(0.1)  # never below the floor
+
+
+# --- torchrun: two processes, gloo -----------------------------------------------------------------
+# Errors that mean "this machine cannot run two gloo processes", not "04_train.py is broken".
+CANNOT_RUN_DDP = ("Gloo connectFullMesh", "RendezvousConnectionError", "RendezvousTimeoutError",
+                  "Address already in use", "Connection refused", "No route to host", "failed to bind",
+                  "getaddrinfo", "Network is unreachable")
+
+
+@pytest.mark.parametrize("variant", ["full", "no_prompt"])  # no_prompt: lambda = 0, the LM head gets no grad
+def test_two_process_ddp_on_gloo_trains_a_few_steps(full_run, tmp_path, variant):
+    import torch.distributed as dist
+    if not dist.is_available() or not dist.is_gloo_available():
+        pytest.skip("this torch build has no gloo backend")
+    if importlib.util.find_spec("torch.distributed.run") is None:
+        pytest.skip("torch.distributed.run (torchrun) is not available")
+    out = tmp_path / "ddp"
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+               "04_train.py", "--variant", variant, "--demos", "2", "--steps", "4", "--log-every", "2",
+               "--demos-dir", str(full_run["demos"]), "--out", str(out)]
+    done = subprocess.run(command, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
+    output = done.stdout + done.stderr
+    if done.returncode != 0:
+        reason = next((line for line in output.splitlines() if any(s in line for s in CANNOT_RUN_DDP)), None)
+        if reason:
+            pytest.skip(f"two gloo processes cannot start here: {reason.strip()[:200]}")
+    assert done.returncode == 0, output[-4000:]
+    assert done.stdout.count("saved ") == 1  # only rank 0 logs and saves
+    _, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
+    assert extra["step"] == 4 and [row[0] for row in extra["history"]] == [2, 4]
