@@ -348,9 +348,11 @@ HOW_TO_TRAIN = "train one with `python 04_train.py --variant full --out runs/ful
 
 def save_checkpoint(path, policy, extra=None):
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"  # write, then rename: an interrupted save never leaves a truncated checkpoint
     torch.save(dict(format=CHECKPOINT_FORMAT, config=dataclasses.asdict(policy.cfg),
                     variant=policy.cfg.variant, vocab=policy.vocab.words,
-                    state_dict=policy.state_dict(), extra=extra or {}), path)
+                    state_dict=policy.state_dict(), extra=extra or {}), tmp)
+    os.replace(tmp, path)
 
 
 def load_checkpoint(path):
@@ -360,14 +362,15 @@ def load_checkpoint(path):
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)  # no pickled code is run
     except Exception as err:
-        raise CheckpointError(f"{path} is not a readable checkpoint ({err}); {HOW_TO_TRAIN}") from None
+        reason = " ".join(str(err).split())[:200]  # torch's messages span lines; an error is one line
+        raise CheckpointError(f"{path} is not a readable checkpoint ({reason}); {HOW_TO_TRAIN}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint; {HOW_TO_TRAIN}")
     try:
         policy = VPPolicy(Config(**ckpt["config"]), Vocab(ckpt["vocab"]))
         policy.load_state_dict(ckpt["state_dict"])
     except (TypeError, ValueError, RuntimeError) as err:  # an old config, another tokenizer, ...
-        raise CheckpointError(f"{path} does not match this 03_policy.py ({str(err)[:200]}); "
+        raise CheckpointError(f"{path} does not match this 03_policy.py ({' '.join(str(err).split())[:200]}); "
                               f"{HOW_TO_TRAIN}") from None
     return policy.eval(), ckpt["extra"]
 

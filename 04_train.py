@@ -213,7 +213,7 @@ def main(cfg):
               f"images {list(variant['images'])} at {cfg.resolution} px, lambda {variant['lambda_ground']}", flush=True)
 
     interrupted = []
-    signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))  # Ctrl-C: finish the step, save, exit
+    previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))  # Ctrl-C: save, exit
     generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank + start_step)
     last_save, window_start, window = time.time(), time.time(), []
     train_start, steps_done = time.time(), 0
@@ -257,8 +257,10 @@ def main(cfg):
         print(f"saved {os.path.join(cfg.out, 'policy.pt')} after {start_step + steps_done} steps "
               f"({minutes:.1f} min training, {data_stats['samples_per_s']} samples/s, peak memory {peak_mb:.0f} MB"
               f"{', interrupted' if interrupted else ''})", flush=True)
+    signal.signal(signal.SIGINT, previous_handler)
     if distributed:
         dist.destroy_process_group()
+    return 130 if interrupted else 0  # experiments.py must not count an interrupted run as finished
 
 
 def parse_config(argv):
@@ -279,4 +281,4 @@ def parse_config(argv):
 
 
 if __name__ == "__main__":
-    main(parse_config(sys.argv[1:]))
+    sys.exit(main(parse_config(sys.argv[1:])))

@@ -399,7 +399,7 @@ def episode_status(world):
             return True, False, "dropped_off_table"
         if any(placed(world, obj_name, t) for t in trays if t != tray_name):
             return True, False, "wrong_container"
-    if all(placed(world, *pair) for pair in scene["pairs"]):
+    if not scene.get("user_region") and all(placed(world, *pair) for pair in scene["pairs"]):
         return True, True, "success"
     if np.linalg.norm(world.ee_pos() - world.ee_target) > 0.08:
         return True, False, "arm_stuck"  # the hand is pinned against something it cannot pass

@@ -36,8 +36,10 @@ def plan(name, episodes, seeds):
     for variant in variants:
         for seed in (seeds if variant in ("full", "no_prompt") else seeds[:1]):
             run = f"runs/{name}/{variant}_s{seed}"
-            jobs.append(dict(kind="train", result=f"{run}/policy.pt",
-                             command=[PY, "04_train.py", "--variant", variant, "--out", run, "--seed", str(seed)]))
+            # policy.pt appears every few minutes and on Ctrl-C: only train_done.json says training finished
+            jobs.append(dict(kind="train", result=f"{run}/train_done.json",
+                             command=[PY, "04_train.py", "--variant", variant, "--out", run, "--seed", str(seed),
+                                      "--resume"]))
             splits = SPLITS + (("two_step",) if name == "paper" else ())
             for split in splits:
                 task = ["--task", "two_step", "--split", "id"] if split == "two_step" else ["--split", split]
@@ -58,7 +60,9 @@ def run_jobs(jobs, dry_run):
             continue
         start = time.time()
         if kind == "train":
-            subprocess.run(command, check=True)
+            subprocess.run(command, check=True)  # 04_train.py exits 130 when interrupted: no marker then
+            with open(result, "w") as f:
+                json.dump(dict(command=command, wall_s=round(time.time() - start, 1)), f)
         else:
             out = subprocess.run(command, check=True, stdout=subprocess.PIPE, text=True).stdout
             record = json.loads(out.strip().splitlines()[-1])

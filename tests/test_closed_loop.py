@@ -165,8 +165,6 @@ def test_incompatible_checkpoint_exits_2_saying_how_to_make_one(tmp_path, capsys
     assert "Traceback" not in err and "04_train.py" in err.strip().splitlines()[-1]
 
 
-@pytest.mark.xfail(strict=True, reason="03_policy.load_checkpoint quotes torch.load's multi-line error "
-                   "verbatim (6 lines); STYLE rule 9 wants one line. Remove this mark with the fix.")
 def test_incompatible_checkpoint_error_is_one_line(tmp_path, capsys):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
@@ -292,9 +290,6 @@ def test_user_box_scores_placement_inside_the_users_region(world):
     assert result["success"], result["reason"]
 
 
-@pytest.mark.xfail(strict=True, reason="05_rollout.episode_status: with scene['user_region'] set, the "
-                   "fall-through `all(placed(world, *pair) ...)` still counts the instruction's tray as a "
-                   "success, outside the user's box. Remove this mark with the fix.")
 def test_user_box_placement_outside_the_users_region_is_no_success(world):
     scene = rollout.sample_scene("id", rollout.episode_rng(0, 4))
     obs = world.reset(scene)

@@ -215,9 +215,6 @@ def test_main_writes_results_md_from_the_records_of_its_jobs(tmp_path, monkeypat
     assert rows[1][:3] == [experiments.LABELS["no_prompt"], "0", "25% [10, 90]"]
 
 
-@pytest.mark.xfail(strict=True, reason="04_train.py writes policy.pt every save_every_s and on Ctrl-C, and "
-                   "run_jobs counts a train job done when policy.pt exists: a resumed `make paper` evaluates a "
-                   "half-trained policy. Remove this mark with the fix (a completion marker).")
 def test_an_interrupted_training_is_not_skipped_on_resume(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     _, jobs = experiments.plan("demo", 50, [0])
