@@ -23,6 +23,7 @@ import csv
 import dataclasses
 import glob
 import importlib
+import json
 import math
 import os
 import resource
@@ -254,6 +255,8 @@ def main(cfg):
                           samples_per_s=round(steps_done * cfg.batch / max(1e-9, minutes * 60), 1))
         save(cfg, policy, optimizer, start_step + steps_done, history, data_stats)
         write_loss_curve(cfg, history)
+        with open(os.path.join(cfg.out, "train_stats.json"), "w") as f:  # read by experiments.py's tables
+            json.dump(dict(data_stats, variant=cfg.variant, steps=start_step + steps_done), f)
         print(f"saved {os.path.join(cfg.out, 'policy.pt')} after {start_step + steps_done} steps "
               f"({minutes:.1f} min training, {data_stats['samples_per_s']} samples/s, peak memory {peak_mb:.0f} MB"
               f"{', interrupted' if interrupted else ''})", flush=True)

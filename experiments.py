@@ -16,6 +16,11 @@ import time
 
 PY = sys.executable
 SPLITS = ("id", "ood_color", "ood_position")
+# The user-drawn box (the paper's egg-carton test, in small): a box around the LEFT tray slot, in pixels of
+# the 224x224 third-person view (05_rollout.project of the table corners x 0.40..0.60 m, y -0.33..-0.21 m).
+# Success means the object rests inside that region, whichever tray the instruction names: VP-VLA gets
+# the box, the baseline only the words (right about half the time).
+USER_BOX = "4,89,52,143"
 PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "point", "direct_overlay",
                   "no_decomposition")
 # The paper's numbers, for reference beside ours: real-robot egg task (ID / novel colour / novel
@@ -23,6 +28,7 @@ PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "p
 PAPER_EGG = {"full": (77.1, 75.0, 75.0), "no_prompt": (58.3, 29.2, 54.2)}
 PAPER_ABLATION = {"no_grounding": 49.4, "all_frame_grounding": 49.5, "point": 47.3, "direct_overlay": 50.8,
                   "full": 53.8}
+ABLATION_ORDER = ("no_grounding", "all_frame_grounding", "point", "direct_overlay", "full", "no_decomposition")
 LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (QwenOFT-style baseline)",
           "no_grounding": "w/o grounding", "all_frame_grounding": "w/ all-frame grounding",
           "point": "w/ point", "direct_overlay": "w/ direct overlay", "no_decomposition": "w/o decomposition"}
@@ -41,8 +47,11 @@ def plan(name, episodes, seeds):
                              command=[PY, "04_train.py", "--variant", variant, "--out", run, "--seed", str(seed),
                                       "--resume"]))
             splits = SPLITS + (("two_step",) if name == "paper" else ())
+            if name == "paper" and variant in ("full", "no_prompt"):
+                splits += ("user_box",)
             for split in splits:
-                task = ["--task", "two_step", "--split", "id"] if split == "two_step" else ["--split", split]
+                task = {"two_step": ["--task", "two_step", "--split", "id"],
+                        "user_box": ["--user-box", USER_BOX, "--split", "id"]}.get(split, ["--split", split])
                 gif = [] if seed != seeds[0] else ["--gif", f"{root}/gifs/{variant}_{split}.gif", "--gif-episodes", "1"]
                 jobs.append(dict(kind="eval", result=f"runs/{name}/eval/{variant}_s{seed}_{split}.json",
                                  key=dict(variant=variant, train_seed=seed, cell=split),
@@ -91,7 +100,7 @@ def cell(record):
     return f"{100 * record['success_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
-def results_markdown(records, title, splits):
+def results_markdown(records, title, splits, train_stats=None):
     variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
     lines = [f"# {title}", "", "Success rate over 50 seeded episodes per cell (seed 0), with its 95% Wilson "
              "interval. Seed = training seed of the policy.", "",
@@ -116,13 +125,54 @@ def results_markdown(records, title, splits):
     if any(v in PAPER_EGG for v in variants):
         lines += ["", "For reference, the paper's real-robot egg task (in-domain / novel colour / novel position): "
                   + "; ".join(f"{LABELS[v]} {a} / {b} / {c}" for v, (a, b, c) in PAPER_EGG.items()) + "."]
+    ablations = [v for v in ABLATION_ORDER if v in variants]
+    if len(ablations) >= 2:  # laid out like the paper's Table 3: one column per variant, cells as rows
+        seed = min(k[1] for k in records)
+        rates = {(v, s): 100 * records[(v, seed, s)]["success_rate"] for v in ablations for s in splits
+                 if (v, seed, s) in records}
+        lines += ["", f"Ablations (training seed {seed}), success rate in %:", "",
+                  "| cell | " + " | ".join(LABELS[v] for v in ablations) + " |", "|---|" + "---|" * len(ablations)]
+        lines += [f"| {s} | " + " | ".join(f"{rates[(v, s)]:.0f}" if (v, s) in rates else "-" for v in ablations)
+                  + " |" for s in splits]
+        means = [[rates[(v, s)] for s in splits if (v, s) in rates] for v in ablations]
+        lines.append("| **average** | " + " | ".join(f"**{sum(m) / len(m):.1f}**" if m else "-" for m in means) + " |")
+        lines.append("| paper, RoboCasa average (Table 3) | " + " | ".join(
+            str(PAPER_ABLATION.get(v, "-")) for v in ablations) + " |")
     timing = [(v, r) for (v, seed, s), r in records.items() if s == "id" and seed == min(k[1] for k in records)]
     if timing:
-        lines += ["", "| method | policy ms per chunk | control steps per s | planner calls per episode |",
-                  "|---|---|---|---|"]
-        lines += [f"| {LABELS[v]} | {r.get('policy_ms_per_chunk', '-')} | {r.get('control_steps_per_s', '-')} | "
-                  f"{r.get('planner_calls_per_episode', '-')} |" for v, r in sorted(timing, key=lambda x: PAPER_VARIANTS.index(x[0]))]
+        train_stats = train_stats or {}
+        lines += ["", "| method | training minutes | training samples per s | policy ms per chunk | "
+                  "control steps per s | planner calls per episode |", "|---|---|---|---|---|---|"]
+        for v, r in sorted(timing, key=lambda x: PAPER_VARIANTS.index(x[0])):
+            stats = train_stats.get(v, {})
+            lines.append(f"| {LABELS[v]} | {stats.get('train_minutes', '-')} | {stats.get('samples_per_s', '-')} | "
+                         f"{r.get('policy_ms_per_chunk', '-')} | {r.get('control_steps_per_s', '-')} | "
+                         f"{r.get('planner_calls_per_episode', '-')} |")
     return "\n".join(lines) + "\n"
+
+
+def write_chart(records, splits, path):
+    """Grouped bars: one group per cell, one bar per method (training seed = the lowest), 95% intervals."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    seed = min(k[1] for k in records)
+    variants = [v for v in PAPER_VARIANTS if any(k[0] == v and k[1] == seed for k in records)]
+    width = 0.8 / max(1, len(variants))
+    fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(splits), 3.4))
+    for i, v in enumerate(variants):
+        cells = [records.get((v, seed, s)) for s in splits]
+        rate = [100 * c["success_rate"] if c else 0 for c in cells]
+        err = [[100 * (c["success_rate"] - c["ci95"][0]) if c else 0 for c in cells],
+               [100 * (c["ci95"][1] - c["success_rate"]) if c else 0 for c in cells]]
+        ax.bar([j + i * width for j in range(len(splits))], rate, width, yerr=err, capsize=2, label=LABELS[v])
+    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(splits))], splits)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None):
@@ -139,10 +189,18 @@ def main(argv=None):
     if args.dry_run:
         return 0
     records = load_records(f"runs/{args.plan}/eval")
-    splits = SPLITS + (("two_step",) if args.plan == "paper" else ())
+    splits = SPLITS + (("two_step", "user_box") if args.plan == "paper" else ())
+    train_stats = {}
+    for variant in PAPER_VARIANTS:
+        path = f"runs/{args.plan}/{variant}_s{seeds[0]}/train_stats.json"
+        if os.path.exists(path):
+            with open(path) as f:
+                train_stats[variant] = json.load(f)
     os.makedirs(root, exist_ok=True)
     with open(os.path.join(root, "RESULTS.md"), "w") as f:
-        f.write(results_markdown(records, f"vp-vla-mini: {args.plan} results", splits))
+        f.write(results_markdown(records, f"vp-vla-mini: {args.plan} results", splits, train_stats))
+    if records:
+        write_chart(records, splits, os.path.join(root, "results.png"))
     print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
     return 0
 

@@ -34,7 +34,7 @@ def parse_listing(stdout):
     return jobs
 
 
-def check_plan(jobs, name, variants, seeds_of, cells):
+def check_plan(jobs, name, variants, seeds_of, cells, extra=()):
     """Training before every evaluation that needs it; every (variant, seed, cell) evaluated once."""
     trained, evaluated = set(), []
     for script, flags, done in jobs:
@@ -47,10 +47,11 @@ def check_plan(jobs, name, variants, seeds_of, cells):
             assert flags["--policy"] in trained, f"{flags['--policy']} is evaluated before it is trained"
             assert flags["--episodes"] == "50" and flags["--seed"] == "0"  # fixed evaluation seeds
             variant, seed = re.match(rf"runs/{name}/(\w+)_s(\d+)/policy.pt", flags["--policy"]).groups()
-            cell = "two_step" if flags.get("--task") == "two_step" else flags["--split"]
+            cell = ("two_step" if flags.get("--task") == "two_step" else
+                    "user_box" if "--user-box" in flags else flags["--split"])
             evaluated.append((variant, int(seed), cell))
     assert len(evaluated) == len(set(evaluated))
-    expected = {(v, s, c) for v in variants for s in seeds_of(v) for c in cells}
+    expected = {(v, s, c) for v in variants for s in seeds_of(v) for c in cells} | set(extra)
     assert set(evaluated) == expected
     assert len(trained) == sum(len(seeds_of(v)) for v in variants)
 
@@ -74,14 +75,13 @@ def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_p
     assert experiments.main(["paper", "--dry-run", "--seeds", "0,1,2"]) == 0
     jobs = parse_listing(capsys.readouterr().out)
     seeds_of = lambda v: [0, 1, 2] if v in ("full", "no_prompt") else [0]  # three seeds for the spread
+    user_box = {(v, s, "user_box") for v in ("full", "no_prompt") for s in seeds_of(v)}  # VP-VLA vs words only
     check_plan(jobs, "paper", experiments.PAPER_VARIANTS, seeds_of,
-               ("id", "ood_color", "ood_position", "two_step"))
+               ("id", "ood_color", "ood_position", "two_step"), extra=user_box)
     assert len(experiments.PAPER_VARIANTS) == 7
     assert os.listdir(tmp_path) == []
 
 
-@pytest.mark.xfail(strict=True, reason="issue 7: `make paper` must run the user-box test for full and "
-                   "no_prompt; experiments.plan has no --user-box job yet. Remove this mark with it.")
 def test_paper_plan_runs_the_user_box_test_for_full_and_no_prompt():
     _, jobs = experiments.plan("paper", 50, [0])
     boxed = {job["key"]["variant"] for job in jobs if "--user-box" in job["command"]}
@@ -144,15 +144,13 @@ def test_results_markdown_seed_spread_and_reference_numbers():
     mean, sd = statistics.mean([84, 80, 76]), statistics.stdev([84, 80, 76])  # 80.0, 4.0
     assert rows == [[experiments.LABELS["full"], "id", "3", f"{mean:.1f}", f"{sd:.1f}"]]  # one seed: no row
     assert "77.1 / 75.0 / 75.0" in md and "58.3 / 29.2 / 54.2" in md  # the paper's egg task beside ours
-    _, timing = table(md, "| method | policy ms per chunk |")
-    assert [experiments.LABELS["full"], "4.48", "78.9", "3.02"] in timing  # seed 0, split id
+    _, timing = table(md, "| method | training minutes |")
+    assert [experiments.LABELS["full"], "-", "-", "4.48", "78.9", "3.02"] in timing  # seed 0, split id
     # a single training seed: no spread table at all
     single = experiments.results_markdown({k: v for k, v in FAKE.items() if k[1] == 0}, "fake", SPLITS)
     assert "Spread over training seeds" not in single and "Spread over training seeds" in md
 
 
-@pytest.mark.xfail(strict=True, reason="issue 7: the ablation table with the paper's Table 3 numbers "
-                   "(experiments.PAPER_ABLATION) is defined but never written. Remove this mark with it.")
 def test_results_markdown_has_the_ablation_table_with_the_papers_numbers():
     md = experiments.results_markdown(FAKE, "fake", SPLITS)
     assert "53.8" in md and "47.3" in md  # full and point, as in the paper's Table 3
@@ -226,3 +224,18 @@ def test_an_interrupted_training_is_not_skipped_on_resume(tmp_path, monkeypatch)
     marker = tmp_path / "trained"
     experiments.run_jobs([dict(train, command=fake_command(f"open({str(marker)!r}, 'w')"))], dry_run=False)
     assert marker.exists()
+
+
+def test_chart_is_written_from_the_records(tmp_path):
+    path = tmp_path / "results.png"
+    experiments.write_chart(FAKE, SPLITS, str(path))
+    assert path.stat().st_size > 5_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_ablation_table_puts_each_rate_under_its_method():
+    md = experiments.results_markdown(FAKE, "fake", SPLITS)
+    header, rows = table(md, "| cell |")
+    row = next(r for r in rows if r[0] == "id")
+    assert row[header.index(experiments.LABELS["full"])] == "84"
+    paper = next(r for r in rows if r[0].startswith("paper"))
+    assert paper[header.index(experiments.LABELS["full"])] == "53.8"
