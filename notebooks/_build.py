@@ -594,7 +594,1003 @@ print(f"largest pixel error from binning over {T} frames: {max(errors):.3f} px")
 ]
 
 
-NOTEBOOKS = {"01_planner.ipynb": PLANNER, "02_prompts.ipynb": PROMPTS}
+# ------------------------------------------------------------------------------------------------
+POLICY = [
+    md(f"""\
+# 03 - The System 1 policy
+
+The planner (notebook 01) says *what* to act on and the prompts (notebook 02) *show* it. The
+**System 1 controller** of `03_policy.py` turns what it sees into motion (paper Sec. 3.3, Eq. 5):
+$a_t = h_\\psi(f_\\omega(l, o_t, I_{{vp}}))$, a small VLM $f_\\omega$ and an action head $h_\\psi$.
+The paper's $f_\\omega$ is Qwen3-VL-4B; ours is a few hundred thousand parameters, trained from
+scratch on a CPU. Piece by piece:
+
+1. **the variants** of the ablation study: which images enter the policy;
+2. **inputs**: the word vocabulary (an unseen colour becomes `<unk>`) and the images as tensors;
+3. **the image encoder**: a small conv net and spatial-softmax keypoints;
+4. **the prefix-LM attention mask** that keeps the grounding loss away from the action head;
+5. **a forward pass**, with the tensor shapes at every stage, and the parameter counts of omega and psi;
+6. **predict_chunk and ground** on a real observation of the simulator;
+7. **action chunks**: when the policy observes, what it predicts and what is executed, and how long a chunk takes.
+
+The policy here is **untrained** (notebook 04 trains one), so its actions and answers are noise;
+this notebook is about the shapes and the wiring. It runs in well under a minute.
+
+{STRIPPED}"""),
+    code(SETUP + """
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from IPython.display import display
+
+policy_lib = importlib.import_module("03_policy")
+prompts = importlib.import_module("02_prompts")
+rollout = importlib.import_module("05_rollout")  # only for a real observation: 03_policy never needs it
+torch.manual_seed(0)
+cfg = policy_lib.Config()
+print(policy_lib.__doc__.splitlines()[0])
+print(cfg)
+
+def show(images, titles=(), size=2.6):
+    \"\"\"Images side by side, pixels unsmoothed (so 64 px images look like 64 px).\"\"\"
+    fig, axes = plt.subplots(1, len(images), figsize=(size * len(images), size), squeeze=False)
+    for ax, image, title in zip(axes[0], images, list(titles) + [""] * len(images)):
+        ax.imshow(image, interpolation="nearest")
+        ax.set_title(title, fontsize=8)
+        ax.axis("off")
+    fig.tight_layout()
+    display(fig)
+    plt.close(fig)  # displayed once, then freed"""),
+
+    md("""\
+## 1. The variants (Sec. 4.5)
+
+One policy class serves every row of the paper's ablation table; the variant decides which images
+it gets, how the prompt is drawn and how much the grounding loss weighs. The method (`full`) sees
+three images: the raw third-person view, the **prompt image** (the same view with the crosshair or
+box drawn on it) and the wrist view."""),
+    code("""\
+print(f"{'variant':20s} {'images':28s} {'style':10s} {'overlay':9s} lambda  key frames only  decomposition")
+for name, v in policy_lib.VARIANTS.items():
+    print(f"{name:20s} {', '.join(v['images']):28s} {v['style']!s:10s} {v['overlay']!s:9s} {v['lambda_ground']:5.1f}"
+          f"   {v['key_frames_only']!s:15s}  {v['decomposition']}")"""),
+
+    md("""\
+## 2. Inputs
+
+### The vocabulary
+
+The instruction enters as words. `Vocab.build()` collects the words of the *training*
+instructions (here: 50 scenes of the `id` split, the split demonstrations come from); any other
+word becomes `<unk>`. Demonstrations only ever show six colours, so a colour of the `ood_color`
+split (purple, green) is a word the policy has never read. That is the point of the visual prompt:
+the crosshair still shows *where* the object is."""),
+    code("""\
+train_instructions = [rollout.sample_scene("id", rollout.episode_rng(1000, i))["instruction"] for i in range(50)]
+vocab = policy_lib.Vocab.build(train_instructions)
+print(f"{len(vocab)} words: {vocab.words}")
+for text in ["put the red cube in the blue tray", "put the purple cube in the blue tray"]:
+    ids = vocab.encode(text, 10)  # padded to 10 with <pad> (id 0)
+    print(f"{text!r:40s} -> {ids}")
+    print(f"{'':40s}    {[vocab.words[i] for i in ids]}")"""),
+
+    md("""\
+### A real observation and its images
+
+An observation of the simulator of `05_rollout.py`, grounded and drawn as in notebook 02. The
+policy gets every view at **64 px** (`Config.resolution`): `images_to_tensor` resizes with
+`INTER_AREA` and stacks the views into one uint8 tensor. The prompt image is drawn at 64 px
+directly, so its lines stay one crisp pixel wide."""),
+    code("""\
+world = rollout.World()
+scene = rollout.sample_scene("id", rollout.episode_rng(0, 0))
+obs = world.reset(scene)
+instruction = scene["instruction"]
+mask_of = lambda name: prompts.ground_sim(name, obs["seg"], world.registry)[0]
+frame = {"crosshair": prompts.mask_centroid(mask_of(scene["target_object"])),
+         "box": prompts.mask_box(mask_of(scene["target_location"])), "phase": "pick"}
+prompt_image = prompts.prompt_image(obs["third"], frame, size=cfg.resolution)
+images = policy_lib.images_to_tensor([obs["third"], prompt_image, obs["wrist"]], cfg.resolution)
+print("instruction:", instruction)
+print(f"third {obs['third'].shape}, prompt {prompt_image.shape}, wrist {obs['wrist'].shape} (H, W, 3) uint8")
+print(f"images_to_tensor -> {tuple(images.shape)} {images.dtype}   (n_img, 3, R, R)")
+show([im.permute(1, 2, 0).numpy() for im in images], ["third, 64 px", "prompt, 64 px", "wrist, 64 px"])"""),
+    md("""\
+`prepare_inputs()` is the one function that turns an observation into what the policy reads, used
+by training (per recorded frame) and by rollout (per control step), so the two cannot drift
+apart. Proprioception is the end-effector position (metres) and the measured gripper state."""),
+    code("""\
+full_images = policy_lib.VARIANTS["full"]["images"]
+images, text_ids, proprio = policy_lib.prepare_inputs(obs, instruction, prompt_image, full_images, vocab,
+                                                      cfg.resolution, cfg.max_text_len)
+print(f"images   {tuple(images.shape)} {images.dtype}")
+print(f"text_ids {tuple(text_ids.shape)} {text_ids.dtype}: {text_ids.tolist()}")
+print(f"proprio  {tuple(proprio.shape)} {proprio.dtype}: {proprio.numpy().round(3)}   (x, y, z, gripper_closed)")"""),
+
+    md("""\
+## 3. The image encoder: spatial-softmax keypoints
+
+`ImageEncoder` is shared by all views: four 3x3 convolutions (two with stride 2, so 64 px ->
+16 x 16 maps), then 16 **keypoint maps**. A spatial softmax (Levine et al. 2016) turns each map into
+the expected (x, y) of its activation, a differentiable argmax; each keypoint becomes one token,
+plus one token for the coarse colour layout (a 4 x 4 pooled map). So an image is 17 tokens.
+
+> **Warning: GroupNorm, not BatchNorm.** Batch statistics of 32 nearly identical frames are noisy
+> and differ between training and rollout; Diffusion Policy warns about the same.
+
+Forward hooks catch what happens inside without copying any code: the keypoint maps, and the
+(x, y, strength) of every keypoint before it is projected to a token."""),
+    code("""\
+encoder = policy_lib.ImageEncoder(cfg)
+inside = {}
+encoder.keypoint_maps.register_forward_hook(lambda module, inputs, output: inside.update(maps=output.detach()))
+encoder.keypoint_proj.register_forward_hook(lambda module, inputs, output: inside.update(xys=inputs[0].detach()))
+x = (images.float() / 255 - 0.5) / 0.25  # the normalisation of VPPolicy.forward
+with torch.no_grad():
+    tokens = encoder(x)
+print(f"images {tuple(x.shape)} -> keypoint maps {tuple(inside['maps'].shape)} -> "
+      f"(x, y, strength) {tuple(inside['xys'].shape)} -> tokens {tuple(tokens.shape)}")
+print(f"  = {cfg.n_keypoints} keypoint tokens + 1 layout token per image, d_model {cfg.d_model}")"""),
+    md("""\
+Where are the keypoints? The softmax is sharpened by a learned temperature, which starts at 1.
+Untrained, the maps are weak and the softmax almost flat, so every keypoint sits near the image
+centre. Training makes the maps and the temperature sharp. To see what a sharp softmax does, set
+the temperature to 20 by hand: each keypoint jumps to where its (random) filter fires most. The
+keypoint that moves most between the raw view and the prompt image is one that reacts to the
+drawn crosshair."""),
+    code("""\
+h = inside["maps"].shape[-1]
+to_pixel = lambda v: (float(v) + 1) / 2 * (h - 1) * cfg.resolution / h  # [-1, 1] -> 64 px (map cell j ~ pixel 4j)
+
+def keypoints_at(temperature):
+    with torch.no_grad():
+        encoder.log_temperature.fill_(np.log(temperature))
+        encoder(x)
+    return inside["xys"][:, :, :2].clone(), inside["maps"].clone()  # (n_img, n_kp, 2), (n_img, n_kp, h, w)
+
+flat_xy, _ = keypoints_at(1.0)
+sharp_xy, sharp_maps = keypoints_at(20.0)
+encoder.log_temperature.data.zero_()  # back to the initial temperature
+k = int((sharp_xy[1] - sharp_xy[0]).norm(dim=-1).argmax())  # moves most: raw view (0) -> prompt image (1)
+heat = torch.softmax(20.0 * sharp_maps[1, k].flatten(), 0).view(h, h)  # the softmax of ImageEncoder.forward
+print(f"temperature 1: keypoints within {flat_xy.abs().max():.3f} of the centre (0, 0) in [-1, 1] units")
+print(f"temperature 20: keypoint {k} at {sharp_xy[0, k].numpy().round(2)} on the raw view, "
+      f"{sharp_xy[1, k].numpy().round(2)} on the prompt image")
+
+fig, axes = plt.subplots(1, 4, figsize=(10.4, 2.8))
+axes[0].imshow(prompt_image, interpolation="nearest")
+axes[0].scatter([to_pixel(v) for v in flat_xy[1, :, 0]], [to_pixel(v) for v in flat_xy[1, :, 1]], c="magenta", s=10)
+axes[0].set_title("all 16 keypoints, temperature 1", fontsize=8)
+for ax, image_index, title in ((axes[1], 0, "raw view"), (axes[2], 1, "prompt image")):
+    ax.imshow(images[image_index].permute(1, 2, 0).numpy(), interpolation="nearest")
+    ax.scatter([to_pixel(sharp_xy[image_index, k, 0])], [to_pixel(sharp_xy[image_index, k, 1])], c="magenta",
+               marker="x", s=80, linewidths=2)
+    ax.set_title(f"keypoint {k}, temperature 20, {title}", fontsize=8)
+axes[3].imshow(heat, cmap="magma")
+axes[3].set_title(f"its softmax on the prompt image ({h} x {h})", fontsize=8)
+for ax in axes:
+    ax.axis("off")
+fig.tight_layout()
+display(fig)
+plt.close(fig)"""),
+
+    md("""\
+## 4. The prefix-LM attention mask (Eq. 6: "only through omega")
+
+All tokens go through one small transformer:
+`[ image tokens | text | proprio ]` is the **prefix**, then **K = 8 action queries**, then (on key
+frames during training, and when decoding) the **answer tokens** of the grounding JSON.
+`VPPolicy.attention_mask` decides who may attend to whom (row attends to column):
+
+- the prefix attends to itself, bidirectionally, and never to queries or answers;
+- the action queries attend to the prefix only;
+- the answers attend to the prefix and, causally, to earlier answers; never to the queries.
+
+So no answer token ever depends on a query, the action head never sees an answer, and the
+grounding loss cannot reach psi (notebook 04 checks it on gradients). `<pad>` words are hidden
+from everyone; a batch of one has none, so below two pad columns are added by hand to show it."""),
+    code("""\
+n_words = int((text_ids != vocab.pad_id).sum())
+n_img_tokens = len(full_images) * (cfg.n_keypoints + 1)  # 3 x 17 = 51
+text_valid = torch.tensor([[True] * n_words + [False] * 2])  # the instruction, then 2 <pad> columns
+P, K, A = n_img_tokens + text_valid.shape[1] + 1, cfg.chunk, 8  # prefix, queries, a few answer tokens
+allowed = policy_lib.VPPolicy.attention_mask(P, K, A, text_valid, n_img_tokens)  # (B, 1, T, T)
+print(f"mask {tuple(allowed.shape)}: T = P + K + A = {P} + {K} + {A}")
+mask = allowed[0, 0]  # (T, T)
+pad_columns = list(range(n_img_tokens + n_words, n_img_tokens + n_words + 2))
+seen = torch.ones(P, dtype=torch.bool)
+seen[pad_columns] = False  # the prefix columns that are real tokens
+print("queries see the prefix, only it:  ", bool(mask[P:P + K, :P][:, seen].all()) and not bool(mask[P:P + K, P:].any()))
+print("answers never see a query:        ", not bool(mask[P + K:, P:P + K].any()))
+print("answers are causal among answers: ", bool(torch.equal(mask[P + K:, P + K:], torch.ones(A, A, dtype=torch.bool).tril())))
+print("prefix never sees queries/answers:", not bool(mask[:P, P:].any()))
+print("pad columns hidden from all rows: ", not bool(mask[:, pad_columns].any()))
+
+segments = {"image tokens": (0, n_img_tokens), "text": (n_img_tokens, P - 1), "proprio": (P - 1, P),
+            "queries": (P, P + K), "answers": (P + K, P + K + A)}
+zoom_from = n_img_tokens - 4  # the right panel: the last 4 image tokens and everything after them
+fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+for ax, first in ((axes[0], 0), (axes[1], zoom_from)):
+    ax.imshow(mask[first:, first:], cmap="Greys", interpolation="nearest",
+              extent=(first - 0.5, P + K + A - 0.5, P + K + A - 0.5, first - 0.5))
+    labelled = {name: (a, b) for name, (a, b) in segments.items() if b - a >= 4 or first > 0}
+    for a, _ in list(segments.values())[1:]:
+        ax.axhline(a - 0.5, color="tab:red", lw=0.8)
+        ax.axvline(a - 0.5, color="tab:red", lw=0.8)
+    centres = [(max(a, first) + b - 1) / 2 for a, b in labelled.values()]
+    ax.set_xticks(centres, list(labelled), rotation=90, fontsize=7)
+    ax.set_yticks(centres, list(labelled), fontsize=7)
+axes[0].set_title(f"VPPolicy.attention_mask, T = {P + K + A} (black: row may attend to column)", fontsize=8)
+axes[1].set_title(f"zoom: from token {zoom_from} on (the 2 white text columns are <pad>)", fontsize=8)
+fig.tight_layout()
+display(fig)
+plt.close(fig)"""),
+
+    md("""\
+## 5. A forward pass, stage by stage
+
+`VPPolicy(cfg, vocab)` holds the encoder, the embeddings, the transformer and the two heads. The
+forward hooks below print each stage's input and output shapes as the tensors go through: images
+and words become tokens, the blocks keep `(B, T, d)`, the action head reads only the K query
+outputs and the LM head only the answer outputs. The answer here is the grounding JSON of this
+frame, the target the policy learns to write on key frames."""),
+    code("""\
+policy = policy_lib.VPPolicy(cfg, vocab).eval()
+def print_shapes(name):
+    def hook(module, inputs, output):
+        shapes = lambda ts: " ".join(str(tuple(t.shape)) for t in ts if torch.is_tensor(t))
+        print(f"{name:16s} {shapes(inputs):34s} -> {shapes(output if isinstance(output, tuple) else (output,))}")
+    return hook
+
+stages = ["encoder", "word_embed", "proprio_proj", "blocks.0", "blocks.1", "ln_final", "action_head.out", "lm_head"]
+hooks = [policy.get_submodule(name).register_forward_hook(print_shapes(name)) for name in stages]
+target_json = prompts.frame_json(frame)
+answer_ids = torch.tensor([policy.tokenizer.encode(target_json)])  # (1, A)
+print(f"answer target {target_json}: {answer_ids.shape[1]} ids\\n")
+with torch.no_grad():
+    actions, answer_logits = policy(images[None], text_ids[None], proprio[None], answer_ids)
+for hook in hooks:
+    hook.remove()
+print(f"\\nactions {tuple(actions.shape)} (B, K, 4: dx, dy, dz, grip, normalised); "
+      f"answer logits {tuple(answer_logits.shape)} (B, A, V = {policy.tokenizer.vocab_size})")"""),
+    md("""\
+The encoder line shows the `B * n_img` images encoded at once; the blocks show the `(B, 1, T, T)`
+mask going in beside `(B, T, d)`. Without `answer_ids` (every control step of a rollout) the
+sequence ends after the queries and no logits are computed.
+
+### omega and psi
+
+Eq. 6 trains the two parameter groups differently: psi (the K query tokens and the residual MLP
+head) learns from the action loss only, with a larger learning rate; omega is everything a
+pretrained VLM would bring."""),
+    code("""\
+n_omega = sum(p.numel() for p in policy.omega_parameters())
+n_psi = sum(p.numel() for p in policy.psi_parameters())
+assert n_omega + n_psi == sum(p.numel() for p in policy.parameters())
+print(f"omega (VLM) {n_omega:9,d}\\npsi (head)  {n_psi:9,d}\\n")
+psi_ids = {id(p) for p in policy.psi_parameters()}
+by_module = {}  # top-level module or parameter -> [count, group]
+for name, p in policy.named_parameters():
+    top = name.split(".")[0]
+    by_module.setdefault(top, [0, "psi" if id(p) in psi_ids else "omega"])[0] += p.numel()
+for top, (count, group) in sorted(by_module.items(), key=lambda item: -item[1][0]):
+    print(f"  {top:16s} {count:8,d}  {group}")"""),
+
+    md("""\
+## 6. predict_chunk and ground on the real observation
+
+The two calls a rollout makes. `predict_chunk(obs, instruction, prompt_image)` returns K actions
+in metres per step and a gripper command, de-normalised with statistics that `04_train.py` stores
+in the checkpoint and clipped to what the world accepts (|d| <= 3 cm per step, grip in [0, 1]).
+`ground()` decodes the grounding JSON greedily, one token per forward pass. Untrained, the chunk
+is noise and the answer is usually not valid JSON (`None`): compare with notebook 04."""),
+    code("""\
+chunk = policy.predict_chunk(obs, instruction, prompt_image)
+print(f"predict_chunk -> {chunk.shape} {chunk.dtype}")
+print("   k      dx       dy       dz    grip")
+for k_step, (dx, dy, dz, grip) in enumerate(chunk):
+    print(f"{k_step:4d} {dx:+.4f}  {dy:+.4f}  {dz:+.4f}   {grip:.2f}")
+print("\\nground() of the untrained policy:", policy.ground(obs, instruction, prompt_image))
+print("what it should write:            ", target_json)
+try:
+    policy.predict_chunk(obs, instruction)  # the full variant needs the prompt image
+except ValueError as error:
+    print("\\nValueError:", error)"""),
+
+    md("""\
+## 7. Action chunks: observe once, act K times
+
+The policy is called once per chunk, not once per control step. `VPVLAAgent` of `05_rollout.py`
+executes the K = 8 actions of a chunk one per step (0.8 s at 10 Hz) and observes again after the
+last one, or earlier: **a planner event drops the rest of the chunk**, because the prompt has just
+changed (crosshair -> box) and the old chunk was planned for the old prompt. The timeline below is
+a real run of the agent with this untrained policy. An untrained policy never closes the gripper,
+so from t = 10 on the cell closes it by hand (standing in for a trained policy's grasp); the
+planner sees the measured gripper change and fires an event. `o` = observe and predict, digits =
+which action of the chunk is executed, `-` = planned but dropped."""),
+    code("""\
+agent = rollout.VPVLAAgent(policy)
+obs_t = world.reset(scene)
+agent.reset(world)
+chunk_starts, events, executed, T = [], [], [], 32
+for t in range(T):
+    calls_before = len(agent.chunk_seconds)
+    action, info = agent.act(obs_t)
+    if info.get("failure"):
+        print("the agent stopped:", info["failure"])
+        break
+    if len(agent.chunk_seconds) > calls_before:
+        chunk_starts.append(t)
+    events.append(info["event"])
+    executed.append(t - chunk_starts[-1])  # index of this action inside its chunk
+    if t >= 10:
+        action = np.array([*action[:3], 1.0], np.float32)  # close the gripper by hand
+    obs_t = world.step(action)
+steps = len(executed)
+print("t            " + "".join(str(t % 10) for t in range(steps)))
+print("grip command " + "".join("#" if t >= 10 else "_" for t in range(steps)) + "   (# close, by hand)")
+print("event        " + "".join("E" if e else "." for e in events) + "   (E: planner event, t = 0 included)")
+print("observation  " + "".join("o" if t in chunk_starts else " " for t in range(steps)))
+for i, start in enumerate(chunk_starts):
+    end = chunk_starts[i + 1] if i + 1 < len(chunk_starts) else steps
+    row = " " * start + "".join(str(j) for j in range(min(end - start, K)))
+    row += "-" * max(0, min(K, steps - start) - (end - start))  # planned but dropped (or past the end)
+    print(f"chunk {i:<2d}     " + row)
+print("executed     " + "".join(str(j) for j in executed))
+print(f"\\n{len(chunk_starts)} policy calls in {steps} control steps (at most one per {K} steps without events)")"""),
+    md("""\
+How long does a chunk take? The paper's 4B model needs 108 ms on an RTX 4090; a chunk of 8 buys
+800 ms of motion. Ours, on this CPU (median over repeated calls, preprocessing included):"""),
+    code("""\
+times = []
+for _ in range(60):
+    start = time.perf_counter()
+    policy.predict_chunk(obs, instruction, prompt_image)
+    times.append(time.perf_counter() - start)
+median_ms = 1e3 * float(np.median(times[10:]))
+print(f"predict_chunk: median {median_ms:.2f} ms per chunk ({torch.get_num_threads()} threads), "
+      f"{median_ms / K:.2f} ms per executed action, against a control period of {1000 // rollout.CONTROL_HZ} ms")"""),
+
+    md("""\
+## Exercises
+
+1. **Break the isolation.** Copy `VPPolicy.attention_mask` into a cell and let the answer rows
+   attend to the query columns too. Which of the checks in section 4 fails? Train one step
+   with the grounding loss only (notebook 04, section 5) and look at psi's gradient: why does the
+   paper want it to be zero?
+2. **Fewer, coarser tokens.** Build a policy with `policy_lib.Config(n_keypoints=4)` and one with
+   `grid=1`. How do the parameter counts and the token count T change? Which token could still tell
+   the policy *which colour is where*, and which one *exactly where* the crosshair is?
+3. **Chunk length.** With `Config(chunk=16)` and `Config(chunk=4)`, rerun section 7. How many policy
+   calls does each make in 32 steps, and how long (in seconds at 10 Hz) can the arm run on a stale
+   chunk if events did not drop it?"""),
+    md("""\
+## Turning the settings up
+
+- the script's own demo: `python 03_policy.py` (the architecture, parameter counts and latency over
+  `--latency-calls 200`), and `python 03_policy.py --train-bench` for training samples per second;
+- a bigger model: `python 03_policy.py --d-model 256 --n-layers 4 --conv-channels 32` (the Config
+  comments say what each costs); another variant: `--variant no_prompt`;
+- a trained policy instead of the untrained one: `policy, _ = policy_lib.load_checkpoint("runs/full/policy.pt")`
+  after `python 04_train.py` (notebook 04), then rerun sections 6 and 7."""),
+]
+
+
+# ------------------------------------------------------------------------------------------------
+TRAIN = [
+    md(f"""\
+# 04 - Training System 1 (Eq. 6)
+
+`04_train.py` trains the policy of notebook 03 on expert demonstrations whose frames carry visual
+prompts (paper Sec. 3.3):
+
+$$L = L_{{action}}(\\theta) + \\lambda \\, \\mathbb{{1}}_{{event}} \\, L_{{grounding}}(\\omega)$$
+
+an L1 loss on the action chunk on every frame, plus, on **key frames** only (the first frame and
+every planner event), a cross-entropy loss for writing the grounding JSON of the prompts. The
+grounding term reaches only omega, the VLM; the action head psi learns from actions alone. In order:
+
+1. **demonstrations**, recorded by the expert of `05_rollout.py` (4 here, 200 by default);
+2. **annotate and build_dataset**: per-frame prompts, images, key frames, JSON targets;
+3. **chunk_targets**: the K = 8 actions each frame learns to predict;
+4. **one training step** with its two loss terms, and **gradient isolation** shown on gradients;
+5. **the learning-rate schedule**, then **a short training run** with its loss curve;
+6. the trained (tiny) policy on a training frame, and how to run the real thing (`torchrun` included).
+
+With its default settings the notebook trains for 200 steps on 4 demonstrations and runs in about
+a minute; the last section says how to turn it up.
+
+{STRIPPED}"""),
+    code(SETUP + """
+import math
+import tempfile
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from IPython.display import display
+
+train = importlib.import_module("04_train")
+policy_lib = importlib.import_module("03_policy")
+prompts = importlib.import_module("02_prompts")
+rollout = importlib.import_module("05_rollout")
+
+# Everything this notebook writes goes into a fresh temporary folder, never into data/ or runs/.
+workdir = Path(tempfile.mkdtemp(prefix="vp-vla-04-"))
+cfg = train.Config(demos_dir=str(workdir / "demos"), demos=4, steps=200, warmup=20, log_every=10,
+                   out=str(workdir / "run"))
+print(train.__doc__.splitlines()[0])
+print(cfg)
+
+def show(images, titles=(), size=2.6):
+    \"\"\"Images side by side, pixels unsmoothed (so 64 px images look like 64 px).\"\"\"
+    fig, axes = plt.subplots(1, len(images), figsize=(size * len(images), size), squeeze=False)
+    for ax, image, title in zip(axes[0], images, list(titles) + [""] * len(images)):
+        ax.imshow(image, interpolation="nearest")
+        ax.set_title(title, fontsize=8)
+        ax.axis("off")
+    fig.tight_layout()
+    display(fig)
+    plt.close(fig)  # displayed once, then freed"""),
+
+    md("""\
+## 1. Demonstrations
+
+`ensure_demos()` records expert episodes with `05_rollout.record` until the folder holds
+`cfg.demos` of them (only successes are kept). They use scene seed 1000 (`cfg.demo_seed`), while
+evaluation uses seed 0, so no test scene is a training scene. One episode is one compressed
+`.npz`: JPEG frames, the segmentation buffer, actions, proprioception and the scene as JSON."""),
+    code("""\
+files = train.ensure_demos(cfg)
+for path in files:
+    episode = rollout.load_episode(path)
+    print(f"{Path(path).name}: {len(episode['actions']):3d} steps  {episode['instruction']!r}")
+print({k: (v.shape, v.dtype) for k, v in episode.items() if hasattr(v, "shape")})"""),
+
+    md("""\
+## 2. annotate() and build_dataset()
+
+`build_dataset()` runs `02_prompts.annotate` on every episode (the planner with the stub VLM
+finds the key frames and names the targets; every frame is grounded), draws the variant's prompt
+image from the stored geometry at 64 px, and stacks everything into tensors: one row per frame."""),
+    code("""\
+variant = policy_lib.VARIANTS[cfg.variant]
+data = train.build_dataset(cfg, files, variant)
+for name, value in data.items():
+    print(f"{name:8s} {tuple(value.shape)!s:24s} {value.dtype}" if torch.is_tensor(value) else f"{name:8s} {len(value)} words")
+n_frames, n_key = len(data["key"]), int(data["key"].sum())
+print(f"\\n{len(files)} episodes -> {n_frames} frames, {n_key} key frames ({n_key / len(files):.1f} per episode); "
+      f"images {list(variant['images'])}")"""),
+    md("""\
+One sample, a key frame and a frame of the place phase: the three images the policy sees (at
+64 px), its instruction, proprioception, and the JSON it must write when the frame is a key frame."""),
+    code("""\
+tokenizer = prompts.GroundingTokenizer()
+key_rows = torch.nonzero(data["key"])[:, 0].tolist()
+first_episode_length = len(rollout.load_episode(files[0])["actions"])
+place_rows = [i for i in range(first_episode_length) if '"bbox_2d"' in tokenizer.decode(data["answers"][i].tolist())]
+for row in (key_rows[0], place_rows[len(place_rows) // 2]):  # the first frame, and one in the middle of the place phase
+    words = [data["vocab"].words[i] for i in data["text"][row].tolist() if i != data["vocab"].pad_id]
+    print(f"frame {row}: key frame {bool(data['key'][row])}, proprio {data['proprio'][row].numpy().round(3)}")
+    print(f"  text:   {' '.join(words)}")
+    print(f"  answer: {tokenizer.decode(data['answers'][row].tolist())}")
+    show([image.permute(1, 2, 0).numpy() for image in data["images"][row]],
+         [f"frame {row}: {name}, 64 px" for name in variant["images"]])"""),
+
+    md("""\
+## 3. chunk_targets(): what each frame learns to predict
+
+Each frame's target is the chunk of the next K = 8 expert actions, $a_t \\ldots a_{t+K-1}$. Past the
+episode's end the arm holds still with the last gripper command (`h` below), which is what the end
+of an episode looks like. The key frames come from the same episode's annotation."""),
+    code("""\
+episode = rollout.load_episode(files[0])
+actions, K = episode["actions"], cfg.chunk
+chunks = train.chunk_targets(actions, K)
+frames = prompts.annotate(episode)
+T = len(actions)
+print(f"actions {actions.shape} -> chunks {chunks.shape}   (T, K, 4)\\n")
+print("t             " + "".join(str(t % 10) for t in range(T)))
+print("grip command  " + "".join("#" if a > 0.5 else "_" for a in actions[:, 3]) + "   (# close)")
+print("key frame     " + "".join("K" if f["key_frame"] else "." for f in frames) + "   (+ lambda * CE here)")
+key_frames = [t for t, f in enumerate(frames) if f["key_frame"]]
+for t in (0, key_frames[-1], T - 3):
+    print(f"chunk at t={t:<3d}" + " " * t + "".join("a" if t + j < T else "h" for j in range(K)))
+
+# an independent check: shift-and-pad by hand, with numpy
+expected = np.stack([[actions[t + j] if t + j < T else [0, 0, 0, actions[-1, 3]] for j in range(K)] for t in range(T)])
+print("\\nchunk_targets == shift-and-pad by hand:", np.allclose(chunks, expected))
+print("the dataset holds the same chunks:     ", np.allclose(data["chunks"][:T].numpy(), chunks))"""),
+
+    md("""\
+## 4. One training step (Eq. 6)
+
+The policy is built the way `main()` builds it: the vocabulary of the training instructions, and
+**normalisation statistics** of the action chunks and the proprioception stored in the model (they
+travel in the checkpoint). Actions are a few millimetres per step; normalised, they have unit
+scale, so the L1 loss weighs x, y, z and the gripper alike."""),
+    code("""\
+torch.manual_seed(cfg.seed)
+policy = policy_lib.VPPolicy(policy_lib.Config(variant=cfg.variant, resolution=cfg.resolution, chunk=cfg.chunk),
+                             data["vocab"])
+flat = data["chunks"].reshape(-1, 4)  # as main() does
+policy.set_normalization(flat.mean(0), flat.std(0), data["proprio"].mean(0), data["proprio"].std(0))
+print("action mean (m/step, grip):", policy.action_mean.numpy().round(4))
+print("action std:                ", policy.action_std.numpy().round(4))"""),
+    md("""\
+`training_step()` samples nothing itself: it gets the indices of `cfg.batch` action samples (any
+frame) and `cfg.key_batch` grounding samples (key frames only, for the `full` variant) and returns
+the two loss terms. Two sanity checks against numbers computed independently: an untrained head
+outputs about 0, so the L1 loss is about the mean |normalised target|; and an untrained LM head
+is about uniform over the 1010 tokens, so the CE is about ln 1010."""),
+    code("""\
+generator = torch.Generator().manual_seed(0)
+key_pool = torch.nonzero(data["key"])[:, 0]
+action_idx = torch.randint(n_frames, (cfg.batch,), generator=generator)
+key_idx = key_pool[torch.randint(len(key_pool), (cfg.key_batch,), generator=generator)]
+action_loss, ground_loss = train.training_step(policy, policy, data, action_idx, key_idx, variant["lambda_ground"])
+lam = variant["lambda_ground"]
+print(f"action L1 {action_loss.item():.4f} + lambda {lam} * grounding CE {ground_loss.item():.3f} "
+      f"= L {(action_loss + lam * ground_loss).item():.4f}")
+print(f"  mean |normalised target| {policy.normalize_actions(data['chunks'][action_idx]).abs().mean().item():.4f}"
+      f"   ln(vocab size) = ln {tokenizer.vocab_size} = {math.log(tokenizer.vocab_size):.3f}")"""),
+
+    md("""\
+### Gradient isolation: the grounding loss never reaches psi
+
+Eq. 6 says the grounding loss is "backpropagated only through omega". Backpropagate each term on
+its own and measure the gradient of each parameter group: from the grounding term, psi's gradient
+is exactly zero, because no answer token attends to the action queries (the mask of notebook 03).
+The action head is not even in the graph; the query tokens are (they sit in the same sequence), but
+the masked attention gives them an all-zero gradient.
+
+`training_step(model, policy, ...)` takes two handles on the same network: the action batch goes
+through `model` (the DDP wrapper under `torchrun`), the grounding batch through `policy`, the bare
+module. In this notebook there is no wrapper, so both are `policy`."""),
+    code("""\
+def group_grad_norm(params):
+    grads = [p.grad.norm() ** 2 for p in params if p.grad is not None]
+    return (float(torch.stack(grads).sum().sqrt()) if grads else 0.0), len(grads)
+
+for name, term in (("grounding CE", ground_loss), ("action L1", action_loss)):
+    policy.zero_grad(set_to_none=True)
+    term.backward(retain_graph=True)
+    (omega_norm, omega_n), (psi_norm, psi_n) = (group_grad_norm(policy.omega_parameters()),
+                                                group_grad_norm(policy.psi_parameters()))
+    print(f"from the {name:12s}: |grad omega| {omega_norm:.4f} ({omega_n} tensors), |grad psi| {psi_norm:.4f} "
+          f"({psi_n} of {len(policy.psi_parameters())} tensors reached; exactly zero: {psi_norm == 0.0})")
+policy.zero_grad(set_to_none=True)"""),
+
+    md("""\
+## 5. The learning-rate schedule, and a short training run
+
+Two AdamW parameter groups (omega at `lr_omega`, psi at `lr_psi`, larger, as in the paper), a linear
+warm-up and a cosine decay to 10 %. Left: the default run; right: this notebook's 200 steps."""),
+    code("""\
+fig, axes = plt.subplots(1, 2, figsize=(9, 2.6))
+for ax, run in ((axes[0], train.Config()), (axes[1], cfg)):
+    steps = np.arange(run.steps)
+    factor = np.array([train.learning_rate_factor(s, run) for s in steps])
+    ax.plot(steps, run.lr_psi * factor, label=f"psi (lr_psi {run.lr_psi:g})")
+    ax.plot(steps, run.lr_omega * factor, label=f"omega (lr_omega {run.lr_omega:g})")
+    ax.set_title(f"{run.steps} steps, warm-up {run.warmup}", fontsize=8)
+    ax.set_xlabel("step", fontsize=8)
+axes[0].legend(fontsize=7)
+fig.tight_layout()
+display(fig)
+plt.close(fig)"""),
+    md("""\
+Now the real training loop: `04_train.main(cfg)`, the function `python 04_train.py` runs, with this
+notebook's tiny settings. It reuses the demonstrations of section 1, logs one line every
+`log_every` steps, and writes `policy.pt` (weights, config, vocabulary, normalisation and the loss
+history), `loss.csv` and `loss.png` into `cfg.out`. About 20-30 s on a 2-core CPU."""),
+    code("""\
+start = time.perf_counter()
+train.main(cfg)
+print(f"{time.perf_counter() - start:.1f} s; wrote {sorted(p.name for p in Path(cfg.out).iterdir())}")"""),
+    code("""\
+trained, extra = policy_lib.load_checkpoint(str(Path(cfg.out) / "policy.pt"))
+history = np.array(extra["history"])  # rows: step, action_l1, ground_ce, samples_per_s
+print({k: v for k, v in extra.items() if k not in ("optimizer", "history", "train_config")})
+fig, ax = plt.subplots(figsize=(6, 3.2))
+ax.plot(history[:, 0], history[:, 1], marker=".", label="action L1 (normalised)")
+ax.plot(history[:, 0], history[:, 2], marker=".", label="grounding CE (key frames)")
+ax.axhline(math.log(tokenizer.vocab_size), color="grey", ls=":", lw=0.8, label="ln 1010 (uniform guess)")
+ax.set_yscale("log")
+ax.set_xlabel("step")
+ax.set_title(f"04_train.main: {cfg.demos} demos, {cfg.steps} steps, variant {cfg.variant}", fontsize=9)
+ax.legend(fontsize=8)
+fig.tight_layout()
+display(fig)
+plt.close(fig)"""),
+
+    md("""\
+## 6. The trained policy on a training frame
+
+Four demonstrations and 200 steps are far too few for a policy that works in new scenes (notebook 05
+shows it), but enough to see both heads learn. On the key frames of a training episode: the first
+actions of the predicted chunk against the expert's, and the grounding answer. `ground()` decodes
+greedily and returns `None` unless every token is right; teacher-forced (each answer token predicted
+from the true ones before it), the per-token predictions show what has been learnt so far: the JSON
+syntax first, the coordinate bins later."""),
+    code("""\
+def observation(episode, t):
+    \"\"\"Frame t of a recorded episode, as the observation dict predict_chunk and ground read.\"\"\"
+    return {"third": episode["third"][t], "wrist": episode["wrist"][t], "ee_pos": episode["ee_pos"][t],
+            "gripper_closed": float(episode["gripper_closed"][t])}
+
+for t in key_frames:
+    obs = observation(episode, t)
+    prompt_image = prompts.prompt_image(episode["third"][t], frames[t], size=trained.resolution)
+    predicted = trained.predict_chunk(obs, episode["instruction"], prompt_image)
+    print(f"t = {t} (key frame), first 4 actions of the chunk (dx, dy, dz in mm, grip):")
+    for j in range(4):
+        print(f"   predicted {np.round(1000 * predicted[j, :3], 1)!s:24s} {predicted[j, 3]:.2f}"
+              f"   expert {np.round(1000 * chunks[t, j, :3], 1)!s:24s} {chunks[t, j, 3]:.0f}")
+    print(f"   ground(): {trained.ground(obs, episode['instruction'], prompt_image)}")
+    answer = data["answers"][t:t + 1]  # row t of the dataset is frame t of the first episode
+    with torch.no_grad():
+        _, logits = trained(data["images"][t:t + 1], data["text"][t:t + 1], data["proprio"][t:t + 1], answer)
+    target_ids = [i for i in answer[0, 1:].tolist() if i != tokenizer.pad_id]
+    guessed_ids = logits[0, :len(target_ids)].argmax(-1).tolist()  # logit i predicts token i + 1
+    print(f"   target tokens:        {' | '.join(tokenizer.tokens[i] for i in target_ids)}")
+    print(f"   teacher-forced guess: {' | '.join(tokenizer.tokens[i] for i in guessed_ids)}"
+          f"   ({sum(a == b for a, b in zip(target_ids, guessed_ids))} of {len(target_ids)} right)")"""),
+
+    md("""\
+## The real run
+
+The defaults of `04_train.Config` are what `python experiments.py demo` and the paper tables use:
+**200 demonstrations** (recorded into `data/demos` on the first run, about 2 minutes) and **4000 steps**
+of batch 32 + 8 key frames. From the throughput just measured on this machine:"""),
+    code("""\
+default = train.Config()
+rate = extra["samples_per_s"]
+print(f"this run: {rate:.0f} action samples/s -> the default {default.steps} steps x batch {default.batch} "
+      f"would take about {default.steps * default.batch / rate / 60:.0f} min here")"""),
+    md("""\
+```bash
+python 04_train.py                                       # variant full, 200 demos, 4000 steps -> runs/full/policy.pt
+python 04_train.py --variant no_prompt --out runs/no_prompt   # the baseline without visual prompts
+python 04_train.py --demos 4 --steps 20 --out runs/tiny       # seconds: what the tests run
+python 04_train.py --resume --out runs/full                   # continue an interrupted run (Ctrl-C saves)
+torchrun --nproc_per_node=2 04_train.py --variant full --out runs/full_ddp   # one process per core, DDP
+```
+
+Under `torchrun` each process samples its own batch of 32 and DDP averages the gradients, so a
+step sees 64 samples; rank 0 records the demonstrations and writes the checkpoint. On a machine
+with more cores, raise `--nproc_per_node`. The script trains on the CPU only: for real scale, the
+model and the batches move to a GPU and the process group uses `nccl` instead of `gloo`."""),
+
+    md("""\
+## Exercises
+
+1. **Point instead of crosshair.** Train `python 04_train.py --variant point --out runs/point` and the
+   full variant, then evaluate both with `python 05_rollout.py --policy runs/point/policy.pt --split
+   ood_position --episodes 50`. What happens out of distribution, and why might a filled dot at 64 px
+   be harder to locate precisely than a crosshair (think of the spatial softmax of notebook 03)?
+2. **All-frame grounding.** Rerun section 5 with `cfg.variant = "all_frame_grounding"` (the grounding
+   batch then comes from every frame). Compare both loss curves at equal steps. The paper finds
+   all-frame grounding hurts (49.5 vs 53.8): what does a key frame carry that the other frames do not?
+3. **The end of an episode.** `chunk_targets` pads with "hold still, keep the gripper command".
+   Change the padding to repeat the last action instead, retrain, and look at the chunk the policy
+   predicts on the last frames of an episode. Which padding describes what the robot should do?"""),
+    md("""\
+## Turning the settings up
+
+Change the `train.Config(...)` in the first code cell: `demos=20, steps=1000` takes a few minutes;
+the defaults (`train.Config(demos_dir=..., out=...)`) are the real run. Point `demos_dir` at `ROOT / "data" / "demos"` to reuse the demonstrations `python 04_train.py`
+recorded. Any variant of `policy_lib.VARIANTS` can be set with `variant=`."""),
+]
+
+
+# ------------------------------------------------------------------------------------------------
+ROLLOUT = [
+    md(f"""\
+# 05 - The world and the closed loop
+
+`05_rollout.py` is where everything meets (paper Sec. 3 and the real-robot setting of Sec. 4.4):
+
+1. **the world**: a pybullet Franka Panda with a third-person and a wrist camera (224 x 224), three
+   objects and two trays, and the segmentation buffer that stands in for SAM3;
+2. **the splits**: in-distribution, a novel target colour, and novel grid cells (the paper's egg
+   experiment on a 4 x 4 grid);
+3. **the expert** that records the demonstrations, one episode frame by frame;
+4. **the closed loop** `VPVLAAgent`: System 2 on events, grounding, prompts, System 1 chunks, one
+   rollout frame by frame with the planner events marked;
+5. **evaluate()**: seeded episodes and one JSON line of results.
+
+The policy is a trained checkpoint if one exists (`runs/demo/full_s0/policy.pt` from `make demo`, or
+`runs/full/policy.pt` from `python 04_train.py`); otherwise the notebook trains a tiny one in about
+half a minute, which will mostly fail. The notebook runs in about a minute either way.
+
+{STRIPPED}"""),
+    code(SETUP + """
+import json
+import tempfile
+
+import matplotlib.pyplot as plt
+import numpy as np
+from IPython.display import display
+
+rollout = importlib.import_module("05_rollout")
+planner_lib = importlib.import_module("01_planner")
+prompts = importlib.import_module("02_prompts")
+policy_lib = importlib.import_module("03_policy")
+train = importlib.import_module("04_train")  # only if no trained policy exists (section 4)
+print(rollout.__doc__.splitlines()[0])
+print(rollout.Config())
+
+def show(images, titles=(), size=2.2, colors=()):
+    \"\"\"Images side by side, pixels unsmoothed; a title colour per image (planner events in red).\"\"\"
+    fig, axes = plt.subplots(1, len(images), figsize=(size * len(images), size), squeeze=False)
+    for ax, image, title, color in zip(axes[0], images, list(titles) + [""] * len(images),
+                                       list(colors) + ["black"] * len(images)):
+        ax.imshow(image, interpolation="nearest")
+        ax.set_title(title, fontsize=8, color=color)
+        ax.axis("off")
+    fig.tight_layout()
+    display(fig)
+    plt.close(fig)  # displayed once, then freed"""),
+
+    md("""\
+## 1. The world
+
+`sample_scene(split, rng)` describes a scene as plain data (objects on grid cells, trays, the
+(object, tray) pairs to place and an instruction); `World.reset(scene)` builds it. An observation
+holds both camera images, the segmentation buffer (a pybullet body id per pixel, for grounding),
+the end-effector position and the measured gripper state."""),
+    code("""\
+world = rollout.World()
+scene = rollout.sample_scene("id", rollout.episode_rng(0, 0))  # episode 0 of seed 0: the first evaluation scene
+obs = world.reset(scene)
+print("instruction:", scene["instruction"], "| pairs:", scene["pairs"])
+for thing in scene["objects"] + scene["containers"]:
+    where = f"cell {thing['cell']}" if "cell" in thing else "tray slot"
+    print(f"  {thing['name']:12s} {where:12s} at x {thing['xy'][0]:.3f} m, y {thing['xy'][1]:+.3f} m, "
+          f"body id {world.registry[thing['name']]}")
+print({k: (v.shape, str(v.dtype)) if hasattr(v, "shape") else v for k, v in obs.items()})
+show([obs["third"], obs["wrist"], obs["seg"]], ["third-person camera", "wrist camera", "segmentation (body ids)"], size=2.8)"""),
+
+    md("""\
+## 2. The splits
+
+The paper tests generalisation on a 4 x 4 grid: in-distribution scenes, a target of a colour never
+seen in training, and objects in positions never seen in training. `SPLITS` holds the three
+definitions in one place. Demonstrations are always recorded on the `id` split."""),
+    code("""\
+print(f"{'split':13s} {'target colours':38s} {'other objects':38s} cells")
+for name, spec in rollout.SPLITS.items():
+    which = "ID_CELLS" if spec["cells"] == rollout.ID_CELLS else "OOD_CELLS"
+    print(f"{name:13s} {', '.join(spec['target_colors']):38s} {', '.join(spec['object_colors']):38s} "
+          f"{len(spec['cells'])} ({which})")
+print("trays take training colours in every split:", ", ".join(rollout.CONTAINER_COLORS))"""),
+    md("""\
+`ID_CELLS` and `OOD_CELLS` are the two colours of a checkerboard: no object ever stands in an
+`ood_position` cell during training, and two objects of one split are never side by side. Below,
+the grid as the third-person camera sees it (rows: distance from the robot base; columns: y, left to
+right in the image), with the objects of one scene of each split (marker: split, colour: object)."""),
+    code("""\
+split_scenes = {name: rollout.sample_scene(name, rollout.episode_rng(0, 1)) for name in rollout.SPLITS}
+fig, ax = plt.subplots(figsize=(3.6, 3.6))
+for r, x_m in enumerate(rollout.GRID_X_M):
+    for c, y_m in enumerate(rollout.GRID_Y_M):
+        in_id = (r, c) in rollout.ID_CELLS
+        ax.add_patch(plt.Rectangle((c - 0.5, r - 0.5), 1, 1, color="#f2f2f2" if in_id else "#8c8c8c"))
+        ax.text(c, r + 0.3, "ID" if in_id else "OOD", ha="center", fontsize=7, color="black" if in_id else "white")
+for marker, (name, split_scene) in zip("osD", split_scenes.items()):
+    for thing in split_scene["objects"]:
+        row, col = thing["cell"]
+        ax.scatter(col + {"o": -0.2, "s": 0.0, "D": 0.2}[marker], row - 0.1, marker=marker, s=60,
+                   color=np.array(rollout.COLORS[thing["color"]]) / 255, edgecolor="black")
+    ax.scatter([], [], marker=marker, color="white", edgecolor="black", label=name)  # a legend entry per split
+ax.set_xticks(range(4), [f"y {y:+.2f}" for y in rollout.GRID_Y_M], fontsize=7)
+ax.set_yticks(range(4), [f"x {x:.2f}" for x in rollout.GRID_X_M], fontsize=7)
+ax.set_xlim(-0.5, 3.5)
+ax.set_ylim(3.5, -0.5)  # row 0 (nearest the robot) at the top, as in the third-person view
+ax.set_title("4 x 4 grid of 8 cm cells (metres from the base)", fontsize=8)
+ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3)
+fig.tight_layout()
+display(fig)
+plt.close(fig)
+for name, split_scene in split_scenes.items():
+    print(f"{name:13s} {split_scene['instruction']}")
+show([world.reset(s)["third"] for s in split_scenes.values()], list(split_scenes), size=2.8)"""),
+
+    md("""\
+## 3. The expert, frame by frame
+
+The scripted expert moves through waypoints with privileged object positions (reach, descend,
+grasp, lift, carry, lower, release, retreat) at constant speed; it is what the demonstrations of
+notebook 04 are recorded from. `run_episode(world, scene, agent, max_steps)` runs any agent that
+answers `reset(world)` and `act(obs) -> (action, info)`; the small wrapper below keeps every step.
+On the same frames, the planner of notebook 01 shows when System 2 would be invoked: at t = 0 and
+one debounced step after each measured gripper change."""),
+    code("""\
+class Recorder:
+    \"\"\"Wraps an agent (the same reset / act) and keeps every step's observation, action and info.\"\"\"
+    def __init__(self, agent):
+        self.agent, self.name, self.steps = agent, agent.name, []
+    def reset(self, world):
+        self.steps = []
+        self.agent.reset(world)
+    def act(self, obs):
+        action, info = self.agent.act(obs)
+        policy_calls = len(getattr(self.agent, "chunk_seconds", []))  # VPVLAAgent times each chunk
+        self.steps.append(dict(obs=obs, action=action, info=info, policy_calls=policy_calls))
+        return action, info
+
+expert = Recorder(rollout.ExpertAgent())
+result = rollout.run_episode(world, scene, expert, max_steps=120)
+print({k: v for k, v in result.items() if k != "frames"})
+planner = planner_lib.Planner(scene["instruction"])
+planner_events = [planner.step(s["obs"]["third"], s["obs"]["gripper_closed"], float(s["obs"]["ee_pos"][2])) is not None
+                  for s in expert.steps]
+letters = {"reach": "R", "descend": "D", "grasp": "G", "lift": "L", "carry": "C", "lower": "W", "release": "O",
+           "retreat": "T"}
+T = len(expert.steps)
+print("t        " + "".join(str(t % 10) for t in range(T)))
+print("phase    " + "".join(letters[s["info"]["phase"]] for s in expert.steps) + "   " +
+      ", ".join(f"{v} {k}" for k, v in letters.items()))
+print("grip     " + "".join("#" if s["action"][3] > 0.5 else "_" for s in expert.steps) + "   (command)")
+print("gripper  " + "".join("#" if s["obs"]["gripper_closed"] else "_" for s in expert.steps) + "   (measured)")
+print("planner  " + "".join("K" if e else "." for e in planner_events) + "   (K: System 2 invoked)")"""),
+    code("""\
+phase_starts = [t for t in range(T) if t == 0 or expert.steps[t]["info"]["phase"] != expert.steps[t - 1]["info"]["phase"]]
+strip = phase_starts + [T - 1]
+titles = [f"t={t} {expert.steps[t]['info']['phase']}" + (" | K" if planner_events[t] else "") for t in strip]
+colors = ["tab:red" if planner_events[t] else "black" for t in strip]
+half = (len(strip) + 1) // 2
+show([expert.steps[t]["obs"]["third"] for t in strip[:half]], titles[:half], colors=colors[:half])
+show([expert.steps[t]["obs"]["third"] for t in strip[half:]], titles[half:], colors=colors[half:])"""),
+
+    md("""\
+## 4. A policy
+
+A trained checkpoint is used if one exists and its training finished; it carries its variant,
+vocabulary and normalisation. `load_checkpoint` says what to do if a file does not match
+`03_policy.py`.
+
+> **A tiny policy will mostly fail.** Without a checkpoint, the cell trains one on 4 demonstrations
+> for 150 steps (notebook 04), enough to see the loop run, not to solve the task. For a policy that
+> works, run `make demo` (or `python experiments.py demo`, which trains `runs/demo/full_s0/policy.pt`),
+> or `python 04_train.py` (200 demos, 4000 steps: `runs/full/policy.pt`), and rerun this notebook."""),
+    code("""\
+candidates = [ROOT / "runs" / "demo" / "full_s0" / "policy.pt", ROOT / "runs" / "full" / "policy.pt"]
+policy, policy_path = None, None
+for path in candidates:
+    if not path.exists():
+        continue
+    try:
+        found, found_extra = policy_lib.load_checkpoint(str(path))
+    except policy_lib.CheckpointError as error:
+        print("skipped:", error)
+        continue
+    planned = found_extra.get("train_config", {}).get("steps", 0)
+    if found_extra.get("step", 0) < planned:  # checkpoints are also saved during training and on Ctrl-C
+        print(f"skipped {path}: unfinished ({found_extra.get('step')} of {planned} steps; is training still running?)")
+        continue
+    policy, extra, policy_path = found, found_extra, path
+    break
+if policy is None:
+    print("no trained policy found: training a tiny one (4 demos, 150 steps); it will mostly fail, see `make demo`")
+    workdir = Path(tempfile.mkdtemp(prefix="vp-vla-05-"))
+    tiny = train.Config(demos_dir=str(workdir / "demos"), demos=4, steps=150, warmup=15, log_every=50,
+                        out=str(workdir / "tiny"))
+    train.main(tiny)
+    policy_path = Path(tiny.out) / "policy.pt"
+    policy, extra = policy_lib.load_checkpoint(str(policy_path))
+print(f"\\npolicy {policy_path}: variant {policy.cfg.variant}, images {list(policy.image_names)}, "
+      f"trained on {extra['demos']} demos for {extra['step']} steps")"""),
+
+    md("""\
+## 5. The closed loop, frame by frame
+
+`VPVLAAgent` is the loop of VP-VLA:
+
+    every step:   obs -> event detector (Eq. 2) -> planner (only at t = 0 and on events, Eq. 3)
+    every chunk:  names -> masks (Eq. 4) -> crosshair / box -> prompt image -> policy -> K actions (Eq. 5)
+
+An event also drops the rest of the current chunk (notebook 03, section 7). Below: one episode,
+its timeline, a strip of frames with the planner events in red, and the prompt images the policy
+was given."""),
+    code("""\
+agent = Recorder(rollout.VPVLAAgent(policy))
+result = rollout.run_episode(world, scene, agent, max_steps=120)
+print(f"success {result['success']} ({result['reason']}) after {result['steps']} steps")
+steps = agent.steps
+T = len(steps)
+events = [s["info"]["event"] for s in steps]
+chunk_starts = [t for t in range(T) if steps[t]["policy_calls"] > (steps[t - 1]["policy_calls"] if t else 0)]
+subtask = [s["info"]["phase"].split()[0].split("/")[0] if "(done)" not in s["info"]["phase"] else "D" for s in steps]
+print("t        " + "".join(str(t // 10 % 10) for t in range(T)))
+print("         " + "".join(str(t % 10) for t in range(T)))
+print("grip     " + "".join("#" if s["action"][3] > 0.5 else "_" for s in steps) + "   (command)")
+print("gripper  " + "".join("#" if s["obs"]["gripper_closed"] else "_" for s in steps) + "   (measured)")
+print("event    " + "".join("E" if e else "." for e in events) + "   (planner invoked)")
+print("policy   " + "".join("o" if t in chunk_starts else " " for t in range(T)) + "   (a new chunk)")
+print("subtask  " + "".join(subtask) + "   (D: all done)")
+print("\\nplanner events:")
+for t in range(T):
+    if events[t]:
+        print(f"  t={t:3d}: {steps[t]['info']['phase']}")
+if sum(events) == 1:
+    print("only the t = 0 event: the policy never closed the gripper, so System 2 was never needed again")"""),
+    code("""\
+event_steps = [t for t in range(T) if events[t]]
+spread = np.linspace(0, T - 1, 8).round().astype(int).tolist()
+strip = sorted(set(event_steps + spread))[:10]
+short_phase = lambda phase: " ".join(phase.split()[:2]) + (" (done)" if phase.endswith("(done)") else "")  # "2/2 place"
+titles = [f"t={t}" + (" EVENT" if events[t] else "") + f" | {short_phase(steps[t]['info']['phase'])}" for t in strip]
+colors = ["tab:red" if events[t] else "black" for t in strip]
+half = (len(strip) + 1) // 2
+show([steps[t]["obs"]["third"] for t in strip[:half]], titles[:half], colors=colors[:half])
+show([steps[t]["obs"]["third"] for t in strip[half:]], titles[half:], colors=colors[half:])"""),
+    md("""\
+The prompt images the policy saw, one per chunk (at 64 px, its resolution). The first chunk after
+each event is in red: that is where the prompt changes (crosshair on the object -> box on the tray).
+Watch the box while the arm is over the tray: grounding segments only what is visible (as SAM3
+would), so the box shrinks to the visible part of the tray until the arm moves away."""),
+    code("""\
+first_after_event = {next((c for c in chunk_starts if c >= t), None) for t in event_steps}
+shown = chunk_starts[:10]
+show([steps[t]["info"]["prompt_image"] for t in shown], [f"chunk at t={t}" for t in shown],
+     size=1.6, colors=["tab:red" if t in first_after_event else "black" for t in shown])
+print("what a GIF frame of `05_rollout.py --gif` looks like (third | prompt | wrist, the phase red at an event):")
+show([rollout.gif_frame(steps[t]["obs"], steps[t]["info"], scene["instruction"]) for t in event_steps[-1:]], size=5)"""),
+
+    md("""\
+## 6. evaluate(): seeded episodes, one JSON line
+
+`evaluate(cfg, agent)` runs `cfg.episodes` episodes of one split (episode i of seed s is always the
+same scene, so the first episode here is the scene above) and returns what `python 05_rollout.py`
+prints as its last line: the success rate with a 95 % Wilson interval, control steps per second,
+the failure reasons, planner calls per episode and the policy's median milliseconds per chunk."""),
+    code("""\
+eval_cfg = rollout.Config(policy=str(policy_path), split="id", episodes=2, seed=0)
+evaluation = rollout.evaluate(eval_cfg, rollout.VPVLAAgent(policy, name=str(policy_path)), world)
+print(json.dumps(evaluation, indent=1))"""),
+    md("""\
+The same from the command line, for any split, with a GIF of the first episodes:
+
+```bash
+python 05_rollout.py --policy runs/full/policy.pt --split ood_color --episodes 50 --seed 0 --gif runs/full_ood_color.gif
+python 05_rollout.py --policy expert --split ood_position --episodes 50      # the expert, for reference
+```"""),
+
+    md("""\
+## Exercises
+
+1. **Crosshair or point, in and out of distribution.** Train `--variant point` and `--variant full`
+   (notebook 04), and evaluate both on `id` and `ood_position` with 50 episodes. What happens out of
+   distribution? Then compare `full` with `no_prompt` on `ood_color`: the target's colour word is
+   `<unk>` for both, so what lets one of them still find the object?
+2. **A user's box.** Evaluate with `rollout.VPVLAAgent(policy, user_box=prompts.user_box(130, 150, 185, 200))`
+   (an empty patch of table, see notebook 02). Does the cube go where the box is drawn, or into the
+   named tray? What does that say about what the policy has learnt to follow?
+3. **Keep the chunk.** Subclass `rollout.VPVLAAgent` so that an event does *not* drop the rest of the
+   chunk, and compare success rates and steps per episode over 20 episodes. When does the stale chunk
+   hurt?"""),
+    md("""\
+## Turning the settings up
+
+- a policy that works: `make demo` (or `python experiments.py demo`: full and no_prompt, 3 splits,
+  50 episodes, `runs/demo/RESULTS.md` and GIFs), then rerun this notebook; it picks up
+  `runs/demo/full_s0/policy.pt`;
+- more episodes: `rollout.Config(..., episodes=50)` in section 6 (under a second for a success, a few
+  seconds for a 120-step timeout),
+  other splits with `split="ood_color"` / `"ood_position"`, the two-step task with `task="two_step"`;
+- a real VLM as System 2: `rollout.VPVLAAgent(policy, vlm=planner_lib.OpenAIVLM("http://127.0.0.1:8000/v1"))`
+  (notebook 01, section 7), or `python 05_rollout.py --vlm openai --base-url ...`;
+- watch it live: `python 05_rollout.py --policy runs/full/policy.pt --gui --episodes 3`."""),
+]
+
+
+NOTEBOOKS = {"01_planner.ipynb": PLANNER, "02_prompts.ipynb": PROMPTS, "03_policy.ipynb": POLICY, "04_train.ipynb": TRAIN,
+             "05_rollout.ipynb": ROLLOUT}
 
 
 def build(cells):
