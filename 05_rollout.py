@@ -456,6 +456,63 @@ class Expert:
         return np.array([*delta, grip], dtype=np.float32)
 
 
+# --- The closed loop of VP-VLA (Sec. 3.2-3.3) -----------------------------------------------
+class VPVLAAgent:
+    """The closed loop of VP-VLA (Sec. 3): System 2 on events, grounding, prompts, System 1 chunks.
+
+        every step:   obs -> event detector (Eq. 2) -> planner (only at t=0 and on events, Eq. 3)
+        every chunk:  names -> masks (Eq. 4) -> crosshair / box -> I_vp -> policy -> K actions (Eq. 5)
+
+    An event also drops the rest of the current chunk: the prompt has just changed (object -> tray),
+    and the old chunk was planned for the old one.
+    """
+
+    def __init__(self, policy, vlm=None, user_box=None, name="policy"):
+        self.policy, self.vlm, self.user_box, self.name = policy, vlm, user_box, name
+        self.variant = policy.variant
+        self.planner_calls = 0
+        self.chunk_seconds = []
+
+    def reset(self, world):
+        self.world, self.chunk, self.last_seen = world, [], {}
+        self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm)
+        self.policy.reset()
+
+    def ground(self, plan, obs):
+        """The current plan's names -> {"crosshair", "box", "phase"} on this frame (Eq. 4)."""
+        ground = lambda name: prompts_lib.ground_sim(name, obs["seg"], self.world.registry)
+        frame = prompts_lib.ground_plan(plan, self.planner.subtasks, ground, self.last_seen)
+        if self.user_box is not None:
+            frame["box"] = self.user_box  # the user's box replaces the planner's (the egg-carton test)
+        return frame
+
+    def act(self, obs):
+        out = self.planner.step(obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]))
+        plan, event = self.planner.current, out is not None
+        self.planner_calls += event
+        info = {"phase": f"{plan.subtask_index + 1}/{len(self.planner.subtasks)} {plan.subtask}"
+                         + (" (done)" if plan.done else ""), "event": event, "prompt_image": None}
+        if event:
+            self.chunk = []
+        if not self.chunk:
+            prompt_image = None
+            if "prompt" in self.variant["images"]:
+                frame = self.ground(plan, obs)
+                needed = "box" if frame["phase"] == "place" else "crosshair"
+                if frame[needed] is None:
+                    info["failure"] = "grounding_failed"
+                    return np.zeros(4, np.float32), info
+                prompt_image = prompts_lib.prompt_image(
+                    obs["third"], frame, variant_style=self.variant["style"],
+                    decomposition=self.variant["decomposition"], size=self.policy.resolution)
+            start = time.perf_counter()
+            self.chunk = list(self.policy.predict_chunk(obs, obs["instruction"], prompt_image))
+            self.chunk_seconds.append(time.perf_counter() - start)
+            self.last_prompt = prompt_image
+        info["prompt_image"] = getattr(self, "last_prompt", None)
+        return self.chunk.pop(0), info
+
+
 # --- Running episodes --------------------------------------------------------------------------
 class ExpertAgent:
     """The expert behind the same two calls a learned agent answers: reset(world) and act(obs)."""
@@ -563,62 +620,6 @@ def evaluate(cfg, agent, world=None):
         result.update(planner_calls_per_episode=round(agent.planner_calls / max(cfg.episodes, 1), 2),
                       policy_ms_per_chunk=round(1e3 * float(np.median(agent.chunk_seconds or [0])), 2))
     return result
-
-
-class VPVLAAgent:
-    """The closed loop of VP-VLA (Sec. 3): System 2 on events, grounding, prompts, System 1 chunks.
-
-        every step:   obs -> event detector (Eq. 2) -> planner (only at t=0 and on events, Eq. 3)
-        every chunk:  names -> masks (Eq. 4) -> crosshair / box -> I_vp -> policy -> K actions (Eq. 5)
-
-    An event also drops the rest of the current chunk: the prompt has just changed (object -> tray),
-    and the old chunk was planned for the old one.
-    """
-
-    def __init__(self, policy, vlm=None, user_box=None, name="policy"):
-        self.policy, self.vlm, self.user_box, self.name = policy, vlm, user_box, name
-        self.variant = policy.variant
-        self.planner_calls = 0
-        self.chunk_seconds = []
-
-    def reset(self, world):
-        self.world, self.chunk, self.last_seen = world, [], {}
-        self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm)
-        self.policy.reset()
-
-    def ground(self, plan, obs):
-        """The current plan's names -> {"crosshair", "box", "phase"} on this frame (Eq. 4)."""
-        ground = lambda name: prompts_lib.ground_sim(name, obs["seg"], self.world.registry)
-        frame = prompts_lib.ground_plan(plan, self.planner.subtasks, ground, self.last_seen)
-        if self.user_box is not None:
-            frame["box"] = self.user_box  # the user's box replaces the planner's (the egg-carton test)
-        return frame
-
-    def act(self, obs):
-        out = self.planner.step(obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]))
-        plan, event = self.planner.current, out is not None
-        self.planner_calls += event
-        info = {"phase": f"{plan.subtask_index + 1}/{len(self.planner.subtasks)} {plan.subtask}"
-                         + (" (done)" if plan.done else ""), "event": event, "prompt_image": None}
-        if event:
-            self.chunk = []
-        if not self.chunk:
-            prompt_image = None
-            if "prompt" in self.variant["images"]:
-                frame = self.ground(plan, obs)
-                needed = "box" if frame["phase"] == "place" else "crosshair"
-                if frame[needed] is None:
-                    info["failure"] = "grounding_failed"
-                    return np.zeros(4, np.float32), info
-                prompt_image = prompts_lib.prompt_image(
-                    obs["third"], frame, variant_style=self.variant["style"],
-                    decomposition=self.variant["decomposition"], size=self.policy.resolution)
-            start = time.perf_counter()
-            self.chunk = list(self.policy.predict_chunk(obs, obs["instruction"], prompt_image))
-            self.chunk_seconds.append(time.perf_counter() - start)
-            self.last_prompt = prompt_image
-        info["prompt_image"] = getattr(self, "last_prompt", None)
-        return self.chunk.pop(0), info
 
 
 # --- Recording demonstrations ------------------------------------------------------------------
