@@ -38,6 +38,19 @@ STRIPPED = ("*This notebook is committed without outputs: run it (Kernel -> Rest
 
 
 # ------------------------------------------------------------------------------------------------
+# The image helper of notebooks 02-04: each notebook defines it itself, so it runs on its own.
+SHOW = """\
+def show(images, titles=(), size=2.6):
+    \"\"\"Images side by side, pixels unsmoothed (so 64 px images look like 64 px).\"\"\"
+    fig, axes = plt.subplots(1, len(images), figsize=(size * len(images), size), squeeze=False)
+    for ax, image, title in zip(axes[0], images, list(titles) + [""] * len(images)):
+        ax.imshow(image, interpolation="nearest")
+        ax.set_title(title, fontsize=8)
+        ax.axis("off")
+    fig.tight_layout()
+    display(fig)
+    plt.close(fig)  # displayed once, then freed"""
+
 PLANNER = [
     md(f"""\
 # 01 - The System 2 planner
@@ -359,16 +372,7 @@ from IPython.display import display
 prompts = importlib.import_module("02_prompts")
 rollout = importlib.import_module("05_rollout")  # only for a scene: 02_prompts itself never needs it
 
-def show(images, titles=(), size=2.6):
-    \"\"\"Images side by side, pixels unsmoothed (so 64 px images look like 64 px).\"\"\"
-    fig, axes = plt.subplots(1, len(images), figsize=(size * len(images), size), squeeze=False)
-    for ax, image, title in zip(axes[0], images, list(titles) + [""] * len(images)):
-        ax.imshow(image, interpolation="nearest")
-        ax.set_title(title, fontsize=8)
-        ax.axis("off")
-    fig.tight_layout()
-    display(fig)
-    plt.close(fig)  # displayed once, then freed"""),
+""" + SHOW),
 
     md("""\
 ## 1. Binning (Sec. 3.3)
@@ -633,16 +637,7 @@ cfg = policy_lib.Config()
 print(policy_lib.__doc__.splitlines()[0])
 print(cfg)
 
-def show(images, titles=(), size=2.6):
-    \"\"\"Images side by side, pixels unsmoothed (so 64 px images look like 64 px).\"\"\"
-    fig, axes = plt.subplots(1, len(images), figsize=(size * len(images), size), squeeze=False)
-    for ax, image, title in zip(axes[0], images, list(titles) + [""] * len(images)):
-        ax.imshow(image, interpolation="nearest")
-        ax.set_title(title, fontsize=8)
-        ax.axis("off")
-    fig.tight_layout()
-    display(fig)
-    plt.close(fig)  # displayed once, then freed"""),
+""" + SHOW),
 
     md("""\
 ## 1. The variants (Sec. 4.5)
@@ -1025,16 +1020,7 @@ cfg = train.Config(demos_dir=str(workdir / "demos"), demos=4, steps=200, warmup=
 print(train.__doc__.splitlines()[0])
 print(cfg)
 
-def show(images, titles=(), size=2.6):
-    \"\"\"Images side by side, pixels unsmoothed (so 64 px images look like 64 px).\"\"\"
-    fig, axes = plt.subplots(1, len(images), figsize=(size * len(images), size), squeeze=False)
-    for ax, image, title in zip(axes[0], images, list(titles) + [""] * len(images)):
-        ax.imshow(image, interpolation="nearest")
-        ax.set_title(title, fontsize=8)
-        ax.axis("off")
-    fig.tight_layout()
-    display(fig)
-    plt.close(fig)  # displayed once, then freed"""),
+""" + SHOW),
 
     md("""\
 ## 1. Demonstrations
