@@ -108,8 +108,9 @@ THIRD_EYE, THIRD_TARGET, THIRD_FOV_DEG = (0.86, 0.0, 0.66), (0.49, 0.0, 0.0), 52
 def low_poly_panda_urdf():
     """The stock panda.urdf with its collision meshes as visuals: ~3.4k instead of ~100k faces.
 
-    Software rendering cost grows with the face count, not the pixels: this takes one 224x224 frame
-    from 25 ms to 7 ms on a 2-core CPU (README: "Fast rendering"). The arm looks blockier; the policy
+    Software rendering cost grows with the face count (and with the pixels each face fills: see the
+    cached table background in World): this takes one 224x224 frame from 25 ms to 7 ms on a 2-core CPU
+    (README: "Fast rendering"). The arm looks blockier; the policy
     does not care, and the grasping geometry is unchanged because collisions used these meshes anyway.
     """
     folder = os.path.join(pybullet_data.getDataPath(), "franka_panda")
