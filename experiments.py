@@ -5,6 +5,7 @@ is already done (so an interrupted run resumes), and writes a RESULTS.md table f
     python experiments.py demo            # full + no_prompt, 3 splits, 50 episodes: runs/demo/RESULTS.md
     python experiments.py paper           # every ablation, + two-step and user-box: results/RESULTS.md
     python experiments.py paper --dry-run # list the commands without running them
+    python experiments.py paper --report  # run nothing; RESULTS.md from the runs finished so far
 """
 import argparse
 import json
@@ -179,13 +180,14 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("plan", choices=["demo", "paper"])
     parser.add_argument("--dry-run", action="store_true", help="list the commands, run nothing")
+    parser.add_argument("--report", action="store_true", help="run nothing; write RESULTS.md from finished runs")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell")
     parser.add_argument("--seeds", default="0", help="training seeds, comma-separated (paper: 0,1,2)")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
     root, jobs = plan(args.plan, args.episodes, seeds)
     start = time.time()
-    run_jobs(jobs, args.dry_run)
+    run_jobs(jobs, args.dry_run or args.report)
     if args.dry_run:
         return 0
     records = load_records(f"runs/{args.plan}/eval")
@@ -197,8 +199,13 @@ def main(argv=None):
             with open(path) as f:
                 train_stats[variant] = json.load(f)
     os.makedirs(root, exist_ok=True)
+    finished = sum(os.path.exists(job["result"]) for job in jobs if job["kind"] == "eval")
+    total = sum(job["kind"] == "eval" for job in jobs)
     with open(os.path.join(root, "RESULTS.md"), "w") as f:
         f.write(results_markdown(records, f"vp-vla-mini: {args.plan} results", splits, train_stats))
+        if finished < total:  # a partial run says so, in the file itself
+            f.write(f"\nPartial run: {finished} of {total} evaluation cells finished; `make {args.plan}` "
+                    "resumes the rest.\n")
     if records:
         write_chart(records, splits, os.path.join(root, "results.png"))
     print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")

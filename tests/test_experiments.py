@@ -239,3 +239,17 @@ def test_ablation_table_puts_each_rate_under_its_method():
     assert row[header.index(experiments.LABELS["full"])] == "84"
     paper = next(r for r in rows if r[0].startswith("paper"))
     assert paper[header.index(experiments.LABELS["full"])] == "53.8"
+
+
+def test_report_runs_nothing_and_marks_a_partial_run(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    marker = tmp_path / "ran"
+    jobs = [fake_eval("runs/demo/eval/full_s0_id.json", "full", 0.75, marker=marker),
+            fake_eval("runs/demo/eval/no_prompt_s0_id.json", "no_prompt", 0.25)]
+    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("runs/demo", jobs))
+    experiments.run_jobs(jobs[:1], dry_run=False)  # one of two cells finished
+    marker.unlink()
+    assert experiments.main(["demo", "--report"]) == 0
+    assert not marker.exists() and not os.path.exists("runs/demo/eval/no_prompt_s0_id.json")
+    md = (tmp_path / "runs" / "demo" / "RESULTS.md").read_text()
+    assert "75% [10, 90]" in md and "Partial run: 1 of 2 evaluation cells finished" in md
