@@ -475,7 +475,7 @@ class VPVLAAgent:
         self.chunk_seconds = []
 
     def reset(self, world):
-        self.world, self.chunk, self.last_seen = world, [], {}
+        self.world, self.chunk, self.last_seen, self.last_prompt = world, [], {}, None
         self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm)
         self.policy.reset()
 
@@ -510,7 +510,7 @@ class VPVLAAgent:
             self.chunk = list(self.policy.predict_chunk(obs, obs["instruction"], prompt_image))
             self.chunk_seconds.append(time.perf_counter() - start)
             self.last_prompt = prompt_image
-        info["prompt_image"] = getattr(self, "last_prompt", None)
+        info["prompt_image"] = self.last_prompt
         return self.chunk.pop(0), info
 
 
@@ -597,7 +597,7 @@ def evaluate(cfg, agent, world=None):
     start = time.perf_counter()
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
         scene = sample_scene(cfg.split, episode_rng(cfg.seed, episode), colors, shapes, cfg.task)
-        if getattr(agent, "user_box", None) is not None:
+        if isinstance(agent, VPVLAAgent) and agent.user_box is not None:
             scene["user_region"] = table_region(agent.user_box, world.third_view, world.third_proj)
         keep = bool(cfg.gif) and episode < cfg.gif_episodes
         result = run_episode(world, scene, agent, cfg.max_steps, keep_frames=keep)
@@ -610,7 +610,7 @@ def evaluate(cfg, agent, world=None):
     seconds = time.perf_counter() - start
     if cfg.gif and frames:
         write_gif(cfg.gif, frames)
-    result = dict(policy=cfg.policy, variant=getattr(agent, "policy", None) and agent.policy.cfg.variant,
+    result = dict(policy=cfg.policy, variant=agent.policy.cfg.variant if isinstance(agent, VPVLAAgent) else None,
                   split=cfg.split, episodes=cfg.episodes, successes=successes,
                   success_rate=round(successes / max(cfg.episodes, 1), 4),
                   ci95=wilson_interval(successes, cfg.episodes), control_steps_per_s=round(steps / seconds, 1),
