@@ -136,9 +136,16 @@ class GroundingTokenizer:
 # --- Eq. (4): spatial grounding G, names -> masks --------------------------------------------
 def ground_sim(name, seg, registry):
     """Simulator grounder, the stand-in for SAM3: the exact mask of a body in the segmentation
-    buffer. -> (mask bool (H, W) | None, score); None if the name is not in the scene or not visible."""
+    buffer. -> (mask bool (H, W) | None, score); None if the name is not in the scene or not visible.
+    A registry entry can also be a fixed box [x1, y1, x2, y2] (a marked region of the table, such as
+    05_rollout's grid cells): its mask is that rectangle."""
     if name not in registry:
         return None, 0.0
+    if isinstance(registry[name], (list, tuple)):
+        mask = np.zeros(np.shape(seg), bool)
+        x1, y1, x2, y2 = registry[name]
+        mask[max(y1, 0):y2 + 1, max(x1, 0):x2 + 1] = True
+        return mask, 1.0
     mask = np.asarray(seg) == registry[name]  # (H, W)
     return (mask, 1.0) if mask.any() else (None, 0.0)
 

@@ -49,6 +49,8 @@ class Config:
     demos_dir: str = "data/demos"  # recorded expert episodes (05_rollout.py record); shared by all variants
     demos: int = 200  # episodes to train on; recorded first if the folder holds fewer
     demo_seed: int = 1000  # scene seed of the recordings: evaluation uses seed 0, so no test scene is a training scene
+    two_step_demos: int = 0  # + this many two-step demos ("..., then put ..."), in demos_dir + "_two_step"
+    grid_demos: int = 0  # + this many grid-cell demos (the egg-carton task), in demos_dir + "_grid"
     steps: int = 4000  # optimiser steps (~7 min on 2 CPU cores for the full variant)
     batch: int = 32  # action samples per step (the released code: 32)
     key_batch: int = 8  # key-frame samples per step for the grounding loss (the released code: 8)
@@ -67,12 +69,19 @@ class Config:
 
 # --- Data: demos -> annotated, drawn, tensorised samples ------------------------------------------
 def ensure_demos(cfg):
-    """Record expert demos with 05_rollout.py if the folder holds fewer than cfg.demos."""
-    have = len(glob.glob(os.path.join(cfg.demos_dir, "episode_*.npz")))
-    if have < cfg.demos:
-        print(f"recording {cfg.demos - have} expert demos into {cfg.demos_dir}", flush=True)
-        rollout.record(rollout.Config(episodes=cfg.demos, out=cfg.demos_dir, seed=cfg.demo_seed, split="id"))
-    return sorted(glob.glob(os.path.join(cfg.demos_dir, "episode_*.npz")))[:cfg.demos]
+    """The demo files of every task family asked for, recorded with 05_rollout.py where a folder holds
+    too few. Each family has its own folder and scene seed, so adding one never changes another."""
+    files = []
+    for task, count, folder, seed in (("one_step", cfg.demos, cfg.demos_dir, cfg.demo_seed),
+                                      ("two_step", cfg.two_step_demos, cfg.demos_dir + "_two_step", cfg.demo_seed + 1),
+                                      ("grid", cfg.grid_demos, cfg.demos_dir + "_grid", cfg.demo_seed + 2)):
+        if count <= 0:
+            continue
+        if len(glob.glob(os.path.join(folder, "episode_*.npz"))) < count:
+            print(f"recording {task} expert demos into {folder}", flush=True)
+            rollout.record(rollout.Config(episodes=count, out=folder, seed=seed, split="id", task=task))
+        files += sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]
+    return files
 
 
 def chunk_targets(actions, K):
@@ -186,7 +195,7 @@ def main(cfg):
     files = ensure_demos(cfg) if is_main else None
     if distributed:
         dist.barrier()  # rank 0 records; the others wait and then read the same files
-        files = files or sorted(glob.glob(os.path.join(cfg.demos_dir, "episode_*.npz")))[:cfg.demos]
+        files = files or ensure_demos(cfg)  # the folders are full now: this only lists them
     data = build_dataset(cfg, files, variant)
     n_frames, n_key = len(data["key"]), int(data["key"].sum())
     key_pool = torch.arange(n_frames) if not variant["key_frames_only"] else torch.nonzero(data["key"])[:, 0]

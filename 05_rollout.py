@@ -22,6 +22,7 @@ import importlib
 import json
 import math
 import os
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -42,6 +43,7 @@ class Config:
     policy: str = "expert"  # "expert" or the path of a checkpoint written by 04_train.py
     split: str = "id"  # id | ood_color | ood_position (see SPLITS below)
     task: str = "one_step"  # one_step ("put the red cube in the blue tray") | two_step (", then put ...")
+    #   | grid ("put the red cube in the cell at row 2, column 3": the egg-carton test, partial credit)
     episodes: int = 50  # episodes to evaluate (or to record with the `record` command)
     seed: int = 0  # episode i of seed s always builds the same scene
     gif: str = ""  # write the first episodes as an animated GIF here ("" = no GIF)
@@ -77,18 +79,54 @@ GRID_Y_M = (-0.12, -0.04, 0.04, 0.12)  # cell centres (columns)
 ID_CELLS = tuple((r, c) for r in range(4) for c in range(4) if (r + c) % 2 == 0)
 OOD_CELLS = tuple((r, c) for r in range(4) for c in range(4) if (r + c) % 2 == 1)
 
-SPLITS = {  # the split definitions, all in one place (README: "Splits")
-    "id": dict(object_colors=TRAIN_COLORS, target_colors=TRAIN_COLORS, cells=ID_CELLS),
-    "ood_color": dict(object_colors=TRAIN_COLORS, target_colors=("purple", "green"), cells=ID_CELLS),
-    "ood_position": dict(object_colors=TRAIN_COLORS, target_colors=TRAIN_COLORS, cells=OOD_CELLS),
+SPLITS = {  # the split definitions, all in one place (README: "Splits"); place_cells: the grid task's targets
+    "id": dict(object_colors=TRAIN_COLORS, target_colors=TRAIN_COLORS, cells=ID_CELLS, place_cells=ID_CELLS),
+    "ood_color": dict(object_colors=TRAIN_COLORS, target_colors=("purple", "green"), cells=ID_CELLS,
+                      place_cells=ID_CELLS),
+    "ood_position": dict(object_colors=TRAIN_COLORS, target_colors=TRAIN_COLORS, cells=OOD_CELLS,
+                         place_cells=ID_CELLS),
+    # as id, but the grid task's target cell is one no demo ever placed into (the egg test's held-out cells)
+    "ood_cell": dict(object_colors=TRAIN_COLORS, target_colors=TRAIN_COLORS, cells=ID_CELLS, place_cells=OOD_CELLS),
 }
 CONTAINER_COLORS = TRAIN_COLORS  # trays take training colours in every split
 TRAY_SLOTS_Y_M = (-0.27, 0.27)  # the two trays stand left and right of the grid
+TASKS = ("one_step", "two_step", "grid")
 INSTRUCTION_TEMPLATES = (
     "pick up the {obj} and place it in the {loc}",
     "put the {obj} in the {loc}",
     "move the {obj} to the {loc}",
 )
+
+
+# --- The egg-carton grid (Sec. 4.4, Fig. 5 of the paper, in small) --------------------------------
+# In the grid task the place to put an object is a cell of the same 4x4 grid: "the cell at row 2,
+# column 3" (row 1 is nearest the robot, column 1 on the left of the camera image). The camera never
+# moves, so a cell's box on the third-person image is a fixed rectangle: World.reset enters it in the
+# registry beside the bodies, and the simulator grounder finds it like one (02_prompts.ground_sim).
+def cell_name(cell):
+    return f"cell at row {cell[0] + 1}, column {cell[1] + 1}"
+
+
+def parse_cell(name):
+    """'cell at row 2, column 3' -> (1, 2); any other name -> None."""
+    m = re.fullmatch(r"cell at row (\d), column (\d)", name or "")
+    return (int(m[1]) - 1, int(m[2]) - 1) if m else None
+
+
+def cell_of(xy):
+    """The grid cell (row, col) a table point lies in, or None off the grid."""
+    row, col = (int(np.argmin(np.abs(np.asarray(centres) - v))) for centres, v in zip((GRID_X_M, GRID_Y_M), xy))
+    inside = abs(GRID_X_M[row] - xy[0]) <= 0.04 and abs(GRID_Y_M[col] - xy[1]) <= 0.04
+    return (row, col) if inside else None
+
+
+def partial_credit(cell, target):
+    """The paper's egg-carton score: 1 for the target cell, 0.5 for a side neighbour, 0.25 for a
+    diagonal one, 0 anywhere else (or off the grid)."""
+    if cell is None:
+        return 0.0
+    dr, dc = abs(cell[0] - target[0]), abs(cell[1] - target[1])
+    return {(0, 0): 1.0, (0, 1): 0.5, (1, 0): 0.5, (1, 1): 0.25}.get((dr, dc), 0.0)
 
 # --- Scene geometry ----------------------------------------------------------------------------
 CUBE_HALF_M = 0.0225  # 4.5 cm cubes: the Panda's fingers open to 8 cm
@@ -228,6 +266,13 @@ class World:
         for tray in scene["containers"]:
             self.registry[tray["name"]] = self._tray(tray["xy"], COLORS[tray["color"]])
         self.bodies = list(self.registry.values())
+        if scene.get("place_cell"):  # the grid task: the target cell is a named region, found as its box
+            row, col = scene["place_cell"]
+            corners = [project((GRID_X_M[row] + dx, GRID_Y_M[col] + dy, 0.0), self.third_view, self.third_proj)
+                       for dx in (-0.04, 0.04) for dy in (-0.04, 0.04)]
+            lo, hi = np.min(corners, 0), np.max(corners, 0)
+            self.registry[cell_name(scene["place_cell"])] = [int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])]
+        self.lifted, self.credit = False, None  # grid task: has the target left the table; its score
         for j, q in zip(self.arm_joints, self.rest_pose):
             pb.resetJointState(self.robot, j, q, physicsClientId=c)
         for finger in PANDA_FINGERS:
@@ -269,6 +314,11 @@ class World:
 
     def finger_width_m(self):
         return sum(pb.getJointState(self.robot, f, physicsClientId=self.client)[0] for f in PANDA_FINGERS)
+
+    def place_pos(self, name):
+        """Where a place subtask's location is: a tray's position, or a grid cell's centre."""
+        cell = parse_cell(name)
+        return np.array([GRID_X_M[cell[0]], GRID_Y_M[cell[1]], 0.0]) if cell else self.body_pos(name)
 
     def body_pos(self, name):
         return np.array(pb.getBasePositionAndOrientation(self.registry[name], physicsClientId=self.client)[0])
@@ -319,7 +369,8 @@ class UserError(Exception):
 
 def sample_scene(split, rng, colors=None, shapes=None, task="one_step"):
     """A scene as plain data: 3 objects on grid cells, 2 trays, the (object, tray) pairs to place and
-    an instruction. task "two_step" chains two pairs ("put A in X, then put B in Y", issue 7).
+    an instruction. task "two_step" chains two pairs ("put A in X, then put B in Y"); task "grid"
+    names a free cell of the split's place_cells instead of a tray (the egg-carton test).
 
     The target object takes a colour from the split's target colours, the distractors and trays from
     the training colours; all five colours differ so a colour name always means one thing.
@@ -358,9 +409,16 @@ def sample_scene(split, rng, colors=None, shapes=None, task="one_step"):
     if task == "two_step":  # the second object goes to the other tray
         pairs.append([objects[1]["name"], containers[1 - first_tray]["name"]])
         instruction = "put the {} in the {}, then put the {} in the {}".format(*pairs[0], *pairs[1])
+    place_cell = None
+    if task == "grid":  # a free cell: no object stands in it
+        free = [c for c in spec["place_cells"] if c not in {o["cell"] for o in objects}]
+        place_cell = tuple(int(v) for v in free[int(rng.integers(len(free)))])
+        pairs = [[objects[0]["name"], cell_name(place_cell)]]
+        instruction = template.format(obj=pairs[0][0], loc=pairs[0][1])
     order = rng.permutation(3)  # the target is not always the first body created
     return dict(split=split, task=task, objects=[objects[i] for i in order], containers=containers,
-                pairs=pairs, target_object=pairs[0][0], target_location=pairs[0][1], instruction=instruction)
+                pairs=pairs, target_object=pairs[0][0], target_location=pairs[0][1], instruction=instruction,
+                place_cell=place_cell)
 
 
 def episode_rng(seed, episode):
@@ -386,8 +444,16 @@ def placed(world, obj_name, tray_name):
 
 def episode_status(world):
     """(done, success, reason): success = every target resting in its tray, released. With a user-drawn
-    box (scene["user_region"], metres on the table) the target must rest inside that region instead."""
+    box (scene["user_region"], metres on the table) the target must rest inside that region instead.
+    In the grid task the episode ends when the target, once lifted, rests released on the table:
+    world.credit is then its partial credit, and success means the exact cell."""
     scene, trays = world.scene, [c["name"] for c in world.scene["containers"]]
+    if scene.get("place_cell"):
+        obj = world.body_pos(scene["target_object"])
+        world.lifted |= bool(obj[2] > 0.07)
+        if world.lifted and placed(world, scene["target_object"], None):
+            world.credit = partial_credit(cell_of(obj[:2]), tuple(scene["place_cell"]))
+            return True, world.credit == 1.0, "success" if world.credit == 1.0 else "wrong_cell"
     if scene.get("user_region"):
         x1, y1, x2, y2 = scene["user_region"]
         obj = world.body_pos(scene["target_object"])
@@ -400,7 +466,7 @@ def episode_status(world):
             return True, False, "dropped_off_table"
         if any(placed(world, obj_name, t) for t in trays if t != tray_name):
             return True, False, "wrong_container"
-    if not scene.get("user_region") and all(placed(world, *pair) for pair in scene["pairs"]):
+    if not scene.get("user_region") and not scene.get("place_cell") and all(placed(world, *p) for p in scene["pairs"]):
         return True, True, "success"
     if np.linalg.norm(world.ee_pos() - world.ee_target) > 0.08:
         return True, False, "arm_stuck"  # the hand is pinned against something it cannot pass
@@ -426,7 +492,8 @@ class Expert:
 
     def plan(self):
         """The waypoints of the current (object, tray) pair: (name, xyz, gripper command, settle steps)."""
-        obj, tray = (self.world.body_pos(name) for name in self.world.scene["pairs"][self.pair])
+        obj_name, place_name = self.world.scene["pairs"][self.pair]
+        obj, tray = self.world.body_pos(obj_name), self.world.place_pos(place_name)
         return [("reach", [obj[0], obj[1], self.HOVER_Z_M], 0.0, 0),
                 ("descend", [obj[0], obj[1], self.GRASP_Z_M], 0.0, 0),
                 ("grasp", [obj[0], obj[1], self.GRASP_Z_M], 1.0, self.SETTLE_STEPS),
@@ -551,7 +618,10 @@ def run_episode(world, scene, agent, max_steps, keep_frames=False, keep_data=Fal
         if done:
             reason = why
             break
-    result = dict(success=success, reason=reason, steps=world.t, first_half=success or placed(world, *scene["pairs"][0]))
+    two_step = len(scene["pairs"]) > 1
+    result = dict(success=success, reason=reason, steps=world.t,
+                  first_half=success or (two_step and placed(world, *scene["pairs"][0])),
+                  credit=world.credit if world.credit is not None else float(success))
     if keep_data:
         result["data"] = {k: np.stack(v) for k, v in data.items()} if data["actions"] else None
     result["frames"] = frames
@@ -593,7 +663,7 @@ def evaluate(cfg, agent, world=None):
     world = world or World(gui=cfg.gui)
     colors = parse_names(cfg.colors, COLORS, "colour") if cfg.colors else None
     shapes = parse_names(cfg.shapes, SHAPES, "shape") if cfg.shapes else None
-    successes, first_halves, steps, frames, failures = 0, 0, 0, [], {}
+    successes, first_halves, credit, steps, frames, failures = 0, 0, 0.0, 0, [], {}
     start = time.perf_counter()
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
         scene = sample_scene(cfg.split, episode_rng(cfg.seed, episode), colors, shapes, cfg.task)
@@ -603,6 +673,7 @@ def evaluate(cfg, agent, world=None):
         result = run_episode(world, scene, agent, cfg.max_steps, keep_frames=keep)
         successes += result["success"]
         first_halves += result["first_half"]
+        credit += result["credit"]
         steps += result["steps"]
         frames += result["frames"]
         if not result["success"]:
@@ -617,6 +688,8 @@ def evaluate(cfg, agent, world=None):
                   failures=failures)
     if cfg.task == "two_step":
         result["first_half_rate"] = round(first_halves / max(cfg.episodes, 1), 4)
+    if cfg.task == "grid":  # the paper's egg-carton score: 1 / 0.5 / 0.25 for target / side / diagonal cell
+        result["mean_credit"] = round(credit / max(cfg.episodes, 1), 4)
     if isinstance(agent, VPVLAAgent):
         result.update(planner_calls_per_episode=round(agent.planner_calls / max(cfg.episodes, 1), 2),
                       policy_ms_per_chunk=round(1e3 * float(np.median(agent.chunk_seconds or [0])), 2))
@@ -695,8 +768,8 @@ def parse_config(argv):
     args = vars(parser.parse_args(argv))  # argparse exits with code 2 on a bad flag
     command = args.pop("command")
     cfg = Config(**args)
-    if cfg.task not in ("one_step", "two_step"):
-        raise UserError(f"unknown task {cfg.task!r}; known tasks: one_step, two_step")
+    if cfg.task not in TASKS:
+        raise UserError(f"unknown task {cfg.task!r}; known tasks: {', '.join(TASKS)}")
     if cfg.split not in SPLITS:
         raise UserError(f"unknown split {cfg.split!r}; known splits: {', '.join(SPLITS)}")
     return command, cfg

@@ -18,4 +18,4 @@ clean:
 	rm -rf runs
 
 paper: .venv/.installed
-	$(PY) experiments.py paper --seeds 0,1,2
+	$(PY) experiments.py paper --seeds 0,1,2 --workers 2

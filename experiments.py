@@ -17,11 +17,18 @@ import time
 
 PY = sys.executable
 SPLITS = ("id", "ood_color", "ood_position")
-# The user-drawn box (the paper's egg-carton test, in small): a box around the LEFT tray slot, in pixels of
-# the 224x224 third-person view (05_rollout.project of the table corners x 0.40..0.60 m, y -0.33..-0.21 m).
-# Success means the object rests inside that region, whichever tray the instruction names: VP-VLA gets
-# the box, the baseline only the words (right about half the time).
-USER_BOX = "4,89,52,143"
+# Every evaluation cell as 05_rollout.py flags. egg_*: the egg-carton test in small (05_rollout's grid
+# task): "put the red cube in the cell at row 2, column 3"; VP-VLA sees the cell's box, the baseline only
+# the words. egg_id asks for cells demos placed into, egg_ood for the held-out checkerboard half.
+CELL_FLAGS = {"id": ["--split", "id"], "ood_color": ["--split", "ood_color"], "ood_position": ["--split", "ood_position"],
+              "two_step": ["--task", "two_step", "--split", "id"], "egg_id": ["--task", "grid", "--split", "id"],
+              "egg_ood": ["--task", "grid", "--split", "ood_cell"]}
+PAPER_CELLS = SPLITS + ("two_step", "egg_id", "egg_ood")
+# make paper trains every variant on one mix of demos: the 200 one-step demos of make demo, plus 100
+# two-step and 100 grid-cell demos (05_rollout.py record --task ...), so the two-step and egg cells test
+# tasks the policies have seen. Frames are sampled uniformly, so the mix is by frames: ~40% one-step,
+# ~40% two-step (their episodes are twice as long), ~20% grid.
+PAPER_DEMO_MIX = ["--two-step-demos", "100", "--grid-demos", "100"]
 PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "point", "direct_overlay",
                   "no_decomposition")
 # The paper's numbers, for reference beside ours: real-robot egg task (ID / novel colour / novel
@@ -36,7 +43,8 @@ LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (QwenOFT-style baseli
 
 
 def plan(name, episodes, seeds):
-    """The jobs of a plan: dicts of kind, result path, command. Training comes before the evaluations that need it."""
+    """The jobs of a plan: dicts of kind, result path, command (and for an evaluation: the training
+    result it needs). Training comes before the evaluations that need it."""
     root = "runs/demo" if name == "demo" else "results"
     variants = ("full", "no_prompt") if name == "demo" else PAPER_VARIANTS
     jobs = []
@@ -46,42 +54,83 @@ def plan(name, episodes, seeds):
             # policy.pt appears every few minutes and on Ctrl-C: only train_done.json says training finished
             jobs.append(dict(kind="train", result=f"{run}/train_done.json",
                              command=[PY, "04_train.py", "--variant", variant, "--out", run, "--seed", str(seed),
-                                      "--resume"]))
-            splits = SPLITS + (("two_step",) if name == "paper" else ())
-            if name == "paper" and variant in ("full", "no_prompt"):
-                splits += ("user_box",)
-            for split in splits:
-                task = {"two_step": ["--task", "two_step", "--split", "id"],
-                        "user_box": ["--user-box", USER_BOX, "--split", "id"]}.get(split, ["--split", split])
+                                      "--resume", *(PAPER_DEMO_MIX if name == "paper" else [])]))
+            cells = SPLITS
+            if name == "paper":  # the extra seeds only give the spread of the cheap cells (time)
+                cells += ("two_step",) if seed == seeds[0] else ()
+                cells += ("egg_id", "egg_ood") if variant in ("full", "no_prompt") else ()
+            for split in cells:
                 gif = [] if seed != seeds[0] else ["--gif", f"{root}/gifs/{variant}_{split}.gif", "--gif-episodes", "1"]
                 jobs.append(dict(kind="eval", result=f"runs/{name}/eval/{variant}_s{seed}_{split}.json",
-                                 key=dict(variant=variant, train_seed=seed, cell=split),
-                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt", *task,
+                                 needs=f"{run}/train_done.json", key=dict(variant=variant, train_seed=seed, cell=split),
+                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt", *CELL_FLAGS[split],
                                           "--episodes", str(episodes), "--seed", "0", *gif]))
     return root, jobs
 
 
-def run_jobs(jobs, dry_run):
+def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs"):
+    """Run the jobs not done yet, `workers` at a time; an evaluation waits for the training it needs.
+
+    With one worker the progress bars come to the terminal. With two, each job gets one thread (two
+    torch processes that each take both cores run 10-40x slower: README) and writes its output to
+    log_dir/<job>.log; each start and finish is printed. Evaluation is mostly rendering, one core, so
+    an evaluation beside a training costs the training little."""
+    todo = []
     for i, job in enumerate(jobs, 1):
-        kind, result, command = job["kind"], job["result"], job["command"]
-        done = os.path.exists(result)
-        print(f"[{i}/{len(jobs)}] {'done ' if done else ''}{' '.join(command[1:])}", flush=True)
-        if done or dry_run:
-            continue
-        start = time.time()
-        if kind == "train":
-            subprocess.run(command, check=True)  # 04_train.py exits 130 when interrupted: no marker then
-            with open(result, "w") as f:
-                json.dump(dict(command=command, wall_s=round(time.time() - start, 1)), f)
-        else:
-            out = subprocess.run(command, check=True, stdout=subprocess.PIPE, text=True).stdout
-            record = json.loads(out.strip().splitlines()[-1])
-            record.update(job["key"], wall_s=round(time.time() - start, 1))
-            os.makedirs(os.path.dirname(result), exist_ok=True)
-            with open(result + ".tmp", "w") as f:
-                json.dump(record, f)
-            os.replace(result + ".tmp", result)  # a result file exists only when the run finished
-        print(f"      {time.time() - start:.0f} s", flush=True)
+        done = os.path.exists(job["result"])
+        print(f"[{i}/{len(jobs)}] {'done ' if done else ''}{' '.join(job['command'][1:])}", flush=True)
+        if not done:
+            todo.append(i)
+    if dry_run or not todo:
+        return
+    env = dict(os.environ, **({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"} if workers > 1 else {}))
+    running, finished, t0 = {}, 0, time.time()
+    while todo or running:
+        for i in [i for i in todo if os.path.exists(jobs[i - 1].get("needs") or "")
+                  or not jobs[i - 1].get("needs")][:max(0, workers - len(running))]:
+            todo.remove(i)
+            job = jobs[i - 1]
+            name = os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval" else \
+                os.path.basename(os.path.dirname(job["result"]))
+            os.makedirs(log_dir, exist_ok=True)
+            out_path = os.path.join(log_dir, f"{name}.{job['kind']}.out")
+            out = open(out_path, "w")
+            err = None if workers == 1 else open(os.path.join(log_dir, f"{name}.{job['kind']}.log"), "w")
+            if workers > 1:
+                print(f"[{i}/{len(jobs)}] started (log: {err.name})", flush=True)
+            running[i] = (subprocess.Popen(job["command"], stdout=out if job["kind"] == "eval" or workers > 1
+                                           else None, stderr=err, env=env), out_path, time.time())
+        if not running:  # what is left waits for a training that is not in this list of jobs
+            missing = sorted({jobs[i - 1]["needs"] for i in todo})
+            raise RuntimeError(f"jobs wait for {', '.join(missing)}, which no job produces")
+        time.sleep(0.5)
+        for i, (process, out_path, start) in list(running.items()):
+            if process.poll() is None:
+                continue
+            del running[i]
+            if process.returncode != 0:  # 04_train.py exits 130 when interrupted: no marker then
+                for other, *_ in running.values():
+                    other.terminate()
+                raise subprocess.CalledProcessError(process.returncode, jobs[i - 1]["command"])
+            finish(jobs[i - 1], out_path, start)
+            finished += 1
+            print(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} of {finished + len(todo) + len(running)}"
+                  f" left-to-run jobs done, {(time.time() - t0) / 60:.1f} min)", flush=True)
+
+
+def finish(job, out_path, start):
+    """A finished job's result file: written last and atomically, so it exists only for a finished run."""
+    result = job["result"]
+    os.makedirs(os.path.dirname(result) or ".", exist_ok=True)
+    if job["kind"] == "train":
+        record = dict(command=job["command"], wall_s=round(time.time() - start, 1))
+    else:
+        with open(out_path) as f:
+            record = json.loads(f.read().strip().splitlines()[-1])
+        record.update(job["key"], wall_s=round(time.time() - start, 1))
+    with open(result + ".tmp", "w") as f:
+        json.dump(record, f)
+    os.replace(result + ".tmp", result)
 
 
 # --- Results ---------------------------------------------------------------------------------------
@@ -97,8 +146,14 @@ def load_records(folder):
 
 
 def cell(record):
+    """'80% [67, 89]', with the egg-carton score (partial credit) or the first half's rate where measured."""
     lo, hi = record["ci95"]
-    return f"{100 * record['success_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+    text = f"{100 * record['success_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+    if "mean_credit" in record:
+        text += f", score {record['mean_credit']:.2f}"
+    if "first_half_rate" in record:
+        text += f", first half {100 * record['first_half_rate']:.0f}%"
+    return text
 
 
 def results_markdown(records, title, splits, train_stats=None):
@@ -183,15 +238,16 @@ def main(argv=None):
     parser.add_argument("--report", action="store_true", help="run nothing; write RESULTS.md from finished runs")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell")
     parser.add_argument("--seeds", default="0", help="training seeds, comma-separated (paper: 0,1,2)")
+    parser.add_argument("--workers", type=int, default=1, help="jobs at a time, one thread each if > 1 (paper: 2)")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
     root, jobs = plan(args.plan, args.episodes, seeds)
     start = time.time()
-    run_jobs(jobs, args.dry_run or args.report)
+    run_jobs(jobs, args.dry_run or args.report, args.workers, f"runs/{args.plan}/logs")
     if args.dry_run:
         return 0
     records = load_records(f"runs/{args.plan}/eval")
-    splits = SPLITS + (("two_step", "user_box") if args.plan == "paper" else ())
+    splits = PAPER_CELLS if args.plan == "paper" else SPLITS
     train_stats = {}
     for variant in PAPER_VARIANTS:
         path = f"runs/{args.plan}/{variant}_s{seeds[0]}/train_stats.json"

@@ -47,8 +47,8 @@ def check_plan(jobs, name, variants, seeds_of, cells, extra=()):
             assert flags["--policy"] in trained, f"{flags['--policy']} is evaluated before it is trained"
             assert flags["--episodes"] == "50" and flags["--seed"] == "0"  # fixed evaluation seeds
             variant, seed = re.match(rf"runs/{name}/(\w+)_s(\d+)/policy.pt", flags["--policy"]).groups()
-            cell = ("two_step" if flags.get("--task") == "two_step" else
-                    "user_box" if "--user-box" in flags else flags["--split"])
+            cell = {("two_step", "id"): "two_step", ("grid", "id"): "egg_id", ("grid", "ood_cell"): "egg_ood"}.get(
+                (flags.get("--task"), flags["--split"]), flags["--split"])
             evaluated.append((variant, int(seed), cell))
     assert len(evaluated) == len(set(evaluated))
     expected = {(v, s, c) for v in variants for s in seeds_of(v) for c in cells} | set(extra)
@@ -75,17 +75,24 @@ def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_p
     assert experiments.main(["paper", "--dry-run", "--seeds", "0,1,2"]) == 0
     jobs = parse_listing(capsys.readouterr().out)
     seeds_of = lambda v: [0, 1, 2] if v in ("full", "no_prompt") else [0]  # three seeds for the spread
-    user_box = {(v, s, "user_box") for v in ("full", "no_prompt") for s in seeds_of(v)}  # VP-VLA vs words only
-    check_plan(jobs, "paper", experiments.PAPER_VARIANTS, seeds_of,
-               ("id", "ood_color", "ood_position", "two_step"), extra=user_box)
+    # the egg-carton cells (VP-VLA's box against the baseline's words) for full and no_prompt, every seed;
+    # the two-step task for every variant's first seed
+    extra = {(v, s, c) for v in ("full", "no_prompt") for s in seeds_of(v) for c in ("egg_id", "egg_ood")}
+    extra |= {(v, 0, "two_step") for v in experiments.PAPER_VARIANTS}
+    check_plan(jobs, "paper", experiments.PAPER_VARIANTS, seeds_of, ("id", "ood_color", "ood_position"), extra=extra)
     assert len(experiments.PAPER_VARIANTS) == 7
     assert os.listdir(tmp_path) == []
 
 
-def test_paper_plan_runs_the_user_box_test_for_full_and_no_prompt():
-    _, jobs = experiments.plan("paper", 50, [0])
-    boxed = {job["key"]["variant"] for job in jobs if "--user-box" in job["command"]}
-    assert boxed == {"full", "no_prompt"}
+def test_paper_plan_trains_every_variant_on_one_demo_mix_and_evaluates_after_training():
+    _, jobs = experiments.plan("paper", 50, [0, 1])
+    mixes = {tuple(job["command"][job["command"].index("--two-step-demos"):]) for job in jobs if job["kind"] == "train"}
+    assert mixes == {("--two-step-demos", "100", "--grid-demos", "100")}  # the same demos for all
+    trained = {job["result"] for job in jobs if job["kind"] == "train"}
+    assert all(job["needs"] in trained and job["needs"].startswith(job["command"][3].rsplit("/", 1)[0])
+               for job in jobs if job["kind"] == "eval")
+    _, demo = experiments.plan("demo", 50, [0])
+    assert not any("--grid-demos" in job["command"] for job in demo)  # make demo: one-step demos only
 
 
 # --- RESULTS.md from a tiny fake set of run records ------------------------------------------------
@@ -253,3 +260,23 @@ def test_report_runs_nothing_and_marks_a_partial_run(tmp_path, monkeypatch):
     assert not marker.exists() and not os.path.exists("runs/demo/eval/no_prompt_s0_id.json")
     md = (tmp_path / "runs" / "demo" / "RESULTS.md").read_text()
     assert "75% [10, 90]" in md and "Partial run: 1 of 2 evaluation cells finished" in md
+
+
+def test_two_workers_run_side_by_side_and_an_evaluation_waits_for_its_training(tmp_path, capsys):
+    trained = tmp_path / "run" / "train_done.json"
+    log = tmp_path / "order.txt"
+    note = lambda word: f"open({str(log)!r}, 'a').write({word!r} + ' ');"
+    train = dict(kind="train", result=str(trained),
+                 command=fake_command(f"import time; {note('train-start')} time.sleep(1.0); {note('train-end')}"))
+    other = dict(kind="train", result=str(tmp_path / "other" / "train_done.json"),
+                 command=fake_command(f"import os; {note('other')} print(os.environ['OMP_NUM_THREADS'])"))
+    evaluation = fake_eval(tmp_path / "eval" / "full.json", "full", 0.5)
+    evaluation["command"] = fake_command(f"{note('eval')} print({evaluation['command'][-1].split('print(')[-1]}")
+    evaluation["needs"] = str(trained)
+    experiments.run_jobs([train, evaluation, other], dry_run=False, workers=2, log_dir=str(tmp_path / "logs"))
+    order = log.read_text().split()
+    assert order.index("other") < order.index("train-end")  # the second worker did not wait for the first
+    assert order.index("eval") > order.index("train-end")  # the evaluation waited for its training
+    assert json.loads((tmp_path / "eval" / "full.json").read_text())["success_rate"] == 0.5
+    assert (tmp_path / "logs" / "other.train.out").read_text().strip() == "1"  # one thread per job
+    assert "finished in" in capsys.readouterr().out

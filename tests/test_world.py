@@ -136,3 +136,59 @@ def test_table_region_inverts_the_projection(world):
         x1, y1, x2, y2 = rollout.table_region((u - 2, v - 2, u + 2, v + 2), world.third_view, world.third_proj)
         assert x1 < xy[0] < x2 and y1 < xy[1] < y2
         assert x2 - x1 < 0.03 and y2 - y1 < 0.03  # 4 px is about a centimetre at this distance
+
+
+# --- The egg-carton grid task (issue 7) -----------------------------------------------------------
+@pytest.mark.parametrize("cell, target, credit", [
+    ((1, 2), (1, 2), 1.0),  # the target cell
+    ((1, 3), (1, 2), 0.5), ((0, 2), (1, 2), 0.5),  # side neighbours
+    ((2, 1), (1, 2), 0.25), ((0, 3), (1, 2), 0.25),  # diagonal neighbours
+    ((3, 2), (1, 2), 0.0), ((1, 0), (1, 2), 0.0), ((3, 0), (1, 2), 0.0),  # two cells away
+    (None, (1, 2), 0.0),  # off the grid
+])
+def test_partial_credit_by_hand(cell, target, credit):
+    assert rollout.partial_credit(cell, target) == credit
+
+
+def test_cells_have_names_and_table_positions():
+    assert rollout.cell_name((1, 2)) == "cell at row 2, column 3"
+    assert rollout.parse_cell("cell at row 2, column 3") == (1, 2) and rollout.parse_cell("blue tray") is None
+    assert rollout.cell_of((0.46, 0.04)) == (1, 2)
+    assert rollout.cell_of((0.46 + 0.035, 0.04 - 0.035)) == (1, 2)  # a cube resting off-centre still counts
+    assert rollout.cell_of((0.50, -0.27)) is None  # the left tray is off the grid
+
+
+@pytest.mark.parametrize("split, cells", [("id", rollout.ID_CELLS), ("ood_cell", rollout.OOD_CELLS)])
+def test_grid_task_expert_places_in_the_named_free_cell(world, split, cells):
+    prompts = load("02_prompts")
+    agent = rollout.ExpertAgent()
+    for i in range(2):
+        scene = rollout.sample_scene(split, rollout.episode_rng(5, i), task="grid")
+        cell = tuple(scene["place_cell"])
+        assert cell in cells and cell not in {tuple(o["cell"]) for o in scene["objects"]}
+        assert scene["instruction"].endswith(rollout.cell_name(cell))
+        obs = world.reset(scene)
+        mask, _ = prompts.ground_sim(rollout.cell_name(cell), obs["seg"], world.registry)  # the cell's box
+        u, v = rollout.project([rollout.GRID_X_M[cell[0]], rollout.GRID_Y_M[cell[1]], 0.0],
+                               world.third_view, world.third_proj)
+        assert mask[int(v), int(u)] and 200 < mask.sum() < 1200  # around the cell centre, about one cell big
+        result = rollout.run_episode(world, scene, agent, 120)
+        assert result["success"] and result["credit"] == 1.0
+        assert rollout.cell_of(world.body_pos(scene["target_object"])[:2]) == cell
+
+
+def test_grid_task_scores_a_neighbouring_cell_with_half_credit(world, monkeypatch):
+    """An expert sent one cell off (to a side neighbour) ends the episode with credit 0.5, not success."""
+    scene = rollout.sample_scene("id", rollout.episode_rng(5, 0), task="grid")
+    row, col = scene["place_cell"]
+    world.reset(scene)
+    wrong = (row, col + 1) if col < 3 else (row, col - 1)  # a side neighbour: an empty OOD cell
+    expert = rollout.Expert(world)
+    monkeypatch.setattr(world, "place_pos", lambda name: np.array([rollout.GRID_X_M[wrong[0]], rollout.GRID_Y_M[wrong[1]], 0.0]))
+    obs = world.observe()
+    for _ in range(120):
+        obs = world.step(expert.act(obs))
+        done, success, reason = rollout.episode_status(world)
+        if done:
+            break
+    assert done and not success and reason == "wrong_cell" and world.credit == 0.5
