@@ -77,8 +77,9 @@ def ensure_demos(cfg):
                                       ("grid", cfg.grid_demos, cfg.demos_dir + "_grid", cfg.demo_seed + 2)):
         if count <= 0:
             continue
-        if len(glob.glob(os.path.join(folder, "episode_*.npz"))) < count:
-            print(f"recording {task} expert demos into {folder}", flush=True)
+        have = len(glob.glob(os.path.join(folder, "episode_*.npz")))
+        if have < count:
+            print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
             rollout.record(rollout.Config(episodes=count, out=folder, seed=seed, split="id", task=task))
         files += sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]
     return files
@@ -286,8 +287,9 @@ def parse_config(argv):
     if cfg.variant not in policy_lib.VARIANTS:
         print(f"error: --variant must be one of {', '.join(policy_lib.VARIANTS)}, got {cfg.variant!r}", file=sys.stderr)
         sys.exit(2)
-    if cfg.demos < 1 or cfg.steps < 1 or cfg.batch < 1:
-        print("error: --demos, --steps and --batch must be positive", file=sys.stderr)
+    if cfg.demos < 1 or cfg.steps < 1 or cfg.batch < 1 or cfg.two_step_demos < 0 or cfg.grid_demos < 0:
+        print("error: --demos, --steps and --batch must be positive, --two-step-demos and --grid-demos "
+              "not negative", file=sys.stderr)
         sys.exit(2)
     return cfg
 

@@ -225,3 +225,23 @@ def test_two_process_ddp_on_gloo_trains_a_few_steps(full_run, tmp_path, variant)
     assert done.stdout.count("saved ") == 1  # only rank 0 logs and saves
     _, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
     assert extra["step"] == 4 and [row[0] for row in extra["history"]] == [2, 4]
+
+
+def test_demo_mix_records_each_task_family_in_its_own_folder(full_run):
+    """--two-step-demos / --grid-demos add families beside the one-step demos (make paper's mix); the
+    grid demos' place frames carry the named cell's box as their prompt."""
+    rollout, prompts = load("05_rollout"), load("02_prompts")
+    one_step = sorted(full_run["demos"].glob("episode_*.npz"))
+    cfg = train.Config(demos_dir=str(full_run["demos"]), demos=2, two_step_demos=1, grid_demos=1)
+    files = train.ensure_demos(cfg)
+    assert len(files) == 4 and sorted(full_run["demos"].glob("episode_*.npz")) == one_step  # untouched
+    tasks = [rollout.load_episode(f)["scene"]["task"] for f in files]
+    assert tasks == ["one_step", "one_step", "two_step", "grid"]
+    grid = rollout.load_episode(files[-1])
+    cell = rollout.cell_name(grid["scene"]["place_cell"])
+    frames = prompts.annotate(grid)
+    place = [f for f in frames if f["phase"] == "place"]
+    assert place and all(f["target_location"] == cell for f in place)
+    x1, y1, x2, y2 = grid["registry"][cell]
+    assert all(abs(a - b) <= 1 for f in place for a, b in zip(f["box"], (x1, y1, x2, y2)))
+    assert train.ensure_demos(cfg) == files  # enough on disk: nothing recorded again
