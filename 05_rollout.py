@@ -9,12 +9,16 @@ pybullet, small enough to run on a laptop CPU:
   * three splits: `id` (training colours and cells), `ood_color` (the target has a colour never seen
     in training) and `ood_position` (the objects stand in grid cells training never uses), as the
     paper's egg experiment does on its 4x4 grid;
+  * three task families: one_step (the default), two_step (", then put ...": four subtasks, three
+    gripper events) and grid (place into a named cell of the grid, scored with the paper's egg-carton
+    partial credit; the split ood_cell names cells no demo placed into);
   * a scripted expert that moves through waypoints, used to record demonstrations;
   * the evaluation loop with a progress bar, a GIF and one JSON line of results.
 
 Run it (inside the venv):
     python 05_rollout.py --policy expert --split id --episodes 50 --seed 0 --gif runs/expert.gif
     python 05_rollout.py record --episodes 200 --out data/demos
+    python 05_rollout.py --policy expert --task grid --split ood_cell --episodes 10 --seed 0
 """
 import dataclasses
 import glob

@@ -190,8 +190,10 @@ def results_markdown(records, title, splits, train_stats=None):
                   "| cell | " + " | ".join(LABELS[v] for v in ablations) + " |", "|---|" + "---|" * len(ablations)]
         lines += [f"| {s} | " + " | ".join(f"{rates[(v, s)]:.0f}" if (v, s) in rates else "-" for v in ablations)
                   + " |" for s in splits]
-        means = [[rates[(v, s)] for s in splits if (v, s) in rates] for v in ablations]
-        lines.append("| **average** | " + " | ".join(f"**{sum(m) / len(m):.1f}**" if m else "-" for m in means) + " |")
+        common = [s for s in splits if all((v, s) in rates for v in ablations)]  # a fair average: shared cells
+        means = [[rates[(v, s)] for s in common] for v in ablations]
+        lines.append(f"| **average** ({', '.join(common)}) | " + " | ".join(
+            f"**{sum(m) / len(m):.1f}**" if m else "-" for m in means) + " |")
         lines.append("| paper, RoboCasa average (Table 3) | " + " | ".join(
             str(PAPER_ABLATION.get(v, "-")) for v in ablations) + " |")
     timing = [(v, r) for (v, seed, s), r in records.items() if s == "id" and seed == min(k[1] for k in records)]

@@ -280,3 +280,25 @@ def test_two_workers_run_side_by_side_and_an_evaluation_waits_for_its_training(t
     assert json.loads((tmp_path / "eval" / "full.json").read_text())["success_rate"] == 0.5
     assert (tmp_path / "logs" / "other.train.out").read_text().strip() == "1"  # one thread per job
     assert "finished in" in capsys.readouterr().out
+
+
+def test_egg_and_two_step_cells_show_their_score_and_first_half():
+    records = dict(FAKE)
+    records[("full", 0, "egg_ood")] = dict(record(0.6, 0.4618, 0.7239), mean_credit=0.775)
+    records[("full", 0, "two_step")] = dict(record(0.3, 0.1910, 0.4375), first_half_rate=0.62)
+    cells = experiments.PAPER_CELLS
+    md = experiments.results_markdown(records, "fake", cells)
+    header, rows = table(md, "| method | train seed |")
+    full = dict(zip(header, next(r for r in rows if r[:2] == [experiments.LABELS["full"], "0"])))
+    assert full["egg_ood"] == "60% [46, 72], score 0.78" and full["egg_id"] == "-"
+    assert full["two_step"] == "30% [19, 44], first half 62%"
+
+
+def test_ablation_average_uses_only_the_cells_every_ablation_has():
+    records = dict(FAKE)
+    records[("full", 0, "egg_id")] = dict(record(1.0, 0.93, 1.0), mean_credit=1.0)  # only full has it
+    header, rows = table(experiments.results_markdown(records, "fake", experiments.PAPER_CELLS), "| cell |")
+    average = next(r for r in rows if r[0].startswith("**average**"))
+    assert average[0] == "**average** (id)"  # point has id only
+    assert average[header.index(experiments.LABELS["full"])] == "**84.0**"
+    assert average[header.index(experiments.LABELS["point"])] == "**66.0**"
