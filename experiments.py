@@ -26,8 +26,8 @@ CELL_FLAGS = {"id": ["--split", "id"], "ood_color": ["--split", "ood_color"], "o
 PAPER_CELLS = SPLITS + ("two_step", "egg_id", "egg_ood")
 # make paper trains every variant on one mix of demos: the 200 one-step demos of make demo, plus 100
 # two-step and 100 grid-cell demos (05_rollout.py record --task ...), so the two-step and egg cells test
-# tasks the policies have seen. Frames are sampled uniformly, so the mix is by frames: ~40% one-step,
-# ~40% two-step (their episodes are twice as long), ~20% grid.
+# tasks the policies have seen. Frames are sampled uniformly, so the mix is by frames: 6700 one-step
+# (38%), 7744 two-step (44%: their episodes are twice as long) and 2985 grid (17%) of 17429.
 PAPER_DEMO_MIX = ["--two-step-demos", "100", "--grid-demos", "100"]
 PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "point", "direct_overlay",
                   "no_decomposition")
