@@ -245,7 +245,18 @@ def main(argv=None):
     seeds = [int(s) for s in args.seeds.split(",")]
     root, jobs = plan(args.plan, args.episodes, seeds)
     start = time.time()
-    run_jobs(jobs, args.dry_run or args.report, args.workers, f"runs/{args.plan}/logs")
+    if args.workers < 1:
+        parser.error("--workers must be at least 1")
+    try:
+        run_jobs(jobs, args.dry_run or args.report, args.workers, f"runs/{args.plan}/logs")
+    except KeyboardInterrupt:  # the jobs save what they have (04_train.py checkpoints on Ctrl-C)
+        print(f"\ninterrupted: `python experiments.py {args.plan}` again resumes, skipping finished jobs",
+              file=sys.stderr)
+        return 130
+    except subprocess.CalledProcessError as error:
+        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in "
+              f"runs/{args.plan}/logs/", file=sys.stderr)
+        return 1
     if args.dry_run:
         return 0
     records = load_records(f"runs/{args.plan}/eval")

@@ -302,3 +302,12 @@ def test_ablation_average_uses_only_the_cells_every_ablation_has():
     assert average[0] == "**average** (id)"  # point has id only
     assert average[header.index(experiments.LABELS["full"])] == "**84.0**"
     assert average[header.index(experiments.LABELS["point"])] == "**66.0**"
+
+
+def test_main_reports_a_failed_job_in_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    broken = dict(fake_eval("runs/demo/eval/full_s0_id.json", "full", 0.5), command=fake_command("raise SystemExit(3)"))
+    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("runs/demo", [broken]))
+    assert experiments.main(["demo"]) == 1
+    err = capsys.readouterr().err
+    assert "error: a job failed (exit 3)" in err and "Traceback" not in err
