@@ -161,6 +161,12 @@ def results_markdown(records, title, splits, train_stats=None):
     lines = [f"# {title}", "", "Success rate over 50 seeded episodes per cell (seed 0), with its 95% Wilson "
              "interval. Seed = training seed of the policy.", "",
              "| method | train seed | " + " | ".join(splits) + " |", "|---|---|" + "---|" * len(splits)]
+    legend = {"two_step": "two_step: both objects in their trays (first half: the first one)",
+              "egg_id": "egg_id / egg_ood: the object in the named grid cell (a cell demos placed into / a "
+                        "held-out one); score: the mean partial credit (1 / 0.5 / 0.25 for the cell / a side / "
+                        "a diagonal neighbour)"}
+    if any(s in splits for s in legend):
+        lines[4:4] = ["; ".join(text for s, text in legend.items() if s in splits) + ".", ""]
     for variant in variants:
         for seed in sorted({k[1] for k in records if k[0] == variant}):
             row = [cell(records[(variant, seed, s)]) if (variant, seed, s) in records else "-" for s in splits]
@@ -272,6 +278,9 @@ def main(argv=None):
     total = sum(job["kind"] == "eval" for job in jobs)
     with open(os.path.join(root, "RESULTS.md"), "w") as f:
         f.write(results_markdown(records, f"vp-vla-mini: {args.plan} results", splits, train_stats))
+        if args.plan == "paper":
+            f.write("\nTimings come from the runs themselves: `make paper` runs two jobs at a time with one "
+                    "thread each (`--workers 2`), so a training's minutes are those of one core beside another job.\n")
         if finished < total:  # a partial run says so, in the file itself
             f.write(f"\nPartial run: {finished} of {total} evaluation cells finished; `make {args.plan}` "
                     "resumes the rest.\n")
