@@ -225,11 +225,11 @@ def write_chart(records, splits, path):
     width = 0.8 / max(1, len(variants))
     fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(splits), 3.4))
     for i, v in enumerate(variants):
-        cells = [records.get((v, seed, s)) for s in splits]
-        rate = [100 * c["success_rate"] if c else 0 for c in cells]
-        err = [[100 * (c["success_rate"] - c["ci95"][0]) if c else 0 for c in cells],
-               [100 * (c["ci95"][1] - c["success_rate"]) if c else 0 for c in cells]]
-        ax.bar([j + i * width for j in range(len(splits))], rate, width, yerr=err, capsize=2, label=LABELS[v])
+        cells = [(j, records[(v, seed, s)]) for j, s in enumerate(splits) if (v, seed, s) in records]  # no bar: not run
+        rate = [100 * c["success_rate"] for _, c in cells]
+        err = [[100 * (c["success_rate"] - c["ci95"][0]) for _, c in cells],
+               [100 * (c["ci95"][1] - c["success_rate"]) for _, c in cells]]
+        ax.bar([j + i * width for j, _ in cells], rate, width, yerr=err, capsize=2, label=LABELS[v])
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(splits))], splits)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
