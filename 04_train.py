@@ -21,6 +21,7 @@ Run:
 import argparse
 import csv
 import dataclasses
+import fcntl
 import glob
 import importlib
 import json
@@ -77,10 +78,14 @@ def ensure_demos(cfg):
                                       ("grid", cfg.grid_demos, cfg.demos_dir + "_grid", cfg.demo_seed + 2)):
         if count <= 0:
             continue
-        have = len(glob.glob(os.path.join(folder, "episode_*.npz")))
-        if have < count:
-            print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
-            rollout.record(rollout.Config(episodes=count, out=folder, seed=seed, split="id", task=task))
+        os.makedirs(folder, exist_ok=True)
+        with open(os.path.join(folder, ".lock"), "w") as lock:
+            # two trainings started side by side (make paper --workers 2): one records, the other waits
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or when its process dies
+            have = len(glob.glob(os.path.join(folder, "episode_*.npz")))
+            if have < count:
+                print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
+                rollout.record(rollout.Config(episodes=count, out=folder, seed=seed, split="id", task=task))
         files += sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]
     return files
 
@@ -193,7 +198,11 @@ def main(cfg):
     torch.manual_seed(cfg.seed)
     variant = policy_lib.VARIANTS[cfg.variant]
     os.makedirs(cfg.out, exist_ok=True)
-    files = ensure_demos(cfg) if is_main else None
+    try:
+        files = ensure_demos(cfg) if is_main else None
+    except KeyboardInterrupt:  # record() keeps every finished episode: the next run records the rest
+        print("interrupted while recording demos; the episodes recorded so far are kept", file=sys.stderr)
+        return 130
     if distributed:
         dist.barrier()  # rank 0 records; the others wait and then read the same files
         files = files or ensure_demos(cfg)  # the folders are full now: this only lists them

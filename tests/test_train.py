@@ -245,3 +245,18 @@ def test_demo_mix_records_each_task_family_in_its_own_folder(full_run):
     x1, y1, x2, y2 = grid["registry"][cell]
     assert all(abs(a - b) <= 1 for f in place for a, b in zip(f["box"], (x1, y1, x2, y2)))
     assert train.ensure_demos(cfg) == files  # enough on disk: nothing recorded again
+
+
+def test_two_trainings_started_together_record_the_demos_once(tmp_path):
+    """make paper --workers 2 starts two trainings at once on an empty demo folder: a lock lets one
+    record while the other waits, then both read the same files (without it, both wrote episode 0)."""
+    script = ("import importlib, sys; sys.path.insert(0, {root!r}); train = importlib.import_module('04_train');"
+              "files = train.ensure_demos(train.Config(demos_dir={demos!r}, demos=2)); print(len(files))")
+    code = script.format(root=ROOT, demos=str(tmp_path / "demos"))
+    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [err for _, err in outs]
+    assert [out.strip().splitlines()[-1] for out, _ in outs] == ["2", "2"]
+    assert sum("recording" in out for out, _ in outs) == 1  # one recorded, the other found them on disk
+    assert sorted(p.name for p in (tmp_path / "demos").glob("episode_*")) == ["episode_00000.npz", "episode_00001.npz"]
