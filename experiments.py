@@ -84,22 +84,23 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs"):
     if dry_run or not todo:
         return
     env = dict(os.environ, **({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"} if workers > 1 else {}))
-    running, finished, t0 = {}, 0, time.time()
+    os.makedirs(log_dir, exist_ok=True)
+    running, finished, t0 = {}, 0, time.time()  # running: job number -> (process, stdout file, start time)
     while todo or running:
-        for i in [i for i in todo if os.path.exists(jobs[i - 1].get("needs") or "")
-                  or not jobs[i - 1].get("needs")][:max(0, workers - len(running))]:
+        ready = [i for i in todo if not jobs[i - 1].get("needs") or os.path.exists(jobs[i - 1]["needs"])]
+        for i in ready[:workers - len(running)]:
             todo.remove(i)
             job = jobs[i - 1]
-            name = os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval" else \
-                os.path.basename(os.path.dirname(job["result"]))
-            os.makedirs(log_dir, exist_ok=True)
-            out_path = os.path.join(log_dir, f"{name}.{job['kind']}.out")
-            out = open(out_path, "w")
-            err = None if workers == 1 else open(os.path.join(log_dir, f"{name}.{job['kind']}.log"), "w")
+            # runs/paper/eval/full_s0_id.json -> full_s0_id.eval; runs/paper/full_s0/train_done.json -> full_s0.train
+            name = (os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval"
+                    else os.path.basename(os.path.dirname(job["result"]))) + "." + job["kind"]
+            out_path = os.path.join(log_dir, name + ".out")  # an evaluation's JSON line is its last line
+            to_file = job["kind"] == "eval" or workers > 1  # one worker: the training log on the terminal
+            stdout = open(out_path, "w") if to_file else None
+            stderr = open(os.path.join(log_dir, name + ".log"), "w") if workers > 1 else None  # progress bars
             if workers > 1:
-                print(f"[{i}/{len(jobs)}] started (log: {err.name})", flush=True)
-            running[i] = (subprocess.Popen(job["command"], stdout=out if job["kind"] == "eval" or workers > 1
-                                           else None, stderr=err, env=env), out_path, time.time())
+                print(f"[{i}/{len(jobs)}] started (log: {stderr.name})", flush=True)
+            running[i] = (subprocess.Popen(job["command"], stdout=stdout, stderr=stderr, env=env), out_path, time.time())
         if not running:  # what is left waits for a training that is not in this list of jobs
             missing = sorted({jobs[i - 1]["needs"] for i in todo})
             raise RuntimeError(f"jobs wait for {', '.join(missing)}, which no job produces")
@@ -114,8 +115,9 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs"):
                 raise subprocess.CalledProcessError(process.returncode, jobs[i - 1]["command"])
             finish(jobs[i - 1], out_path, start)
             finished += 1
-            print(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} of {finished + len(todo) + len(running)}"
-                  f" left-to-run jobs done, {(time.time() - t0) / 60:.1f} min)", flush=True)
+            left = len(todo) + len(running)
+            print(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to go, "
+                  f"{(time.time() - t0) / 60:.1f} min)", flush=True)
 
 
 def finish(job, out_path, start):
