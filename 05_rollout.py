@@ -80,6 +80,7 @@ TRAIN_COLORS = ("red", "blue", "yellow", "orange", "pink", "cyan")  # the only c
 # during training, and two objects of one split are never side by side (no finger collisions).
 GRID_X_M = (0.38, 0.46, 0.54, 0.62)  # cell centres, metres from the robot base (rows)
 GRID_Y_M = (-0.12, -0.04, 0.04, 0.12)  # cell centres (columns)
+CELL_HALF_M = 0.04  # half an 8 cm cell
 ID_CELLS = tuple((r, c) for r in range(4) for c in range(4) if (r + c) % 2 == 0)
 OOD_CELLS = tuple((r, c) for r in range(4) for c in range(4) if (r + c) % 2 == 1)
 
@@ -120,7 +121,7 @@ def parse_cell(name):
 def cell_of(xy):
     """The grid cell (row, col) a table point lies in, or None off the grid."""
     row, col = (int(np.argmin(np.abs(np.asarray(centres) - v))) for centres, v in zip((GRID_X_M, GRID_Y_M), xy))
-    inside = abs(GRID_X_M[row] - xy[0]) <= 0.04 and abs(GRID_Y_M[col] - xy[1]) <= 0.04
+    inside = abs(GRID_X_M[row] - xy[0]) <= CELL_HALF_M and abs(GRID_Y_M[col] - xy[1]) <= CELL_HALF_M
     return (row, col) if inside else None
 
 
@@ -131,6 +132,7 @@ def partial_credit(cell, target):
         return 0.0
     dr, dc = abs(cell[0] - target[0]), abs(cell[1] - target[1])
     return {(0, 0): 1.0, (0, 1): 0.5, (1, 0): 0.5, (1, 1): 0.25}.get((dr, dc), 0.0)
+
 
 # --- Scene geometry ----------------------------------------------------------------------------
 CUBE_HALF_M = 0.0225  # 4.5 cm cubes: the Panda's fingers open to 8 cm
@@ -273,7 +275,7 @@ class World:
         if scene.get("place_cell"):  # the grid task: the target cell is a named region, found as its box
             row, col = scene["place_cell"]
             corners = [project((GRID_X_M[row] + dx, GRID_Y_M[col] + dy, 0.0), self.third_view, self.third_proj)
-                       for dx in (-0.04, 0.04) for dy in (-0.04, 0.04)]
+                       for dx in (-CELL_HALF_M, CELL_HALF_M) for dy in (-CELL_HALF_M, CELL_HALF_M)]
             lo, hi = np.min(corners, 0), np.max(corners, 0)
             self.registry[cell_name(scene["place_cell"])] = [int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])]
         self.lifted, self.credit = False, None  # grid task: has the target left the table; its score
