@@ -35,7 +35,7 @@ planner_lib = importlib.import_module("01_planner")  # annotate() runs the Syste
 
 @dataclass
 class Config:
-    seed: int = 0  # scene seed of the demo figure (05_rollout.World)
+    seed: int = 0  # scene seed of the demo figure (00_world.World)
     out: str = "runs/prompts.png"  # where the figure goes
     style: str = "crosshair"  # "crosshair" | "point": the paper's "w/ point" ablation draws a dot
     overlay: str = "separate"  # "separate": prompts on a copy | "direct": on the observation itself
@@ -138,7 +138,7 @@ def ground_sim(name, seg, registry):
     """Simulator grounder, the stand-in for SAM3: the exact mask of a body in the segmentation
     buffer. -> (mask bool (H, W) | None, score); None if the name is not in the scene or not visible.
     A registry entry can also be a fixed box [x1, y1, x2, y2] (a marked region of the table, such as
-    05_rollout's grid cells): its mask is that rectangle."""
+    00_world's grid cells): its mask is that rectangle."""
     if name not in registry:
         return None, 0.0
     if isinstance(registry[name], (list, tuple)):
@@ -159,7 +159,7 @@ def _hsv(rgb):
 
 def _hsv_distance(h, s, v, ref_h, ref_s, ref_v):
     """Shading-tolerant distance from pixels to one reference colour. The renderer's shading
-    scales RGB (05_rollout's faces show 0.60 and 0.94 of the colour), which leaves H and S exactly
+    scales RGB (00_world's faces show 0.60 and 0.94 of the colour), which leaves H and S exactly
     alone, so those two decide; V costs nothing inside a shading range of 0.45..1.1 of the
     reference. Hue counts only as far as both colours are saturated (a grey pixel's hue is noise)."""
     dh = np.abs(h - ref_h)
@@ -374,7 +374,7 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None):
     return frames
 
 
-# --- Demo and benchmark (the demo borrows 05_rollout's simulator; the functions above don't) ----
+# --- Demo and benchmark (they borrow 00_world's simulator; the functions above don't) -----------
 def parse_config(argv):
     """--field value for every Config field; bad input exits with code 2 and one line."""
     cfg = Config()
@@ -396,23 +396,22 @@ def fail(message):
     sys.exit(2)
 
 
-def bench(cfg, rollout):
+def bench(cfg, world_lib):
     """Centroid error of both grounders against pybullet's projection of each object's 3D centre,
     on the rendered frames and on their JPEG copies (what recorded demos store), and the time per
     grounding call (the paper's SAM3 server: 0.36 s per call)."""
-    world = rollout.World()
-    jpeg = lambda rgb: cv2.cvtColor(cv2.imdecode(cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [
-        cv2.IMWRITE_JPEG_QUALITY, 90])[1], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)  # as 05_rollout.save_episode
+    world = world_lib.World()
+    jpeg = lambda rgb: world_lib.decode_jpeg(world_lib.jpeg_bytes(rgb))  # what a recorded demo stores
     errors, seconds, box_px = {"sim": [], "color": [], "color, jpeg q90": []}, {"sim": [], "color": []}, []
     for seed in range(cfg.bench):
-        obs = world.reset(rollout.sample_scene("id", rollout.episode_rng(seed, 0)))
+        obs = world.reset(world_lib.sample_scene("id", world_lib.episode_rng(seed, 0)))
         images = {"color": obs["third"], "color, jpeg q90": jpeg(obs["third"])}
         for name in world.registry:
             masks = {}
             for kind in errors:
                 start = time.perf_counter()
                 masks[kind] = (ground_sim(name, obs["seg"], world.registry) if kind == "sim"
-                               else ground_color(name, images[kind], rollout.COLORS))[0]
+                               else ground_color(name, images[kind], world_lib.COLORS))[0]
                 seconds.get(kind, []).append(time.perf_counter() - start)
             if name.endswith("tray"):  # a tray's 3D centre is its floor; compare boxes instead
                 found = masks["color"] is not None
@@ -420,7 +419,7 @@ def bench(cfg, rollout):
                               if found else np.inf)
                 continue
             # project() gives continuous coordinates (pixel j spans [j, j+1)); ours put centres on j
-            uv = rollout.project(world.body_pos(name), world.third_view, world.third_proj) - 0.5
+            uv = world_lib.project(world.body_pos(name), world.third_view, world.third_proj) - 0.5
             for kind, mask in masks.items():
                 errors[kind].append(np.inf if mask is None else np.linalg.norm(np.subtract(mask_centroid(mask), uv)))
     for kind, e in errors.items():
@@ -431,15 +430,15 @@ def bench(cfg, rollout):
 
 
 def main(cfg):
-    # The demo borrows the simulator of 05_rollout.py to have a scene; nothing above needs it.
-    rollout = importlib.import_module("05_rollout")
+    # The demo borrows the world of chapter zero to have a scene; nothing above needs it.
+    world_lib = importlib.import_module("00_world")
     if cfg.bench:
-        return bench(cfg, rollout)
-    world = rollout.World()
-    scene = rollout.sample_scene("id", rollout.episode_rng(cfg.seed, 0))
-    result = rollout.run_episode(world, scene, rollout.ExpertAgent(), max_steps=120, keep_data=True)
+        return bench(cfg, world_lib)
+    world = world_lib.World()
+    scene = world_lib.sample_scene("id", world_lib.episode_rng(cfg.seed, 0))
+    result = world_lib.run_expert(world, scene, max_steps=120)
     episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
-    frames = annotate(episode, grounder=cfg.grounder, colors=rollout.COLORS)
+    frames = annotate(episode, grounder=cfg.grounder, colors=world_lib.COLORS)
     place_ts = [t for t, f in enumerate(frames) if f["phase"] == "place"]
     if not place_ts:
         fail(f"the expert never grasped in scene {cfg.seed}; try another --seed")

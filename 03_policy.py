@@ -4,13 +4,22 @@ Paper: Sec. 3.3 (System 1 Controller), Eq. (5) a_t = h_psi(f_omega(l, o_t, I_vp)
 L = L_action(theta) + lambda * 1_event * L_grounding(omega). The paper's f_omega is Qwen3-VL-4B in
 starVLA's QwenOFT; ours is a few-hundred-thousand-parameter stand-in that trains on a 2-core CPU:
 
-    images (third, prompt, wrist) -> shared conv encoder -> 16 spatial-softmax keypoints + 1 layout token
-    instruction words             -> word embeddings          (unknown words -> <unk>)
-    ee_pos + gripper_closed       -> one proprio token
+    instruction words -> word embeddings (unknown words -> <unk>) -------------------> text tokens
+         |  2 attention queries over (word + position), + proprio -> zero-init Linear
+         v  FiLM: a (gamma, beta) per channel for each of the 4 conv layers, (1, 0) at init
+    images (third, prompt, wrist) -> shared conv encoder, ReLU(gamma * GroupNorm(conv) + beta)
+         -> 16 spatial-softmax keypoints (x, y, strength, the feature there) + 1 layout token
+    ee_pos + gripper_closed -> one proprio token
     [ image tokens | text | proprio ] = prefix   [ K action queries ]   [ answer tokens ]
                          \______________ small transformer, prefix-LM mask ______________/
     action queries -> h_psi (residual MLP per query) -> K actions (dx, dy, dz, grip)
     answer tokens  -> LM head -> next JSON token (the grounding task, CE on answer tokens only)
+
+Why FiLM (Perez et al. 2018; BC-Z and RT-1 condition their vision towers the same way): without it the
+conv encoder never sees the instruction, so 16 keypoints must already cover every object before the
+words can pick one, and the no-prompt baseline cannot bind "red cube" to a thing. With it the words
+choose what the keypoints look for. The queries keep word order, so the object colour and the tray
+colour stay apart ("red cube ... blue tray" is not "blue cube ... red tray").
 
 The attention mask (row attends to column; P = prefix, Q = action queries, A = answer tokens):
 
@@ -27,6 +36,7 @@ Run: python 03_policy.py                 (architecture, parameter counts, chunk 
 """
 import argparse
 import dataclasses
+import functools
 import importlib
 import json
 import os
@@ -68,6 +78,15 @@ class Config:
     to a new prompt at the next event (the paper uses 16 on a real robot at a higher rate)"""
     max_text_len: int = 32
     """instruction words kept; the longest two-step template has 19"""
+    film: bool = True
+    """FiLM-condition the conv encoder on the instruction and let each keypoint carry the feature it
+    found; False is the encoder before that change (what a checkpoint without this field holds)"""
+    film_prompt: bool = True
+    """FiLM the prompt view too; False leaves it unconditioned (identity FiLM), to measure whether the
+    words matter on the view that already marks the target"""
+    precision: str = "auto"
+    """transformer matmuls in training: "bf16" (autocast), "fp32", or "auto" = bf16 when the CPU has AMX
+    tiles (torch.cpu._is_amx_tile_supported()), else fp32; AVX-512 alone makes bf16 slower here"""
     train_bench: bool = False
     """also time a training step (forward + backward, batch 32 + 8 key frames)"""
     latency_calls: int = 200
@@ -89,6 +108,15 @@ VARIANTS = {
     "direct_overlay": dict(_FULL, images=("prompt", "wrist"), overlay="direct"),
     "no_decomposition": dict(_FULL, decomposition=False),
 }
+
+
+def use_bf16(precision):
+    """Config.precision -> bf16 autocast or not. "auto" asks for AMX tiles: without them bf16 matmuls
+    are emulated or converted and the step gets slower, so a laptop without AMX stays in fp32."""
+    if precision == "auto":
+        amx = getattr(torch.cpu, "_is_amx_tile_supported", None)  # private, so absent in some versions
+        return bool(amx and amx())
+    return precision == "bf16"
 
 
 # --- Inputs: the same preprocessing for training and rollout, so the two cannot drift -------------
@@ -118,6 +146,18 @@ class Vocab:
     def __len__(self):
         return len(self.words)
 
+    def ids_of(self, words):
+        """The ids of those `words` this vocabulary knows, e.g. the colour words of 00_world.COLORS."""
+        return sorted({self.index[w] for w in words if w in self.index})
+
+    def drop_words(self, text_ids, word_ids, p, generator=None):
+        """Word dropout for training: in a random fraction p of the samples every word of `word_ids`
+        becomes <unk>, all of a sample's at once. A policy that has seen "the <unk> cube" in training
+        still follows the prompt when a test instruction names a colour it never heard."""
+        hit = torch.isin(text_ids, torch.tensor(list(word_ids), dtype=text_ids.dtype))  # (B, L)
+        chosen = torch.rand(len(text_ids), 1, generator=generator) < p  # (B, 1): whole samples
+        return text_ids.masked_fill(hit & chosen, self.unk_id)  # a copy; text_ids is unchanged
+
 
 def images_to_tensor(images, size):
     """list of uint8 (H, W, 3) RGB -> uint8 tensor (n_img, 3, size, size). INTER_AREA averages the
@@ -138,14 +178,14 @@ def prepare_inputs(obs, instruction, prompt_image, image_names, vocab, size, max
     return images, text_ids, proprio
 
 
-# --- f_omega, part 1: the image encoder ---------------------------------------------------------
+# --- f_omega, part 1: the image encoder, conditioned on the instruction (FiLM) -------------------
 class ImageEncoder(nn.Module):
     """Shared across views. GroupNorm, not BatchNorm: batch statistics of 32 nearly identical frames
     are noisy and differ between training and rollout (Diffusion Policy warns about the same)."""
 
     def __init__(self, cfg):
         super().__init__()
-        c = cfg.conv_channels
+        c, self.film = cfg.conv_channels, cfg.film
         layers, c_in = [], 3
         for stride in (2, 2, 1, 1):  # R -> R/4: 16 x 16 maps at R = 64, cheap yet sub-pixel via softmax
             layers += [nn.Conv2d(c_in, c, 3, stride, 1), nn.GroupNorm(8, c), nn.ReLU()]
@@ -153,26 +193,52 @@ class ImageEncoder(nn.Module):
         self.convs = nn.Sequential(*layers)
         self.keypoint_maps = nn.Conv2d(c, cfg.n_keypoints, 1)
         self.log_temperature = nn.Parameter(torch.zeros(cfg.n_keypoints))  # learned softmax sharpness
-        self.keypoint_proj = nn.Sequential(nn.Linear(3, cfg.d_model), nn.GELU(),
+        # a keypoint token says where (x, y), how strongly (max logit) and, with FiLM, what: the conv
+        # feature averaged under its softmax, so "the red thing" and "the crosshair" differ in content
+        self.keypoint_proj = nn.Sequential(nn.Linear(3 + c * cfg.film, cfg.d_model), nn.GELU(),
                                            nn.Linear(cfg.d_model, cfg.d_model))
         # The whole grid x grid pooled map becomes ONE layout token: which colour is roughly where,
         # for the instruction words to match against, without paying attention cost for g*g tokens.
         self.grid, self.layout_proj = cfg.grid, nn.Linear(c * cfg.grid ** 2, cfg.d_model)
 
-    def forward(self, x):  # x: (N, 3, R, R) normalised
-        feat = self.convs(x)  # (N, C, h, w)
-        N, _, h, w = feat.shape
+    def forward(self, x, film=None):  # x: (N, 3, R, R) normalised; film: (N, 4, 2, C) or None (= identity)
+        h = x
+        for i in range(4):
+            conv, norm = self.convs[3 * i], self.convs[3 * i + 1]
+            h = conv(h)  # (N, C, h, w)
+            if film is None:
+                h = norm(h)
+            else:  # FiLM after the norm, folded into its affine: (1 + dg) * (w * n + b) + db
+                N, C, hh, ww = h.shape
+                scale = norm.weight * (1 + film[:, i, 0])  # (N, C)
+                shift = norm.bias * (1 + film[:, i, 0]) + film[:, i, 1]  # (N, C)
+                # the N samples as one sample of N*C channels: GroupNorm's fused kernel then applies a
+                # per-sample affine; a broadcast multiply-add after it made the encoder 1.6x slower
+                h = F.group_norm(h.reshape(1, N * C, hh, ww), N * norm.num_groups, scale.flatten(),
+                                 shift.flatten(), norm.eps).view(N, C, hh, ww)  # (N, C, h, w)
+            h = F.relu(h)
+        feat = h  # (N, C, h, w)
+        N, C, h, w = feat.shape
         # Spatial softmax (Levine et al. 2016): each map -> the expected (x, y) of its activation,
         # a differentiable argmax that locates a crosshair to a fraction of a pixel.
         maps = self.keypoint_maps(feat).flatten(2)  # (N, n_kp, h*w)
         attn = torch.softmax(maps * self.log_temperature.exp()[:, None], dim=-1)  # (N, n_kp, h*w)
-        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
-        kx = attn @ xs.reshape(-1, 1)  # (N, n_kp, 1)
-        ky = attn @ ys.reshape(-1, 1)  # (N, n_kp, 1)
+        values = pixel_grid(h, w).expand(N, -1, -1)  # (N, h*w, 2): the (x, y) of each cell
+        if self.film:
+            values = torch.cat([values, feat.flatten(2).transpose(1, 2)], -1)  # (N, h*w, 2 + C)
+        pooled = attn @ values  # (N, n_kp, 2 [+ C]): expected position [and feature] under each softmax
         strength = maps.amax(-1, keepdim=True)  # (N, n_kp, 1): is the thing there at all (a box?)
-        keypoints = self.keypoint_proj(torch.cat([kx, ky, strength], -1))  # (N, n_kp, d)
+        keypoints = self.keypoint_proj(torch.cat([pooled[..., :2], strength, pooled[..., 2:]], -1))  # (N, n_kp, d)
         layout = self.layout_proj(F.adaptive_avg_pool2d(feat, self.grid).flatten(1))  # (N, d)
         return torch.cat([keypoints, layout[:, None]], 1)  # (N, n_kp + 1, d)
+
+
+@functools.lru_cache(maxsize=None)
+def pixel_grid(h, w):
+    """(h*w, 2) cell centres (x, y) in [-1, 1], built once per map size rather than every forward."""
+    with torch.inference_mode(False):  # first built inside predict_chunk, it must still serve training
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+        return torch.stack([xs.flatten(), ys.flatten()], -1)  # (h*w, 2)
 
 
 # --- f_omega, part 2: a pre-norm transformer block with an explicit mask -------------------------
@@ -199,7 +265,10 @@ class VPPolicy(nn.Module):
         super().__init__()
         if cfg.variant not in VARIANTS:
             raise ValueError(f"unknown variant {cfg.variant!r}; expected one of {sorted(VARIANTS)}")
+        if cfg.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"unknown precision {cfg.precision!r}; expected auto, fp32 or bf16")
         self.cfg, self.vocab, self.variant = cfg, vocab, VARIANTS[cfg.variant]
+        self.bf16 = use_bf16(cfg.precision)
         self.image_names = self.variant["images"]
         self.tokenizer = prompts.GroundingTokenizer()
         d, n_img = cfg.d_model, len(self.image_names)
@@ -211,6 +280,13 @@ class VPPolicy(nn.Module):
         self.word_embed = nn.Embedding(len(vocab), d)
         self.text_pos = nn.Parameter(0.02 * torch.randn(1, cfg.max_text_len, d))
         self.proprio_proj = nn.Linear(4, d)
+        if cfg.film:  # two queries, so "which object" and "which place" can be read separately
+            self.film_queries = nn.Parameter(0.02 * torch.randn(2, d))
+            self.film_out = nn.Linear(2 * d + 4, 4 * 2 * cfg.conv_channels)  # -> (dg, db) x 4 layers
+            nn.init.zeros_(self.film_out.weight)  # identity FiLM at init: training starts from the
+            nn.init.zeros_(self.film_out.bias)    # unconditioned encoder and learns what words change
+            film_on = [cfg.film_prompt or name != "prompt" for name in self.image_names]
+            self.register_buffer("film_on", torch.tensor(film_on, dtype=torch.float32), persistent=False)
         self.answer_embed = nn.Embedding(self.tokenizer.vocab_size, d)
         self.answer_pos = nn.Parameter(0.02 * torch.randn(1, self.tokenizer.max_len, d))  # 19 ids at most
         self.blocks = nn.ModuleList([Block(d, cfg.n_heads) for _ in range(cfg.n_layers)])
@@ -253,27 +329,47 @@ class VPPolicy(nn.Module):
         """images (B, n_img, 3, R, R) float in [0, 1] (uint8 accepted), text_ids (B, L), proprio (B, 4),
         answer_ids (B, A) or None -> (normalised actions (B, K, 4), answer_logits (B, A, V) or None).
         answer_logits[:, i] predicts answer_ids[:, i + 1] (see grounding_ce)."""
+        return self.decode(*self.prefix(images, text_ids, proprio), answer_ids)
+
+    def prefix(self, images, text_ids, proprio):
+        """The prefix tokens (B, P, d) and which text columns are words (B, L'): f_omega's inputs."""
         if images.dtype == torch.uint8:
             images = images.float() / 255
         B, n_img = images.shape[:2]
         # Training stores text at max_text_len; attention need not pay for columns that are all <pad>.
         length = max(int((text_ids != self.vocab.pad_id).sum(1).max()), 1)
         text_ids = text_ids[:, :length]  # (B, L)
-        x = (images.flatten(0, 1) - 0.5) / 0.25  # (B*n_img, 3, R, R)
-        img = self.encoder(x).view(B, n_img, -1, self.cfg.d_model)  # (B, n_img, n_tok, d)
-        img = (img + self.image_embed + self.slot_embed).flatten(1, 2)  # (B, n_img*n_tok, d)
+        text_valid = text_ids != self.vocab.pad_id  # (B, L)
         text = self.word_embed(text_ids) + self.text_pos[:, :length]  # (B, L, d)
-        prop = self.proprio_proj((proprio - self.proprio_mean) / self.proprio_std)[:, None]  # (B, 1, d)
-        parts = [img, text, prop, self.action_queries.expand(B, -1, -1)]
+        prop_in = (proprio - self.proprio_mean) / self.proprio_std  # (B, 4)
+        film = None
+        if self.cfg.film:  # FiLM (Perez et al. 2018): the instruction sets each conv channel's gain and bias
+            scores = (text @ self.film_queries.T).masked_fill(~text_valid[..., None], -1e9)  # (B, L, 2)
+            pooled = torch.softmax(scores / self.cfg.d_model ** 0.5, 1).transpose(1, 2) @ text  # (B, 2, d)
+            film = self.film_out(torch.cat([pooled.flatten(1), prop_in], -1))  # (B, 8C)
+            film = film.view(B, 1, 4, 2, -1) * self.film_on.view(1, n_img, 1, 1, 1)  # (B, n_img, 4, 2, C)
+            film = film.flatten(0, 1)  # (B*n_img, 4, 2, C)
+        x = (images.flatten(0, 1) - 0.5) / 0.25  # (B*n_img, 3, R, R)
+        img = self.encoder(x, film).view(B, n_img, -1, self.cfg.d_model)  # (B, n_img, n_tok, d)
+        img = (img + self.image_embed + self.slot_embed).flatten(1, 2)  # (B, n_img*n_tok, d)
+        prop = self.proprio_proj(prop_in)[:, None]  # (B, 1, d)
+        return torch.cat([img, text, prop], 1), text_valid  # (B, P, d), (B, L)
+
+    def decode(self, prefix, text_valid, answer_ids=None):
+        """The transformer over [prefix | K queries | answers] and the two heads (see forward)."""
+        B, P, K = prefix.shape[0], prefix.shape[1], self.cfg.chunk
+        parts = [prefix, self.action_queries.expand(B, -1, -1)]
         A = 0 if answer_ids is None else answer_ids.shape[1]
         if A:
             parts.append(self.answer_embed(answer_ids) + self.answer_pos[:, :A])  # (B, A, d)
         x = torch.cat(parts, 1)  # (B, T, d), T = P + K + A
-        P, K = img.shape[1] + length + 1, self.cfg.chunk
-        allowed = self.attention_mask(P, K, A, text_ids != self.vocab.pad_id, img.shape[1])
-        for block in self.blocks:
-            x = block(x, allowed)  # (B, T, d)
-        x = self.ln_final(x)
+        allowed = self.attention_mask(P, K, A, text_valid, P - text_valid.shape[1] - 1)
+        # bf16 only for the transformer's matmuls: there AMX pays (~2.7x per MLP); convs with 16 channels
+        # run slower in bf16, and the residual stream stays fp32 (fp32 + bf16 promotes to fp32).
+        with torch.autocast("cpu", torch.bfloat16, enabled=self.bf16 and torch.is_grad_enabled()):
+            for block in self.blocks:
+                x = block(x, allowed)  # (B, T, d)
+        x = self.ln_final(x.float())
         h = self.action_head.ln(x[:, P:P + K])  # (B, K, d): only the query outputs reach psi
         actions = self.action_head.out(h + self.action_head.mlp(h))  # (B, K, 4)
         logits = self.lm_head(x[:, P + K:]) if A else None  # (B, A, V)
@@ -367,7 +463,8 @@ def load_checkpoint(path):
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint; {HOW_TO_TRAIN}")
     try:
-        policy = VPPolicy(Config(**ckpt["config"]), Vocab(ckpt["vocab"]))
+        config = {"film": False, **ckpt["config"]}  # written before FiLM existed: the encoder it had
+        policy = VPPolicy(Config(**config), Vocab(ckpt["vocab"]))
         policy.load_state_dict(ckpt["state_dict"])
     except (TypeError, ValueError, RuntimeError) as err:  # an old config, another tokenizer, ...
         raise CheckpointError(f"{path} does not match this 03_policy.py ({' '.join(str(err).split())[:200]}); "
@@ -440,13 +537,17 @@ def main(cfg):
 def parse_config(cls, argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     for f in dataclasses.fields(cls):
-        if f.type in (bool, "bool"):
-            parser.add_argument(f"--{f.name.replace('_', '-')}", action="store_true", default=f.default)
+        if f.type in (bool, "bool"):  # --film / --no-film: a flag must be able to switch a True default off
+            parser.add_argument(f"--{f.name.replace('_', '-')}", action=argparse.BooleanOptionalAction,
+                                default=f.default)
         else:
             parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
     cfg = cls(**vars(parser.parse_args(argv)))
     if cfg.variant not in VARIANTS:
         print(f"error: --variant must be one of {', '.join(VARIANTS)}, got {cfg.variant!r}", file=sys.stderr)
+        sys.exit(2)
+    if cfg.precision not in ("auto", "fp32", "bf16"):
+        print(f"error: --precision must be auto, fp32 or bf16, got {cfg.precision!r}", file=sys.stderr)
         sys.exit(2)
     return cfg
 

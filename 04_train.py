@@ -23,6 +23,7 @@ import csv
 import dataclasses
 import fcntl
 import glob
+import hashlib
 import importlib
 import json
 import math
@@ -40,18 +41,23 @@ from tqdm import tqdm
 
 prompts = importlib.import_module("02_prompts")
 policy_lib = importlib.import_module("03_policy")
-rollout = importlib.import_module("05_rollout")  # the one exception to the import order: demos come from the simulator
+world_lib = importlib.import_module("00_world")  # demos are recorded in chapter zero's simulator
+HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 @dataclass
 class Config:
     variant: str = "full"  # a key of 03_policy.VARIANTS: which images, prompt style, grounding weight
     out: str = "runs/full"  # run folder: policy.pt, loss.csv, loss.png, log.txt
-    demos_dir: str = "data/demos"  # recorded expert episodes (05_rollout.py record); shared by all variants
-    demos: int = 200  # episodes to train on; recorded first if the folder holds fewer
-    demo_seed: int = 1000  # scene seed of the recordings: evaluation uses seed 0, so no test scene is a training scene
+    demos_dir: str = "data/demos"  # recorded expert episodes (00_world.py record); shared by all variants
+    demos: int = 200  # one-step pick-and-place episodes to train on; recorded first if the folder holds fewer
+    pick_demos: int = -1  # + pick-task demos (the paper's egg protocol), in demos_dir + "_pick"; -1 = as many as --demos
     two_step_demos: int = 0  # + this many two-step demos ("..., then put ..."), in demos_dir + "_two_step"
     grid_demos: int = 0  # + this many grid-cell demos (the egg-carton task), in demos_dir + "_grid"
+    demo_seed: int = 1000  # scene seed of the recordings (00_world.DEMO_SEED); evaluation refuses these seeds
+    miss_fraction: float = 0.1  # share of demos whose first grasp misses on purpose and is retried (recoveries)
+    word_dropout: float = -1.0  # share of samples whose colour and cell words become <unk>; -1 = the variant's recipe
+    lambda_ground: float = -1.0  # grounding weight of Eq. 6; -1 = the variant's (0.1 for full)
     steps: int = 4000  # optimiser steps (~7 min on 2 CPU cores for the full variant)
     batch: int = 32  # action samples per step (the released code: 32)
     key_batch: int = 8  # key-frame samples per step for the grounding loss (the released code: 8)
@@ -69,15 +75,21 @@ class Config:
 
 
 # --- Data: demos -> annotated, drawn, tensorised samples ------------------------------------------
+def demo_families(cfg):
+    """(task, count, folder, scene seed) of every family of demos this run trains on. Each family has
+    its own folder and seed, so adding one never changes another."""
+    pick = cfg.demos if cfg.pick_demos < 0 else cfg.pick_demos
+    return [(task, count, folder, seed) for task, count, folder, seed in (
+        ("one_step", cfg.demos, cfg.demos_dir, cfg.demo_seed),
+        ("two_step", cfg.two_step_demos, cfg.demos_dir + "_two_step", cfg.demo_seed + 1),
+        ("grid", cfg.grid_demos, cfg.demos_dir + "_grid", cfg.demo_seed + 2),
+        ("pick", pick, cfg.demos_dir + "_pick", cfg.demo_seed + 3)) if count > 0]
+
+
 def ensure_demos(cfg):
-    """The demo files of every task family asked for, recorded with 05_rollout.py where a folder holds
-    too few. Each family has its own folder and scene seed, so adding one never changes another."""
+    """The demo files of every family, recorded with 00_world.record where a folder holds too few."""
     files = []
-    for task, count, folder, seed in (("one_step", cfg.demos, cfg.demos_dir, cfg.demo_seed),
-                                      ("two_step", cfg.two_step_demos, cfg.demos_dir + "_two_step", cfg.demo_seed + 1),
-                                      ("grid", cfg.grid_demos, cfg.demos_dir + "_grid", cfg.demo_seed + 2)):
-        if count <= 0:
-            continue
+    for task, count, folder, seed in demo_families(cfg):
         os.makedirs(folder, exist_ok=True)
         with open(os.path.join(folder, ".lock"), "w") as lock:
             # two trainings started side by side (make paper --workers 2): one records, the other waits
@@ -85,7 +97,7 @@ def ensure_demos(cfg):
             have = len(glob.glob(os.path.join(folder, "episode_*.npz")))
             if have < count:
                 print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
-                rollout.record(rollout.Config(episodes=count, out=folder, seed=seed, split="id", task=task))
+                world_lib.record(folder, count, seed=seed, split="id", task=task, miss_fraction=cfg.miss_fraction)
         files += sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]
     return files
 
@@ -98,13 +110,31 @@ def chunk_targets(actions, K):
     return np.stack([padded[t:t + K] for t in range(len(actions))])  # (T, K, 4)
 
 
+def annotations(path):
+    """02_prompts.annotate of one demo, cached beside it: every variant of a run (and every run on the
+    same demos) reads the same annotation, so it is computed once. The cache is keyed by the source of
+    the planner and the prompt chapters, so editing either one re-annotates."""
+    sources = [os.path.join(HERE, f"{name}.py") for name in ("01_planner", "02_prompts")]
+    key = hashlib.sha1(b"".join(open(source, "rb").read() for source in sources)).hexdigest()[:12]
+    cache = os.path.join(os.path.dirname(path), ".annotations", key, os.path.basename(path) + ".json")
+    episode = world_lib.load_episode(path)
+    if os.path.exists(cache):
+        with open(cache) as f:
+            return episode, json.load(f)
+    frames = prompts.annotate(episode)  # the paper's data preparation (02_prompts.py)
+    os.makedirs(os.path.dirname(cache), exist_ok=True)
+    with open(cache + ".tmp", "w") as f:
+        json.dump(frames, f, default=lambda v: v.tolist() if hasattr(v, "tolist") else float(v))
+    os.replace(cache + ".tmp", cache)
+    return episode, json.loads(open(cache).read())
+
+
 def build_dataset(cfg, files, variant, vocab=None):
     """All frames of all episodes as tensors, with the variant's images drawn from stored geometry."""
     tokenizer = prompts.GroundingTokenizer()
     episodes, columns = [], {k: [] for k in ("images", "proprio", "chunks", "answers", "key", "episode")}
     for index, path in enumerate(tqdm(files, desc="annotating demos", file=sys.stderr, disable=None)):
-        episode = rollout.load_episode(path)
-        frames = prompts.annotate(episode)  # the paper's data preparation (02_prompts.py)
+        episode, frames = annotations(path)
         episodes.append(episode["instruction"])
         for t, frame in enumerate(frames):
             views = {"third": episode["third"][t], "wrist": episode["wrist"][t]}
@@ -187,56 +217,106 @@ def write_loss_curve(cfg, history):
     plt.close(fig)
 
 
+# --- The training recipe: what every arm of a comparison shares, and what it may choose ---------------
+# Word dropout replaces the colour words and the cell numbers of an instruction by <unk> in a share of
+# the training samples. Then the words are not always there, and the prompt image (where there is one)
+# is the channel that always says where. Each variant's headline recipe was chosen on `id` only (README:
+# "A fair fight"); the other recipes are flags, the same for every arm.
+HEADLINE_WORD_DROPOUT = {"no_prompt": 0.0}  # every other variant: DEFAULT_WORD_DROPOUT
+DEFAULT_WORD_DROPOUT = 0.3
+DROPPED_WORDS = (*world_lib.COLORS, "1", "2", "3", "4")  # object and place words (colours, rows, columns)
+
+
+def recipe(cfg):
+    """(lambda_ground, word_dropout) of this run: the flags if given, else the variant's headline recipe."""
+    variant = policy_lib.VARIANTS[cfg.variant]
+    lambda_ground = variant["lambda_ground"] if cfg.lambda_ground < 0 else cfg.lambda_ground
+    default = HEADLINE_WORD_DROPOUT.get(cfg.variant, DEFAULT_WORD_DROPOUT)
+    return lambda_ground, default if cfg.word_dropout < 0 else cfg.word_dropout
+
+
+def setup_distributed():
+    """torchrun --nproc_per_node=2: one process per core, gradients averaged by DDP. -> (rank, world size)"""
+    if int(os.environ.get("WORLD_SIZE", 1)) <= 1:
+        return 0, 1
+    dist.init_process_group("gloo")
+    torch.set_num_threads(1)
+    return dist.get_rank(), dist.get_world_size()
+
+
+def make_policy(cfg, data):
+    policy = policy_lib.VPPolicy(policy_lib.Config(variant=cfg.variant, resolution=cfg.resolution, chunk=cfg.chunk),
+                                 data["vocab"])
+    flat = data["chunks"].reshape(-1, 4)
+    policy.set_normalization(flat.mean(0), flat.std(0), data["proprio"].mean(0), data["proprio"].std(0))
+    optimizer = torch.optim.AdamW([dict(params=policy.omega_parameters(), lr=cfg.lr_omega),
+                                   dict(params=policy.psi_parameters(), lr=cfg.lr_psi)],
+                                  weight_decay=cfg.weight_decay)
+    return policy, optimizer
+
+
+def resume(cfg, policy, optimizer):
+    """-> (start step, loss history, stats of the earlier segments); a run of another variant or
+    vocabulary in the same folder is a user error, not a traceback."""
+    path = os.path.join(cfg.out, "policy.pt")
+    if not (cfg.resume and os.path.exists(path)):
+        return 0, [], {}
+    loaded, extra = policy_lib.load_checkpoint(path)
+    if loaded.cfg.variant != cfg.variant or loaded.vocab.words != policy.vocab.words:
+        raise policy_lib.CheckpointError(
+            f"--resume: {path} is a {loaded.cfg.variant!r} run on other demos or words than this "
+            f"{cfg.variant!r} run; pick another --out or drop --resume")
+    policy.load_state_dict(loaded.state_dict())
+    optimizer.load_state_dict(extra["optimizer"])
+    print(f"resumed from step {extra['step']}", flush=True)
+    return extra["step"], extra["history"], extra.get("segments", {})
+
+
+def write_stats(cfg, data_stats, segments):
+    with open(os.path.join(cfg.out, "train_stats.json"), "w") as f:  # read by tools/experiments.py's tables
+        json.dump(dict(data_stats, **segments, variant=cfg.variant), f)
+
+
 def main(cfg):
-    distributed = "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1
-    rank = 0
-    if distributed:  # torchrun --nproc_per_node=2: one process per core, gradients averaged by DDP
-        dist.init_process_group("gloo")
-        rank = dist.get_rank()
-        torch.set_num_threads(1)
+    rank, world_size = setup_distributed()
     is_main = rank == 0
     torch.manual_seed(cfg.seed)
     variant = policy_lib.VARIANTS[cfg.variant]
+    lambda_ground, word_dropout = recipe(cfg)
     os.makedirs(cfg.out, exist_ok=True)
     try:
         files = ensure_demos(cfg) if is_main else None
     except KeyboardInterrupt:  # record() keeps every finished episode: the next run records the rest
         print("interrupted while recording demos; the episodes recorded so far are kept", file=sys.stderr)
         return 130
-    if distributed:
+    if world_size > 1:
         dist.barrier()  # rank 0 records; the others wait and then read the same files
         files = files or ensure_demos(cfg)  # the folders are full now: this only lists them
     data = build_dataset(cfg, files, variant)
     n_frames, n_key = len(data["key"]), int(data["key"].sum())
     key_pool = torch.arange(n_frames) if not variant["key_frames_only"] else torch.nonzero(data["key"])[:, 0]
-
-    policy = policy_lib.VPPolicy(policy_lib.Config(variant=cfg.variant, resolution=cfg.resolution,
-                                                   chunk=cfg.chunk), data["vocab"])
-    flat = data["chunks"].reshape(-1, 4)
-    policy.set_normalization(flat.mean(0), flat.std(0), data["proprio"].mean(0), data["proprio"].std(0))
-    optimizer = torch.optim.AdamW([dict(params=policy.omega_parameters(), lr=cfg.lr_omega),
-                                   dict(params=policy.psi_parameters(), lr=cfg.lr_psi)],
-                                  weight_decay=cfg.weight_decay)
-    start_step, history = 0, []
-    if cfg.resume and os.path.exists(os.path.join(cfg.out, "policy.pt")):
-        loaded, extra = policy_lib.load_checkpoint(os.path.join(cfg.out, "policy.pt"))
-        policy.load_state_dict(loaded.state_dict())
-        optimizer.load_state_dict(extra["optimizer"])
-        start_step, history = extra["step"], extra["history"]
-        print(f"resumed from step {start_step}", flush=True)
-    # lambda = 0 variants never use the LM head: DDP must be told, or step 2 fails waiting for its gradients
-    model = (torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=variant["lambda_ground"] == 0)
-             if distributed else policy)
-    data_stats = dict(demos=len(files), frames=n_frames, key_frames=n_key)
+    dropped_ids = torch.tensor([data["vocab"].index[w] for w in DROPPED_WORDS if w in data["vocab"].index])
+    policy, optimizer = make_policy(cfg, data)
+    try:
+        start_step, history, segments = resume(cfg, policy, optimizer)
+    except policy_lib.CheckpointError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    # lambda = 0 never uses the LM head: DDP must be told, or step 2 fails waiting for its gradients
+    model = (torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=lambda_ground == 0)
+             if world_size > 1 else policy)
+    data_stats = dict(demos=len(files), frames=n_frames, key_frames=n_key, lambda_ground=lambda_ground,
+                      word_dropout=word_dropout, demo_seeds=sorted({s for *_, s in demo_families(cfg)}))
     if is_main:
-        print(f"variant {cfg.variant}: {len(files)} demos, {n_frames} frames ({n_key} key frames), "
-              f"images {list(variant['images'])} at {cfg.resolution} px, lambda {variant['lambda_ground']}", flush=True)
+        print(f"variant {cfg.variant}: {len(files)} demos, {n_frames} frames ({n_key} key frames), images "
+              f"{list(variant['images'])} at {cfg.resolution} px, lambda {lambda_ground}, word dropout {word_dropout}",
+              flush=True)
 
+    # --- the training loop of Eq. 6 ----------------------------------------------------------------
     interrupted = []
     previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))  # Ctrl-C: save, exit
     generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank + start_step)
-    last_save, window_start, window = time.time(), time.time(), []
-    train_start, steps_done = time.time(), 0
+    last_save, window_start, window, train_start, steps_done = time.time(), time.time(), [], time.time(), 0
     bar = tqdm(range(start_step, cfg.steps), desc=f"training {cfg.variant}", file=sys.stderr,
                disable=None if is_main else True)  # None: off when stderr is not a terminal
     policy.train()
@@ -245,8 +325,10 @@ def main(cfg):
             group["lr"] = base * learning_rate_factor(step, cfg)
         action_idx = torch.randint(n_frames, (cfg.batch,), generator=generator)
         key_idx = key_pool[torch.randint(len(key_pool), (cfg.key_batch,), generator=generator)]
-        action_loss, ground_loss = training_step(model, policy, data, action_idx, key_idx, variant["lambda_ground"])
-        loss = action_loss + variant["lambda_ground"] * ground_loss
+        text = policy_lib.Vocab.drop_words(data["text"], dropped_ids, word_dropout, generator) if word_dropout else data["text"]
+        batch = dict(data, text=text)
+        action_loss, ground_loss = training_step(model, policy, batch, action_idx, key_idx, lambda_ground)
+        loss = action_loss + lambda_ground * ground_loss  # Eq. 6
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
@@ -254,35 +336,40 @@ def main(cfg):
         window.append((action_loss.item(), ground_loss.item()))
         steps_done += 1
         if is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps):
-            seconds = time.time() - window_start
-            rate = len(window) * cfg.batch * (dist.get_world_size() if distributed else 1) / seconds
-            a, g = np.mean(window, axis=0)
-            history.append([step + 1, round(float(a), 5), round(float(g), 5), round(rate, 1)])
-            tqdm.write(f"step {step + 1} | action_l1 {a:.4f} | ground_ce {g:.3f} | {rate:.0f} samples/s")
-            sys.stdout.flush()  # shows up in a log file too, not only on a terminal
+            rate = len(window) * cfg.batch * world_size / (time.time() - window_start)
+            history.append(log_line(step, window, rate))
             window, window_start = [], time.time()
         if is_main and (time.time() - last_save > cfg.save_every_s or interrupted):
-            save(cfg, policy, optimizer, step + 1, history, data_stats)
+            save(cfg, policy, optimizer, step + 1, history, dict(data_stats, segments=segments))
             last_save = time.time()
         if interrupted:
             break
     bar.close()
-    if is_main:
+
+    if is_main:  # the totals sum every segment of a resumed run
         minutes = (time.time() - train_start) / 60
-        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
-        data_stats.update(train_minutes=round(minutes, 2), peak_memory_mb=round(peak_mb),
-                          samples_per_s=round(steps_done * cfg.batch / max(1e-9, minutes * 60), 1))
-        save(cfg, policy, optimizer, start_step + steps_done, history, data_stats)
+        segments = dict(train_minutes=round(segments.get("train_minutes", 0) + minutes, 2),
+                        samples=segments.get("samples", 0) + steps_done * cfg.batch * world_size,
+                        steps=start_step + steps_done)
+        segments["samples_per_s"] = round(segments["samples"] / max(1e-9, segments["train_minutes"] * 60), 1)
+        data_stats["peak_memory_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # KiB
+        save(cfg, policy, optimizer, start_step + steps_done, history, dict(data_stats, segments=segments))
         write_loss_curve(cfg, history)
-        with open(os.path.join(cfg.out, "train_stats.json"), "w") as f:  # read by experiments.py's tables
-            json.dump(dict(data_stats, variant=cfg.variant, steps=start_step + steps_done), f)
-        print(f"saved {os.path.join(cfg.out, 'policy.pt')} after {start_step + steps_done} steps "
-              f"({minutes:.1f} min training, {data_stats['samples_per_s']} samples/s, peak memory {peak_mb:.0f} MB"
+        write_stats(cfg, data_stats, segments)
+        print(f"saved {os.path.join(cfg.out, 'policy.pt')} after {start_step + steps_done} steps ({minutes:.1f} min "
+              f"training, {segments['samples_per_s']} samples/s, peak memory {data_stats['peak_memory_mb']} MB"
               f"{', interrupted' if interrupted else ''})", flush=True)
     signal.signal(signal.SIGINT, previous_handler)
-    if distributed:
+    if world_size > 1:
         dist.destroy_process_group()
-    return 130 if interrupted else 0  # experiments.py must not count an interrupted run as finished
+    return 130 if interrupted else 0  # tools/experiments.py must not count an interrupted run as finished
+
+
+def log_line(step, window, rate):
+    a, g = np.mean(window, axis=0)
+    tqdm.write(f"step {step + 1} | action_l1 {a:.4f} | ground_ce {g:.3f} | {rate:.0f} samples/s")
+    sys.stdout.flush()  # shows up in a log file too, not only on a terminal
+    return [step + 1, round(float(a), 5), round(float(g), 5), round(rate, 1)]
 
 
 def parse_config(argv):
@@ -296,9 +383,14 @@ def parse_config(argv):
     if cfg.variant not in policy_lib.VARIANTS:
         print(f"error: --variant must be one of {', '.join(policy_lib.VARIANTS)}, got {cfg.variant!r}", file=sys.stderr)
         sys.exit(2)
-    if cfg.demos < 1 or cfg.steps < 1 or cfg.batch < 1 or cfg.two_step_demos < 0 or cfg.grid_demos < 0:
-        print("error: --demos, --steps and --batch must be positive, --two-step-demos and --grid-demos "
-              "not negative", file=sys.stderr)
+    if cfg.demos < 1 or cfg.steps < 1 or cfg.batch < 1 or cfg.key_batch < 1 or cfg.two_step_demos < 0 \
+            or cfg.grid_demos < 0 or cfg.pick_demos < -1:
+        print("error: --demos, --steps, --batch and --key-batch must be positive, --two-step-demos and "
+              "--grid-demos not negative, --pick-demos -1 (as many as --demos) or more", file=sys.stderr)
+        sys.exit(2)
+    if not (0 <= cfg.miss_fraction <= 1 and cfg.word_dropout <= 1 and cfg.demo_seed >= world_lib.DEMO_SEED):
+        print(f"error: --miss-fraction in [0, 1], --word-dropout in [0, 1] (or -1), --demo-seed at least "
+              f"{world_lib.DEMO_SEED} (evaluation uses the seeds below it)", file=sys.stderr)
         sys.exit(2)
     return cfg
 

@@ -9,7 +9,7 @@ PY := .venv/bin/python
 	touch .venv/.installed
 
 demo: .venv/.installed
-	$(PY) experiments.py demo
+	$(PY) tools/experiments.py demo
 
 test: .venv/.installed
 	$(PY) -m pytest -q tests
@@ -18,4 +18,4 @@ clean:
 	rm -rf runs
 
 paper: .venv/.installed
-	$(PY) experiments.py paper --seeds 0,1,2 --workers 2
+	$(PY) tools/experiments.py paper --seeds 0,1,2 --workers 2

@@ -18,6 +18,7 @@ from PIL import Image
 from conftest import ROOT, load
 
 rollout = load("05_rollout")
+W = load("00_world")
 policy_lib = load("03_policy")
 planner_lib = load("01_planner")
 prompts_lib = load("02_prompts")
@@ -48,7 +49,7 @@ def trained(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def world():
-    return rollout.World()
+    return W.World()
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -62,7 +63,7 @@ def one_torch_thread():
 
 
 def tiny_agent(trained, **overrides):
-    _, cfg = rollout.parse_config(["--policy", trained["ckpt"], *overrides.get("argv", [])])
+    cfg = rollout.parse_config(["--policy", trained["ckpt"], *overrides.get("argv", [])])
     return rollout.make_agent(cfg)
 
 
@@ -76,7 +77,7 @@ class ExpertSystem1:
         self.prompt_images = []
 
     def reset(self):
-        self.expert = rollout.Expert(self.world)
+        self.expert = W.Expert(self.world)
 
     def predict_chunk(self, obs, instruction, prompt_image=None):
         self.prompt_images.append(prompt_image)
@@ -133,14 +134,14 @@ def test_cli_with_a_tiny_checkpoint_prints_the_json_line_and_writes_the_gif(trai
     assert sum(result["failures"].values()) == 2 - result["successes"]
     assert result["planner_calls_per_episode"] >= 1  # t = 0 at least
     assert result["policy_ms_per_chunk"] > 0 and result["control_steps_per_s"] > 0
-    # GIF: third-person | prompt image | wrist, 224 px each plus a 36 px caption, halved by write_gif
+    # GIF: third-person | prompt image | wrist, 224 px each (the cameras' resolution) plus a 36 px caption
     with Image.open(gif) as image:
-        assert image.size == (3 * 224 // 2, (224 + 36) // 2)
+        assert image.size == (3 * 224, 224 + 36)
         assert getattr(image, "n_frames", 1) >= 1
 
 
 def test_gif_frame_has_one_panel_per_view(world):
-    obs = world.reset(rollout.sample_scene("id", rollout.episode_rng(0, 0)))
+    obs = world.reset(W.sample_scene("id", W.episode_rng(0, 0)))
     prompt = np.zeros((64, 64, 3), np.uint8)  # the policy's own low-resolution copy: scaled up to 224
     with_prompt = rollout.gif_frame(obs, {"prompt_image": prompt, "phase": "1/2 pick"}, "instr")
     without = rollout.gif_frame(obs, {"prompt_image": None}, "instr")  # no_prompt and the expert
@@ -174,7 +175,7 @@ def test_incompatible_checkpoint_error_is_one_line(tmp_path, capsys):
 
 # --- success must come from the learned policy --------------------------------------------------------
 def test_random_weights_succeed_on_at_most_one_of_five_episodes(trained, world, tmp_path):
-    episodes = [rollout.load_episode(str(path)) for path in trained["demos"]]
+    episodes = [W.load_episode(str(path)) for path in trained["demos"]]
     vocab = policy_lib.Vocab.build([e["instruction"] for e in episodes])
     torch.manual_seed(123)
     policy = policy_lib.VPPolicy(policy_lib.Config(variant="full"), vocab)  # never trained
@@ -184,7 +185,7 @@ def test_random_weights_succeed_on_at_most_one_of_five_episodes(trained, world, 
     path = str(tmp_path / "random.pt")
     policy_lib.save_checkpoint(path, policy)
     # 60 steps: the expert needs ~35, so a policy that could succeed has the time to
-    _, cfg = rollout.parse_config(["--policy", path, "--episodes", "5", "--split", "id", "--seed", "0",
+    cfg = rollout.parse_config(["--policy", path, "--episodes", "5", "--split", "id", "--seed", "0",
                                    "--max-steps", "60"])
     result = rollout.evaluate(cfg, rollout.make_agent(cfg), world)
     assert result["episodes"] == 5 and result["variant"] == "full"
@@ -199,7 +200,7 @@ def test_planner_is_called_at_t0_and_on_each_gripper_event_only(world, task):
     inside the episode); the planner calls must sit exactly at t = 0 and at the debounced changes."""
     system1 = ExpertSystem1(world)
     agent = rollout.VPVLAAgent(system1)
-    scene = rollout.sample_scene("id", rollout.episode_rng(0, 1), task=task)
+    scene = W.sample_scene("id", W.episode_rng(0, 1), task=task)
     result, closed, call_steps = run_counting_planner_calls(world, scene, agent)
     events = debounced_gripper_changes(closed)
     assert result["success"], result["reason"]  # the loop itself loses nothing the expert does right
@@ -212,7 +213,7 @@ def test_planner_is_called_at_t0_and_on_each_gripper_event_only(world, task):
 
 def test_planner_calls_follow_gripper_events_with_the_tiny_policy(trained, world):
     agent = tiny_agent(trained)
-    scene = rollout.sample_scene("id", rollout.episode_rng(0, 0))
+    scene = W.sample_scene("id", W.episode_rng(0, 0))
     _, closed, call_steps = run_counting_planner_calls(world, scene, agent, max_steps=60)
     events = debounced_gripper_changes(closed)
     assert call_steps[0] == 0
@@ -231,16 +232,16 @@ def test_debounced_gripper_changes_oracle():
 # --- a grounder that finds nothing ends the episode with that reason --------------------------------
 def test_grounding_nothing_ends_the_episode_as_grounding_failed(trained, world, monkeypatch):
     monkeypatch.setattr(rollout.prompts_lib, "ground_sim", lambda name, seg, registry: (None, 0.0))
-    _, cfg = rollout.parse_config(["--policy", trained["ckpt"], "--episodes", "2", "--split", "id"])
+    cfg = rollout.parse_config(["--policy", trained["ckpt"], "--episodes", "2", "--split", "id"])
     result = rollout.evaluate(cfg, rollout.make_agent(cfg), world)
     assert result["successes"] == 0
     assert result["failures"] == {"grounding_failed": 2}
 
 
 def test_instruction_naming_an_absent_object_fails_grounding_not_crashes(trained, world):
-    scene = rollout.sample_scene("id", rollout.episode_rng(0, 2))
+    scene = W.sample_scene("id", W.episode_rng(0, 2))
     present = {o["name"] for o in scene["objects"]}
-    absent = next(f"{c} cylinder" for c in rollout.COLORS if f"{c} cylinder" not in present)
+    absent = next(f"{c} cylinder" for c in W.COLORS if f"{c} cylinder" not in present)
     scene["instruction"] = f"put the {absent} in the {scene['target_location']}"
     result = rollout.run_episode(world, scene, tiny_agent(trained), 120)
     assert not result["success"]
@@ -256,7 +257,7 @@ def test_bad_user_box_exits_2_with_one_line(trained, bad, capsys):
 
 
 def test_user_box_replaces_the_planners_box(trained, world):
-    scene = rollout.sample_scene("id", rollout.episode_rng(0, 3))
+    scene = W.sample_scene("id", W.episode_rng(0, 3))
     obs = world.reset(scene)
     with_box, without = tiny_agent(trained, argv=["--user-box", "20,30,80,90"]), tiny_agent(trained)
     assert with_box.user_box == (20, 30, 80, 90)
@@ -279,11 +280,11 @@ def test_user_box_replaces_the_planners_box(trained, world):
 def user_region_of(world, obs, name):
     """The table region under the pixel box of a tray, as a user drawing around it would give."""
     box = prompts_lib.mask_box(obs["seg"] == world.registry[name])
-    return rollout.table_region(box, world.third_view, world.third_proj)
+    return W.table_region(box, world.third_view, world.third_proj)
 
 
 def test_user_box_scores_placement_inside_the_users_region(world):
-    scene = rollout.sample_scene("id", rollout.episode_rng(0, 4))
+    scene = W.sample_scene("id", W.episode_rng(0, 4))
     obs = world.reset(scene)
     scene["user_region"] = user_region_of(world, obs, scene["target_location"])
     result = rollout.run_episode(world, scene, rollout.ExpertAgent(), 60)  # the expert needs ~37 steps
@@ -291,7 +292,7 @@ def test_user_box_scores_placement_inside_the_users_region(world):
 
 
 def test_user_box_placement_outside_the_users_region_is_no_success(world):
-    scene = rollout.sample_scene("id", rollout.episode_rng(0, 4))
+    scene = W.sample_scene("id", W.episode_rng(0, 4))
     obs = world.reset(scene)
     other = next(c["name"] for c in scene["containers"] if c["name"] != scene["target_location"])
     scene["user_region"] = user_region_of(world, obs, other)  # the user wants it in the other tray

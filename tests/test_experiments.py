@@ -1,4 +1,4 @@
-"""Tests of experiments.py, the driver of `make demo` and `make paper` (issues 6 and 7): the dry runs
+"""Tests of tools/experiments.py, the driver of `make demo` and `make paper` (issues 6 and 7): the dry runs
 list the right commands in the right order and run nothing, the results writer puts values in the
 right cells, and an interrupted run resumes without redoing finished jobs (fake commands, no training)."""
 import json
@@ -12,6 +12,7 @@ import pytest
 
 from conftest import ROOT, load
 
+sys.path.insert(0, os.path.join(ROOT, "tools"))  # the experiment driver is plumbing, not a chapter
 experiments = load("experiments")
 
 LINE = re.compile(r"^\[(\d+)/(\d+)\] (done )?(\S+)(.*)$")
@@ -57,7 +58,7 @@ def check_plan(jobs, name, variants, seeds_of, cells, extra=()):
 
 
 def test_demo_dry_run_lists_train_then_eval_and_runs_nothing(tmp_path):
-    done = subprocess.run([sys.executable, os.path.join(ROOT, "experiments.py"), "demo", "--dry-run"],
+    done = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "experiments.py"), "demo", "--dry-run"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     jobs = parse_listing(done.stdout)

@@ -103,7 +103,7 @@ def test_ground_sim_on_a_synthetic_segmentation():
     assert P.ground_sim("green cube", seg, {"red cube": 7}) == (None, 0.0)  # not in the scene
 
 
-COLORS = {  # the shape of 05_rollout.COLORS; copied so this test needs no simulator
+COLORS = {  # the shape of 00_world.COLORS; copied so this test needs no simulator
     "red": (220, 40, 40), "green": (40, 170, 60), "blue": (40, 80, 220), "yellow": (235, 210, 40),
     "orange": (245, 130, 30), "purple": (130, 50, 180), "pink": (245, 130, 190), "cyan": (40, 200, 220),
     "brown": (130, 80, 40), "magenta": (220, 40, 200), "lime": (150, 230, 40), "navy": (20, 30, 110),
@@ -289,7 +289,7 @@ def test_annotate_warns_once_for_a_name_it_cannot_ground():
 
 # --- in the simulator: centroids against pybullet's projection ------------------------------------
 def test_grounders_land_on_the_projected_object_centre():
-    rollout = importlib.import_module("05_rollout")
+    rollout = importlib.import_module("00_world")
     world = rollout.World()
     for seed in range(5):
         obs = world.reset(rollout.sample_scene("id", rollout.episode_rng(seed, 0)))
@@ -323,10 +323,10 @@ def test_cli_figure_bench_and_bad_flags(root, tmp_path):
 
 
 def test_annotate_a_recorded_expert_episode():
-    rollout = importlib.import_module("05_rollout")
+    rollout = importlib.import_module("00_world")
     world = rollout.World()
     scene = rollout.sample_scene("id", rollout.episode_rng(3, 0))
-    result = rollout.run_episode(world, scene, rollout.ExpertAgent(), 120, keep_data=True)
+    result = rollout.run_expert(world, scene, 120)
     episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
     frames = P.annotate(episode)
     g = episode["gripper_closed"]

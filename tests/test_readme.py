@@ -11,6 +11,7 @@ import sys
 from conftest import ROOT
 
 TINY = {  # what each command gets appended: seconds instead of minutes, same code paths
+    "00_world.py": ["--episodes", "1"],
     "03_policy.py": ["--latency-calls", "5"],
     "04_train.py": ["--demos", "1", "--steps", "2", "--log-every", "1"],
     "05_rollout.py": ["--episodes", "1"],

@@ -230,7 +230,7 @@ def test_two_process_ddp_on_gloo_trains_a_few_steps(full_run, tmp_path, variant)
 def test_demo_mix_records_each_task_family_in_its_own_folder(full_run):
     """--two-step-demos / --grid-demos add families beside the one-step demos (make paper's mix); the
     grid demos' place frames carry the named cell's box as their prompt."""
-    rollout, prompts = load("05_rollout"), load("02_prompts")
+    rollout, prompts = load("00_world"), load("02_prompts")
     one_step = sorted(full_run["demos"].glob("episode_*.npz"))
     cfg = train.Config(demos_dir=str(full_run["demos"]), demos=2, two_step_demos=1, grid_demos=1)
     files = train.ensure_demos(cfg)

@@ -1,11 +1,11 @@
-"""experiments.py: the driver behind `make demo` and `make paper`. It runs the numbered scripts as a
+"""tools/experiments.py: the driver behind `make demo` and `make paper`. It runs the numbered scripts as a
 user would (one subprocess per training or evaluation), keeps every result as a JSON file, skips what
 is already done (so an interrupted run resumes), and writes a RESULTS.md table from the JSON files.
 
-    python experiments.py demo            # full + no_prompt, 3 splits, 50 episodes: runs/demo/RESULTS.md
-    python experiments.py paper           # every ablation, + two-step and user-box: results/RESULTS.md
-    python experiments.py paper --dry-run # list the commands without running them
-    python experiments.py paper --report  # run nothing; RESULTS.md from the runs finished so far
+    python tools/experiments.py demo            # full + no_prompt, 3 splits, 50 episodes: runs/demo/RESULTS.md
+    python tools/experiments.py paper           # every ablation, + two-step and user-box: results/RESULTS.md
+    python tools/experiments.py paper --dry-run # list the commands without running them
+    python tools/experiments.py paper --report  # run nothing; RESULTS.md from the runs finished so far
 """
 import argparse
 import json
@@ -17,7 +17,7 @@ import time
 
 PY = sys.executable
 SPLITS = ("id", "ood_color", "ood_position")
-# Every evaluation cell as 05_rollout.py flags. egg_*: the egg-carton test in small (05_rollout's grid
+# Every evaluation cell as 05_rollout.py flags. egg_*: the egg-carton test in small (00_world.s grid
 # task): "put the red cube in the cell at row 2, column 3"; VP-VLA sees the cell's box, the baseline only
 # the words. egg_id asks for cells demos placed into, egg_ood for the held-out checkerboard half.
 CELL_FLAGS = {"id": ["--split", "id"], "ood_color": ["--split", "ood_color"], "ood_position": ["--split", "ood_position"],
@@ -25,7 +25,7 @@ CELL_FLAGS = {"id": ["--split", "id"], "ood_color": ["--split", "ood_color"], "o
               "egg_ood": ["--task", "grid", "--split", "ood_cell"]}
 PAPER_CELLS = SPLITS + ("two_step", "egg_id", "egg_ood")
 # make paper trains every variant on one mix of demos: the 200 one-step demos of make demo, plus 100
-# two-step and 100 grid-cell demos (05_rollout.py record --task ...), so the two-step and egg cells test
+# two-step and 100 grid-cell demos (00_world.py record --task ...), so the two-step and egg cells test
 # tasks the policies have seen. Frames are sampled uniformly, so the mix is by frames: 6700 one-step
 # (38%), 7744 two-step (44%: their episodes are twice as long) and 2985 grid (17%) of 17429.
 PAPER_DEMO_MIX = ["--two-step-demos", "100", "--grid-demos", "100"]
@@ -258,7 +258,7 @@ def main(argv=None):
     try:
         run_jobs(jobs, args.dry_run or args.report, args.workers, f"runs/{args.plan}/logs")
     except KeyboardInterrupt:  # the jobs save what they have (04_train.py checkpoints on Ctrl-C)
-        print(f"\ninterrupted: `python experiments.py {args.plan}` again resumes, skipping finished jobs",
+        print(f"\ninterrupted: `python tools/experiments.py {args.plan}` again resumes, skipping finished jobs",
               file=sys.stderr)
         return 130
     except subprocess.CalledProcessError as error:
