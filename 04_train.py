@@ -58,6 +58,7 @@ class Config:
     miss_fraction: float = 0.1  # share of demos whose first grasp misses on purpose and is retried (recoveries)
     word_dropout: float = -1.0  # share of samples whose colour and cell words become <unk>; -1 = the variant's recipe
     lambda_ground: float = -1.0  # grounding weight of Eq. 6; -1 = the variant's (0.1 for full)
+    film_skip_prompt: bool = False  # the instruction conditions the raw views only, not the prompt view
     steps: int = 4000  # optimiser steps (~7 min on 2 CPU cores for the full variant)
     batch: int = 32  # action samples per step (the released code: 32)
     key_batch: int = 8  # key-frame samples per step for the grounding loss (the released code: 8)
@@ -164,18 +165,19 @@ def build_dataset(cfg, files, variant, vocab=None):
 
 
 # --- Eq. (6): one optimisation step ----------------------------------------------------------------
-def training_step(model, policy, data, action_idx, key_idx, lambda_ground):
+def training_step(model, policy, data, action_idx, key_idx, lambda_ground, words=lambda ids: ids):
     """L = L1(action chunk) + lambda * CE(grounding JSON on key frames); returns the two terms.
+    `words` maps a batch's text ids to what the model reads (word dropout, or unchanged).
 
     The grounding batch runs through `policy` (the bare module) and its answer tokens never reach the
     action queries, so the CE term has no path to psi: Eq. 6's "only through omega" (tested)."""
-    actions, _ = model(data["images"][action_idx], data["text"][action_idx], data["proprio"][action_idx])
+    actions, _ = model(data["images"][action_idx], words(data["text"][action_idx]), data["proprio"][action_idx])
     target = policy.normalize_actions(data["chunks"][action_idx])  # (B, K, 4)
     action_loss = policy_lib.action_l1(actions, target)
     ground_loss = torch.zeros(())
     if lambda_ground > 0:
         answers = data["answers"][key_idx]  # (B_key, A)
-        _, logits = policy(data["images"][key_idx], data["text"][key_idx], data["proprio"][key_idx], answers)
+        _, logits = policy(data["images"][key_idx], words(data["text"][key_idx]), data["proprio"][key_idx], answers)
         ground_loss = policy_lib.grounding_ce(logits, answers, policy.tokenizer.pad_id)
     return action_loss, ground_loss
 
@@ -245,8 +247,9 @@ def setup_distributed():
 
 
 def make_policy(cfg, data):
-    policy = policy_lib.VPPolicy(policy_lib.Config(variant=cfg.variant, resolution=cfg.resolution, chunk=cfg.chunk),
-                                 data["vocab"])
+    policy_cfg = policy_lib.Config(variant=cfg.variant, resolution=cfg.resolution, chunk=cfg.chunk,
+                                   film_prompt=not cfg.film_skip_prompt)
+    policy = policy_lib.VPPolicy(policy_cfg, data["vocab"])
     flat = data["chunks"].reshape(-1, 4)
     policy.set_normalization(flat.mean(0), flat.std(0), data["proprio"].mean(0), data["proprio"].std(0))
     optimizer = torch.optim.AdamW([dict(params=policy.omega_parameters(), lr=cfg.lr_omega),
@@ -295,7 +298,8 @@ def main(cfg):
     data = build_dataset(cfg, files, variant)
     n_frames, n_key = len(data["key"]), int(data["key"].sum())
     key_pool = torch.arange(n_frames) if not variant["key_frames_only"] else torch.nonzero(data["key"])[:, 0]
-    dropped_ids = torch.tensor([data["vocab"].index[w] for w in DROPPED_WORDS if w in data["vocab"].index])
+    dropped_ids = data["vocab"].ids_of(DROPPED_WORDS)
+    words = lambda ids: data["vocab"].drop_words(ids, dropped_ids, word_dropout, generator) if word_dropout else ids
     policy, optimizer = make_policy(cfg, data)
     try:
         start_step, history, segments = resume(cfg, policy, optimizer)
@@ -325,9 +329,7 @@ def main(cfg):
             group["lr"] = base * learning_rate_factor(step, cfg)
         action_idx = torch.randint(n_frames, (cfg.batch,), generator=generator)
         key_idx = key_pool[torch.randint(len(key_pool), (cfg.key_batch,), generator=generator)]
-        text = policy_lib.Vocab.drop_words(data["text"], dropped_ids, word_dropout, generator) if word_dropout else data["text"]
-        batch = dict(data, text=text)
-        action_loss, ground_loss = training_step(model, policy, batch, action_idx, key_idx, lambda_ground)
+        action_loss, ground_loss = training_step(model, policy, data, action_idx, key_idx, lambda_ground, words)
         loss = action_loss + lambda_ground * ground_loss  # Eq. 6
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

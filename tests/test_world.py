@@ -189,3 +189,22 @@ def test_grid_task_scores_a_neighbouring_cell_with_half_credit(world, monkeypatc
         if done:
             break
     assert done and not success and reason == "wrong_cell" and credit == 0.5
+
+
+def test_a_new_world_prints_nothing_on_stdout(capfd):
+    """The CLIs print one JSON line; pybullet_utils' BulletClient would add "argv[0]=" on connecting."""
+    capfd.readouterr()
+    W.World()
+    assert capfd.readouterr().out == ""
+
+
+@pytest.mark.parametrize("task", ["one_step", "grid", "pick"])
+def test_an_idle_arm_times_out_with_a_reason_on_every_task(world, task):
+    """A timeout is classified (here: the gripper never closed) on every task, the grid's named cell included."""
+    world.reset(W.sample_scene("id", W.episode_rng(0, 0), task=task))
+    for _ in range(3):
+        world.step([0.0, 0.0, 0.0, 0.0])
+    assert W.episode_status(world)[0] is False and W.timeout_reason(world) == "timeout"
+    for _ in range(4):  # closing on air above the objects: a missed grasp
+        world.step([0.0, 0.0, 0.0, 1.0])
+    assert W.timeout_reason(world) == "missed_grasp"

@@ -22,8 +22,21 @@ SPLITS = ("id", "ood_color", "ood_position")
 # the words. egg_id asks for cells demos placed into, egg_ood for the held-out checkerboard half.
 CELL_FLAGS = {"id": ["--split", "id"], "ood_color": ["--split", "ood_color"], "ood_position": ["--split", "ood_position"],
               "two_step": ["--task", "two_step", "--split", "id"], "egg_id": ["--task", "grid", "--split", "id"],
-              "egg_ood": ["--task", "grid", "--split", "ood_cell"]}
-PAPER_CELLS = SPLITS + ("two_step", "egg_id", "egg_ood")
+              "egg_ood": ["--task", "grid", "--split", "ood_cell"],
+              # pick_*: the paper's coloured-egg protocol ("pick up the red cube"; 00_world's pick task)
+              "pick_id": ["--task", "pick", "--split", "id"], "pick_ood_color": ["--task", "pick", "--split", "ood_color"],
+              "pick_ood_position": ["--task", "pick", "--split", "ood_position"]}
+PICK_CELLS = ("pick_id", "pick_ood_color", "pick_ood_position")
+DEMO_CELLS = SPLITS + PICK_CELLS
+PAPER_CELLS = SPLITS + PICK_CELLS + ("two_step", "egg_id", "egg_ood")
+# make fair (issue 13): every training recipe for both arms of the headline comparison, the same data and
+# steps for all. A recipe is a set of 04_train.py flags; the arms share every recipe that applies to them
+# (no_prompt has no grounding loss and no prompt view, so the lambda and prompt-view recipes are full's).
+RECIPES = {"plain": ["--word-dropout", "0"], "wd30": ["--word-dropout", "0.3"],
+           "lambda0": ["--word-dropout", "0", "--lambda-ground", "0"],
+           "lambda1": ["--word-dropout", "0", "--lambda-ground", "1"],
+           "film_no_prompt_view": ["--word-dropout", "0", "--film-skip-prompt"]}
+FAIR_RECIPES = {"full": tuple(RECIPES), "no_prompt": ("plain", "wd30")}
 # make paper trains every variant on one mix of demos: the 200 one-step demos of make demo, plus 100
 # two-step and 100 grid-cell demos (00_world.py record --task ...), so the two-step and egg cells test
 # tasks the policies have seen. Frames are sampled uniformly, so the mix is by frames: 6700 one-step
@@ -42,9 +55,28 @@ LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (QwenOFT-style baseli
           "point": "w/ point", "direct_overlay": "w/ direct overlay", "no_decomposition": "w/o decomposition"}
 
 
+def fair_plan(episodes):
+    """make fair: each arm under each of its recipes, trained once (seed 0), on the demo cells."""
+    jobs = []
+    for variant, recipes in FAIR_RECIPES.items():
+        for recipe in recipes:
+            run = f"runs/fair/{variant}_{recipe}"
+            jobs.append(dict(kind="train", result=f"{run}/train_done.json",
+                             command=[PY, "04_train.py", "--variant", variant, "--out", run, "--resume", *RECIPES[recipe]]))
+            for split in DEMO_CELLS:
+                jobs.append(dict(kind="eval", result=f"runs/fair/eval/{variant}_{recipe}_{split}.json",
+                                 needs=f"{run}/train_done.json",
+                                 key=dict(variant=variant, train_seed=0, recipe=recipe, cell=split),
+                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt", *CELL_FLAGS[split],
+                                          "--episodes", str(episodes), "--seed", "0"]))
+    return "results", jobs
+
+
 def plan(name, episodes, seeds):
     """The jobs of a plan: dicts of kind, result path, command (and for an evaluation: the training
     result it needs). Training comes before the evaluations that need it."""
+    if name == "fair":
+        return fair_plan(episodes)
     root = "runs/demo" if name == "demo" else "results"
     variants = ("full", "no_prompt") if name == "demo" else PAPER_VARIANTS
     jobs = []
@@ -55,7 +87,7 @@ def plan(name, episodes, seeds):
             jobs.append(dict(kind="train", result=f"{run}/train_done.json",
                              command=[PY, "04_train.py", "--variant", variant, "--out", run, "--seed", str(seed),
                                       "--resume", *(PAPER_DEMO_MIX if name == "paper" else [])]))
-            cells = SPLITS
+            cells = DEMO_CELLS
             if name == "paper":  # the extra seeds only give the spread of the cheap cells (time)
                 cells += ("two_step",) if seed == seeds[0] else ()
                 cells += ("egg_id", "egg_ood") if variant in ("full", "no_prompt") else ()
@@ -217,6 +249,79 @@ def results_markdown(records, title, splits, train_stats=None):
     return "\n".join(lines) + "\n"
 
 
+REASONS = ("wrong_object", "wrong_container", "wrong_cell", "missed_grasp", "dropped", "dropped_off_table",
+           "timeout", "arm_stuck", "grounding_failed")
+
+
+def failures_text(record):
+    """'wrong_object 12, missed_grasp 3': the failure reasons of one cell, most frequent first."""
+    failures = sorted(record.get("failures", {}).items(), key=lambda kv: (-kv[1], kv[0]))
+    return ", ".join(f"{reason} {count}" for reason, count in failures) or "none"
+
+
+def failure_table(rows, cells):
+    """rows: [(label, {cell: record})] -> a markdown table of failure reasons per cell."""
+    lines = ["| method | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells)]
+    for label, by_cell in rows:
+        lines.append(f"| {label} | " + " | ".join(failures_text(by_cell[c]) if c in by_cell else "-" for c in cells) + " |")
+    return lines
+
+
+def load_fair(folder="runs/fair/eval"):
+    """{(variant, recipe, cell): record} of make fair's evaluations."""
+    records = {}
+    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
+        if name.endswith(".json"):
+            with open(os.path.join(folder, name)) as f:
+                r = json.load(f)
+            records[(r["variant"], r["recipe"], r["cell"])] = r
+    return records
+
+
+def headline_recipes(records):
+    """Each arm's recipe with the best in-distribution score (mean of id and pick_id), chosen on id
+    cells only; the out-of-distribution cells never enter the choice."""
+    best = {}
+    for variant, recipes in FAIR_RECIPES.items():
+        scored = [(sum(records[(variant, r, c)]["success_rate"] for c in ("id", "pick_id")) / 2, -i, r)
+                  for i, r in enumerate(recipes) if all((variant, r, c) in records for c in ("id", "pick_id"))]
+        if scored:
+            best[variant] = max(scored)[2]
+    return best
+
+
+def fair_markdown(records):
+    rate = lambda r: f"{100 * r['success_rate']:.0f}"
+    lines = ["# vp-vla-mini: a fair fight (issue 13)", "",
+             "Both arms have the same architecture (instruction-conditioned encoder), the same demos (200 one-step + "
+             "200 pick), the same 4000 steps and learning rates; they differ only in what the method gives them "
+             "(the baseline sees no prompt image and has no grounding loss). 50 seeded episodes per cell (seed 0).", "",
+             "## Every arm under every recipe (success rate in %)", "",
+             "| arm | recipe | " + " | ".join(DEMO_CELLS) + " |", "|---|---|" + "---|" * len(DEMO_CELLS)]
+    for variant, recipes in FAIR_RECIPES.items():
+        for recipe in recipes:
+            cells = [rate(records[(variant, recipe, c)]) if (variant, recipe, c) in records else "-" for c in DEMO_CELLS]
+            lines.append(f"| {variant} | {recipe} (`{' '.join(RECIPES[recipe])}`) | " + " | ".join(cells) + " |")
+    best = headline_recipes(records)
+    if best:
+        lines += ["", "## Headline: each arm at its best recipe in distribution", "",
+                  "The recipe of each arm is the one with the highest mean of `id` and `pick_id`; the "
+                  "out-of-distribution cells were never used to choose it.", "",
+                  "| arm (recipe) | " + " | ".join(DEMO_CELLS) + " |", "|---|" + "---|" * len(DEMO_CELLS)]
+        for variant, recipe in best.items():
+            cells = []
+            for c in DEMO_CELLS:
+                r = records.get((variant, recipe, c))
+                cells.append("-" if r is None else f"{rate(r)} [{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]")
+            lines.append(f"| {LABELS[variant]} ({recipe}) | " + " | ".join(cells) + " |")
+        lines += [f"| *paper, real-robot egg task: {LABELS[v]}* | - | - | - | " + " | ".join(f"*{x}*" for x in PAPER_EGG[v]) + " |"
+                  for v in ("full", "no_prompt")]
+        lines += ["", "## Why they fail (headline recipes)", ""]
+        lines += failure_table([(f"{LABELS[v]} ({r})", {c: records[(v, r, c)] for c in DEMO_CELLS if (v, r, c) in records})
+                                for v, r in best.items()], DEMO_CELLS)
+    return "\n".join(lines) + "\n"
+
+
 def write_chart(records, splits, path):
     """Grouped bars: one group per cell, one bar per method (training seed = the lowest), 95% intervals."""
     import matplotlib
@@ -243,7 +348,7 @@ def write_chart(records, splits, path):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("plan", choices=["demo", "paper"])
+    parser.add_argument("plan", choices=["demo", "paper", "fair"])
     parser.add_argument("--dry-run", action="store_true", help="list the commands, run nothing")
     parser.add_argument("--report", action="store_true", help="run nothing; write RESULTS.md from finished runs")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell")
@@ -267,8 +372,14 @@ def main(argv=None):
         return 1
     if args.dry_run:
         return 0
+    if args.plan == "fair":
+        os.makedirs(root, exist_ok=True)
+        with open(os.path.join(root, "FAIR.md"), "w") as f:
+            f.write(fair_markdown(load_fair()))
+        print(f"wrote {root}/FAIR.md ({(time.time() - start) / 60:.1f} min)")
+        return 0
     records = load_records(f"runs/{args.plan}/eval")
-    splits = PAPER_CELLS if args.plan == "paper" else SPLITS
+    splits = PAPER_CELLS if args.plan == "paper" else DEMO_CELLS
     train_stats = {}
     for variant in PAPER_VARIANTS:
         path = f"runs/{args.plan}/{variant}_s{seeds[0]}/train_stats.json"
