@@ -385,7 +385,7 @@ def episode_rng(seed, episode):
 # --- Success and failure -----------------------------------------------------------------------
 # episode_status asks the failures every task shares first, then the task's own rule; each answers (done, success,
 # reason, credit). Failure reasons, as RESULTS.md's breakdown names them: wrong_object (another object was lifted),
-# wrong_container (put in the other tray), wrong_cell, dropped_off_table, arm_stuck; at a timeout, timeout_reason
+# wrong_container (put in the other tray), wrong_cell, wrong_region, dropped_off_table, arm_stuck; at a timeout, timeout_reason
 # says whether the grasp missed, the object was dropped, or the arm never got there.
 SUCCESS, NOT_DONE = (True, True, "success", 1.0), (False, False, "", 0.0)
 
@@ -420,10 +420,13 @@ def tray_status(world):
     return SUCCESS if all(placed(world, *pair) for pair in world.scene["pairs"]) else NOT_DONE
 
 def region_status(world):
-    """--user-box: the target resting, released, inside the user's region of the table (metres)."""
+    """--user-box: once lifted, the target rests released inside the user's region of the table
+    (metres); resting anywhere else is wrong_region."""
     (x1, y1, x2, y2), target = world.scene["user_region"], world.scene["target_object"]
+    if target not in world.lifted or not placed(world, target, None):
+        return NOT_DONE
     x, y, _ = world.body_pos(target)
-    return SUCCESS if placed(world, target, None) and x1 <= x <= x2 and y1 <= y <= y2 else NOT_DONE
+    return SUCCESS if x1 <= x <= x2 and y1 <= y <= y2 else (True, False, "wrong_region", 0.0)
 
 def cell_status(world):
     """grid: once lifted, the target rests released on the table; scored with partial credit."""

@@ -1,21 +1,13 @@
 """Stage 1: the System 2 planner of VP-VLA (paper Sec. 3.2, Eq. 2-3, appendix "System 2 Planner Prompt Details").
 
-The planner turns one instruction into an ordered list of atomic subtasks and then, while the
-robot runs, decides when the current subtask is finished and which object / location the next
-one is about. It is *event driven* (Eq. 2): it is invoked at t = 0 and whenever the gripper state
-changes, never on the other control steps, so it costs almost nothing inside a 10 Hz loop.
+The planner turns one instruction into an ordered list of atomic subtasks and then, while the robot
+runs, decides when the current subtask is finished and which object / location the next one is about.
+It is *event driven* (Eq. 2): invoked at t = 0 and whenever the gripper state (with the finger opening:
+closed on nothing is not holding) changes, so it costs almost nothing inside a 10 Hz loop.
 
-    t:        0 . . . . g . . . . . . . r . .        g = gripper closes, r = gripper opens
-    planner:  K         K               K            K = planner invoked (VLM call)
-    subtask:  0 pick    1 place ------- done
-
-Pieces, in the order of Sec. 3.2 and its appendix:
-    decompose()            rule-based split of the instruction (the paper's data preparation)
-    EventDetector          Eq. 2: phi = gripper state (default) or end-effector height rise
-    decomposition_prompt() / completion_prompt()   the two prompt tables of the appendix
-    StubVLM, OpenAIVLM     Eq. 3's VLM as vlm(prompt, images) -> str; the stub answers offline
-    first_json_object()    robust parsing of what a VLM writes back
-    Planner                Eq. 2 decides when, Eq. 3 decides what; one .step() per control step
+    t:        0 . . m . . o . . . g . . . . . r . .   m = closes on air, o = reopens, g = closes on
+    planner:  K     K     K       K           K       the cube, r = opens; K = planner invoked
+    subtask:  0 pick (continue) - 1 place --- done    (a drop while carrying goes back to 0 pick)
 
 Run:  python 01_planner.py "put the red cube in the blue tray, then put the yellow cube in the green tray"
       python 01_planner.py --vlm openai --base-url http://127.0.0.1:8000/v1 --model Qwen/Qwen3-VL-4B-Instruct
@@ -23,6 +15,8 @@ Run:  python 01_planner.py "put the red cube in the blue tray, then put the yell
 """
 import argparse
 import base64
+import contextlib
+import http.client
 import json
 import os
 import re
@@ -40,12 +34,10 @@ import numpy as np
 @dataclass
 class Config:
     instruction: str = "pick up the red cube and place it in the blue tray"  # positional on the CLI
-    vlm: str = field(default="stub", metadata={"choices": ("stub", "openai")})
-    # "stub" answers offline and deterministically; "openai" talks to any /v1/chat/completions server
+    vlm: str = field(default="stub", metadata={"choices": ("stub", "openai")})  # stub: offline; openai: a server
     base_url: str = "http://127.0.0.1:8000/v1"  # e.g. vLLM or Ollama serving Qwen3-VL
     model: str = "Qwen/Qwen3-VL-4B-Instruct"  # the paper's System 2 VLM (Sec. 4.1)
-    event: str = field(default="gripper", metadata={"choices": ("gripper", "z_rise")})
-    # phi in Eq. 2: gripper state (tabletop pick-and-place) or end-effector rise (tool use, appendix)
+    event: str = field(default="gripper", metadata={"choices": ("gripper", "z_rise")})  # phi: gripper | tool-use rise
     debounce: int = 2  # steps a new state must hold: 2 = 0.1 s late at 10 Hz, and one-step flicker is ignored
     retries: int = 2  # extra attempts after an invalid answer / failed request, then the rule-based answer
     timeout_s: float = 30.0  # per HTTP request; the paper measured 0.78 s per VLM call
@@ -93,8 +85,7 @@ def _preposition(prep, location):
 def decompose(instruction: str) -> list[str]:
     """Split an instruction into atomic subtasks; a place subtask names its object, never "it"."""
     subtasks, held, last_object = [], None, None
-    clauses = [c for c in SPLIT_RE.split(_clean(instruction)) if c]
-    for clause in clauses:
+    for clause in [c for c in SPLIT_RE.split(_clean(instruction)) if c]:
         if m := PLACE_RE.match(clause):
             obj = _noun(re.sub(r"\s+(?:down|up|back)$", "", m["obj"] or "it"))
             if obj in PRONOUNS:
@@ -119,8 +110,7 @@ def decompose(instruction: str) -> list[str]:
 
 
 def subtask_targets(subtask: str) -> tuple[str, str | None, str | None]:
-    """(kind, target_object, target_location) of one subtask, by the paper's output rules:
-    PICK names only the object, PLACE the object and the location, OTHER actions only the object."""
+    """(kind, target_object, target_location) by the paper's rules: PICK and OTHER name the object only."""
     s = _clean(subtask)
     if m := PLACE_RE.match(s):
         return "place", _noun(m["obj"]) or _noun(m["loc"]), _noun(m["loc"])
@@ -132,17 +122,14 @@ def subtask_targets(subtask: str) -> tuple[str, str | None, str | None]:
     return "other", obj, None
 
 
+
 # --- Eq. 2: the event detector --------------------------------------------------------------
 class EventDetector:
-    """E_t = 1(|phi(S_t) - phi(S_{t-1})| > eps), debounced.
-
-    gripper: phi = measured gripper state (0/1). A new value must differ from the accepted one by
-             more than eps for `debounce` consecutive steps; it then becomes the accepted state and
-             E_t = 1 once. A flicker shorter than `debounce` steps never fires.
-    z_rise:  phi = end-effector height. Fires once when z has stayed more than eps (metres) above
-             its lowest point for `debounce` steps; re-arms only after z falls eps below its peak,
-             so one long lift fires once.
-    """
+    """E_t = 1(|phi(S_t) - phi(S_{t-1})| > eps), debounced; each mode keeps its own state.
+    gripper: phi = gripper_phi(). A value more than eps from the accepted state for `debounce` steps in
+             a row becomes the accepted state, and E_t = 1 once: a shorter flicker never fires.
+    z_rise:  phi = end-effector height. Fires once z has stayed eps (metres) above its lowest point
+             for `debounce` steps; then follows the peak, re-arming when z falls eps below it."""
 
     def __init__(self, mode="gripper", eps=None, debounce=2):
         if mode not in ("gripper", "z_rise"):
@@ -152,25 +139,43 @@ class EventDetector:
         self.reset()
 
     def reset(self):
-        self.reference, self.count, self.armed = None, 0, True
+        self.accepted_state, self.pending_steps = None, 0  # gripper: the state E_t last fired for
+        self.lowest_z, self.peak_z, self.rising_steps = None, None, 0  # z_rise: peak_z is None while armed
 
-    def update(self, gripper_closed: float, ee_z: float) -> bool:
-        phi = float(gripper_closed if self.mode == "gripper" else ee_z)
-        if self.reference is None:  # t = 0: nothing to compare with
-            self.reference = phi
+    def update(self, gripper_state: float, ee_z: float) -> bool:
+        return self._gripper(float(gripper_state)) if self.mode == "gripper" else self._z_rise(float(ee_z))
+
+    def _gripper(self, phi):
+        if self.accepted_state is None:  # t = 0: nothing to compare with
+            self.accepted_state = phi
+        self.pending_steps = self.pending_steps + 1 if abs(phi - self.accepted_state) > self.eps else 0
+        if fired := self.pending_steps >= self.debounce:
+            self.accepted_state, self.pending_steps = phi, 0
+        return fired
+
+    def _z_rise(self, z):
+        if self.peak_z is not None:  # after a fire: follow the peak until the arm comes down again
+            self.peak_z = max(self.peak_z, z)
+            if self.peak_z - z > self.eps:
+                self.lowest_z, self.peak_z = z, None  # re-armed from here
             return False
-        if self.mode == "gripper" or self.armed:
-            if self.mode == "z_rise":
-                self.reference = min(self.reference, phi)
-            self.count = self.count + 1 if abs(phi - self.reference) > self.eps else 0
-            if self.count >= self.debounce:
-                self.reference, self.count, self.armed = phi, 0, self.mode == "gripper"
-                return True
-        else:  # z_rise after a fire: follow the peak until the arm comes down again
-            self.reference = max(self.reference, phi)
-            if self.reference - phi > self.eps:
-                self.reference, self.armed = phi, True
-        return False
+        self.lowest_z = z if self.lowest_z is None else min(self.lowest_z, z)  # t = 0 starts the low
+        self.rising_steps = self.rising_steps + 1 if z - self.lowest_z > self.eps else 0
+        if fired := self.rising_steps >= self.debounce:
+            self.peak_z, self.rising_steps = z, 0
+        return fired
+
+
+EMPTY_BELOW_M = 0.01  # closed fingers nearer than 1 cm hold nothing (a 4.5 cm cube: ~0.045 m, air: ~0.000 m)
+OPEN, HOLDING, EMPTY = 0.0, 1.0, 2.0  # the values of phi: any two differ by more than eps = 0.5
+
+
+def gripper_phi(gripper_closed, finger_width_m=None) -> float:
+    """phi of Eq. 2 in gripper mode. Without a finger width, the paper's open / closed; with one, an object
+    slipping out of the closed hand changes phi too (a VLM sees it as an empty closed gripper)."""
+    if float(gripper_closed) <= 0.5:
+        return OPEN
+    return EMPTY if finger_width_m is not None and finger_width_m < EMPTY_BELOW_M else HOLDING
 
 
 # --- Appendix, Table "task decomposition": the first prompt -----------------------------------
@@ -193,8 +198,8 @@ Output format (one JSON object, nothing else):
 
 
 # --- Appendix, Table "subtask completion detection": the prompt at every event -----------------
-# Our robot has one gripper: it is LEFT, and RIGHT is marked absent (the paper's template has two
-# lines because it also serves bimanual robots).
+# Our robot has one gripper: it is LEFT, and RIGHT is marked absent (the paper's template also serves
+# bimanual robots). We add the finger opening the robot measures.
 COMPLETION_PROMPT = """Task: {task}
 Current subtask: {current}
 Next subtask: {next_subtask}
@@ -205,13 +210,14 @@ Images:
 Compare Image A with Image B to judge whether the current subtask is finished.
 
 Gripper state:
-LEFT_GRIPPER = {state}
+LEFT_GRIPPER = {state}{opening}
 RIGHT_GRIPPER = absent (single-arm robot)
 {notices}
 Decision:
 - "continue" if "{current}" is still under way;
 - "proceed" if it is finished and the robot should move on to the next subtask.
-Proceed only when the images and the gripper state both say the subtask is finished.
+Proceed only when the images and the gripper state both say the subtask is finished. A closed gripper
+that is empty in the images (LEFT_FINGER_OPENING under {empty_m:.3f} m, if given) has picked up nothing.
 
 Answer rules:
 - target_object: the noun phrase of the object, with its colour (e.g. "red cube", "drawer").
@@ -225,9 +231,9 @@ Output format (one JSON object, nothing else):
 {{"reasoning": "...", "decision": "continue" or "proceed", "target_object": "...", "target_location": "..." or null}}"""
 
 
-def completion_prompt(task, current, next_subtask, gripper_closed, change=None, rise_m=None) -> str:
-    """change = (previous, current) gripper words if the state changed since the last call;
-    rise_m = how far the end effector rose (the z_rise event of the tool-use appendix)."""
+def completion_prompt(task, current, next_subtask, gripper_closed, change=None, rise_m=None, finger_width_m=None) -> str:
+    """change = (previous, current) gripper words if the state changed since the last call ("closed -> closed":
+    a held object left the closed hand); rise_m = the end effector's rise (the tool-use appendix's z_rise)."""
     notices = ""
     if change is not None:
         notices += (f"\nGRIPPER STATE CHANGE DETECTED:\nLEFT_GRIPPER: {change[0]} -> {change[1]}\n"
@@ -235,28 +241,32 @@ def completion_prompt(task, current, next_subtask, gripper_closed, change=None, 
                     "weigh it together with the images before you decide.\n")
     if rise_m is not None:
         notices += f"\nEND EFFECTOR RISE DETECTED: the gripper rose {rise_m:.3f} m since the last check.\n"
-    return COMPLETION_PROMPT.format(task=" ".join(task.split()), current=current, notices=notices,
+    opening = "" if finger_width_m is None else f"\nLEFT_FINGER_OPENING = {finger_width_m:.3f} m"
+    return COMPLETION_PROMPT.format(task=" ".join(task.split()), current=current, notices=notices, opening=opening,
                                     next_subtask=next_subtask or "None (this is the last subtask)",
-                                    state="closed" if gripper_closed else "open")
+                                    state="closed" if gripper_closed else "open", empty_m=EMPTY_BELOW_M)
 
 
-def rule_based_answer(current, next_subtask, change=None, rose=False) -> dict:
-    """What a good VLM concludes from the gripper alone: a pick ends when the gripper closes,
-    a place (or other action) ends when it opens; in the z_rise variant a rise ends a phase."""
+def rule_based_answer(current, next_subtask, change=None, rose=False, finger_width_m=None) -> dict:
+    """What a good VLM concludes from the gripper alone: a pick ends when the gripper closes on something
+    (not on air), a place (or other action) ends when it opens; in the z_rise variant a rise ends a phase."""
     kind = subtask_targets(current)[0]
     if change is not None:
-        finished = change == (("open", "closed") if kind == "pick" else ("closed", "open"))
-        why = f"gripper {change[0]} -> {change[1]} {'ends' if finished else 'does not end'} '{current}'"
+        empty = change[1] == "closed" and gripper_phi(1, finger_width_m) == EMPTY
+        finished = change == (("open", "closed") if kind == "pick" else ("closed", "open")) and not empty
+        why = f"gripper {change[0]} -> {change[1]}" + (f" on nothing ({finger_width_m:.3f} m)" if empty else "")
+        why += f" {'ends' if finished else 'does not end'} '{current}'"
     else:
         finished, why = rose, ("the arm rose after" if rose else "no state change yet in") + f" '{current}'"
     _, obj, loc = subtask_targets(next_subtask if finished and next_subtask else current)
-    return {"reasoning": why, "decision": "proceed" if finished else "continue",
-            "target_object": obj, "target_location": loc}
+    return {"reasoning": why, "decision": "proceed" if finished else "continue", "target_object": obj,
+            "target_location": loc}
 
 
 # --- Eq. 3: the VLM, as vlm(prompt, images) -> str ------------------------------------------
 class StubVLM:
-    """Offline VLM: reads the prompt text (nothing else) and answers in the paper's JSON formats."""
+    """Offline VLM: reads the prompt text (nothing else) and answers in the paper's JSON formats. It
+    judges a grasp by LEFT_FINGER_OPENING, what a real VLM sees as a full or empty closed gripper."""
 
     def __call__(self, prompt: str, images: list) -> str:
         if m := re.search(r"^Task description: (.*)$", prompt, re.M):  # decomposition prompt
@@ -267,14 +277,23 @@ class StubVLM:
         field_of = lambda label: re.search(rf"^{label}: (.*)$", prompt, re.M)[1]
         nxt = field_of("Next subtask")
         change = re.search(r"^LEFT_GRIPPER: (\w+) -> (\w+)$", prompt, re.M)
+        opening = re.search(r"^LEFT_FINGER_OPENING = ([0-9.]+) m$", prompt, re.M)
         return json.dumps(rule_based_answer(field_of("Current subtask"), None if nxt.startswith("None (") else nxt,
-                                            change.groups() if change else None,
-                                            "END EFFECTOR RISE DETECTED" in prompt))
+                                            change.groups() if change else None, "END EFFECTOR RISE DETECTED" in prompt,
+                                            float(opening[1]) if opening else None))
+
+
+class VLMError(RuntimeError):
+    """A VLM call that failed: the server is down, timed out, or answered something unusable."""
+
+
+# What a VLM call can really raise: the planner falls back on these, a bug of ours (TypeError...) surfaces.
+VLM_CALL_ERRORS = (VLMError, urllib.error.URLError, TimeoutError, ConnectionError, http.client.HTTPException, ValueError)
 
 
 class OpenAIVLM:
-    """Client for any OpenAI-compatible /v1/chat/completions server, standard library only.
-    Images go as base64 PNG image_url parts; 5xx, 429 and network errors are retried."""
+    """Any OpenAI-compatible /v1/chat/completions server, standard library only; images go as base64 PNG
+    image_url parts; 5xx, 429 and network errors are retried."""
 
     def __init__(self, base_url="http://127.0.0.1:8000/v1", model="Qwen/Qwen3-VL-4B-Instruct",
                  timeout_s=30.0, retries=2, backoff_s=0.5, api_key_env=("VP_VLA_API_KEY", "OPENAI_API_KEY")):
@@ -286,6 +305,8 @@ class OpenAIVLM:
     @staticmethod
     def png_data_url(rgb: np.ndarray) -> str:
         ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))  # cv2 wants BGR
+        if not ok:  # our image, not the server: a bug to see, never an empty picture sent to the VLM
+            raise RuntimeError(f"cv2.imencode could not encode a {np.shape(rgb)} {np.asarray(rgb).dtype} image as PNG")
         return "data:image/png;base64," + base64.b64encode(png.tobytes()).decode("ascii")
 
     def __call__(self, prompt: str, images: list) -> str:
@@ -297,8 +318,7 @@ class OpenAIVLM:
             {"Authorization": f"Bearer {self.api_key}"} if self.api_key else {})  # local servers need no key
         error = None
         for attempt in range(self.retries + 1):
-            if attempt:
-                time.sleep(self.backoff_s * attempt)
+            time.sleep(self.backoff_s * attempt)  # 0 s before the first attempt
             try:
                 request = urllib.request.Request(self.url, data=body, headers=headers, method="POST")
                 with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
@@ -310,9 +330,9 @@ class OpenAIVLM:
                 error = f"HTTP {e.code} from {self.url}"
                 if e.code < 500 and e.code != 429:
                     break  # a wrong model name or key will not fix itself
-            except (urllib.error.URLError, TimeoutError, OSError, ValueError, KeyError, IndexError) as e:
+            except (*VLM_CALL_ERRORS, KeyError, IndexError) as e:  # KeyError, IndexError: the reply's shape
                 error = f"{type(e).__name__}: {e} ({self.url})"
-        raise RuntimeError(f"VLM request failed after {attempt + 1} attempt(s): {error}")
+        raise VLMError(f"VLM request failed after {attempt + 1} attempt(s): {error}")
 
 
 # --- Parsing what a VLM writes back ---------------------------------------------------------
@@ -321,12 +341,9 @@ def first_json_object(text: str) -> dict | None:
     text = re.sub(r"<think>.*?</think>", "", text or "", flags=re.S)
     decoder = json.JSONDecoder()
     for start in (i for i, ch in enumerate(text) if ch == "{"):
-        try:
-            value = decoder.raw_decode(text, start)[0]
-        except ValueError:
-            continue
-        if isinstance(value, dict):
-            return value
+        with contextlib.suppress(ValueError):  # not JSON from this brace on: try the next one
+            if isinstance(value := decoder.raw_decode(text, start)[0], dict):
+                return value
     return None
 
 
@@ -365,12 +382,10 @@ class PlannerOutput:
 
 
 class Planner:
-    """Call .step() once per control step; the VLM runs only at t = 0 and on events.
-
-    .calls counts planner invocations (VLM retries not included); .log keeps one dict per call.
-    An invalid answer is retried `retries` times, a VLM error falls back at once (the HTTP client
-    already retried); the fallback is rule_based_answer() with a warning. .step() never raises.
-    """
+    """Call .step() once per control step; the VLM runs only at t = 0 and on events (after the last subtask
+    only when the hand loses what it held: a finished pick may be undone). .calls counts invocations, .log
+    keeps one dict per call, .fallbacks the answers (the decomposition's too) the VLM failed to give: an
+    invalid answer is retried `retries` times, a failed call (VLM_CALL_ERRORS) falls back at once."""
 
     def __init__(self, instruction, vlm=None, event="gripper", debounce=2, retries=2):
         self.instruction, self.vlm, self.retries = instruction, vlm or StubVLM(), retries
@@ -385,8 +400,12 @@ class Planner:
     def reset(self):
         self.detector.reset()
         self.index, self.t, self.calls, self.log = 0, 0, 0, []
-        self.current, self.image_a, self.last_gripper, self.z_low = None, None, None, np.inf
+        self.current, self.image_a, self.last_phi, self.z_low = None, None, None, np.inf
         self.last_event = False  # E_t of the latest step (shown by the demo trace)
+
+    @property
+    def fallbacks(self) -> int:
+        return (self.decomposition_source == "rule") + sum(entry["source"] == "rule" for entry in self.log)
 
     def _ask(self, prompt, images, parse):
         """(parsed answer, None) or (None, what went wrong) after at most 1 + retries attempts."""
@@ -394,38 +413,43 @@ class Planner:
         for _ in range(self.retries + 1):
             try:
                 text = self.vlm(prompt, images)
-            except Exception as e:  # a rollout must survive a dead server
+            except VLM_CALL_ERRORS as e:  # a rollout must survive a dead server (not a bug of ours)
                 return None, f"VLM error: {e}"
             if (parsed := parse(text)) is not None:
                 return parsed, None
             problem = f"{self.retries + 1} invalid answers, the last {str(text)[:60]!r}"
         return None, problem
 
-    def step(self, frame: np.ndarray, gripper_closed: float, ee_z: float) -> PlannerOutput | None:
-        event = self.last_event = self.detector.update(gripper_closed, ee_z)
+    def step(self, frame: np.ndarray, gripper_closed: float, ee_z: float,
+             finger_width_m: float | None = None) -> PlannerOutput | None:
+        """finger_width_m: the measured finger opening (None: unknown, a closed gripper holds)."""
+        phi = gripper_phi(gripper_closed, finger_width_m)
+        event = self.last_event = self.detector.update(phi, ee_z)
         self.t, self.z_low = self.t + 1, min(self.z_low, float(ee_z))
-        if (self.t > 1 and not event) or (self.current is not None and self.current.done):
+        lost_hold = event and self.last_phi == HOLDING and phi != HOLDING  # dropped, or let go
+        if (self.t > 1 and not event) or (self.current is not None and self.current.done and not lost_hold):
             return None  # the cheap path: no event, keep the previous output
-        closed = float(gripper_closed) > 0.5
-        if self.image_a is None:
-            self.image_a = np.array(frame, copy=True)
-        change = None if self.last_gripper in (None, closed) else \
-            tuple("closed" if c else "open" for c in (self.last_gripper, closed))
+        here = [subtask_targets(s)[0] for s in self.subtasks[max(self.index - 1, 0):self.index + 1]]
+        if lost_hold and phi == EMPTY and here == ["pick", "place"]:
+            self.index -= 1  # the object left the closed hand while placing: ask again if its pick is done
+        self.image_a = np.array(frame, copy=True) if self.image_a is None else self.image_a  # t = 0: Image A
+        word = lambda value: "open" if value == OPEN else "closed"
+        change = None if self.last_phi in (None, phi) else (word(self.last_phi), word(phi))
         rise_m = float(ee_z) - self.z_low if event and self.detector.mode == "z_rise" else None
         current = self.subtasks[self.index]
         nxt = self.subtasks[self.index + 1] if self.index + 1 < len(self.subtasks) else None
-        prompt = completion_prompt(self.instruction, current, nxt, closed, change, rise_m)
+        prompt = completion_prompt(self.instruction, current, nxt, phi != OPEN, change, rise_m, finger_width_m)
         kinds = {"continue": subtask_targets(current)[0], "proceed": subtask_targets(nxt or current)[0]}
         answer, problem = self._ask(prompt, [self.image_a, frame], lambda text: parse_completion(text, kinds))
         source = "vlm" if answer else "rule"
-        if answer is None:
+        if source == "rule":
             warnings.warn(f"planner: {problem} at step {self.t - 1}; using the rule-based answer")
-            answer = rule_based_answer(current, nxt, change, rise_m is not None)
+            answer = rule_based_answer(current, nxt, change, rise_m is not None, finger_width_m)
         advanced = answer["decision"] == "proceed"
         done = advanced and nxt is None
         if advanced and not done:
             self.index, self.image_a = self.index + 1, np.array(frame, copy=True)  # new Image A
-        self.calls, self.last_gripper, self.z_low = self.calls + 1, closed, float(ee_z)
+        self.calls, self.last_phi, self.z_low = self.calls + 1, phi, float(ee_z)
         self.log.append({"t": self.t - 1, "source": source, **answer})
         self.current = PlannerOutput(self.index, self.subtasks[self.index], answer["target_object"],
                                      answer["target_location"], advanced, done)
@@ -434,8 +458,8 @@ class Planner:
 
 # --- Demo: a simulated gripper trace (no simulator needed) ------------------------------------
 def simulated_trace(subtasks):
-    """(gripper_closed, ee_z) per step: descend, toggle the gripper at the bottom, lift.
-    The first place phase starts with a one-step gripper flicker to show the debounce."""
+    """(gripper_closed, ee_z, note) per step: descend, toggle the gripper at the bottom, lift; the first
+    place phase starts with a one-step gripper flicker to show the debounce."""
     rows, grip, flickered = [(0.0, 0.20, "")], 0.0, False
     for s in subtasks:
         kind = subtask_targets(s)[0]
@@ -475,11 +499,10 @@ def main(cfg: Config) -> int:
     print("   t  gripper  z_m   E  planner")
     for t, (grip, z, note) in enumerate(simulated_trace(planner.subtasks)):
         out = planner.step(frame, grip, z)
-        what = "-" if out is None else (f"{planner.log[-1]['decision']:8s} -> "
-                                        + ("DONE" if out.done else f"[{out.subtask_index}] {out.subtask}")
-                                        + f"  (object={out.target_object}, location={out.target_location})")
-        event = "-" if t == 0 else "1" if planner.last_event else "."
-        note = f"  <- {note}" if note else ""
+        what = "-" if out is None else (f"{planner.log[-1]['decision']:8s} -> " + ("DONE" if out.done else
+                                        f"[{out.subtask_index}] {out.subtask}") + f"  (object={out.target_object}, "
+                                        f"location={out.target_location})")
+        event, note = "-" if t == 0 else "1" if planner.last_event else ".", f"  <- {note}" if note else ""
         print(f"  {t:2d}  {'closed' if grip else 'open':7s}  {z:.2f}  {event}  {what}{note}")
     print(f"planner invoked {planner.calls} times in {t + 1} steps; done={planner.current.done}")
     if cfg.bench > 0:

@@ -47,92 +47,6 @@ N_BINS = 1000  # Qwen3-VL's grid: coordinates are predicted as integers 0..999
 IMAGE_SIZE = 224  # the third-person camera; all stored geometry is in these pixels
 
 
-# --- Sec. 3.3: coordinates binned the Qwen3-VL way ----------------------------------------
-def to_bin(v, size=IMAGE_SIZE):
-    """Pixel coordinate(s) in [0, size) -> bin index 0..999 (values outside are clipped)."""
-    b = np.clip(np.floor(np.asarray(v, dtype=np.float64) / size * N_BINS), 0, N_BINS - 1).astype(int)
-    return int(b) if b.ndim == 0 else b
-
-
-def from_bin(b, size=IMAGE_SIZE):
-    """Bin index -> the pixel coordinate of the bin's centre (so the round trip errs <= size/2000)."""
-    v = (np.asarray(b, dtype=np.float64) + 0.5) * size / N_BINS
-    return float(v) if v.ndim == 0 else v
-
-
-def _json_from_bins(point_bins=None, box_bins=None):
-    """The exact string the released code emits; json.dumps gives its ", " and ": " spacing."""
-    entries = []
-    if point_bins is not None:
-        entries.append({"point_2d": [int(b) for b in point_bins], "label": "target_object"})
-    if box_bins is not None:
-        entries.append({"bbox_2d": [int(b) for b in box_bins], "label": "target_location"})
-    return json.dumps(entries)
-
-
-def grounding_json(crosshair_xy=None, box=None, size=IMAGE_SIZE):
-    """Prompt geometry in pixels -> the paper's JSON grounding target with binned integers."""
-    return _json_from_bins(None if crosshair_xy is None else to_bin(crosshair_xy, size),
-                           None if box is None else to_bin(box, size))
-
-
-def parse_grounding_json(json_str, size=IMAGE_SIZE):
-    """The inverse, for reading a policy's answer: -> (crosshair_xy | None, box | None) in pixels."""
-    crosshair_xy = box = None
-    for entry in json.loads(json_str):
-        if "point_2d" in entry:
-            crosshair_xy = tuple(from_bin(entry["point_2d"], size).tolist())
-        if "bbox_2d" in entry:
-            box = tuple(from_bin(entry["bbox_2d"], size).tolist())
-    return crosshair_xy, box
-
-
-class GroundingTokenizer:
-    """Grounding JSON <-> token ids, for the tiny decoder in 03_policy.py.
-
-    Whole pieces of JSON syntax are single tokens, so the longest target is 19 ids:
-      <bos> [ {"point_2d": [ x , y ], "label": "target_object"} , {"bbox_2d": [ x1 , y1 , x2 , y2 ], "label": "target_location"} ] <eos>
-    ids: 0 <pad>, 1 <bos>, 2 <eos>, then the structural tokens, then one token per bin 0..999.
-    """
-    SPECIAL = ["<pad>", "<bos>", "<eos>"]
-    STRUCTURE = {"[": "[", "]": "]", ", ": ",", '{"point_2d": [': "P", '{"bbox_2d": [': "B",
-                 '], "label": "target_object"}': "O", '], "label": "target_location"}': "L"}  # -> grammar letter
-    # Every string grounding_json can write, with n for a bin token: nothing, a point, a box, or both.
-    GRAMMAR = re.compile(r"\[(Pn,nO(,Bn,n,n,nL)?|Bn,n,n,nL)?\]")
-
-    def __init__(self):
-        self.tokens = self.SPECIAL + list(self.STRUCTURE) + [str(b) for b in range(N_BINS)]
-        self.ids = {t: i for i, t in enumerate(self.tokens)}
-        self.pad_id, self.bos_id, self.eos_id = 0, 1, 2
-        self.vocab_size = len(self.tokens)  # 1010
-        self.first_bin_id = len(self.SPECIAL) + len(self.STRUCTURE)
-        self.max_len = 19  # the longest target above, bos and eos included
-        pieces = sorted(self.STRUCTURE, key=len, reverse=True)  # '], "label": ...' before ']'
-        self._split = re.compile("|".join([r"[1-9][0-9]*|0"] + [re.escape(p) for p in pieces]))
-
-    def encode(self, json_str):
-        pieces = self._split.findall(json_str)
-        if "".join(pieces) != json_str or not all(p in self.ids for p in pieces):
-            raise ValueError(f"not a grounding JSON string: {json_str!r}")  # e.g. "07" or 1234
-        ids = [self.bos_id] + [self.ids[p] for p in pieces] + [self.eos_id]
-        if self.decode(ids) is None:
-            raise ValueError(f"not a grounding JSON string: {json_str!r}")
-        return ids
-
-    def decode(self, ids):
-        """ids (a leading <bos> optional, everything from <eos> on ignored) -> JSON string, or None
-        when the ids do not spell a grounding target (a half-trained decoder produces such ids)."""
-        ids = [int(i) for i in ids]
-        if ids and ids[0] == self.bos_id:
-            ids = ids[1:]
-        if self.eos_id in ids:
-            ids = ids[:ids.index(self.eos_id)]
-        if any(not len(self.SPECIAL) <= i < self.vocab_size for i in ids):
-            return None
-        letters = "".join("n" if i >= self.first_bin_id else self.STRUCTURE[self.tokens[i]] for i in ids)
-        return "".join(self.tokens[i] for i in ids) if self.GRAMMAR.fullmatch(letters) else None
-
-
 # --- Eq. (4): spatial grounding G, names -> masks --------------------------------------------
 def ground_sim(name, seg, registry):
     """Simulator grounder, the stand-in for SAM3: the exact mask of a body in the segmentation
@@ -283,16 +197,21 @@ def draw_prompts(rgb, crosshair_xy=None, box=None, style="crosshair", scale=None
     return out
 
 
+def shown_prompts(frame_prompts, decomposition=True):
+    """Which of a frame's prompts are shown -> (crosshair_xy | None, box | None). With decomposition
+    only the current phase's (crosshair while picking, box while placing); without it both (the
+    ablation). The drawing and the JSON target both ask here, so they always agree."""
+    phase = frame_prompts.get("phase")
+    return (frame_prompts.get("crosshair") if not decomposition or phase == "pick" else None,
+            frame_prompts.get("box") if not decomposition or phase == "place" else None)
+
+
 def prompt_image(rgb, frame_prompts, variant_style="crosshair", decomposition=True, size=None):
-    """The one drawing function for training and rollout: stored geometry -> I_vp. With
-    decomposition only the current phase's prompt is drawn (crosshair while picking, box while
-    placing); without it both (the ablation). size: resize first, then draw, so lines stay crisp."""
+    """The one drawing function for training and rollout: stored geometry -> I_vp, the prompts
+    shown_prompts picks. size: resize first, then draw, so lines stay crisp."""
     if size is not None and rgb.shape[:2] != (size, size):
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
-    phase = frame_prompts.get("phase")
-    crosshair_xy = frame_prompts.get("crosshair") if not decomposition or phase == "pick" else None
-    box = frame_prompts.get("box") if not decomposition or phase == "place" else None
-    return draw_prompts(rgb, crosshair_xy, box, style=variant_style)
+    return draw_prompts(rgb, *shown_prompts(frame_prompts, decomposition), style=variant_style)
 
 
 def prompt_views(rgb, frame_prompts, overlay="separate", **kwargs):
@@ -308,11 +227,95 @@ def prompt_views(rgb, frame_prompts, overlay="separate", **kwargs):
     return [plain, drawn]
 
 
+# --- Sec. 3.3: the JSON grounding targets, coordinates binned the Qwen3-VL way ------------------
+def to_bin(v, size=IMAGE_SIZE):
+    """Pixel coordinate(s) in [0, size) -> bin index 0..999 (values outside are clipped)."""
+    b = np.clip(np.floor(np.asarray(v, dtype=np.float64) / size * N_BINS), 0, N_BINS - 1).astype(int)
+    return int(b) if b.ndim == 0 else b
+
+
+def from_bin(b, size=IMAGE_SIZE):
+    """Bin index -> the pixel coordinate of the bin's centre (so the round trip errs <= size/2000)."""
+    v = (np.asarray(b, dtype=np.float64) + 0.5) * size / N_BINS
+    return float(v) if v.ndim == 0 else v
+
+
+def _json_from_bins(point_bins=None, box_bins=None):
+    """The exact string the released code emits; json.dumps gives its ", " and ": " spacing."""
+    entries = []
+    if point_bins is not None:
+        entries.append({"point_2d": [int(b) for b in point_bins], "label": "target_object"})
+    if box_bins is not None:
+        entries.append({"bbox_2d": [int(b) for b in box_bins], "label": "target_location"})
+    return json.dumps(entries)
+
+
+def grounding_json(crosshair_xy=None, box=None, size=IMAGE_SIZE):
+    """Prompt geometry in pixels -> the paper's JSON grounding target with binned integers."""
+    return _json_from_bins(None if crosshair_xy is None else to_bin(crosshair_xy, size),
+                           None if box is None else to_bin(box, size))
+
+
+def parse_grounding_json(json_str, size=IMAGE_SIZE):
+    """The inverse, for reading a policy's answer: -> (crosshair_xy | None, box | None) in pixels."""
+    crosshair_xy = box = None
+    for entry in json.loads(json_str):
+        if "point_2d" in entry:
+            crosshair_xy = tuple(from_bin(entry["point_2d"], size).tolist())
+        if "bbox_2d" in entry:
+            box = tuple(from_bin(entry["bbox_2d"], size).tolist())
+    return crosshair_xy, box
+
+
 def frame_json(frame_prompts, decomposition=True):
     """The grounding target of one annotated frame: the prompts that prompt_image draws."""
-    phase = frame_prompts.get("phase")
-    return grounding_json(frame_prompts["crosshair"] if not decomposition or phase == "pick" else None,
-                          frame_prompts["box"] if not decomposition or phase == "place" else None)
+    return grounding_json(*shown_prompts(frame_prompts, decomposition))
+
+
+class GroundingTokenizer:
+    """Grounding JSON <-> token ids, for the tiny decoder in 03_policy.py.
+
+    Whole pieces of JSON syntax are single tokens, so the longest target is 19 ids:
+      <bos> [ {"point_2d": [ x , y ], "label": "target_object"} , {"bbox_2d": [ x1 , y1 , x2 , y2 ], "label": "target_location"} ] <eos>
+    ids: 0 <pad>, 1 <bos>, 2 <eos>, then the structural tokens, then one token per bin 0..999.
+    """
+    SPECIAL = ["<pad>", "<bos>", "<eos>"]
+    STRUCTURE = {"[": "[", "]": "]", ", ": ",", '{"point_2d": [': "P", '{"bbox_2d": [': "B",
+                 '], "label": "target_object"}': "O", '], "label": "target_location"}': "L"}  # -> grammar letter
+    # Every string grounding_json can write, with n for a bin token: nothing, a point, a box, or both.
+    GRAMMAR = re.compile(r"\[(Pn,nO(,Bn,n,n,nL)?|Bn,n,n,nL)?\]")
+
+    def __init__(self):
+        self.tokens = self.SPECIAL + list(self.STRUCTURE) + [str(b) for b in range(N_BINS)]
+        self.ids = {t: i for i, t in enumerate(self.tokens)}
+        self.pad_id, self.bos_id, self.eos_id = 0, 1, 2
+        self.vocab_size = len(self.tokens)  # 1010
+        self.first_bin_id = len(self.SPECIAL) + len(self.STRUCTURE)
+        self.max_len = 19  # the longest target above, bos and eos included
+        pieces = sorted(self.STRUCTURE, key=len, reverse=True)  # '], "label": ...' before ']'
+        self._split = re.compile("|".join([r"[1-9][0-9]*|0"] + [re.escape(p) for p in pieces]))
+
+    def encode(self, json_str):
+        pieces = self._split.findall(json_str)
+        if "".join(pieces) != json_str or not all(p in self.ids for p in pieces):
+            raise ValueError(f"not a grounding JSON string: {json_str!r}")  # e.g. "07" or 1234
+        ids = [self.bos_id] + [self.ids[p] for p in pieces] + [self.eos_id]
+        if self.decode(ids) is None:
+            raise ValueError(f"not a grounding JSON string: {json_str!r}")
+        return ids
+
+    def decode(self, ids):
+        """ids (a leading <bos> optional, everything from <eos> on ignored) -> JSON string, or None
+        when the ids do not spell a grounding target (a half-trained decoder produces such ids)."""
+        ids = [int(i) for i in ids]
+        if ids and ids[0] == self.bos_id:
+            ids = ids[1:]
+        if self.eos_id in ids:
+            ids = ids[:ids.index(self.eos_id)]
+        if any(not len(self.SPECIAL) <= i < self.vocab_size for i in ids):
+            return None
+        letters = "".join("n" if i >= self.first_bin_id else self.STRUCTURE[self.tokens[i]] for i in ids)
+        return "".join(self.tokens[i] for i in ids) if self.GRAMMAR.fullmatch(letters) else None
 
 
 # --- Sec. 3.3, data preparation: annotate a recorded episode ---------------------------------
@@ -340,13 +343,17 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None):
     """Per-frame prompts for a recorded episode (the paper's data preparation).
 
     Key frames are the first frame and every frame where the planner's event detector fires; there
-    the planner (stub VLM) names the subtask and its targets. Every frame is then grounded with the
-    current names, because the object moves while it is carried:
+    the planner (stub VLM) names the subtask and its targets, judging each grasp by the recorded
+    finger opening. Every frame is then grounded with the current names, because the object moves
+    while it is carried:
 
         gripper:  open . . . . . . closed . . . . . . . open . . .
         key:      K                 K                    K        (K one step after each change:
         subtask:  0 pick ---------- 1 place ------------ done      01_planner's debounce)
         drawn:    crosshair         box ------------------------- (the last targets stay)
+
+    A demo whose first grasp closes on air (00_world's Expert(miss=True)) stays in "0 pick" through
+    the miss and the reopening, so the crosshair stays on the object while the expert retries.
 
     The box of the pick phase and the crosshair of the place phase are stored too (no_decomposition
     draws both); "phase" says which one the decomposed prompt image shows.
@@ -355,6 +362,7 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None):
     if grounder not in ("sim", "color") or (grounder == "color" and colors is None):
         raise ValueError('grounder must be "sim", or "color" with the colour table passed as colors=')
     frames, warned, plan, last_seen = [], set(), None, {}
+    widths = episode.get("finger_width_m")  # None (a hand-made episode): a closed gripper counts as holding
     for t in range(len(episode["third"])):
         def ground(name):
             mask, score = (ground_sim(name, episode["seg"][t], episode["registry"]) if grounder == "sim"
@@ -364,7 +372,8 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None):
                 warnings.warn(f"annotate: could not ground {name!r} (frame {t}); keeping where it was last seen")
             return mask, score
         # once per control step, as in a rollout; None means "not invoked, keep the last output"
-        out = planner.step(episode["third"][t], float(episode["gripper_closed"][t]), float(episode["ee_pos"][t][2]))
+        out = planner.step(episode["third"][t], float(episode["gripper_closed"][t]), float(episode["ee_pos"][t][2]),
+                           None if widths is None else float(widths[t]))
         plan = out or plan
         frame = dict(ground_plan(plan, planner.subtasks, ground, last_seen), key_frame=out is not None,
                      subtask_index=plan.subtask_index, subtask=plan.subtask,

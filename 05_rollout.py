@@ -2,20 +2,23 @@
 
 One control step, in the order this file is written:
 
-    observation (00_world: third-person + wrist images, end effector, gripper)
+    observation (00_world: third-person + wrist images, end effector, gripper and finger opening)
       -> System 2 planner on events only (01_planner, Eq. 2-3): subtask, object, location
       -> grounding, names -> masks (02_prompts, Eq. 4) -> crosshair / box -> prompt image I_vp
       -> System 1 policy (03_policy, Eq. 5): a chunk of K actions, executed one per step
       -> the world steps; 00_world scores the episode (success, or the reason it failed)
 
 Evaluation runs seeded episodes of one split and prints one JSON line (success rate with its 95%
-Wilson interval, the failure breakdown, planner calls and fallbacks, chunk latency), and writes a
-GIF of the first episodes. The world, the splits and the expert are chapter zero (00_world.py).
+Wilson interval, the failure breakdown, planner calls and fallbacks, the grounder, chunk latency),
+and writes a GIF of the first episodes. The world, the splits and the expert are chapter zero
+(00_world.py). A checkpoint is never scored on the scenes it was trained on (its demo seeds).
 
 Run it (inside the venv):
     python 05_rollout.py --policy runs/full/policy.pt --split ood_color --episodes 50 --seed 0 --gif runs/full.gif
+    python 05_rollout.py --policy runs/full/policy.pt --grounder color    # ground from pixels, no simulator oracle
     python 05_rollout.py --policy expert --task grid --split ood_cell --episodes 10 --seed 0
 """
+import argparse
 import dataclasses
 import importlib
 import json
@@ -40,20 +43,20 @@ class Config:
     policy: str = "expert"  # "expert" or the path of a checkpoint written by 04_train.py
     split: str = "id"  # id | ood_color | ood_position | ood_cell (00_world.SPLITS)
     task: str = "one_step"  # one_step ("put the red cube in the blue tray") | two_step (", then put ...")
-    #   | grid ("put the red cube in the cell at row 2, column 3": the egg-carton test, partial credit)
+    #   | grid ("put the red cube in the cell at row 2, column 3": the egg-carton test, partial credit) | pick
     episodes: int = 50  # episodes to evaluate
-    seed: int = 0  # episode i of seed s always builds the same scene
+    seed: int = 0  # episode i of seed s always builds the same scene; demos use seeds >= 00_world.DEMO_SEED
     gif: str = ""  # write the first episodes as an animated GIF here ("" = no GIF)
     gif_episodes: int = 2  # how many episodes go into the GIF (each frame costs memory)
-    colors: str = ""  # comma-separated colour names for the objects, overriding the split's
+    colors: str = ""  # comma-separated colour names for the objects (target first), overriding the split's
     shapes: str = ""  # comma-separated shapes for the objects (cube, cylinder), default all cubes
     max_steps: int = 120  # control steps per (object, tray) pair before a timeout (the expert needs ~35)
     gui: bool = False  # open a pybullet window instead of rendering off-screen
     vlm: str = "stub"  # System 2's VLM: "stub" (offline, default) or "openai" (any /v1/chat/completions server)
     base_url: str = "http://127.0.0.1:8000/v1"  # --vlm openai: the server
     model: str = "Qwen/Qwen3-VL-4B-Instruct"  # --vlm openai: the model it serves
+    grounder: str = "sim"  # names -> masks: "sim" (the segmentation buffer, exact) | "color" (camera pixels only)
     user_box: str = ""  # "x1,y1,x2,y2" third-person pixels: a user-drawn placement box replaces the planner's
-
 
 
 # --- The closed loop of VP-VLA (Sec. 3.2-3.3) -----------------------------------------------
@@ -64,11 +67,16 @@ class VPVLAAgent:
         every chunk:  names -> masks (Eq. 4) -> crosshair / box -> I_vp -> policy -> K actions (Eq. 5)
 
     An event also drops the rest of the current chunk: the prompt has just changed (object -> tray),
-    and the old chunk was planned for the old one.
+    and the old chunk was planned for the old one. The planner judges a grasp by the finger opening:
+    a grasp that closed on air is "continue", so the pick prompt (the crosshair) stays; reopening
+    the gripper and trying again is System 1's job, learned from the expert's miss-and-retry demos.
+    An object dropped while carried sends the planner back to its pick.
     """
 
-    def __init__(self, policy, vlm=None, user_box=None, name="policy"):
-        self.policy, self.vlm, self.user_box, self.name = policy, vlm, user_box, name
+    def __init__(self, policy, vlm=None, user_box=None, name="policy", grounder="sim"):
+        if grounder not in ("sim", "color"):
+            raise ValueError(f'grounder must be "sim" or "color", got {grounder!r}')
+        self.policy, self.vlm, self.user_box, self.name, self.grounder = policy, vlm, user_box, name, grounder
         self.variant = policy.variant
         self.planner_calls = 0
         self.chunk_seconds = []
@@ -78,16 +86,25 @@ class VPVLAAgent:
         self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm)
         self.policy.reset()
 
+    def ground_name(self, name, obs):
+        """One name -> (mask | None, score) on this frame, with the grounder of --grounder."""
+        registry = self.world.registry
+        # A grid cell is a fixed box of the fixed camera (calibration, not perception): both grounders
+        # take it from the registry; "color" finds every body from the camera image alone.
+        if self.grounder == "sim" or isinstance(registry.get(name), (list, tuple)):
+            return prompts_lib.ground_sim(name, obs["seg"], registry)
+        return prompts_lib.ground_color(name, obs["third"], world_lib.COLORS)
+
     def ground(self, plan, obs):
         """The current plan's names -> {"crosshair", "box", "phase"} on this frame (Eq. 4)."""
-        ground = lambda name: prompts_lib.ground_sim(name, obs["seg"], self.world.registry)
+        ground = lambda name: self.ground_name(name, obs)
         frame = prompts_lib.ground_plan(plan, self.planner.subtasks, ground, self.last_seen)
         if self.user_box is not None:
             frame["box"] = self.user_box  # the user's box replaces the planner's (the egg-carton test)
         return frame
 
     def act(self, obs):
-        out = self.planner.step(obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]))
+        out = self.planner.step(obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]), obs["finger_width_m"])
         plan, event = self.planner.current, out is not None
         self.planner_calls += event
         info = {"phase": f"{plan.subtask_index + 1}/{len(self.planner.subtasks)} {plan.subtask}"
@@ -172,16 +189,25 @@ def wilson_interval(successes, n, z=1.96):
     return [round(max(0.0, centre - half), 4), round(min(1.0, centre + half), 4)]
 
 
+def scene_names(cfg):
+    """--colors / --shapes -> lists (None when not given); unknown names are a UserError."""
+    colors = world_lib.parse_names(cfg.colors, world_lib.COLORS, "colour") if cfg.colors else None
+    shapes = world_lib.parse_names(cfg.shapes, world_lib.SHAPES, "shape") if cfg.shapes else None
+    if colors and len(colors) > 3:  # sample_scene fills up fewer; more would be dropped without a word
+        raise UserError(f"--colors names {len(colors)} colours; a scene has 3 objects")
+    return colors, shapes
+
+
 def evaluate(cfg, agent, world=None):
     """cfg.episodes seeded episodes of one split -> the result dict printed as the last JSON line."""
     world = world or world_lib.World(gui=cfg.gui)
-    colors = world_lib.parse_names(cfg.colors, world_lib.COLORS, "colour") if cfg.colors else None
-    shapes = world_lib.parse_names(cfg.shapes, world_lib.SHAPES, "shape") if cfg.shapes else None
-    successes, first_halves, credit, steps, frames, failures = 0, 0, 0.0, 0, [], {}
+    colors, shapes = scene_names(cfg)
+    learned = isinstance(agent, VPVLAAgent)
+    successes, first_halves, credit, steps, frames, failures, fallbacks = 0, 0, 0.0, 0, [], {}, 0
     start = time.perf_counter()
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
         scene = world_lib.sample_scene(cfg.split, world_lib.episode_rng(cfg.seed, episode), colors, shapes, cfg.task)
-        if isinstance(agent, VPVLAAgent) and agent.user_box is not None:
+        if learned and agent.user_box is not None:
             scene["user_region"] = world_lib.table_region(agent.user_box, world.third_view, world.third_proj)
         keep = bool(cfg.gif) and episode < cfg.gif_episodes
         result = run_episode(world, scene, agent, cfg.max_steps, keep_frames=keep)
@@ -190,30 +216,32 @@ def evaluate(cfg, agent, world=None):
         credit += result["credit"]
         steps += result["steps"]
         frames += result["frames"]
+        fallbacks += agent.planner.fallbacks if learned else 0  # VLM answers replaced by the rule-based ones
         if not result["success"]:
             failures[result["reason"]] = failures.get(result["reason"], 0) + 1
     seconds = time.perf_counter() - start
     if cfg.gif and frames:
         world_lib.write_gif(cfg.gif, frames)
-    result = dict(policy=cfg.policy, variant=agent.policy.cfg.variant if isinstance(agent, VPVLAAgent) else None,
+    result = dict(policy=cfg.policy, variant=agent.policy.cfg.variant if learned else None,
                   split=cfg.split, episodes=cfg.episodes, successes=successes,
                   success_rate=round(successes / max(cfg.episodes, 1), 4),
                   ci95=wilson_interval(successes, cfg.episodes), control_steps_per_s=round(steps / seconds, 1),
-                  failures=failures)
+                  failures=failures, grounder=agent.grounder if learned else None)
     if cfg.task == "two_step":
         result["first_half_rate"] = round(first_halves / max(cfg.episodes, 1), 4)
     if cfg.task == "grid":  # the paper's egg-carton score: 1 / 0.5 / 0.25 for target / side / diagonal cell
         result["mean_credit"] = round(credit / max(cfg.episodes, 1), 4)
-    if isinstance(agent, VPVLAAgent):
+    if learned:
         result.update(planner_calls_per_episode=round(agent.planner_calls / max(cfg.episodes, 1), 2),
+                      planner_fallbacks=fallbacks,
                       policy_ms_per_chunk=round(1e3 * float(np.median(agent.chunk_seconds or [0])), 2))
     return result
 
 
 # --- Command line ------------------------------------------------------------------------------
 def parse_config(argv):
-    """Flags come from the Config fields (--episodes 5, --gui). Bad values exit 2 with one line."""
-    import argparse
+    """Flags come from the Config fields (--episodes 5, --gui). Every bad value is a UserError: one
+    line, exit 2 (argparse's own errors too)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     for field in dataclasses.fields(Config):
         flag = "--" + field.name.replace("_", "-")
@@ -221,13 +249,56 @@ def parse_config(argv):
             parser.add_argument(flag, action="store_true")
         else:
             parser.add_argument(flag, type=type(field.default), default=field.default)
-    args = vars(parser.parse_args(argv))  # argparse exits with code 2 on a bad flag
-    cfg = Config(**args)
+
+    def one_line_error(message):
+        raise UserError(message)
+    parser.error = one_line_error  # argparse would print its usage block and exit by itself
+    cfg = Config(**vars(parser.parse_args(argv)))
     if cfg.task not in world_lib.TASKS:
         raise UserError(f"unknown task {cfg.task!r}; known tasks: {', '.join(world_lib.TASKS)}")
     if cfg.split not in world_lib.SPLITS:
         raise UserError(f"unknown split {cfg.split!r}; known splits: {', '.join(world_lib.SPLITS)}")
+    if cfg.episodes < 1 or cfg.max_steps < 1 or cfg.gif_episodes < 0:
+        raise UserError(f"--episodes and --max-steps must be positive and --gif-episodes >= 0; got "
+                        f"{cfg.episodes}, {cfg.max_steps}, {cfg.gif_episodes}")
+    if cfg.vlm not in ("stub", "openai") or cfg.grounder not in ("sim", "color"):
+        raise UserError(f"expected --vlm stub|openai and --grounder sim|color; got {cfg.vlm}, {cfg.grounder}")
+    scene_names(cfg)
+    user_box(cfg)
+    defaults = Config()
+    for_learned = [flag for flag, given in (("--user-box", cfg.user_box), ("--vlm openai", cfg.vlm != "stub"),
+                                            ("--grounder color", cfg.grounder != "sim")) if given]
+    if cfg.policy == "expert" and for_learned:  # the expert has no planner, grounder or prompts
+        raise UserError(f"{' and '.join(for_learned)} only {'apply' if len(for_learned) > 1 else 'applies'} to a "
+                        "checkpoint's VP-VLA agent; --policy expert has no planner, grounder or prompt")
+    if cfg.vlm != "openai" and (cfg.base_url != defaults.base_url or cfg.model != defaults.model):
+        raise UserError("--base-url and --model choose the server of --vlm openai; add --vlm openai or drop them")
+    if not cfg.gif and cfg.gif_episodes != defaults.gif_episodes:
+        print("note: --gif-episodes is ignored without --gif", file=sys.stderr)
     return cfg
+
+
+def user_box(cfg):
+    """--user-box "x1,y1,x2,y2" -> four ints inside the 224x224 image, or None."""
+    if not cfg.user_box:
+        return None
+    try:
+        return prompts_lib.user_box(*[int(v) for v in cfg.user_box.split(",")])
+    except (TypeError, ValueError) as error:
+        raise UserError(f"--user-box wants four integers x1,y1,x2,y2 in pixels of the 224x224 image ({error})") from None
+
+
+def refuse_training_scenes(seed, extra):
+    """Seed s builds the scenes of seed s (episode_rng), so a demo seed would score training scenes.
+    A checkpoint lists its demo seeds (04_train.py); older ones don't: then every seed from
+    00_world.DEMO_SEED on counts as a demo seed."""
+    demo_seeds = extra.get("demo_seeds")
+    if demo_seeds is None and seed >= world_lib.DEMO_SEED:
+        raise UserError(f"--seed {seed} may build training scenes: demos use seeds from {world_lib.DEMO_SEED} on "
+                        f"(this checkpoint does not list its own); evaluate with a seed below {world_lib.DEMO_SEED}")
+    if demo_seeds is not None and seed in demo_seeds:
+        raise UserError(f"--seed {seed} builds the scenes this checkpoint was trained on (demo seeds "
+                        f"{sorted(demo_seeds)}); evaluate with another seed, e.g. --seed 0")
 
 
 def make_agent(cfg):
@@ -235,21 +306,12 @@ def make_agent(cfg):
     if cfg.policy == "expert":
         return ExpertAgent()
     try:
-        policy, _ = policy_lib.load_checkpoint(cfg.policy)
+        policy, extra = policy_lib.load_checkpoint(cfg.policy)
     except policy_lib.CheckpointError as error:
         raise UserError(str(error)) from None
-    vlm = None
-    if cfg.vlm == "openai":
-        vlm = planner_lib.OpenAIVLM(base_url=cfg.base_url, model=cfg.model)
-    elif cfg.vlm != "stub":
-        raise UserError(f"--vlm must be stub or openai, got {cfg.vlm!r}")
-    box = None
-    if cfg.user_box:
-        try:
-            box = prompts_lib.user_box(*[float(v) for v in cfg.user_box.split(",")])
-        except (TypeError, ValueError) as error:
-            raise UserError(f"--user-box wants x1,y1,x2,y2 in pixels of the 224x224 image ({error})") from None
-    return VPVLAAgent(policy, vlm=vlm, user_box=box, name=cfg.policy)
+    refuse_training_scenes(cfg.seed, extra)
+    vlm = planner_lib.OpenAIVLM(base_url=cfg.base_url, model=cfg.model) if cfg.vlm == "openai" else None
+    return VPVLAAgent(policy, vlm=vlm, user_box=user_box(cfg), name=cfg.policy, grounder=cfg.grounder)
 
 
 def main(argv=None):
@@ -265,4 +327,3 @@ def main(argv=None):
 
 if __name__ == "__main__":
     sys.exit(main())
-

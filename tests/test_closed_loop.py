@@ -1,7 +1,9 @@
 """Tests of the closed loop in 05_rollout.py (issue 6): the CLI with a tiny checkpoint trained here,
 a random policy that cannot succeed, the planner called only at t = 0 and on gripper events, grounding
 failures that end an episode with a reason, checkpoint errors, --user-box (parsing, the box that
-replaces the planner's, scoring inside the user's region), and the GIF layout.
+replaces the planner's, scoring inside the user's region), and the GIF layout. Issue 14: a grasp on
+air keeps the pick prompt, a drop goes back to the pick, --grounder color, counted planner fallbacks,
+every flag validated, and no evaluation on the checkpoint's own demo seeds.
 
 The checkpoint comes from `04_train.py --demos 2 --steps 6` run once per module; it does not pick
 anything up, which is fine: these tests check the loop, not the learning (issue 6's success table does)."""
@@ -9,8 +11,10 @@ import json
 import os
 import subprocess
 import sys
+import urllib.error
 
 import numpy as np
+import pybullet as pb
 import pytest
 import torch
 from PIL import Image
@@ -24,7 +28,13 @@ planner_lib = load("01_planner")
 prompts_lib = load("02_prompts")
 
 RESULT_KEYS = {"policy", "variant", "split", "episodes", "successes", "success_rate", "ci95",
-               "planner_calls_per_episode", "policy_ms_per_chunk", "control_steps_per_s", "failures"}
+               "planner_calls_per_episode", "policy_ms_per_chunk", "control_steps_per_s", "failures",
+               "grounder", "planner_fallbacks"}
+
+
+# 00_world's failure reasons (episode_status, timeout_reason) and the agent's own (run_episode)
+FAILURE_REASONS = {"wrong_object", "wrong_container", "wrong_cell", "dropped_off_table", "arm_stuck", "dropped",
+                   "missed_grasp", "timeout", "grounding_failed"}
 
 
 def env():
@@ -70,14 +80,15 @@ def tiny_agent(trained, **overrides):
 class ExpertSystem1:
     """Stands in for a trained System 1: each "chunk" is the scripted expert's next action. With it the
     agent's loop (planner events, grounding, prompt images, chunks) must solve the task, and the
-    gripper really opens and closes, so the planner has events to answer."""
+    gripper really opens and closes, so the planner has events to answer. miss=True: the expert's first
+    grasp closes on air beside the object, then it reopens and retries (as its retry demos do)."""
 
-    def __init__(self, world):
-        self.world, self.variant, self.resolution = world, policy_lib.VARIANTS["full"], 64
+    def __init__(self, world, miss=False):
+        self.world, self.variant, self.resolution, self.miss = world, policy_lib.VARIANTS["full"], 64, miss
         self.prompt_images = []
 
     def reset(self):
-        self.expert = W.Expert(self.world)
+        self.expert = W.Expert(self.world, miss=self.miss)
 
     def predict_chunk(self, obs, instruction, prompt_image=None):
         self.prompt_images.append(prompt_image)
@@ -100,18 +111,27 @@ def debounced_gripper_changes(closed, debounce=2):
     return fires
 
 
-def run_counting_planner_calls(world, scene, agent, max_steps=120):
+def hand_state(obs):
+    """Independent of 01_planner: what the fingers report, open / holding / closed on nothing (< 1 cm)."""
+    return "open" if not obs["gripper_closed"] else "empty" if obs["finger_width_m"] < 0.01 else "holding"
+
+
+def run_counting_planner_calls(world, scene, agent, max_steps=120, grip_schedule=None, states=None):
     """One episode; returns the result, the measured gripper state of each step the agent saw, and the
-    steps at which the agent invoked the planner."""
+    steps at which the agent invoked the planner. grip_schedule(t) -> (dx, dy, dz, grip) | None replaces
+    the agent's action at step t; `states` (a list) collects hand_state of every step."""
     act, closed, call_steps = agent.act, [], []
 
     def counting_act(obs):
         before = agent.planner_calls
         action, info = act(obs)
         closed.append(obs["gripper_closed"])
+        if states is not None:
+            states.append(hand_state(obs))
         if agent.planner_calls > before:
             call_steps.append(len(closed) - 1)
-        return action, info
+        forced = grip_schedule(len(closed) - 1) if grip_schedule else None
+        return (action if forced is None else np.asarray(forced, np.float32)), info
 
     agent.act = counting_act
     result = rollout.run_episode(world, scene, agent, max_steps)
@@ -133,6 +153,7 @@ def test_cli_with_a_tiny_checkpoint_prints_the_json_line_and_writes_the_gif(trai
     assert 0 <= lo <= result["success_rate"] <= hi <= 1
     assert sum(result["failures"].values()) == 2 - result["successes"]
     assert result["planner_calls_per_episode"] >= 1  # t = 0 at least
+    assert result["grounder"] == "sim" and result["planner_fallbacks"] == 0  # the stub VLM never fails
     assert result["policy_ms_per_chunk"] > 0 and result["control_steps_per_s"] > 0
     # GIF: third-person | prompt image | wrist, 224 px each (the cameras' resolution) plus a 36 px caption
     with Image.open(gif) as image:
@@ -191,6 +212,7 @@ def test_random_weights_succeed_on_at_most_one_of_five_episodes(trained, world, 
     assert result["episodes"] == 5 and result["variant"] == "full"
     assert result["successes"] <= 1, result
     assert sum(result["failures"].values()) == 5 - result["successes"]
+    assert set(result["failures"]) <= FAILURE_REASONS, result["failures"]  # each one a reason 00_world names
 
 
 # --- Eq. (2)-(3): the planner runs at t = 0 and on gripper events only ---------------------------------
@@ -212,15 +234,19 @@ def test_planner_is_called_at_t0_and_on_each_gripper_event_only(world, task):
 
 
 def test_planner_calls_follow_gripper_events_with_the_tiny_policy(trained, world):
+    """The tiny policy's chunks run the loop; its arm is held still and its gripper closes at step 8 and
+    opens at step 20, so there are real events: both on air, high above the table. The planner is
+    called exactly at t = 0 and at the two debounced changes, and a grasp on air never proceeds."""
     agent = tiny_agent(trained)
     scene = W.sample_scene("id", W.episode_rng(0, 0))
-    _, closed, call_steps = run_counting_planner_calls(world, scene, agent, max_steps=60)
-    events = debounced_gripper_changes(closed)
-    assert call_steps[0] == 0
-    if agent.planner.current.done:  # after the last subtask the planner stays silent
-        assert call_steps[1:] == events[:len(call_steps) - 1]
-    else:
-        assert call_steps[1:] == events
+    states = []
+    schedule = lambda t: (0.0, 0.0, 0.0, 1.0 if 8 <= t < 20 else 0.0)
+    _, closed, call_steps = run_counting_planner_calls(world, scene, agent, 30, schedule, states)
+    events = debounced_gripper_changes(states)
+    assert len(events) == 2 and "empty" in states  # closed on air, then reopened
+    assert call_steps == [0] + events
+    assert [e["decision"] for e in agent.planner.log] == ["continue"] * 3
+    assert agent.planner.current.subtask_index == 0 and agent.planner.current.target_location is None
 
 
 def test_debounced_gripper_changes_oracle():
@@ -298,3 +324,178 @@ def test_user_box_placement_outside_the_users_region_is_no_success(world):
     scene["user_region"] = user_region_of(world, obs, other)  # the user wants it in the other tray
     result = rollout.run_episode(world, scene, rollout.ExpertAgent(), 45)  # the expert still uses its tray
     assert not result["success"], "placed in the named tray, outside the user's box"
+    assert W.placed(world, scene["target_object"], scene["target_location"])  # resting in its own tray
+
+
+def test_user_box_placement_outside_the_users_region_says_wrong_region(world):
+    scene = W.sample_scene("id", W.episode_rng(0, 4))
+    obs = world.reset(scene)
+    other = next(c["name"] for c in scene["containers"] if c["name"] != scene["target_location"])
+    scene["user_region"] = user_region_of(world, obs, other)
+    result = rollout.run_episode(world, scene, rollout.ExpertAgent(), 45)
+    assert result["reason"] == "wrong_region", result["reason"]  # released outside the region, like wrong_cell
+
+
+# --- Issue 14: a grasp is judged by the finger opening in the closed loop ------------------------------
+def test_a_grasp_on_air_keeps_the_pick_prompt_and_the_retry_succeeds(world):
+    """The expert as System 1 misses its first grasp (closes on air beside the cube), reopens and retries.
+    The planner answers "continue" to the miss and to the reopening, so every chunk until the real grasp
+    gets the pick prompt (crosshair), and the episode succeeds."""
+    system1 = ExpertSystem1(world, miss=True)
+    agent = rollout.VPVLAAgent(system1)
+    ground, phases = agent.ground, []
+    agent.ground = lambda plan, obs: phases.append(ground(plan, obs)) or phases[-1]
+    scene = W.sample_scene("id", W.episode_rng(0, 1))
+    states = []
+    result, _, call_steps = run_counting_planner_calls(world, scene, agent, states=states)
+    assert result["success"], result["reason"]
+    assert call_steps == [0] + debounced_gripper_changes(states)  # the final release ends the episode first
+    assert [e["decision"] for e in agent.planner.log] == ["continue", "continue", "continue", "proceed"]
+    miss_t, reopen_t, grasp_t = call_steps[1:]
+    assert states[miss_t] == "empty" and states[reopen_t] == "open" and states[grasp_t] == "holding"
+    assert [f["phase"] for f in phases] == ["pick"] * grasp_t + ["place"] * (len(phases) - grasp_t)  # one chunk a step
+    assert all(f["crosshair"] is not None for f in phases[:grasp_t])
+
+
+def test_a_drop_while_carrying_sends_the_planner_back_to_the_pick(world):
+    """Mid-carry the cube is taken out of the closed hand and put back on the table: the fingers close on
+    nothing, the planner is asked again and goes back to the pick, and the crosshair finds the cube where
+    it now lies."""
+    agent = rollout.VPVLAAgent(ExpertSystem1(world))
+    scene = W.sample_scene("id", W.episode_rng(0, 1))
+    obs = world.reset(scene)
+    agent.reset(world)
+    target = scene["target_object"]
+    spot = next(o["xy"] for o in scene["objects"] if o["name"] == target)  # where it stood
+    dropped_at = None
+    for t in range(80):
+        action, _ = agent.act(obs)
+        obs = world.step(action)
+        if dropped_at is None and agent.planner.index == 1 and obs["ee_pos"][2] > 0.12:
+            pb.resetBasePositionAndOrientation(world.registry[target], [spot[0], spot[1], W.CUBE_HALF_M + 0.001],
+                                               [0, 0, 0, 1], physicsClientId=world.client)
+            dropped_at = t
+        if dropped_at is not None and agent.planner.index == 0:
+            break
+    assert dropped_at is not None and agent.planner.index == 0, "the planner never went back to the pick"
+    assert agent.planner.log[-1]["decision"] == "continue" and agent.planner.log[-2]["decision"] == "proceed"
+    assert obs["gripper_closed"] and obs["finger_width_m"] < 0.01  # closed on nothing: no gripper change
+    frame = agent.ground(agent.planner.current, obs)
+    cube = prompts_lib.mask_centroid(obs["seg"] == world.registry[target])
+    assert frame["phase"] == "pick" and np.allclose(frame["crosshair"], cube)
+
+
+# --- Issue 14: --grounder color grounds from the camera image only -------------------------------------
+def test_color_grounder_runs_the_loop_from_pixels_alone(world, monkeypatch):
+    def no_oracle(name, seg, registry):
+        raise AssertionError(f"the segmentation oracle was asked for {name!r}")
+    system1 = ExpertSystem1(world)
+    agent = rollout.VPVLAAgent(system1, grounder="color")
+    scene = W.sample_scene("id", W.episode_rng(0, 1))
+    obs = world.reset(scene)
+    agent.reset(world)
+    agent.planner.step(obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]), obs["finger_width_m"])
+    exact = prompts_lib.mask_centroid(obs["seg"] == world.registry[scene["target_object"]])
+    monkeypatch.setattr(rollout.prompts_lib, "ground_sim", no_oracle)
+    frame = agent.ground(agent.planner.current, obs)
+    assert np.linalg.norm(np.subtract(frame["crosshair"], exact)) < 4.0  # 02's bench: ~1-2 px off
+    result = rollout.run_episode(world, scene, agent, 120)
+    assert result["success"], result["reason"]
+    assert all(p is not None for p in system1.prompt_images)
+
+
+def test_color_grounding_miss_is_grounding_failed_and_the_json_says_color(trained, world, monkeypatch):
+    monkeypatch.setattr(rollout.prompts_lib, "ground_color", lambda name, rgb, colors: (None, 0.0))
+    cfg = rollout.parse_config(["--policy", trained["ckpt"], "--episodes", "2", "--grounder", "color"])
+    result = rollout.evaluate(cfg, rollout.make_agent(cfg), world)
+    assert result["failures"] == {"grounding_failed": 2} and result["grounder"] == "color"
+
+
+# --- Issue 14: planner fallbacks are counted ------------------------------------------------------------
+def test_planner_fallbacks_are_counted_in_the_result(trained, world):
+    def dead_server(prompt, images):
+        raise urllib.error.URLError("connection refused")
+    cfg = rollout.parse_config(["--policy", trained["ckpt"], "--episodes", "2", "--max-steps", "4"])
+    agent = rollout.make_agent(cfg)
+    agent.vlm = dead_server
+    with pytest.warns(UserWarning, match="rule-based"):
+        result = rollout.evaluate(cfg, agent, world)
+    # every decomposition (one per episode) and every planner call fell back
+    assert result["planner_fallbacks"] == 2 + agent.planner_calls >= 4
+
+
+# --- Issue 14: every flag is validated, whatever the policy --------------------------------------------
+BAD_FLAGS = [["--episodes", "0"], ["--max-steps", "-1"], ["--gif-episodes", "-1"], ["--seed", "1.5"],
+             ["--vlm", "gpt"], ["--grounder", "sam"], ["--task", "fly"], ["--split", "mars"],
+             ["--user-box", "10,10,20.5,30"], ["--user-box", "0,0,224,100"], ["--colors", "red,blue,pink,cyan"],
+             ["--colors", "red,reed"], ["--shapes", "cone"], ["--bogus", "1"]]
+
+
+@pytest.mark.parametrize("policy", ["expert", "checkpoint"])
+@pytest.mark.parametrize("bad", BAD_FLAGS, ids=lambda flags: " ".join(flags))
+def test_bad_flags_exit_2_with_one_line(trained, policy, bad, capsys):
+    args = ["--policy", trained["ckpt"] if policy == "checkpoint" else "expert", "--episodes", "1", *bad]
+    assert rollout.main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "Traceback" not in err[0], err
+
+
+@pytest.mark.parametrize("flags", [["--user-box", "20,30,80,90"], ["--vlm", "openai"], ["--grounder", "color"]])
+def test_flags_of_the_learned_agent_are_an_error_with_the_expert(flags, capsys):
+    assert rollout.main(["--policy", "expert", "--episodes", "1", *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and flags[0] in err[0] and "--policy expert" in err[0]
+
+
+def test_server_flags_without_vlm_openai_are_an_error(trained, capsys):
+    assert rollout.main(["--policy", trained["ckpt"], "--base-url", "http://127.0.0.1:9/v1"]) == 2
+    assert "--vlm openai" in capsys.readouterr().err
+
+
+def test_gif_episodes_without_gif_is_said_to_be_ignored(capsys):
+    cfg = rollout.parse_config(["--policy", "expert", "--gif-episodes", "3"])
+    assert cfg.gif_episodes == 3 and "--gif-episodes is ignored" in capsys.readouterr().err
+
+
+def test_two_colours_fill_up_to_three_and_no_body_is_left_behind(world):
+    cfg = rollout.parse_config(["--policy", "expert", "--colors", "purple,red", "--episodes", "3", "--max-steps", "1"])
+    rollout.evaluate(cfg, rollout.make_agent(cfg), world)
+    for episode in range(3):  # the scenes evaluate built
+        scene = W.sample_scene("id", W.episode_rng(0, episode), ["purple", "red"], None, "one_step")
+        objects = [o["color"] for o in scene["objects"]]
+        trays = [c["color"] for c in scene["containers"]]
+        assert len(set(objects)) == 3 and {"purple", "red"} <= set(objects), objects
+        assert len(set(trays)) == 2 and not set(trays) & set(objects), (objects, trays)
+        assert scene["target_object"] == "purple cube"
+    n = pb.getNumBodies(physicsClientId=world.client)
+    bodies = {pb.getBodyUniqueId(i, physicsClientId=world.client) for i in range(n)}
+    assert bodies == {world.table, world.robot, *world.registry.values()}  # the last scene's bodies only
+    assert len(bodies) == 2 + 3 + 2 and world.scene["instruction"] == scene["instruction"]
+
+
+# --- Issue 14: training scenes never leak into evaluation ----------------------------------------------
+def test_a_checkpoint_refuses_to_score_its_own_demo_seeds(trained, tmp_path, capsys):
+    policy, extra = policy_lib.load_checkpoint(trained["ckpt"])
+    path = str(tmp_path / "listed.pt")
+    policy_lib.save_checkpoint(path, policy, dict(extra, demo_seeds=[7, 8]))
+    assert rollout.main(["--policy", path, "--seed", "7", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--seed 7" in err[0] and "trained on" in err[0]
+    rollout.refuse_training_scenes(0, {"demo_seeds": [7, 8]})  # any other seed is fine
+
+
+def test_a_checkpoint_without_demo_seeds_refuses_seeds_from_demo_seed_on(trained, tmp_path, capsys):
+    policy, extra = policy_lib.load_checkpoint(trained["ckpt"])
+    path = str(tmp_path / "old.pt")  # as written before 04_train.py stored its demo seeds
+    policy_lib.save_checkpoint(path, policy, {k: v for k, v in extra.items() if k != "demo_seeds"})
+    assert rollout.main(["--policy", path, "--seed", str(W.DEMO_SEED + 5), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--seed {W.DEMO_SEED + 5}" in err[0] and "below" in err[0]
+    rollout.refuse_training_scenes(W.DEMO_SEED - 1, {})
+
+
+def test_the_tiny_checkpoint_is_never_scored_on_its_own_demo_seeds(trained):
+    _, extra = policy_lib.load_checkpoint(trained["ckpt"])
+    for seed in extra.get("demo_seeds", [W.DEMO_SEED]):  # 04_train.py lists them; older checkpoints do not
+        with pytest.raises(W.UserError, match=f"--seed {seed}"):
+            rollout.refuse_training_scenes(seed, extra)

@@ -2,6 +2,8 @@
 fallback, the OpenAI-compatible client against a real local HTTP server, and the CLI."""
 import base64
 import http.server
+import socket
+import urllib.error
 import importlib
 import json
 import subprocess
@@ -104,6 +106,28 @@ def test_z_rise_fires_once_per_lift_and_rearms_after_a_descent():
     assert fires(P.EventDetector("z_rise", debounce=2), z=z) == [6, 14]
     with pytest.raises(ValueError):
         P.EventDetector("force")
+
+
+def test_each_mode_keeps_its_own_named_state():
+    """Issue 12: the gripper mode's state is the accepted state and the steps a new one is pending, the
+    z_rise mode's the lowest point and (after a fire) the peak; no field means two things."""
+    det = P.EventDetector("gripper", debounce=2)
+    fires(det, grip=[0, 0, 1, 1, 0])
+    assert (det.accepted_state, det.pending_steps) == (1.0, 1)  # closed accepted; open seen once
+    det = P.EventDetector("z_rise", debounce=2)
+    fires(det, z=[0.20, 0.05, 0.10, 0.12, 0.30])
+    assert det.lowest_z == pytest.approx(0.05) and det.peak_z == pytest.approx(0.30)  # fired at 0.12, then rose
+    fires(det, z=[0.20])  # 0.10 below the peak: re-armed from here
+    assert det.peak_z is None and det.lowest_z == pytest.approx(0.20)
+
+
+def test_gripper_phi_tells_holding_from_closed_on_nothing():
+    assert P.gripper_phi(0.0, 0.08) == P.OPEN and P.gripper_phi(1.0, 0.045) == P.HOLDING
+    assert P.gripper_phi(1.0, 0.001) == P.EMPTY  # fingers closed on air
+    assert P.gripper_phi(1.0) == P.HOLDING and P.gripper_phi(0.0) == P.OPEN  # no width: the paper's two states
+    # a held object slipping out of the closed hand is an Eq. 2 event like any gripper change
+    states = [P.gripper_phi(1.0, w) for w in (0.045, 0.045, 0.045, 0.0, 0.0)]
+    assert fires(P.EventDetector("gripper", debounce=2), grip=states) == [4]
 
 
 # --- Prompts and the stub VLM ------------------------------------------------------------------
@@ -240,7 +264,7 @@ def test_invalid_answers_are_retried(invalid):
 
 
 def test_after_bounded_retries_the_rule_based_answer_is_used():
-    vlm = RecordingVLM(["nonsense"] * 3 + [RuntimeError("server down")])
+    vlm = RecordingVLM(["nonsense"] * 3 + [P.VLMError("server down")])
     planner = P.Planner("put the red cube in the blue tray", vlm=vlm, retries=2)
     with pytest.warns(UserWarning, match="rule-based"):
         first = planner.step(FRAME, 0.0, 0.1)
@@ -250,6 +274,115 @@ def test_after_bounded_retries_the_rule_based_answer_is_used():
         out = planner.step(FRAME, 1.0, 0.1)
     assert len(vlm.prompts) == 4 and summary(out) == (1, "red cube", "blue tray", True, False)
     assert [entry["source"] for entry in planner.log] == ["rule", "rule"]
+
+
+# --- Issue 14: a grasp is judged by the finger opening, not by "closed" alone -----------------------
+OPEN_M, CUBE_M, AIR_M = 0.08, 0.045, 0.0  # the finger openings 00_world measures
+
+
+def run_with_widths(planner, rows):
+    """rows of (gripper_closed, finger_width_m) -> the planner output of each step."""
+    return [planner.step(np.full_like(FRAME, t), g, 0.1, w) for t, (g, w) in enumerate(rows)]
+
+
+def test_a_grasp_that_closes_on_air_continues_and_keeps_the_pick():
+    vlm = RecordingVLM()
+    planner = P.Planner("put the red cube in the blue tray", vlm=vlm)
+    rows = [(0, OPEN_M)] * 2 + [(1, AIR_M)] * 3 + [(0, OPEN_M)] * 3 + [(1, CUBE_M)] * 3 + [(0, OPEN_M)] * 2
+    outs = [summary(o) for o in run_with_widths(planner, rows) if o is not None]
+    assert outs == [(0, "red cube", None, False, False),  # t = 0
+                    (0, "red cube", None, False, False),  # closed on air: the pick goes on (the crosshair stays)
+                    (0, "red cube", None, False, False),  # reopened: still picking
+                    (1, "red cube", "blue tray", True, False),  # closed on the cube: proceed
+                    (1, "red cube", "blue tray", True, True)]
+    assert [e["decision"] for e in planner.log] == ["continue", "continue", "continue", "proceed", "proceed"]
+    assert "LEFT_FINGER_OPENING = 0.000 m" in vlm.prompts[1] and "LEFT_GRIPPER: open -> closed" in vlm.prompts[1]
+    assert "LEFT_FINGER_OPENING = 0.045 m" in vlm.prompts[3]
+    # the old judgement from "closed" alone, for contrast: the same trace without widths proceeds on air
+    blind = P.Planner("put the red cube in the blue tray")
+    assert summary(run(blind, [g for g, _ in rows])[3]) == (1, "red cube", "blue tray", True, False)
+
+
+def test_a_drop_while_placing_goes_back_to_the_pick():
+    vlm = RecordingVLM()
+    planner = P.Planner("put the red cube in the blue tray, then put the yellow cube in the green tray", vlm=vlm)
+    rows = [(0, OPEN_M)] * 2 + [(1, CUBE_M)] * 3 + [(1, AIR_M)] * 3 + [(0, OPEN_M)] * 2 + [(1, CUBE_M)] * 2
+    outs = run_with_widths(planner, rows)
+    assert summary(outs[3]) == (1, "red cube", "blue tray", True, False)  # grasped: placing
+    assert summary(outs[6]) == (0, "red cube", None, False, False)  # it fell out of the closed hand: pick again
+    # the VLM is asked again whether the pick is finished, and sees the hand close on nothing
+    assert "Current subtask: pick up the red cube" in vlm.prompts[2] and "LEFT_GRIPPER: closed -> closed" in vlm.prompts[2]
+    assert vlm.images[2] == [3, 6]  # Image A: the frame where placing began (the cube still in the hand)
+    assert summary(outs[9]) == (0, "red cube", None, False, False)  # reopening does not finish a pick
+    assert summary(outs[11]) == (1, "red cube", "blue tray", True, False)  # grasped again
+    assert planner.calls == 5 and [o is not None for o in outs].count(True) == 5
+
+
+def test_after_done_a_dropped_pick_is_taken_up_again():
+    planner = P.Planner("pick up the red cube")
+    rows = [(0, OPEN_M)] * 2 + [(1, CUBE_M)] * 3 + [(1, AIR_M)] * 2 + [(0, OPEN_M)] * 2 + [(1, CUBE_M)] * 2
+    outs = run_with_widths(planner, rows)
+    assert summary(outs[3]) == (0, "red cube", None, True, True)  # the only subtask: done on the grasp
+    assert summary(outs[6]) == (0, "red cube", None, False, False)  # dropped: not done any more
+    assert summary(outs[8]) == (0, "red cube", None, False, False) and summary(outs[10]) == (0, "red cube", None,
+                                                                                               True, True)
+    assert planner.current.done and planner.calls == 5
+
+
+def test_after_done_a_place_ignores_later_events_that_lose_nothing():
+    planner = P.Planner("put the red cube in the blue tray")
+    rows = [(0, OPEN_M)] * 2 + [(1, CUBE_M)] * 2 + [(0, OPEN_M)] * 2 + [(1, AIR_M)] * 2 + [(0, OPEN_M)] * 2
+    outs = run_with_widths(planner, rows)
+    assert outs[5].done and all(o is None for o in outs[6:])  # closing on air after the task is no failure
+    assert planner.calls == 3
+
+
+@pytest.mark.parametrize("width,decision", [(0.001, "continue"), (0.045, "proceed"), (None, "proceed")])
+def test_stub_judges_a_grasp_by_the_finger_opening(width, decision):
+    prompt = P.completion_prompt("put the red cube in the blue tray", "pick up the red cube",
+                                 "place the red cube in the blue tray", True, ("open", "closed"), finger_width_m=width)
+    assert ("LEFT_FINGER_OPENING = " in prompt) == (width is not None)
+    assert json.loads(P.StubVLM()(prompt, []))["decision"] == decision
+
+
+# --- Issue 14: fallbacks are counted; only what a VLM call can raise is caught --------------------
+@pytest.mark.parametrize("error", [urllib.error.URLError("refused"), TimeoutError("slow"), socket.timeout("slow"),
+                                   ConnectionResetError("reset"), json.JSONDecodeError("bad", "x", 0),
+                                   P.VLMError("server down")])
+def test_a_failed_vlm_call_falls_back_and_is_counted(error):
+    vlm = RecordingVLM([error, error])
+    planner = P.Planner("put the red cube in the blue tray", vlm=vlm)
+    assert planner.fallbacks == 0  # the decomposition came from the stub
+    with pytest.warns(UserWarning, match="rule-based"):
+        planner.step(FRAME, 0.0, 0.1)
+        planner.step(FRAME, 1.0, 0.1)
+        out = planner.step(FRAME, 1.0, 0.1)
+    assert summary(out) == (1, "red cube", "blue tray", True, False) and planner.fallbacks == 2
+    planner.step(FRAME, 1.0, 0.1)
+    assert planner.fallbacks == 2  # no call, no fallback
+
+
+def test_a_failed_decomposition_counts_as_a_fallback():
+    def dead(prompt, images):
+        raise urllib.error.URLError("refused")
+    with pytest.warns(UserWarning, match="rule-based"):
+        planner = P.Planner("put the red cube in the blue tray", vlm=dead)
+        planner.step(FRAME, 0.0, 0.1)
+    assert planner.decomposition_source == "rule" and planner.fallbacks == 2
+
+
+@pytest.mark.parametrize("bug", [TypeError("bad argument"), AttributeError("no such field"), KeyError("x")])
+def test_a_bug_in_our_code_is_not_swallowed(bug):
+    vlm = RecordingVLM([bug])
+    planner = P.Planner("put the red cube in the blue tray", vlm=vlm)
+    with pytest.raises(type(bug)):
+        planner.step(FRAME, 0.0, 0.1)
+
+
+def test_a_failed_png_encoding_is_an_error_not_an_empty_image(monkeypatch):
+    monkeypatch.setattr(P.cv2, "imencode", lambda *args, **kwargs: (False, None))
+    with pytest.raises(RuntimeError, match="imencode"):
+        P.OpenAIVLM.png_data_url(FRAME)
 
 
 def test_first_json_object():
@@ -288,6 +421,13 @@ def server():
             action = state.script.pop(0) if state.script else None
             if action == "sleep":
                 time.sleep(1.0)  # longer than the client's timeout
+            if action == "junk":  # valid JSON, but not a chat completion
+                data = b'{"result": "ok"}'
+                self.send_response(200)
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+                return
             if isinstance(action, int):
                 self.send_error(action)
                 return
@@ -346,6 +486,23 @@ def test_openai_retries_a_500_but_not_a_404(server, monkeypatch):
     with pytest.raises(RuntimeError, match="HTTP 404"):
         vlm("x", [])
     assert len(server.requests) == 3
+
+
+def test_openai_reply_of_another_shape_is_a_vlm_error_and_falls_back(server):
+    server.script = ["junk"] * 4
+    vlm = P.OpenAIVLM(server.url, retries=1, backoff_s=0.0)
+    with pytest.raises(P.VLMError, match="KeyError"):
+        vlm("x", [])
+    with pytest.warns(UserWarning, match="rule-based"):
+        planner = P.Planner("put the red cube in the blue tray", vlm=vlm)
+    assert planner.decomposition_source == "rule" and planner.fallbacks == 1 and len(server.requests) == 4
+
+
+def test_a_png_that_cannot_be_encoded_surfaces_from_the_planner(server, monkeypatch):
+    planner = P.Planner("put the red cube in the blue tray", vlm=P.OpenAIVLM(server.url, retries=0))
+    monkeypatch.setattr(P.cv2, "imencode", lambda *args, **kwargs: (False, None))
+    with pytest.raises(RuntimeError, match="imencode"):  # a bug of ours, not a dead server: no fallback
+        planner.step(FRAME, 0.0, 0.1)
 
 
 def test_openai_timeout_falls_back_to_the_rule_based_answer(server):

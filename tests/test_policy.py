@@ -1,5 +1,6 @@
-"""Tests of 03_policy.py: shapes, the prefix-LM mask, Eq. (6)'s gradient isolation, overfitting a
-tiny batch, checkpoints, and the script itself run as a subprocess."""
+"""Tests of 03_policy.py: shapes, FiLM and the keypoints against an oracle, word dropout, the precision
+rule, the prefix-LM mask, Eq. (6)'s gradient isolation (also in the one-forward training step),
+overfitting a tiny batch, checkpoints, and the script itself run as a subprocess."""
 import json
 import os
 import subprocess
@@ -92,11 +93,158 @@ def test_interface_predict_chunk_and_ground():
     chunk = policy.predict_chunk(obs, INSTRUCTION, prompt)
     assert chunk.shape == (8, 4) and chunk.dtype == np.float32
     assert np.abs(chunk[:, :3]).max() <= 0.03 and ((0 <= chunk[:, 3]) & (chunk[:, 3] <= 1)).all()
-    answer = policy.ground(obs, INSTRUCTION, prompt)
-    assert answer is None or isinstance(answer, list)  # untrained: usually None
+    # ground() is greedy decoding + parsing: script the logits so the oracle answer is known
+    target = prompts.grounding_json((100.0, 120.0), (30, 40, 90, 100))
+    for script, want in ((policy.tokenizer.encode(target), json.loads(target)),  # spells the JSON
+                         ([policy.tokenizer.bos_id, policy.tokenizer.eos_id], None)):  # <eos> at once
+        def scripted(images, text_ids, proprio, answer_ids=None, script=script):
+            logits = torch.zeros(1, answer_ids.shape[1], policy.tokenizer.vocab_size)
+            logits[0, -1, script[answer_ids.shape[1]]] = 1.0  # the next id of the script
+            return torch.zeros(1, 8, 4), logits
+        policy.forward = scripted  # the instance attribute wins over VPPolicy.forward
+        assert policy.ground(obs, INSTRUCTION, prompt) == want
+    del policy.forward
     with pytest.raises(ValueError, match="prompt image"):
         policy.predict_chunk(obs, INSTRUCTION, None)
     make_policy("no_prompt").predict_chunk(obs, INSTRUCTION, None)  # the baseline needs none
+
+
+def encoder_tokens(policy, images, instructions, proprio):
+    """The image tokens (B, n_img * 17, d) the encoder makes for the same images under each instruction."""
+    text_ids = torch.tensor([policy.vocab.encode(t, policy.cfg.max_text_len) for t in instructions])
+    with torch.no_grad():
+        prefix, _ = policy.prefix(images.expand(len(instructions), -1, -1, -1, -1), text_ids,
+                                  proprio.expand(len(instructions), -1))
+    return prefix[:, :len(policy.image_names) * 17]
+
+
+SWAPPED = "pick up the blue cube and place it in the red tray"  # the same words, in another order
+
+
+def test_film_conditions_the_encoder_on_the_instruction():
+    policy = make_policy()
+    _, (images, _, proprio), _ = batch_of(policy, [0])
+    words = [INSTRUCTION, INSTRUCTION.replace("red", "green"), SWAPPED]
+    same = encoder_tokens(policy, images, words, proprio)
+    assert torch.equal(same[0], same[1]) and torch.equal(same[0], same[2])  # zero-init: identity FiLM
+    torch.manual_seed(1)
+    torch.nn.init.normal_(policy.film_out.weight, std=0.1)  # as if trained a little
+    tokens = encoder_tokens(policy, images, words, proprio)
+    assert (tokens[0] - tokens[1]).abs().max() > 1e-3  # only the colour word differs
+    # as if trained to read by position: query 0 the object colour (word 3), query 1 the tray's (word 10);
+    # a pooling that ignores positions could not tell "red cube ... blue tray" from the swap
+    policy.text_pos.data *= 100
+    policy.film_queries.data = policy.text_pos.data[0, [3, 10]].clone()
+    tokens = encoder_tokens(policy, images, words, proprio)
+    assert (tokens[0] - tokens[2]).abs().max() > 1e-2
+    # film_prompt False: the prompt view ignores the words, the raw views still follow them
+    policy.film_on[policy.image_names.index("prompt")] = 0.0
+    tokens = encoder_tokens(policy, images, words[:2], proprio).view(2, 3, 17, -1)
+    prompt_view = policy.image_names.index("prompt")
+    for view in range(3):
+        assert torch.allclose(tokens[0, view], tokens[1, view], atol=1e-6) == (view == prompt_view)
+    assert make_policy(film_prompt=False).film_on.tolist() == [1.0, 0.0, 1.0]
+    # film False: the encoder before FiLM, blind to the words
+    old = make_policy(film=False)
+    assert not hasattr(old, "film_out") and old.encoder.keypoint_proj[0].in_features == 3
+    tokens = encoder_tokens(old, images, words, proprio)
+    assert torch.equal(tokens[0], tokens[1])
+
+
+def test_an_unknown_colour_word_is_unk_and_runs():
+    policy = make_policy()
+    torch.nn.init.normal_(policy.film_out.weight, std=0.1)
+    _, (images, _, proprio), _ = batch_of(policy, [0])
+    magenta, teal = INSTRUCTION.replace("red", "magenta"), INSTRUCTION.replace("red", "teal")
+    assert policy.vocab.unk_id in policy.vocab.encode(magenta, 32)
+    tokens = encoder_tokens(policy, images, [magenta, teal, INSTRUCTION], proprio)
+    assert torch.isfinite(tokens).all()
+    assert torch.equal(tokens[0], tokens[1]) and not torch.equal(tokens[0], tokens[2])  # both are <unk>
+    obs, prompt, _ = sample(policy, 0)
+    assert np.isfinite(policy.predict_chunk(obs, magenta, prompt)).all()
+
+
+def test_keypoints_carry_position_and_feature_under_their_softmax():
+    """(x, y, strength, feature) of every keypoint against an explicit sum over the map's cells."""
+    policy = make_policy()
+    encoder, seen = policy.encoder, {}
+    encoder.log_temperature.data.fill_(1.5)  # a sharper softmax than at init, so positions differ
+    encoder.keypoint_maps.register_forward_hook(lambda m, i, o: seen.update(feat=i[0], maps=o))
+    encoder.keypoint_proj.register_forward_hook(lambda m, i, o: seen.update(keypoints=i[0]))
+    _, (images, _, _), _ = batch_of(policy, [0])
+    with torch.no_grad():
+        encoder((images[0].float() / 255 - 0.5) / 0.25)
+    feat, maps, got = (seen[k].double() for k in ("feat", "maps", "keypoints"))  # (3,C,h,w) (3,n,h,w) (3,n,3+C)
+    n_img, C, h, w = feat.shape
+    assert got.shape == (n_img, 16, 3 + C)
+    weights = torch.softmax(maps.flatten(2) * np.exp(1.5), -1).view(n_img, 16, h, w)
+    xs, ys = np.linspace(-1, 1, w), np.linspace(-1, 1, h)
+    for i in range(n_img):
+        for k in range(16):
+            p = weights[i, k].numpy()
+            assert np.isclose(got[i, k, 0].item(), (p * xs[None, :]).sum(), atol=1e-5)  # x is the column
+            assert np.isclose(got[i, k, 1].item(), (p * ys[:, None]).sum(), atol=1e-5)
+            assert np.isclose(got[i, k, 2].item(), maps[i, k].max().item(), atol=1e-5)
+            want = (p[None] * feat[i].numpy()).sum((1, 2))  # (C,)
+            assert np.allclose(got[i, k, 3:].numpy(), want, atol=1e-5)
+
+
+def test_word_dropout_replaces_exactly_the_listed_words_in_about_p_of_samples():
+    vocab = policy_mod.Vocab.build([INSTRUCTION, "put the green cube in the yellow tray"])
+    colours = vocab.ids_of(["red", "blue", "green", "magenta"])  # magenta: not in the vocabulary
+    assert colours == sorted(vocab.index[c] for c in ("red", "blue", "green"))
+    text = torch.tensor([vocab.encode(INSTRUCTION, 16)] * 4000)  # (4000, 16)
+    before = text.clone()
+    dropped = vocab.drop_words(text, colours, 0.3, torch.Generator().manual_seed(0))
+    assert torch.equal(text, before)  # a copy: the data set is not changed in place
+    changed = dropped != text  # (4000, 16)
+    is_colour = torch.isin(text, torch.tensor(colours))
+    assert not (changed & ~is_colour).any()  # no other word, no <pad> is touched
+    assert (dropped[changed] == vocab.unk_id).all()
+    rows = changed.any(1)
+    assert torch.equal(changed[rows], is_colour[rows])  # a chosen sample loses all its colour words
+    assert 0.27 < rows.float().mean() < 0.33  # ~p of the samples (binomial sd 0.007)
+    assert torch.equal(vocab.drop_words(text, colours, 0.0), text)
+    assert (vocab.drop_words(text, colours, 1.0)[is_colour] == vocab.unk_id).all()
+
+
+def test_precision_auto_is_bf16_only_with_amx(monkeypatch):
+    for amx in (False, True):
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda amx=amx: amx)
+        assert make_policy(precision="auto").bf16 is amx
+        assert make_policy(precision="fp32").bf16 is False and make_policy(precision="bf16").bf16 is True
+    with pytest.raises(ValueError, match="precision"):
+        make_policy(precision="fp16")
+    # what the flag does: bf16 matmuls in the transformer while training, fp32 when predicting
+    policy, dtypes = make_policy(precision="bf16"), []
+    policy.blocks[0].mlp[0].register_forward_hook(lambda m, i, o: dtypes.append(o.dtype))
+    _, inputs, _ = batch_of(policy, [0, 1])
+    actions, _ = policy(*inputs)
+    with torch.no_grad():
+        policy(*inputs)
+    assert dtypes == [torch.bfloat16, torch.float32] and actions.dtype == torch.float32
+
+
+def test_one_forward_for_actions_and_key_frames_equals_two():
+    """training_losses sends action samples and key frames through one call; the two loss terms must
+    equal those of two separate forwards, and the CE term still reaches omega only (Eq. 6)."""
+    policy = make_policy(precision="fp32")
+    items, (images, text_ids, proprio), answer_ids = batch_of(policy, range(5))
+    chunks = 0.01 * torch.randn(3, 8, 4)
+    action_batch = (images[:3], text_ids[:3], proprio[:3], chunks)
+    key_batch = (images[3:], text_ids[3:], proprio[3:], answer_ids[3:])
+    action_loss, ground_loss = policy_mod.training_losses(policy, policy, action_batch, key_batch)
+    with torch.no_grad():
+        want_action = policy_mod.action_l1(policy(*action_batch[:3])[0], policy.normalize_actions(chunks))
+        want_ground = policy_mod.grounding_ce(policy(*key_batch)[1], answer_ids[3:], policy.tokenizer.pad_id)
+    assert torch.allclose(action_loss, want_action, atol=1e-5)
+    assert torch.allclose(ground_loss, want_ground, atol=1e-5)
+    ground_loss.backward()
+    for p in policy.psi_parameters():
+        assert p.grad is None or torch.count_nonzero(p.grad) == 0
+    assert policy.encoder.convs[0].weight.grad.abs().sum() > 0
+    _, zero = policy_mod.training_losses(policy, policy, action_batch, None)  # lambda = 0 variants
+    assert zero.item() == 0.0
 
 
 def test_mask_matches_the_hand_drawn_one():
@@ -223,12 +371,28 @@ def test_bad_checkpoints_raise_checkpoint_error(tmp_path):
         policy_mod.load_checkpoint(str(path))
 
 
+def test_a_checkpoint_from_before_film_loads_as_the_old_encoder(tmp_path):
+    policy = make_policy(film=False).eval()
+    path = tmp_path / "old.pt"
+    policy_mod.save_checkpoint(str(path), policy)
+    ckpt = torch.load(path, weights_only=True)
+    for name in ("film", "film_prompt", "precision"):  # the fields this change added
+        del ckpt["config"][name]
+    torch.save(ckpt, path)
+    loaded, _ = policy_mod.load_checkpoint(str(path))
+    assert loaded.cfg.film is False
+    obs, prompt, _ = sample(policy, 1)
+    np.testing.assert_array_equal(loaded.predict_chunk(obs, INSTRUCTION, prompt),
+                                  policy.predict_chunk(obs, INSTRUCTION, prompt))
+
+
 def test_script_runs_and_rejects_a_bad_variant(root):
     script = os.path.join(root, "03_policy.py")
     done = subprocess.run([sys.executable, script, "--latency-calls", "3"], cwd=root,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "omega (VLM)" in done.stdout and "ms per chunk" in done.stdout
-    bad = subprocess.run([sys.executable, script, "--variant", "nope"], cwd=root,
-                         capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    for flags in (["--variant", "nope"], ["--precision", "fp16"]):
+        bad = subprocess.run([sys.executable, script, *flags], cwd=root, capture_output=True, text=True,
+                             timeout=120)
+        assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, flags

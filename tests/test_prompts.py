@@ -1,6 +1,7 @@
 """Tests of 02_prompts.py, each against an independent oracle (a numpy formula, a hand-drawn
 pixel pattern, a hand-made episode, pybullet's own projection)."""
 import importlib
+import inspect
 import json
 import os
 import subprocess
@@ -239,6 +240,29 @@ def test_prompt_image_follows_the_phase_and_views_switch_overlay():
     assert P.frame_json(frame, decomposition=False) == P.grounding_json((60.0, 70.0), (120, 100, 200, 180))
 
 
+@pytest.mark.parametrize("phase", ["pick", "place", None])
+@pytest.mark.parametrize("decomposition", [True, False])
+def test_one_phase_gate_decides_what_is_drawn_and_what_is_targeted(phase, decomposition):
+    """Issue 12: which prompt a phase shows is written once (shown_prompts); the drawing and the JSON
+    target both follow it."""
+    frame = {"crosshair": (60.0, 70.0), "box": (120, 100, 200, 180), "phase": phase}
+    expected = {(True, "pick"): ((60.0, 70.0), None), (True, "place"): (None, (120, 100, 200, 180)),
+                (True, None): (None, None)}.get((decomposition, phase), ((60.0, 70.0), (120, 100, 200, 180)))
+    assert P.shown_prompts(frame, decomposition) == expected
+    img = background(224, seed=3)
+    assert np.array_equal(P.prompt_image(img, frame, decomposition=decomposition), P.draw_prompts(img, *expected))
+    assert P.frame_json(frame, decomposition) == P.grounding_json(*expected)
+
+
+def test_sections_follow_the_pipeline_names_masks_prompts_json():
+    """Issue 12: the chapter reads in its own pipeline order (names -> masks -> prompts -> JSON targets)."""
+    source = inspect.getsource(P)
+    order = [source.index(f"def {name}(") for name in ("ground_sim", "mask_box", "draw_prompts", "prompt_image",
+                                                         "to_bin", "grounding_json", "frame_json", "annotate")]
+    assert order == sorted(order)
+    assert source.count('phase == "pick"') == 1 and source.count('phase == "place"') == 1  # one phase gate
+
+
 def test_user_box_validates():
     assert P.user_box(10, 20, 30, 40) == (10, 20, 30, 40)
     for bad in [(30, 20, 10, 40), (10, 40, 30, 20), (-1, 0, 5, 5), (0, 0, 224, 5)]:
@@ -276,6 +300,23 @@ def test_annotate_key_frames_and_phases():
             assert (f["phase"], f["subtask_index"], f["target_location"]) == ("place", 1, "blue tray")
             assert f["json"] == P.grounding_json(None, f["box"])
         assert f["target_object"] == "red cube"
+
+
+def test_annotate_keeps_the_pick_through_a_grasp_on_air():
+    """Issue 14: the expert's retry demos close on air, reopen and grasp again. With the recorded finger
+    opening the planner answers "continue" at the miss, so the crosshair stays on the object; from
+    "closed" alone (no widths) the miss would read as a grasp and draw the tray's box too early."""
+    episode = hand_made_episode()
+    gripper = np.array([0] * 3 + [1] * 3 + [0] * 3 + [1] * 4 + [0] * 3, np.float32)  # miss 3-5, grasp 9-12
+    widths = np.where(gripper > 0, 0.0, 0.08).astype(np.float32)
+    widths[9:13] = 0.045  # the second grasp holds the cube
+    episode.update(gripper_closed=gripper, finger_width_m=widths)
+    frames = P.annotate(episode)
+    assert [t for t, f in enumerate(frames) if f["key_frame"]] == [0, 4, 7, 10, 14]
+    assert [f["phase"] for f in frames] == ["pick"] * 10 + ["place"] * 6
+    assert all('"point_2d"' in f["json"] and f["subtask_index"] == 0 for f in frames[:10])
+    blind = P.annotate(dict(episode, finger_width_m=None))  # the old judgement, for contrast
+    assert blind[4]["phase"] == "place"
 
 
 def test_annotate_warns_once_for_a_name_it_cannot_ground():
@@ -320,6 +361,26 @@ def test_cli_figure_bench_and_bad_flags(root, tmp_path):
     for bad in (["--style", "star"], ["--colour", "red"], ["--seed"]):
         r = run(root, *bad)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (bad, r.stderr)
+
+
+def test_annotate_a_miss_and_retry_expert_episode():
+    """The real thing: 00_world's expert misses its first grasp on purpose (miss=True), and the demo's
+    annotation keeps the pick subtask, and the crosshair, until the grasp that holds the cube."""
+    world_lib = importlib.import_module("00_world")
+    world = world_lib.World()
+    scene = world_lib.sample_scene("id", world_lib.episode_rng(3, 0))
+    result = world_lib.run_expert(world, scene, 120, miss=True)
+    assert result["success"], result["reason"]
+    episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
+    frames = P.annotate(episode)
+    g, w = episode["gripper_closed"], episode["finger_width_m"]
+    holding = [t for t in range(1, len(g)) if g[t] and g[t - 1] and w[t] > 0.02]  # oracle from the widths
+    grasp = holding[0]  # the second closed frame on the cube: the debounced key frame
+    closes = [t for t in range(1, len(g)) if g[t] and not g[t - 1]]
+    assert len(closes) == 2 and w[closes[0] + 1] < 0.01  # the miss closed on air, the retry on the cube
+    assert frames[grasp]["key_frame"] and frames[grasp]["phase"] == "place"
+    assert all(f["phase"] == "pick" and '"point_2d"' in f["json"] for f in frames[:grasp])
+    assert sum(f["key_frame"] for f in frames[:grasp]) == 3  # t = 0, the miss, the reopening
 
 
 def test_annotate_a_recorded_expert_episode():

@@ -232,12 +232,12 @@ def test_demo_mix_records_each_task_family_in_its_own_folder(full_run):
     grid demos' place frames carry the named cell's box as their prompt."""
     rollout, prompts = load("00_world"), load("02_prompts")
     one_step = sorted(full_run["demos"].glob("episode_*.npz"))
-    cfg = train.Config(demos_dir=str(full_run["demos"]), demos=2, two_step_demos=1, grid_demos=1)
+    cfg = train.Config(demos_dir=str(full_run["demos"]), demos=2, two_step_demos=1, grid_demos=1, pick_demos=1)
     files = train.ensure_demos(cfg)
-    assert len(files) == 4 and sorted(full_run["demos"].glob("episode_*.npz")) == one_step  # untouched
+    assert len(files) == 5 and sorted(full_run["demos"].glob("episode_*.npz")) == one_step  # untouched
     tasks = [rollout.load_episode(f)["scene"]["task"] for f in files]
-    assert tasks == ["one_step", "one_step", "two_step", "grid"]
-    grid = rollout.load_episode(files[-1])
+    assert tasks == ["one_step", "one_step", "two_step", "grid", "pick"]
+    grid = rollout.load_episode(files[-2])
     cell = rollout.cell_name(grid["scene"]["place_cell"])
     frames = prompts.annotate(grid)
     place = [f for f in frames if f["phase"] == "place"]
