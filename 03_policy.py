@@ -15,11 +15,9 @@ starVLA's QwenOFT; ours is a few-hundred-thousand-parameter stand-in that trains
     action queries -> h_psi (residual MLP per query) -> K actions (dx, dy, dz, grip)
     answer tokens  -> LM head -> next JSON token (the grounding task, CE on answer tokens only)
 
-Why FiLM (Perez et al. 2018; BC-Z and RT-1 condition their vision towers the same way): without it the
-conv encoder never sees the instruction, so 16 keypoints must already cover every object before the
-words can pick one, and the no-prompt baseline cannot bind "red cube" to a thing. With it the words
-choose what the keypoints look for. The queries keep word order, so the object colour and the tray
-colour stay apart ("red cube ... blue tray" is not "blue cube ... red tray").
+FiLM (Perez et al. 2018; as in BC-Z and RT-1): without it the encoder never sees the words, so the
+no-prompt baseline cannot bind "red cube" to a thing; with it the words choose what the keypoints look
+for. The queries see word positions, so "red cube ... blue tray" is not "blue cube ... red tray".
 
 The attention mask (row attends to column; P = prefix, Q = action queries, A = answer tokens):
 
@@ -36,7 +34,6 @@ Run: python 03_policy.py                 (architecture, parameter counts, chunk 
 """
 import argparse
 import dataclasses
-import functools
 import importlib
 import json
 import os
@@ -108,15 +105,6 @@ VARIANTS = {
     "direct_overlay": dict(_FULL, images=("prompt", "wrist"), overlay="direct"),
     "no_decomposition": dict(_FULL, decomposition=False),
 }
-
-
-def use_bf16(precision):
-    """Config.precision -> bf16 autocast or not. "auto" asks for AMX tiles: without them bf16 matmuls
-    are emulated or converted and the step gets slower, so a laptop without AMX stays in fp32."""
-    if precision == "auto":
-        amx = getattr(torch.cpu, "_is_amx_tile_supported", None)  # private, so absent in some versions
-        return bool(amx and amx())
-    return precision == "bf16"
 
 
 # --- Inputs: the same preprocessing for training and rollout, so the two cannot drift -------------
@@ -223,7 +211,8 @@ class ImageEncoder(nn.Module):
         # a differentiable argmax that locates a crosshair to a fraction of a pixel.
         maps = self.keypoint_maps(feat).flatten(2)  # (N, n_kp, h*w)
         attn = torch.softmax(maps * self.log_temperature.exp()[:, None], dim=-1)  # (N, n_kp, h*w)
-        values = pixel_grid(h, w).expand(N, -1, -1)  # (N, h*w, 2): the (x, y) of each cell
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+        values = torch.stack([xs.flatten(), ys.flatten()], -1).expand(N, -1, -1)  # (N, h*w, 2): cell (x, y)
         if self.film:
             values = torch.cat([values, feat.flatten(2).transpose(1, 2)], -1)  # (N, h*w, 2 + C)
         pooled = attn @ values  # (N, n_kp, 2 [+ C]): expected position [and feature] under each softmax
@@ -231,14 +220,6 @@ class ImageEncoder(nn.Module):
         keypoints = self.keypoint_proj(torch.cat([pooled[..., :2], strength, pooled[..., 2:]], -1))  # (N, n_kp, d)
         layout = self.layout_proj(F.adaptive_avg_pool2d(feat, self.grid).flatten(1))  # (N, d)
         return torch.cat([keypoints, layout[:, None]], 1)  # (N, n_kp + 1, d)
-
-
-@functools.lru_cache(maxsize=None)
-def pixel_grid(h, w):
-    """(h*w, 2) cell centres (x, y) in [-1, 1], built once per map size rather than every forward."""
-    with torch.inference_mode(False):  # first built inside predict_chunk, it must still serve training
-        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
-        return torch.stack([xs.flatten(), ys.flatten()], -1)  # (h*w, 2)
 
 
 # --- f_omega, part 2: a pre-norm transformer block with an explicit mask -------------------------
@@ -254,7 +235,8 @@ class Block(nn.Module):
         B, T, d = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(B, T, 3, self.n_heads, d // self.n_heads).unbind(2)
         q, k, v = (t.transpose(1, 2) for t in (q, k, v))  # (B, heads, T, d_head)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)  # (B, heads, T, d_head)
+        with torch.autocast("cpu", enabled=False):  # fp32 even under bf16: its CPU backward is ~8x slower in bf16
+            y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=allowed)  # (B, heads, T, d_head)
         x = x + self.out(y.transpose(1, 2).reshape(B, T, d))  # (B, T, d)
         return x + self.mlp(self.ln2(x))  # (B, T, d)
 
@@ -268,7 +250,8 @@ class VPPolicy(nn.Module):
         if cfg.precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"unknown precision {cfg.precision!r}; expected auto, fp32 or bf16")
         self.cfg, self.vocab, self.variant = cfg, vocab, VARIANTS[cfg.variant]
-        self.bf16 = use_bf16(cfg.precision)
+        amx = getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()  # private: may vanish
+        self.bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and amx)  # see Config.precision
         self.image_names = self.variant["images"]
         self.tokenizer = prompts.GroundingTokenizer()
         d, n_img = cfg.d_model, len(self.image_names)
@@ -327,9 +310,18 @@ class VPPolicy(nn.Module):
 
     def forward(self, images, text_ids, proprio, answer_ids=None):
         """images (B, n_img, 3, R, R) float in [0, 1] (uint8 accepted), text_ids (B, L), proprio (B, 4),
-        answer_ids (B, A) or None -> (normalised actions (B, K, 4), answer_logits (B, A, V) or None).
-        answer_logits[:, i] predicts answer_ids[:, i + 1] (see grounding_ce)."""
-        return self.decode(*self.prefix(images, text_ids, proprio), answer_ids)
+        answer_ids (B_a, A) or None -> (normalised actions (B, K, 4), answer_logits (B_a, A, V) or None).
+        answer_logits[:, i] predicts answer_ids[:, i + 1] (see grounding_ce). The answers belong to the
+        LAST B_a <= B samples: a training step sends its action samples and its key frames through one
+        call (training_losses), so the encoder runs once, and only the key frames pay for answer tokens."""
+        prefix, text_valid = self.prefix(images, text_ids, proprio)  # (B, P, d), (B, L)
+        n_key = 0 if answer_ids is None else len(answer_ids)
+        if n_key in (0, len(prefix)):
+            return self.decode(prefix, text_valid, answer_ids)
+        split = len(prefix) - n_key
+        actions, _ = self.decode(prefix[:split], text_valid[:split])  # (B - B_a, K, 4)
+        key_actions, logits = self.decode(prefix[split:], text_valid[split:], answer_ids)  # (B_a, K, 4), (B_a, A, V)
+        return torch.cat([actions, key_actions]), logits
 
     def prefix(self, images, text_ids, proprio):
         """The prefix tokens (B, P, d) and which text columns are words (B, L'): f_omega's inputs."""
@@ -433,6 +425,21 @@ def grounding_ce(answer_logits, answer_ids, pad_id):
                            ignore_index=pad_id)
 
 
+def training_losses(model, policy, action_batch, key_batch=None):
+    """Eq. (6)'s two terms for one step, from ONE forward pass (1.?x faster than one per batch).
+    action_batch = (images, text_ids, proprio, chunks in metres/step); key_batch = (images, text_ids,
+    proprio, answer_ids) or None when lambda = 0. `model` is `policy` or its DDP wrapper. The key frames
+    only add rows: their answers see no action query, so the CE term still never reaches psi (tested)."""
+    images, text_ids, proprio, chunks = action_batch
+    if key_batch is not None:
+        images, text_ids, proprio = (torch.cat([a, k]) for a, k in zip((images, text_ids, proprio), key_batch))
+    actions, logits = model(images, text_ids, proprio, None if key_batch is None else key_batch[3])
+    action_loss = action_l1(actions[:len(chunks)], policy.normalize_actions(chunks))  # key rows: no L1
+    if key_batch is None:
+        return action_loss, torch.zeros(())
+    return action_loss, grounding_ce(logits, key_batch[3], policy.tokenizer.pad_id)
+
+
 # --- Checkpoints: weights + config + vocabulary + normalisation + variant -------------------------
 class CheckpointError(RuntimeError):
     pass
@@ -479,30 +486,29 @@ def demo_vocab():
                         f"cylinder in the {b} tray" for a in colours for b in colours])
 
 
-def train_step_time(policy, steps=10, batch=32, key_batch=8):
-    """Seconds per optimiser step: L1 on `batch` action samples + lambda * CE on `key_batch` key frames."""
+def train_step_time(policy, steps=10, batch=32, key_batch=8, fused_adamw=True):
+    """Seconds per optimiser step: L1 on `batch` action samples + lambda * CE on `key_batch` key frames,
+    both in one forward (training_losses). fused_adamw: one kernel for all parameters instead of a loop."""
     R, n_img, tok = policy.resolution, len(policy.image_names), policy.tokenizer
     answer = tok.encode(prompts.grounding_json((100.0, 120.0), (30, 40, 90, 100)))
 
     def fake(n):
         return (torch.randint(0, 256, (n, n_img, 3, R, R), dtype=torch.uint8),
                 torch.randint(2, len(policy.vocab), (n, 16)), torch.rand(n, 4))
-    act_in, key_in = fake(batch), fake(key_batch)
-    target = torch.randn(batch, policy.cfg.chunk, 4)
-    answer_ids = torch.tensor([answer] * key_batch)  # (8, A)
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    action_batch = (*fake(batch), 0.01 * torch.randn(batch, policy.cfg.chunk, 4))
+    key_in = (*fake(key_batch), torch.tensor([answer] * key_batch))  # answers (8, A)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, fused=fused_adamw)
     policy.train()
     times = []
     for _ in range(steps + 2):  # two warm-up steps
         start = time.perf_counter()
-        actions, _ = policy(*act_in)
-        _, logits = policy(*key_in, answer_ids=answer_ids)
-        loss = action_l1(actions, target) + 0.1 * grounding_ce(logits, answer_ids, tok.pad_id)
+        action_loss, ground_loss = training_losses(policy, policy, action_batch, key_in)
+        loss = action_loss + 0.1 * ground_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         times.append(time.perf_counter() - start)
-    return float(np.median(times[2:])), answer_ids.shape[1]  # median: this machine's load is noisy
+    return float(np.median(times[2:])), len(answer)  # median: this machine's load is noisy
 
 
 def main(cfg):
