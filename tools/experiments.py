@@ -36,7 +36,10 @@ RECIPES = {"plain": ["--word-dropout", "0"], "wd30": ["--word-dropout", "0.3"],
            "lambda0": ["--word-dropout", "0", "--lambda-ground", "0"],
            "lambda1": ["--word-dropout", "0", "--lambda-ground", "1"],
            "film_no_prompt_view": ["--word-dropout", "0", "--film-skip-prompt"]}
-FAIR_RECIPES = {"full": tuple(RECIPES), "no_prompt": ("plain", "wd30")}
+# (arm, recipe) in the order they run: the likely headline rows first, so a partial run already compares
+FAIR_RUNS = (("no_prompt", "plain"), ("full", "wd30"), ("full", "plain"), ("no_prompt", "wd30"),
+             ("full", "lambda0"), ("full", "lambda1"), ("full", "film_no_prompt_view"))
+FAIR_RECIPES = {v: tuple(r for arm, r in FAIR_RUNS if arm == v) for v in ("full", "no_prompt")}
 # make paper trains every variant on one mix of demos: the 200 one-step demos of make demo, plus 100
 # two-step and 100 grid-cell demos (00_world.py record --task ...), so the two-step and egg cells test
 # tasks the policies have seen. Frames are sampled uniformly, so the mix is by frames: 6700 one-step
@@ -58,8 +61,8 @@ LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (QwenOFT-style baseli
 def fair_plan(episodes):
     """make fair: each arm under each of its recipes, trained once (seed 0), on the demo cells."""
     jobs = []
-    for variant, recipes in FAIR_RECIPES.items():
-        for recipe in recipes:
+    for variant, recipe in FAIR_RUNS:
+        if True:
             run = f"runs/fair/{variant}_{recipe}"
             jobs.append(dict(kind="train", result=f"{run}/train_done.json",
                              command=[PY, "04_train.py", "--variant", variant, "--out", run, "--resume", *RECIPES[recipe]]))
