@@ -124,9 +124,10 @@ def annotations(path):
             return episode, json.load(f)
     frames = prompts.annotate(episode)  # the paper's data preparation (02_prompts.py)
     os.makedirs(os.path.dirname(cache), exist_ok=True)
-    with open(cache + ".tmp", "w") as f:
+    tmp = f"{cache}.{os.getpid()}.tmp"  # two trainings may annotate the same demo at once: one file each
+    with open(tmp, "w") as f:
         json.dump(frames, f, default=lambda v: v.tolist() if hasattr(v, "tolist") else float(v))
-    os.replace(cache + ".tmp", cache)
+    os.replace(tmp, cache)
     return episode, json.loads(open(cache).read())
 
 

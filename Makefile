@@ -1,7 +1,7 @@
-# Two commands a course needs: `make demo` (the whole loop) and `make test` (the test suite).
+# What a course needs: `make demo` (the whole loop) and `make test` (the test suite); the rest are studies.
 PY := .venv/bin/python
 
-.PHONY: demo test paper clean
+.PHONY: demo test paper fair bench clean
 
 .venv/.installed: requirements.txt
 	test -d .venv || python3 -m venv .venv
@@ -9,13 +9,19 @@ PY := .venv/bin/python
 	touch .venv/.installed
 
 demo: .venv/.installed
-	$(PY) tools/experiments.py demo
+	$(PY) tools/experiments.py demo --workers 2
 
 test: .venv/.installed
 	$(PY) -m pytest -q tests
 
-clean:
-	rm -rf runs
-
 paper: .venv/.installed
 	$(PY) tools/experiments.py paper --seeds 0,1,2 --workers 2
+
+fair: .venv/.installed
+	$(PY) tools/experiments.py fair --workers 2
+
+bench: .venv/.installed
+	$(PY) tools/bench.py
+
+clean:
+	rm -rf runs

@@ -1,0 +1,101 @@
+"""tools/bench.py: every speed number the README quotes, measured in one run (`make bench`, < 3 min).
+
+    render ms per frame, per camera       00_world.World.render (third-person with its cached table, wrist)
+    control steps/s of the closed loop    05_rollout.evaluate: the expert, and VP-VLA with an untrained policy
+    policy ms per chunk                   VPPolicy.predict_chunk (batch of one, as in a rollout)
+    training samples/s                    03_policy.train_step_time (32 action samples + 8 key frames)
+    achieved GFLOP/s                      torch.utils.flop_counter over one training step, next to this
+                                          machine's fp32 and bf16 matmul peaks (2048 x 2048)
+
+The last line is one JSON object with every number. This machine's load is noisy: numbers are medians.
+"""
+import importlib
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+world_lib = importlib.import_module("00_world")
+policy_lib = importlib.import_module("03_policy")
+rollout = importlib.import_module("05_rollout")
+
+
+def median_ms(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+def matmul_peak_gflops(dtype, n=2048, repeats=10):
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    a @ b  # warm-up
+    return 2 * n ** 3 / (median_ms(lambda: a @ b, repeats) / 1e3) / 1e9
+
+
+def render_ms(world):
+    world.reset(world_lib.sample_scene("id", world_lib.episode_rng(0, 0)))
+    third = median_ms(lambda: world.render(world.third_view, world.third_proj, True, background=world.third_background), 30)
+    wrist = median_ms(lambda: world.render(world.wrist_view(), world.wrist_proj, False, background=world.table_rgb), 30)
+    return round(third, 2), round(wrist, 2)
+
+
+def closed_loop(world, policy, episodes=3):
+    """Control steps/s with the expert and with VP-VLA (an untrained policy: speed, not success)."""
+    cfg = rollout.parse_config(["--policy", "expert", "--episodes", str(episodes), "--seed", "0"])
+    expert = rollout.evaluate(cfg, rollout.ExpertAgent(), world)
+    cfg = rollout.parse_config(["--policy", "expert", "--episodes", str(episodes), "--seed", "0", "--max-steps", "40"])
+    agent = rollout.VPVLAAgent(policy)
+    learned = rollout.evaluate(cfg, agent, world)
+    return expert["control_steps_per_s"], learned["control_steps_per_s"], learned["policy_ms_per_chunk"]
+
+
+def training_gflop(policy, batch=32, key_batch=8):
+    """FLOPs of one training step (forward + backward), counted by torch, in GFLOP."""
+    R, n_img, tok = policy.resolution, len(policy.image_names), policy.tokenizer
+    answer = torch.tensor([tok.encode(policy_lib.prompts.grounding_json((100.0, 120.0), (30, 40, 90, 100)))] * key_batch)
+    fake = lambda n: (torch.randint(0, 256, (n, n_img, 3, R, R), dtype=torch.uint8),
+                      torch.randint(2, len(policy.vocab), (n, 16)), torch.rand(n, 4))
+    with FlopCounterMode(display=False) as counter:
+        actions, _ = policy(*fake(batch))
+        _, logits = policy(*fake(key_batch), answer_ids=answer)
+        (actions.abs().mean() + 0.1 * logits.float().mean()).backward()
+    return counter.get_total_flops() / 1e9
+
+
+def main():
+    torch.manual_seed(0)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU capability "
+          f"{torch.backends.cpu.get_cpu_capability()}, AMX {torch.cpu._is_amx_tile_supported()}", flush=True)
+    fp32_peak, bf16_peak = matmul_peak_gflops(torch.float32), matmul_peak_gflops(torch.bfloat16)
+    print(f"matmul peaks (2048 x 2048): fp32 {fp32_peak:.0f} GFLOP/s, bf16 {bf16_peak:.0f} GFLOP/s", flush=True)
+    world = world_lib.World()
+    third_ms, wrist_ms = render_ms(world)
+    print(f"render: third-person {third_ms} ms per frame, wrist {wrist_ms} ms per frame", flush=True)
+    policy = policy_lib.VPPolicy(policy_lib.Config(variant="full"), policy_lib.demo_vocab())
+    expert_sps, loop_sps, chunk_ms = closed_loop(world, policy.eval())
+    print(f"closed loop: {expert_sps} control steps/s with the expert, {loop_sps} with VP-VLA; "
+          f"policy {chunk_ms} ms per chunk", flush=True)
+    step_s, _ = policy_lib.train_step_time(policy, steps=15)
+    gflop = training_gflop(policy)
+    print(f"training: {1e3 * step_s:.0f} ms per step, {32 / step_s:.0f} samples/s, {gflop:.2f} GFLOP per step "
+          f"= {gflop / step_s:.0f} GFLOP/s ({100 * gflop / step_s / fp32_peak:.0f}% of the fp32 peak, "
+          f"{100 * gflop / step_s / bf16_peak:.0f}% of bf16's)", flush=True)
+    print(json.dumps(dict(render_third_ms=third_ms, render_wrist_ms=wrist_ms, expert_control_steps_per_s=expert_sps,
+                          vpvla_control_steps_per_s=loop_sps, policy_ms_per_chunk=chunk_ms,
+                          train_ms_per_step=round(1e3 * step_s, 1), train_samples_per_s=round(32 / step_s, 1),
+                          train_gflop_per_step=round(gflop, 2), train_gflops=round(gflop / step_s, 1),
+                          matmul_fp32_gflops=round(fp32_peak), matmul_bf16_gflops=round(bf16_peak),
+                          amx=bool(torch.cpu._is_amx_tile_supported()), threads=torch.get_num_threads())))
+
+
+if __name__ == "__main__":
+    main()
