@@ -264,7 +264,7 @@ class World:
         action = np.asarray(action, dtype=np.float64)
         delta = np.clip(action[:3], -MAX_STEP_M, MAX_STEP_M)
         self.ee_target = np.clip(self.ee_target + delta, WORKSPACE_LO, WORKSPACE_HI)
-        self.closings += self.grip_command < 0.5 <= action[3]
+        self.closings += int(self.grip_command < 0.5 <= action[3])
         self.grip_command = float(action[3] > 0.5)
         self._drive_arm()
         for _ in range(SIM_HZ // CONTROL_HZ):

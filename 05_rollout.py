@@ -57,6 +57,8 @@ class Config:
     model: str = "Qwen/Qwen3-VL-4B-Instruct"  # --vlm openai: the model it serves
     grounder: str = "sim"  # names -> masks: "sim" (the segmentation buffer, exact) | "color" (camera pixels only)
     user_box: str = ""  # "x1,y1,x2,y2" third-person pixels: a user-drawn placement box replaces the planner's
+    completion: str = "finger"  # the stub judges a grasp by "finger" opening | "gripper" state only (the old
+    #   check, blind to a grasp on air: kept to measure what the finger opening buys)
 
 
 # --- The closed loop of VP-VLA (Sec. 3.2-3.3) -----------------------------------------------
@@ -73,10 +75,11 @@ class VPVLAAgent:
     An object dropped while carried sends the planner back to its pick.
     """
 
-    def __init__(self, policy, vlm=None, user_box=None, name="policy", grounder="sim"):
+    def __init__(self, policy, vlm=None, user_box=None, name="policy", grounder="sim", completion="finger"):
         if grounder not in ("sim", "color"):
             raise ValueError(f'grounder must be "sim" or "color", got {grounder!r}')
         self.policy, self.vlm, self.user_box, self.name, self.grounder = policy, vlm, user_box, name, grounder
+        self.completion = completion  # "gripper": the planner is not told the finger opening (the old check)
         self.variant = policy.variant
         self.planner_calls = 0
         self.chunk_seconds = []
@@ -104,7 +107,8 @@ class VPVLAAgent:
         return frame
 
     def act(self, obs):
-        out = self.planner.step(obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]), obs["finger_width_m"])
+        width = obs["finger_width_m"] if self.completion == "finger" else None  # None: the gripper state only
+        out = self.planner.step(obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]), width)
         plan, event = self.planner.current, out is not None
         self.planner_calls += event
         info = {"phase": f"{plan.subtask_index + 1}/{len(self.planner.subtasks)} {plan.subtask}"
@@ -163,6 +167,7 @@ def run_episode(world, scene, agent, max_steps, keep_frames=False):
     reason = reason if done else world_lib.timeout_reason(world)
     two_step = len(scene["pairs"]) > 1
     return dict(success=success, reason=reason, steps=world.t, credit=credit, frames=frames,
+                retried=bool(world.closings > len(scene["pairs"])),  # closed more often than there are objects to pick
                 first_half=success or (two_step and world_lib.placed(world, *scene["pairs"][0])))
 
 
@@ -204,6 +209,7 @@ def evaluate(cfg, agent, world=None):
     colors, shapes = scene_names(cfg)
     learned = isinstance(agent, VPVLAAgent)
     successes, first_halves, credit, steps, frames, failures, fallbacks = 0, 0, 0.0, 0, [], {}, 0
+    outcomes, retried = [], []  # per episode: 1 = success (paired comparisons need them), and retries
     start = time.perf_counter()
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
         scene = world_lib.sample_scene(cfg.split, world_lib.episode_rng(cfg.seed, episode), colors, shapes, cfg.task)
@@ -212,6 +218,8 @@ def evaluate(cfg, agent, world=None):
         keep = bool(cfg.gif) and episode < cfg.gif_episodes
         result = run_episode(world, scene, agent, cfg.max_steps, keep_frames=keep)
         successes += result["success"]
+        outcomes.append(int(result["success"]))
+        retried.append(result["retried"])
         first_halves += result["first_half"]
         credit += result["credit"]
         steps += result["steps"]
@@ -226,7 +234,8 @@ def evaluate(cfg, agent, world=None):
                   split=cfg.split, episodes=cfg.episodes, successes=successes,
                   success_rate=round(successes / max(cfg.episodes, 1), 4),
                   ci95=wilson_interval(successes, cfg.episodes), control_steps_per_s=round(steps / seconds, 1),
-                  failures=failures, grounder=agent.grounder if learned else None)
+                  failures=failures, grounder=agent.grounder if learned else None, outcomes=outcomes,
+                  retried=sum(retried), retried_successes=sum(r and o for r, o in zip(retried, outcomes)))
     if cfg.task == "two_step":
         result["first_half_rate"] = round(first_halves / max(cfg.episodes, 1), 4)
     if cfg.task == "grid":  # the paper's egg-carton score: 1 / 0.5 / 0.25 for target / side / diagonal cell
@@ -261,13 +270,16 @@ def parse_config(argv):
     if cfg.episodes < 1 or cfg.max_steps < 1 or cfg.gif_episodes < 0:
         raise UserError(f"--episodes and --max-steps must be positive and --gif-episodes >= 0; got "
                         f"{cfg.episodes}, {cfg.max_steps}, {cfg.gif_episodes}")
-    if cfg.vlm not in ("stub", "openai") or cfg.grounder not in ("sim", "color"):
-        raise UserError(f"expected --vlm stub|openai and --grounder sim|color; got {cfg.vlm}, {cfg.grounder}")
+    if cfg.vlm not in ("stub", "openai") or cfg.grounder not in ("sim", "color") \
+            or cfg.completion not in ("finger", "gripper"):
+        raise UserError(f"expected --vlm stub|openai, --grounder sim|color, --completion finger|gripper; got "
+                        f"{cfg.vlm}, {cfg.grounder}, {cfg.completion}")
     scene_names(cfg)
     user_box(cfg)
     defaults = Config()
     for_learned = [flag for flag, given in (("--user-box", cfg.user_box), ("--vlm openai", cfg.vlm != "stub"),
-                                            ("--grounder color", cfg.grounder != "sim")) if given]
+                                            ("--grounder color", cfg.grounder != "sim"),
+                                            ("--completion gripper", cfg.completion != "finger")) if given]
     if cfg.policy == "expert" and for_learned:  # the expert has no planner, grounder or prompts
         raise UserError(f"{' and '.join(for_learned)} only {'apply' if len(for_learned) > 1 else 'applies'} to a "
                         "checkpoint's VP-VLA agent; --policy expert has no planner, grounder or prompt")
@@ -311,7 +323,8 @@ def make_agent(cfg):
         raise UserError(str(error)) from None
     refuse_training_scenes(cfg.seed, extra)
     vlm = planner_lib.OpenAIVLM(base_url=cfg.base_url, model=cfg.model) if cfg.vlm == "openai" else None
-    return VPVLAAgent(policy, vlm=vlm, user_box=user_box(cfg), name=cfg.policy, grounder=cfg.grounder)
+    return VPVLAAgent(policy, vlm=vlm, user_box=user_box(cfg), name=cfg.policy, grounder=cfg.grounder,
+                      completion=cfg.completion)
 
 
 def main(argv=None):
