@@ -283,11 +283,12 @@ def load_fair(folder="runs/fair/eval"):
 
 def headline_recipes(records):
     """Each arm's recipe with the best in-distribution score (mean of id and pick_id), chosen on id
-    cells only; the out-of-distribution cells never enter the choice."""
+    cells only; the out-of-distribution cells never enter the choice. A tie goes to the recipe that
+    comes first in RECIPES (the fewest changes: plain first), the same rule for both arms."""
     best = {}
     for variant, recipes in FAIR_RECIPES.items():
-        scored = [(sum(records[(variant, r, c)]["success_rate"] for c in ("id", "pick_id")) / 2, -i, r)
-                  for i, r in enumerate(recipes) if all((variant, r, c) in records for c in ("id", "pick_id"))]
+        scored = [(sum(records[(variant, r, c)]["success_rate"] for c in ("id", "pick_id")) / 2, -list(RECIPES).index(r), r)
+                  for r in recipes if all((variant, r, c) in records for c in ("id", "pick_id"))]
         if scored:
             best[variant] = max(scored)[2]
     return best
@@ -309,7 +310,8 @@ def fair_markdown(records):
     if best:
         lines += ["", "## Headline: each arm at its best recipe in distribution", "",
                   "The recipe of each arm is the one with the highest mean of `id` and `pick_id`; the "
-                  "out-of-distribution cells were never used to choose it.", "",
+                  "out-of-distribution cells were never used to choose it. A tie goes to the recipe with the fewest "
+                  "changes (the order of the grid above: plain first), for both arms alike.", "",
                   "| arm (recipe) | " + " | ".join(DEMO_CELLS) + " |", "|---|" + "---|" * len(DEMO_CELLS)]
         for variant, recipe in best.items():
             cells = []
