@@ -56,7 +56,7 @@ class Config:
     grid_demos: int = 0  # + this many grid-cell demos (the egg-carton task), in demos_dir + "_grid"
     demo_seed: int = 1000  # scene seed of the recordings (00_world.DEMO_SEED); evaluation refuses these seeds
     miss_fraction: float = 0.1  # share of demos whose first grasp misses on purpose and is retried (recoveries)
-    word_dropout: float = -1.0  # share of samples whose colour and cell words become <unk>; -1 = the variant's recipe
+    word_dropout: float = 0.0  # share of samples whose colour and cell words become <unk> (0: both arms' headline)
     lambda_ground: float = -1.0  # grounding weight of Eq. 6; -1 = the variant's (0.1 for full)
     film_skip_prompt: bool = False  # the instruction conditions the raw views only, not the prompt view
     steps: int = 4000  # optimiser steps (~7 min on 2 CPU cores for the full variant)
@@ -222,20 +222,17 @@ def write_loss_curve(cfg, history):
 
 # --- The training recipe: what every arm of a comparison shares, and what it may choose ---------------
 # Word dropout replaces the colour words and the cell numbers of an instruction by <unk> in a share of
-# the training samples. Then the words are not always there, and the prompt image (where there is one)
-# is the channel that always says where. Each variant's headline recipe was chosen on `id` only (README:
-# "A fair fight"); the other recipes are flags, the same for every arm.
-HEADLINE_WORD_DROPOUT = {"no_prompt": 0.0}  # every other variant: DEFAULT_WORD_DROPOUT
-DEFAULT_WORD_DROPOUT = 0.3
+# the training samples; then the prompt image (where there is one) is the channel that always says
+# where. `make fair` runs every recipe for both arms; each arm's headline recipe is its best on `id`
+# only, and for both full and no_prompt that is plain (no dropout, the variant's lambda): README, "A
+# fair fight". So the defaults below are the headline, and the other recipes are flags.
 DROPPED_WORDS = (*world_lib.COLORS, "1", "2", "3", "4")  # object and place words (colours, rows, columns)
 
 
 def recipe(cfg):
-    """(lambda_ground, word_dropout) of this run: the flags if given, else the variant's headline recipe."""
+    """(lambda_ground, word_dropout) of this run: lambda from the flag, or the variant's (0.1 for full)."""
     variant = policy_lib.VARIANTS[cfg.variant]
-    lambda_ground = variant["lambda_ground"] if cfg.lambda_ground < 0 else cfg.lambda_ground
-    default = HEADLINE_WORD_DROPOUT.get(cfg.variant, DEFAULT_WORD_DROPOUT)
-    return lambda_ground, default if cfg.word_dropout < 0 else cfg.word_dropout
+    return (variant["lambda_ground"] if cfg.lambda_ground < 0 else cfg.lambda_ground), cfg.word_dropout
 
 
 def setup_distributed():
@@ -391,8 +388,8 @@ def parse_config(argv):
         print("error: --demos, --steps, --batch and --key-batch must be positive, --two-step-demos and "
               "--grid-demos not negative, --pick-demos -1 (as many as --demos) or more", file=sys.stderr)
         sys.exit(2)
-    if not (0 <= cfg.miss_fraction <= 1 and cfg.word_dropout <= 1 and cfg.demo_seed >= world_lib.DEMO_SEED):
-        print(f"error: --miss-fraction in [0, 1], --word-dropout in [0, 1] (or -1), --demo-seed at least "
+    if not (0 <= cfg.miss_fraction <= 1 and 0 <= cfg.word_dropout <= 1 and cfg.demo_seed >= world_lib.DEMO_SEED):
+        print(f"error: --miss-fraction and --word-dropout in [0, 1], --demo-seed at least "
               f"{world_lib.DEMO_SEED} (evaluation uses the seeds below it)", file=sys.stderr)
         sys.exit(2)
     return cfg

@@ -76,7 +76,8 @@ def test_full_records_demos_trains_and_writes_the_run_folder(full_run):
     policy, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
     assert isinstance(policy, policy_lib.VPPolicy)
     assert policy.cfg.variant == "full" and policy.image_names == ("third", "prompt", "wrist")
-    assert extra["step"] == 6 and extra["demos"] == 2
+    assert extra["step"] == 6 and extra["demos"] == 4  # 2 one-step + as many pick demos (--pick-demos -1)
+    assert extra["demo_seeds"] == [1000, 1003]  # evaluation refuses these scene seeds (05_rollout)
     assert [row[0] for row in extra["history"]] == [2, 4, 6]
     assert extra["train_config"]["variant"] == "full"
     # the normalisation came from the data, not the defaults (mean 0, std 1)
@@ -111,6 +112,19 @@ def test_resume_continues_from_the_saved_step_and_keeps_the_history(full_run, tm
     assert [row[0] for row in after["history"]] == [2, 4, 6, 8, 10]  # ... and the new ones appended
     _, rows = read_csv(out / "loss.csv")
     assert [row[0] for row in rows] == [2, 4, 6, 8, 10]
+    import json
+    stats = json.load(open(out / "train_stats.json"))  # the totals of both segments, not the last one's
+    assert stats["steps"] == 10 and stats["samples"] == 10 * 32
+
+
+def test_resume_with_another_variant_is_one_line_not_a_traceback(full_run, tmp_path):
+    out = tmp_path / "other"
+    shutil.copytree(full_run["out"], out)
+    done = run_train("--variant", "no_prompt", *TINY, "--resume", "--demos-dir", str(full_run["demos"]),
+                     "--out", str(out))
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    lines = error_lines(done.stderr)
+    assert len(lines) == 1 and "'full'" in lines[0] and "--resume" in lines[0]
 
 
 def test_a_bad_variant_exits_2_with_one_line():
@@ -251,7 +265,7 @@ def test_two_trainings_started_together_record_the_demos_once(tmp_path):
     """make paper --workers 2 starts two trainings at once on an empty demo folder: a lock lets one
     record while the other waits, then both read the same files (without it, both wrote episode 0)."""
     script = ("import importlib, sys; sys.path.insert(0, {root!r}); train = importlib.import_module('04_train');"
-              "files = train.ensure_demos(train.Config(demos_dir={demos!r}, demos=2)); print(len(files))")
+              "files = train.ensure_demos(train.Config(demos_dir={demos!r}, demos=2, pick_demos=0)); print(len(files))")
     code = script.format(root=ROOT, demos=str(tmp_path / "demos"))
     procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for _ in range(2)]
