@@ -50,6 +50,7 @@ PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "p
 # The paper's numbers, for reference beside ours: real-robot egg task (ID / novel colour / novel
 # position, Fig. 5) and the RoboCasa ablation averages (Table 3).
 PAPER_EGG = {"full": (77.1, 75.0, 75.0), "no_prompt": (58.3, 29.2, 54.2)}
+OLD_DEMO = {"full": (80, 82, 82), "no_prompt": (2, 4, 2)}  # make demo before issue 13 (one-step cells)
 PAPER_ABLATION = {"no_grounding": 49.4, "all_frame_grounding": 49.5, "point": 47.3, "direct_overlay": 50.8,
                   "full": 53.8}
 ABLATION_ORDER = ("no_grounding", "all_frame_grounding", "point", "direct_overlay", "full", "no_decomposition")
@@ -319,6 +320,8 @@ def fair_markdown(records):
                 r = records.get((variant, recipe, c))
                 cells.append("-" if r is None else f"{rate(r)} [{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]")
             lines.append(f"| {LABELS[variant]} ({recipe}) | " + " | ".join(cells) + " |")
+        lines += [f"| *before this comparison (no conditioning, one-step demos only, `make demo` at 0502e44): "
+                  f"{LABELS[v]}* | " + " | ".join(f"*{x}*" for x in OLD_DEMO[v]) + " | - | - | - |" for v in OLD_DEMO]
         lines += [f"| *paper, real-robot egg task: {LABELS[v]}* | - | - | - | " + " | ".join(f"*{x}*" for x in PAPER_EGG[v]) + " |"
                   for v in ("full", "no_prompt")]
         lines += ["", "## Why they fail (headline recipes)", ""]
@@ -379,8 +382,13 @@ def main(argv=None):
         return 0
     if args.plan == "fair":
         os.makedirs(root, exist_ok=True)
+        records = load_fair()
         with open(os.path.join(root, "FAIR.md"), "w") as f:
-            f.write(fair_markdown(load_fair()))
+            f.write(fair_markdown(records))
+        best = headline_recipes(records)
+        if best:  # the headline rows as a chart, in the layout of make paper's
+            write_chart({(v, 0, c): r for (v, rec, c), r in records.items() if best.get(v) == rec}, DEMO_CELLS,
+                        os.path.join(root, "fair.png"))
         print(f"wrote {root}/FAIR.md ({(time.time() - start) / 60:.1f} min)")
         return 0
     records = load_records(f"runs/{args.plan}/eval")
