@@ -5,19 +5,14 @@ L = L_action(theta) + lambda * 1_event * L_grounding(omega). The paper's f_omega
 starVLA's QwenOFT; ours is a few-hundred-thousand-parameter stand-in that trains on a 2-core CPU:
 
     instruction words -> word embeddings (unknown words -> <unk>) -------------------> text tokens
-         |  2 attention queries over (word + position), + proprio -> zero-init Linear
-         v  FiLM: a (gamma, beta) per channel for each of the 4 conv layers, (1, 0) at init
-    images (third, prompt, wrist) -> shared conv encoder, ReLU(gamma * GroupNorm(conv) + beta)
+         v  2 attention queries (word + position), + proprio -> zero-init Linear -> FiLM (Perez et al. 2018)
+    images (third, prompt, wrist) -> shared conv encoder, 4 x ReLU(gamma * GroupNorm(conv) + beta)
          -> 16 spatial-softmax keypoints (x, y, strength, the feature there) + 1 layout token
     ee_pos + gripper_closed -> one proprio token
     [ image tokens | text | proprio ] = prefix   [ K action queries ]   [ answer tokens ]
                          \______________ small transformer, prefix-LM mask ______________/
     action queries -> h_psi (residual MLP per query) -> K actions (dx, dy, dz, grip)
     answer tokens  -> LM head -> next JSON token (the grounding task, CE on answer tokens only)
-
-FiLM (Perez et al. 2018; as in BC-Z and RT-1): without it the encoder never sees the words, so the
-no-prompt baseline cannot bind "red cube" to a thing; with it the words choose what the keypoints look
-for. The queries see word positions, so "red cube ... blue tray" is not "blue cube ... red tray".
 
 The attention mask (row attends to column; P = prefix, Q = action queries, A = answer tokens):
 
@@ -76,18 +71,22 @@ class Config:
     max_text_len: int = 32
     """instruction words kept; the longest two-step template has 19"""
     film: bool = True
-    """FiLM-condition the conv encoder on the instruction and let each keypoint carry the feature it
-    found; False is the encoder before that change (what a checkpoint without this field holds)"""
+    """the words condition the conv encoder, so the no-prompt policy can bind "red cube" to a thing, and
+    keypoints carry the feature they found; False: the encoder before (and of checkpoints from before)"""
     film_prompt: bool = True
-    """FiLM the prompt view too; False leaves it unconditioned (identity FiLM), to measure whether the
-    words matter on the view that already marks the target"""
+    """FiLM the prompt view too; False leaves it unconditioned, to measure whether the words matter there"""
     precision: str = "auto"
-    """transformer matmuls in training: "bf16" (autocast), "fp32", or "auto" = bf16 when the CPU has AMX
-    tiles (torch.cpu._is_amx_tile_supported()), else fp32; AVX-512 alone makes bf16 slower here"""
+    """training arithmetic: "bf16" (convs, transformer matmuls), "fp32", or "auto" = bf16 only with AMX tiles,
+    where a step is ~1.3x faster (AVX-512-BF16 alone: 0.8x, AVX2: 0.1x); keypoints and predict_chunk: fp32"""
     train_bench: bool = False
-    """also time a training step (forward + backward, batch 32 + 8 key frames)"""
+    """also time a training step (forward + backward + AdamW, batch 32 + 8 key frames)"""
     latency_calls: int = 200
     """repeated predict_chunk calls for the median latency"""
+
+    def __post_init__(self):  # one-line errors, before any model is built
+        for name, choices in (("variant", list(VARIANTS)), ("precision", ["auto", "fp32", "bf16"])):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}")
 
 
 # --- The variants of the ablation study (Sec. 4.5 and its table) ----------------------------------
@@ -134,14 +133,12 @@ class Vocab:
     def __len__(self):
         return len(self.words)
 
-    def ids_of(self, words):
-        """The ids of those `words` this vocabulary knows, e.g. the colour words of 00_world.COLORS."""
+    def ids_of(self, words):  # the ids of the words it knows, e.g. of 00_world.COLORS
         return sorted({self.index[w] for w in words if w in self.index})
 
     def drop_words(self, text_ids, word_ids, p, generator=None):
-        """Word dropout for training: in a random fraction p of the samples every word of `word_ids`
-        becomes <unk>, all of a sample's at once. A policy that has seen "the <unk> cube" in training
-        still follows the prompt when a test instruction names a colour it never heard."""
+        """Word dropout: in a random share p of the samples all words in `word_ids` become <unk>. A policy
+        that saw "the <unk> cube" in training still follows the prompt past a colour it never heard."""
         hit = torch.isin(text_ids, torch.tensor(list(word_ids), dtype=text_ids.dtype))  # (B, L)
         chosen = torch.rand(len(text_ids), 1, generator=generator) < p  # (B, 1): whole samples
         return text_ids.masked_fill(hit & chosen, self.unk_id)  # a copy; text_ids is unchanged
@@ -181,43 +178,36 @@ class ImageEncoder(nn.Module):
         self.convs = nn.Sequential(*layers)
         self.keypoint_maps = nn.Conv2d(c, cfg.n_keypoints, 1)
         self.log_temperature = nn.Parameter(torch.zeros(cfg.n_keypoints))  # learned softmax sharpness
-        # a keypoint token says where (x, y), how strongly (max logit) and, with FiLM, what: the conv
-        # feature averaged under its softmax, so "the red thing" and "the crosshair" differ in content
+        # a keypoint token says where (x, y), how strongly (max logit) and, with FiLM, what (its feature)
         self.keypoint_proj = nn.Sequential(nn.Linear(3 + c * cfg.film, cfg.d_model), nn.GELU(),
                                            nn.Linear(cfg.d_model, cfg.d_model))
         # The whole grid x grid pooled map becomes ONE layout token: which colour is roughly where,
         # for the instruction words to match against, without paying attention cost for g*g tokens.
         self.grid, self.layout_proj = cfg.grid, nn.Linear(c * cfg.grid ** 2, cfg.d_model)
 
-    def forward(self, x, film=None):  # x: (N, 3, R, R) normalised; film: (N, 4, 2, C) or None (= identity)
-        h = x
-        for i in range(4):
-            conv, norm = self.convs[3 * i], self.convs[3 * i + 1]
-            h = conv(h)  # (N, C, h, w)
-            if film is None:
-                h = norm(h)
-            else:  # FiLM after the norm, folded into its affine: (1 + dg) * (w * n + b) + db
-                N, C, hh, ww = h.shape
-                scale = norm.weight * (1 + film[:, i, 0])  # (N, C)
-                shift = norm.bias * (1 + film[:, i, 0]) + film[:, i, 1]  # (N, C)
-                # the N samples as one sample of N*C channels: GroupNorm's fused kernel then applies a
-                # per-sample affine; a broadcast multiply-add after it made the encoder 1.6x slower
-                h = F.group_norm(h.reshape(1, N * C, hh, ww), N * norm.num_groups, scale.flatten(),
-                                 shift.flatten(), norm.eps).view(N, C, hh, ww)  # (N, C, h, w)
-            h = F.relu(h)
-        feat = h  # (N, C, h, w)
-        N, C, h, w = feat.shape
+    def forward(self, x, film=None, dtype=torch.float32):  # x (N, 3, R, R) normalised; film (N, 4, 2, C)
+        h = x.to(dtype)  # bf16 while training on AMX: these 16-channel convs run ~1.9x faster
+        for i, (conv, norm) in enumerate(zip(self.convs[0::3], self.convs[1::3])):  # (conv, norm, ReLU) x 4
+            h = F.conv2d(h, conv.weight.to(dtype), conv.bias.to(dtype), conv.stride, conv.padding)
+            N, C, hh, ww = h.shape  # (N, C, h, w)
+            gain, shift = norm.weight.expand(N, C), norm.bias.expand(N, C)  # (N, C): GroupNorm's own affine
+            if film is not None:  # FiLM after the norm, folded into that affine: (1 + dg) (w n + b) + db
+                gain, shift = gain * (1 + film[:, i, 0]), shift * (1 + film[:, i, 0]) + film[:, i, 1]
+            # N samples as 1 of N*C channels: the fused kernel applies a per-sample affine (1.6x faster)
+            h = F.relu(F.group_norm(h.reshape(1, N * C, hh, ww), N * norm.num_groups, gain.flatten(),
+                                    shift.flatten(), norm.eps).view(N, C, hh, ww))  # (N, C, h, w)
+        feat = h.float()  # (N, C, h, w): keypoints in fp32, where sub-pixel positions are decided
         # Spatial softmax (Levine et al. 2016): each map -> the expected (x, y) of its activation,
         # a differentiable argmax that locates a crosshair to a fraction of a pixel.
         maps = self.keypoint_maps(feat).flatten(2)  # (N, n_kp, h*w)
         attn = torch.softmax(maps * self.log_temperature.exp()[:, None], dim=-1)  # (N, n_kp, h*w)
-        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
-        values = torch.stack([xs.flatten(), ys.flatten()], -1).expand(N, -1, -1)  # (N, h*w, 2): cell (x, y)
+        ys, xs = torch.meshgrid(*(torch.linspace(-1, 1, n) for n in feat.shape[2:]), indexing="ij")
+        values = [torch.stack([xs.flatten(), ys.flatten()], -1).expand(N, -1, -1)]  # (N, h*w, 2): cell x, y
         if self.film:
-            values = torch.cat([values, feat.flatten(2).transpose(1, 2)], -1)  # (N, h*w, 2 + C)
-        pooled = attn @ values  # (N, n_kp, 2 [+ C]): expected position [and feature] under each softmax
+            values.append(feat.flatten(2).transpose(1, 2))  # (N, h*w, C): what each cell holds
+        mean = attn @ torch.cat(values, -1)  # (N, n_kp, 2 [+ C]): expected position [and feature]
         strength = maps.amax(-1, keepdim=True)  # (N, n_kp, 1): is the thing there at all (a box?)
-        keypoints = self.keypoint_proj(torch.cat([pooled[..., :2], strength, pooled[..., 2:]], -1))  # (N, n_kp, d)
+        keypoints = self.keypoint_proj(torch.cat([mean[..., :2], strength, mean[..., 2:]], -1))  # (N, n_kp, d)
         layout = self.layout_proj(F.adaptive_avg_pool2d(feat, self.grid).flatten(1))  # (N, d)
         return torch.cat([keypoints, layout[:, None]], 1)  # (N, n_kp + 1, d)
 
@@ -226,17 +216,16 @@ class ImageEncoder(nn.Module):
 class Block(nn.Module):
     def __init__(self, d, n_heads):
         super().__init__()
-        self.n_heads = n_heads
-        self.ln1, self.qkv, self.out = nn.LayerNorm(d), nn.Linear(d, 3 * d), nn.Linear(d, d)
-        self.ln2 = nn.LayerNorm(d)
+        self.n_heads, self.ln1, self.ln2 = n_heads, nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv, self.out = nn.Linear(d, 3 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
 
     def forward(self, x, allowed):  # x: (B, T, d); allowed: (B, 1, T, T) bool, True = may attend
         B, T, d = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(B, T, 3, self.n_heads, d // self.n_heads).unbind(2)
         q, k, v = (t.transpose(1, 2) for t in (q, k, v))  # (B, heads, T, d_head)
-        with torch.autocast("cpu", enabled=False):  # fp32 even under bf16: its CPU backward is ~8x slower in bf16
-            y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=allowed)  # (B, heads, T, d_head)
+        with torch.autocast("cpu", enabled=False):  # fp32 even in bf16 training: 8x faster backward on CPU
+            y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=allowed)  # like q
         x = x + self.out(y.transpose(1, 2).reshape(B, T, d))  # (B, T, d)
         return x + self.mlp(self.ln2(x))  # (B, T, d)
 
@@ -245,21 +234,14 @@ class Block(nn.Module):
 class VPPolicy(nn.Module):
     def __init__(self, cfg, vocab):
         super().__init__()
-        if cfg.variant not in VARIANTS:
-            raise ValueError(f"unknown variant {cfg.variant!r}; expected one of {sorted(VARIANTS)}")
-        if cfg.precision not in ("auto", "fp32", "bf16"):
-            raise ValueError(f"unknown precision {cfg.precision!r}; expected auto, fp32 or bf16")
-        self.cfg, self.vocab, self.variant = cfg, vocab, VARIANTS[cfg.variant]
-        amx = getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()  # private: may vanish
-        self.bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and amx)  # see Config.precision
-        self.image_names = self.variant["images"]
-        self.tokenizer = prompts.GroundingTokenizer()
+        self.cfg, self.vocab, self.variant = cfg, vocab, VARIANTS[cfg.variant]  # Config checked both
+        self.bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and torch.cpu._is_amx_tile_supported())
+        self.image_names, self.tokenizer = self.variant["images"], prompts.GroundingTokenizer()
         d, n_img = cfg.d_model, len(self.image_names)
         # omega: everything a pretrained VLM would bring (vision, text, transformer, LM head)
         self.encoder = ImageEncoder(cfg)
-        tokens_per_image = cfg.n_keypoints + 1
         self.image_embed = nn.Parameter(0.02 * torch.randn(n_img, 1, d))  # which view a token is from
-        self.slot_embed = nn.Parameter(0.02 * torch.randn(1, tokens_per_image, d))  # which keypoint/cell
+        self.slot_embed = nn.Parameter(0.02 * torch.randn(1, cfg.n_keypoints + 1, d))  # which keypoint/cell
         self.word_embed = nn.Embedding(len(vocab), d)
         self.text_pos = nn.Parameter(0.02 * torch.randn(1, cfg.max_text_len, d))
         self.proprio_proj = nn.Linear(4, d)
@@ -268,13 +250,11 @@ class VPPolicy(nn.Module):
             self.film_out = nn.Linear(2 * d + 4, 4 * 2 * cfg.conv_channels)  # -> (dg, db) x 4 layers
             nn.init.zeros_(self.film_out.weight)  # identity FiLM at init: training starts from the
             nn.init.zeros_(self.film_out.bias)    # unconditioned encoder and learns what words change
-            film_on = [cfg.film_prompt or name != "prompt" for name in self.image_names]
-            self.register_buffer("film_on", torch.tensor(film_on, dtype=torch.float32), persistent=False)
+            self.film_on = [float(cfg.film_prompt or name != "prompt") for name in self.image_names]
         self.answer_embed = nn.Embedding(self.tokenizer.vocab_size, d)
         self.answer_pos = nn.Parameter(0.02 * torch.randn(1, self.tokenizer.max_len, d))  # 19 ids at most
         self.blocks = nn.ModuleList([Block(d, cfg.n_heads) for _ in range(cfg.n_layers)])
-        self.ln_final = nn.LayerNorm(d)
-        self.lm_head = nn.Linear(d, self.tokenizer.vocab_size)
+        self.ln_final, self.lm_head = nn.LayerNorm(d), nn.Linear(d, self.tokenizer.vocab_size)
         # psi: what the paper's action decoder adds on top of the VLM. The K query tokens count as
         # psi too: a pretrained VLM does not have them, they exist only to carry actions, and they
         # get the action head's larger learning rate. Eq. (6) holds because no answer attends to them.
@@ -310,24 +290,11 @@ class VPPolicy(nn.Module):
 
     def forward(self, images, text_ids, proprio, answer_ids=None):
         """images (B, n_img, 3, R, R) float in [0, 1] (uint8 accepted), text_ids (B, L), proprio (B, 4),
-        answer_ids (B_a, A) or None -> (normalised actions (B, K, 4), answer_logits (B_a, A, V) or None).
-        answer_logits[:, i] predicts answer_ids[:, i + 1] (see grounding_ce). The answers belong to the
-        LAST B_a <= B samples: a training step sends its action samples and its key frames through one
-        call (training_losses), so the encoder runs once, and only the key frames pay for answer tokens."""
-        prefix, text_valid = self.prefix(images, text_ids, proprio)  # (B, P, d), (B, L)
-        n_key = 0 if answer_ids is None else len(answer_ids)
-        if n_key in (0, len(prefix)):
-            return self.decode(prefix, text_valid, answer_ids)
-        split = len(prefix) - n_key
-        actions, _ = self.decode(prefix[:split], text_valid[:split])  # (B - B_a, K, 4)
-        key_actions, logits = self.decode(prefix[split:], text_valid[split:], answer_ids)  # (B_a, K, 4), (B_a, A, V)
-        return torch.cat([actions, key_actions]), logits
-
-    def prefix(self, images, text_ids, proprio):
-        """The prefix tokens (B, P, d) and which text columns are words (B, L'): f_omega's inputs."""
-        if images.dtype == torch.uint8:
-            images = images.float() / 255
+        answer_ids (B, A) or None -> (normalised actions (B, K, 4), answer_logits (B, A, V) or None).
+        answer_logits[:, i] predicts answer_ids[:, i + 1] (see grounding_ce)."""
         B, n_img = images.shape[:2]
+        x = images.flatten(0, 1).float()  # (B*n_img, 3, R, R), then mean 0.5 and std 0.25 for [0, 1] pixels
+        x = x.mul_(4 / 255).sub_(2) if images.dtype == torch.uint8 else (x - 0.5) / 0.25  # in place on a copy
         # Training stores text at max_text_len; attention need not pay for columns that are all <pad>.
         length = max(int((text_ids != self.vocab.pad_id).sum(1).max()), 1)
         text_ids = text_ids[:, :length]  # (B, L)
@@ -335,30 +302,23 @@ class VPPolicy(nn.Module):
         text = self.word_embed(text_ids) + self.text_pos[:, :length]  # (B, L, d)
         prop_in = (proprio - self.proprio_mean) / self.proprio_std  # (B, 4)
         film = None
-        if self.cfg.film:  # FiLM (Perez et al. 2018): the instruction sets each conv channel's gain and bias
+        if self.cfg.film:  # FiLM (Perez et al. 2018): the words set each conv channel's gain and bias
             scores = (text @ self.film_queries.T).masked_fill(~text_valid[..., None], -1e9)  # (B, L, 2)
             pooled = torch.softmax(scores / self.cfg.d_model ** 0.5, 1).transpose(1, 2) @ text  # (B, 2, d)
-            film = self.film_out(torch.cat([pooled.flatten(1), prop_in], -1))  # (B, 8C)
-            film = film.view(B, 1, 4, 2, -1) * self.film_on.view(1, n_img, 1, 1, 1)  # (B, n_img, 4, 2, C)
-            film = film.flatten(0, 1)  # (B*n_img, 4, 2, C)
-        x = (images.flatten(0, 1) - 0.5) / 0.25  # (B*n_img, 3, R, R)
-        img = self.encoder(x, film).view(B, n_img, -1, self.cfg.d_model)  # (B, n_img, n_tok, d)
-        img = (img + self.image_embed + self.slot_embed).flatten(1, 2)  # (B, n_img*n_tok, d)
-        prop = self.proprio_proj(prop_in)[:, None]  # (B, 1, d)
-        return torch.cat([img, text, prop], 1), text_valid  # (B, P, d), (B, L)
-
-    def decode(self, prefix, text_valid, answer_ids=None):
-        """The transformer over [prefix | K queries | answers] and the two heads (see forward)."""
-        B, P, K = prefix.shape[0], prefix.shape[1], self.cfg.chunk
-        parts = [prefix, self.action_queries.expand(B, -1, -1)]
+            film = self.film_out(torch.cat([pooled.flatten(1), prop_in], -1)).view(B, 1, 4, 2, -1)  # per view
+            film = (film * torch.tensor(self.film_on)[:, None, None, None]).flatten(0, 1)  # (B*n_img, 4, 2, C)
+        low = self.bf16 and torch.is_grad_enabled()  # bf16 in training only (Config.precision)
+        img = self.encoder(x, film, torch.bfloat16 if low else torch.float32)  # (B*n_img, n_tok, d)
+        img = img.view(B, n_img, -1, self.cfg.d_model) + self.image_embed + self.slot_embed
+        img, prop = img.flatten(1, 2), self.proprio_proj(prop_in)[:, None]  # (B, n_img*n_tok, d), (B, 1, d)
+        parts = [img, text, prop, self.action_queries.expand(B, -1, -1)]
         A = 0 if answer_ids is None else answer_ids.shape[1]
         if A:
             parts.append(self.answer_embed(answer_ids) + self.answer_pos[:, :A])  # (B, A, d)
         x = torch.cat(parts, 1)  # (B, T, d), T = P + K + A
-        allowed = self.attention_mask(P, K, A, text_valid, P - text_valid.shape[1] - 1)
-        # bf16 only for the transformer's matmuls: there AMX pays (~2.7x per MLP); convs with 16 channels
-        # run slower in bf16, and the residual stream stays fp32 (fp32 + bf16 promotes to fp32).
-        with torch.autocast("cpu", torch.bfloat16, enabled=self.bf16 and torch.is_grad_enabled()):
+        P, K = img.shape[1] + length + 1, self.cfg.chunk
+        allowed = self.attention_mask(P, K, A, text_valid, img.shape[1])
+        with torch.autocast("cpu", torch.bfloat16, enabled=low):  # residual stream: fp32 + bf16 = fp32
             for block in self.blocks:
                 x = block(x, allowed)  # (B, T, d)
         x = self.ln_final(x.float())
@@ -425,21 +385,6 @@ def grounding_ce(answer_logits, answer_ids, pad_id):
                            ignore_index=pad_id)
 
 
-def training_losses(model, policy, action_batch, key_batch=None):
-    """Eq. (6)'s two terms for one step, from ONE forward pass (1.?x faster than one per batch).
-    action_batch = (images, text_ids, proprio, chunks in metres/step); key_batch = (images, text_ids,
-    proprio, answer_ids) or None when lambda = 0. `model` is `policy` or its DDP wrapper. The key frames
-    only add rows: their answers see no action query, so the CE term still never reaches psi (tested)."""
-    images, text_ids, proprio, chunks = action_batch
-    if key_batch is not None:
-        images, text_ids, proprio = (torch.cat([a, k]) for a, k in zip((images, text_ids, proprio), key_batch))
-    actions, logits = model(images, text_ids, proprio, None if key_batch is None else key_batch[3])
-    action_loss = action_l1(actions[:len(chunks)], policy.normalize_actions(chunks))  # key rows: no L1
-    if key_batch is None:
-        return action_loss, torch.zeros(())
-    return action_loss, grounding_ce(logits, key_batch[3], policy.tokenizer.pad_id)
-
-
 # --- Checkpoints: weights + config + vocabulary + normalisation + variant -------------------------
 class CheckpointError(RuntimeError):
     pass
@@ -486,76 +431,68 @@ def demo_vocab():
                         f"cylinder in the {b} tray" for a in colours for b in colours])
 
 
-def train_step_time(policy, steps=10, batch=32, key_batch=8, fused_adamw=True):
-    """Seconds per optimiser step: L1 on `batch` action samples + lambda * CE on `key_batch` key frames,
-    both in one forward (training_losses). fused_adamw: one kernel for all parameters instead of a loop."""
+def train_step_time(policy, steps=10, batch=32, key_batch=8):
+    """Seconds per optimiser step as 04_train.py takes one: L1 on `batch` action samples + 0.1 * CE
+    on `key_batch` key frames, one forward each (one shared forward was no faster with bf16)."""
     R, n_img, tok = policy.resolution, len(policy.image_names), policy.tokenizer
     answer = tok.encode(prompts.grounding_json((100.0, 120.0), (30, 40, 90, 100)))
 
     def fake(n):
         return (torch.randint(0, 256, (n, n_img, 3, R, R), dtype=torch.uint8),
                 torch.randint(2, len(policy.vocab), (n, 16)), torch.rand(n, 4))
-    action_batch = (*fake(batch), 0.01 * torch.randn(batch, policy.cfg.chunk, 4))
-    key_in = (*fake(key_batch), torch.tensor([answer] * key_batch))  # answers (8, A)
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, fused=fused_adamw)
+    act_in, key_in = fake(batch), fake(key_batch)
+    target, answer_ids = torch.randn(batch, policy.cfg.chunk, 4), torch.tensor([answer] * key_batch)
+    opt, times = torch.optim.AdamW(policy.parameters(), lr=1e-4), []
     policy.train()
-    times = []
     for _ in range(steps + 2):  # two warm-up steps
         start = time.perf_counter()
-        action_loss, ground_loss = training_losses(policy, policy, action_batch, key_in)
-        loss = action_loss + 0.1 * ground_loss
+        actions, _ = policy(*act_in)
+        _, logits = policy(*key_in, answer_ids=answer_ids)
+        loss = action_l1(actions, target) + 0.1 * grounding_ce(logits, answer_ids, tok.pad_id)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         times.append(time.perf_counter() - start)
-    return float(np.median(times[2:])), len(answer)  # median: this machine's load is noisy
+    return float(np.median(times[2:])), answer_ids.shape[1]  # median: this machine's load is noisy
 
 
 def main(cfg):
     torch.manual_seed(0)
     policy = VPPolicy(cfg, demo_vocab()).eval()
     print(policy)
-    n_omega = sum(p.numel() for p in policy.omega_parameters())
-    n_psi = sum(p.numel() for p in policy.psi_parameters())
-    n_tokens = len(policy.image_names) * (cfg.n_keypoints + 1)
+    n_omega, n_psi = (sum(map(torch.numel, ps)) for ps in (policy.omega_parameters(), policy.psi_parameters()))
     print(f"variant {cfg.variant}: images {list(policy.image_names)} at {cfg.resolution} px, "
-          f"{n_tokens} image tokens, chunk K={cfg.chunk}")
+          f"{len(policy.image_names) * (cfg.n_keypoints + 1)} image tokens, chunk K={cfg.chunk}")
     print(f"parameters: omega (VLM) {n_omega:,} | psi (action head) {n_psi:,}")
     rng = np.random.default_rng(0)
     obs = {"third": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
            "wrist": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
            "ee_pos": np.array([0.5, 0.0, 0.2], np.float32), "gripper_closed": 0.0}
     prompt = rng.integers(0, 256, (cfg.resolution, cfg.resolution, 3), dtype=np.uint8)
-    instruction = "pick up the red cube and place it in the blue tray"
     times = []
     for _ in range(cfg.latency_calls + 10):
         start = time.perf_counter()
-        chunk = policy.predict_chunk(obs, instruction, prompt)
+        chunk = policy.predict_chunk(obs, "pick up the red cube and place it in the blue tray", prompt)
         times.append(time.perf_counter() - start)
     print(f"predict_chunk -> {chunk.shape} {chunk.dtype}: median {1e3 * np.median(times[10:]):.2f} ms "
           f"per chunk on CPU ({torch.get_num_threads()} threads; the paper's 4B model: 108 ms on a 4090)")
     if cfg.train_bench:
         step_s, A = train_step_time(policy)
-        print(f"training: {step_s * 1e3:.0f} ms per step of 32 action samples + 8 key frames "
-              f"({A} answer tokens) -> {32 / step_s:.0f} action samples/s")
+        print(f"training ({'bf16' if policy.bf16 else 'fp32'}): {step_s * 1e3:.0f} ms per step of 32 action "
+              f"samples + 8 key frames ({A} answer tokens) -> {32 / step_s:.0f} action samples/s")
 
 
 def parse_config(cls, argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    bool_flag = dict(action=argparse.BooleanOptionalAction)  # --film / --no-film: it can switch True off
     for f in dataclasses.fields(cls):
-        if f.type in (bool, "bool"):  # --film / --no-film: a flag must be able to switch a True default off
-            parser.add_argument(f"--{f.name.replace('_', '-')}", action=argparse.BooleanOptionalAction,
-                                default=f.default)
-        else:
-            parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
-    cfg = cls(**vars(parser.parse_args(argv)))
-    if cfg.variant not in VARIANTS:
-        print(f"error: --variant must be one of {', '.join(VARIANTS)}, got {cfg.variant!r}", file=sys.stderr)
+        kind = bool_flag if f.type in (bool, "bool") else dict(type=type(f.default))
+        parser.add_argument(f"--{f.name.replace('_', '-')}", default=f.default, **kind)
+    try:
+        return cls(**vars(parser.parse_args(argv)))
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
-    if cfg.precision not in ("auto", "fp32", "bf16"):
-        print(f"error: --precision must be auto, fp32 or bf16, got {cfg.precision!r}", file=sys.stderr)
-        sys.exit(2)
-    return cfg
 
 
 if __name__ == "__main__":

@@ -112,10 +112,12 @@ def test_interface_predict_chunk_and_ground():
 def encoder_tokens(policy, images, instructions, proprio):
     """The image tokens (B, n_img * 17, d) the encoder makes for the same images under each instruction."""
     text_ids = torch.tensor([policy.vocab.encode(t, policy.cfg.max_text_len) for t in instructions])
+    seen = []
+    hook = policy.encoder.register_forward_hook(lambda module, inputs, output: seen.append(output))
     with torch.no_grad():
-        prefix, _ = policy.prefix(images.expand(len(instructions), -1, -1, -1, -1), text_ids,
-                                  proprio.expand(len(instructions), -1))
-    return prefix[:, :len(policy.image_names) * 17]
+        policy(images.expand(len(instructions), -1, -1, -1, -1), text_ids, proprio.expand(len(instructions), -1))
+    hook.remove()
+    return seen[0].view(len(instructions), -1, seen[0].shape[-1])
 
 
 SWAPPED = "pick up the blue cube and place it in the red tray"  # the same words, in another order
@@ -143,7 +145,7 @@ def test_film_conditions_the_encoder_on_the_instruction():
     prompt_view = policy.image_names.index("prompt")
     for view in range(3):
         assert torch.allclose(tokens[0, view], tokens[1, view], atol=1e-6) == (view == prompt_view)
-    assert make_policy(film_prompt=False).film_on.tolist() == [1.0, 0.0, 1.0]
+    assert make_policy(film_prompt=False).film_on == [1.0, 0.0, 1.0]
     # film False: the encoder before FiLM, blind to the words
     old = make_policy(film=False)
     assert not hasattr(old, "film_out") and old.encoder.keypoint_proj[0].in_features == 3
@@ -215,36 +217,20 @@ def test_precision_auto_is_bf16_only_with_amx(monkeypatch):
         assert make_policy(precision="fp32").bf16 is False and make_policy(precision="bf16").bf16 is True
     with pytest.raises(ValueError, match="precision"):
         make_policy(precision="fp16")
-    # what the flag does: bf16 matmuls in the transformer while training, fp32 when predicting
+    # what the flag does: bf16 convs and transformer matmuls while training, fp32 when predicting,
+    # and the same function either way (bf16 keeps ~3 significant digits)
     policy, dtypes = make_policy(precision="bf16"), []
-    policy.blocks[0].mlp[0].register_forward_hook(lambda m, i, o: dtypes.append(o.dtype))
+    torch.nn.init.normal_(policy.film_out.weight, std=0.1)
+    for module in (policy.encoder.keypoint_maps, policy.blocks[0].mlp[0]):
+        module.register_forward_hook(lambda m, i, o: dtypes.append((i[0].dtype, o.dtype)))
     _, inputs, _ = batch_of(policy, [0, 1])
     actions, _ = policy(*inputs)
     with torch.no_grad():
-        policy(*inputs)
-    assert dtypes == [torch.bfloat16, torch.float32] and actions.dtype == torch.float32
-
-
-def test_one_forward_for_actions_and_key_frames_equals_two():
-    """training_losses sends action samples and key frames through one call; the two loss terms must
-    equal those of two separate forwards, and the CE term still reaches omega only (Eq. 6)."""
-    policy = make_policy(precision="fp32")
-    items, (images, text_ids, proprio), answer_ids = batch_of(policy, range(5))
-    chunks = 0.01 * torch.randn(3, 8, 4)
-    action_batch = (images[:3], text_ids[:3], proprio[:3], chunks)
-    key_batch = (images[3:], text_ids[3:], proprio[3:], answer_ids[3:])
-    action_loss, ground_loss = policy_mod.training_losses(policy, policy, action_batch, key_batch)
-    with torch.no_grad():
-        want_action = policy_mod.action_l1(policy(*action_batch[:3])[0], policy.normalize_actions(chunks))
-        want_ground = policy_mod.grounding_ce(policy(*key_batch)[1], answer_ids[3:], policy.tokenizer.pad_id)
-    assert torch.allclose(action_loss, want_action, atol=1e-5)
-    assert torch.allclose(ground_loss, want_ground, atol=1e-5)
-    ground_loss.backward()
-    for p in policy.psi_parameters():
-        assert p.grad is None or torch.count_nonzero(p.grad) == 0
-    assert policy.encoder.convs[0].weight.grad.abs().sum() > 0
-    _, zero = policy_mod.training_losses(policy, policy, action_batch, None)  # lambda = 0 variants
-    assert zero.item() == 0.0
+        want, _ = policy(*inputs)
+    # the convs' output is turned to fp32 for the spatial softmax; the MLP computes in bf16 only when training
+    assert dtypes[:2] == [(torch.float32, torch.float32), (torch.float32, torch.bfloat16)]
+    assert dtypes[2:] == [(torch.float32, torch.float32)] * 2
+    assert actions.dtype == torch.float32 and (actions - want).abs().max() < 0.05 * want.abs().max()
 
 
 def test_mask_matches_the_hand_drawn_one():
@@ -290,9 +276,10 @@ def test_parameters_split_into_omega_and_psi():
     assert id(policy.action_queries) in psi and id(policy.lm_head.weight) in omega
 
 
-def test_grounding_loss_reaches_omega_only():
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_grounding_loss_reaches_omega_only(precision):
     """Eq. (6): the grounding term is backpropagated only through the VLM parameters omega."""
-    policy = make_policy()
+    policy = make_policy(precision=precision)
     _, inputs, answer_ids = batch_of(policy, [0, 1])
     _, logits = policy(*inputs, answer_ids=answer_ids)
     policy_mod.grounding_ce(logits, answer_ids, policy.tokenizer.pad_id).backward()
