@@ -50,6 +50,7 @@ def check_plan(jobs, name, variants, seeds_of, cells, extra=()):
             variant, seed = re.match(rf"runs/{name}/(\w+)_s(\d+)/policy.pt", flags["--policy"]).groups()
             cell = {("two_step", "id"): "two_step", ("grid", "id"): "egg_id", ("grid", "ood_cell"): "egg_ood"}.get(
                 (flags.get("--task"), flags["--split"]), flags["--split"])
+            cell = f"pick_{cell}" if flags.get("--task") == "pick" else cell
             evaluated.append((variant, int(seed), cell))
     assert len(evaluated) == len(set(evaluated))
     expected = {(v, s, c) for v in variants for s in seeds_of(v) for c in cells} | set(extra)
@@ -62,8 +63,9 @@ def test_demo_dry_run_lists_train_then_eval_and_runs_nothing(tmp_path):
                           cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     jobs = parse_listing(done.stdout)
-    assert len(jobs) == 2 * (1 + 3)
-    check_plan(jobs, "demo", ("full", "no_prompt"), lambda v: [0], ("id", "ood_color", "ood_position"))
+    assert len(jobs) == 2 * (1 + 6)
+    check_plan(jobs, "demo", ("full", "no_prompt"), lambda v: [0], ("id", "ood_color", "ood_position", "pick_id",
+                                                                    "pick_ood_color", "pick_ood_position"))
     assert "two_step" not in done.stdout  # the two-step task belongs to `make paper`
     assert os.listdir(tmp_path) == []  # no run folder, no RESULTS.md: nothing ran
 
@@ -80,7 +82,8 @@ def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_p
     # the two-step task for every variant's first seed
     extra = {(v, s, c) for v in ("full", "no_prompt") for s in seeds_of(v) for c in ("egg_id", "egg_ood")}
     extra |= {(v, 0, "two_step") for v in experiments.PAPER_VARIANTS}
-    check_plan(jobs, "paper", experiments.PAPER_VARIANTS, seeds_of, ("id", "ood_color", "ood_position"), extra=extra)
+    check_plan(jobs, "paper", experiments.PAPER_VARIANTS, seeds_of, ("id", "ood_color", "ood_position", "pick_id",
+                                                                     "pick_ood_color", "pick_ood_position"), extra=extra)
     assert len(experiments.PAPER_VARIANTS) == 7
     assert os.listdir(tmp_path) == []
 
@@ -94,6 +97,35 @@ def test_paper_plan_trains_every_variant_on_one_demo_mix_and_evaluates_after_tra
                for job in jobs if job["kind"] == "eval")
     _, demo = experiments.plan("demo", 50, [0])
     assert not any("--grid-demos" in job["command"] for job in demo)  # make demo: one-step demos only
+
+
+def test_fair_plan_gives_every_arm_every_recipe_that_applies_on_the_same_budget():
+    _, jobs = experiments.plan("fair", 50, [0])
+    trains = [job["command"] for job in jobs if job["kind"] == "train"]
+    runs = {(c[c.index("--variant") + 1], c[c.index("--out") + 1].rsplit("_", 0)[0]) for c in trains}
+    assert len(trains) == len(experiments.FAIR_RUNS) == len(runs)
+    assert not any("--steps" in c or "--demos" in c or "--seed" in c for c in trains)  # the defaults, for all
+    baseline = [c for c in trains if c[c.index("--variant") + 1] == "no_prompt"]
+    assert baseline and not any("--lambda-ground" in c or "--film-skip-prompt" in c for c in baseline)
+    for recipe in experiments.FAIR_RECIPES["no_prompt"]:  # each baseline recipe is one full also runs
+        assert recipe in experiments.FAIR_RECIPES["full"]
+    evals = [job for job in jobs if job["kind"] == "eval"]
+    assert len(evals) == 6 * len(trains) and all(job["command"][-2:] == ["--seed", "0"] for job in evals)
+
+
+def test_headline_is_chosen_on_id_cells_only_and_a_tie_goes_to_plain():
+    def rec(rate):
+        return dict(success_rate=rate, ci95=[0, 1], failures={})
+    records = {("full", r, c): rec(1.0) for r in ("plain", "wd30") for c in experiments.DEMO_CELLS}
+    records[("full", "wd30", "ood_color")] = rec(0.1)  # out of distribution: must not decide
+    records.update({("no_prompt", "plain", c): rec(0.9) for c in experiments.DEMO_CELLS})
+    records.update({("no_prompt", "wd30", c): rec(0.5 if c == "id" else 1.0) for c in experiments.DEMO_CELLS})
+    assert experiments.headline_recipes(records) == {"full": "plain", "no_prompt": "plain"}
+    records[("full", "wd30", "pick_id")] = rec(1.0)
+    records[("full", "plain", "pick_id")] = rec(0.96)  # now wd30 is better in distribution
+    assert experiments.headline_recipes(records)["full"] == "wd30"
+    md = experiments.fair_markdown(records)
+    assert "| full | wd30 (`--word-dropout 0.3`) | 100 | 10 |" in md
 
 
 # --- RESULTS.md from a tiny fake set of run records ------------------------------------------------
