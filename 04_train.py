@@ -59,6 +59,7 @@ class Config:
     word_dropout: float = 0.0  # share of samples whose colour and cell words become <unk> (0: both arms' headline)
     lambda_ground: float = -1.0  # grounding weight of Eq. 6; -1 = the variant's (0.1 for full)
     film_skip_prompt: bool = False  # the instruction conditions the raw views only, not the prompt view
+    precision: str = "auto"  # 03_policy.Config.precision: bf16 where the CPU has AMX, else fp32
     steps: int = 4000  # optimiser steps (~7 min on 2 CPU cores for the full variant)
     batch: int = 32  # action samples per step (the released code: 32)
     key_batch: int = 8  # key-frame samples per step for the grounding loss (the released code: 8)
@@ -246,7 +247,7 @@ def setup_distributed():
 
 def make_policy(cfg, data):
     policy_cfg = policy_lib.Config(variant=cfg.variant, resolution=cfg.resolution, chunk=cfg.chunk,
-                                   film_prompt=not cfg.film_skip_prompt)
+                                   film_prompt=not cfg.film_skip_prompt, precision=cfg.precision)
     policy = policy_lib.VPPolicy(policy_cfg, data["vocab"])
     flat = data["chunks"].reshape(-1, 4)
     policy.set_normalization(flat.mean(0), flat.std(0), data["proprio"].mean(0), data["proprio"].std(0))
