@@ -240,6 +240,12 @@ def results_markdown(records, title, splits, train_stats=None):
             f"**{sum(m) / len(m):.1f}**" if m else "-" for m in means) + " |")
         lines.append("| paper, RoboCasa average (Table 3) | " + " | ".join(
             str(PAPER_ABLATION.get(v, "-")) for v in ablations) + " |")
+    first = min(k[1] for k in records) if records else 0
+    lines += ["", f"Why they fail (training seed {first}; every failed episode has a reason):", ""]
+    lines += failure_table([(LABELS[v], {s: records[(v, first, s)] for s in splits if (v, first, s) in records})
+                            for v in variants], list(splits))
+    fallbacks = sum(r.get("planner_fallbacks", 0) for r in records.values())
+    lines += ["", f"Planner fallbacks (VLM answers replaced by the rule-based ones) over all cells: {fallbacks}."]
     timing = [(v, r) for (v, seed, s), r in records.items() if s == "id" and seed == min(k[1] for k in records)]
     if timing:
         train_stats = train_stats or {}
