@@ -172,14 +172,14 @@ def finish(job, out_path, start):
 
 
 # --- Results ---------------------------------------------------------------------------------------
-def load_records(folder):
-    """eval/*.json -> {(variant, train seed, cell): record}."""
+def load_records(folder, key=("variant", "train_seed", "cell")):
+    """eval/*.json -> {(variant, train seed, cell): record}, or keyed by other fields of the record."""
     records = {}
     for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
         if name.endswith(".json"):
             with open(os.path.join(folder, name)) as f:
                 record = json.load(f)
-            records[(record["variant"], record["train_seed"], record["cell"])] = record
+            records[tuple(record[k] for k in key)] = record
     return records
 
 
@@ -279,13 +279,7 @@ def failure_table(rows, cells):
 
 def load_fair(folder="runs/fair/eval"):
     """{(variant, recipe, cell): record} of make fair's evaluations."""
-    records = {}
-    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
-        if name.endswith(".json"):
-            with open(os.path.join(folder, name)) as f:
-                r = json.load(f)
-            records[(r["variant"], r["recipe"], r["cell"])] = r
-    return records
+    return load_records(folder, key=("variant", "recipe", "cell"))
 
 
 def headline_recipes(records):
