@@ -274,3 +274,17 @@ def test_two_trainings_started_together_record_the_demos_once(tmp_path):
     assert [out.strip().splitlines()[-1] for out, _ in outs] == ["2", "2"]
     assert sum("recording" in out for out, _ in outs) == 1  # one recorded, the other found them on disk
     assert sorted(p.name for p in (tmp_path / "demos").glob("episode_*")) == ["episode_00000.npz", "episode_00001.npz"]
+
+
+def test_the_baseline_batch_holds_no_prompt_image(full_run):
+    """no_prompt trains on the raw third-person and wrist views only: on real demos, its two images per
+    sample are exactly those camera frames, so no crosshair or box can reach it."""
+    cfg = train.Config(demos_dir=str(full_run["demos"]), demos=2)
+    files = sorted(str(p) for p in full_run["demos"].glob("episode_*.npz"))[:1]
+    data = train.build_dataset(cfg, files, policy_lib.VARIANTS["no_prompt"])
+    episode = load("00_world").load_episode(files[0])
+    raw = torch.stack([policy_lib.images_to_tensor([episode["third"][t], episode["wrist"][t]], cfg.resolution)
+                       for t in range(len(episode["actions"]))])
+    assert data["images"].shape[1] == 2 and torch.equal(data["images"], raw)
+    full = train.build_dataset(cfg, files, policy_lib.VARIANTS["full"])
+    assert not torch.equal(full["images"][:, 1], raw[:, 0])  # the prompt view differs from the raw view

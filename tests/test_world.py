@@ -208,3 +208,59 @@ def test_an_idle_arm_times_out_with_a_reason_on_every_task(world, task):
     for _ in range(4):  # closing on air above the objects: a missed grasp
         world.step([0.0, 0.0, 0.0, 1.0])
     assert W.timeout_reason(world) == "missed_grasp"
+
+
+# --- The pick task: the paper's coloured-egg protocol (issue 13) -----------------------------------
+@pytest.mark.parametrize("split", ["id", "ood_color", "ood_position"])
+def test_pick_expert_solves_every_split(world, split):
+    """>= 95% on every split (50/50 each with --episodes 50; here 5 episodes to stay fast)."""
+    wins = [W.run_expert(world, W.sample_scene(split, W.episode_rng(3, i), task="pick"), 60)["success"] for i in range(5)]
+    assert sum(wins) >= 5 * 0.95
+
+
+def test_pick_splits_follow_the_egg_protocol():
+    for i in range(20):
+        for split, colors, cells in (("id", W.PICK_COLORS, W.PICK_CELLS), ("ood_color", ("purple", "green"), W.PICK_CELLS),
+                                     ("ood_position", W.PICK_COLORS, W.PICK_OOD_CELLS)):
+            scene = W.sample_scene(split, W.episode_rng(0, i), task="pick")
+            target = next(o for o in scene["objects"] if o["name"] == scene["target_object"])
+            assert target["color"] in colors and all(tuple(o["cell"]) in cells for o in scene["objects"])
+            assert scene["containers"] == [] and scene["pairs"] == [[scene["target_object"], None]]
+    assert len(W.PICK_CELLS) == 4 and len(W.PICK_OOD_CELLS) == 12
+
+
+def lift(world, name, z_m, grasped=True):
+    """Put one body at height z_m above its place (a hand-made state for the success rule)."""
+    x, y, _ = world.body_pos(name)
+    import pybullet
+    pybullet.resetBasePositionAndOrientation(world.registry[name], [x, y, z_m], [0, 0, 0, 1], physicsClientId=world.client)
+    if z_m > W.LIFTED_ABOVE_M:
+        world.lifted.add(name)
+
+
+@pytest.mark.parametrize("case, expected", [
+    ("right_held_high", (True, True, "success")),
+    ("wrong_lifted", (True, False, "wrong_object")),
+    ("right_held_too_low", (False, False, "")),
+    ("right_dropped", "dropped"),
+])
+def test_pick_success_rule_on_hand_made_cases(world, monkeypatch, case, expected):
+    scene = W.sample_scene("id", W.episode_rng(1, 0), task="pick")
+    world.reset(scene)
+    target = scene["target_object"]
+    other = next(o["name"] for o in scene["objects"] if o["name"] != target)
+    held = {"right_held_high": True, "right_held_too_low": True}.get(case, False)
+    monkeypatch.setattr(W, "touching", lambda w, name: held and name == target)  # the fingers on the target
+    if case == "right_held_high":
+        lift(world, target, 0.14)
+    elif case == "wrong_lifted":
+        lift(world, other, 0.14)
+    elif case == "right_held_too_low":
+        lift(world, target, 0.08)  # off the table, but under HELD_ABOVE_M
+    else:  # lifted once, then let go: resting on the table, untouched
+        world.lifted.add(target)
+        world.closings = 1
+    if expected == "dropped":
+        assert W.episode_status(world)[0] is False and W.timeout_reason(world) == "dropped"
+    else:
+        assert W.episode_status(world)[:3] == expected
