@@ -153,16 +153,6 @@ def project(point_xyz, view, proj, size=IMAGE_SIZE):
     ndc = clip[:3] / clip[3]
     return np.array([(ndc[0] + 1) / 2 * size, (1 - ndc[1]) / 2 * size])
 
-def table_region(box, view, proj, size=IMAGE_SIZE):
-    """A pixel box (x1, y1, x2, y2) -> the table area (x1, y1, x2, y2 metres) it covers: the inverse of `project`."""
-    unproject, corners = np.linalg.inv(proj @ view), []
-    for u, v in [(box[0], box[1]), (box[2], box[1]), (box[0], box[3]), (box[2], box[3])]:
-        near, far = (unproject @ [2 * u / size - 1, 1 - 2 * v / size, d, 1.0] for d in (-1.0, 1.0))  # the ray
-        near, far = near[:3] / near[3], far[:3] / far[3]
-        corners.append(near + (0.0 - near[2]) / (far[2] - near[2]) * (far - near))  # cut with the table, z = 0
-    corners = np.array(corners)[:, :2]  # (4, 2)
-    return [*corners.min(0).round(4).tolist(), *corners.max(0).round(4).tolist()]
-
 
 # --- The world: robot, table, objects, cameras --------------------------------------------------
 class BoundClient:

@@ -214,7 +214,7 @@ def evaluate(cfg, agent, world=None):
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
         scene = world_lib.sample_scene(cfg.split, world_lib.episode_rng(cfg.seed, episode), colors, shapes, cfg.task)
         if learned and agent.user_box is not None:
-            scene["user_region"] = world_lib.table_region(agent.user_box, world.third_view, world.third_proj)
+            scene["user_region"] = table_region(agent.user_box, world.third_view, world.third_proj)
         keep = bool(cfg.gif) and episode < cfg.gif_episodes
         result = run_episode(world, scene, agent, cfg.max_steps, keep_frames=keep)
         successes += result["success"]
@@ -298,6 +298,18 @@ def user_box(cfg):
         return prompts_lib.user_box(*[int(v) for v in cfg.user_box.split(",")])
     except (TypeError, ValueError) as error:
         raise UserError(f"--user-box wants four integers x1,y1,x2,y2 in pixels of the 224x224 image ({error})") from None
+
+
+def table_region(box, view, proj, size=IMAGE_SIZE):
+    """A user's pixel box (x1, y1, x2, y2) -> the table area (x1, y1, x2, y2 metres) it covers, where the
+    episode scores the placement: each corner's viewing ray is cut with the table (00_world.project inverted)."""
+    unproject, corners = np.linalg.inv(proj @ view), []
+    for u, v in [(box[0], box[1]), (box[2], box[1]), (box[0], box[3]), (box[2], box[3])]:
+        near, far = (unproject @ [2 * u / size - 1, 1 - 2 * v / size, d, 1.0] for d in (-1.0, 1.0))  # the ray
+        near, far = near[:3] / near[3], far[:3] / far[3]
+        corners.append(near + (0.0 - near[2]) / (far[2] - near[2]) * (far - near))  # cut with the table, z = 0
+    corners = np.array(corners)[:, :2]  # (4, 2)
+    return [*corners.min(0).round(4).tolist(), *corners.max(0).round(4).tolist()]
 
 
 def refuse_training_scenes(seed, extra):

@@ -306,7 +306,7 @@ def test_user_box_replaces_the_planners_box(trained, world):
 def user_region_of(world, obs, name):
     """The table region under the pixel box of a tray, as a user drawing around it would give."""
     box = prompts_lib.mask_box(obs["seg"] == world.registry[name])
-    return W.table_region(box, world.third_view, world.third_proj)
+    return rollout.table_region(box, world.third_view, world.third_proj)
 
 
 def test_user_box_scores_placement_inside_the_users_region(world):

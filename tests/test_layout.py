@@ -46,7 +46,7 @@ def test_no_python_file_at_the_top_level_but_the_chapters():
 # and these limits only keep them from growing further: chapter zero holds four task families, their
 # scoring and the episode format (~470 lines of code; the README says which parts to skim), and the
 # planner gained the finger-width completion judgement and the fallback accounting of issue 14.
-LINE_LIMITS = {"00": 660, "01": 530, "05": 450}
+LINE_LIMITS = {"00": 650, "01": 530, "05": 450}
 
 
 def test_chapters_read_in_one_sitting():

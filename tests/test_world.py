@@ -131,7 +131,7 @@ def test_table_region_inverts_the_projection(world):
     """A pixel box around the projection of a table point covers that point (unproject vs project)."""
     for xy in [(0.5, -0.27), (0.62, 0.12), (0.38, 0.0)]:
         u, v = W.project([*xy, 0.0], world.third_view, world.third_proj)
-        x1, y1, x2, y2 = W.table_region((u - 2, v - 2, u + 2, v + 2), world.third_view, world.third_proj)
+        x1, y1, x2, y2 = rollout.table_region((u - 2, v - 2, u + 2, v + 2), world.third_view, world.third_proj)
         assert x1 < xy[0] < x2 and y1 < xy[1] < y2
         assert x2 - x1 < 0.03 and y2 - y1 < 0.03  # 4 px is about a centimetre at this distance
 
