@@ -299,12 +299,32 @@ class World:
         return rgb, seg
 
     def observe(self):
+        width = self.finger_width_m()
+        self.latest = Observation(self, {"ee_pos": self.ee_pos().astype(np.float32), "finger_width_m": float(width),
+                                         "gripper_closed": float(width < GRIPPER_CLOSED_BELOW_M),
+                                         "instruction": self.scene["instruction"]})
+        return self.latest
+
+    def views(self):
         third, seg = self.render(self.third_view, self.third_proj, True, background=self.third_background)
         wrist, _ = self.render(self.wrist_view(), self.wrist_proj, False, background=self.table_rgb)
-        width = self.finger_width_m()
-        return {"third": third, "wrist": wrist, "seg": seg, "ee_pos": self.ee_pos().astype(np.float32),
-                "gripper_closed": float(width < GRIPPER_CLOSED_BELOW_M), "finger_width_m": float(width),
-                "instruction": self.scene["instruction"]}
+        return {"third": third, "wrist": wrist, "seg": seg}
+
+
+class Observation(dict):
+    """One step's robot state, and its camera views ("third", "wrist", "seg") rendered when first read: rendering
+    is most of a step's cost, and a policy acting in chunks of K reads the views once per chunk (8x fewer frames)."""
+
+    def __init__(self, world, state):
+        super().__init__(state)
+        self.world = world
+
+    def __missing__(self, key):  # the views of this step only: once the world has moved on they are gone
+        if key not in ("third", "wrist", "seg") or self.world.latest is not self:
+            raise KeyError(f"{key!r}" + ("" if key not in ("third", "wrist", "seg") else ": read a step's views "
+                                         "before the next step (they are rendered on first read)"))
+        self.update(self.world.views())
+        return self[key]
 
 
 # --- Scenes and instructions -------------------------------------------------------------------

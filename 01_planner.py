@@ -422,13 +422,15 @@ class Planner:
 
     def step(self, frame: np.ndarray, gripper_closed: float, ee_z: float,
              finger_width_m: float | None = None) -> PlannerOutput | None:
-        """finger_width_m: the measured finger opening (None: unknown, a closed gripper holds)."""
+        """frame: the overhead image, or a function that renders it (System 2 looks only on a call);
+        finger_width_m: the measured finger opening (None: unknown, a closed gripper holds)."""
         phi = gripper_phi(gripper_closed, finger_width_m)
         event = self.last_event = self.detector.update(phi, ee_z)
         self.t, self.z_low = self.t + 1, min(self.z_low, float(ee_z))
         lost_hold = event and self.last_phi == HOLDING and phi != HOLDING  # dropped, or let go
         if (self.t > 1 and not event) or (self.current is not None and self.current.done and not lost_hold):
             return None  # the cheap path: no event, keep the previous output
+        frame = frame() if callable(frame) else frame
         here = [subtask_targets(s)[0] for s in self.subtasks[max(self.index - 1, 0):self.index + 1]]
         if lost_hold and phi == EMPTY and here == ["pick", "place"]:
             self.index -= 1  # the object left the closed hand while placing: ask again if its pick is done

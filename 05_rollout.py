@@ -108,7 +108,7 @@ class VPVLAAgent:
 
     def act(self, obs):
         width = obs["finger_width_m"] if self.completion == "finger" else None  # None: the gripper state only
-        out = self.planner.step(obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]), width)
+        out = self.planner.step(lambda: obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]), width)
         plan, event = self.planner.current, out is not None
         self.planner_calls += event
         info = {"phase": f"{plan.subtask_index + 1}/{len(self.planner.subtasks)} {plan.subtask}"

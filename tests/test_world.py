@@ -264,3 +264,15 @@ def test_pick_success_rule_on_hand_made_cases(world, monkeypatch, case, expected
         assert W.episode_status(world)[0] is False and W.timeout_reason(world) == "dropped"
     else:
         assert W.episode_status(world)[:3] == expected
+
+
+def test_views_are_rendered_on_first_read_and_only_for_the_current_step(world):
+    obs = world.reset(W.sample_scene("id", W.episode_rng(0, 0)))
+    assert "third" not in obs and obs["gripper_closed"] == 0.0  # the state is there, the views not yet
+    assert obs["third"].shape == (224, 224, 3) and obs["wrist"].shape == (224, 224, 3) and "seg" in obs
+    stale = world.step([0.0, 0.0, 0.0, 0.0])
+    world.step([0.0, 0.0, 0.0, 0.0])
+    with pytest.raises(KeyError, match="before the next step"):
+        stale["third"]  # rendering it now would show a later step
+    with pytest.raises(KeyError):
+        obs["no such key"]
