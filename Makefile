@@ -1,7 +1,7 @@
 # What a course needs: `make demo` (the whole loop) and `make test` (the test suite); the rest are studies.
 PY := .venv/bin/python
 
-.PHONY: demo test paper fair bench clean
+.PHONY: demo test paper fair efficiency bench clean
 
 .venv/.installed: requirements.txt
 	test -d .venv || python3 -m venv .venv
@@ -16,6 +16,9 @@ test: .venv/.installed
 
 paper: .venv/.installed
 	$(PY) tools/experiments.py paper --seeds 0,1,2 --workers 2
+
+efficiency: .venv/.installed
+	$(PY) tools/efficiency.py --workers 2
 
 fair: .venv/.installed
 	$(PY) tools/experiments.py fair --workers 2

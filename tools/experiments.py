@@ -259,6 +259,20 @@ def results_markdown(records, title, splits, train_stats=None):
     return "\n".join(lines) + "\n"
 
 
+def paired_test(outcomes_a, outcomes_b):
+    """McNemar's exact test on two methods' per-episode outcomes (1 success, 0 failure) on the same scenes ->
+    (episodes only a solved, episodes only b solved, two-sided p). Episodes both solved or both failed say
+    nothing about which method is better; under "no difference" each discordant episode is a fair coin, so p
+    is a two-sided binomial tail: 0 vs 6 discordant gives 2 / 2**6 = 0.031."""
+    if len(outcomes_a) != len(outcomes_b):
+        raise ValueError(f"paired outcomes need the same episodes: {len(outcomes_a)} vs {len(outcomes_b)}")
+    only_a = sum(1 for a, b in zip(outcomes_a, outcomes_b) if a and not b)
+    only_b = sum(1 for a, b in zip(outcomes_a, outcomes_b) if b and not a)
+    n, k = only_a + only_b, min(only_a, only_b)
+    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
+    return only_a, only_b, p
+
+
 REASONS = ("wrong_object", "wrong_container", "wrong_cell", "missed_grasp", "dropped", "dropped_off_table",
            "timeout", "arm_stuck", "grounding_failed")
 

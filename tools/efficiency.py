@@ -1,0 +1,233 @@
+"""tools/efficiency.py: the data-efficiency study behind `make efficiency` (issue 16).
+
+make paper trains every variant on one large demo set, where most cells sit at the ceiling and cannot tell
+the paper's design choices apart. This study measures where they should differ: with little data. Each
+variant is trained on 25, 50, 100 and 200 one-step demos (plus as many pick demos), always for the same
+number of steps, and evaluated on ood_color and ood_position, 100 seeded episodes per cell. Every method
+meets the same scenes (evaluation seed 0), so two methods are compared episode by episode: McNemar's exact
+test on the discordant episodes (experiments.paired_test).
+
+    python tools/efficiency.py --workers 2            # run (or resume) the study, then write the report
+    python tools/efficiency.py --dry-run              # the plan: every training and evaluation, in order
+    python tools/efficiency.py --report               # run nothing; the report from the records so far
+
+Records (one JSON per cell, with per-episode outcomes) go to results/efficiency/records/, the table to
+results/efficiency/RESULTS.md and the figure to results/efficiency/efficiency.png; checkpoints stay in
+runs/efficiency/ (not committed).
+"""
+import argparse
+import math
+import os
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import experiments  # noqa: E402  (the job runner, the record loader and the paired test of make paper)
+
+PY = sys.executable
+VARIANTS = ("full", "no_grounding", "point", "direct_overlay", "no_prompt")
+SIZES = (25, 50, 100, 200)  # one-step demos; the pick task adds as many (04_train.py --pick-demos -1)
+CELLS = ("ood_color", "ood_position")
+SECOND_SEED_SIZES = (25, 50)  # where the spread between training seeds is largest
+# The same steps for every size, so every variant at every size sees the same number of samples. 1500
+# steps (48,000 action samples) is what 30 trainings and 60 cells of 100 episodes fit in 90 minutes on
+# two cores; make fair and make paper train for 4000 (README: "Data efficiency" says what this costs).
+STEPS = 1500
+EPISODES = 100
+ROOT, RECORDS = "results/efficiency", "results/efficiency/records"
+# Reference numbers from the paper where they apply: the real-robot egg task (Fig. 5), novel colour and
+# novel position, VP-VLA and the QwenOFT baseline trained on its demos.
+PAPER_REFERENCE = {"ood_color": {"full": 75.0, "no_prompt": 29.2}, "ood_position": {"full": 75.0, "no_prompt": 54.2}}
+LABELS = {v: experiments.LABELS[v] for v in VARIANTS}
+LABELS["no_prompt"] = "no prompt (baseline)"
+
+
+def runs_in_order():
+    """(variant, demos, seed) of every training, most telling first, so a cut-short run already answers the
+    main question: seed 0 at the two smallest sizes, then full and no_grounding's second seed there (the
+    grounding-loss test needs both seeds), then the larger sizes, then the other variants' second seed."""
+    order = [(v, n, 0) for n in SECOND_SEED_SIZES for v in VARIANTS]
+    order += [(v, n, 1) for n in SECOND_SEED_SIZES for v in ("full", "no_grounding")]
+    order += [(v, n, 0) for n in SIZES if n not in SECOND_SEED_SIZES for v in VARIANTS]
+    order += [(v, n, 1) for n in SECOND_SEED_SIZES for v in VARIANTS if v not in ("full", "no_grounding")]
+    return order
+
+
+def plan(steps=STEPS, episodes=EPISODES):
+    """The jobs, in experiments.run_jobs' format: each training, then its two evaluations."""
+    jobs = []
+    for variant, demos, seed in runs_in_order():
+        run = f"runs/efficiency/{variant}_n{demos}_s{seed}"
+        jobs.append(dict(kind="train", result=f"{run}/train_done.json",
+                         command=[PY, "04_train.py", "--variant", variant, "--demos", str(demos), "--steps", str(steps),
+                                  "--seed", str(seed), "--out", run, "--resume"]))
+        for cell in CELLS:
+            jobs.append(dict(kind="eval", result=f"{RECORDS}/{variant}_n{demos}_s{seed}_{cell}.json",
+                             needs=f"{run}/train_done.json",
+                             key=dict(variant=variant, demos=demos, train_seed=seed, cell=cell, steps=steps),
+                             command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt",
+                                      *experiments.CELL_FLAGS[cell], "--episodes", str(episodes), "--seed", "0"]))
+    return jobs
+
+
+def load(folder=RECORDS):
+    """{(variant, demos, train seed, cell): record}"""
+    return experiments.load_records(folder, key=("variant", "demos", "train_seed", "cell"))
+
+
+# --- The report ----------------------------------------------------------------------------------
+def pct(record):
+    lo, hi = record["ci95"]
+    return f"{100 * record['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def paired_cell(records, variant, demos, seed, cell):
+    """'b-c, p=...' of variant against full on the same scenes, or '-' where either is missing."""
+    a, b = records.get(("full", demos, seed, cell)), records.get((variant, demos, seed, cell))
+    if not a or not b or "outcomes" not in a or "outcomes" not in b:
+        return "-"
+    only_full, only_other, p = experiments.paired_test(a["outcomes"], b["outcomes"])
+    mark = " **" if p < 0.05 else ""
+    return f"{only_full} / {only_other}, p = {p:.3f}{mark}"
+
+
+def report_markdown(records, wall_minutes=None):
+    seeds = sorted({k[2] for k in records}) or [0]
+    steps = sorted({r.get("steps", STEPS) for r in records.values()}) or [STEPS]
+    lines = ["# vp-vla-mini: data efficiency (issue 16)", "",
+             f"Each variant trained on N one-step demos plus N pick demos (nested: the 25 are among the 50, and so "
+             f"on), {', '.join(map(str, steps))} steps of 32 action samples for every N, then evaluated on "
+             f"{EPISODES} seeded episodes per cell (evaluation seed 0: every method meets the same scenes). "
+             "Success rate in %, with its 95% Wilson interval.", ""]
+    for cell in CELLS:
+        lines += [f"## {cell}", "", "| method | train seed | " + " | ".join(f"N = {n}" for n in SIZES) + " |",
+                  "|---|---|" + "---|" * len(SIZES)]
+        for v in VARIANTS:
+            for s in seeds:
+                row = [pct(records[(v, n, s, cell)]) if (v, n, s, cell) in records else "-" for n in SIZES]
+                if any(c != "-" for c in row):
+                    lines.append(f"| {LABELS[v]} | {s} | " + " | ".join(row) + " |")
+        lines.append("")
+    lines += ["## Paired against full (McNemar's exact test)", "",
+              "Each cell: episodes only full solved / episodes only the other method solved, on the same 100 scenes, "
+              "and the two-sided exact p (a binomial test on those discordant episodes); ** marks p < 0.05.", ""]
+    for cell in CELLS:
+        lines += [f"{cell}:", "", "| method | train seed | " + " | ".join(f"N = {n}" for n in SIZES) + " |",
+                  "|---|---|" + "---|" * len(SIZES)]
+        for v in VARIANTS[1:]:
+            for s in seeds:
+                row = [paired_cell(records, v, n, s, cell) for n in SIZES]
+                if any(c != "-" for c in row):
+                    lines.append(f"| {LABELS[v]} | {s} | " + " | ".join(row) + " |")
+        lines.append("")
+    spread = []
+    for v in VARIANTS:
+        for n in SIZES:
+            for cell in CELLS:
+                rates = [100 * records[(v, n, s, cell)]["success_rate"] for s in seeds if (v, n, s, cell) in records]
+                if len(rates) > 1:
+                    spread.append(f"| {LABELS[v]} | {n} | {cell} | " + " / ".join(f"{r:.0f}" for r in rates)
+                                  + f" | {max(rates) - min(rates):.0f} |")
+    if spread:
+        lines += ["## Spread over training seeds", "", "The difference two training seeds make, beside the "
+                  "intervals above (a 100-episode interval near 50% is about 19 points wide).", "",
+                  "| method | N | cell | seed 0 / seed 1 (%) | spread (points) |", "|---|---|---|---|---|"] + spread + [""]
+    lines += ["## Why they fail (training seed 0)", ""]
+    for cell in CELLS:
+        lines += [f"{cell}:", "", "| method | " + " | ".join(f"N = {n}" for n in SIZES) + " |",
+                  "|---|" + "---|" * len(SIZES)]
+        for v in VARIANTS:
+            row = [experiments.failures_text(records[(v, n, 0, cell)]) if (v, n, 0, cell) in records else "-"
+                   for n in SIZES]
+            lines.append(f"| {LABELS[v]} | " + " | ".join(row) + " |")
+        lines.append("")
+    lines.append("For reference, the paper's real-robot egg task (novel colour / novel position): VP-VLA 75.0 / 75.0, "
+                 "QwenOFT 29.2 / 54.2.")
+    total = len(plan())
+    done = len(records)
+    cells = total - len(runs_in_order())
+    if done < cells:
+        lines += ["", f"Partial run: {done} of {cells} cells finished; `make efficiency` resumes the rest."]
+    if wall_minutes is not None:
+        lines += ["", f"Wall time of this run: {wall_minutes:.0f} min (two jobs at a time, one thread each)."]
+    return "\n".join(lines) + "\n"
+
+
+def write_figure(records, path):
+    """Success against demos (log axis), one panel per cell, one line per variant (training seed 0) with its
+    shaded 95% interval; a second seed's result is an open marker; the paper's numbers as dotted lines."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    colors = dict(zip(VARIANTS, ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:gray")))
+    fig, axes = plt.subplots(1, len(CELLS), figsize=(10, 4), sharey=True)
+    for ax, cell in zip(axes, CELLS):
+        for v in VARIANTS:
+            points = [(n, records[(v, n, 0, cell)]) for n in SIZES if (v, n, 0, cell) in records]
+            if points:
+                x = [n for n, _ in points]
+                ax.plot(x, [100 * r["success_rate"] for _, r in points], "o-", color=colors[v], label=LABELS[v])
+                ax.fill_between(x, [100 * r["ci95"][0] for _, r in points], [100 * r["ci95"][1] for _, r in points],
+                                color=colors[v], alpha=0.15, linewidth=0)
+            others = [(n, r) for (vv, n, s, c), r in records.items() if vv == v and c == cell and s != 0]
+            if others:
+                ax.plot([n for n, _ in others], [100 * r["success_rate"] for _, r in others], "o", color=colors[v],
+                        markerfacecolor="none", markersize=8)
+        for v, value in PAPER_REFERENCE[cell].items():
+            ax.axhline(value, color=colors[v], linestyle=":", linewidth=1)
+            ax.text(SIZES[-1] * 1.05, value, f"paper {'VP-VLA' if v == 'full' else 'QwenOFT'}", fontsize=7,
+                    color=colors[v], va="center")
+        ax.set_xscale("log")
+        ax.set_xticks(SIZES, [str(n) for n in SIZES])
+        ax.minorticks_off()
+        ax.set_xlim(SIZES[0] / 1.2, SIZES[-1] * 1.9)
+        ax.set_ylim(0, 102)
+        ax.set_title(cell.replace("ood_color", "novel target colour").replace("ood_position", "novel positions"))
+        ax.set_xlabel("one-step demos (+ as many pick demos), log scale")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel(f"success rate (%), {EPISODES} episodes")
+    axes[-1].plot([], [], "o", color="black", markerfacecolor="none", label="training seed 1")
+    axes[-1].plot([], [], ":", color="black", label="paper, real-robot egg task")
+    axes[-1].legend(fontsize=7, loc="lower right")
+    fig.suptitle("Data efficiency: success against the number of demos (shaded: 95% interval, training seed 0)",
+                 fontsize=10)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dry-run", action="store_true", help="list the commands, run nothing")
+    parser.add_argument("--report", action="store_true", help="run nothing; the report from the records so far")
+    parser.add_argument("--workers", type=int, default=2, help="jobs at a time, one thread each if > 1")
+    args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error("--workers must be at least 1")
+    start = time.time()
+    try:
+        experiments.run_jobs(plan(), args.dry_run or args.report, args.workers, "runs/efficiency/logs")
+    except KeyboardInterrupt:
+        print("\ninterrupted: `make efficiency` again resumes, skipping finished jobs", file=sys.stderr)
+        return 130
+    except subprocess.CalledProcessError as error:
+        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in "
+              "runs/efficiency/logs/", file=sys.stderr)
+        return 1
+    if args.dry_run:
+        return 0
+    records = load()
+    wall = None if args.report else (time.time() - start) / 60
+    os.makedirs(ROOT, exist_ok=True)
+    with open(os.path.join(ROOT, "RESULTS.md"), "w") as f:
+        f.write(report_markdown(records, wall))
+    if records:
+        write_figure(records, os.path.join(ROOT, "efficiency.png"))
+    print(f"wrote {ROOT}/RESULTS.md and efficiency.png ({len(records)} cells)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
