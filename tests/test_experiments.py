@@ -344,3 +344,14 @@ def test_main_reports_a_failed_job_in_one_line(tmp_path, monkeypatch, capsys):
     assert experiments.main(["demo"]) == 1
     err = capsys.readouterr().err
     assert "error: a job failed (exit 3)" in err and "Traceback" not in err
+
+
+def test_ablation_table_pairs_each_ablation_with_full_episode_by_episode():
+    records = {("full", 0, "id"): dict(record(0.6, 0.3, 0.8), outcomes=[1] * 6 + [0] * 4),
+               ("point", 0, "id"): dict(record(0.0, 0.0, 0.3), outcomes=[0] * 10),
+               ("no_grounding", 0, "id"): record(0.5, 0.2, 0.8)}  # an old record: no per-episode outcomes
+    md = experiments.results_markdown(records, "fake", ["id"])
+    paired = md.split("Paired against full")[1].split("\n\n")[1]
+    header, _, row = paired.splitlines()[:3]
+    cells = dict(zip([c.strip() for c in header.split("|")[2:-1]], [c.strip() for c in row.split("|")[2:-1]]))
+    assert cells == {"w/o grounding": "-", "w/ point": "6 / 0, p = 0.031 **"}

@@ -176,8 +176,8 @@ def write_figure(records, path):
                         markerfacecolor="none", markersize=8)
         for v, value in PAPER_REFERENCE[cell].items():
             ax.axhline(value, color=colors[v], linestyle=":", linewidth=1)
-            ax.text(SIZES[-1] * 1.05, value, f"paper {'VP-VLA' if v == 'full' else 'QwenOFT'}", fontsize=7,
-                    color=colors[v], va="center")
+            ax.text(SIZES[-1] * 1.05, value + 1, f"paper {'VP-VLA' if v == 'full' else 'QwenOFT'}", fontsize=7,
+                    color=colors[v], va="bottom")
         ax.set_xscale("log")
         ax.set_xticks(SIZES, [str(n) for n in SIZES])
         ax.minorticks_off()

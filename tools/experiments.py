@@ -240,6 +240,7 @@ def results_markdown(records, title, splits, train_stats=None):
             f"**{sum(m) / len(m):.1f}**" if m else "-" for m in means) + " |")
         lines.append("| paper, RoboCasa average (Table 3) | " + " | ".join(
             str(PAPER_ABLATION.get(v, "-")) for v in ablations) + " |")
+        lines += paired_table(records, ablations, splits, seed)
     first = min(k[1] for k in records) if records else 0
     lines += ["", f"Why they fail (training seed {first}; every failed episode has a reason):", ""]
     lines += failure_table([(LABELS[v], {s: records[(v, first, s)] for s in splits if (v, first, s) in records})
@@ -271,6 +272,24 @@ def paired_test(outcomes_a, outcomes_b):
     n, k = only_a + only_b, min(only_a, only_b)
     p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
     return only_a, only_b, p
+
+
+def paired_table(records, variants, splits, seed):
+    """Each variant against full on the same seeded scenes: 'only full / only the variant, p' per cell, from the
+    records' per-episode outcomes (records written before outcomes were kept show '-')."""
+    def paired(v, s):
+        a, b = records.get(("full", seed, s), {}), records.get((v, seed, s), {})
+        if "outcomes" not in a or "outcomes" not in b:
+            return "-"
+        only_full, only_other, p = paired_test(a["outcomes"], b["outcomes"])
+        return f"{only_full} / {only_other}, p = {p:.3f}" + (" **" if p < 0.05 else "")
+    others = [v for v in variants if v != "full"]
+    if "full" not in variants or not others:
+        return []
+    return ["", "Paired against full, episode by episode (McNemar's exact test): episodes only full solved / "
+            "episodes only the ablation solved, and the two-sided exact p; ** marks p < 0.05.", "",
+            "| cell | " + " | ".join(LABELS[v] for v in others) + " |", "|---|" + "---|" * len(others)] + [
+            f"| {s} | " + " | ".join(paired(v, s) for v in others) + " |" for s in splits]
 
 
 REASONS = ("wrong_object", "wrong_container", "wrong_cell", "missed_grasp", "dropped", "dropped_off_table",
