@@ -399,9 +399,18 @@ def test_z_rise_planner_on_a_tool_use_trace():
     assert [o.subtask_index for o in outs] == [0, 1, 2, 2] and outs[-1].done
 
 
-def test_stub_planner_is_well_under_a_millisecond_per_call():
-    per_call_s, per_step_s = P.time_planner(P.Planner("put the red cube in the blue tray"), FRAME, 300)
-    assert per_call_s < 1e-3 and per_step_s < 5e-5  # the paper's VLM: 0.78 s per call
+def test_a_step_without_an_event_never_asks_the_vlm_nor_renders_the_frame():
+    asked, rendered = [], []
+    stub = P.StubVLM()
+    planner = P.Planner("put the red cube in the blue tray", lambda prompt, images: asked.append(1) or stub(prompt, images))
+    asked.clear()  # the decomposition at construction
+    frame = lambda: rendered.append(1) or FRAME  # a closed loop passes the frame as a function (00_world renders on read)
+    planner.step(frame, 0.0, 0.2)  # t = 0: always a call, on Image A
+    for _ in range(50):
+        planner.step(frame, 0.0, 0.2)  # the gripper stays open: no event
+    assert planner.calls == 1 and len(asked) == 1 and len(rendered) == 1
+    per_call_s, per_step_s = P.time_planner(P.Planner("put the red cube in the blue tray"), FRAME, 5)
+    assert per_call_s > 0 and per_step_s > 0  # the latency itself is a number for make bench, not a test
 
 
 # --- OpenAIVLM against a real HTTP server on 127.0.0.1 ----------------------------------------

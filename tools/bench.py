@@ -3,6 +3,7 @@
     render ms per frame, per camera       00_world.World.render (third-person with its cached table, wrist)
     control steps/s of the closed loop    05_rollout.evaluate: the expert, and VP-VLA with an untrained policy
     policy ms per chunk                   VPPolicy.predict_chunk (batch of one, as in a rollout)
+    planner ms per call                   01_planner.Planner with the stub VLM (the paper's VLM: 780 ms)
     training samples/s                    03_policy.train_step_time (32 action samples + 8 key frames)
     achieved GFLOP/s                      torch.utils.flop_counter over one training step, next to this
                                           machine's fp32 and bf16 matmul peaks (2048 x 2048)
@@ -22,6 +23,7 @@ from torch.utils.flop_counter import FlopCounterMode
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 world_lib = importlib.import_module("00_world")
+planner_lib = importlib.import_module("01_planner")
 policy_lib = importlib.import_module("03_policy")
 rollout = importlib.import_module("05_rollout")
 
@@ -84,6 +86,10 @@ def main():
     expert_sps, loop_sps, chunk_ms = closed_loop(world, policy.eval())
     print(f"closed loop: {expert_sps} control steps/s with the expert, {loop_sps} with VP-VLA; "
           f"policy {chunk_ms} ms per chunk", flush=True)
+    planner = planner_lib.Planner("put the red cube in the blue tray")
+    call_s, quiet_step_s = planner_lib.time_planner(planner, np.zeros((224, 224, 3), np.uint8), 2000)
+    planner_ms, quiet_us = round(1e3 * call_s, 3), round(1e6 * quiet_step_s, 2)
+    print(f"planner (stub VLM): {planner_ms} ms per call, {quiet_us} us per step without an event", flush=True)
     step_s, _ = policy_lib.train_step_time(policy, steps=15)
     gflop = training_gflop(policy)
     print(f"training: {1e3 * step_s:.0f} ms per step, {32 / step_s:.0f} samples/s, {gflop:.2f} GFLOP per step "
@@ -91,6 +97,7 @@ def main():
           f"{100 * gflop / step_s / bf16_peak:.0f}% of bf16's)", flush=True)
     print(json.dumps(dict(render_third_ms=third_ms, render_wrist_ms=wrist_ms, expert_control_steps_per_s=expert_sps,
                           vpvla_control_steps_per_s=loop_sps, policy_ms_per_chunk=chunk_ms,
+                          planner_ms_per_call=planner_ms, planner_us_per_quiet_step=quiet_us,
                           train_ms_per_step=round(1e3 * step_s, 1), train_samples_per_s=round(32 / step_s, 1),
                           train_gflop_per_step=round(gflop, 2), train_gflops=round(gflop / step_s, 1),
                           matmul_fp32_gflops=round(fp32_peak), matmul_bf16_gflops=round(bf16_peak),

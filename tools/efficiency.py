@@ -16,7 +16,7 @@ results/efficiency/RESULTS.md and the figure to results/efficiency/efficiency.pn
 runs/efficiency/ (not committed).
 """
 import argparse
-import math
+import json
 import os
 import subprocess
 import sys
@@ -198,6 +198,19 @@ def write_figure(records, path):
     plt.close(fig)
 
 
+def run_minutes(minutes, path=os.path.join(ROOT, "run.json")):
+    """The study's wall time, summed over the invocations that ran jobs (an interrupted run resumes)."""
+    total = 0.0
+    if os.path.exists(path):
+        with open(path) as f:
+            total = json.load(f)["wall_minutes"]
+    if minutes > 0.1:
+        total += minutes
+        with open(path, "w") as f:
+            json.dump({"wall_minutes": round(total, 1)}, f)
+    return total or None
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dry-run", action="store_true", help="list the commands, run nothing")
@@ -219,8 +232,8 @@ def main(argv=None):
     if args.dry_run:
         return 0
     records = load()
-    wall = None if args.report else (time.time() - start) / 60
     os.makedirs(ROOT, exist_ok=True)
+    wall = run_minutes(0.0 if args.report else (time.time() - start) / 60)
     with open(os.path.join(ROOT, "RESULTS.md"), "w") as f:
         f.write(report_markdown(records, wall))
     if records:
