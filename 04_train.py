@@ -89,19 +89,27 @@ def demo_families(cfg):
 
 
 def ensure_demos(cfg):
-    """The demo files of every family, recorded with 00_world.record where a folder holds too few."""
-    files = []
-    for task, count, folder, seed in demo_families(cfg):
-        os.makedirs(folder, exist_ok=True)
-        with open(os.path.join(folder, ".lock"), "w") as lock:
-            # two trainings started side by side (make paper --workers 2): one records, the other waits
-            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or when its process dies
-            have = len(glob.glob(os.path.join(folder, "episode_*.npz")))
-            if have < count:
-                print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
-                world_lib.record(folder, count, seed=seed, split="id", task=task, miss_fraction=cfg.miss_fraction)
-        files += sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]
-    return files
+    """The demo files of every family, recorded with 00_world.record where a folder holds too few. The first
+    `count` files by name: a smaller run's demos are always among a larger run's (nested subsets)."""
+    pending = demo_families(cfg)
+    while pending:
+        for family in list(pending):
+            task, count, folder, seed = family
+            os.makedirs(folder, exist_ok=True)
+            with open(os.path.join(folder, ".lock"), "w") as lock:
+                # two trainings started side by side (make demo --workers 2) record two families at once: a
+                # family another process is recording is skipped for now, and waited for when it is the last
+                try:
+                    fcntl.flock(lock, fcntl.LOCK_EX | (fcntl.LOCK_NB if len(pending) > 1 else 0))
+                except BlockingIOError:
+                    continue
+                have = len(glob.glob(os.path.join(folder, "episode_*.npz")))
+                if have < count:
+                    print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
+                    world_lib.record(folder, count, seed=seed, split="id", task=task, miss_fraction=cfg.miss_fraction)
+            pending.remove(family)  # the lock is released when the file closes, or when its process dies
+        time.sleep(0.2 if pending else 0)
+    return [f for _, count, folder, _ in demo_families(cfg) for f in sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]]
 
 
 def chunk_targets(actions, K):

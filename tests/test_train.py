@@ -288,3 +288,19 @@ def test_the_baseline_batch_holds_no_prompt_image(full_run):
     assert data["images"].shape[1] == 2 and torch.equal(data["images"], raw)
     full = train.build_dataset(cfg, files, policy_lib.VARIANTS["full"])
     assert not torch.equal(full["images"][:, 1], raw[:, 0])  # the prompt view differs from the raw view
+
+
+def test_two_trainings_record_each_family_once_and_list_the_same_files(tmp_path):
+    """Side by side, a family another process is recording is skipped for now and waited for at the end:
+    both families get recorded once (in parallel when the two processes overlap), and both list the same files."""
+    script = ("import importlib, sys; sys.path.insert(0, {root!r}); train = importlib.import_module('04_train');"
+              "files = train.ensure_demos(train.Config(demos_dir={demos!r}, demos=2, pick_demos=2)); print(files)")
+    code = script.format(root=ROOT, demos=str(tmp_path / "demos"))
+    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [err for _, err in outs]
+    assert outs[0][0].strip().splitlines()[-1] == outs[1][0].strip().splitlines()[-1]
+    printed = "".join(out for out, _ in outs)
+    assert printed.count("demos (one_step)") == 1 and printed.count("demos (pick)") == 1
+    assert len(list((tmp_path / "demos").glob("episode_*"))) == 2 == len(list((tmp_path / "demos_pick").glob("episode_*")))
