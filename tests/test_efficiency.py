@@ -117,3 +117,8 @@ def test_figure_is_written_from_fake_records(tmp_path):
     path = tmp_path / "efficiency.png"
     efficiency.write_figure(fake_records(rates), str(path))
     assert path.stat().st_size > 10_000 and path.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_p_values_are_written_with_their_significance_mark():
+    assert experiments.p_text(0.03125) == "p = 0.031 **" and experiments.p_text(0.5) == "p = 0.500"
+    assert experiments.p_text(2e-6) == "p < 0.001 **" and experiments.p_text(0.05) == "p = 0.050"

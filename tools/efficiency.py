@@ -88,8 +88,7 @@ def paired_cell(records, variant, demos, seed, cell):
     if not a or not b or "outcomes" not in a or "outcomes" not in b:
         return "-"
     only_full, only_other, p = experiments.paired_test(a["outcomes"], b["outcomes"])
-    mark = " **" if p < 0.05 else ""
-    return f"{only_full} / {only_other}, p = {p:.3f}{mark}"
+    return f"{only_full} / {only_other}, {experiments.p_text(p)}"
 
 
 def report_markdown(records, wall_minutes=None):

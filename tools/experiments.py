@@ -282,7 +282,7 @@ def paired_table(records, variants, splits, seed):
         if "outcomes" not in a or "outcomes" not in b:
             return "-"
         only_full, only_other, p = paired_test(a["outcomes"], b["outcomes"])
-        return f"{only_full} / {only_other}, p = {p:.3f}" + (" **" if p < 0.05 else "")
+        return f"{only_full} / {only_other}, {p_text(p)}"
     others = [v for v in variants if v != "full"]
     if "full" not in variants or not others:
         return []
@@ -290,6 +290,11 @@ def paired_table(records, variants, splits, seed):
             "episodes only the ablation solved, and the two-sided exact p; ** marks p < 0.05.", "",
             "| cell | " + " | ".join(LABELS[v] for v in others) + " |", "|---|" + "---|" * len(others)] + [
             f"| {s} | " + " | ".join(paired(v, s) for v in others) + " |" for s in splits]
+
+
+def p_text(p):
+    """'p = 0.031', 'p < 0.001'; ** marks p < 0.05."""
+    return ("p < 0.001" if p < 0.001 else f"p = {p:.3f}") + (" **" if p < 0.05 else "")
 
 
 REASONS = ("wrong_object", "wrong_container", "wrong_cell", "missed_grasp", "dropped", "dropped_off_table",
