@@ -110,6 +110,15 @@ def test_report_puts_rates_paired_tests_and_spread_in_their_cells():
     assert "missed_grasp 10" in text and "Partial run" in text
 
 
+def test_the_largest_size_is_checked_against_make_fairs_cells():
+    records = fake_records({("full", 200, 0, "ood_color"): 0.95, ("no_prompt", 200, 0, "ood_color"): 0.10})
+    fair = {("full", "plain", "ood_color"): dict(success_rate=0.96, ci95=[0.87, 0.99]),
+            ("no_prompt", "plain", "ood_color"): dict(success_rate=0.28, ci95=[0.18, 0.42])}
+    text = efficiency.report_markdown(records, fair=fair)
+    assert "| VP-VLA (full) | ood_color | 95 [89, 98] | 96 [87, 99] | yes |" in text
+    assert "| no prompt (baseline) | ood_color | 10 [6, 17] | 28 [18, 42] | **no** |" in text
+
+
 def test_figure_is_written_from_fake_records(tmp_path):
     rates = {(v, n, 0, c): 0.2 + 0.001 * n for v in efficiency.VARIANTS for n in efficiency.SIZES
              for c in efficiency.CELLS}

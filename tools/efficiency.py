@@ -91,7 +91,8 @@ def paired_cell(records, variant, demos, seed, cell):
     return f"{only_full} / {only_other}, {experiments.p_text(p)}"
 
 
-def report_markdown(records, wall_minutes=None):
+def report_markdown(records, wall_minutes=None, fair=None):
+    """fair: make fair's records {(variant, recipe, cell): record}, for the check at the largest size."""
     seeds = sorted({k[2] for k in records}) or [0]
     steps = sorted({r.get("steps", STEPS) for r in records.values()}) or [STEPS]
     lines = ["# vp-vla-mini: data efficiency (issue 16)", "",
@@ -132,6 +133,17 @@ def report_markdown(records, wall_minutes=None):
         lines += ["## Spread over training seeds", "", "The difference two training seeds make, beside the "
                   "intervals above (a 100-episode interval near 50% is about 19 points wide).", "",
                   "| method | N | cell | seed 0 / seed 1 (%) | spread (points) |", "|---|---|---|---|---|"] + spread + [""]
+    check = [(v, cell, records[(v, SIZES[-1], 0, cell)], fair[(v, "plain", cell)]) for v in ("full", "no_prompt")
+             for cell in CELLS if (v, SIZES[-1], 0, cell) in records and (v, "plain", cell) in (fair or {})]
+    if check:
+        lines += [f"## The check at N = {SIZES[-1]}: against make fair's cells (same demos and model, 4000 steps)", "",
+                  f"make fair trained the same two arms on the same 200 + 200 demos for 4000 steps (50 episodes per "
+                  f"cell, results/fair/); this study gives every size {steps[0]} steps. Do the intervals overlap?", "",
+                  "| method | cell | this study | make fair | intervals overlap |", "|---|---|---|---|---|"]
+        for v, cell, ours, theirs in check:
+            overlap = ours["ci95"][0] <= theirs["ci95"][1] and theirs["ci95"][0] <= ours["ci95"][1]
+            lines.append(f"| {LABELS[v]} | {cell} | {pct(ours)} | {pct(theirs)} | {'yes' if overlap else '**no**'} |")
+        lines.append("")
     lines += ["## Why they fail (training seed 0)", ""]
     for cell in CELLS:
         lines += [f"{cell}:", "", "| method | " + " | ".join(f"N = {n}" for n in SIZES) + " |",
@@ -234,7 +246,7 @@ def main(argv=None):
     os.makedirs(ROOT, exist_ok=True)
     wall = run_minutes(0.0 if args.report else (time.time() - start) / 60)
     with open(os.path.join(ROOT, "RESULTS.md"), "w") as f:
-        f.write(report_markdown(records, wall))
+        f.write(report_markdown(records, wall, experiments.load_fair("results/fair")))
     if records:
         write_figure(records, os.path.join(ROOT, "efficiency.png"))
     print(f"wrote {ROOT}/RESULTS.md and efficiency.png ({len(records)} cells)")
