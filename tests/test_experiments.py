@@ -67,7 +67,8 @@ def test_demo_dry_run_lists_train_then_eval_and_runs_nothing(tmp_path):
     check_plan(jobs, "demo", ("full", "no_prompt"), lambda v: [0], ("id", "ood_color", "ood_position", "pick_id",
                                                                     "pick_ood_color", "pick_ood_position"))
     assert "two_step" not in done.stdout  # the two-step task belongs to `make paper`
-    assert [flags["--steps"] for script, flags, _ in jobs if script == "04_train.py"] == ["1500", "1500"]  # both arms alike
+    # both arms at 04_train's 4000 steps: at 1500 (tried, from a fresh clone) the baseline fell to 76% in distribution
+    assert not any("--steps" in flags for script, flags, _ in jobs if script == "04_train.py")
     assert os.listdir(tmp_path) == []  # no run folder, no RESULTS.md: nothing ran
 
 

@@ -45,10 +45,6 @@ FAIR_RECIPES = {v: tuple(r for arm, r in FAIR_RUNS if arm == v) for v in ("full"
 # tasks the policies have seen. Frames are sampled uniformly, so the mix is by frames: 6700 one-step
 # (38%), 7744 two-step (44%: their episodes are twice as long) and 2985 grid (17%) of 17429.
 PAPER_DEMO_MIX = ["--two-step-demos", "100", "--grid-demos", "100"]
-# make demo trains both arms for 1500 steps, not 04_train's 4000: on the same 200 + 200 demos, make
-# efficiency's 1500-step full scores 99 / 86 on ood_color / ood_position against make fair's 96 / 84 at
-# 4000 steps (results/efficiency/RESULTS.md), in 3/8 of the time a course waits for.
-DEMO_STEPS = ["--steps", "1500"]
 PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "point", "direct_overlay",
                   "no_decomposition")
 # The paper's numbers, for reference beside ours: real-robot egg task (ID / novel colour / novel
@@ -94,7 +90,7 @@ def plan(name, episodes, seeds):
             # policy.pt appears every few minutes and on Ctrl-C: only train_done.json says training finished
             jobs.append(dict(kind="train", result=f"{run}/train_done.json",
                              command=[PY, "04_train.py", "--variant", variant, "--out", run, "--seed", str(seed),
-                                      "--resume", *(PAPER_DEMO_MIX if name == "paper" else DEMO_STEPS)]))
+                                      "--resume", *(PAPER_DEMO_MIX if name == "paper" else [])]))
             cells = DEMO_CELLS
             if name == "paper":  # the extra seeds only give the spread of the cheap cells (time)
                 cells += ("two_step",) if seed == seeds[0] else ()
