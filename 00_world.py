@@ -319,10 +319,11 @@ class Observation(dict):
         super().__init__(state)
         self.world = world
 
-    def __missing__(self, key):  # the views of this step only: once the world has moved on they are gone
-        if key not in ("third", "wrist", "seg") or self.world.latest is not self:
-            raise KeyError(f"{key!r}" + ("" if key not in ("third", "wrist", "seg") else ": read a step's views "
-                                         "before the next step (they are rendered on first read)"))
+    def __missing__(self, key):
+        if key not in ("third", "wrist", "seg"):
+            raise KeyError(key)
+        if self.world.latest is not self:  # rendering now would show a later step
+            raise KeyError(f"{key!r}: read a step's views before the next step (they are rendered on first read)")
         self.update(self.world.views())
         return self[key]
 
@@ -581,8 +582,7 @@ def load_episode(path):
         for key in ("third", "wrist"):
             blob, offsets = z[key], z[key + "_offsets"]
             episode[key] = np.stack([decode_jpeg(blob[a:b]) for a, b in zip(offsets[:-1], offsets[1:])])
-    episode.update((k, info[k]) for k in ("instruction", "registry", "target_object", "target_location", "meta",
-                                          "scene"))
+    episode.update((k, info[k]) for k in ("instruction", "registry", "target_object", "target_location", "meta", "scene"))
     return episode
 
 def record(out, episodes, seed=DEMO_SEED, split="id", task="one_step", max_steps=120, miss_fraction=0.0,

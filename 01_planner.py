@@ -25,6 +25,7 @@ import time
 import urllib.error
 import urllib.request
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 
 import cv2
@@ -420,7 +421,7 @@ class Planner:
             problem = f"{self.retries + 1} invalid answers, the last {str(text)[:60]!r}"
         return None, problem
 
-    def step(self, frame: np.ndarray, gripper_closed: float, ee_z: float,
+    def step(self, frame: "np.ndarray | Callable[[], np.ndarray]", gripper_closed: float, ee_z: float,
              finger_width_m: float | None = None) -> PlannerOutput | None:
         """frame: the overhead image, or a function that renders it (System 2 looks only on a call);
         finger_width_m: the measured finger opening (None: unknown, a closed gripper holds)."""

@@ -108,8 +108,12 @@ def ensure_demos(cfg):
                     print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
                     world_lib.record(folder, count, seed=seed, split="id", task=task, miss_fraction=cfg.miss_fraction)
             pending.remove(family)  # the lock is released when the file closes, or when its process dies
-        time.sleep(0.2 if pending else 0)
-    return [f for _, count, folder, _ in demo_families(cfg) for f in sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]]
+        if pending:
+            time.sleep(0.2)  # the families left are another process's: look again shortly
+    files = []
+    for _, count, folder, _ in demo_families(cfg):
+        files += sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]
+    return files
 
 
 def chunk_targets(actions, K):

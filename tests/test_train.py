@@ -261,19 +261,36 @@ def test_demo_mix_records_each_task_family_in_its_own_folder(full_run):
     assert train.ensure_demos(cfg) == files  # enough on disk: nothing recorded again
 
 
-def test_two_trainings_started_together_record_the_demos_once(tmp_path):
-    """make paper --workers 2 starts two trainings at once on an empty demo folder: a lock lets one
-    record while the other waits, then both read the same files (without it, both wrote episode 0)."""
-    script = ("import importlib, sys; sys.path.insert(0, {root!r}); train = importlib.import_module('04_train');"
-              "files = train.ensure_demos(train.Config(demos_dir={demos!r}, demos=2, pick_demos=0)); print(len(files))")
-    code = script.format(root=ROOT, demos=str(tmp_path / "demos"))
+def ensure_demos_side_by_side(tmp_path, config, printed):
+    """Two processes call 04_train.ensure_demos(Config(demos_dir=tmp/demos, **config)) at once, as make demo's
+    two trainings do; each prints `printed` (an expression of `files`) last. -> [(stdout, stderr)] of both."""
+    code = ("import importlib, sys; sys.path.insert(0, {root!r}); train = importlib.import_module('04_train');"
+            "files = train.ensure_demos(train.Config(demos_dir={demos!r}, **{config!r})); print({printed})").format(
+        root=ROOT, demos=str(tmp_path / "demos"), config=config, printed=printed)
     procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for _ in range(2)]
     outs = [p.communicate(timeout=300) for p in procs]
     assert all(p.returncode == 0 for p in procs), [err for _, err in outs]
+    return outs
+
+
+def test_two_trainings_started_together_record_the_demos_once(tmp_path):
+    """make paper --workers 2 starts two trainings at once on an empty demo folder: a lock lets one
+    record while the other waits, then both read the same files (without it, both wrote episode 0)."""
+    outs = ensure_demos_side_by_side(tmp_path, dict(demos=2, pick_demos=0), "len(files)")
     assert [out.strip().splitlines()[-1] for out, _ in outs] == ["2", "2"]
     assert sum("recording" in out for out, _ in outs) == 1  # one recorded, the other found them on disk
     assert sorted(p.name for p in (tmp_path / "demos").glob("episode_*")) == ["episode_00000.npz", "episode_00001.npz"]
+
+
+def test_two_trainings_record_each_family_once_and_list_the_same_files(tmp_path):
+    """Side by side, a family another process is recording is skipped for now and waited for at the end:
+    both families get recorded once (in parallel when the two processes overlap), and both list the same files."""
+    outs = ensure_demos_side_by_side(tmp_path, dict(demos=2, pick_demos=2), "files")
+    assert outs[0][0].strip().splitlines()[-1] == outs[1][0].strip().splitlines()[-1]
+    printed = "".join(out for out, _ in outs)
+    assert printed.count("demos (one_step)") == 1 and printed.count("demos (pick)") == 1
+    assert len(list((tmp_path / "demos").glob("episode_*"))) == 2 == len(list((tmp_path / "demos_pick").glob("episode_*")))
 
 
 def test_the_baseline_batch_holds_no_prompt_image(full_run):
@@ -288,19 +305,3 @@ def test_the_baseline_batch_holds_no_prompt_image(full_run):
     assert data["images"].shape[1] == 2 and torch.equal(data["images"], raw)
     full = train.build_dataset(cfg, files, policy_lib.VARIANTS["full"])
     assert not torch.equal(full["images"][:, 1], raw[:, 0])  # the prompt view differs from the raw view
-
-
-def test_two_trainings_record_each_family_once_and_list_the_same_files(tmp_path):
-    """Side by side, a family another process is recording is skipped for now and waited for at the end:
-    both families get recorded once (in parallel when the two processes overlap), and both list the same files."""
-    script = ("import importlib, sys; sys.path.insert(0, {root!r}); train = importlib.import_module('04_train');"
-              "files = train.ensure_demos(train.Config(demos_dir={demos!r}, demos=2, pick_demos=2)); print(files)")
-    code = script.format(root=ROOT, demos=str(tmp_path / "demos"))
-    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    outs = [p.communicate(timeout=300) for p in procs]
-    assert all(p.returncode == 0 for p in procs), [err for _, err in outs]
-    assert outs[0][0].strip().splitlines()[-1] == outs[1][0].strip().splitlines()[-1]
-    printed = "".join(out for out, _ in outs)
-    assert printed.count("demos (one_step)") == 1 and printed.count("demos (pick)") == 1
-    assert len(list((tmp_path / "demos").glob("episode_*"))) == 2 == len(list((tmp_path / "demos_pick").glob("episode_*")))

@@ -31,8 +31,8 @@ SIZES = (25, 50, 100, 200)  # one-step demos; the pick task adds as many (04_tra
 CELLS = ("ood_color", "ood_position")
 SECOND_SEED_SIZES = (25, 50)  # where the spread between training seeds is largest
 # The same steps for every size, so every variant at every size sees the same number of samples. 1500
-# steps (48,000 action samples) is what 30 trainings and 60 cells of 100 episodes fit in 90 minutes on
-# two cores; make fair and make paper train for 4000 (README: "Data efficiency" says what this costs).
+# steps (48,000 action samples) was chosen to fit 30 trainings and 60 cells of 100 episodes in the issue's
+# 90 minutes on two cores; the run took 115 (README: "Data efficiency"). make fair and make paper train 4000.
 STEPS = 1500
 EPISODES = 100
 ROOT, RECORDS = "results/efficiency", "results/efficiency/records"
@@ -82,15 +82,6 @@ def pct(record):
     return f"{100 * record['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
-def paired_cell(records, variant, demos, seed, cell):
-    """'b-c, p=...' of variant against full on the same scenes, or '-' where either is missing."""
-    a, b = records.get(("full", demos, seed, cell)), records.get((variant, demos, seed, cell))
-    if not a or not b or "outcomes" not in a or "outcomes" not in b:
-        return "-"
-    only_full, only_other, p = experiments.paired_test(a["outcomes"], b["outcomes"])
-    return f"{only_full} / {only_other}, {experiments.p_text(p)}"
-
-
 def report_markdown(records, wall_minutes=None, fair=None):
     """fair: make fair's records {(variant, recipe, cell): record}, for the check at the largest size."""
     seeds = sorted({k[2] for k in records}) or [0]
@@ -117,7 +108,8 @@ def report_markdown(records, wall_minutes=None, fair=None):
                   "|---|---|" + "---|" * len(SIZES)]
         for v in VARIANTS[1:]:
             for s in seeds:
-                row = [paired_cell(records, v, n, s, cell) for n in SIZES]
+                row = [experiments.paired_text(records.get(("full", n, s, cell)), records.get((v, n, s, cell)))
+                       for n in SIZES]
                 if any(c != "-" for c in row):
                     lines.append(f"| {LABELS[v]} | {s} | " + " | ".join(row) + " |")
         lines.append("")
@@ -155,11 +147,9 @@ def report_markdown(records, wall_minutes=None, fair=None):
         lines.append("")
     lines.append("For reference, the paper's real-robot egg task (novel colour / novel position): VP-VLA 75.0 / 75.0, "
                  "QwenOFT 29.2 / 54.2.")
-    total = len(plan())
-    done = len(records)
-    cells = total - len(runs_in_order())
-    if done < cells:
-        lines += ["", f"Partial run: {done} of {cells} cells finished; `make efficiency` resumes the rest."]
+    cells = len(runs_in_order()) * len(CELLS)
+    if len(records) < cells:
+        lines += ["", f"Partial run: {len(records)} of {cells} cells finished; `make efficiency` resumes the rest."]
     if wall_minutes is not None:
         lines += ["", f"Wall time of this run: {wall_minutes:.0f} min (two jobs at a time, one thread each)."]
     return "\n".join(lines) + "\n"
@@ -215,7 +205,7 @@ def run_minutes(minutes, path=os.path.join(ROOT, "run.json")):
     if os.path.exists(path):
         with open(path) as f:
             total = json.load(f)["wall_minutes"]
-    if minutes > 0.1:
+    if minutes > 0.1:  # a --report, or a run that found every job done, adds nothing
         total += minutes
         with open(path, "w") as f:
             json.dump({"wall_minutes": round(total, 1)}, f)
@@ -232,7 +222,8 @@ def main(argv=None):
         parser.error("--workers must be at least 1")
     start = time.time()
     try:
-        experiments.run_jobs(plan(), args.dry_run or args.report, args.workers, "runs/efficiency/logs")
+        if not args.report:  # a dry run lists the plan; a report only reads the records
+            experiments.run_jobs(plan(), args.dry_run, args.workers, "runs/efficiency/logs")
     except KeyboardInterrupt:
         print("\ninterrupted: `make efficiency` again resumes, skipping finished jobs", file=sys.stderr)
         return 130

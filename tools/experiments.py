@@ -274,15 +274,18 @@ def paired_test(outcomes_a, outcomes_b):
     return only_a, only_b, p
 
 
+def paired_text(full, other):
+    """Two records of the same cell -> 'only full / only the other solved, p', or '-' where either has no
+    per-episode outcomes (a missing record, or one written before outcomes were kept)."""
+    if "outcomes" not in (full or {}) or "outcomes" not in (other or {}):
+        return "-"
+    only_full, only_other, p = paired_test(full["outcomes"], other["outcomes"])
+    return f"{only_full} / {only_other}, {p_text(p)}"
+
+
 def paired_table(records, variants, splits, seed):
-    """Each variant against full on the same seeded scenes: 'only full / only the variant, p' per cell, from the
-    records' per-episode outcomes (records written before outcomes were kept show '-')."""
-    def paired(v, s):
-        a, b = records.get(("full", seed, s), {}), records.get((v, seed, s), {})
-        if "outcomes" not in a or "outcomes" not in b:
-            return "-"
-        only_full, only_other, p = paired_test(a["outcomes"], b["outcomes"])
-        return f"{only_full} / {only_other}, {p_text(p)}"
+    """Each variant against full on the same seeded scenes, per cell (paired_text)."""
+    paired = lambda v, s: paired_text(records.get(("full", seed, s)), records.get((v, seed, s)))
     others = [v for v in variants if v != "full"]
     if "full" not in variants or not others:
         return []
