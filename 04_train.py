@@ -263,9 +263,7 @@ def make_policy(cfg, data):
     policy = policy_lib.VPPolicy(policy_cfg, data["vocab"])
     flat = data["chunks"].reshape(-1, 4)
     policy.set_normalization(flat.mean(0), flat.std(0), data["proprio"].mean(0), data["proprio"].std(0))
-    optimizer = torch.optim.AdamW([dict(params=policy.omega_parameters(), lr=cfg.lr_omega),
-                                   dict(params=policy.psi_parameters(), lr=cfg.lr_psi)],
-                                  weight_decay=cfg.weight_decay)
+    optimizer = policy_lib.make_optimizer(policy, cfg.lr_omega, cfg.lr_psi, cfg.weight_decay)
     return policy, optimizer
 
 

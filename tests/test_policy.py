@@ -383,3 +383,34 @@ def test_script_runs_and_rejects_a_bad_variant(root):
         bad = subprocess.run([sys.executable, script, *flags], cwd=root, capture_output=True, text=True,
                              timeout=120)
         assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, flags
+
+
+def test_the_optimizer_gives_psi_its_rate_and_falls_back_without_the_fused_kernel(monkeypatch):
+    policy = make_policy()
+    optimizer = policy_mod.make_optimizer(policy, 5e-4, 1e-3)
+    omega, psi = optimizer.param_groups
+    assert (omega["lr"], psi["lr"]) == (5e-4, 1e-3)
+    assert {id(p) for p in psi["params"]} == {id(p) for p in policy.psi_parameters()}
+    assert len(omega["params"]) + len(psi["params"]) == len(list(policy.parameters()))
+    real = torch.optim.AdamW
+
+    def no_fused(params, fused=None, **kwargs):  # a torch build whose CPU has no fused AdamW kernel
+        if fused:
+            raise RuntimeError("fused=True requires ... device")
+        return real(params, **kwargs)
+    monkeypatch.setattr(torch.optim, "AdamW", no_fused)
+    fallback = policy_mod.make_optimizer(policy, 5e-4, 1e-3)
+    assert not fallback.defaults.get("fused") and fallback.defaults["foreach"]
+
+
+def test_train_ab_compares_two_checkouts_and_refuses_a_folder_that_is_not_one(root, tmp_path):
+    script = os.path.join(root, "tools", "train_ab.py")
+    done = subprocess.run([sys.executable, script, "--before", root, "--rounds", "1", "--steps", "1",
+                           "--batch", "4"], cwd=root, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.strip().splitlines()
+    assert lines[-2].startswith("before (") and lines[-2].endswith("x1.00")
+    assert lines[-1].startswith("after (this checkout)") and "samples/s" in lines[-1]
+    bad = subprocess.run([sys.executable, script, "--before", str(tmp_path)], cwd=root,
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no 03_policy.py" in bad.stderr and "Traceback" not in bad.stderr

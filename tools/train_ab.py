@@ -1,0 +1,71 @@
+"""tools/train_ab.py: training samples/s of this checkout against another one, measured in one process.
+
+    git worktree add ../vp-vla-before 0502e44             # the commit to compare with
+    python tools/train_ab.py --before ../vp-vla-before     # ~2 min: the ratio, with the noise cancelled
+
+This machine's speed drifts by 15-30% between runs (README, "Speed"), more than most changes win. So
+both checkouts' 03_policy.train_step_time (each one's own training step: model, precision, optimiser)
+run in the same process, in alternating rounds whose order flips every round, and the medians are
+compared. The default `full` configuration of each checkout is timed; --batch sets the action batch
+(a quarter of it are key frames, as 04_train.py's 32 + 8).
+"""
+import argparse
+import importlib.util
+import os
+import sys
+
+import numpy as np
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load_policy_module(checkout, name):
+    """Import `checkout`/03_policy.py as module `name`, with its own 02_prompts beside it."""
+    path = os.path.join(checkout, "03_policy.py")
+    sys.path.insert(0, checkout)
+    sys.modules.pop("02_prompts", None)  # each checkout imports its own grounding tokenizer
+    try:
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.pop(0)
+    return module
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--before", required=True, help="a checkout of the commit to compare with")
+    parser.add_argument("--rounds", type=int, default=4, help="alternating rounds (order flips each round)")
+    parser.add_argument("--steps", type=int, default=8, help="timed training steps per round and arm")
+    parser.add_argument("--batch", type=int, default=32, help="action samples per step (+ a quarter key frames)")
+    args = parser.parse_args(argv)
+    if args.rounds < 1 or args.steps < 1 or args.batch < 4:
+        parser.error("--rounds and --steps must be positive, --batch at least 4")
+    if not os.path.isfile(os.path.join(args.before, "03_policy.py")):  # argparse's error: exit code 2
+        parser.error(f"--before expects a checkout of this repository (git worktree add ../vp-vla-before "
+                     f"<commit>); {args.before} has no 03_policy.py")
+    before = load_policy_module(os.path.abspath(args.before), "policy_before")
+    after = load_policy_module(ROOT, "policy_after")
+    torch.manual_seed(0)
+    arms = {f"before ({args.before})": before, "after (this checkout)": after}
+    policies = {name: module.VPPolicy(module.Config(), module.demo_vocab()) for name, module in arms.items()}
+    times = {name: [] for name in arms}
+    print(f"{torch.get_num_threads()} threads, batch {args.batch} + {args.batch // 4} key frames, "
+          f"{args.rounds} rounds x {args.steps} steps per arm", flush=True)
+    for round_ in range(args.rounds):
+        for name in (list(arms) if round_ % 2 == 0 else list(arms)[::-1]):
+            step_s, _ = arms[name].train_step_time(policies[name], steps=args.steps, batch=args.batch,
+                                                   key_batch=args.batch // 4)
+            times[name].append(step_s)
+            print(f"  round {round_ + 1}: {name}: {1e3 * step_s:.1f} ms per step", flush=True)
+    base = float(np.median(times[next(iter(arms))]))
+    for name, values in times.items():
+        step_s = float(np.median(values))
+        print(f"{name:40s} {1e3 * step_s:6.1f} ms per step {args.batch / step_s:6.0f} samples/s  "
+              f"x{base / step_s:.2f}")
+
+
+if __name__ == "__main__":
+    main()
