@@ -57,6 +57,7 @@ class Config:
     demo_seed: int = 1000  # scene seed of the recordings (00_world.DEMO_SEED); evaluation refuses these seeds
     miss_fraction: float = 0.1  # share of demos whose first grasp misses on purpose and is retried (recoveries)
     word_dropout: float = 0.0  # share of samples whose colour and cell words become <unk> (0: both arms' headline)
+    shift_px: int = 0  # random-shift augmentation of the action batch: each sample's views move by up to this many px
     lambda_ground: float = -1.0  # grounding weight of Eq. 6; -1 = the variant's (0.1 for full)
     film_skip_prompt: bool = False  # the instruction conditions the raw views only, not the prompt view
     precision: str = "auto"  # 03_policy.Config.precision: bf16 where the CPU has AMX, else fp32
@@ -179,13 +180,16 @@ def build_dataset(cfg, files, variant, vocab=None):
 
 
 # --- Eq. (6): one optimisation step ----------------------------------------------------------------
-def training_step(model, policy, data, action_idx, key_idx, lambda_ground, words=lambda ids: ids):
+def training_step(model, policy, data, action_idx, key_idx, lambda_ground, words=lambda ids: ids,
+                  pixels=lambda images: images):
     """L = L1(action chunk) + lambda * CE(grounding JSON on key frames); returns the two terms.
-    `words` maps a batch's text ids to what the model reads (word dropout, or unchanged).
+    `words` maps a batch's text ids to what the model reads (word dropout, or unchanged); `pixels` does
+    the same for the action batch's images (random shifts). The key frames are never shifted: their
+    JSON answers are pixel coordinates of the unshifted image.
 
     The grounding batch runs through `policy` (the bare module) and its answer tokens never reach the
     action queries, so the CE term has no path to psi: Eq. 6's "only through omega" (tested)."""
-    actions, _ = model(data["images"][action_idx], words(data["text"][action_idx]), data["proprio"][action_idx])
+    actions, _ = model(pixels(data["images"][action_idx]), words(data["text"][action_idx]), data["proprio"][action_idx])
     target = policy.normalize_actions(data["chunks"][action_idx])  # (B, K, 4)
     action_loss = policy_lib.action_l1(actions, target)
     ground_loss = torch.zeros(())
@@ -240,6 +244,20 @@ def write_loss_curve(cfg, history):
 # only, and for both full and no_prompt that is plain (no dropout, the variant's lambda): README, "A
 # fair fight". So the defaults below are the headline, and the other recipes are flags.
 DROPPED_WORDS = (*world_lib.COLORS, "1", "2", "3", "4")  # object and place words (colours, rows, columns)
+
+
+def shift_images(images, max_px, generator=None):
+    """Random shifts (DrQ, Kostrikov et al. 2020; Diffusion Policy's random crop): each sample's views move
+    together by up to max_px pixels in x and y, edges repeated. The target and the gripper move together
+    in the third-person and prompt views, so what stays true is where they are relative to each other.
+    images (B, n_img, 3, R, R) uint8 -> the same shape, a new tensor."""
+    B, n_img, C, R, _ = images.shape
+    padded = torch.nn.functional.pad(images.flatten(1, 2).float(), (max_px,) * 4, mode="replicate")  # (B, n*3, R+2s, R+2s)
+    offset = torch.randint(0, 2 * max_px + 1, (B, 2), generator=generator)  # (B, 2): top-left corner of the crop
+    rows = (offset[:, 0, None] + torch.arange(R))[:, None, :, None]  # (B, 1, R, 1)
+    cols = (offset[:, 1, None] + torch.arange(R))[:, None, None, :]  # (B, 1, 1, R)
+    crop = padded[torch.arange(B)[:, None, None, None], torch.arange(n_img * C)[None, :, None, None], rows, cols]
+    return crop.to(torch.uint8).view(B, n_img, C, R, R)
 
 
 def recipe(cfg):
@@ -309,6 +327,7 @@ def main(cfg):
     key_pool = torch.arange(n_frames) if not variant["key_frames_only"] else torch.nonzero(data["key"])[:, 0]
     dropped_ids = data["vocab"].ids_of(DROPPED_WORDS)
     words = lambda ids: data["vocab"].drop_words(ids, dropped_ids, word_dropout, generator) if word_dropout else ids
+    pixels = lambda images: shift_images(images, cfg.shift_px, generator) if cfg.shift_px else images
     policy, optimizer = make_policy(cfg, data)
     try:
         start_step, history, segments = resume(cfg, policy, optimizer)
@@ -319,7 +338,7 @@ def main(cfg):
     model = (torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=lambda_ground == 0)
              if world_size > 1 else policy)
     data_stats = dict(demos=len(files), frames=n_frames, key_frames=n_key, lambda_ground=lambda_ground,
-                      word_dropout=word_dropout, demo_seeds=sorted({s for *_, s in demo_families(cfg)}))
+                      word_dropout=word_dropout, shift_px=cfg.shift_px, demo_seeds=sorted({s for *_, s in demo_families(cfg)}))
     if is_main:
         print(f"variant {cfg.variant}: {len(files)} demos, {n_frames} frames ({n_key} key frames), images "
               f"{list(variant['images'])} at {cfg.resolution} px, lambda {lambda_ground}, word dropout {word_dropout}",
@@ -338,7 +357,7 @@ def main(cfg):
             group["lr"] = base * learning_rate_factor(step, cfg)
         action_idx = torch.randint(n_frames, (cfg.batch,), generator=generator)
         key_idx = key_pool[torch.randint(len(key_pool), (cfg.key_batch,), generator=generator)]
-        action_loss, ground_loss = training_step(model, policy, data, action_idx, key_idx, lambda_ground, words)
+        action_loss, ground_loss = training_step(model, policy, data, action_idx, key_idx, lambda_ground, words, pixels)
         loss = action_loss + lambda_ground * ground_loss  # Eq. 6
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -395,9 +414,10 @@ def parse_config(argv):
         print(f"error: --variant must be one of {', '.join(policy_lib.VARIANTS)}, got {cfg.variant!r}", file=sys.stderr)
         sys.exit(2)
     if cfg.demos < 1 or cfg.steps < 1 or cfg.batch < 1 or cfg.key_batch < 1 or cfg.two_step_demos < 0 \
-            or cfg.grid_demos < 0 or cfg.pick_demos < -1:
+            or cfg.grid_demos < 0 or cfg.pick_demos < -1 or not 0 <= cfg.shift_px < cfg.resolution // 2:
         print("error: --demos, --steps, --batch and --key-batch must be positive, --two-step-demos and "
-              "--grid-demos not negative, --pick-demos -1 (as many as --demos) or more", file=sys.stderr)
+              "--grid-demos not negative, --pick-demos -1 (as many as --demos) or more, --shift-px in "
+              f"[0, {cfg.resolution // 2})", file=sys.stderr)
         sys.exit(2)
     if not (0 <= cfg.miss_fraction <= 1 and 0 <= cfg.word_dropout <= 1 and cfg.demo_seed >= world_lib.DEMO_SEED):
         print(f"error: --miss-fraction and --word-dropout in [0, 1], --demo-seed at least "

@@ -193,6 +193,38 @@ def test_grounding_term_reaches_omega_only(dataset):
     assert all(g is not None and torch.count_nonzero(g) > 0 for g in action_psi)
 
 
+def test_random_shifts_move_all_views_of_a_sample_together_and_never_the_key_frames(dataset):
+    data, cfg = dataset
+    images = data["images"][:6]  # (6, 3 views, 3, R, R)
+    shifted = train.shift_images(images, 3, torch.Generator().manual_seed(0))
+    assert shifted.shape == images.shape and shifted.dtype == torch.uint8
+    R, moved = cfg.resolution, 0
+    for original, new in zip(images, shifted):  # one (dy, dx) per sample explains every view at once
+        padded = torch.nn.functional.pad(original.flatten(0, 1).float(), (3,) * 4, mode="replicate")
+        fits = [(dy, dx) for dy in range(7) for dx in range(7)
+                if torch.equal(padded[:, dy:dy + R, dx:dx + R].to(torch.uint8).view_as(new), new)]
+        assert fits, "a sample's views were not shifted by one common offset"
+        moved += fits[0] != (3, 3)
+    assert moved >= 4  # 6 samples, 49 offsets: (almost) all of them move
+    seen = []
+    policy = policy_lib.VPPolicy(policy_lib.Config(variant="full", resolution=cfg.resolution, chunk=cfg.chunk),
+                                 data["vocab"])
+    original_forward = policy.forward
+
+    def spy(images, *args, **kwargs):
+        seen.append((images.clone(), len(args) + len(kwargs) > 2))  # (images, has answer ids)
+        return original_forward(images, *args, **kwargs)
+    policy.forward = spy
+    key_idx = torch.nonzero(data["key"])[:, 0]
+    train.training_step(policy, policy, data, torch.arange(4), key_idx, 0.1,
+                        pixels=lambda batch: train.shift_images(batch, 3, torch.Generator().manual_seed(1)))
+    (action_images, _), (key_images, has_answers) = seen
+    assert has_answers and torch.equal(key_images, data["images"][key_idx])  # JSON answers are unshifted pixels
+    assert not torch.equal(action_images, data["images"][:4])
+    assert subprocess.run([sys.executable, os.path.join(ROOT, "04_train.py"), "--shift-px", "32"],
+                          capture_output=True, text=True, timeout=60).returncode == 2
+
+
 def test_learning_rate_factor_warmup_then_cosine_to_ten_percent():
     cfg = train.Config(warmup=10, steps=110)
 
