@@ -15,6 +15,7 @@ TINY = {  # what each command gets appended: seconds instead of minutes, same co
     "03_policy.py": ["--latency-calls", "5"],
     "04_train.py": ["--demos", "1", "--steps", "2", "--log-every", "1"],
     "05_rollout.py": ["--episodes", "1"],
+    "tools/train_ab.py": ["--rounds", "1", "--steps", "1", "--batch", "4"],
 }
 
 
@@ -35,6 +36,7 @@ def test_every_readme_command_runs(tmp_path):
     for line in readme_commands():
         args = shlex.split(line)[1:]
         args = [a.replace("runs/", f"{tmp_path}/runs/").replace("data/demos", f"{tmp_path}/demos") for a in args]
+        args = [ROOT if a == "../vp-vla-before" else a for a in args]  # the A/B's other checkout: this one
         extra = list(TINY.get(args[0], []))
         if args[0] == "04_train.py":
             extra += ["--demos-dir", f"{tmp_path}/demos"]
