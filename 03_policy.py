@@ -263,9 +263,8 @@ class VPPolicy(nn.Module):
             ln=nn.LayerNorm(d), mlp=nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d)),
             out=nn.Linear(d, 4)))
         # Normalisation statistics travel with the weights (set by 04_train.py, saved in checkpoints).
-        for name, value in [("action_mean", 0.0), ("action_std", 1.0),
-                            ("proprio_mean", 0.0), ("proprio_std", 1.0)]:
-            self.register_buffer(name, torch.full((4,), value))
+        for name, value in (("action_mean", 0), ("action_std", 1), ("proprio_mean", 0), ("proprio_std", 1)):
+            self.register_buffer(name, torch.full((4,), float(value)))
 
     @property
     def resolution(self):
@@ -380,9 +379,7 @@ def action_l1(actions, target_actions):
 def grounding_ce(answer_logits, answer_ids, pad_id):
     """CE on the answer tokens only (the released code puts CE on every token; we do not): logit i
     predicts token i + 1, padding after <eos> is ignored."""
-    V = answer_logits.shape[-1]
-    return F.cross_entropy(answer_logits[:, :-1].reshape(-1, V), answer_ids[:, 1:].reshape(-1),
-                           ignore_index=pad_id)
+    return F.cross_entropy(answer_logits[:, :-1].flatten(0, 1), answer_ids[:, 1:].flatten(), ignore_index=pad_id)
 
 
 # --- Checkpoints: weights + config + vocabulary + normalisation + variant -------------------------
@@ -397,9 +394,8 @@ HOW_TO_TRAIN = "train one with `python 04_train.py --variant full --out runs/ful
 def save_checkpoint(path, policy, extra=None):
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = path + ".tmp"  # write, then rename: an interrupted save never leaves a truncated checkpoint
-    torch.save(dict(format=CHECKPOINT_FORMAT, config=dataclasses.asdict(policy.cfg),
-                    variant=policy.cfg.variant, vocab=policy.vocab.words,
-                    state_dict=policy.state_dict(), extra=extra or {}), tmp)
+    torch.save(dict(format=CHECKPOINT_FORMAT, config=dataclasses.asdict(policy.cfg), variant=policy.cfg.variant,
+                    vocab=policy.vocab.words, state_dict=policy.state_dict(), extra=extra or {}), tmp)
     os.replace(tmp, path)
 
 
@@ -432,26 +428,19 @@ def demo_vocab():
 
 
 def make_optimizer(policy, lr_omega, lr_psi, weight_decay=0.01):
-    """AdamW with omega's and psi's learning rates. The fused kernel updates all 73 tensors in one call
-    (1.3 ms per step instead of 4.2 here); a torch build without it gets the multi-tensor version."""
+    """AdamW at omega's and psi's rates, fused: one kernel for all 73 tensors (1.3 ms per step, not 4.2)."""
     groups = [dict(params=policy.omega_parameters(), lr=lr_omega), dict(params=policy.psi_parameters(), lr=lr_psi)]
-    try:
-        return torch.optim.AdamW(groups, weight_decay=weight_decay, fused=True)
-    except (RuntimeError, TypeError):
-        return torch.optim.AdamW(groups, weight_decay=weight_decay, foreach=True)
+    return torch.optim.AdamW(groups, weight_decay=weight_decay, fused=True)  # any CPU: no special unit needed
 
 
 def train_step_time(policy, steps=10, batch=32, key_batch=8):
-    """Seconds per optimiser step as 04_train.py takes one: L1 on `batch` action samples + 0.1 * CE
-    on `key_batch` key frames, one forward each (one shared forward was no faster with bf16), the
-    gradient clipped, AdamW."""
+    """Seconds per optimiser step as 04_train.py takes one: L1 on `batch` action samples + 0.1 * CE on
+    `key_batch` key frames, one forward each (one shared forward was no faster), clipping, AdamW."""
     R, n_img, tok = policy.resolution, len(policy.image_names), policy.tokenizer
     answer = tok.encode(prompts.grounding_json((100.0, 120.0), (30, 40, 90, 100)))
 
-    def fake(n):
-        return (torch.randint(0, 256, (n, n_img, 3, R, R), dtype=torch.uint8),
-                torch.randint(2, len(policy.vocab), (n, 16)), torch.rand(n, 4))
-    act_in, key_in = fake(batch), fake(key_batch)
+    act_in, key_in = ((torch.randint(0, 256, (n, n_img, 3, R, R), dtype=torch.uint8),  # random pixels and words
+                       torch.randint(2, len(policy.vocab), (n, 16)), torch.rand(n, 4)) for n in (batch, key_batch))
     target, answer_ids = torch.randn(batch, policy.cfg.chunk, 4), torch.tensor([answer] * key_batch)
     opt, times = make_optimizer(policy, 5e-4, 1e-3), []
     policy.train()

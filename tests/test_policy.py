@@ -385,22 +385,13 @@ def test_script_runs_and_rejects_a_bad_variant(root):
         assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, flags
 
 
-def test_the_optimizer_gives_psi_its_rate_and_falls_back_without_the_fused_kernel(monkeypatch):
+def test_the_optimizer_is_fused_and_gives_psi_its_rate():
     policy = make_policy()
     optimizer = policy_mod.make_optimizer(policy, 5e-4, 1e-3)
     omega, psi = optimizer.param_groups
-    assert (omega["lr"], psi["lr"]) == (5e-4, 1e-3)
+    assert (omega["lr"], psi["lr"]) == (5e-4, 1e-3) and optimizer.defaults["fused"]
     assert {id(p) for p in psi["params"]} == {id(p) for p in policy.psi_parameters()}
     assert len(omega["params"]) + len(psi["params"]) == len(list(policy.parameters()))
-    real = torch.optim.AdamW
-
-    def no_fused(params, fused=None, **kwargs):  # a torch build whose CPU has no fused AdamW kernel
-        if fused:
-            raise RuntimeError("fused=True requires ... device")
-        return real(params, **kwargs)
-    monkeypatch.setattr(torch.optim, "AdamW", no_fused)
-    fallback = policy_mod.make_optimizer(policy, 5e-4, 1e-3)
-    assert not fallback.defaults.get("fused") and fallback.defaults["foreach"]
 
 
 def test_train_ab_compares_two_checkouts_and_refuses_a_folder_that_is_not_one(root, tmp_path):
