@@ -370,7 +370,7 @@ class VPPolicy(nn.Module):
         return None if text is None else json.loads(text)  # the grammar only spells lists
 
 
-# --- Eq. (6): the two loss terms (04_train.py weights them with lambda on key frames) -------------
+# --- Eq. (6): the two loss terms (04_train.py weights them with lambda on key frames), the optimiser ---
 def action_l1(actions, target_actions):
     """L1 between predicted and target chunks, both normalised (B, K, 4)."""
     return (actions - target_actions).abs().mean()
@@ -380,6 +380,12 @@ def grounding_ce(answer_logits, answer_ids, pad_id):
     """CE on the answer tokens only (the released code puts CE on every token; we do not): logit i
     predicts token i + 1, padding after <eos> is ignored."""
     return F.cross_entropy(answer_logits[:, :-1].flatten(0, 1), answer_ids[:, 1:].flatten(), ignore_index=pad_id)
+
+
+def make_optimizer(policy, lr_omega, lr_psi, weight_decay=0.01):
+    """AdamW at omega's and psi's rates, fused: one kernel for all 73 tensors (1.3 ms per step, not 4.2)."""
+    groups = [dict(params=policy.omega_parameters(), lr=lr_omega), dict(params=policy.psi_parameters(), lr=lr_psi)]
+    return torch.optim.AdamW(groups, weight_decay=weight_decay, fused=True)  # any CPU: no special unit needed
 
 
 # --- Checkpoints: weights + config + vocabulary + normalisation + variant -------------------------
@@ -425,12 +431,6 @@ def demo_vocab():
     colours = ["red", "green", "blue", "yellow", "orange", "purple"]
     return Vocab.build([f"pick up the {a} cube and place it in the {b} tray, then put the {a} "
                         f"cylinder in the {b} tray" for a in colours for b in colours])
-
-
-def make_optimizer(policy, lr_omega, lr_psi, weight_decay=0.01):
-    """AdamW at omega's and psi's rates, fused: one kernel for all 73 tensors (1.3 ms per step, not 4.2)."""
-    groups = [dict(params=policy.omega_parameters(), lr=lr_omega), dict(params=policy.psi_parameters(), lr=lr_psi)]
-    return torch.optim.AdamW(groups, weight_decay=weight_decay, fused=True)  # any CPU: no special unit needed
 
 
 def train_step_time(policy, steps=10, batch=32, key_batch=8):

@@ -21,10 +21,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def load_policy_module(checkout, name):
-    """Import `checkout`/03_policy.py as module `name`, with its own 02_prompts beside it."""
+    """Import `checkout`/03_policy.py as module `name`, with the lower chapters of the same checkout."""
     path = os.path.join(checkout, "03_policy.py")
     sys.path.insert(0, checkout)
-    sys.modules.pop("02_prompts", None)  # each checkout imports its own grounding tokenizer
+    for chapter in ("00_world", "01_planner", "02_prompts"):  # not the other checkout's, cached by name
+        sys.modules.pop(chapter, None)
     try:
         spec = importlib.util.spec_from_file_location(name, path)
         module = importlib.util.module_from_spec(spec)
