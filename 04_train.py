@@ -338,7 +338,8 @@ def main(cfg):
     model = (torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=lambda_ground == 0)
              if world_size > 1 else policy)
     data_stats = dict(demos=len(files), frames=n_frames, key_frames=n_key, lambda_ground=lambda_ground,
-                      word_dropout=word_dropout, shift_px=cfg.shift_px, demo_seeds=sorted({s for *_, s in demo_families(cfg)}))
+                      word_dropout=word_dropout, shift_px=cfg.shift_px, demo_seeds=sorted({s for *_, s in demo_families(cfg)}),
+                      demo_families=[dict(task=t, count=n, seed=s) for t, n, _, s in demo_families(cfg)])
     if is_main:
         print(f"variant {cfg.variant}: {len(files)} demos, {n_frames} frames ({n_key} key frames), images "
               f"{list(variant['images'])} at {cfg.resolution} px, lambda {lambda_ground}, word dropout {word_dropout}",

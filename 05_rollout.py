@@ -23,12 +23,16 @@ import dataclasses
 import importlib
 import json
 import math
+import os
+import platform
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
 from tqdm import tqdm
 
 world_lib = importlib.import_module("00_world")  # the robot, the scenes, scoring, the expert
@@ -74,6 +78,8 @@ class VPVLAAgent:
     the gripper and trying again is System 1's job, learned from the expert's miss-and-retry demos.
     An object dropped while carried sends the planner back to its pick.
     """
+
+    checkpoint_extra = None  # what 04_train stored beside the weights (make_agent sets it): the record's provenance
 
     def __init__(self, policy, vlm=None, user_box=None, name="policy", grounder="sim", completion="finger"):
         if grounder not in ("sim", "color"):
@@ -244,7 +250,38 @@ def evaluate(cfg, agent, world=None):
         result.update(planner_calls_per_episode=round(agent.planner_calls / max(cfg.episodes, 1), 2),
                       planner_fallbacks=fallbacks,
                       policy_ms_per_chunk=round(1e3 * float(np.median(agent.chunk_seconds or [0])), 2))
+    result["provenance"] = provenance(cfg, agent.checkpoint_extra if learned else None)
     return result
+
+
+# --- Provenance: every record names the code, command, seeds and checkpoint that made it ----------------
+def code_version(root=os.path.dirname(os.path.abspath(__file__))):
+    """-> (commit, dirty): the git commit of this checkout, and whether any .py file differs from it.
+    Outside a git checkout both are None: a record says it does not know rather than guess."""
+    try:
+        git = lambda *args: subprocess.run(["git", "-C", root, *args], capture_output=True, text=True,
+                                           check=True).stdout.strip()
+        return git("rev-parse", "HEAD"), bool(git("status", "--porcelain", "--", "*.py"))
+    except (OSError, subprocess.CalledProcessError):
+        return None, None
+
+
+def provenance(cfg, checkpoint_extra=None):
+    """What a reader needs to reproduce a record: the commit (and a dirty flag), the full command, the
+    evaluation seed and episode count, the machine's torch and threads, and the checkpoint's training
+    seed, steps, recipe and demo families (04_train stores them in the checkpoint)."""
+    commit, dirty = code_version()
+    record = dict(commit=commit, dirty=dirty, command=[os.path.basename(sys.argv[0]), *sys.argv[1:]],
+                  eval_seed=cfg.seed, episodes=cfg.episodes, task=cfg.task, split=cfg.split,
+                  torch=torch.__version__, threads=torch.get_num_threads(),
+                  cpu_capability=torch.backends.cpu.get_cpu_capability(), python=platform.python_version())
+    if checkpoint_extra is not None:
+        train = checkpoint_extra.get("train_config", {})
+        record["checkpoint"] = dict(
+            train_seed=train.get("seed"), steps=checkpoint_extra.get("step"), variant=train.get("variant"),
+            precision=train.get("precision"), train_config=train,
+            demo_families=checkpoint_extra.get("demo_families"), demo_seeds=checkpoint_extra.get("demo_seeds"))
+    return record
 
 
 # --- Command line ------------------------------------------------------------------------------
@@ -335,11 +372,17 @@ def make_agent(cfg):
         raise UserError(str(error)) from None
     refuse_training_scenes(cfg.seed, extra)
     vlm = planner_lib.OpenAIVLM(base_url=cfg.base_url, model=cfg.model) if cfg.vlm == "openai" else None
-    return VPVLAAgent(policy, vlm=vlm, user_box=user_box(cfg), name=cfg.policy, grounder=cfg.grounder,
-                      completion=cfg.completion)
+    agent = VPVLAAgent(policy, vlm=vlm, user_box=user_box(cfg), name=cfg.policy, grounder=cfg.grounder,
+                       completion=cfg.completion)
+    agent.checkpoint_extra = {k: v for k, v in extra.items() if k not in ("optimizer", "history")}  # provenance
+    return agent
 
 
 def main(argv=None):
+    # One thread for the policy: a batch of one gains nothing from a second, and the closed loop is chaotic,
+    # so a reduction split over another thread count can change an episode. Pinned, the same checkpoint
+    # and scene give the same outcome whatever OMP_NUM_THREADS says.
+    torch.set_num_threads(1)
     try:
         cfg = parse_config(sys.argv[1:] if argv is None else argv)
         result = evaluate(cfg, make_agent(cfg))

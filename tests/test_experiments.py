@@ -79,14 +79,15 @@ def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_p
     monkeypatch.chdir(tmp_path)
     assert experiments.main(["paper", "--dry-run", "--seeds", "0,1,2"]) == 0
     jobs = parse_listing(capsys.readouterr().out)
-    seeds_of = lambda v: [0, 1, 2] if v in ("full", "no_prompt") else [0]  # three seeds for the spread
-    # the egg-carton cells (VP-VLA's box against the baseline's words) for full and no_prompt, every seed;
-    # the two-step task for every variant's first seed
-    extra = {(v, s, c) for v in ("full", "no_prompt") for s in seeds_of(v) for c in ("egg_id", "egg_ood")}
-    extra |= {(v, 0, "two_step") for v in experiments.PAPER_VARIANTS}
-    check_plan(jobs, "paper", experiments.PAPER_VARIANTS, seeds_of, ("id", "ood_color", "ood_position", "pick_id",
-                                                                     "pick_ood_color", "pick_ood_position"), extra=extra)
-    assert len(experiments.PAPER_VARIANTS) == 7
+    # every variant with every training seed on every cell: a claim about a method needs all three seeds
+    check_plan(jobs, "paper", experiments.PAPER_VARIANTS, lambda v: [0, 1, 2],
+               ("id", "ood_color", "ood_position", "pick_id", "pick_ood_color", "pick_ood_position", "two_step",
+                "egg_id", "egg_ood"))
+    assert set(experiments.PAPER_VARIANTS) == {"full", "no_prompt", "no_grounding", "all_frame_grounding", "point",
+                                               "direct_overlay", "no_decomposition"}
+    # seed by seed: every variant's first seed is trained before any variant's second
+    seeds = [int(flags["--seed"]) for script, flags, _ in jobs if script == "04_train.py"]
+    assert seeds == sorted(seeds)
     assert os.listdir(tmp_path) == []
 
 
@@ -357,3 +358,22 @@ def test_ablation_table_pairs_each_ablation_with_full_episode_by_episode():
     header, _, row = paired.splitlines()[:3]
     cells = dict(zip([c.strip() for c in header.split("|")[2:-1]], [c.strip() for c in row.split("|")[2:-1]]))
     assert cells == {"w/o grounding": "-", "w/ point": "6 / 0, p = 0.031 **"}
+
+
+def test_stratified_paired_test_pools_the_discordant_episodes_of_every_seed():
+    # seed 0: full alone solves 3, the other alone 1; seed 1: 2 and 0; seed 2: 1 and 0 -> 6 vs 1 discordant,
+    # p = 2 * (C(7,0) + C(7,1)) / 2**7 = 16 / 128 = 0.125, which no seed alone (4, 2, 1 discordant) can show
+    seed0 = ([1, 1, 1, 0, 1, 0], [0, 0, 0, 1, 1, 0])
+    seed1 = ([1, 1, 0, 0], [0, 0, 0, 0])
+    seed2 = ([1, 1], [0, 1])
+    assert experiments.stratified_paired_test([seed0, seed1, seed2]) == (6, 1, 0.125)
+    # 0 vs 6 over two seeds: 2 / 64 = 0.03125, the same as one seed with all six
+    assert experiments.stratified_paired_test([([0] * 3, [1] * 3), ([0] * 3, [1] * 3)]) == (0, 6, 0.03125)
+    assert experiments.stratified_paired_test([([1, 0], [1, 0])]) == (0, 0, 1.0)  # no discordant episode
+
+
+def test_seeds_needed_follows_the_normal_approximation():
+    # differences 10, 20, 30 points: sd 10 -> ((1.96 + 0.84) * 10 / 10)^2 = 7.84 -> 8 seeds
+    assert experiments.seeds_needed([10, 20, 30]) == 8
+    assert experiments.seeds_needed([12, 12, 12]) == 2  # no spread: the minimum that can show one
+    assert experiments.seeds_needed([5]) is None

@@ -11,9 +11,13 @@ import argparse
 import json
 import math
 import os
+import importlib
 import subprocess
 import sys
 import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the chapters
+rollout_lib = importlib.import_module("05_rollout")  # code_version: the commit a record names
 
 PY = sys.executable
 SPLITS = ("id", "ood_color", "ood_position")
@@ -45,6 +49,14 @@ FAIR_RECIPES = {v: tuple(r for arm, r in FAIR_RUNS if arm == v) for v in ("full"
 # tasks the policies have seen. Frames are sampled uniformly, so the mix is by frames: 6700 one-step
 # (38%), 7744 two-step (44%: their episodes are twice as long) and 2985 grid (17%) of 17429.
 PAPER_DEMO_MIX = ["--two-step-demos", "100", "--grid-demos", "100"]
+# The rule that decides make paper's claims, fixed in code before its run (the report prints it and checks
+# every record against it): the budget every variant gets, the scenes, and when a difference counts.
+PAPER_RULE = dict(
+    budget=dict(steps=4000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3, word_dropout=0.0, miss_fraction=0.1,
+                demos=200, pick_demos=-1, two_step_demos=100, grid_demos=100),
+    training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05,
+    claim="a difference between two variants is called only when every training seed shows it in the same "
+          "direction and the exact McNemar test stratified by seed (pooled discordant episodes) gives p < 0.05")
 PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "point", "direct_overlay",
                   "no_decomposition")
 # The paper's numbers, for reference beside ours: real-robot egg task (ID / novel colour / novel
@@ -81,20 +93,18 @@ def plan(name, episodes, seeds):
     result it needs). Training comes before the evaluations that need it."""
     if name == "fair":
         return fair_plan(episodes)
-    root = "runs/demo" if name == "demo" else "results"
+    root = "runs/demo" if name == "demo" else "results/paper"
     variants = ("full", "no_prompt") if name == "demo" else PAPER_VARIANTS
     jobs = []
-    for variant in variants:
-        for seed in (seeds if variant in ("full", "no_prompt") else seeds[:1]):
+    # seed by seed: a run cut short has every variant at the first seeds rather than some variants at all three
+    for seed in seeds:
+        for variant in variants:
             run = f"runs/{name}/{variant}_s{seed}"
             # policy.pt appears every few minutes and on Ctrl-C: only train_done.json says training finished
             jobs.append(dict(kind="train", result=f"{run}/train_done.json",
                              command=[PY, "04_train.py", "--variant", variant, "--out", run, "--seed", str(seed),
                                       "--resume", *(PAPER_DEMO_MIX if name == "paper" else [])]))
-            cells = DEMO_CELLS
-            if name == "paper":  # the extra seeds only give the spread of the cheap cells (time)
-                cells += ("two_step",) if seed == seeds[0] else ()
-                cells += ("egg_id", "egg_ood") if variant in ("full", "no_prompt") else ()
+            cells = PAPER_CELLS if name == "paper" else DEMO_CELLS  # every variant, every seed, every cell
             for split in cells:
                 gif = [] if seed != seeds[0] else ["--gif", f"{root}/gifs/{variant}_{split}.gif", "--gif-episodes", "1"]
                 jobs.append(dict(kind="eval", result=f"runs/{name}/eval/{variant}_s{seed}_{split}.json",
@@ -161,7 +171,8 @@ def finish(job, out_path, start):
     result = job["result"]
     os.makedirs(os.path.dirname(result) or ".", exist_ok=True)
     if job["kind"] == "train":
-        record = dict(command=job["command"], wall_s=round(time.time() - start, 1))
+        commit, dirty = rollout_lib.code_version()
+        record = dict(command=job["command"], wall_s=round(time.time() - start, 1), commit=commit, dirty=dirty)
     else:
         with open(out_path) as f:
             record = json.loads(f.read().strip().splitlines()[-1])
@@ -272,6 +283,31 @@ def paired_test(outcomes_a, outcomes_b):
     n, k = only_a + only_b, min(only_a, only_b)
     p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
     return only_a, only_b, p
+
+
+def stratified_paired_test(pairs):
+    """McNemar's exact test stratified by training seed: pairs = [(outcomes_a, outcomes_b) of one seed, ...] on
+    the same scenes -> (episodes only a solved, episodes only b solved, two-sided p), summed over seeds.
+    Within a seed, under "no difference" each discordant episode is a fair coin whatever the seed's own
+    success rates, so the discordant episodes of all seeds are one binomial(n, 1/2): for matched pairs the
+    Mantel-Haenszel test reduces to McNemar's on the pooled discordant counts (Agresti, Categorical Data
+    Analysis, 2nd ed., Sec. 10.2), computed here exactly rather than by its chi-square."""
+    counts = [paired_test(a, b)[:2] for a, b in pairs]
+    only_a, only_b = sum(c[0] for c in counts), sum(c[1] for c in counts)
+    n, k = only_a + only_b, min(only_a, only_b)
+    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
+    return only_a, only_b, p
+
+
+def seeds_needed(per_seed_differences, difference=10.0, z_alpha=1.96, z_power=0.84):
+    """Training seeds a `difference`-point gap would need to be told from zero at the observed seed-to-seed
+    spread (sd of the per-seed differences): n = ((z_0.975 + z_0.8) sd / difference)^2, the normal
+    approximation for a two-sided 5% test with 80% power. None when fewer than two seeds give a spread."""
+    if len(per_seed_differences) < 2:
+        return None
+    mean = sum(per_seed_differences) / len(per_seed_differences)
+    sd = math.sqrt(sum((d - mean) ** 2 for d in per_seed_differences) / (len(per_seed_differences) - 1))
+    return max(2, math.ceil(((z_alpha + z_power) * sd / difference) ** 2))
 
 
 def paired_text(full, other):

@@ -1,0 +1,59 @@
+"""Every record 05_rollout.py writes says where it came from (commit, command, seeds, checkpoint, torch and
+threads), and one checkpoint on one scene gives one outcome whatever the machine's thread count."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+
+
+def run(args, threads, timeout=300):
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), TQDM_DISABLE="1")
+    return subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    base = tmp_path_factory.mktemp("provenance")
+    done = run(["04_train.py", "--variant", "full", "--demos", "2", "--pick-demos", "1", "--steps", "6",
+                "--log-every", "3", "--seed", "3", "--demos-dir", str(base / "demos"), "--out", str(base / "run")], 1)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return str(base / "run" / "policy.pt")
+
+
+def evaluate(checkpoint, threads):
+    done = run(["05_rollout.py", "--policy", checkpoint, "--episodes", "3", "--seed", "7", "--max-steps", "25"],
+               threads)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_a_record_names_its_commit_command_seeds_and_checkpoint(checkpoint):
+    record = evaluate(checkpoint, 1)
+    source = record["provenance"]
+    head = subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert source["commit"] == (head or None) and isinstance(source["dirty"], (bool, type(None)))
+    assert source["command"][0] == "05_rollout.py" and "--seed" in source["command"] and checkpoint in source["command"]
+    assert (source["eval_seed"], source["episodes"], source["task"], source["split"]) == (7, 3, "one_step", "id")
+    assert source["torch"] and source["cpu_capability"]
+    trained = source["checkpoint"]
+    assert (trained["train_seed"], trained["steps"], trained["variant"]) == (3, 6, "full")
+    assert trained["demo_families"] == [dict(task="one_step", count=2, seed=1000), dict(task="pick", count=1, seed=1003)]
+    assert len(record["outcomes"]) == 3  # per-episode outcomes, always
+
+
+def test_the_same_cell_gives_the_same_outcomes_on_one_and_two_threads(checkpoint):
+    one, two = evaluate(checkpoint, 1), evaluate(checkpoint, 2)
+    assert one["outcomes"] == two["outcomes"] and one["failures"] == two["failures"]
+    # the policy runs on one thread whatever OMP_NUM_THREADS says: that is what makes the outcomes agree
+    assert one["provenance"]["threads"] == two["provenance"]["threads"] == 1
+
+
+def test_the_expert_record_has_provenance_without_a_checkpoint():
+    done = run(["05_rollout.py", "--policy", "expert", "--episodes", "1", "--seed", "0"], 1)
+    assert done.returncode == 0, done.stderr[-3000:]
+    source = json.loads(done.stdout.strip().splitlines()[-1])["provenance"]
+    assert source["eval_seed"] == 0 and "checkpoint" not in source
