@@ -377,3 +377,61 @@ def test_seeds_needed_follows_the_normal_approximation():
     assert experiments.seeds_needed([10, 20, 30]) == 8
     assert experiments.seeds_needed([12, 12, 12]) == 2  # no spread: the minimum that can show one
     assert experiments.seeds_needed([5]) is None
+
+
+# --- make paper's report on fake records: the rule, the commits, the verdicts --------------------------
+def paper_records(commit, rate_of, episodes=50, budget=None, eval_seed=0):
+    """Fake make paper records: rate_of(variant, seed, cell) -> successes out of `episodes`, made at `commit`."""
+    train_config = dict(experiments.PAPER_RULE["budget"], **(budget or {}))
+    records = {}
+    for variant in ("full", "no_prompt", "point"):
+        for seed in (0, 1, 2):
+            for c in experiments.PAPER_CELLS:
+                wins = rate_of(variant, seed, c)
+                records[(variant, seed, c)] = dict(
+                    successes=wins, episodes=episodes, success_rate=wins / episodes, ci95=[0, 1],
+                    outcomes=[1] * wins + [0] * (episodes - wins), failures={"timeout": episodes - wins} if wins < episodes else {},
+                    provenance=dict(commit=commit, dirty=False, eval_seed=eval_seed,
+                                    checkpoint=dict(train_config=dict(train_config, seed=seed))))
+    return records
+
+
+def head():
+    return subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+
+
+def test_paper_report_calls_a_difference_only_when_every_seed_agrees_and_the_pooled_test_rejects():
+    rates = {"full": 48, "no_prompt": 10}
+    # point beats full on seed 0 and loses clearly on seeds 1 and 2: the pooled test alone would call it
+    # (144 against 18 discordant episodes), but the seeds disagree, so it is not resolved
+    point = {0: 50, 1: 40, 2: 40}
+    records = paper_records(head(), lambda v, s, c: point[s] if v == "point" else rates[v])
+    md = experiments.paper_markdown(records)
+    assert "PAPER_RULE" in md and "steps 4000" in md and f"`{head()[:10]}` (81 records)" in md
+    assert "Every record was made under this rule" in md
+    baseline = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['no_prompt']} | 20.0 (0.0) |"))
+    assert "+76 / +76 / +76" in baseline and "full better" in baseline
+    ours = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['point']} | 86.7 (11.5) |"))
+    assert "-4 / +16 / +16" in ours and "144 / 18, p < 0.001" in ours and "not resolved with 3 seeds" in ours
+    # full's per-cell row: the mean over seeds beside each seed's value
+    assert f"| {experiments.LABELS['full']} | 96.0 (96 / 96 / 96) |" in md
+
+
+def test_paper_report_flags_records_made_under_another_budget_or_scenes():
+    records = paper_records(head(), lambda v, s, c: 40, budget=dict(steps=1500))
+    records[("full", 0, "id")]["provenance"]["eval_seed"] = 3
+    md = experiments.paper_markdown(records)
+    assert "Records that break the rule" in md and "steps 1500" in md and "eval seed 3" in md
+
+
+def test_reports_refuse_records_of_different_code_unless_asked(tmp_path):
+    # two commits of this repository whose chapters differ: the first commit that touched 05_rollout.py, and HEAD
+    first = subprocess.run(["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
+                           capture_output=True, text=True).stdout.split()[0]
+    records = paper_records(head(), lambda v, s, c: 40)
+    records[("full", 0, "id")]["provenance"]["commit"] = first
+    with pytest.raises(experiments.provenance_lib.MixedCommits):
+        experiments.paper_markdown(records)
+    assert "**Mixed code**" in experiments.paper_markdown(records, allow_mixed=True)
+    # the same code at two commits (this test file is not code a record depends on): one table, said so
+    assert experiments.provenance_lib.same_code(head(), head(), "tools/experiments.py")

@@ -8,6 +8,7 @@ is already done (so an interrupted run resumes), and writes a RESULTS.md table f
     python tools/experiments.py paper --report  # run nothing; RESULTS.md from the runs finished so far
 """
 import argparse
+import ast
 import json
 import math
 import os
@@ -18,6 +19,10 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the chapters
 rollout_lib = importlib.import_module("05_rollout")  # code_version: the commit a record names
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
+import provenance as provenance_lib  # noqa: E402  (which commits a report's records come from)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 PY = sys.executable
 SPLITS = ("id", "ood_color", "ood_position")
@@ -107,7 +112,9 @@ def plan(name, episodes, seeds):
             cells = PAPER_CELLS if name == "paper" else DEMO_CELLS  # every variant, every seed, every cell
             for split in cells:
                 gif = [] if seed != seeds[0] else ["--gif", f"{root}/gifs/{variant}_{split}.gif", "--gif-episodes", "1"]
-                jobs.append(dict(kind="eval", result=f"runs/{name}/eval/{variant}_s{seed}_{split}.json",
+                # make paper's records are committed as they finish (results/paper/records): they are its resume state
+                records = f"{root}/records" if name == "paper" else f"runs/{name}/eval"
+                jobs.append(dict(kind="eval", result=f"{records}/{variant}_s{seed}_{split}.json",
                                  needs=f"{run}/train_done.json", key=dict(variant=variant, train_seed=seed, cell=split),
                                  command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt", *CELL_FLAGS[split],
                                           "--episodes", str(episodes), "--seed", "0", *gif]))
@@ -207,7 +214,8 @@ def cell(record):
 
 def results_markdown(records, title, splits, train_stats=None):
     variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
-    lines = [f"# {title}", "", "Success rate over 50 seeded episodes per cell (seed 0), with its 95% Wilson "
+    lines = [f"# {title}", "", *provenance_lib.header(list(records.values()), "tools/experiments.py", True), "",
+             "Success rate over 50 seeded episodes per cell (seed 0), with its 95% Wilson "
              "interval. Seed = training seed of the policy.", "",
              "| method | train seed | " + " | ".join(splits) + " |", "|---|---|" + "---|" * len(splits)]
     legend = {"two_step": "two_step: both objects in their trays (first half: the first one)",
@@ -215,7 +223,8 @@ def results_markdown(records, title, splits, train_stats=None):
                         "held-out one); score: the mean partial credit (1 / 0.5 / 0.25 for the cell / a side / "
                         "a diagonal neighbour)"}
     if any(s in splits for s in legend):
-        lines[4:4] = ["; ".join(text for s, text in legend.items() if s in splits) + ".", ""]
+        at = next(i for i, line in enumerate(lines) if line.startswith("| method"))  # the legend goes above the table
+        lines[at:at] = ["; ".join(text for s, text in legend.items() if s in splits) + ".", ""]
     for variant in variants:
         for seed in sorted({k[1] for k in records if k[0] == variant}):
             row = [cell(records[(variant, seed, s)]) if (variant, seed, s) in records else "-" for s in splits]
@@ -308,6 +317,136 @@ def seeds_needed(per_seed_differences, difference=10.0, z_alpha=1.96, z_power=0.
     mean = sum(per_seed_differences) / len(per_seed_differences)
     sd = math.sqrt(sum((d - mean) ** 2 for d in per_seed_differences) / (len(per_seed_differences) - 1))
     return max(2, math.ceil(((z_alpha + z_power) * sd / difference) ** 2))
+
+
+# --- make paper's report: three seeds per variant, claims only where every seed agrees -------------------
+def mean_sd(values):
+    mean = sum(values) / len(values)
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1)) if len(values) > 1 else 0.0
+    return mean, sd
+
+
+def rule_source(commit=None, root=ROOT):
+    """The text of the PAPER_RULE assignment in tools/experiments.py, now or at a commit (None if absent)."""
+    if commit is None:
+        with open(os.path.abspath(__file__)) as f:
+            source = f.read()
+    else:
+        done = subprocess.run(["git", "-C", root, "show", f"{commit}:tools/experiments.py"], capture_output=True, text=True)
+        if done.returncode:
+            return None
+        source = done.stdout
+    for node in ast.parse(source).body:
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", None) == "PAPER_RULE":
+            return ast.get_source_segment(source, node)
+    return None
+
+
+def rule_problems(records):
+    """Records that break PAPER_RULE: another budget in the checkpoint, other scenes, or a commit at which the
+    rule read differently. [] when every record was made under the rule this report prints."""
+    problems, now = [], rule_source()
+    for key, record in sorted(records.items()):
+        source = record.get("provenance") or {}
+        config = (source.get("checkpoint") or {}).get("train_config") or {}
+        changed = [f"{k} {config.get(k)}" for k, v in PAPER_RULE["budget"].items() if config.get(k) != v]
+        if source.get("eval_seed") != PAPER_RULE["eval_seed"] or record.get("episodes") != PAPER_RULE["episodes"]:
+            changed.append(f"eval seed {source.get('eval_seed')} / {record.get('episodes')} episodes")
+        if source.get("commit") and rule_source(source["commit"]) != now:
+            changed.append(f"PAPER_RULE read differently at {source['commit'][:10]}")
+        if changed:
+            problems.append(f"{'/'.join(map(str, key))}: {', '.join(changed)}")
+    return problems
+
+
+def variant_verdict(records, variant, cells, seeds):
+    """`variant` against full over `cells`, stratified by seed -> (per-seed differences in points, only full,
+    only variant, p, verdict). Called only when every seed points the same way and p < alpha (PAPER_RULE)."""
+    diffs, pairs = [], []
+    for seed in seeds:
+        both = [(records[("full", seed, c)], records[(variant, seed, c)]) for c in cells
+                if ("full", seed, c) in records and (variant, seed, c) in records]
+        if len(both) < len(cells):
+            continue
+        full_out = [o for f, _ in both for o in f["outcomes"]]
+        other_out = [o for _, v in both for o in v["outcomes"]]
+        diffs.append(100 * (sum(full_out) - sum(other_out)) / len(full_out))
+        pairs.append((full_out, other_out))
+    if not pairs:
+        return diffs, 0, 0, 1.0, "not measured"
+    only_full, only_other, p = stratified_paired_test(pairs)
+    agree = all(d > 0 for d in diffs) or all(d < 0 for d in diffs)
+    if len(diffs) == len(PAPER_RULE["training_seeds"]) and agree and p < PAPER_RULE["alpha"]:
+        verdict = "full better" if diffs[0] > 0 else f"{variant} better"
+    else:
+        needed = seeds_needed(diffs)
+        verdict = (f"not resolved with {len(diffs)} seed{'s' * (len(diffs) != 1)}"
+                   + (f" (a 10-point gap would need ~{needed} seeds at this spread)" if needed else ""))
+    return diffs, only_full, only_other, p, verdict
+
+
+def paper_markdown(records, allow_mixed=False, wall_minutes=None):
+    """make paper's RESULTS.md: the rule, the records' commits, per-seed values beside the mean, the verdict of
+    each variant against full, Table 3 beside ours, and why episodes failed."""
+    seeds = sorted({k[1] for k in records})
+    variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
+    budget = ", ".join(f"{k} {v}" for k, v in PAPER_RULE["budget"].items())
+    lines = ["# make paper: every ablation with three training seeds", "",
+             f"The rule, fixed in `tools/experiments.py` (`PAPER_RULE`) before the run: every variant gets the same "
+             f"budget ({budget}), training seeds {', '.join(map(str, PAPER_RULE['training_seeds']))}, and the same "
+             f"{PAPER_RULE['episodes']} seeded scenes per cell (evaluation seed {PAPER_RULE['eval_seed']}). "
+             f"A claim: {PAPER_RULE['claim']}.", ""]
+    lines += provenance_lib.header(list(records.values()), "tools/experiments.py", allow_mixed)
+    problems = rule_problems(records)
+    lines += ["", "Every record was made under this rule (checked from each record's checkpoint, scenes and commit)."
+              if not problems else "**Records that break the rule:** " + "; ".join(problems)]
+    total = len(PAPER_VARIANTS) * len(PAPER_RULE["training_seeds"]) * len(PAPER_CELLS)
+    lines += ["", f"{len(records)} of {total} cells measured" + (f"; wall time {wall_minutes:.0f} min." if wall_minutes
+                                                                  else ".")]
+    lines += ["", "## Success rate per cell, in %: mean over seeds (seed 0 / 1 / 2)", "",
+              "| variant | " + " | ".join(PAPER_CELLS) + " |", "|---|" + "---|" * len(PAPER_CELLS)]
+    for v in variants:
+        row = []
+        for c in PAPER_CELLS:
+            rates = [100 * records[(v, s, c)]["success_rate"] for s in seeds if (v, s, c) in records]
+            row.append(f"{mean_sd(rates)[0]:.1f} ({' / '.join(f'{r:.0f}' for r in rates)})" if rates else "-")
+        lines.append(f"| {LABELS[v]} | " + " | ".join(row) + " |")
+    common = [c for c in PAPER_CELLS if all((v, s, c) in records for v in variants for s in seeds)]
+    if "full" in variants and common:
+        lines += ["", f"## Each variant against full, over the cells every variant has ({', '.join(common)})", "",
+                  "Per seed: full's success minus the variant's, in points, over all episodes of these cells. "
+                  "Pooled: episodes only full solved / only the variant solved, summed over seeds, and the exact "
+                  "McNemar test stratified by seed.", "",
+                  "| variant | mean % (sd) | full minus variant, per seed | pooled only full / only variant, p | verdict |",
+                  "|---|---|---|---|---|"]
+        for v in variants:
+            per_seed = [100 * sum(records[(v, s, c)]["successes"] for c in common) / sum(
+                records[(v, s, c)]["episodes"] for c in common) for s in seeds]
+            mean, sd = mean_sd(per_seed)
+            if v == "full":
+                lines.append(f"| {LABELS[v]} | {mean:.1f} ({sd:.1f}) | - | - | - |")
+                continue
+            diffs, only_full, only_other, p, verdict = variant_verdict(records, v, common, seeds)
+            lines.append(f"| {LABELS[v]} | {mean:.1f} ({sd:.1f}) | {' / '.join(f'{d:+.0f}' for d in diffs)} | "
+                         f"{only_full} / {only_other}, {p_text(p)} | {verdict} |")
+        ablations = [v for v in ABLATION_ORDER if v in variants]
+        lines += ["", "## Beside the paper's Table 3 (RoboCasa averages; ours: the mean over seeds of the average "
+                  "above)", "", "| | " + " | ".join(LABELS[v] for v in ablations) + " |", "|---|" + "---|" * len(ablations)]
+        ours = {v: mean_sd([100 * sum(records[(v, s, c)]["successes"] for c in common) / sum(
+            records[(v, s, c)]["episodes"] for c in common) for s in seeds])[0] for v in ablations}
+        lines.append("| ours | " + " | ".join(f"{ours[v]:.1f}" for v in ablations) + " |")
+        lines.append("| paper, Table 3 | " + " | ".join(str(PAPER_ABLATION.get(v, "-")) for v in ablations) + " |")
+    summed = {}
+    for (v, s, c), r in records.items():
+        for reason, count in r.get("failures", {}).items():
+            summed.setdefault(v, {}).setdefault(c, {}).setdefault("failures", {})
+            summed[v][c]["failures"][reason] = summed[v][c]["failures"].get(reason, 0) + count
+    lines += ["", "## Why they fail (failed episodes summed over seeds, by reason)", ""]
+    lines += failure_table([(LABELS[v], {c: summed.get(v, {}).get(c, {"failures": {}}) for c in PAPER_CELLS
+                                         if any((v, s, c) in records for s in seeds)}) for v in variants], list(PAPER_CELLS))
+    fallbacks = sum(r.get("planner_fallbacks", 0) for r in records.values())
+    lines += ["", f"Planner fallbacks (VLM answers replaced by the rule-based ones) over all cells: {fallbacks}."]
+    return "\n".join(lines) + "\n"
 
 
 def paired_text(full, other):
@@ -439,6 +578,8 @@ def main(argv=None):
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell")
     parser.add_argument("--seeds", default="0", help="training seeds, comma-separated (paper: 0,1,2)")
     parser.add_argument("--workers", type=int, default=1, help="jobs at a time, one thread each if > 1 (paper: 2)")
+    parser.add_argument("--mix-commits", action="store_true",
+                        help="put records of commits whose code differs in one table (marked) instead of refusing")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
     root, jobs = plan(args.plan, args.episodes, seeds)
@@ -468,8 +609,22 @@ def main(argv=None):
                         os.path.join(root, "fair.png"))
         print(f"wrote {root}/FAIR.md ({(time.time() - start) / 60:.1f} min)")
         return 0
+    if args.plan == "paper":
+        records = load_records(f"{root}/records")
+        try:
+            text = paper_markdown(records, args.mix_commits)
+        except provenance_lib.MixedCommits as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        os.makedirs(root, exist_ok=True)
+        with open(os.path.join(root, "RESULTS.md"), "w") as f:
+            f.write(text)
+        if records:
+            write_chart(records, PAPER_CELLS, os.path.join(root, "results.png"))
+        print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
+        return 0
     records = load_records(f"runs/{args.plan}/eval")
-    splits = PAPER_CELLS if args.plan == "paper" else DEMO_CELLS
+    splits = DEMO_CELLS
     train_stats = {}
     for variant in PAPER_VARIANTS:
         path = f"runs/{args.plan}/{variant}_s{seeds[0]}/train_stats.json"
@@ -481,9 +636,6 @@ def main(argv=None):
     total = sum(job["kind"] == "eval" for job in jobs)
     with open(os.path.join(root, "RESULTS.md"), "w") as f:
         f.write(results_markdown(records, f"vp-vla-mini: {args.plan} results", splits, train_stats))
-        if args.plan == "paper":
-            f.write("\nTimings come from the runs themselves: `make paper` runs two jobs at a time with one "
-                    "thread each (`--workers 2`), so a training's minutes are those of one core beside another job.\n")
         if finished < total:  # a partial run says so, in the file itself
             f.write(f"\nPartial run: {finished} of {total} evaluation cells finished; `make {args.plan}` "
                     "resumes the rest.\n")
