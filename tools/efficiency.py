@@ -24,6 +24,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader and the paired test of make paper)
+import provenance as provenance_lib  # noqa: E402  (the study's wall time over resumed runs)
 
 PY = sys.executable
 VARIANTS = ("full", "no_grounding", "point", "direct_overlay", "no_prompt")
@@ -199,19 +200,6 @@ def write_figure(records, path):
     plt.close(fig)
 
 
-def run_minutes(minutes, path=os.path.join(ROOT, "run.json")):
-    """The study's wall time, summed over the invocations that ran jobs (an interrupted run resumes)."""
-    total = 0.0
-    if os.path.exists(path):
-        with open(path) as f:
-            total = json.load(f)["wall_minutes"]
-    if minutes > 0.1:  # a --report, or a run that found every job done, adds nothing
-        total += minutes
-        with open(path, "w") as f:
-            json.dump({"wall_minutes": round(total, 1)}, f)
-    return total or None
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dry-run", action="store_true", help="list the commands, run nothing")
@@ -235,7 +223,7 @@ def main(argv=None):
         return 0
     records = load()
     os.makedirs(ROOT, exist_ok=True)
-    wall = run_minutes(0.0 if args.report else (time.time() - start) / 60)
+    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, os.path.join(ROOT, "run.json"))
     with open(os.path.join(ROOT, "RESULTS.md"), "w") as f:
         f.write(report_markdown(records, wall, experiments.load_fair("results/fair")))
     if records:

@@ -611,8 +611,10 @@ def main(argv=None):
         return 0
     if args.plan == "paper":
         records = load_records(f"{root}/records")
+        os.makedirs(root, exist_ok=True)
+        wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{root}/run.json")
         try:
-            text = paper_markdown(records, args.mix_commits)
+            text = paper_markdown(records, args.mix_commits, wall)
         except provenance_lib.MixedCommits as error:
             print(f"error: {error}", file=sys.stderr)
             return 2

@@ -7,6 +7,7 @@ and the tool that ran them (checked with `git diff`). So other work can land whi
 silently mixes two versions of the method. `allow_mixed=True` (the reports' `--mix-commits`) puts them in
 one table anyway, and the header says so.
 """
+import json
 import os
 import subprocess
 
@@ -62,3 +63,16 @@ def header(records, tool, allow_mixed=False, root=ROOT):
         lines.append(f"The chapters, tasks/ and {tool} are the same at these commits (`git diff`), so their "
                      "records share one table.")
     return lines
+
+
+def run_minutes(minutes, path):
+    """A study's wall time, summed over the invocations that ran jobs (an interrupted run resumes) in `path`."""
+    total = 0.0
+    if os.path.exists(path):
+        with open(path) as f:
+            total = json.load(f)["wall_minutes"]
+    if minutes > 0.1:  # a --report, or a run that found every job done, adds nothing
+        total += minutes
+        with open(path, "w") as f:
+            json.dump({"wall_minutes": round(total, 1)}, f)
+    return total or None
