@@ -435,3 +435,18 @@ def test_reports_refuse_records_of_different_code_unless_asked(tmp_path):
     assert "**Mixed code**" in experiments.paper_markdown(records, allow_mixed=True)
     # the same code at two commits (this test file is not code a record depends on): one table, said so
     assert experiments.provenance_lib.same_code(head(), head(), "tools/experiments.py")
+
+
+def test_fair_report_says_what_its_records_lack_and_what_the_first_tie_break_would_have_picked():
+    def rec(rate, outcomes=False):
+        r = dict(success_rate=rate, ci95=[0, 1], failures={})
+        return dict(r, outcomes=[1] * int(50 * rate) + [0] * (50 - int(50 * rate))) if outcomes else r
+    records = {(v, r, c): rec(1.0) for v in ("full", "no_prompt") for r in experiments.FAIR_RECIPES[v]
+               for c in experiments.DEMO_CELLS}
+    md = experiments.fair_markdown(records)
+    assert "no per-episode outcomes" in md
+    # a tie in distribution: plain now, wd30 (full's first recipe in run order) under the rule the run started with
+    assert experiments.headline_recipes(records)["full"] == "plain"
+    assert "would have picked wd30 for full" in md
+    with_outcomes = {k: rec(1.0, outcomes=True) for k in records}
+    assert "no per-episode outcomes" not in experiments.fair_markdown(with_outcomes)

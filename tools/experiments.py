@@ -67,7 +67,6 @@ PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "p
 # The paper's numbers, for reference beside ours: real-robot egg task (ID / novel colour / novel
 # position, Fig. 5) and the RoboCasa ablation averages (Table 3).
 PAPER_EGG = {"full": (77.1, 75.0, 75.0), "no_prompt": (58.3, 29.2, 54.2)}
-OLD_DEMO = {"full": (80, 82, 82), "no_prompt": (2, 4, 2)}  # make demo before issue 13 (one-step cells)
 PAPER_ABLATION = {"no_grounding": 49.4, "all_frame_grounding": 49.5, "point": 47.3, "direct_overlay": 50.8,
                   "full": 53.8}
 ABLATION_ORDER = ("no_grounding", "all_frame_grounding", "point", "direct_overlay", "full", "no_decomposition")
@@ -511,14 +510,35 @@ def headline_recipes(records):
     return best
 
 
-def fair_markdown(records):
+# What make fair's committed records cannot say themselves: they were written before records named their commit.
+FAIR_RUN = dict(commit="1c45702", started="2026-12-13 11:13 UTC",
+                rule_change=dict(commit="e700512", at="2026-12-13 11:37 UTC"))
+# The extra measurements beside make fair, on its `full` plain checkpoint: file in results/fair_extra -> what ran
+FAIR_EXTRA = (("full_plain_id_color", "id", "color", "finger"),
+              ("full_plain_ood_color_color", "ood_color", "color", "finger"),
+              ("full_plain_ood_position_color", "ood_position", "color", "finger"),
+              ("full_plain_ood_position_finger", "ood_position", "sim", "finger"),
+              ("full_plain_ood_position_gripper", "ood_position", "sim", "gripper"))
+
+
+def fair_markdown(records, extra=None):
+    """make fair's RESULTS.md: every arm under every recipe, the headline by the rule in headline_recipes (and
+    how that rule came to be), why episodes failed, and the measurements beside it (results/fair_extra)."""
     rate = lambda r: f"{100 * r['success_rate']:.0f}"
-    lines = ["# vp-vla-mini: a fair fight (issue 13)", "",
-             "Both arms have the same architecture (instruction-conditioned encoder), the same demos (200 one-step + "
-             "200 pick), the same 4000 steps and learning rates; they differ only in what the method gives them "
-             "(the baseline sees no prompt image and has no grounding loss). 50 seeded episodes per cell (seed 0).", "",
-             "## Every arm under every recipe (success rate in %)", "",
-             "| arm | recipe | " + " | ".join(DEMO_CELLS) + " |", "|---|---|" + "---|" * len(DEMO_CELLS)]
+    lines = ["# make fair: both arms under every training recipe", "",
+             "Both arms have the same architecture (an encoder conditioned on the instruction), the same demos (200 "
+             "one-step + 200 pick), the same 4000 steps and learning rates; they differ only in what the method gives "
+             "them (the baseline sees no prompt image and has no grounding loss). 50 seeded episodes per cell (seed "
+             "0), training seed 0 only: see `make paper` for three seeds.", ""]
+    lines += provenance_lib.header(list(records.values()), "tools/experiments.py", True)
+    if records and all(provenance_lib.commit_of(r) is None for r in records.values()):
+        lines.append(f"The run's log names commit `{FAIR_RUN['commit']}` (started {FAIR_RUN['started']}).")
+    if any("outcomes" not in r for r in records.values()):
+        lines.append("These records keep success counts and failure reasons but **no per-episode outcomes** (they "
+                     "were written before records kept them), so this study's arms cannot be paired episode by "
+                     "episode; `make efficiency` and `make paper` can.")
+    lines += ["", "## Every arm under every recipe (success rate in %)", "",
+              "| arm | recipe | " + " | ".join(DEMO_CELLS) + " |", "|---|---|" + "---|" * len(DEMO_CELLS)]
     for variant, recipes in FAIR_RECIPES.items():
         for recipe in recipes:
             cells = [rate(records[(variant, recipe, c)]) if (variant, recipe, c) in records else "-" for c in DEMO_CELLS]
@@ -536,14 +556,68 @@ def fair_markdown(records):
                 r = records.get((variant, recipe, c))
                 cells.append("-" if r is None else f"{rate(r)} [{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]")
             lines.append(f"| {LABELS[variant]} ({recipe}) | " + " | ".join(cells) + " |")
-        lines += [f"| *before this comparison (no conditioning, one-step demos only, `make demo` at 0502e44): "
-                  f"{LABELS[v]}* | " + " | ".join(f"*{x}*" for x in OLD_DEMO[v]) + " | - | - | - |" for v in OLD_DEMO]
         lines += [f"| *paper, real-robot egg task: {LABELS[v]}* | - | - | - | " + " | ".join(f"*{x}*" for x in PAPER_EGG[v]) + " |"
                   for v in ("full", "no_prompt")]
+        first = {v: recipes[0] for v, recipes in FAIR_RECIPES.items()}  # the tie-break the run started with
+        at_start = {v: max((sum(records[(v, r, c)]["success_rate"] for c in ("id", "pick_id")) / 2, -i, r)
+                           for i, r in enumerate(FAIR_RECIPES[v]) if all((v, r, c) in records for c in ("id", "pick_id")))[2]
+                    for v in best}
+        if at_start != best:
+            changed = [v for v in best if at_start[v] != best[v]]
+            lines += ["", "**How this rule came to be.** The tie-break above was set at commit "
+                      f"`{FAIR_RUN['rule_change']['commit']}` ({FAIR_RUN['rule_change']['at']}), after this run had "
+                      f"started at `{FAIR_RUN['commit']}` ({FAIR_RUN['started']}). The rule in force at the start gave a "
+                      "tie to each arm's first recipe in run order (" + ", ".join(f"{v}: {first[v]}" for v in best)
+                      + ") and would have picked " + "; ".join(
+                          f"{at_start[v]} for {v} (" + " / ".join(rate(records[(v, at_start[v], c)]) for c in DEMO_CELLS)
+                          + f") instead of {best[v]}" for v in changed)
+                      + ". The change lowered the method's headline, so it did not favour VP-VLA, but a rule that picks "
+                      "a headline must be fixed before the run: `make paper` fixes its rule in code (`PAPER_RULE`) and "
+                      "checks every record against it."]
+        lines += ["", "Without instruction conditioning (an encoder that never sees the words), the baseline "
+                  "trained on one-step demos alone could not read the instruction: it scored 2 / 4 / 2% on id / "
+                  "ood_color / ood_position, where VP-VLA scored 80 / 82 / 82% (`make demo` at commit 0502e44). Conditioning the encoder on the words "
+                  "(FiLM) is what makes the baseline a fair opponent."]
         lines += ["", "## Why they fail (headline recipes)", ""]
         lines += failure_table([(f"{LABELS[v]} ({r})", {c: records[(v, r, c)] for c in DEMO_CELLS if (v, r, c) in records})
                                 for v, r in best.items()], DEMO_CELLS)
+    extra = extra or {}
+    rows = [(name, cell_name, grounder, completion) for name, cell_name, grounder, completion in FAIR_EXTRA if name in extra]
+    if rows:
+        lines += ["", "## Grounding from pixels, and the missed-grasp check (`full` plain, 50 episodes, seed 0)", "",
+                  "`--grounder color` finds objects from camera pixels alone (HSV against the colour table) instead of "
+                  "the simulator's segmentation; `--completion gripper` judges a grasp by the gripper state only, blind "
+                  "to a grasp that closed on air, where the default (`finger`) reads the finger opening.", "",
+                  "| record | cell | grounder | completion check | success | failures | episodes with a second grasp "
+                  "(successes) |", "|---|---|---|---|---|---|---|"]
+        grid, same = records.get(("full", "plain", "ood_position")), extra.get("full_plain_ood_position_finger")
+        if grid and same:  # the same flags, other code: say so rather than let two numbers disagree silently
+            lines[-2:-2] = ["These records come from later code than the grid above (after the planner learned to "
+                            "keep the pick prompt after a grasp on air), and name no commit either: compare them with "
+                            f"each other. `full` plain on ood_position, same flags: {rate(grid)}% in the grid, "
+                            f"{rate(same)}% here.", ""]
+        for name, cell_name, grounder, completion in rows:
+            r = extra[name]
+            lines.append(f"| `{name}` | {cell_name} | {grounder} | {completion} | {rate(r)}% | {failures_text(r)} | "
+                         f"{r.get('retried', '-')} ({r.get('retried_successes', '-')}) |")
+    shifted = {k: r for k, r in extra.items() if k.startswith("shift4_")}
+    if shifted:
+        lines += ["", "## Random-shift augmentation (`04_train.py --shift-px 4`, not a recipe of the grid above)", "",
+                  "| arm | " + " | ".join(DEMO_CELLS) + " |", "|---|" + "---|" * len(DEMO_CELLS)]
+        for v in ("full", "no_prompt"):
+            lines.append(f"| {LABELS[v]} | " + " | ".join(rate(shifted[f"shift4_{v}_{c}"]) if f"shift4_{v}_{c}" in shifted
+                                                            else "-" for c in DEMO_CELLS) + " |")
     return "\n".join(lines) + "\n"
+
+
+def load_extra(folder="results/fair_extra"):
+    """{file name without .json: record} of the measurements beside make fair."""
+    extra = {}
+    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
+        if name.endswith(".json"):
+            with open(os.path.join(folder, name)) as f:
+                extra[name[:-5]] = json.load(f)
+    return extra
 
 
 def write_chart(records, splits, path):
@@ -578,6 +652,8 @@ def main(argv=None):
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell")
     parser.add_argument("--seeds", default="0", help="training seeds, comma-separated (paper: 0,1,2)")
     parser.add_argument("--workers", type=int, default=1, help="jobs at a time, one thread each if > 1 (paper: 2)")
+    parser.add_argument("--fair-records", default="runs/fair/eval",
+                        help="make fair: the folder of its records (the committed ones: results/fair)")
     parser.add_argument("--mix-commits", action="store_true",
                         help="put records of commits whose code differs in one table (marked) instead of refusing")
     args = parser.parse_args(argv)
@@ -600,14 +676,15 @@ def main(argv=None):
         return 0
     if args.plan == "fair":
         os.makedirs(root, exist_ok=True)
-        records = load_fair()
-        with open(os.path.join(root, "FAIR.md"), "w") as f:
-            f.write(fair_markdown(records))
+        records = load_fair(args.fair_records)
+        os.makedirs("results/fair", exist_ok=True)
+        with open("results/fair/RESULTS.md", "w") as f:
+            f.write(fair_markdown(records, load_extra()))
         best = headline_recipes(records)
         if best:  # the headline rows as a chart, in the layout of make paper's
             write_chart({(v, 0, c): r for (v, rec, c), r in records.items() if best.get(v) == rec}, DEMO_CELLS,
-                        os.path.join(root, "fair.png"))
-        print(f"wrote {root}/FAIR.md ({(time.time() - start) / 60:.1f} min)")
+                        "results/fair/fair.png")
+        print(f"wrote results/fair/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
         return 0
     if args.plan == "paper":
         records = load_records(f"{root}/records")
