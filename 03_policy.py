@@ -76,8 +76,8 @@ class Config:
     film_prompt: bool = True
     """FiLM the prompt view too; False leaves it unconditioned, to measure whether the words matter there"""
     precision: str = "auto"
-    """training arithmetic: "bf16" (convs, transformer matmuls), "fp32", or "auto" = bf16 only with AMX tiles,
-    where a step is ~1.3x faster (AVX-512-BF16 alone: 0.8x, AVX2: 0.1x); keypoints and predict_chunk: fp32"""
+    """training arithmetic: "bf16" (convs, transformer matmuls), "fp32", or "auto" = bf16 only with AMX tiles that
+    ATen's and oneDNN's kernels may use (a step ~1.3x faster; AVX-512-BF16 alone: 0.8x, AVX2: 0.1x); rollouts: fp32"""
     train_bench: bool = False
     """also time a training step (forward + backward + AdamW, batch 32 + 8 key frames)"""
     latency_calls: int = 200
@@ -235,7 +235,8 @@ class VPPolicy(nn.Module):
     def __init__(self, cfg, vocab):
         super().__init__()
         self.cfg, self.vocab, self.variant = cfg, vocab, VARIANTS[cfg.variant]  # Config checked both
-        self.bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and torch.cpu._is_amx_tile_supported())
+        self.bf16 = cfg.precision == "bf16" or cfg.precision == "auto" and (torch.cpu._is_amx_tile_supported()
+            and torch.backends.cpu.get_cpu_capability() == "AVX512" and torch.ops.mkldnn._is_mkldnn_bf16_supported())
         self.image_names, self.tokenizer = self.variant["images"], prompts.GroundingTokenizer()
         d, n_img = cfg.d_model, len(self.image_names)
         # omega: everything a pretrained VLM would bring (vision, text, transformer, LM head)
@@ -438,7 +439,6 @@ def train_step_time(policy, steps=10, batch=32, key_batch=8):
     `key_batch` key frames, one forward each (one shared forward was no faster), clipping, AdamW."""
     R, n_img, tok = policy.resolution, len(policy.image_names), policy.tokenizer
     answer = tok.encode(prompts.grounding_json((100.0, 120.0), (30, 40, 90, 100)))
-
     act_in, key_in = ((torch.randint(0, 256, (n, n_img, 3, R, R), dtype=torch.uint8),  # random pixels and words
                        torch.randint(2, len(policy.vocab), (n, 16)), torch.rand(n, 4)) for n in (batch, key_batch))
     target, answer_ids = torch.randn(batch, policy.cfg.chunk, 4), torch.tensor([answer] * key_batch)
