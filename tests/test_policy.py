@@ -1,8 +1,10 @@
 """Tests of 03_policy.py: shapes, FiLM and the keypoints against an oracle, word dropout, the precision
 rule, the prefix-LM mask, Eq. (6)'s gradient isolation (also in the one-forward training step),
 overfitting a tiny batch, checkpoints, and the script itself run as a subprocess."""
+import itertools
 import json
 import os
+import platform
 import subprocess
 import sys
 
@@ -110,14 +112,18 @@ def test_interface_predict_chunk_and_ground():
 
 
 def encoder_tokens(policy, images, instructions, proprio):
-    """The image tokens (B, n_img * 17, d) the encoder makes for the same images under each instruction."""
-    text_ids = torch.tensor([policy.vocab.encode(t, policy.cfg.max_text_len) for t in instructions])
+    """The image tokens (len(instructions), n_img * 17, d) the encoder makes for one sample (a batch of one)
+    under each instruction. Each instruction gets a forward of its own, so every comparison is between the
+    same shapes at the same batch position: the same kernels on the same numbers, bit-identical on any CPU.
+    Copies at different positions of one batch need not be: a vectorised kernel may treat a remainder of
+    the batch with another code path (on an AVX2 CPU the third of three copies differed in the last bits)."""
     seen = []
     hook = policy.encoder.register_forward_hook(lambda module, inputs, output: seen.append(output))
     with torch.no_grad():
-        policy(images.expand(len(instructions), -1, -1, -1, -1), text_ids, proprio.expand(len(instructions), -1))
+        for text in instructions:
+            policy(images, torch.tensor([policy.vocab.encode(text, policy.cfg.max_text_len)]), proprio)
     hook.remove()
-    return seen[0].view(len(instructions), -1, seen[0].shape[-1])
+    return torch.stack([tokens.flatten(0, 1) for tokens in seen])  # (len(instructions), n_img * 17, d)
 
 
 SWAPPED = "pick up the blue cube and place it in the red tray"  # the same words, in another order
@@ -128,7 +134,7 @@ def test_film_conditions_the_encoder_on_the_instruction():
     _, (images, _, proprio), _ = batch_of(policy, [0])
     words = [INSTRUCTION, INSTRUCTION.replace("red", "green"), SWAPPED]
     same = encoder_tokens(policy, images, words, proprio)
-    assert torch.equal(same[0], same[1]) and torch.equal(same[0], same[2])  # zero-init: identity FiLM
+    assert torch.equal(same[0], same[1]) and torch.equal(same[0], same[2])  # zero-init: (dg, db) exactly 0
     torch.manual_seed(1)
     torch.nn.init.normal_(policy.film_out.weight, std=0.1)  # as if trained a little
     tokens = encoder_tokens(policy, images, words, proprio)
@@ -143,8 +149,9 @@ def test_film_conditions_the_encoder_on_the_instruction():
     policy.film_on[policy.image_names.index("prompt")] = 0.0
     tokens = encoder_tokens(policy, images, words[:2], proprio).view(2, 3, 17, -1)
     prompt_view = policy.image_names.index("prompt")
-    for view in range(3):
-        assert torch.allclose(tokens[0, view], tokens[1, view], atol=1e-6) == (view == prompt_view)
+    for view in range(3):  # the prompt view's (dg, db) are exactly 0 under both instructions: bit-equal
+        gap = (tokens[0, view] - tokens[1, view]).abs().max()
+        assert gap == 0 if view == prompt_view else gap > 1e-3, (view, gap)
     assert make_policy(film_prompt=False).film_on == [1.0, 0.0, 1.0]
     # film False: the encoder before FiLM, blind to the words
     old = make_policy(film=False)
@@ -210,10 +217,13 @@ def test_word_dropout_replaces_exactly_the_listed_words_in_about_p_of_samples():
     assert (vocab.drop_words(text, colours, 1.0)[is_colour] == vocab.unk_id).all()
 
 
-def test_precision_auto_is_bf16_only_with_amx(monkeypatch):
-    for amx in (False, True):
+def test_precision_auto_is_bf16_only_where_the_kernels_use_amx(monkeypatch):
+    """"auto" asks the chip (AMX tiles), ATen (its vector capability) and oneDNN (bf16 allowed): all three."""
+    for amx, capability, onednn in itertools.product((False, True), ("AVX2", "AVX512"), (False, True)):
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda amx=amx: amx)
-        assert make_policy(precision="auto").bf16 is amx
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda capability=capability: capability)
+        monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda onednn=onednn: onednn)
+        assert make_policy(precision="auto").bf16 is (amx and capability == "AVX512" and onednn)
         assert make_policy(precision="fp32").bf16 is False and make_policy(precision="bf16").bf16 is True
     with pytest.raises(ValueError, match="precision"):
         make_policy(precision="fp16")
@@ -231,6 +241,23 @@ def test_precision_auto_is_bf16_only_with_amx(monkeypatch):
     assert dtypes[:2] == [(torch.float32, torch.float32), (torch.float32, torch.bfloat16)]
     assert dtypes[2:] == [(torch.float32, torch.float32)] * 2
     assert actions.dtype == torch.float32 and (actions - want).abs().max() < 0.05 * want.abs().max()
+
+
+def test_forced_avx2_kernels_train_in_fp32(root):
+    """ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 give any x86 CPU a laptop's kernels (.ci/run runs the
+    model tests a second time so): ATen reports AVX2, oneDNN refuses bf16, and "auto" trains in fp32, also
+    on a CPU whose chip flag still says it has AMX tiles."""
+    code = ("import importlib, torch; policy_lib = importlib.import_module('03_policy'); "
+            "print(torch.backends.cpu.get_cpu_capability(), torch.ops.mkldnn._is_mkldnn_bf16_supported(), "
+            "policy_lib.VPPolicy(policy_lib.Config(), policy_lib.demo_vocab()).bf16)")
+    env = dict(os.environ, ATEN_CPU_CAPABILITY="avx2", ONEDNN_MAX_CPU_ISA="AVX2", OMP_NUM_THREADS="1")
+    done = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    capability, onednn_bf16, bf16 = done.stdout.split()
+    assert bf16 == "False"
+    if platform.machine().lower() in ("x86_64", "amd64"):  # elsewhere the two variables name no ISA there is
+        assert capability == "AVX2" and onednn_bf16 == "False"
 
 
 def test_mask_matches_the_hand_drawn_one():
@@ -253,6 +280,8 @@ def test_actions_do_not_depend_on_answer_tokens():
         without, _ = policy(*inputs)
         with_answers, _ = policy(*inputs, answer_ids=answer_ids)
         other_answers, _ = policy(*inputs, answer_ids=answer_ids.flip(0))
+    # Equal in exact arithmetic. The answers change the sequence length, so the kernels may block and sum
+    # in another order: a tolerance of ~80 fp32 ulps of these actions (|a| < 1), far below any leak
     assert torch.allclose(without, with_answers, atol=1e-5)
     assert torch.allclose(with_answers, other_answers, atol=1e-5)
 
@@ -332,6 +361,7 @@ def test_checkpoint_round_trip_predicts_identically(tmp_path):
     policy_mod.save_checkpoint(str(path), policy, extra={"step": 7})
     loaded, extra = policy_mod.load_checkpoint(str(path))
     assert extra == {"step": 7} and loaded.cfg == policy.cfg and loaded.vocab.words == policy.vocab.words
+    # exact on any CPU: the same weights bit for bit, the same batch of one, shapes and thread count
     np.testing.assert_array_equal(loaded.predict_chunk(obs, INSTRUCTION, prompt),
                                   policy.predict_chunk(obs, INSTRUCTION, prompt))
     assert loaded.ground(obs, INSTRUCTION, prompt) == policy.ground(obs, INSTRUCTION, prompt)
