@@ -1,4 +1,4 @@
-"""tools/bench.py: every speed number the README quotes, measured in one run (`make bench`, < 3 min).
+"""tools/bench.py: every speed number the README quotes, measured in one run (`make bench`, < 1 min on any CPU).
 
     render ms per frame, per camera       00_world.World.render (third-person with its cached table, wrist)
     control steps/s of the closed loop    05_rollout.evaluate: the expert, and VP-VLA with an untrained policy
@@ -6,9 +6,12 @@
     planner ms per call                   01_planner.Planner with the stub VLM (the paper's VLM: 780 ms)
     training samples/s                    03_policy.train_step_time (32 action samples + 8 key frames)
     achieved GFLOP/s                      torch.utils.flop_counter over one training step, next to this
-                                          machine's fp32 and bf16 matmul peaks (2048 x 2048)
+                                          machine's fp32 and bf16 matmul peaks (2048 x 2048); bf16 only where
+                                          the kernels have it natively (emulated, one call takes ~13 s)
 
-The last line is one JSON object with every number. This machine's load is noisy: numbers are medians.
+The first line and the last (one JSON object with every number) name the CPU kind the kernels use: AMX,
+AVX-512 or AVX2 (ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 give any x86 CPU a laptop's AVX2 kernels).
+This machine's load is noisy: numbers are medians, of fewer calls once a measurement's time budget is spent.
 """
 import importlib
 import json
@@ -28,9 +31,22 @@ policy_lib = importlib.import_module("03_policy")
 rollout = importlib.import_module("05_rollout")
 
 
-def median_ms(fn, repeats):
-    times = []
-    for _ in range(repeats):
+def cpu_kind():
+    """-> (AMX / AVX-512 / AVX2 / ATen's name for others, native bf16?) as the kernels of this process see it.
+    The chip flags (torch.cpu._is_*_supported) ignore ATEN_CPU_CAPABILITY and ONEDNN_MAX_CPU_ISA; ATen's
+    capability and oneDNN's bf16 probe obey them, so they go first (as in 03_policy's precision "auto")."""
+    aten = torch.backends.cpu.get_cpu_capability()  # "AVX512" on an AMX CPU too
+    onednn_bf16 = aten == "AVX512" and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    amx = onednn_bf16 and torch.cpu._is_amx_tile_supported()
+    native_bf16 = amx or (onednn_bf16 and torch.cpu._is_avx512_bf16_supported())
+    return ("AMX" if amx else {"AVX512": "AVX-512"}.get(aten, aten)), native_bf16
+
+
+def median_ms(fn, repeats, budget_s=1.0):
+    """Median of `repeats` calls, or of fewer once budget_s is spent (at least one): a slow CPU gets fewer
+    samples, not a longer bench."""
+    times, begin = [], time.perf_counter()
+    while len(times) < repeats and (not times or time.perf_counter() - begin < budget_s):
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
@@ -75,10 +91,13 @@ def training_gflop(policy, batch=32, key_batch=8):
 
 def main():
     torch.manual_seed(0)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU capability "
-          f"{torch.backends.cpu.get_cpu_capability()}, AMX {torch.cpu._is_amx_tile_supported()}", flush=True)
-    fp32_peak, bf16_peak = matmul_peak_gflops(torch.float32), matmul_peak_gflops(torch.bfloat16)
-    print(f"matmul peaks (2048 x 2048): fp32 {fp32_peak:.0f} GFLOP/s, bf16 {bf16_peak:.0f} GFLOP/s", flush=True)
+    kind, native_bf16 = cpu_kind()
+    print(f"CPU capability {kind} (ATen {torch.backends.cpu.get_cpu_capability()}, native bf16 {native_bf16}), "
+          f"torch {torch.__version__}, {torch.get_num_threads()} threads", flush=True)
+    fp32_peak = matmul_peak_gflops(torch.float32)
+    bf16_peak = matmul_peak_gflops(torch.bfloat16) if native_bf16 else None  # emulated: ~1 GFLOP/s, no peak
+    print(f"matmul peaks (2048 x 2048): fp32 {fp32_peak:.0f} GFLOP/s, bf16 "
+          f"{'not measured (emulated)' if bf16_peak is None else f'{bf16_peak:.0f} GFLOP/s'}", flush=True)
     world = world_lib.World()
     third_ms, wrist_ms = render_ms(world)
     print(f"render: third-person {third_ms} ms per frame, wrist {wrist_ms} ms per frame", flush=True)
@@ -90,18 +109,22 @@ def main():
     call_s, quiet_step_s = planner_lib.time_planner(planner, np.zeros((224, 224, 3), np.uint8), 2000)
     planner_ms, quiet_us = round(1e3 * call_s, 3), round(1e6 * quiet_step_s, 2)
     print(f"planner (stub VLM): {planner_ms} ms per call, {quiet_us} us per step without an event", flush=True)
-    step_s, _ = policy_lib.train_step_time(policy, steps=15)
+    probe_s, _ = policy_lib.train_step_time(policy, steps=1)  # 3 steps: how many fit in ~8 s
+    step_s, _ = policy_lib.train_step_time(policy, steps=int(np.clip(8 / probe_s, 3, 15)))
     gflop = training_gflop(policy)
-    print(f"training: {1e3 * step_s:.0f} ms per step, {32 / step_s:.0f} samples/s, {gflop:.2f} GFLOP per step "
-          f"= {gflop / step_s:.0f} GFLOP/s ({100 * gflop / step_s / fp32_peak:.0f}% of the fp32 peak, "
-          f"{100 * gflop / step_s / bf16_peak:.0f}% of bf16's)", flush=True)
+    bf16_share = "" if bf16_peak is None else f", {100 * gflop / step_s / bf16_peak:.0f}% of bf16's"
+    print(f"training ({'bf16' if policy.bf16 else 'fp32'}): {1e3 * step_s:.0f} ms per step, {32 / step_s:.0f} "
+          f"samples/s, {gflop:.2f} GFLOP per step = {gflop / step_s:.0f} GFLOP/s "
+          f"({100 * gflop / step_s / fp32_peak:.0f}% of the fp32 peak{bf16_share})", flush=True)
     print(json.dumps(dict(render_third_ms=third_ms, render_wrist_ms=wrist_ms, expert_control_steps_per_s=expert_sps,
                           vpvla_control_steps_per_s=loop_sps, policy_ms_per_chunk=chunk_ms,
                           planner_ms_per_call=planner_ms, planner_us_per_quiet_step=quiet_us,
                           train_ms_per_step=round(1e3 * step_s, 1), train_samples_per_s=round(32 / step_s, 1),
                           train_gflop_per_step=round(gflop, 2), train_gflops=round(gflop / step_s, 1),
-                          matmul_fp32_gflops=round(fp32_peak), matmul_bf16_gflops=round(bf16_peak),
-                          amx=bool(torch.cpu._is_amx_tile_supported()), threads=torch.get_num_threads())))
+                          matmul_fp32_gflops=round(fp32_peak),
+                          matmul_bf16_gflops=None if bf16_peak is None else round(bf16_peak),  # null: emulated
+                          cpu_capability=kind, native_bf16=native_bf16, threads=torch.get_num_threads(),
+                          train_precision="bf16" if policy.bf16 else "fp32")))
 
 
 if __name__ == "__main__":
