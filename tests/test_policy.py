@@ -254,7 +254,7 @@ def test_forced_avx2_kernels_train_in_fp32(root):
     done = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr
-    capability, onednn_bf16, bf16 = done.stdout.split()
+    capability, onednn_bf16, bf16 = done.stdout.strip().splitlines()[-1].split()
     assert bf16 == "False"
     if platform.machine().lower() in ("x86_64", "amd64"):  # elsewhere the two variables name no ISA there is
         assert capability == "AVX2" and onednn_bf16 == "False"
