@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-world_lib = importlib.import_module("00_world")  # the robot, the scenes, scoring, the expert
+world_lib = importlib.import_module("00_world")  # the robot, the scenes, scoring, the expert (tasks/)
 planner_lib = importlib.import_module("01_planner")  # System 2 (Sec. 3.2)
 prompts_lib = importlib.import_module("02_prompts")  # grounding and drawing (Sec. 3.2, Eq. 4)
 policy_lib = importlib.import_module("03_policy")  # System 1 (Sec. 3.3)
@@ -45,7 +45,7 @@ UserError, IMAGE_SIZE = world_lib.UserError, world_lib.IMAGE_SIZE
 @dataclass
 class Config:
     policy: str = "expert"  # "expert" or the path of a checkpoint written by 04_train.py
-    split: str = "id"  # id | ood_color | ood_position | ood_cell (00_world.SPLITS)
+    split: str = "id"  # id | ood_color | ood_position | ood_cell (tasks/one_step.py: SPLITS)
     task: str = "one_step"  # one_step ("put the red cube in the blue tray") | two_step (", then put ...")
     #   | grid ("put the red cube in the cell at row 2, column 3": the egg-carton test, partial credit) | pick
     episodes: int = 50  # episodes to evaluate
@@ -147,7 +147,7 @@ class ExpertAgent:
     name = "expert"
 
     def reset(self, world):
-        self.expert = world_lib.Expert(world)
+        self.expert = world_lib.expert(world)
 
     def act(self, obs):
         action = self.expert.act(obs)
@@ -200,10 +200,20 @@ def wilson_interval(successes, n, z=1.96):
     return [round(max(0.0, centre - half), 4), round(min(1.0, centre + half), 4)]
 
 
+def parse_names(text, known, what):
+    """'red,blue' -> ['red', 'blue']; an unknown or repeated name is a user error (exit 2)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise UserError(f"unknown {what} {', '.join(unknown)}; known {what}s: {', '.join(known)}")
+    if what == "colour" and len(set(names)) < len(names):
+        raise UserError(f"--colors names a colour twice ({text}); each object needs its own colour")
+    return names
+
 def scene_names(cfg):
     """--colors / --shapes -> lists (None when not given); unknown names are a UserError."""
-    colors = world_lib.parse_names(cfg.colors, world_lib.COLORS, "colour") if cfg.colors else None
-    shapes = world_lib.parse_names(cfg.shapes, world_lib.SHAPES, "shape") if cfg.shapes else None
+    colors = parse_names(cfg.colors, world_lib.COLORS, "colour") if cfg.colors else None
+    shapes = parse_names(cfg.shapes, world_lib.SHAPES, "shape") if cfg.shapes else None
     if colors and len(colors) > 3:  # sample_scene fills up fewer; more would be dropped without a word
         raise UserError(f"--colors names {len(colors)} colours; a scene has 3 objects")
     return colors, shapes
@@ -302,8 +312,9 @@ def parse_config(argv):
     cfg = Config(**vars(parser.parse_args(argv)))
     if cfg.task not in world_lib.TASKS:
         raise UserError(f"unknown task {cfg.task!r}; known tasks: {', '.join(world_lib.TASKS)}")
-    if cfg.split not in world_lib.SPLITS:
-        raise UserError(f"unknown split {cfg.split!r}; known splits: {', '.join(world_lib.SPLITS)}")
+    if cfg.split not in world_lib.task_module(cfg.task).SPLITS:
+        splits = ", ".join(world_lib.task_module(cfg.task).SPLITS)
+        raise UserError(f"unknown split {cfg.split!r}; known splits: {splits}")
     if cfg.episodes < 1 or cfg.max_steps < 1 or cfg.gif_episodes < 0:
         raise UserError(f"--episodes and --max-steps must be positive and --gif-episodes >= 0; got "
                         f"{cfg.episodes}, {cfg.max_steps}, {cfg.gif_episodes}")

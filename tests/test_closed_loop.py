@@ -88,7 +88,7 @@ class ExpertSystem1:
         self.prompt_images = []
 
     def reset(self):
-        self.expert = W.Expert(self.world, miss=self.miss)
+        self.expert = W.expert(self.world, miss=self.miss)
 
     def predict_chunk(self, obs, instruction, prompt_image=None):
         self.prompt_images.append(prompt_image)

@@ -284,7 +284,7 @@ def test_demo_mix_records_each_task_family_in_its_own_folder(full_run):
     tasks = [rollout.load_episode(f)["scene"]["task"] for f in files]
     assert tasks == ["one_step", "one_step", "two_step", "grid", "pick"]
     grid = rollout.load_episode(files[-2])
-    cell = rollout.cell_name(grid["scene"]["place_cell"])
+    cell = load("tasks.grid").cell_name(grid["scene"]["place_cell"])
     frames = prompts.annotate(grid)
     place = [f for f in frames if f["phase"] == "place"]
     assert place and all(f["target_location"] == cell for f in place)

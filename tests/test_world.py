@@ -9,6 +9,7 @@ import pytest
 from conftest import load
 
 W = load("00_world")
+one_step, grid_task, pick_task = load("tasks.one_step"), load("tasks.grid"), load("tasks.pick")
 rollout = load("05_rollout")
 
 
@@ -17,7 +18,7 @@ def world():
     return W.World()
 
 
-@pytest.mark.parametrize("split", list(W.SPLITS))
+@pytest.mark.parametrize("split", list(one_step.SPLITS))
 def test_expert_succeeds_on_each_split(world, split):
     wins = [W.run_expert(world, W.sample_scene(split, W.episode_rng(7, i)), 120)["success"]
             for i in range(3)]
@@ -29,11 +30,11 @@ def test_splits_keep_colours_and_cells_apart():
         scene = W.sample_scene("ood_color", W.episode_rng(0, i))
         target = next(o for o in scene["objects"] if o["name"] == scene["target_object"])
         assert target["color"] in ("purple", "green")
-        assert all(o["color"] in W.TRAIN_COLORS for o in scene["objects"] if o is not target)
+        assert all(o["color"] in one_step.TRAIN_COLORS for o in scene["objects"] if o is not target)
         scene = W.sample_scene("ood_position", W.episode_rng(0, i))
-        assert all(tuple(o["cell"]) in W.OOD_CELLS for o in scene["objects"])
+        assert all(tuple(o["cell"]) in one_step.OOD_CELLS for o in scene["objects"])
         scene = W.sample_scene("id", W.episode_rng(0, i))
-        assert all(tuple(o["cell"]) in W.ID_CELLS for o in scene["objects"])
+        assert all(tuple(o["cell"]) in one_step.ID_CELLS for o in scene["objects"])
         names = [o["color"] for o in scene["objects"]] + [c["color"] for c in scene["containers"]]
         assert len(set(names)) == 5
 
@@ -136,7 +137,7 @@ def test_table_region_inverts_the_projection(world):
         assert x2 - x1 < 0.03 and y2 - y1 < 0.03  # 4 px is about a centimetre at this distance
 
 
-# --- The egg-carton grid task (issue 7) -----------------------------------------------------------
+# --- The egg-carton grid task (tasks/grid.py) -----------------------------------------------------
 @pytest.mark.parametrize("cell, target, credit", [
     ((1, 2), (1, 2), 1.0),  # the target cell
     ((1, 3), (1, 2), 0.5), ((0, 2), (1, 2), 0.5),  # side neighbours
@@ -145,33 +146,33 @@ def test_table_region_inverts_the_projection(world):
     (None, (1, 2), 0.0),  # off the grid
 ])
 def test_partial_credit_by_hand(cell, target, credit):
-    assert W.partial_credit(cell, target) == credit
+    assert grid_task.partial_credit(cell, target) == credit
 
 
 def test_cells_have_names_and_table_positions():
-    assert W.cell_name((1, 2)) == "cell at row 2, column 3"
-    assert W.parse_cell("cell at row 2, column 3") == (1, 2) and W.parse_cell("blue tray") is None
-    assert W.cell_of((0.46, 0.04)) == (1, 2)
-    assert W.cell_of((0.46 + 0.035, 0.04 - 0.035)) == (1, 2)  # a cube resting off-centre still counts
-    assert W.cell_of((0.50, -0.27)) is None  # the left tray is off the grid
+    assert grid_task.cell_name((1, 2)) == "cell at row 2, column 3"
+    assert grid_task.parse_cell("cell at row 2, column 3") == (1, 2) and grid_task.parse_cell("blue tray") is None
+    assert grid_task.cell_of((0.46, 0.04)) == (1, 2)
+    assert grid_task.cell_of((0.46 + 0.035, 0.04 - 0.035)) == (1, 2)  # a cube resting off-centre still counts
+    assert grid_task.cell_of((0.50, -0.27)) is None  # the left tray is off the grid
 
 
-@pytest.mark.parametrize("split, cells", [("id", W.ID_CELLS), ("ood_cell", W.OOD_CELLS)])
+@pytest.mark.parametrize("split, cells", [("id", one_step.ID_CELLS), ("ood_cell", one_step.OOD_CELLS)])
 def test_grid_task_expert_places_in_the_named_free_cell(world, split, cells):
     prompts = load("02_prompts")
     for i in range(2):
         scene = W.sample_scene(split, W.episode_rng(5, i), task="grid")
         cell = tuple(scene["place_cell"])
         assert cell in cells and cell not in {tuple(o["cell"]) for o in scene["objects"]}
-        assert scene["instruction"].endswith(W.cell_name(cell))
+        assert scene["instruction"].endswith(grid_task.cell_name(cell))
         obs = world.reset(scene)
-        mask, _ = prompts.ground_sim(W.cell_name(cell), obs["seg"], world.registry)  # the cell's box
-        u, v = W.project([W.GRID_X_M[cell[0]], W.GRID_Y_M[cell[1]], 0.0],
+        mask, _ = prompts.ground_sim(grid_task.cell_name(cell), obs["seg"], world.registry)  # the cell's box
+        u, v = W.project([one_step.GRID_X_M[cell[0]], one_step.GRID_Y_M[cell[1]], 0.0],
                                world.third_view, world.third_proj)
         assert mask[int(v), int(u)] and 200 < mask.sum() < 1200  # around the cell centre, about one cell big
         result = W.run_expert(world, scene, 120)
         assert result["success"] and result["credit"] == 1.0
-        assert W.cell_of(world.body_pos(scene["target_object"])[:2]) == cell
+        assert grid_task.cell_of(world.body_pos(scene["target_object"])[:2]) == cell
 
 
 def test_grid_task_scores_a_neighbouring_cell_with_half_credit(world, monkeypatch):
@@ -180,8 +181,9 @@ def test_grid_task_scores_a_neighbouring_cell_with_half_credit(world, monkeypatc
     row, col = scene["place_cell"]
     world.reset(scene)
     wrong = (row, col + 1) if col < 3 else (row, col - 1)  # a side neighbour: an empty OOD cell
-    expert = W.Expert(world)
-    monkeypatch.setattr(world, "place_pos", lambda name: np.array([W.GRID_X_M[wrong[0]], W.GRID_Y_M[wrong[1]], 0.0]))
+    expert = W.expert(world)
+    wrong_xy = np.array([one_step.GRID_X_M[wrong[0]], one_step.GRID_Y_M[wrong[1]]])
+    monkeypatch.setattr(expert, "place_xy", lambda name: wrong_xy)
     obs = world.observe()
     for _ in range(120):
         obs = world.step(expert.act(obs))
@@ -210,7 +212,7 @@ def test_an_idle_arm_times_out_with_a_reason_on_every_task(world, task):
     assert W.timeout_reason(world) == "missed_grasp"
 
 
-# --- The pick task: the paper's coloured-egg protocol (issue 13) -----------------------------------
+# --- The pick task: the paper's coloured-egg protocol (tasks/pick.py) --------------------------------
 @pytest.mark.parametrize("split", ["id", "ood_color", "ood_position"])
 def test_pick_expert_solves_every_split(world, split):
     """>= 95% on every split (50/50 each with --episodes 50; here 5 episodes to stay fast)."""
@@ -220,13 +222,14 @@ def test_pick_expert_solves_every_split(world, split):
 
 def test_pick_splits_follow_the_egg_protocol():
     for i in range(20):
-        for split, colors, cells in (("id", W.PICK_COLORS, W.PICK_CELLS), ("ood_color", ("purple", "green"), W.PICK_CELLS),
-                                     ("ood_position", W.PICK_COLORS, W.PICK_OOD_CELLS)):
+        for split, colors, cells in (("id", pick_task.PICK_COLORS, pick_task.PICK_CELLS),
+                                     ("ood_color", ("purple", "green"), pick_task.PICK_CELLS),
+                                     ("ood_position", pick_task.PICK_COLORS, pick_task.PICK_OOD_CELLS)):
             scene = W.sample_scene(split, W.episode_rng(0, i), task="pick")
             target = next(o for o in scene["objects"] if o["name"] == scene["target_object"])
             assert target["color"] in colors and all(tuple(o["cell"]) in cells for o in scene["objects"])
             assert scene["containers"] == [] and scene["pairs"] == [[scene["target_object"], None]]
-    assert len(W.PICK_CELLS) == 4 and len(W.PICK_OOD_CELLS) == 12
+    assert len(pick_task.PICK_CELLS) == 4 and len(pick_task.PICK_OOD_CELLS) == 12
 
 
 def lift(world, name, z_m, grasped=True):

@@ -1,0 +1,21 @@
+"""tasks/: one file per task family, and the registry that names them.
+
+Every task file has the same four pieces, in reading order (ManiSkill's pick_cube.py has the same shape:
+_load_scene, _initialize_episode, evaluate):
+    sample(split, rng, colors=None, shapes=None) -> a scene as plain data: objects, places, pairs, the instruction
+    load(world, scene)   -> builds the scene's bodies in the world and names them in world.registry
+    Expert(world, miss)  -> the scripted expert (.act(obs) -> action, .phase_name), with privileged positions
+    status(world)        -> (done, success, reason, credit): the task's own rule; reason names the failure
+A scene keeps the keys every chapter reads: task, split, objects, containers, pairs, target_object,
+target_location, instruction. Adding a task is adding its file here and one line to TASKS.
+
+Imports, and why they cannot go in a circle: a task file imports 00_world at its top (for the World's shared
+pieces), while 00_world reads only this registry at import time and loads a task file when a scene of that task
+is first sampled, built or scored, by which time 00_world is completely defined."""
+
+TASKS = {  # task name -> its module
+    "one_step": "tasks.one_step",  # "put the red cube in the blue tray"
+    "two_step": "tasks.two_step",  # "put the red cube in the blue tray, then put the ... in the ..."
+    "grid": "tasks.grid",  # "put the red cube in the cell at row 2, column 3" (egg-carton partial credit)
+    "pick": "tasks.pick",  # "pick up the red cube" (the coloured-egg protocol)
+}

@@ -1,0 +1,50 @@
+"""tasks/pick.py: "pick up the red cube": the paper's coloured-egg protocol, in small.
+
+Four training colours (blue, pink, red, yellow; purple and green held out) on four of the 16 cells (the other 12
+held out). No trays: the task ends with the object held up.
+"""
+import importlib
+
+world_lib = importlib.import_module("00_world")
+one_step = importlib.import_module("tasks.one_step")
+
+# The egg protocol's pools: 4 training colours (purple and green held out) and 4 of the 16 cells in training,
+# 12 held out. These 4 share no edge or corner. Split ood_cell holds out grid targets only: for pick it is `id`.
+PICK_COLORS, PICK_CELLS = ("blue", "pink", "red", "yellow"), ((0, 1), (1, 3), (2, 0), (3, 2))
+PICK_OOD_CELLS = tuple((r, c) for r in range(4) for c in range(4) if (r, c) not in PICK_CELLS)
+SPLITS = {"id": dict(target_colors=PICK_COLORS, cells=PICK_CELLS)}
+SPLITS["ood_color"] = {**SPLITS["id"], "target_colors": ("purple", "green")}
+SPLITS["ood_position"] = {**SPLITS["id"], "cells": PICK_OOD_CELLS}
+SPLITS["ood_cell"] = SPLITS["id"]
+
+TEMPLATES = ("pick up the {obj}", "lift the {obj}", "grab the {obj}")  # three phrasings, as one_step has
+HELD_ABOVE_M = 0.10  # the success height of the object's centre: clearly lifted (a resting cube's is at 2.25 cm)
+
+
+def sample(split, rng, colors=None, shapes=None):
+    """one_step's layout without trays (the coin for the first tray is tossed and unused), on the egg
+    protocol's colours and cells; the only pair is (target, None): nowhere to put it."""
+    spec = SPLITS[split]
+    layout = one_step.sample_layout(rng, spec["target_colors"], PICK_COLORS, spec["cells"], 0, colors, shapes)
+    pairs = [[layout["objects"][0]["name"], None]]
+    instruction = TEMPLATES[layout["phrasing"]].format(obj=pairs[0][0])
+    return one_step.finish_scene(split, "pick", rng, layout, pairs, instruction)
+
+
+load = one_step.load  # the three objects (the scene has no containers)
+
+
+class Expert(one_step.Expert):
+    """one_step's grasp and lift, then hold the object up where it was lifted."""
+
+    def plan(self):
+        steps = self.grasp(self.world.scene["pairs"][self.pair][0])
+        return steps + [("hold", steps[-1][1], 1.0, 0)]
+
+
+def status(world):
+    """The named object held in the fingers, its centre above HELD_ABOVE_M: success. Lifting another object
+    fails as wrong_object (00_world's shared failures)."""
+    target = world.scene["target_object"]
+    held = world.body_pos(target)[2] > HELD_ABOVE_M and world_lib.touching(world, target)
+    return world_lib.SUCCESS if held else world_lib.NOT_DONE
