@@ -1,13 +1,20 @@
 """tasks/: one file per task family, and the registry that names them.
 
-Every task file has the same four pieces, in reading order (ManiSkill's pick_cube.py has the same shape:
+Every task file has the same few pieces, in reading order (ManiSkill's pick_cube.py has the same shape:
 _load_scene, _initialize_episode, evaluate):
+    SPLITS               -> the splits it samples for: split name -> its pools (colours, cells, ...)
     sample(split, rng, colors=None, shapes=None) -> a scene as plain data: objects, places, pairs, the instruction
     load(world, scene)   -> builds the scene's bodies in the world and names them in world.registry
     Expert(world, miss)  -> the scripted expert (.act(obs) -> action, .phase_name), with privileged positions
     status(world)        -> (done, success, reason, credit): the task's own rule; reason names the failure
 A scene keeps the keys every chapter reads: task, split, objects, containers, pairs, target_object,
 target_location, instruction. Adding a task is adding its file here and one line to TASKS.
+
+What 00_world asks of a task's bodies: each is named in world.registry and each movable one is listed in
+scene["objects"] (World.step records which were lifted; the shared failures watch the pairs' objects). Beyond
+that a task builds what it likes with world.pb, the world's pybullet client: bins listed as scene["containers"],
+a mesh from pybullet_data (world.pb.loadURDF), a tool held from the first step. Its Expert may follow waypoints
+of its own (phase_name names each stage), and its status may name failures of its own.
 
 Imports, and why they cannot go in a circle: a task file imports 00_world at its top (for the World's shared
 pieces), while 00_world reads only this registry at import time and loads a task file when a scene of that task

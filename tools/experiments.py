@@ -26,8 +26,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 PY = sys.executable
 SPLITS = ("id", "ood_color", "ood_position")
-# Every evaluation cell as 05_rollout.py flags. egg_*: the egg-carton test in small (tasks/grid.py,
-# the grid task): "put the red cube in the cell at row 2, column 3"; VP-VLA sees the cell's box, the baseline only
+# Every evaluation cell as 05_rollout.py flags. egg_*: the egg-carton test in small (the grid task,
+# tasks/grid.py): "put the red cube in the cell at row 2, column 3"; VP-VLA sees the cell's box, the baseline only
 # the words. egg_id asks for cells demos placed into, egg_ood for the held-out checkerboard half.
 CELL_FLAGS = {"id": ["--split", "id"], "ood_color": ["--split", "ood_color"], "ood_position": ["--split", "ood_position"],
               "two_step": ["--task", "two_step", "--split", "id"], "egg_id": ["--task", "grid", "--split", "id"],
