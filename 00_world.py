@@ -17,23 +17,43 @@ import dataclasses
 import functools
 import glob
 import importlib
+import inspect
+import io
 import json
 import os
+import re
 import sys
+import textwrap
+import tokenize
+import zipfile
 
 import cv2
 import numpy as np
-import pybullet
-import pybullet_data
 from tqdm import tqdm
+
+
+def quiet_import(name):
+    """import_module(name) with stderr (fd 2) sent to /dev/null: pybullet prints a build-time banner there
+    when it loads, and a script's one-line error should be the only line a user sees."""
+    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    try:
+        return importlib.import_module(name)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved), os.close(devnull)
+
+
+pybullet, pybullet_data = quiet_import("pybullet"), quiet_import("pybullet_data")
 
 DEMO_SEED = 1000  # recordings use scene seeds from here on; evaluation uses seeds below it (05_rollout)
 
 
 @dataclasses.dataclass
 class Config:
+    command: str = "demo"  # demo: a GIF of the expert | record: demonstrations into --out
     task: str = "one_step"  # one_step | two_step | grid | pick (see TASKS)
-    split: str = "id"  # a key of the task's SPLITS (tasks/one_step.py)
+    split: str = "id"  # id | ood_color | ood_position | ood_cell: a key of the task's SPLITS (tasks/one_step.py)
     episodes: int = 2  # `record`: demos to record; otherwise episodes in the GIF
     seed: int = DEMO_SEED  # scene seed; the default keeps demos apart from evaluation scenes
     out: str = "data/demos"  # `record`: where the episode files go
@@ -41,10 +61,16 @@ class Config:
     max_steps: int = 120  # control steps per (object, place) pair before a timeout (the expert needs ~35)
     miss_fraction: float = 0.0  # `record`: share of episodes where the expert misses its first grasp on purpose
     gui: bool = False  # open a pybullet window instead of rendering off-screen
+    POSITIONAL = ("command",)  # not a field (no annotation): `python 00_world.py record --episodes 5`
+
+    def __post_init__(self):  # each value against what it means (check: a UserError naming the flag)
+        check(self, command=one_of(("demo", "record")), task=one_of(list(TASKS)), seed=at_least(0),
+              episodes=at_least(1), max_steps=at_least(1), miss_fraction=between(0, 1))
+        check(self, split=one_of(list(task_module(self.task).SPLITS)))  # the splits of this --task
 
 
-class UserError(Exception):
-    """A mistake in what the user asked for: printed as one line, exit code 2."""
+class UserError(ValueError):
+    """A mistake in what the user asked for (a bad value, a missing or damaged file): one line, exit code 2."""
 
 
 # --- The colour table -----------------------------------------------------------------------------
@@ -356,15 +382,20 @@ def save_episode(path, data, scene, registry, meta):
     os.replace(tmp, path)
 
 def load_episode(path):
-    """The inverse of save_episode: the episode dict of the contracts (images decoded to RGB)."""
-    with np.load(path) as z:
-        info = json.loads(str(z["info"]))
-        episode = {k: z[k] for k in ("seg", "actions", "ee_pos", "gripper_closed")}
-        # a demo file without finger widths: a closed gripper reads as holding something (4.5 cm)
-        episode["finger_width_m"] = z["finger_width_m"] if "finger_width_m" in z else 0.045 * episode["gripper_closed"]
-        for key in ("third", "wrist"):
-            blob, offsets = z[key], z[key + "_offsets"]
-            episode[key] = np.stack([decode_jpeg(blob[a:b]) for a, b in zip(offsets[:-1], offsets[1:])])
+    """The inverse of save_episode: the episode dict of the contracts (images decoded to RGB). A file that is
+    not a whole episode is a UserError naming it; it is left as it is (record() never overwrites a file)."""
+    try:
+        with np.load(path) as z:
+            info = json.loads(str(z["info"]))
+            episode = {k: z[k] for k in ("seg", "actions", "ee_pos", "gripper_closed")}
+            # a demo file without finger widths: a closed gripper reads as holding something (4.5 cm)
+            episode["finger_width_m"] = z["finger_width_m"] if "finger_width_m" in z else 0.045 * episode["gripper_closed"]
+            for key in ("third", "wrist"):
+                blob, offsets = z[key], z[key + "_offsets"]
+                episode[key] = np.stack([decode_jpeg(blob[a:b]) for a, b in zip(offsets[:-1], offsets[1:])])
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, cv2.error) as error:
+        reason = " ".join(f"{type(error).__name__}: {error}".split())[:160]  # numpy's messages span lines
+        raise UserError(f"{path} is not a readable episode ({reason}); delete it to have it recorded again") from None
     episode.update((k, info[k]) for k in ("instruction", "registry", "target_object", "target_location", "meta", "scene"))
     return episode
 
@@ -408,41 +439,99 @@ def write_gif(path, frames, fps=CONTROL_HZ):
     images = [Image.fromarray(f) for f in frames]
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True)
 
-def parse_config(argv):
-    """Flags come from the Config fields; a leading `record` picks the command. Bad values exit 2."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("command", nargs="?", default="demo", choices=["demo", "record"])
-    for field in dataclasses.fields(Config):  # a bool field is a switch; the others take a value of their type
-        kind = dict(action="store_true") if isinstance(field.default, bool) else dict(type=type(field.default))
-        parser.add_argument("--" + field.name.replace("_", "-"), default=field.default, **kind)
-    args = vars(parser.parse_args(argv))  # argparse exits with code 2 on a bad flag or type
-    command, cfg = args.pop("command"), Config(**args)
-    if cfg.task not in TASKS or cfg.split not in task_module(cfg.task).SPLITS:
-        raise UserError(f"expected --task {'|'.join(TASKS)} and --split {'|'.join(task_module('one_step').SPLITS)}")
-    if cfg.episodes < 1 or cfg.max_steps < 1 or not 0 <= cfg.miss_fraction <= 1:
-        raise UserError("--episodes and --max-steps must be positive, --miss-fraction in [0, 1]")
-    return command, cfg
-
-def main(argv=None):
-    try:
-        command, cfg = parse_config(sys.argv[1:] if argv is None else argv)
-        world, frames, results = World(gui=cfg.gui), [], []
-        if command == "record":
-            print(json.dumps(record(cfg.out, cfg.episodes, cfg.seed, cfg.split, cfg.task, cfg.max_steps,
-                                    cfg.miss_fraction, world=world)))
-            return 0
-        for episode in range(cfg.episodes):
-            scene = sample_scene(cfg.split, episode_rng(cfg.seed, episode), task=cfg.task)
-            result = run_expert(world, scene, cfg.max_steps, miss=cfg.miss_fraction > 0)
-            frames += list(np.concatenate([result["data"]["third"], result["data"]["wrist"]], axis=2))  # side by side
-            results.append(dict(instruction=scene["instruction"], success=result["success"], reason=result["reason"]))
-    except UserError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+def main(cfg):
+    world, frames, results = World(gui=cfg.gui), [], []
+    if cfg.command == "record":
+        print(json.dumps(record(cfg.out, cfg.episodes, cfg.seed, cfg.split, cfg.task, cfg.max_steps,
+                                cfg.miss_fraction, world=world)))
+        return 0
+    for episode in range(cfg.episodes):
+        scene = sample_scene(cfg.split, episode_rng(cfg.seed, episode), task=cfg.task)
+        result = run_expert(world, scene, cfg.max_steps, miss=cfg.miss_fraction > 0)
+        frames += list(np.concatenate([result["data"]["third"], result["data"]["wrist"]], axis=2))  # side by side
+        results.append(dict(instruction=scene["instruction"], success=result["success"], reason=result["reason"]))
     write_gif(cfg.gif, frames)
     print(json.dumps(dict(gif=cfg.gif, episodes=results)))
     return 0
 
 
+# --- The command line of every chapter and tool ------------------------------------------------
+# CleanRL's way: a script's flags are its Config's fields (max_steps -> --max-steps 40); the comment after a
+# field, with the comment lines right under it, is that flag's --help line. A bad value is a UserError
+# naming the flag; run() prints it as one line and exits with code 2, never with a traceback.
+def field_help(cls):
+    """{field name: its comment}, read from the class's source (tokenize: a '#' inside a string is no comment)."""
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):  # no source file (a class typed into a REPL): flags without help
+        return {}
+    comments = {t.start[0]: t.string.lstrip("#").strip() for t in
+                tokenize.generate_tokens(io.StringIO(source).readline) if t.type == tokenize.COMMENT}
+    helps, name = {}, None
+    for number, line in enumerate(source.splitlines(), 1):
+        if field := re.match(r"    (\w+): ", line):
+            name, helps[field[1]] = field[1], comments.get(number, "")
+        elif name and line.lstrip().startswith("#"):
+            helps[name] += " " + comments[number]
+        else:
+            name = None
+    return helps
+
+class FlagParser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own error() prints its usage block and exits by itself
+        raise UserError(message)
+
+def parse_flags(argv, *configs):
+    """argv -> an instance of each Config class (just the one if one is given): a --flag per field, a bool
+    field a switch (--x / --no-x if its default is True), the fields a class lists in POSITIONAL positional."""
+    doc = " ".join((sys.modules[configs[0].__module__].__doc__ or "").strip().split("\n\n")[0].split())
+    parser = FlagParser(description=doc, formatter_class=lambda prog: argparse.HelpFormatter(
+        prog, max_help_position=40, width=1000))  # one line per flag, however long its help
+    for cls in configs:
+        helps = field_help(cls)
+        for f in dataclasses.fields(cls):
+            kind = type(f.default) if f.default is not None else next(t for t in f.type.__args__ if t is not type(None))
+            text = f"{helps.get(f.name, '')} (default: {f.default!r})".lstrip().replace("%", "%%")
+            options = dict(action=argparse.BooleanOptionalAction if f.default else "store_true") if kind is bool \
+                else dict(type=kind, metavar={int: "INT", float: "FLOAT"}.get(kind, "TEXT"))
+            if f.name in getattr(cls, "POSITIONAL", ()):
+                parser.add_argument(f.name, nargs="?", default=f.default, help=text, type=kind)
+            else:
+                parser.add_argument("--" + f.name.replace("_", "-"), default=f.default, help=text, **options)
+    values = vars(parser.parse_args(argv))
+    made = [cls(**{f.name: values[f.name] for f in dataclasses.fields(cls)}) for cls in configs]
+    return made[0] if len(made) == 1 else tuple(made)
+
+def check(cfg, **rules):
+    """Each named field of cfg against its rule (at_least, between, one_of); None ("not set") passes.
+    A value that breaks its rule: UserError("--lambda-ground must be >= 0, got -1")."""
+    for name, (ok, expected) in rules.items():
+        if (value := getattr(cfg, name)) is not None and not ok(value):
+            flag = name if name in getattr(cfg, "POSITIONAL", ()) else "--" + name.replace("_", "-")
+            raise UserError(f"{flag} must be {expected}, got {f'{value:g}' if isinstance(value, float) else repr(value)}")
+
+def at_least(low):
+    return (lambda value: value >= low), f">= {low}"
+
+def between(low, high):
+    return (lambda value: low <= value <= high), f"in [{low}, {high}]"
+
+def one_of(choices):
+    return (lambda value: value in choices), "one of " + ", ".join(map(str, choices))
+
+def run(main, parse_config, argv=None):
+    """`python NN_x.py ...`: argv -> parse_config -> main(config(s)) -> exit code. A UserError from either (a
+    bad value, a missing or damaged file) is one line on stderr and exit code 2."""
+    try:
+        configs = parse_config(sys.argv[1:] if argv is None else argv)
+        return main(*configs if isinstance(configs, tuple) else (configs,)) or 0
+    except UserError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+def parse_config(argv):
+    return parse_flags(argv, Config)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main, parse_config))

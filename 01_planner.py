@@ -11,10 +11,9 @@ closed on nothing is not holding) changes, so it costs almost nothing inside a 1
 
 Run:  python 01_planner.py "put the red cube in the blue tray, then put the yellow cube in the green tray"
       python 01_planner.py --vlm openai --base-url http://127.0.0.1:8000/v1 --model Qwen/Qwen3-VL-4B-Instruct
-      python 01_planner.py --bench 2000      # latency per planner call with the stub
 """
-import argparse
 import base64
+import importlib
 import contextlib
 import http.client
 import json
@@ -26,23 +25,29 @@ import urllib.error
 import urllib.request
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+world_lib = importlib.import_module("00_world")  # only for the command line every script shares (parse_flags)
+
 
 @dataclass
 class Config:
-    instruction: str = "pick up the red cube and place it in the blue tray"  # positional on the CLI
-    vlm: str = field(default="stub", metadata={"choices": ("stub", "openai")})  # stub: offline; openai: a server
-    base_url: str = "http://127.0.0.1:8000/v1"  # e.g. vLLM or Ollama serving Qwen3-VL
-    model: str = "Qwen/Qwen3-VL-4B-Instruct"  # the paper's System 2 VLM (Sec. 4.1)
-    event: str = field(default="gripper", metadata={"choices": ("gripper", "z_rise")})  # phi: gripper | tool-use rise
+    instruction: str = "pick up the red cube and place it in the blue tray"  # the task to plan and trace
+    vlm: str = "stub"  # stub: offline | openai: any /v1/chat/completions server
+    base_url: str = "http://127.0.0.1:8000/v1"  # --vlm openai: e.g. vLLM or Ollama serving Qwen3-VL
+    model: str = "Qwen/Qwen3-VL-4B-Instruct"  # --vlm openai: the paper's System 2 VLM (Sec. 4.1)
+    event: str = "gripper"  # phi of Eq. 2: gripper (open / closed / empty) | z_rise (the tool-use rise)
     debounce: int = 2  # steps a new state must hold: 2 = 0.1 s late at 10 Hz, and one-step flicker is ignored
     retries: int = 2  # extra attempts after an invalid answer / failed request, then the rule-based answer
     timeout_s: float = 30.0  # per HTTP request; the paper measured 0.78 s per VLM call
-    bench: int = 0  # if > 0: time this many planner calls and print the latency per call
+    POSITIONAL = ("instruction",)  # `python 01_planner.py "put the red cube in the blue tray"`
+
+    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
+        world_lib.check(self, vlm=world_lib.one_of(("stub", "openai")), event=world_lib.one_of(("gripper", "z_rise")),
+                        debounce=world_lib.at_least(1), retries=world_lib.at_least(0), timeout_s=world_lib.at_least(0.1))
 
 
 # --- Data preparation: rule-based decomposition ----------------------------------------------
@@ -70,18 +75,15 @@ def _clean(text):
     text = " ".join(text.lower().replace("\u2019", "'").split()).rstrip(".!")
     return re.sub(r"^(?:please|first|now)\s+", "", text)
 
-
 def _noun(phrase):
     """'the red cube' -> 'red cube': the grounder looks names up without articles."""
     return re.sub(r"^(?:the|a|an)\s+", "", phrase.strip()).strip() if phrase else None
-
 
 def _preposition(prep, location):
     """'into'/'to' become 'in' for containers, 'onto'/'to' become 'on' for surfaces: subtasks read alike."""
     if prep == "to":
         return "in" if location.split()[-1] in CONTAINERS else "on"
     return {"into": "in", "in to": "in", "inside": "in", "onto": "on", "on top of": "on"}.get(prep, prep)
-
 
 def decompose(instruction: str) -> list[str]:
     """Split an instruction into atomic subtasks; a place subtask names its object, never "it"."""
@@ -92,7 +94,7 @@ def decompose(instruction: str) -> list[str]:
             if obj in PRONOUNS:
                 obj = held or last_object
             if obj is None:
-                raise ValueError(f"'{clause}' says 'it' before naming an object; understood forms: {FORMS}")
+                raise world_lib.UserError(f"'{clause}' says 'it' before naming an object; understood forms: {FORMS}")
             loc = _noun(m["loc"])
             if held != obj:  # "put the X in the Y" implies picking X up first
                 subtasks.append(f"pick up the {obj}")
@@ -104,9 +106,9 @@ def decompose(instruction: str) -> list[str]:
         elif OTHER_RE.match(clause):
             subtasks.append(clause)  # manipulation verbs stay as written ("close the drawer")
         else:
-            raise ValueError(f"cannot parse '{clause}' in {instruction!r}; understood forms: {FORMS}")
+            raise world_lib.UserError(f"cannot parse '{clause}' in {instruction!r}; understood forms: {FORMS}")
     if not subtasks:
-        raise ValueError(f"empty instruction; understood forms: {FORMS}")
+        raise world_lib.UserError(f"empty instruction; understood forms: {FORMS}")
     return subtasks
 
 
@@ -121,7 +123,6 @@ def subtask_targets(subtask: str) -> tuple[str, str | None, str | None]:
     parts = re.split(rf"\s+(?:{PREPS}|from|with)\s+", rest)
     obj = _noun(parts[0]) if parts[0] not in PRONOUNS or len(parts) == 1 else _noun(parts[-1])
     return "other", obj, None
-
 
 
 # --- Eq. 2: the event detector --------------------------------------------------------------
@@ -169,7 +170,6 @@ class EventDetector:
 
 EMPTY_BELOW_M = 0.01  # closed fingers nearer than 1 cm hold nothing (a 4.5 cm cube: ~0.045 m, air: ~0.000 m)
 OPEN, HOLDING, EMPTY = 0.0, 1.0, 2.0  # the values of phi: any two differ by more than eps = 0.5
-
 
 def gripper_phi(gripper_closed, finger_width_m=None) -> float:
     """phi of Eq. 2 in gripper mode. Without a finger width, the paper's open / closed; with one, an object
@@ -287,10 +287,8 @@ class StubVLM:
 class VLMError(RuntimeError):
     """A VLM call that failed: the server is down, timed out, or answered something unusable."""
 
-
 # What a VLM call can really raise: the planner falls back on these, a bug of ours (TypeError...) surfaces.
 VLM_CALL_ERRORS = (VLMError, urllib.error.URLError, TimeoutError, ConnectionError, http.client.HTTPException, ValueError)
-
 
 class OpenAIVLM:
     """Any OpenAI-compatible /v1/chat/completions server, standard library only; images go as base64 PNG
@@ -347,12 +345,10 @@ def first_json_object(text: str) -> dict | None:
                 return value
     return None
 
-
 def parse_subtasks(text):
     subtasks = (first_json_object(text) or {}).get("subtasks")
     ok = isinstance(subtasks, list) and subtasks and all(isinstance(s, str) and s.strip() for s in subtasks)
     return [" ".join(s.split()) for s in subtasks] if ok else None
-
 
 def parse_completion(text, kinds):
     """Validated completion answer, or None. kinds maps each decision to the kind ("pick", "place",
@@ -394,7 +390,7 @@ class Planner:
         self.subtasks, problem = self._ask(decomposition_prompt(instruction), [], parse_subtasks)
         self.decomposition_source = "vlm" if self.subtasks else "rule"
         if not self.subtasks:
-            self.subtasks = decompose(instruction)  # raises ValueError: bad input, before any rollout
+            self.subtasks = decompose(instruction)  # raises UserError: bad input, before any rollout
             warnings.warn(f"planner: {problem} for the decomposition; using the rule-based split")
         self.reset()
 
@@ -477,25 +473,9 @@ def simulated_trace(subtasks):
     return rows
 
 
-def time_planner(planner, frame, n):
-    """Mean seconds per planner invocation (t = 0 always invokes) and per step without an event."""
-    start = time.perf_counter()
-    for _ in range(n):
-        planner.reset()
-        planner.step(frame, 0.0, 0.2)
-    per_call_s, start = (time.perf_counter() - start) / n, time.perf_counter()
-    for _ in range(n):
-        planner.step(frame, 0.0, 0.2)
-    return per_call_s, (time.perf_counter() - start) / n
-
-
 def main(cfg: Config) -> int:
     vlm = OpenAIVLM(cfg.base_url, cfg.model, cfg.timeout_s, cfg.retries) if cfg.vlm == "openai" else StubVLM()
-    try:
-        planner = Planner(cfg.instruction, vlm, cfg.event, cfg.debounce, cfg.retries)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    planner = Planner(cfg.instruction, vlm, cfg.event, cfg.debounce, cfg.retries)  # UserError: an unparsable instruction
     print(json.dumps({"subtasks": planner.subtasks}, indent=2))
     frame = np.full((224, 224, 3), 128, np.uint8)  # no simulator here: a grey stand-in frame
     print(f"trace (event={cfg.event}, debounce={cfg.debounce} steps at 10 Hz, vlm={cfg.vlm}):")
@@ -508,23 +488,12 @@ def main(cfg: Config) -> int:
         event, note = "-" if t == 0 else "1" if planner.last_event else ".", f"  <- {note}" if note else ""
         print(f"  {t:2d}  {'closed' if grip else 'open':7s}  {z:.2f}  {event}  {what}{note}")
     print(f"planner invoked {planner.calls} times in {t + 1} steps; done={planner.current.done}")
-    if cfg.bench > 0:
-        per_call_s, per_step_s = time_planner(planner, frame, cfg.bench)
-        print(f"bench: {per_call_s * 1e3:.3f} ms per planner call, {per_step_s * 1e6:.2f} us per step without "
-              f"an event ({cfg.bench} calls, vlm={cfg.vlm}; the paper's VLM takes 780 ms per call)")
     return 0
 
 
-def parse_config(config_cls, argv=None):
-    """One --flag per Config field (the instruction is positional); bad flags exit with code 2."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("instruction", nargs="?", default=config_cls.instruction)
-    for f in fields(config_cls):
-        if f.name != "instruction":
-            parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
-                                choices=f.metadata.get("choices"))
-    return config_cls(**vars(parser.parse_args(argv)))
+def parse_config(argv):
+    return world_lib.parse_flags(argv, Config)
 
 
 if __name__ == "__main__":
-    sys.exit(main(parse_config(Config)))
+    sys.exit(world_lib.run(main, parse_config))

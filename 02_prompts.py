@@ -17,7 +17,6 @@ geometry is stored in 224-pixel third-person coordinates.
 Run:  python 02_prompts.py --seed 0 --out runs/prompts.png      (figure of both phases)
       python 02_prompts.py --bench 100                            (grounding error and time)
 """
-import dataclasses
 import importlib
 import json
 import os
@@ -30,6 +29,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+world_lib = importlib.import_module("00_world")  # the demo's scenes, and the command line (parse_flags)
 planner_lib = importlib.import_module("01_planner")  # annotate() runs the System 2 planner
 
 
@@ -41,6 +41,12 @@ class Config:
     overlay: str = "separate"  # "separate": prompts on a copy | "direct": on the observation itself
     grounder: str = "sim"  # "sim": segmentation buffer (exact) | "color": OpenCV from RGB pixels only
     bench: int = 0  # > 0: measure grounding error over this many seeded scenes instead of the figure
+
+    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
+        one_of = world_lib.one_of
+        world_lib.check(self, seed=world_lib.at_least(0), style=one_of(("crosshair", "point")),
+                        overlay=one_of(("separate", "direct")), grounder=one_of(("sim", "color")),
+                        bench=world_lib.at_least(0))
 
 
 N_BINS = 1000  # Qwen3-VL's grid: coordinates are predicted as integers 0..999
@@ -385,24 +391,7 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None):
 
 # --- Demo and benchmark (they borrow 00_world's simulator; the functions above don't) -----------
 def parse_config(argv):
-    """--field value for every Config field; bad input exits with code 2 and one line."""
-    cfg = Config()
-    try:
-        args = dict(zip(argv[::2], argv[1::2], strict=True))
-        for flag, value in args.items():
-            field = {f.name: f for f in dataclasses.fields(Config)}[flag.lstrip("-").replace("-", "_")]
-            setattr(cfg, field.name, type(field.default)(value))
-    except (ValueError, KeyError) as e:
-        fail(f"usage: python 02_prompts.py [--{' X] [--'.join(f.name for f in dataclasses.fields(Config))} X] ({e})")
-    if cfg.style not in ("crosshair", "point") or cfg.overlay not in ("separate", "direct") \
-            or cfg.grounder not in ("sim", "color"):
-        fail("expected --style crosshair|point, --overlay separate|direct, --grounder sim|color")
-    return cfg
-
-
-def fail(message):
-    print(f"02_prompts.py: {message}", file=sys.stderr)
-    sys.exit(2)
+    return world_lib.parse_flags(argv, Config)
 
 
 def bench(cfg, world_lib):
@@ -439,9 +428,7 @@ def bench(cfg, world_lib):
 
 
 def main(cfg):
-    # The demo borrows the world of chapter zero to have a scene; nothing above needs it.
-    world_lib = importlib.import_module("00_world")
-    if cfg.bench:
+    if cfg.bench:  # the demo borrows the world of chapter zero to have a scene; nothing above needs it
         return bench(cfg, world_lib)
     world = world_lib.World()
     scene = world_lib.sample_scene("id", world_lib.episode_rng(cfg.seed, 0))
@@ -450,7 +437,7 @@ def main(cfg):
     frames = annotate(episode, grounder=cfg.grounder, colors=world_lib.COLORS)
     place_ts = [t for t, f in enumerate(frames) if f["phase"] == "place"]
     if not place_ts:
-        fail(f"the expert never grasped in scene {cfg.seed}; try another --seed")
+        raise world_lib.UserError(f"the expert never grasped in scene {cfg.seed}; try another --seed")
     pick_t, place_t = 0, place_ts[len(place_ts) // 2]  # the start, and mid-carry
     draw = lambda t, size=None: prompt_views(episode["third"][t], frames[t], cfg.overlay,
                                              variant_style=cfg.style, size=size)[-1]
@@ -474,4 +461,4 @@ def main(cfg):
 
 
 if __name__ == "__main__":
-    main(parse_config(sys.argv[1:]))
+    sys.exit(world_lib.run(main, parse_config))

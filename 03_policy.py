@@ -27,7 +27,6 @@ grounding loss gives exactly zero gradient to psi (Eq. 6's "backpropagated only 
 Run: python 03_policy.py                 (architecture, parameter counts, chunk latency)
      python 03_policy.py --train-bench   (also: training samples/s, batch 32 + 8 key frames)
 """
-import argparse
 import dataclasses
 import importlib
 import json
@@ -43,50 +42,41 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+world_lib = importlib.import_module("00_world")  # only for the command line every script shares (parse_flags)
 prompts = importlib.import_module("02_prompts")  # GroundingTokenizer, grounding_json
 
 
 @dataclass
-class Config:
-    variant: str = "full"
-    """which ablation of the paper (a key of VARIANTS); decides the images and the loss weights"""
-    resolution: int = 64
-    """R: images are resized to R x R inside the policy; 64 keeps a crosshair ~1 px wide at 1 cm/px"""
-    conv_channels: int = 16
-    """width of the shared conv encoder; 32 locates the crosshair only ~10% better (3.2 vs 3.5 px
-    after 38k samples) but makes the encoder 3.5x slower (85 vs 24 ms per fwd+bwd of 120 images)"""
-    n_keypoints: int = 16
-    """spatial-softmax keypoints per image; each is one token carrying a precise (x, y)"""
-    grid: int = 4
-    """a grid x grid average-pooled map per image, flattened into one coarse colour-layout token"""
-    d_model: int = 128
-    """transformer width"""
-    n_layers: int = 2
-    """transformer depth; the transformer is half of a training step, a third layer costs +30%"""
-    n_heads: int = 4
-    """attention heads (32 dims each at d_model 128)"""
-    chunk: int = 8
-    """K actions per chunk: 0.8 s at 10 Hz, long enough to hide latency, short enough to react
-    to a new prompt at the next event (the paper uses 16 on a real robot at a higher rate)"""
-    max_text_len: int = 32
-    """instruction words kept; the longest two-step template has 19"""
-    film: bool = True
-    """the words condition the conv encoder, so the no-prompt policy can bind "red cube" to a thing, and
-    keypoints carry the feature they found; False: the encoder before (and of checkpoints from before)"""
-    film_prompt: bool = True
-    """FiLM the prompt view too; False leaves it unconditioned, to measure whether the words matter there"""
-    precision: str = "auto"
-    """training arithmetic: "bf16" (convs, transformer matmuls), "fp32", or "auto" = bf16 only with AMX tiles that
-    ATen's and oneDNN's kernels may use (a step ~1.3x faster; AVX-512-BF16 alone: 0.8x, AVX2: 0.1x); rollouts: fp32"""
-    train_bench: bool = False
-    """also time a training step (forward + backward + AdamW, batch 32 + 8 key frames)"""
-    latency_calls: int = 200
-    """repeated predict_chunk calls for the median latency"""
+class Config:  # the model's shape: saved in every checkpoint, so the demo's switches live in DemoFlags
+    variant: str = "full"  # which ablation of the paper (a key of VARIANTS); decides the images and the loss weights
+    resolution: int = 64  # R: images are resized to R x R inside the policy; 64 keeps a crosshair ~1 px wide at 1 cm/px
+    conv_channels: int = 16  # width of the shared conv encoder; 32 locates the crosshair only ~10% better (3.2 vs
+    #   3.5 px after 38k samples) but makes the encoder 3.5x slower (85 vs 24 ms per fwd+bwd of 120 images)
+    n_keypoints: int = 16  # spatial-softmax keypoints per image; each is one token carrying a precise (x, y)
+    grid: int = 4  # a grid x grid average-pooled map per image, flattened into one coarse colour-layout token
+    d_model: int = 128  # transformer width
+    n_layers: int = 2  # transformer depth; the transformer is half of a training step, a third layer costs +30%
+    n_heads: int = 4  # attention heads (32 dims each at d_model 128)
+    chunk: int = 8  # K actions per chunk: 0.8 s at 10 Hz, long enough to hide latency, short enough to react to a
+    #   new prompt at the next event (the paper uses 16 on a real robot at a higher rate)
+    max_text_len: int = 32  # instruction words kept; the longest two-step template has 19
+    film: bool = True  # the words condition the conv encoder, so the no-prompt policy can bind "red cube" to a
+    #   thing, and keypoints carry the feature they found; --no-film: the plain encoder (as in checkpoints without it)
+    film_prompt: bool = True  # FiLM the prompt view too; --no-film-prompt leaves it unconditioned, to measure
+    #   whether the words matter there
+    precision: str = "auto"  # training arithmetic: bf16 (convs, transformer matmuls), fp32, or auto = bf16 only with
+    #   AMX tiles that ATen's and oneDNN's kernels may use (a step ~1.3x faster; AVX-512-BF16 alone: 0.8x, AVX2: 0.1x);
+    #   rollouts: fp32
 
-    def __post_init__(self):  # one-line errors, before any model is built
-        for name, choices in (("variant", list(VARIANTS)), ("precision", ["auto", "fp32", "bf16"])):
-            if getattr(self, name) not in choices:
-                raise ValueError(f"{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}")
+    def __post_init__(self):  # one-line errors naming the flag (00_world.check), before any model is built
+        at_least = world_lib.at_least
+        world_lib.check(self, variant=world_lib.one_of(list(VARIANTS)), precision=world_lib.one_of(("auto", "fp32", "bf16")),
+                        resolution=at_least(16), conv_channels=at_least(8), n_keypoints=at_least(1), grid=at_least(1),
+                        d_model=at_least(1), n_layers=at_least(1), n_heads=at_least(1), chunk=at_least(1),
+                        max_text_len=at_least(1))
+        if self.conv_channels % 8 or self.d_model % self.n_heads:  # GroupNorm(8, C); heads split d_model evenly
+            raise world_lib.UserError(f"--conv-channels must be a multiple of 8 and --d-model of --n-heads; got "
+                                      f"{self.conv_channels}, {self.d_model}, {self.n_heads}")
 
 
 # --- The variants of the ablation study (Sec. 4.5 and its table) ----------------------------------
@@ -390,8 +380,8 @@ def make_optimizer(policy, lr_omega, lr_psi, weight_decay=0.01):
 
 
 # --- Checkpoints: weights + config + vocabulary + normalisation + variant -------------------------
-class CheckpointError(RuntimeError):
-    pass
+class CheckpointError(world_lib.UserError):
+    """A checkpoint that is missing, unreadable or of another 03_policy.py: one line, exit code 2."""
 
 
 CHECKPOINT_FORMAT = "vp-vla-mini policy v1"
@@ -419,6 +409,8 @@ def load_checkpoint(path):
         raise CheckpointError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint; {HOW_TO_TRAIN}")
     try:
         config = {"film": False, **ckpt["config"]}  # written before FiLM existed: the encoder it had
+        for switch in ("train_bench", "latency_calls"):  # the demo's switches, which some checkpoints carry
+            config.pop(switch, None)
         policy = VPPolicy(Config(**config), Vocab(ckpt["vocab"]))
         policy.load_state_dict(ckpt["state_dict"])
     except (TypeError, ValueError, RuntimeError) as err:  # an old config, another tokenizer, ...
@@ -457,7 +449,16 @@ def train_step_time(policy, steps=10, batch=32, key_batch=8):
     return float(np.median(times[2:])), answer_ids.shape[1]  # median: this machine's load is noisy
 
 
-def main(cfg):
+@dataclass
+class DemoFlags:  # switches of this demo only, kept out of the Config that every checkpoint saves
+    train_bench: bool = False  # also time a training step (forward + backward + AdamW, batch 32 + 8 key frames)
+    latency_calls: int = 200  # repeated predict_chunk calls for the median latency
+
+    def __post_init__(self):
+        world_lib.check(self, latency_calls=world_lib.at_least(1))
+
+
+def main(cfg, demo=DemoFlags()):
     torch.manual_seed(0)
     policy = VPPolicy(cfg, demo_vocab()).eval()
     print(policy)
@@ -471,30 +472,21 @@ def main(cfg):
            "ee_pos": np.array([0.5, 0.0, 0.2], np.float32), "gripper_closed": 0.0}
     prompt = rng.integers(0, 256, (cfg.resolution, cfg.resolution, 3), dtype=np.uint8)
     times = []
-    for _ in range(cfg.latency_calls + 10):
+    for _ in range(demo.latency_calls + 10):
         start = time.perf_counter()
         chunk = policy.predict_chunk(obs, "pick up the red cube and place it in the blue tray", prompt)
         times.append(time.perf_counter() - start)
     print(f"predict_chunk -> {chunk.shape} {chunk.dtype}: median {1e3 * np.median(times[10:]):.2f} ms "
           f"per chunk on CPU ({torch.get_num_threads()} threads; the paper's 4B model: 108 ms on a 4090)")
-    if cfg.train_bench:
+    if demo.train_bench:
         step_s, A = train_step_time(policy)
         print(f"training ({'bf16' if policy.bf16 else 'fp32'}): {step_s * 1e3:.0f} ms per step of 32 action "
               f"samples + 8 key frames ({A} answer tokens) -> {32 / step_s:.0f} action samples/s")
 
 
-def parse_config(cls, argv):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    bool_flag = dict(action=argparse.BooleanOptionalAction)  # --film / --no-film: it can switch True off
-    for f in dataclasses.fields(cls):
-        kind = bool_flag if f.type in (bool, "bool") else dict(type=type(f.default))
-        parser.add_argument(f"--{f.name.replace('_', '-')}", default=f.default, **kind)
-    try:
-        return cls(**vars(parser.parse_args(argv)))
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+def parse_config(argv):
+    return world_lib.parse_flags(argv, Config, DemoFlags)
 
 
 if __name__ == "__main__":
-    main(parse_config(Config, sys.argv[1:]))
+    sys.exit(world_lib.run(main, parse_config))

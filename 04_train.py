@@ -18,7 +18,7 @@ Run:
     python 04_train.py --demos 4 --steps 20 --out runs/tiny  # seconds: what the tests run
     torchrun --nproc_per_node=2 04_train.py --variant full --out runs/full_ddp
 """
-import argparse
+import contextlib
 import csv
 import dataclasses
 import fcntl
@@ -58,23 +58,35 @@ class Config:
     miss_fraction: float = 0.1  # share of demos whose first grasp misses on purpose and is retried (recoveries)
     word_dropout: float = 0.0  # share of samples whose colour and cell words become <unk> (0: both arms' headline)
     shift_px: int = 0  # random-shift augmentation of the action batch: each sample's views move by up to this many px
-    lambda_ground: float = -1.0  # grounding weight of Eq. 6; -1 = the variant's (0.1 for full)
+    lambda_ground: float | None = None  # grounding weight of Eq. 6; unset: the variant's (0.1 for full, 0 without prompts)
     film_skip_prompt: bool = False  # the instruction conditions the raw views only, not the prompt view
     precision: str = "auto"  # 03_policy.Config.precision: bf16 where the CPU has AMX, else fp32
     steps: int = 4000  # optimiser steps (~7 min on 2 CPU cores for the full variant)
     batch: int = 32  # action samples per step (the released code: 32)
     key_batch: int = 8  # key-frame samples per step for the grounding loss (the released code: 8)
-    lr_omega: float = 5e-4  # the VLM; the paper uses 1e-5 for a pretrained one, ours starts from scratch
-    lr_psi: float = 1e-3  # the action head (the paper: 1e-4, ten times omega's; we keep a larger head rate)
+    lr_omega: float = 5e-4  # learning rate of the VLM (omega); the paper uses 1e-5 for a pretrained one, ours starts from scratch
+    lr_psi: float = 1e-3  # learning rate of the action head (psi); the paper: 1e-4, ten times omega's; ours is larger
     warmup: int = 200  # linear warm-up steps, then cosine decay to 10%
-    weight_decay: float = 0.01
-    grad_clip: float = 1.0  # as the paper's recipe
+    weight_decay: float = 0.01  # AdamW's, on both parameter groups
+    grad_clip: float = 1.0  # gradient-norm clip, as in the paper's recipe
     resolution: int = 64  # R: the policy's image size (cameras stay 224)
     chunk: int = 8  # K: actions per chunk
     seed: int = 0  # model initialisation and batch sampling
     log_every: int = 100  # one log line every N steps
     save_every_s: float = 120.0  # checkpoint at least this often, so an interruption loses little
     resume: bool = False  # continue from out/policy.pt (weights, optimiser, step)
+
+    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
+        at_least, between = world_lib.at_least, world_lib.between
+        world_lib.check(self, variant=world_lib.one_of(list(policy_lib.VARIANTS)), demos=at_least(1),
+                        pick_demos=at_least(-1), two_step_demos=at_least(0), grid_demos=at_least(0),
+                        demo_seed=at_least(world_lib.DEMO_SEED), miss_fraction=between(0, 1),
+                        word_dropout=between(0, 1), shift_px=between(0, self.resolution // 2 - 1),
+                        lambda_ground=at_least(0), precision=world_lib.one_of(("auto", "fp32", "bf16")),
+                        steps=at_least(1), batch=at_least(1), key_batch=at_least(1), lr_omega=at_least(0),
+                        lr_psi=at_least(0), warmup=at_least(0), weight_decay=at_least(0), grad_clip=at_least(0),
+                        resolution=at_least(16), chunk=at_least(1), seed=at_least(0), log_every=at_least(1),
+                        save_every_s=at_least(0))
 
 
 # --- Data: demos -> annotated, drawn, tensorised samples ------------------------------------------
@@ -179,17 +191,60 @@ def build_dataset(cfg, files, variant, vocab=None):
                 key=torch.tensor(columns["key"]), vocab=vocab)
 
 
+# --- The training recipe: what every arm of a comparison shares, and what it may choose ---------------
+# Word dropout replaces the colour words and the cell numbers of an instruction by <unk> in a share of
+# the training samples; then the prompt image (where there is one) is the channel that always says
+# where. `make fair` runs every recipe for both arms; each arm's headline recipe is its best on `id`
+# only, and for both full and no_prompt that is plain (no dropout, the variant's lambda): README, "A
+# fair fight". So the defaults below are the headline, and the other recipes are flags.
+DROPPED_WORDS = (*world_lib.COLORS, "1", "2", "3", "4")  # object and place words (colours, rows, columns)
+
+
+def shift_images(images, max_px, generator=None):
+    """Random shifts (DrQ, Kostrikov et al. 2020; Diffusion Policy's random crop): each sample's views move
+    together by up to max_px pixels in x and y, edges repeated. The target and the gripper move together
+    in the third-person and prompt views, so what stays true is where they are relative to each other.
+    images (B, n_img, 3, R, R) uint8 -> the same shape, a new tensor."""
+    B, n_img, C, R, _ = images.shape
+    padded = torch.nn.functional.pad(images.flatten(1, 2).float(), (max_px,) * 4, mode="replicate")  # (B, n*3, R+2s, R+2s)
+    offset = torch.randint(0, 2 * max_px + 1, (B, 2), generator=generator)  # (B, 2): top-left corner of the crop
+    rows = (offset[:, 0, None] + torch.arange(R))[:, None, :, None]  # (B, 1, R, 1)
+    cols = (offset[:, 1, None] + torch.arange(R))[:, None, None, :]  # (B, 1, 1, R)
+    crop = padded[torch.arange(B)[:, None, None, None], torch.arange(n_img * C)[None, :, None, None], rows, cols]
+    return crop.to(torch.uint8).view(B, n_img, C, R, R)
+
+
+def recipe(cfg):
+    """(lambda_ground, word_dropout) of this run: lambda from the flag, or the variant's (0.1 for full)."""
+    variant = policy_lib.VARIANTS[cfg.variant]
+    return (variant["lambda_ground"] if cfg.lambda_ground is None else cfg.lambda_ground), cfg.word_dropout
+
+
+def augmentations(cfg, vocab, word_dropout, generator):
+    """(words, pixels): what a batch's text ids and action images go through (word dropout, random shifts;
+    each the identity when it is off), drawing from the run's generator."""
+    dropped_ids = vocab.ids_of(DROPPED_WORDS)
+    words = (lambda ids: vocab.drop_words(ids, dropped_ids, word_dropout, generator)) if word_dropout else None
+    pixels = (lambda images: shift_images(images, cfg.shift_px, generator)) if cfg.shift_px else None
+    return words or (lambda ids: ids), pixels or (lambda images: images)
+
+
+
+
 # --- Eq. (6): one optimisation step ----------------------------------------------------------------
-def training_step(model, policy, data, action_idx, key_idx, lambda_ground, words=lambda ids: ids,
+def training_step(ddp_policy, policy, data, action_idx, key_idx, lambda_ground, words=lambda ids: ids,
                   pixels=lambda images: images):
     """L = L1(action chunk) + lambda * CE(grounding JSON on key frames); returns the two terms.
-    `words` maps a batch's text ids to what the model reads (word dropout, or unchanged); `pixels` does
-    the same for the action batch's images (random shifts). The key frames are never shifted: their
-    JSON answers are pixel coordinates of the unshifted image.
+    `policy` is the bare VPPolicy; `ddp_policy` is what the action batch runs through: under torchrun the
+    DistributedDataParallel wrapper of `policy` (its backward averages gradients across processes), in
+    one process `policy` itself. `words` maps a batch's text ids to what the model reads (word dropout,
+    or unchanged); `pixels` does the same for the action batch's images (random shifts). The key frames
+    are never shifted: their JSON answers are pixel coordinates of the unshifted image.
 
-    The grounding batch runs through `policy` (the bare module) and its answer tokens never reach the
-    action queries, so the CE term has no path to psi: Eq. 6's "only through omega" (tested)."""
-    actions, _ = model(pixels(data["images"][action_idx]), words(data["text"][action_idx]), data["proprio"][action_idx])
+    The grounding batch runs through the bare `policy` and its answer tokens never reach the action
+    queries, so the CE term has no path to psi: Eq. 6's "only through omega" (tested)."""
+    actions, _ = ddp_policy(pixels(data["images"][action_idx]), words(data["text"][action_idx]),
+                            data["proprio"][action_idx])
     target = policy.normalize_actions(data["chunks"][action_idx])  # (B, K, 4)
     action_loss = policy_lib.action_l1(actions, target)
     ground_loss = torch.zeros(())
@@ -207,6 +262,122 @@ def learning_rate_factor(step, cfg):
     return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
 
 
+def set_learning_rates(optimizer, step, cfg):
+    for group, base in zip(optimizer.param_groups, (cfg.lr_omega, cfg.lr_psi)):  # (omega, psi)
+        group["lr"] = base * learning_rate_factor(step, cfg)
+
+
+# --- Setting a run up: processes, demos, the policy, a resumed checkpoint, Ctrl-C -------------------
+def setup_distributed():
+    """torchrun --nproc_per_node=2: one process per core, gradients averaged by DDP. -> (rank, world size)"""
+    if int(os.environ.get("WORLD_SIZE", 1)) <= 1:
+        return 0, 1
+    dist.init_process_group("gloo")
+    torch.set_num_threads(1)
+    return dist.get_rank(), dist.get_world_size()
+
+
+def record_demos(cfg, rank, world_size):
+    """The demo files: rank 0 records what is missing, the other ranks wait, then list the same files."""
+    files = ensure_demos(cfg) if rank == 0 else None
+    if world_size > 1:
+        dist.barrier()
+        files = files or ensure_demos(cfg)  # the folders are full now: this only lists them
+    return files
+
+
+def make_policy(cfg, data):
+    policy_cfg = policy_lib.Config(variant=cfg.variant, resolution=cfg.resolution, chunk=cfg.chunk,
+                                   film_prompt=not cfg.film_skip_prompt, precision=cfg.precision)
+    policy = policy_lib.VPPolicy(policy_cfg, data["vocab"])
+    flat = data["chunks"].reshape(-1, 4)
+    policy.set_normalization(flat.mean(0), flat.std(0), data["proprio"].mean(0), data["proprio"].std(0))
+    optimizer = policy_lib.make_optimizer(policy, cfg.lr_omega, cfg.lr_psi, cfg.weight_decay)
+    return policy, optimizer
+
+
+def resume(cfg, policy, optimizer):
+    """-> (start step, loss history, stats of the earlier segments); a run of another variant or
+    vocabulary in the same folder is a CheckpointError (a UserError: one line, exit code 2)."""
+    path = os.path.join(cfg.out, "policy.pt")
+    if not (cfg.resume and os.path.exists(path)):
+        return 0, [], {}
+    loaded, extra = policy_lib.load_checkpoint(path)
+    if loaded.cfg.variant != cfg.variant or loaded.vocab.words != policy.vocab.words:
+        raise policy_lib.CheckpointError(
+            f"--resume: {path} is a {loaded.cfg.variant!r} run on other demos or words than this "
+            f"{cfg.variant!r} run; pick another --out or drop --resume")
+    policy.load_state_dict(loaded.state_dict())
+    optimizer.load_state_dict(extra["optimizer"])
+    print(f"resumed from step {extra['step']}", flush=True)
+    return extra["step"], extra["history"], extra.get("segments", {})
+
+
+def ddp_wrapper(policy, lambda_ground, world_size):
+    """What the action batch runs through: `policy` itself, or under torchrun its DistributedDataParallel
+    wrapper. lambda = 0 never uses the LM head: DDP must be told, or step 2 waits for its gradients."""
+    if world_size == 1:
+        return policy
+    return torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=lambda_ground == 0)
+
+
+@contextlib.contextmanager
+def ctrl_c_stops_after_the_step():
+    """Inside: Ctrl-C (SIGINT) appends to the yielded list instead of raising; the loop finishes its step,
+    saves the checkpoint and stops, and the run exits with 130."""
+    interrupted = []
+    previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
+    try:
+        yield interrupted
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+
+
+# --- The training loop of Eq. 6 ------------------------------------------------------------------
+def train_loop(cfg, ddp_policy, policy, optimizer, data, run, interrupted):
+    """Steps run["start_step"] .. cfg.steps - 1 (or until Ctrl-C); rank 0 logs every cfg.log_every steps into
+    run["history"] and saves at least every cfg.save_every_s. -> the number of steps done."""
+    variant, lambda_ground, is_main = policy_lib.VARIANTS[cfg.variant], run["lambda_ground"], run["rank"] == 0
+    n_frames = len(data["key"])
+    key_pool = torch.arange(n_frames) if not variant["key_frames_only"] else torch.nonzero(data["key"])[:, 0]
+    last_save, window_start, window, steps_done = time.time(), time.time(), [], 0
+    bar = tqdm(range(run["start_step"], cfg.steps), desc=f"training {cfg.variant}", file=sys.stderr,
+               disable=None if is_main else True)  # None: off when stderr is not a terminal
+    policy.train()
+    for step in bar:
+        set_learning_rates(optimizer, step, cfg)
+        action_idx = torch.randint(n_frames, (cfg.batch,), generator=run["generator"])
+        key_idx = key_pool[torch.randint(len(key_pool), (cfg.key_batch,), generator=run["generator"])]
+        action_loss, ground_loss = training_step(ddp_policy, policy, data, action_idx, key_idx, lambda_ground,
+                                                 run["words"], run["pixels"])
+        loss = action_loss + lambda_ground * ground_loss  # Eq. 6
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        optimizer.step()
+        window.append((action_loss.item(), ground_loss.item()))
+        steps_done += 1
+        if is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps):
+            rate = len(window) * cfg.batch * run["world_size"] / (time.time() - window_start)
+            run["history"].append(log_line(step, window, rate))
+            window, window_start = [], time.time()
+        if is_main and (time.time() - last_save > cfg.save_every_s or interrupted):
+            save(cfg, policy, optimizer, step + 1, run["history"], dict(run["data_stats"], segments=run["segments"]))
+            last_save = time.time()
+        if interrupted:
+            break
+    bar.close()
+    return steps_done
+
+
+def log_line(step, window, rate):
+    a, g = np.mean(window, axis=0)
+    tqdm.write(f"step {step + 1} | action_l1 {a:.4f} | ground_ce {g:.3f} | {rate:.0f} samples/s")
+    sys.stdout.flush()  # shows up in a log file too, not only on a terminal
+    return [step + 1, round(float(a), 5), round(float(g), 5), round(rate, 1)]
+
+
+# --- The run folder: checkpoint, loss curve, stats ---------------------------------------------
 def save(cfg, policy, optimizer, step, history, data_stats):
     extra = dict(step=step, optimizer=optimizer.state_dict(), history=history, train_config=dataclasses.asdict(cfg),
                  **data_stats)
@@ -237,195 +408,68 @@ def write_loss_curve(cfg, history):
     plt.close(fig)
 
 
-# --- The training recipe: what every arm of a comparison shares, and what it may choose ---------------
-# Word dropout replaces the colour words and the cell numbers of an instruction by <unk> in a share of
-# the training samples; then the prompt image (where there is one) is the channel that always says
-# where. `make fair` runs every recipe for both arms; each arm's headline recipe is its best on `id`
-# only, and for both full and no_prompt that is plain (no dropout, the variant's lambda): README, "A
-# fair fight". So the defaults below are the headline, and the other recipes are flags.
-DROPPED_WORDS = (*world_lib.COLORS, "1", "2", "3", "4")  # object and place words (colours, rows, columns)
-
-
-def shift_images(images, max_px, generator=None):
-    """Random shifts (DrQ, Kostrikov et al. 2020; Diffusion Policy's random crop): each sample's views move
-    together by up to max_px pixels in x and y, edges repeated. The target and the gripper move together
-    in the third-person and prompt views, so what stays true is where they are relative to each other.
-    images (B, n_img, 3, R, R) uint8 -> the same shape, a new tensor."""
-    B, n_img, C, R, _ = images.shape
-    padded = torch.nn.functional.pad(images.flatten(1, 2).float(), (max_px,) * 4, mode="replicate")  # (B, n*3, R+2s, R+2s)
-    offset = torch.randint(0, 2 * max_px + 1, (B, 2), generator=generator)  # (B, 2): top-left corner of the crop
-    rows = (offset[:, 0, None] + torch.arange(R))[:, None, :, None]  # (B, 1, R, 1)
-    cols = (offset[:, 1, None] + torch.arange(R))[:, None, None, :]  # (B, 1, 1, R)
-    crop = padded[torch.arange(B)[:, None, None, None], torch.arange(n_img * C)[None, :, None, None], rows, cols]
-    return crop.to(torch.uint8).view(B, n_img, C, R, R)
-
-
-def recipe(cfg):
-    """(lambda_ground, word_dropout) of this run: lambda from the flag, or the variant's (0.1 for full)."""
-    variant = policy_lib.VARIANTS[cfg.variant]
-    return (variant["lambda_ground"] if cfg.lambda_ground < 0 else cfg.lambda_ground), cfg.word_dropout
-
-
-def setup_distributed():
-    """torchrun --nproc_per_node=2: one process per core, gradients averaged by DDP. -> (rank, world size)"""
-    if int(os.environ.get("WORLD_SIZE", 1)) <= 1:
-        return 0, 1
-    dist.init_process_group("gloo")
-    torch.set_num_threads(1)
-    return dist.get_rank(), dist.get_world_size()
-
-
-def make_policy(cfg, data):
-    policy_cfg = policy_lib.Config(variant=cfg.variant, resolution=cfg.resolution, chunk=cfg.chunk,
-                                   film_prompt=not cfg.film_skip_prompt, precision=cfg.precision)
-    policy = policy_lib.VPPolicy(policy_cfg, data["vocab"])
-    flat = data["chunks"].reshape(-1, 4)
-    policy.set_normalization(flat.mean(0), flat.std(0), data["proprio"].mean(0), data["proprio"].std(0))
-    optimizer = policy_lib.make_optimizer(policy, cfg.lr_omega, cfg.lr_psi, cfg.weight_decay)
-    return policy, optimizer
-
-
-def resume(cfg, policy, optimizer):
-    """-> (start step, loss history, stats of the earlier segments); a run of another variant or
-    vocabulary in the same folder is a user error, not a traceback."""
-    path = os.path.join(cfg.out, "policy.pt")
-    if not (cfg.resume and os.path.exists(path)):
-        return 0, [], {}
-    loaded, extra = policy_lib.load_checkpoint(path)
-    if loaded.cfg.variant != cfg.variant or loaded.vocab.words != policy.vocab.words:
-        raise policy_lib.CheckpointError(
-            f"--resume: {path} is a {loaded.cfg.variant!r} run on other demos or words than this "
-            f"{cfg.variant!r} run; pick another --out or drop --resume")
-    policy.load_state_dict(loaded.state_dict())
-    optimizer.load_state_dict(extra["optimizer"])
-    print(f"resumed from step {extra['step']}", flush=True)
-    return extra["step"], extra["history"], extra.get("segments", {})
-
-
 def write_stats(cfg, data_stats, segments):
     with open(os.path.join(cfg.out, "train_stats.json"), "w") as f:  # read by tools/experiments.py's tables
         json.dump(dict(data_stats, **segments, variant=cfg.variant), f)
 
 
+def finish(cfg, policy, optimizer, run, steps_done, minutes, interrupted):
+    """Rank 0: the final checkpoint, loss.csv / loss.png and train_stats.json, whose totals sum every
+    segment of a resumed run."""
+    segments, world_size = run["segments"], run["world_size"]
+    segments = dict(train_minutes=round(segments.get("train_minutes", 0) + minutes, 2),
+                    samples=segments.get("samples", 0) + steps_done * cfg.batch * world_size,
+                    steps=run["start_step"] + steps_done)
+    segments["samples_per_s"] = round(segments["samples"] / max(1e-9, segments["train_minutes"] * 60), 1)
+    data_stats = dict(run["data_stats"], peak_memory_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+    save(cfg, policy, optimizer, run["start_step"] + steps_done, run["history"], dict(data_stats, segments=segments))
+    write_loss_curve(cfg, run["history"])
+    write_stats(cfg, data_stats, segments)
+    print(f"saved {os.path.join(cfg.out, 'policy.pt')} after {run['start_step'] + steps_done} steps ({minutes:.1f} min "
+          f"training, {segments['samples_per_s']} samples/s, peak memory {data_stats['peak_memory_mb']} MB"
+          f"{', interrupted' if interrupted else ''})", flush=True)
+
+
 def main(cfg):
     rank, world_size = setup_distributed()
-    is_main = rank == 0
     torch.manual_seed(cfg.seed)
     variant = policy_lib.VARIANTS[cfg.variant]
     lambda_ground, word_dropout = recipe(cfg)
     os.makedirs(cfg.out, exist_ok=True)
     try:
-        files = ensure_demos(cfg) if is_main else None
+        files = record_demos(cfg, rank, world_size)
     except KeyboardInterrupt:  # record() keeps every finished episode: the next run records the rest
         print("interrupted while recording demos; the episodes recorded so far are kept", file=sys.stderr)
         return 130
-    if world_size > 1:
-        dist.barrier()  # rank 0 records; the others wait and then read the same files
-        files = files or ensure_demos(cfg)  # the folders are full now: this only lists them
     data = build_dataset(cfg, files, variant)
-    n_frames, n_key = len(data["key"]), int(data["key"].sum())
-    key_pool = torch.arange(n_frames) if not variant["key_frames_only"] else torch.nonzero(data["key"])[:, 0]
-    dropped_ids = data["vocab"].ids_of(DROPPED_WORDS)
-    words = lambda ids: data["vocab"].drop_words(ids, dropped_ids, word_dropout, generator) if word_dropout else ids
-    pixels = lambda images: shift_images(images, cfg.shift_px, generator) if cfg.shift_px else images
     policy, optimizer = make_policy(cfg, data)
-    try:
-        start_step, history, segments = resume(cfg, policy, optimizer)
-    except policy_lib.CheckpointError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    # lambda = 0 never uses the LM head: DDP must be told, or step 2 fails waiting for its gradients
-    model = (torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=lambda_ground == 0)
-             if world_size > 1 else policy)
+    start_step, history, segments = resume(cfg, policy, optimizer)
+    ddp_policy = ddp_wrapper(policy, lambda_ground, world_size)
+    generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank + start_step)  # batches and augmentation
+    words, pixels = augmentations(cfg, data["vocab"], word_dropout, generator)
+    n_frames, n_key = len(data["key"]), int(data["key"].sum())
     data_stats = dict(demos=len(files), frames=n_frames, key_frames=n_key, lambda_ground=lambda_ground,
                       word_dropout=word_dropout, shift_px=cfg.shift_px, demo_seeds=sorted({s for *_, s in demo_families(cfg)}),
                       demo_families=[dict(task=t, count=n, seed=s) for t, n, _, s in demo_families(cfg)])
-    if is_main:
+    if rank == 0:
         print(f"variant {cfg.variant}: {len(files)} demos, {n_frames} frames ({n_key} key frames), images "
               f"{list(variant['images'])} at {cfg.resolution} px, lambda {lambda_ground}, word dropout {word_dropout}",
               flush=True)
-
-    # --- the training loop of Eq. 6 ----------------------------------------------------------------
-    interrupted = []
-    previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))  # Ctrl-C: save, exit
-    generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank + start_step)
-    last_save, window_start, window, train_start, steps_done = time.time(), time.time(), [], time.time(), 0
-    bar = tqdm(range(start_step, cfg.steps), desc=f"training {cfg.variant}", file=sys.stderr,
-               disable=None if is_main else True)  # None: off when stderr is not a terminal
-    policy.train()
-    for step in bar:
-        for group, base in zip(optimizer.param_groups, (cfg.lr_omega, cfg.lr_psi)):
-            group["lr"] = base * learning_rate_factor(step, cfg)
-        action_idx = torch.randint(n_frames, (cfg.batch,), generator=generator)
-        key_idx = key_pool[torch.randint(len(key_pool), (cfg.key_batch,), generator=generator)]
-        action_loss, ground_loss = training_step(model, policy, data, action_idx, key_idx, lambda_ground, words, pixels)
-        loss = action_loss + lambda_ground * ground_loss  # Eq. 6
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-        optimizer.step()
-        window.append((action_loss.item(), ground_loss.item()))
-        steps_done += 1
-        if is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps):
-            rate = len(window) * cfg.batch * world_size / (time.time() - window_start)
-            history.append(log_line(step, window, rate))
-            window, window_start = [], time.time()
-        if is_main and (time.time() - last_save > cfg.save_every_s or interrupted):
-            save(cfg, policy, optimizer, step + 1, history, dict(data_stats, segments=segments))
-            last_save = time.time()
-        if interrupted:
-            break
-    bar.close()
-
-    if is_main:  # the totals sum every segment of a resumed run
-        minutes = (time.time() - train_start) / 60
-        segments = dict(train_minutes=round(segments.get("train_minutes", 0) + minutes, 2),
-                        samples=segments.get("samples", 0) + steps_done * cfg.batch * world_size,
-                        steps=start_step + steps_done)
-        segments["samples_per_s"] = round(segments["samples"] / max(1e-9, segments["train_minutes"] * 60), 1)
-        data_stats["peak_memory_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # KiB
-        save(cfg, policy, optimizer, start_step + steps_done, history, dict(data_stats, segments=segments))
-        write_loss_curve(cfg, history)
-        write_stats(cfg, data_stats, segments)
-        print(f"saved {os.path.join(cfg.out, 'policy.pt')} after {start_step + steps_done} steps ({minutes:.1f} min "
-              f"training, {segments['samples_per_s']} samples/s, peak memory {data_stats['peak_memory_mb']} MB"
-              f"{', interrupted' if interrupted else ''})", flush=True)
-    signal.signal(signal.SIGINT, previous_handler)
+    run = dict(rank=rank, world_size=world_size, start_step=start_step, history=history, segments=segments,
+               lambda_ground=lambda_ground, generator=generator, words=words, pixels=pixels, data_stats=data_stats)
+    train_start = time.time()
+    with ctrl_c_stops_after_the_step() as interrupted:
+        steps_done = train_loop(cfg, ddp_policy, policy, optimizer, data, run, interrupted)
+        if rank == 0:
+            finish(cfg, policy, optimizer, run, steps_done, (time.time() - train_start) / 60, interrupted)
     if world_size > 1:
         dist.destroy_process_group()
     return 130 if interrupted else 0  # tools/experiments.py must not count an interrupted run as finished
 
 
-def log_line(step, window, rate):
-    a, g = np.mean(window, axis=0)
-    tqdm.write(f"step {step + 1} | action_l1 {a:.4f} | ground_ce {g:.3f} | {rate:.0f} samples/s")
-    sys.stdout.flush()  # shows up in a log file too, not only on a terminal
-    return [step + 1, round(float(a), 5), round(float(g), 5), round(rate, 1)]
-
-
 def parse_config(argv):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for field in dataclasses.fields(Config):
-        if isinstance(field.default, bool):
-            parser.add_argument(f"--{field.name.replace('_', '-')}", action="store_true")
-        else:
-            parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
-    cfg = Config(**vars(parser.parse_args(argv)))
-    if cfg.variant not in policy_lib.VARIANTS:
-        print(f"error: --variant must be one of {', '.join(policy_lib.VARIANTS)}, got {cfg.variant!r}", file=sys.stderr)
-        sys.exit(2)
-    if cfg.demos < 1 or cfg.steps < 1 or cfg.batch < 1 or cfg.key_batch < 1 or cfg.two_step_demos < 0 \
-            or cfg.grid_demos < 0 or cfg.pick_demos < -1 or not 0 <= cfg.shift_px < cfg.resolution // 2:
-        print("error: --demos, --steps, --batch and --key-batch must be positive, --two-step-demos and "
-              "--grid-demos not negative, --pick-demos -1 (as many as --demos) or more, --shift-px in "
-              f"[0, {cfg.resolution // 2})", file=sys.stderr)
-        sys.exit(2)
-    if not (0 <= cfg.miss_fraction <= 1 and 0 <= cfg.word_dropout <= 1 and cfg.demo_seed >= world_lib.DEMO_SEED):
-        print(f"error: --miss-fraction and --word-dropout in [0, 1], --demo-seed at least "
-              f"{world_lib.DEMO_SEED} (evaluation uses the seeds below it)", file=sys.stderr)
-        sys.exit(2)
-    return cfg
+    return world_lib.parse_flags(argv, Config)
 
 
 if __name__ == "__main__":
-    sys.exit(main(parse_config(sys.argv[1:])))
+    sys.exit(world_lib.run(main, parse_config))

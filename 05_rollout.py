@@ -18,8 +18,6 @@ Run it (inside the venv):
     python 05_rollout.py --policy runs/full/policy.pt --grounder color    # ground from pixels, no simulator oracle
     python 05_rollout.py --policy expert --task grid --split ood_cell --episodes 10 --seed 0
 """
-import argparse
-import dataclasses
 import importlib
 import json
 import math
@@ -61,8 +59,15 @@ class Config:
     model: str = "Qwen/Qwen3-VL-4B-Instruct"  # --vlm openai: the model it serves
     grounder: str = "sim"  # names -> masks: "sim" (the segmentation buffer, exact) | "color" (camera pixels only)
     user_box: str = ""  # "x1,y1,x2,y2" third-person pixels: a user-drawn placement box replaces the planner's
-    completion: str = "finger"  # the stub judges a grasp by "finger" opening | "gripper" state only (the old
-    #   check, blind to a grasp on air: kept to measure what the finger opening buys)
+    completion: str = "finger"  # the stub judges a grasp by "finger" opening | "gripper" state only (blind to
+    #   a grasp on air: it measures what the finger opening buys)
+
+    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
+        one_of, at_least = world_lib.one_of, world_lib.at_least
+        world_lib.check(self, task=one_of(list(world_lib.TASKS)), episodes=at_least(1), seed=at_least(0),
+                        gif_episodes=at_least(0), max_steps=at_least(1), vlm=one_of(("stub", "openai")),
+                        grounder=one_of(("sim", "color")), completion=one_of(("finger", "gripper")))
+        world_lib.check(self, split=one_of(list(world_lib.task_module(self.task).SPLITS)))  # this --task's splits
 
 
 # --- The closed loop of VP-VLA (Sec. 3.2-3.3) -----------------------------------------------
@@ -211,9 +216,14 @@ def parse_names(text, known, what):
     return names
 
 def scene_names(cfg):
-    """--colors / --shapes -> lists (None when not given); unknown names are a UserError."""
-    colors = parse_names(cfg.colors, world_lib.COLORS, "colour") if cfg.colors else None
-    shapes = parse_names(cfg.shapes, world_lib.SHAPES, "shape") if cfg.shapes else None
+    """--colors / --shapes -> lists (None when not given); an unknown name is a UserError naming its flag."""
+    names = {}
+    for flag, known, what in (("colors", world_lib.COLORS, "colour"), ("shapes", world_lib.SHAPES, "shape")):
+        try:
+            names[flag] = parse_names(getattr(cfg, flag), known, what) if getattr(cfg, flag) else None
+        except UserError as error:
+            raise UserError(f"--{flag}: {error}") from None
+    colors, shapes = names["colors"], names["shapes"]
     if colors and len(colors) > 3:  # sample_scene fills up fewer; more would be dropped without a word
         raise UserError(f"--colors names {len(colors)} colours; a scene has 3 objects")
     return colors, shapes
@@ -296,32 +306,8 @@ def provenance(cfg, checkpoint_extra=None):
 
 # --- Command line ------------------------------------------------------------------------------
 def parse_config(argv):
-    """Flags come from the Config fields (--episodes 5, --gui). Every bad value is a UserError: one
-    line, exit 2 (argparse's own errors too)."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for field in dataclasses.fields(Config):
-        flag = "--" + field.name.replace("_", "-")
-        if isinstance(field.default, bool):
-            parser.add_argument(flag, action="store_true")
-        else:
-            parser.add_argument(flag, type=type(field.default), default=field.default)
-
-    def one_line_error(message):
-        raise UserError(message)
-    parser.error = one_line_error  # argparse would print its usage block and exit by itself
-    cfg = Config(**vars(parser.parse_args(argv)))
-    if cfg.task not in world_lib.TASKS:
-        raise UserError(f"unknown task {cfg.task!r}; known tasks: {', '.join(world_lib.TASKS)}")
-    if cfg.split not in world_lib.task_module(cfg.task).SPLITS:
-        splits = ", ".join(world_lib.task_module(cfg.task).SPLITS)
-        raise UserError(f"unknown split {cfg.split!r}; known splits: {splits}")
-    if cfg.episodes < 1 or cfg.max_steps < 1 or cfg.gif_episodes < 0:
-        raise UserError(f"--episodes and --max-steps must be positive and --gif-episodes >= 0; got "
-                        f"{cfg.episodes}, {cfg.max_steps}, {cfg.gif_episodes}")
-    if cfg.vlm not in ("stub", "openai") or cfg.grounder not in ("sim", "color") \
-            or cfg.completion not in ("finger", "gripper"):
-        raise UserError(f"expected --vlm stub|openai, --grounder sim|color, --completion finger|gripper; got "
-                        f"{cfg.vlm}, {cfg.grounder}, {cfg.completion}")
+    """Flags from the Config fields (00_world.parse_flags), then the rules between flags."""
+    cfg = world_lib.parse_flags(argv, Config)
     scene_names(cfg)
     user_box(cfg)
     defaults = Config()
@@ -389,20 +375,14 @@ def make_agent(cfg):
     return agent
 
 
-def main(argv=None):
+def main(cfg):
     # One thread for the policy: a batch of one gains nothing from a second, and the closed loop is chaotic,
     # so a reduction split over another thread count can change an episode. Pinned, the same checkpoint
     # and scene give the same outcome whatever OMP_NUM_THREADS says.
     torch.set_num_threads(1)
-    try:
-        cfg = parse_config(sys.argv[1:] if argv is None else argv)
-        result = evaluate(cfg, make_agent(cfg))
-    except UserError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    print(json.dumps(result))
+    print(json.dumps(evaluate(cfg, make_agent(cfg))))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(world_lib.run(main, parse_config))

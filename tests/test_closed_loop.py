@@ -27,6 +27,12 @@ policy_lib = load("03_policy")
 planner_lib = load("01_planner")
 prompts_lib = load("02_prompts")
 
+
+def exit_code(argv):
+    """What `python 05_rollout.py ARGV` exits with, in this process (00_world.run, as the script runs it)."""
+    return W.run(rollout.main, rollout.parse_config, argv)
+
+
 RESULT_KEYS = {"policy", "variant", "split", "episodes", "successes", "success_rate", "ci95",
                "planner_calls_per_episode", "policy_ms_per_chunk", "control_steps_per_s", "failures",
                "grounder", "planner_fallbacks"}
@@ -182,7 +188,7 @@ def test_missing_checkpoint_exits_2_saying_how_to_make_one(tmp_path):
 def test_incompatible_checkpoint_exits_2_saying_how_to_make_one(tmp_path, capsys):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
-    assert rollout.main(["--policy", str(junk), "--episodes", "1"]) == 2
+    assert exit_code(["--policy", str(junk), "--episodes", "1"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and "04_train.py" in err.strip().splitlines()[-1]
 
@@ -190,7 +196,7 @@ def test_incompatible_checkpoint_exits_2_saying_how_to_make_one(tmp_path, capsys
 def test_incompatible_checkpoint_error_is_one_line(tmp_path, capsys):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
-    assert rollout.main(["--policy", str(junk), "--episodes", "1"]) == 2
+    assert exit_code(["--policy", str(junk), "--episodes", "1"]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
@@ -277,7 +283,7 @@ def test_instruction_naming_an_absent_object_fails_grounding_not_crashes(trained
 # --- --user-box ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("bad", ["1,2,3", "a,b,c,d", "80,80,20,20", "0,0,300,300"])
 def test_bad_user_box_exits_2_with_one_line(trained, bad, capsys):
-    assert rollout.main(["--policy", trained["ckpt"], "--episodes", "1", "--user-box", bad]) == 2
+    assert exit_code(["--policy", trained["ckpt"], "--episodes", "1", "--user-box", bad]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--user-box" in err[0]
 
@@ -435,20 +441,20 @@ BAD_FLAGS = [["--episodes", "0"], ["--max-steps", "-1"], ["--gif-episodes", "-1"
 @pytest.mark.parametrize("bad", BAD_FLAGS, ids=lambda flags: " ".join(flags))
 def test_bad_flags_exit_2_with_one_line(trained, policy, bad, capsys):
     args = ["--policy", trained["ckpt"] if policy == "checkpoint" else "expert", "--episodes", "1", *bad]
-    assert rollout.main(args) == 2
+    assert exit_code(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and "Traceback" not in err[0], err
 
 
 @pytest.mark.parametrize("flags", [["--user-box", "20,30,80,90"], ["--vlm", "openai"], ["--grounder", "color"]])
 def test_flags_of_the_learned_agent_are_an_error_with_the_expert(flags, capsys):
-    assert rollout.main(["--policy", "expert", "--episodes", "1", *flags]) == 2
+    assert exit_code(["--policy", "expert", "--episodes", "1", *flags]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and flags[0] in err[0] and "--policy expert" in err[0]
 
 
 def test_server_flags_without_vlm_openai_are_an_error(trained, capsys):
-    assert rollout.main(["--policy", trained["ckpt"], "--base-url", "http://127.0.0.1:9/v1"]) == 2
+    assert exit_code(["--policy", trained["ckpt"], "--base-url", "http://127.0.0.1:9/v1"]) == 2
     assert "--vlm openai" in capsys.readouterr().err
 
 
@@ -478,7 +484,7 @@ def test_a_checkpoint_refuses_to_score_its_own_demo_seeds(trained, tmp_path, cap
     policy, extra = policy_lib.load_checkpoint(trained["ckpt"])
     path = str(tmp_path / "listed.pt")
     policy_lib.save_checkpoint(path, policy, dict(extra, demo_seeds=[7, 8]))
-    assert rollout.main(["--policy", path, "--seed", "7", "--episodes", "1"]) == 2
+    assert exit_code(["--policy", path, "--seed", "7", "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--seed 7" in err[0] and "trained on" in err[0]
     rollout.refuse_training_scenes(0, {"demo_seeds": [7, 8]})  # any other seed is fine
@@ -488,7 +494,7 @@ def test_a_checkpoint_without_demo_seeds_refuses_seeds_from_demo_seed_on(trained
     policy, extra = policy_lib.load_checkpoint(trained["ckpt"])
     path = str(tmp_path / "old.pt")  # as written before 04_train.py stored its demo seeds
     policy_lib.save_checkpoint(path, policy, {k: v for k, v in extra.items() if k != "demo_seeds"})
-    assert rollout.main(["--policy", path, "--seed", str(W.DEMO_SEED + 5), "--episodes", "1"]) == 2
+    assert exit_code(["--policy", path, "--seed", str(W.DEMO_SEED + 5), "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"--seed {W.DEMO_SEED + 5}" in err[0] and "below" in err[0]
     rollout.refuse_training_scenes(W.DEMO_SEED - 1, {})

@@ -77,7 +77,7 @@ def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_p
         raise AssertionError(f"a dry run started {args[0]}")
     monkeypatch.setattr(experiments.subprocess, "run", no_subprocess)
     monkeypatch.chdir(tmp_path)
-    assert experiments.main(["paper", "--dry-run", "--seeds", "0,1,2"]) == 0
+    assert experiments.main(experiments.parse_config(["paper", "--dry-run", "--seeds", "0,1,2"])) == 0
     jobs = parse_listing(capsys.readouterr().out)
     # every variant with every training seed on every cell: a claim about a method needs all three seeds
     check_plan(jobs, "paper", experiments.PAPER_VARIANTS, lambda v: [0, 1, 2],
@@ -249,7 +249,7 @@ def test_main_writes_results_md_from_the_records_of_its_jobs(tmp_path, monkeypat
     jobs = [fake_eval("runs/demo/eval/full_s0_id.json", "full", 0.75),
             fake_eval("runs/demo/eval/no_prompt_s0_id.json", "no_prompt", 0.25)]
     monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("runs/demo", jobs))
-    assert experiments.main(["demo"]) == 0
+    assert experiments.main(experiments.parse_config(["demo"])) == 0
     md = (tmp_path / "runs" / "demo" / "RESULTS.md").read_text()
     _, rows = table(md, "| method | train seed |")
     assert rows[0][:3] == [experiments.LABELS["full"], "0", "75% [10, 90]"]
@@ -292,7 +292,7 @@ def test_report_runs_nothing_and_marks_a_partial_run(tmp_path, monkeypatch):
     monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("runs/demo", jobs))
     experiments.run_jobs(jobs[:1], dry_run=False)  # one of two cells finished
     marker.unlink()
-    assert experiments.main(["demo", "--report"]) == 0
+    assert experiments.main(experiments.parse_config(["demo", "--report"])) == 0
     assert not marker.exists() and not os.path.exists("runs/demo/eval/no_prompt_s0_id.json")
     md = (tmp_path / "runs" / "demo" / "RESULTS.md").read_text()
     assert "75% [10, 90]" in md and "Partial run: 1 of 2 evaluation cells finished" in md
@@ -344,7 +344,7 @@ def test_main_reports_a_failed_job_in_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     broken = dict(fake_eval("runs/demo/eval/full_s0_id.json", "full", 0.5), command=fake_command("raise SystemExit(3)"))
     monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("runs/demo", [broken]))
-    assert experiments.main(["demo"]) == 1
+    assert experiments.main(experiments.parse_config(["demo"])) == 1
     err = capsys.readouterr().err
     assert "error: a job failed (exit 3)" in err and "Traceback" not in err
 

@@ -18,6 +18,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -29,6 +30,11 @@ world_lib = importlib.import_module("00_world")
 planner_lib = importlib.import_module("01_planner")
 policy_lib = importlib.import_module("03_policy")
 rollout = importlib.import_module("05_rollout")
+
+
+@dataclass
+class Config:
+    """No flags: every number is measured at the budget the README quotes (`--help` says what is measured)."""
 
 
 def cpu_kind():
@@ -76,6 +82,18 @@ def closed_loop(world, policy, episodes=3):
     return expert["control_steps_per_s"], learned["control_steps_per_s"], learned["policy_ms_per_chunk"]
 
 
+def time_planner(planner, frame, n):
+    """Mean seconds per planner invocation (t = 0 always invokes) and per step without an event."""
+    start = time.perf_counter()
+    for _ in range(n):
+        planner.reset()
+        planner.step(frame, 0.0, 0.2)
+    per_call_s, start = (time.perf_counter() - start) / n, time.perf_counter()
+    for _ in range(n):
+        planner.step(frame, 0.0, 0.2)
+    return per_call_s, (time.perf_counter() - start) / n
+
+
 def training_gflop(policy, batch=32, key_batch=8):
     """FLOPs of one training step (forward + backward), counted by torch, in GFLOP."""
     R, n_img, tok = policy.resolution, len(policy.image_names), policy.tokenizer
@@ -89,7 +107,7 @@ def training_gflop(policy, batch=32, key_batch=8):
     return counter.get_total_flops() / 1e9
 
 
-def main():
+def main(cfg):
     torch.manual_seed(0)
     kind, native_bf16 = cpu_kind()
     print(f"CPU capability {kind} (ATen {torch.backends.cpu.get_cpu_capability()}, native bf16 {native_bf16}), "
@@ -106,7 +124,7 @@ def main():
     print(f"closed loop: {expert_sps} control steps/s with the expert, {loop_sps} with VP-VLA; "
           f"policy {chunk_ms} ms per chunk", flush=True)
     planner = planner_lib.Planner("put the red cube in the blue tray")
-    call_s, quiet_step_s = planner_lib.time_planner(planner, np.zeros((224, 224, 3), np.uint8), 2000)
+    call_s, quiet_step_s = time_planner(planner, np.zeros((224, 224, 3), np.uint8), 2000)
     planner_ms, quiet_us = round(1e3 * call_s, 3), round(1e6 * quiet_step_s, 2)
     print(f"planner (stub VLM): {planner_ms} ms per call, {quiet_us} us per step without an event", flush=True)
     probe_s, _ = policy_lib.train_step_time(policy, steps=1)  # 3 steps: how many fit in ~8 s
@@ -127,5 +145,9 @@ def main():
                           train_precision="bf16" if policy.bf16 else "fp32")))
 
 
+def parse_config(argv):
+    return world_lib.parse_flags(argv, Config)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(world_lib.run(main, parse_config))

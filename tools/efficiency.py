@@ -15,16 +15,18 @@ Records (one JSON per cell, with per-episode outcomes) go to results/efficiency/
 results/efficiency/RESULTS.md and the figure to results/efficiency/efficiency.png; checkpoints stay in
 runs/efficiency/ (not committed).
 """
-import argparse
 import json
 import os
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader and the paired test of make paper)
 import provenance as provenance_lib  # noqa: E402  (the study's wall time over resumed runs)
+
+world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
 
 PY = sys.executable
 VARIANTS = ("full", "no_grounding", "point", "direct_overlay", "no_prompt")
@@ -200,14 +202,21 @@ def write_figure(records, path):
     plt.close(fig)
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--dry-run", action="store_true", help="list the commands, run nothing")
-    parser.add_argument("--report", action="store_true", help="run nothing; the report from the records so far")
-    parser.add_argument("--workers", type=int, default=2, help="jobs at a time, one thread each if > 1")
-    args = parser.parse_args(argv)
-    if args.workers < 1:
-        parser.error("--workers must be at least 1")
+@dataclass
+class Config:
+    dry_run: bool = False  # list the commands, run nothing
+    report: bool = False  # run nothing; the report from the records so far
+    workers: int = 2  # jobs at a time, one thread each if > 1
+
+    def __post_init__(self):
+        world_lib.check(self, workers=world_lib.at_least(1))
+
+
+def parse_config(argv):
+    return world_lib.parse_flags(argv, Config)
+
+
+def main(args):
     start = time.time()
     try:
         if not args.report:  # a dry run lists the plan; a report only reads the records
@@ -233,4 +242,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(world_lib.run(main, parse_config))

@@ -7,17 +7,19 @@ is already done (so an interrupted run resumes), and writes a RESULTS.md table f
     python tools/experiments.py paper --dry-run # list the commands without running them
     python tools/experiments.py paper --report  # run nothing; RESULTS.md from the runs finished so far
 """
-import argparse
 import ast
+import importlib
 import json
 import math
 import os
-import importlib
+import re
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the chapters
+world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
 rollout_lib = importlib.import_module("05_rollout")  # code_version: the commit a record names
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
 import provenance as provenance_lib  # noqa: E402  (which commits a report's records come from)
@@ -644,24 +646,33 @@ def write_chart(records, splits, path):
     plt.close(fig)
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("plan", choices=["demo", "paper", "fair"])
-    parser.add_argument("--dry-run", action="store_true", help="list the commands, run nothing")
-    parser.add_argument("--report", action="store_true", help="run nothing; write RESULTS.md from finished runs")
-    parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell")
-    parser.add_argument("--seeds", default="0", help="training seeds, comma-separated (paper: 0,1,2)")
-    parser.add_argument("--workers", type=int, default=1, help="jobs at a time, one thread each if > 1 (paper: 2)")
-    parser.add_argument("--fair-records", default="runs/fair/eval",
-                        help="make fair: the folder of its records (the committed ones: results/fair)")
-    parser.add_argument("--mix-commits", action="store_true",
-                        help="put records of commits whose code differs in one table (marked) instead of refusing")
-    args = parser.parse_args(argv)
+@dataclass
+class Config:
+    plan: str = ""  # demo (full + no_prompt, the headline cells) | paper (every ablation) | fair (every recipe)
+    dry_run: bool = False  # list the commands, run nothing
+    report: bool = False  # run nothing; write RESULTS.md from finished runs
+    episodes: int = 50  # evaluation episodes per cell
+    seeds: str = "0"  # training seeds, comma-separated (paper: 0,1,2)
+    workers: int = 1  # jobs at a time, one thread each if > 1 (paper: 2)
+    fair_records: str = "runs/fair/eval"  # make fair: the folder of its records (the committed ones: results/fair)
+    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
+    POSITIONAL = ("plan",)  # `python tools/experiments.py demo`
+
+    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
+        world_lib.check(self, plan=world_lib.one_of(("demo", "paper", "fair")), episodes=world_lib.at_least(1),
+                        workers=world_lib.at_least(1))
+        if not re.fullmatch(r"\d+(,\d+)*", self.seeds):
+            raise world_lib.UserError(f"--seeds must be comma-separated integers such as 0,1,2, got {self.seeds!r}")
+
+
+def parse_config(argv):
+    return world_lib.parse_flags(argv, Config)
+
+
+def main(args):
     seeds = [int(s) for s in args.seeds.split(",")]
     root, jobs = plan(args.plan, args.episodes, seeds)
     start = time.time()
-    if args.workers < 1:
-        parser.error("--workers must be at least 1")
     try:
         run_jobs(jobs, args.dry_run or args.report, args.workers, f"runs/{args.plan}/logs")
     except KeyboardInterrupt:  # the jobs save what they have (04_train.py checkpoints on Ctrl-C)
@@ -725,4 +736,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(world_lib.run(main, parse_config))

@@ -9,15 +9,31 @@ run in the same process, in alternating rounds whose order flips every round, an
 compared. The default `full` configuration of each checkout is timed; --batch sets the action batch
 (a quarter of it are key frames, as 04_train.py's 32 + 8).
 """
-import argparse
 import importlib.util
 import os
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
+
+
+@dataclass
+class Config:
+    before: str = ""  # a checkout of the commit to compare with (git worktree add ../vp-vla-before <commit>)
+    rounds: int = 4  # alternating rounds (the order of the arms flips every round)
+    steps: int = 8  # timed training steps per round and arm
+    batch: int = 32  # action samples per step (+ a quarter of it key frames)
+
+    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
+        world_lib.check(self, rounds=world_lib.at_least(1), steps=world_lib.at_least(1), batch=world_lib.at_least(4))
+        if not os.path.isfile(os.path.join(self.before, "03_policy.py")):
+            raise world_lib.UserError(f"--before must be a checkout of this repository (git worktree add "
+                                      f"../vp-vla-before <commit>); {self.before!r} has no 03_policy.py")
 
 
 def load_policy_module(checkout, name):
@@ -36,18 +52,11 @@ def load_policy_module(checkout, name):
     return module
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--before", required=True, help="a checkout of the commit to compare with")
-    parser.add_argument("--rounds", type=int, default=4, help="alternating rounds (order flips each round)")
-    parser.add_argument("--steps", type=int, default=8, help="timed training steps per round and arm")
-    parser.add_argument("--batch", type=int, default=32, help="action samples per step (+ a quarter key frames)")
-    args = parser.parse_args(argv)
-    if args.rounds < 1 or args.steps < 1 or args.batch < 4:
-        parser.error("--rounds and --steps must be positive, --batch at least 4")
-    if not os.path.isfile(os.path.join(args.before, "03_policy.py")):  # argparse's error: exit code 2
-        parser.error(f"--before expects a checkout of this repository (git worktree add ../vp-vla-before "
-                     f"<commit>); {args.before} has no 03_policy.py")
+def parse_config(argv):
+    return world_lib.parse_flags(argv, Config)
+
+
+def main(args):
     before = load_policy_module(os.path.abspath(args.before), "policy_before")
     after = load_policy_module(ROOT, "policy_after")
     torch.manual_seed(0)
@@ -70,4 +79,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(world_lib.run(main, parse_config))
