@@ -31,20 +31,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-
-def quiet_import(name):
-    """import_module(name) with stderr (fd 2) sent to /dev/null: pybullet prints a build-time banner there
-    when it loads, and a script's one-line error should be the only line a user sees."""
-    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 2)
-    try:
-        return importlib.import_module(name)
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved), os.close(devnull)
-
-
-pybullet, pybullet_data = quiet_import("pybullet"), quiet_import("pybullet_data")
+stderr_fd, devnull_fd = os.dup(2), os.open(os.devnull, os.O_WRONLY)  # pybullet prints a build-time banner on
+os.dup2(devnull_fd, 2)  # stderr when it loads: muted, so that a script's one-line error is all a user sees
+try:
+    import pybullet
+    import pybullet_data
+finally:  # a failed import must still be seen
+    os.dup2(stderr_fd, 2), os.close(stderr_fd), os.close(devnull_fd)
 
 DEMO_SEED = 1000  # recordings use scene seeds from here on; evaluation uses seeds below it (05_rollout)
 

@@ -6,6 +6,7 @@ import socket
 import urllib.error
 import importlib
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -409,8 +410,17 @@ def test_a_step_without_an_event_never_asks_the_vlm_nor_renders_the_frame():
     for _ in range(50):
         planner.step(frame, 0.0, 0.2)  # the gripper stays open: no event
     assert planner.calls == 1 and len(asked) == 1 and len(rendered) == 1
-    per_call_s, per_step_s = P.time_planner(P.Planner("put the red cube in the blue tray"), FRAME, 5)
-    assert per_call_s > 0 and per_step_s > 0  # the latency itself is a number for make bench, not a test
+
+
+def test_the_bench_charges_the_vlm_to_each_call_and_nothing_to_a_quiet_step(root):
+    """tools/bench.py's planner timing against a VLM whose cost is known: every answer takes 20 ms."""
+    sys.path.insert(0, os.path.join(root, "tools"))
+    bench = importlib.import_module("bench")
+    stub = P.StubVLM()
+    slow_vlm = lambda prompt, images: time.sleep(0.02) or stub(prompt, images)
+    per_call_s, per_step_s = bench.time_planner(P.Planner("put the red cube in the blue tray", slow_vlm), FRAME, 5)
+    assert 0.02 <= per_call_s < 0.2  # one VLM answer per call (t = 0 after each reset), plus the planner's own work
+    assert per_step_s < 0.005  # without an event the VLM is never asked
 
 
 # --- OpenAIVLM against a real HTTP server on 127.0.0.1 ----------------------------------------
@@ -545,10 +555,9 @@ def test_cli_single_and_two_step(root):
     single = cli(root, "pick up the red cube and place it in the blue tray")
     assert single.returncode == 0 and subtasks_of(single.stdout) == PICK_PLACE
     assert "planner invoked 3 times" in single.stdout and "DONE" in single.stdout
-    double = cli(root, "put the red cube in the blue tray, then put the yellow cube in the green tray",
-                 "--bench", "100")
+    double = cli(root, "put the red cube in the blue tray, then put the yellow cube in the green tray")
     assert double.returncode == 0 and len(subtasks_of(double.stdout)) == 4
-    assert "planner invoked 5 times" in double.stdout and "ms per planner call" in double.stdout
+    assert "planner invoked 5 times" in double.stdout
 
 
 def test_cli_bad_input_exits_2_with_one_line(root):
