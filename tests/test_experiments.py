@@ -186,7 +186,6 @@ def test_results_markdown_seed_spread_and_reference_numbers():
     assert header == ["method", "split", "seeds", "mean %", "sd (points)"]
     mean, sd = statistics.mean([84, 80, 76]), statistics.stdev([84, 80, 76])  # 80.0, 4.0
     assert rows == [[experiments.LABELS["full"], "id", "3", f"{mean:.1f}", f"{sd:.1f}"]]  # one seed: no row
-    assert "77.1 / 75.0 / 75.0" in md and "58.3 / 29.2 / 54.2" in md  # the paper's egg task beside ours
     _, timing = table(md, "| method | training minutes |")
     assert [experiments.LABELS["full"], "-", "-", "4.48", "78.9", "3.02"] in timing  # seed 0, split id
     # a single training seed: no spread table at all
@@ -194,9 +193,18 @@ def test_results_markdown_seed_spread_and_reference_numbers():
     assert "Spread over training seeds" not in single and "Spread over training seeds" in md
 
 
-def test_results_markdown_has_the_ablation_table_with_the_papers_numbers():
+def test_the_papers_numbers_stand_beside_their_own_method(monkeypatch):
+    """Reference values unlike any real one, so each can only be found where the report put it: the egg
+    task's (in-domain, novel colour, novel position) after its method, Table 3's under its method."""
+    monkeypatch.setattr(experiments, "PAPER_EGG", {"full": (1.1, 2.2, 3.3), "no_prompt": (4.4, 5.5, 6.6)})
+    monkeypatch.setattr(experiments, "PAPER_ABLATION", {"full": 11.5, "point": 22.5})
     md = experiments.results_markdown(FAKE, "fake", SPLITS)
-    assert "53.8" in md and "47.3" in md  # full and point, as in the paper's Table 3
+    assert f"{experiments.LABELS['full']} 1.1 / 2.2 / 3.3" in md
+    assert f"{experiments.LABELS['no_prompt']} 4.4 / 5.5 / 6.6" in md
+    header, rows = table(md, "| cell |")
+    paper = next(r for r in rows if r[0].startswith("paper"))
+    assert paper[header.index(experiments.LABELS["full"])] == "11.5"
+    assert paper[header.index(experiments.LABELS["point"])] == "22.5"
 
 
 # --- resume: finished jobs are skipped ------------------------------------------------------------
@@ -280,8 +288,7 @@ def test_ablation_table_puts_each_rate_under_its_method():
     header, rows = table(md, "| cell |")
     row = next(r for r in rows if r[0] == "id")
     assert row[header.index(experiments.LABELS["full"])] == "84"
-    paper = next(r for r in rows if r[0].startswith("paper"))
-    assert paper[header.index(experiments.LABELS["full"])] == "53.8"
+    assert row[header.index(experiments.LABELS["point"])] == "66"
 
 
 def test_report_runs_nothing_and_marks_a_partial_run(tmp_path, monkeypatch):

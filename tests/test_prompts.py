@@ -260,7 +260,16 @@ def test_sections_follow_the_pipeline_names_masks_prompts_json():
     order = [source.index(f"def {name}(") for name in ("ground_sim", "mask_box", "draw_prompts", "prompt_image",
                                                          "to_bin", "grounding_json", "frame_json", "annotate")]
     assert order == sorted(order)
-    assert source.count('phase == "pick"') == 1 and source.count('phase == "place"') == 1  # one phase gate
+
+
+def test_the_drawing_and_the_json_target_ask_the_one_phase_gate(monkeypatch):
+    """A gate that shows the box even while picking: the prompt image and the JSON target both follow
+    it, so neither decides on its own which prompt a phase shows."""
+    frame = {"crosshair": (60.0, 70.0), "box": (120, 100, 200, 180), "phase": "pick"}
+    monkeypatch.setattr(P, "shown_prompts", lambda frame_prompts, decomposition=True: (None, frame_prompts["box"]))
+    img = background(224, seed=4)
+    assert np.array_equal(P.prompt_image(img, frame), P.draw_prompts(img, None, (120, 100, 200, 180)))
+    assert P.frame_json(frame) == P.grounding_json(None, (120, 100, 200, 180))
 
 
 def test_user_box_validates():

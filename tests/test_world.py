@@ -81,14 +81,34 @@ def test_observation_and_actions_follow_the_contract(world):
 def test_record_and_load_round_trip(tmp_path):
     out = str(tmp_path / "demos")
     assert W.record(out, 2)["recorded"] == 2
-    assert W.record(out, 2)["recorded"] == 2  # resuming with everything on disk records nothing new
     files = sorted((tmp_path / "demos").glob("episode_*.npz"))
-    assert len(files) == 2
+    on_disk = {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in files}
+
+    class NoWorld:  # resuming with every episode on disk must not simulate one more
+        def reset(self, scene):
+            raise AssertionError("record() ran an episode although all were on disk")
+    assert W.record(out, 2, world=NoWorld()) == dict(recorded=2, failed=0, failures={}, out=out, split="id",
+                                                     task="one_step")
+    assert {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in files} == on_disk  # nor rewrite one
+    assert sorted((tmp_path / "demos").glob("episode_*.npz")) == files and len(files) == 2
     episode = W.load_episode(str(files[0]))
     T = len(episode["actions"])
     assert episode["third"].shape == (T, 224, 224, 3) and episode["seg"].shape == (T, 224, 224)
     assert episode["target_object"] in episode["registry"] and episode["target_location"] in episode["registry"]
     assert episode["gripper_closed"].max() == 1.0 and episode["gripper_closed"][0] == 0.0
+
+
+@pytest.mark.parametrize("damage", ["truncated", "not a zip"])
+def test_a_damaged_episode_file_is_an_error_that_names_it_and_is_left_alone(tmp_path, damage):
+    out = str(tmp_path / "demos")
+    W.record(out, 1)
+    path = tmp_path / "demos" / "episode_00000.npz"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2] if damage == "truncated" else b"not an episode")
+    damaged = path.read_bytes()
+    with pytest.raises(W.UserError, match=f"^{path} is not a readable episode .*delete it"):
+        W.load_episode(str(path))
+    assert path.read_bytes() == damaged
 
 
 def run_cli(*args):
@@ -110,7 +130,7 @@ def test_cli_prints_one_json_line_and_writes_a_gif(tmp_path):
 def test_cli_rejects_unknown_names_with_exit_code_2(args):
     proc = run_cli("--episodes", "1", *args)
     assert proc.returncode == 2
-    assert "Traceback" not in proc.stderr and "known" in proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stderr.startswith(f"error: {args[0]}")  # names the flag
 
 
 def test_wilson_interval_against_the_formula():
