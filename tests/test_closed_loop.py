@@ -144,6 +144,32 @@ def run_counting_planner_calls(world, scene, agent, max_steps=120, grip_schedule
     return result, closed, call_steps
 
 
+class IdleOnOddEpisodes(rollout.ExpertAgent):
+    """The expert on episodes 0, 2, ...; on episodes 1, 3, ... the arm holds still until the timeout."""
+
+    def __init__(self):
+        self.episodes_begun = 0
+
+    def reset(self, world):
+        super().reset(world)
+        self.idle, self.episodes_begun = self.episodes_begun % 2 == 1, self.episodes_begun + 1
+
+    def act(self, obs):
+        action, info = super().act(obs)
+        return (np.zeros(4, np.float32) if self.idle else action), info
+
+
+def test_evaluate_counts_the_episodes_the_world_scored_a_success():
+    """Outcomes known in advance (success, timeout, success): the rate, the per-episode list and the failure
+    breakdown must say so, whatever the formulas inside evaluate()."""
+    cfg = rollout.parse_config(["--policy", "expert", "--episodes", "3", "--seed", "0", "--max-steps", "60"])
+    result = rollout.evaluate(cfg, IdleOnOddEpisodes())
+    assert result["outcomes"] == [1, 0, 1] and result["successes"] == 2
+    assert result["success_rate"] == 0.6667 and result["failures"] == {"timeout": 1}
+    lo, hi = result["ci95"]
+    assert lo == pytest.approx(0.2077, abs=1e-3) and hi == pytest.approx(0.9385, abs=1e-3)  # Wilson, by hand
+
+
 # --- the CLI end to end -----------------------------------------------------------------------------
 def test_cli_with_a_tiny_checkpoint_prints_the_json_line_and_writes_the_gif(trained, tmp_path):
     gif = tmp_path / "rollout.gif"
@@ -154,7 +180,6 @@ def test_cli_with_a_tiny_checkpoint_prints_the_json_line_and_writes_the_gif(trai
     assert RESULT_KEYS <= set(result)
     assert result["policy"] == trained["ckpt"] and result["variant"] == "full"  # variant from the checkpoint
     assert result["split"] == "id" and result["episodes"] == 2
-    assert result["success_rate"] == result["successes"] / 2
     lo, hi = result["ci95"]
     assert 0 <= lo <= result["success_rate"] <= hi <= 1
     assert sum(result["failures"].values()) == 2 - result["successes"]
