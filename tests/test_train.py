@@ -34,11 +34,6 @@ def run_train(*args, timeout=300):
                           text=True, timeout=timeout)
 
 
-def error_lines(stderr):
-    """stderr without pybullet's import banner ("pybullet build time: ..."), which is not ours."""
-    return [line for line in stderr.strip().splitlines() if not line.startswith("pybullet build time")]
-
-
 def read_csv(path):
     with open(path) as f:
         rows = list(csv.reader(f))
@@ -123,16 +118,38 @@ def test_resume_with_another_variant_is_one_line_not_a_traceback(full_run, tmp_p
     done = run_train("--variant", "no_prompt", *TINY, "--resume", "--demos-dir", str(full_run["demos"]),
                      "--out", str(out))
     assert done.returncode == 2 and "Traceback" not in done.stderr
-    lines = error_lines(done.stderr)
+    lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "'full'" in lines[0] and "--resume" in lines[0]
 
 
 def test_a_bad_variant_exits_2_with_one_line():
     done = run_train("--variant", "nope", "--steps", "1")
     assert done.returncode == 2
-    lines = error_lines(done.stderr)
+    lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in done.stderr
     assert "full" in lines[0] and "no_prompt" in lines[0] and "'nope'" in lines[0]  # says what is expected
+
+
+def test_a_negative_grounding_weight_exits_2_before_recording_anything(tmp_path):
+    demos = tmp_path / "demos"
+    done = run_train("--lambda-ground", "-1", "--demos", "1", "--pick-demos", "0", "--steps", "1",
+                     "--demos-dir", str(demos), "--out", str(tmp_path / "out"))
+    assert done.returncode == 2 and done.stderr == "error: --lambda-ground must be >= 0, got -1\n"
+    assert not demos.exists() and not (tmp_path / "out").exists()
+
+
+def test_a_damaged_demo_file_ends_training_in_one_line_naming_it_and_stays_as_it_is(full_run, tmp_path):
+    demos = tmp_path / "demos"
+    shutil.copytree(full_run["demos"], demos)
+    damaged = demos / "episode_00001.npz"
+    damaged.write_bytes(damaged.read_bytes()[:5000])  # an interrupted copy, say
+    before = {p.name: p.read_bytes() for p in demos.glob("episode_*.npz")}
+    done = run_train("--demos", "2", "--pick-demos", "0", "--steps", "1", "--demos-dir", str(demos),
+                     "--out", str(tmp_path / "out"))
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {damaged} is not a readable episode")
+    assert {p.name: p.read_bytes() for p in demos.glob("episode_*.npz")} == before  # not rewritten, none added
 
 
 # --- the pieces, against oracles ------------------------------------------------------------------
@@ -244,10 +261,11 @@ def test_learning_rate_factor_warmup_then_cosine_to_ten_percent():
 
 
 # --- torchrun: two processes, gloo -----------------------------------------------------------------
-# Errors that mean "this machine cannot run two gloo processes", not "04_train.py is broken".
-CANNOT_RUN_DDP = ("Gloo connectFullMesh", "RendezvousConnectionError", "RendezvousTimeoutError",
-                  "Address already in use", "Connection refused", "No route to host", "failed to bind",
-                  "getaddrinfo", "Network is unreachable")
+# How a start-up race of two gloo processes on a busy machine shows: the rendezvous port (torchrun
+# --standalone asks the OS for a free one) or a peer's socket was not ready in time. Such a start is
+# tried again, at most three times; any other failure, or a third race, fails the test.
+STARTUP_RACE = ("Address already in use", "Connection refused", "Connection reset by peer", "RendezvousTimeoutError",
+                "Gloo connectFullMesh failed")
 
 
 @pytest.mark.parametrize("variant", ["full", "no_prompt"])  # no_prompt: lambda = 0, the LM head gets no grad
@@ -257,16 +275,15 @@ def test_two_process_ddp_on_gloo_trains_a_few_steps(full_run, tmp_path, variant)
         pytest.skip("this torch build has no gloo backend")
     if importlib.util.find_spec("torch.distributed.run") is None:
         pytest.skip("torch.distributed.run (torchrun) is not available")
-    out = tmp_path / "ddp"
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-               "04_train.py", "--variant", variant, "--demos", "2", "--steps", "4", "--log-every", "2",
-               "--demos-dir", str(full_run["demos"]), "--out", str(out)]
-    done = subprocess.run(command, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
-    output = done.stdout + done.stderr
-    if done.returncode != 0:
-        reason = next((line for line in output.splitlines() if any(s in line for s in CANNOT_RUN_DDP)), None)
-        if reason:
-            pytest.skip(f"two gloo processes cannot start here: {reason.strip()[:200]}")
+    for attempt in range(3):
+        out = tmp_path / f"ddp{attempt}"
+        command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                   "04_train.py", "--variant", variant, "--demos", "2", "--steps", "4", "--log-every", "2",
+                   "--demos-dir", str(full_run["demos"]), "--out", str(out)]
+        done = subprocess.run(command, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
+        output = done.stdout + done.stderr
+        if done.returncode == 0 or not any(race in output for race in STARTUP_RACE):
+            break
     assert done.returncode == 0, output[-4000:]
     assert done.stdout.count("saved ") == 1  # only rank 0 logs and saves
     _, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))

@@ -1,0 +1,165 @@
+"""The command line every chapter and tool shares (00_world.parse_flags and run): `--help` shows each
+Config field as a flag, one line with its comment and its default; a bad flag or value of any kind exits
+with code 2 and one line that names the flag, never a traceback."""
+import dataclasses
+import glob
+import importlib
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from conftest import ROOT, load
+
+W = load("00_world")
+sys.path.insert(0, os.path.join(ROOT, "tools"))
+
+# Every script with a command line, and the dataclasses its flags come from.
+SCRIPTS = {"00_world.py": ("Config",), "01_planner.py": ("Config",), "02_prompts.py": ("Config",),
+           "03_policy.py": ("Config", "DemoFlags"), "04_train.py": ("Config",), "05_rollout.py": ("Config",),
+           "tools/bench.py": ("Config",), "tools/efficiency.py": ("Config",), "tools/experiments.py": ("Config",),
+           "tools/train_ab.py": ("Config",)}
+# One value per rule that each script checks, and the flag (or positional argument) the error must name.
+BAD_VALUES = {
+    "00_world.py": [(["--episodes", "0"], "--episodes"), (["--miss-fraction", "1.5"], "--miss-fraction"),
+                    (["--split", "mars"], "--split"), (["--task", "juggle"], "--task"), (["recrd"], "command")],
+    "01_planner.py": [(["--event", "force"], "--event"), (["--debounce", "0"], "--debounce"),
+                      (["--vlm", "gpt"], "--vlm"), (["--timeout-s", "0"], "--timeout-s")],
+    "02_prompts.py": [(["--style", "star"], "--style"), (["--overlay", "top"], "--overlay"),
+                      (["--grounder", "sam"], "--grounder"), (["--bench", "-1"], "--bench")],
+    "03_policy.py": [(["--variant", "nope"], "--variant"), (["--precision", "fp16"], "--precision"),
+                     (["--latency-calls", "0"], "--latency-calls"), (["--conv-channels", "12"], "--conv-channels"),
+                     (["--resolution", "8"], "--resolution")],
+    "04_train.py": [(["--lambda-ground", "-1"], "--lambda-ground"), (["--word-dropout", "2"], "--word-dropout"),
+                    (["--demo-seed", "5"], "--demo-seed"), (["--shift-px", "40"], "--shift-px"),
+                    (["--pick-demos", "-2"], "--pick-demos"), (["--variant", "nope"], "--variant"),
+                    (["--steps", "0"], "--steps"), (["--precision", "fp16"], "--precision")],
+    "05_rollout.py": [(["--episodes", "0"], "--episodes"), (["--split", "mars"], "--split"),
+                      (["--colors", "red,chartreuse"], "--colors"), (["--shapes", "sphere"], "--shapes"),
+                      (["--user-box", "1,2"], "--user-box"), (["--completion", "magic"], "--completion")],
+    "tools/bench.py": [(["--episodes", "3"], "--episodes")],  # no flags at all
+    "tools/efficiency.py": [(["--workers", "0"], "--workers")],
+    "tools/experiments.py": [(["demo", "--workers", "0"], "--workers"), (["nope"], "plan"), ([], "plan"),
+                             (["demo", "--seeds", "0,x"], "--seeds"), (["demo", "--episodes", "0"], "--episodes")],
+    "tools/train_ab.py": [(["--before", "/nonexistent"], "--before"), (["--before", ROOT, "--batch", "2"], "--batch")],
+}
+
+
+def module_of(script):
+    return load(script[:-3]) if "/" not in script else importlib.import_module(os.path.basename(script)[:-3])
+
+
+def configs_of(script):
+    return [getattr(module_of(script), name) for name in SCRIPTS[script]]
+
+
+def flag_of(cls, name):
+    return name if name in getattr(cls, "POSITIONAL", ()) else "--" + name.replace("_", "-")
+
+
+def trailing_comment(script, cls, name):
+    """The comment ending a field's line in the script's source: the oracle for its --help text."""
+    source = open(os.path.join(ROOT, script)).read()
+    body = source[source.index(f"class {cls.__name__}"):]
+    return re.search(rf"^    {name}: [^\n]*?  # ([^\n]*)$", body, re.M)[1]
+
+
+def exit_and_stderr(script, argv, capsys):
+    """00_world.run on a script's parse_config, in this process, with a main that must never be reached."""
+    reached = lambda *configs: pytest.fail(f"{script} {argv}: the bad value was accepted")
+    code = W.run(reached, module_of(script).parse_config, argv)
+    return code, capsys.readouterr().err
+
+
+def test_every_script_with_a_command_line_is_listed():
+    paths = glob.glob(os.path.join(ROOT, "[0-9][0-9]_*.py")) + glob.glob(os.path.join(ROOT, "tools", "*.py"))
+    with_main = [os.path.relpath(p, ROOT) for p in paths if 'if __name__ == "__main__":' in open(p).read()]
+    assert sorted(with_main) == sorted(SCRIPTS)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_help_shows_every_field_as_a_flag_with_its_comment_and_default(script):
+    done = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    lines = done.stdout.splitlines()
+    for cls in configs_of(script):
+        for field in dataclasses.fields(cls):
+            flag = flag_of(cls, field.name)
+            line = next((line for line in lines if line.split() and line.split()[0].rstrip(",") == flag), None)
+            assert line is not None, f"{script}: no --help line for {flag}"
+            assert " ".join(trailing_comment(script, cls, field.name).split()) in " ".join(line.split()), line
+            assert line.endswith(f"(default: {field.default!r})"), line
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_bad_value_of_each_rule_is_one_line_naming_its_flag(script, capsys):
+    for argv, flag in BAD_VALUES[script]:
+        code, err = exit_and_stderr(script, argv, capsys)
+        assert code == 2 and err.count("\n") == 1 and err.startswith("error: ") and flag in err, (argv, err)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_number_flag_given_text_an_unknown_flag_and_a_missing_value_are_one_line(script, capsys):
+    for cls in configs_of(script):
+        for field in dataclasses.fields(cls):
+            flag = flag_of(cls, field.name)
+            kinds = [[flag, "x"]] if type(field.default) in (int, float) and flag.startswith("--") else []
+            kinds += [[flag]] if type(field.default) in (int, float, str) and flag.startswith("--") else []
+            for argv in kinds:
+                code, err = exit_and_stderr(script, argv, capsys)
+                assert code == 2 and err.count("\n") == 1 and f"argument {flag}" in err, (argv, err)
+    code, err = exit_and_stderr(script, ["--no-such-flag", "1"], capsys)
+    assert code == 2 and err.count("\n") == 1 and err.startswith("error: unrecognized arguments: --no-such-flag")
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_the_script_itself_exits_2_with_one_line_and_no_traceback(script):
+    argv, flag = BAD_VALUES[script][0]
+    done = subprocess.run([sys.executable, script, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stdout == "" and "Traceback" not in done.stderr
+    assert done.stderr.count("\n") == 1 and done.stderr.startswith("error: ") and flag in done.stderr, done.stderr
+
+
+@dataclasses.dataclass
+class Tiny:
+    url: str = "http://host/#anchor"  # a '#' inside a string is no comment
+    steps: int = 3  # how many steps; the comment goes on
+    #   on the next line, and the next
+    scale: float | None = None  # unset: the default scale
+    loud: bool = False  # say more
+    quiet: bool = True  # say less
+    POSITIONAL = ()
+
+    def __post_init__(self):
+        W.check(self, steps=W.at_least(1), scale=W.between(0, 1))
+
+
+def test_flags_of_a_small_config_parse_types_switches_and_help():
+    assert W.field_help(Tiny) == {"url": "a '#' inside a string is no comment",
+                                  "steps": "how many steps; the comment goes on on the next line, and the next",
+                                  "scale": "unset: the default scale", "loud": "say more", "quiet": "say less"}
+    assert W.parse_flags([], Tiny) == Tiny()
+    parsed = W.parse_flags(["--steps", "7", "--scale", "0.5", "--loud", "--no-quiet", "--url", "x"], Tiny)
+    assert parsed == Tiny(url="x", steps=7, scale=0.5, loud=True, quiet=False)
+    with pytest.raises(W.UserError, match=r"^--scale must be in \[0, 1\], got 2$"):
+        W.parse_flags(["--scale", "2"], Tiny)
+    with pytest.raises(W.UserError, match=r"^--steps must be >= 1, got 0$"):
+        Tiny(steps=0)  # the same rules when a notebook builds the Config itself
+
+
+def test_the_checkpointed_config_holds_no_demo_switch_and_older_checkpoints_still_load(tmp_path):
+    policy_lib = load("03_policy")
+    switches = {f.name for f in dataclasses.fields(policy_lib.DemoFlags)}
+    assert switches and not switches & {f.name for f in dataclasses.fields(policy_lib.Config)}
+    policy = policy_lib.VPPolicy(policy_lib.Config(), policy_lib.demo_vocab())
+    path = str(tmp_path / "policy.pt")
+    policy_lib.save_checkpoint(path, policy)
+    ckpt = torch.load(path, weights_only=True)
+    assert not switches & set(ckpt["config"])
+    ckpt["config"].update(train_bench=False, latency_calls=200)  # what checkpoints with the switches hold
+    torch.save(ckpt, path)
+    loaded, _ = policy_lib.load_checkpoint(path)
+    assert loaded.cfg == policy.cfg
