@@ -501,7 +501,8 @@ def check(cfg, **rules):
     for name, (ok, expected) in rules.items():
         if (value := getattr(cfg, name)) is not None and not ok(value):
             flag = name if name in getattr(cfg, "POSITIONAL", ()) else "--" + name.replace("_", "-")
-            raise UserError(f"{flag} must be {expected}, got {f'{value:g}' if isinstance(value, float) else repr(value)}")
+            shown = f"{value:g}" if isinstance(value, float) else repr(value)  # -1.0 reads -1, as typed
+            raise UserError(f"{flag} must be {expected}, got {shown}")
 
 def at_least(low):
     return (lambda value: value >= low), f">= {low}"

@@ -70,7 +70,8 @@ class Config:  # the model's shape: saved in every checkpoint, so the demo's swi
 
     def __post_init__(self):  # one-line errors naming the flag (00_world.check), before any model is built
         at_least = world_lib.at_least
-        world_lib.check(self, variant=world_lib.one_of(list(VARIANTS)), precision=world_lib.one_of(("auto", "fp32", "bf16")),
+        one_of = world_lib.one_of
+        world_lib.check(self, variant=one_of(list(VARIANTS)), precision=one_of(("auto", "fp32", "bf16")),
                         resolution=at_least(16), conv_channels=at_least(8), n_keypoints=at_least(1), grid=at_least(1),
                         d_model=at_least(1), n_layers=at_least(1), n_heads=at_least(1), chunk=at_least(1),
                         max_text_len=at_least(1))

@@ -64,7 +64,7 @@ class Config:
     steps: int = 4000  # optimiser steps (~7 min on 2 CPU cores for the full variant)
     batch: int = 32  # action samples per step (the released code: 32)
     key_batch: int = 8  # key-frame samples per step for the grounding loss (the released code: 8)
-    lr_omega: float = 5e-4  # learning rate of the VLM (omega); the paper uses 1e-5 for a pretrained one, ours starts from scratch
+    lr_omega: float = 5e-4  # learning rate of the VLM (omega); the paper: 1e-5 for a pretrained one, ours is new
     lr_psi: float = 1e-3  # learning rate of the action head (psi); the paper: 1e-4, ten times omega's; ours is larger
     warmup: int = 200  # linear warm-up steps, then cosine decay to 10%
     weight_decay: float = 0.01  # AdamW's, on both parameter groups
@@ -421,7 +421,8 @@ def finish(cfg, policy, optimizer, run, steps_done, minutes, interrupted):
                     samples=segments.get("samples", 0) + steps_done * cfg.batch * world_size,
                     steps=run["start_step"] + steps_done)
     segments["samples_per_s"] = round(segments["samples"] / max(1e-9, segments["train_minutes"] * 60), 1)
-    data_stats = dict(run["data_stats"], peak_memory_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+    peak_mb = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # ru_maxrss is in KiB
+    data_stats = dict(run["data_stats"], peak_memory_mb=peak_mb)
     save(cfg, policy, optimizer, run["start_step"] + steps_done, run["history"], dict(data_stats, segments=segments))
     write_loss_curve(cfg, run["history"])
     write_stats(cfg, data_stats, segments)

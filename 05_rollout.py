@@ -90,7 +90,7 @@ class VPVLAAgent:
         if grounder not in ("sim", "color"):
             raise ValueError(f'grounder must be "sim" or "color", got {grounder!r}')
         self.policy, self.vlm, self.user_box, self.name, self.grounder = policy, vlm, user_box, name, grounder
-        self.completion = completion  # "gripper": the planner is not told the finger opening (the old check)
+        self.completion = completion  # "gripper": the planner is not told the finger opening (blind to a grasp on air)
         self.variant = policy.variant
         self.planner_calls = 0
         self.chunk_seconds = []

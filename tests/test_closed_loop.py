@@ -1,12 +1,12 @@
-"""Tests of the closed loop in 05_rollout.py (issue 6): the CLI with a tiny checkpoint trained here,
+"""Tests of the closed loop in 05_rollout.py: the CLI with a tiny checkpoint trained here,
 a random policy that cannot succeed, the planner called only at t = 0 and on gripper events, grounding
 failures that end an episode with a reason, checkpoint errors, --user-box (parsing, the box that
-replaces the planner's, scoring inside the user's region), and the GIF layout. Issue 14: a grasp on
+replaces the planner's, scoring inside the user's region), and the GIF layout; a grasp on
 air keeps the pick prompt, a drop goes back to the pick, --grounder color, counted planner fallbacks,
 every flag validated, and no evaluation on the checkpoint's own demo seeds.
 
 The checkpoint comes from `04_train.py --demos 2 --steps 6` run once per module; it does not pick
-anything up, which is fine: these tests check the loop, not the learning (issue 6's success table does)."""
+anything up, which is fine: these tests check the loop, not the learning (make demo's success table does)."""
 import json
 import os
 import subprocess
@@ -367,7 +367,7 @@ def test_user_box_placement_outside_the_users_region_says_wrong_region(world):
     assert result["reason"] == "wrong_region", result["reason"]  # released outside the region, like wrong_cell
 
 
-# --- Issue 14: a grasp is judged by the finger opening in the closed loop ------------------------------
+# --- A grasp is judged by the finger opening in the closed loop ------------------------------
 def test_a_grasp_on_air_keeps_the_pick_prompt_and_the_retry_succeeds(world):
     """The expert as System 1 misses its first grasp (closes on air beside the cube), reopens and retries.
     The planner answers "continue" to the miss and to the reopening, so every chunk until the real grasp
@@ -416,7 +416,7 @@ def test_a_drop_while_carrying_sends_the_planner_back_to_the_pick(world):
     assert frame["phase"] == "pick" and np.allclose(frame["crosshair"], cube)
 
 
-# --- Issue 14: --grounder color grounds from the camera image only -------------------------------------
+# --- --grounder color grounds from the camera image only -------------------------------------
 def test_color_grounder_runs_the_loop_from_pixels_alone(world, monkeypatch):
     def no_oracle(name, seg, registry):
         raise AssertionError(f"the segmentation oracle was asked for {name!r}")
@@ -442,7 +442,7 @@ def test_color_grounding_miss_is_grounding_failed_and_the_json_says_color(traine
     assert result["failures"] == {"grounding_failed": 2} and result["grounder"] == "color"
 
 
-# --- Issue 14: planner fallbacks are counted ------------------------------------------------------------
+# --- Planner fallbacks are counted ------------------------------------------------------------
 def test_planner_fallbacks_are_counted_in_the_result(trained, world):
     def dead_server(prompt, images):
         raise urllib.error.URLError("connection refused")
@@ -455,7 +455,7 @@ def test_planner_fallbacks_are_counted_in_the_result(trained, world):
     assert result["planner_fallbacks"] == 2 + agent.planner_calls >= 4
 
 
-# --- Issue 14: every flag is validated, whatever the policy --------------------------------------------
+# --- Every flag is validated, whatever the policy --------------------------------------------
 BAD_FLAGS = [["--episodes", "0"], ["--max-steps", "-1"], ["--gif-episodes", "-1"], ["--seed", "1.5"],
              ["--vlm", "gpt"], ["--grounder", "sam"], ["--task", "fly"], ["--split", "mars"],
              ["--user-box", "10,10,20.5,30"], ["--user-box", "0,0,224,100"], ["--colors", "red,blue,pink,cyan"],
@@ -504,7 +504,7 @@ def test_two_colours_fill_up_to_three_and_no_body_is_left_behind(world):
     assert len(bodies) == 2 + 3 + 2 and world.scene["instruction"] == scene["instruction"]
 
 
-# --- Issue 14: training scenes never leak into evaluation ----------------------------------------------
+# --- Training scenes never leak into evaluation ----------------------------------------------
 def test_a_checkpoint_refuses_to_score_its_own_demo_seeds(trained, tmp_path, capsys):
     policy, extra = policy_lib.load_checkpoint(trained["ckpt"])
     path = str(tmp_path / "listed.pt")

@@ -1,4 +1,4 @@
-"""Tests of the data-efficiency study (issue 16, tools/efficiency.py): its plan in a dry run, the paired test on
+"""Tests of the data-efficiency study (tools/efficiency.py): its plan in a dry run, the paired test on
 hand-computed cases, the nested demo subsets, and the report and figure on fake records (no training)."""
 import os
 import subprocess

@@ -1,4 +1,4 @@
-"""Tests of tools/experiments.py, the driver of `make demo` and `make paper` (issues 6 and 7): the dry runs
+"""Tests of tools/experiments.py, the driver of `make demo` and `make paper`: the dry runs
 list the right commands in the right order and run nothing, the results writer puts values in the
 right cells, and an interrupted run resumes without redoing finished jobs (fake commands, no training)."""
 import json

@@ -1,12 +1,12 @@
 """The course notebooks (notebooks/*.ipynb): committed without outputs, each imports the chapter it
-teaches, and each runs top to bottom, hermetically (issues 8, 12 and 14).
+teaches, and each runs top to bottom, hermetically.
 
 The committed .ipynb files are the source: edit them in Jupyter, then clear the outputs before
 committing (Edit -> Clear All Outputs); every run regenerates them, and leaving them out keeps diffs
 readable and the repository small. New notebooks are picked up by the glob below without changes here.
 
-Hermetic means a notebook shows the same thing whatever earlier runs left in runs/ or data/ (issue
-14: notebook 05 used to pick up a checkpoint from runs/ when there was one). Each notebook runs with
+Hermetic means a notebook shows the same thing whatever earlier runs left in runs/ or data/ (a notebook
+that picked up a checkpoint from runs/ would show that run, not its own). Each notebook runs with
 a guard installed in its kernel before its first cell: an audit hook (PEP 578) that records every
 file or folder the kernel opens, lists, globs, creates or removes inside the repository, other than
 Python sources and bytecode (the chapters it imports) and the venv. The test fails if anything was

@@ -110,7 +110,7 @@ def test_z_rise_fires_once_per_lift_and_rearms_after_a_descent():
 
 
 def test_each_mode_keeps_its_own_named_state():
-    """Issue 12: the gripper mode's state is the accepted state and the steps a new one is pending, the
+    """The gripper mode's state is the accepted state and the steps a new one is pending, the
     z_rise mode's the lowest point and (after a fire) the peak; no field means two things."""
     det = P.EventDetector("gripper", debounce=2)
     fires(det, grip=[0, 0, 1, 1, 0])
@@ -277,7 +277,7 @@ def test_after_bounded_retries_the_rule_based_answer_is_used():
     assert [entry["source"] for entry in planner.log] == ["rule", "rule"]
 
 
-# --- Issue 14: a grasp is judged by the finger opening, not by "closed" alone -----------------------
+# --- A grasp is judged by the finger opening, not by "closed" alone -----------------------
 OPEN_M, CUBE_M, AIR_M = 0.08, 0.045, 0.0  # the finger openings 00_world measures
 
 
@@ -299,7 +299,7 @@ def test_a_grasp_that_closes_on_air_continues_and_keeps_the_pick():
     assert [e["decision"] for e in planner.log] == ["continue", "continue", "continue", "proceed", "proceed"]
     assert "LEFT_FINGER_OPENING = 0.000 m" in vlm.prompts[1] and "LEFT_GRIPPER: open -> closed" in vlm.prompts[1]
     assert "LEFT_FINGER_OPENING = 0.045 m" in vlm.prompts[3]
-    # the old judgement from "closed" alone, for contrast: the same trace without widths proceeds on air
+    # the judgement from "closed" alone, for contrast: the same trace without widths proceeds on air
     blind = P.Planner("put the red cube in the blue tray")
     assert summary(run(blind, [g for g, _ in rows])[3]) == (1, "red cube", "blue tray", True, False)
 
@@ -346,7 +346,7 @@ def test_stub_judges_a_grasp_by_the_finger_opening(width, decision):
     assert json.loads(P.StubVLM()(prompt, []))["decision"] == decision
 
 
-# --- Issue 14: fallbacks are counted; only what a VLM call can raise is caught --------------------
+# --- Fallbacks are counted; only what a VLM call can raise is caught --------------------
 @pytest.mark.parametrize("error", [urllib.error.URLError("refused"), TimeoutError("slow"), socket.timeout("slow"),
                                    ConnectionResetError("reset"), json.JSONDecodeError("bad", "x", 0),
                                    P.VLMError("server down")])

@@ -444,7 +444,8 @@ def test_train_ab_finds_the_slower_checkout_and_refuses_a_folder_that_is_not_one
     assert after_line.startswith("after (this checkout)") and "samples/s" in after_line
     before_ms, after_ms = (float(line.split(" ms per step")[0].split()[-1]) for line in (before_line, after_line))
     assert before_ms > 250 > after_ms  # each arm timed its own training step
-    assert float(after_line.rsplit("x", 1)[1]) == pytest.approx(before_ms / after_ms, rel=0.02) and before_ms / after_ms > 1.5
+    ratio = float(after_line.rsplit("x", 1)[1])  # how many times faster than the before arm
+    assert ratio == pytest.approx(before_ms / after_ms, rel=0.02) and ratio > 1.5
     bad = subprocess.run([sys.executable, script, "--before", str(tmp_path)], cwd=root,
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "no 03_policy.py" in bad.stderr and "Traceback" not in bad.stderr

@@ -243,7 +243,7 @@ def test_prompt_image_follows_the_phase_and_views_switch_overlay():
 @pytest.mark.parametrize("phase", ["pick", "place", None])
 @pytest.mark.parametrize("decomposition", [True, False])
 def test_one_phase_gate_decides_what_is_drawn_and_what_is_targeted(phase, decomposition):
-    """Issue 12: which prompt a phase shows is written once (shown_prompts); the drawing and the JSON
+    """Which prompt a phase shows is written once (shown_prompts); the drawing and the JSON
     target both follow it."""
     frame = {"crosshair": (60.0, 70.0), "box": (120, 100, 200, 180), "phase": phase}
     expected = {(True, "pick"): ((60.0, 70.0), None), (True, "place"): (None, (120, 100, 200, 180)),
@@ -255,7 +255,7 @@ def test_one_phase_gate_decides_what_is_drawn_and_what_is_targeted(phase, decomp
 
 
 def test_sections_follow_the_pipeline_names_masks_prompts_json():
-    """Issue 12: the chapter reads in its own pipeline order (names -> masks -> prompts -> JSON targets)."""
+    """The chapter reads in its own pipeline order (names -> masks -> prompts -> JSON targets)."""
     source = inspect.getsource(P)
     order = [source.index(f"def {name}(") for name in ("ground_sim", "mask_box", "draw_prompts", "prompt_image",
                                                          "to_bin", "grounding_json", "frame_json", "annotate")]
@@ -312,7 +312,7 @@ def test_annotate_key_frames_and_phases():
 
 
 def test_annotate_keeps_the_pick_through_a_grasp_on_air():
-    """Issue 14: the expert's retry demos close on air, reopen and grasp again. With the recorded finger
+    """The expert's retry demos close on air, reopen and grasp again. With the recorded finger
     opening the planner answers "continue" at the miss, so the crosshair stays on the object; from
     "closed" alone (no widths) the miss would read as a grasp and draw the tray's box too early."""
     episode = hand_made_episode()
@@ -324,7 +324,7 @@ def test_annotate_keeps_the_pick_through_a_grasp_on_air():
     assert [t for t, f in enumerate(frames) if f["key_frame"]] == [0, 4, 7, 10, 14]
     assert [f["phase"] for f in frames] == ["pick"] * 10 + ["place"] * 6
     assert all('"point_2d"' in f["json"] and f["subtask_index"] == 0 for f in frames[:10])
-    blind = P.annotate(dict(episode, finger_width_m=None))  # the old judgement, for contrast
+    blind = P.annotate(dict(episode, finger_width_m=None))  # the judgement from "closed" alone, for contrast
     assert blind[4]["phase"] == "place"
 
 

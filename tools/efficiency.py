@@ -1,4 +1,4 @@
-"""tools/efficiency.py: the data-efficiency study behind `make efficiency` (issue 16).
+"""tools/efficiency.py: the data-efficiency study behind `make efficiency`.
 
 make paper trains every variant on one large demo set, where most cells sit at the ceiling and cannot tell
 the paper's design choices apart. This study measures where they should differ: with little data. Each
@@ -34,7 +34,7 @@ SIZES = (25, 50, 100, 200)  # one-step demos; the pick task adds as many (04_tra
 CELLS = ("ood_color", "ood_position")
 SECOND_SEED_SIZES = (25, 50)  # where the spread between training seeds is largest
 # The same steps for every size, so every variant at every size sees the same number of samples. 1500
-# steps (48,000 action samples) was chosen to fit 30 trainings and 60 cells of 100 episodes in the issue's
+# steps (48,000 action samples) was chosen to fit 30 trainings and 60 cells of 100 episodes in a budget of
 # 90 minutes on two cores; the run took 115 (README: "Data efficiency"). make fair and make paper train 4000.
 STEPS = 1500
 EPISODES = 100
@@ -89,7 +89,7 @@ def report_markdown(records, wall_minutes=None, fair=None):
     """fair: make fair's records {(variant, recipe, cell): record}, for the check at the largest size."""
     seeds = sorted({k[2] for k in records}) or [0]
     steps = sorted({r.get("steps", STEPS) for r in records.values()}) or [STEPS]
-    lines = ["# vp-vla-mini: data efficiency (issue 16)", "",
+    lines = ["# vp-vla-mini: data efficiency", "",
              f"Each variant trained on N one-step demos plus N pick demos (nested: the 25 are among the 50, and so "
              f"on), {', '.join(map(str, steps))} steps of 32 action samples for every N, then evaluated on "
              f"{EPISODES} seeded episodes per cell (evaluation seed 0: every method meets the same scenes). "
