@@ -58,12 +58,9 @@ def test_no_python_file_at_the_top_level_but_the_chapters():
 
 # --- One sitting: a chapter at most 500 lines (STYLE.md rule 1), chapter zero 450, a task file 200 ---------------
 LINE_LIMITS = {"00": 450}
-OVER_THE_LIMIT = {"01_planner.py": "01_planner.py is over 500 lines; it is being shortened by moving code, "
-                                   "not by raising the limit"}
 
 
-@pytest.mark.parametrize("chapter", [pytest.param(c, marks=pytest.mark.xfail(reason=OVER_THE_LIMIT[c], strict=True))
-                                     if c in OVER_THE_LIMIT else c for c in CHAPTERS])
+@pytest.mark.parametrize("chapter", CHAPTERS)
 def test_chapters_read_in_one_sitting(chapter):
     lines = line_count(os.path.join(ROOT, chapter))
     assert lines <= LINE_LIMITS.get(chapter[:2], 500), f"{chapter}: {lines} lines"
