@@ -393,7 +393,7 @@ def test_a_checkpoint_from_before_film_loads_as_the_old_encoder(tmp_path):
     path = tmp_path / "old.pt"
     policy_mod.save_checkpoint(str(path), policy)
     ckpt = torch.load(path, weights_only=True)
-    for name in ("film", "film_prompt", "precision"):  # the fields this change added
+    for name in ("film", "film_prompt", "precision"):  # what a checkpoint written without FiLM lacks
         del ckpt["config"][name]
     torch.save(ckpt, path)
     loaded, _ = policy_mod.load_checkpoint(str(path))
