@@ -104,10 +104,7 @@ IMAGE_SIZE, JPEG_QUALITY = 224, 90  # demos store JPEG frames; 02's grounding be
 PANDA_EE_LINK, PANDA_HAND_LINK, PANDA_FINGERS = 11, 8, (9, 10)
 GRIPPER_CLOSED_BELOW_M = 0.07  # finger opening under which the gripper reads as "closed"
 THIRD_EYE, THIRD_TARGET, THIRD_FOV_DEG = (0.86, 0.0, 0.66), (0.49, 0.0, 0.0), 52.0  # before the table, facing the robot
-# Heights (of an object's centre) that scoring reads; a resting cube's centre is at 2.25 cm.
-RESTING_BELOW_M = 0.06  # resting on the table or on a tray's floor
-LIFTED_ABOVE_M = 0.07  # off the table: in the hand (5 cm above rest)
-ARM_STUCK_M = 0.08  # commanded and measured hand this far apart: the hand is pinned against something
+LIFTED_ABOVE_M = 0.07  # an object's centre this high is off the table, in the hand (a resting cube's: 2.25 cm)
 
 def low_poly_panda_urdf():
     """The stock panda.urdf with its collision meshes as visuals: ~3.4k instead of ~100k faces, a 224x224 frame in 7
@@ -271,84 +268,6 @@ class Observation(dict):
         return self[key]
 
 
-# --- Success and failure -----------------------------------------------------------------------
-# episode_status asks the failures every task shares (dropped_off_table, wrong_object: another object lifted,
-# arm_stuck), then the task's rule (wrong_container, ...; --user-box: wrong_region): done, success, reason, credit.
-SUCCESS, NOT_DONE = (True, True, "success", 1.0), (False, False, "", 0.0)
-
-def touching(world, name):
-    return bool(world.pb.getContactPoints(world.robot, world.registry[name]))  # a finger or the hand on the body
-
-def placed(world, obj_name, tray_name):
-    """Resting in the tray (or, with tray None, anywhere low) and let go: open gripper, no finger on it."""
-    obj = world.body_pos(obj_name)
-    released = world.finger_width_m() > GRIPPER_CLOSED_BELOW_M and not touching(world, obj_name)
-    inside = tray_name is None or np.all(np.abs(obj[:2] - world.body_pos(tray_name)[:2]) < TRAY_HALF_M - 0.01)
-    return bool(released and inside and obj[2] < RESTING_BELOW_M)
-
-def shared_failure(world):
-    """The failures of every task, or None."""
-    for obj_name, _ in world.scene["pairs"]:
-        obj = world.body_pos(obj_name)
-        if obj[2] < -0.05 or np.any(np.abs(obj[:2] - TABLE_CENTRE_M) > TABLE_HALF_M):
-            return "dropped_off_table"
-    if world.lifted - {obj for obj, _ in world.scene["pairs"]}:
-        return "wrong_object"
-    if np.linalg.norm(world.ee_pos() - world.ee_target) > ARM_STUCK_M:
-        return "arm_stuck"
-    return None
-
-def region_status(world):
-    """--user-box: once lifted, the target rests released in the user's table region (metres), else wrong_region."""
-    (x1, y1, x2, y2), target = world.scene["user_region"], world.scene["target_object"]
-    if target not in world.lifted or not placed(world, target, None):
-        return NOT_DONE
-    x, y, _ = world.body_pos(target)
-    return SUCCESS if x1 <= x <= x2 and y1 <= y <= y2 else (True, False, "wrong_region", 0.0)
-
-def episode_status(world):
-    """(done, success, reason, credit) after a control step; credit: the egg-carton score (grid), else 1 on success."""
-    if failure := shared_failure(world):
-        return True, False, failure, 0.0
-    if world.scene.get("user_region"):
-        return region_status(world)
-    return task_module(world.scene["task"]).status(world)
-
-def timeout_reason(world):
-    """Why time ran out: the first unfinished pair's object was dropped after a lift, or never lifted (missed)."""
-    trays = {c["name"] for c in world.scene["containers"]}  # a grid cell or a pick has no tray to be placed in
-    pending = [obj for obj, place in world.scene["pairs"] if place not in trays or not placed(world, obj, place)]
-    obj = pending[0] if pending else world.scene["target_object"]
-    if obj in world.lifted and not touching(world, obj):
-        return "dropped"
-    if obj not in world.lifted and world.closings > 0:
-        return "missed_grasp"
-    return "timeout"
-
-
-def expert(world, miss=False):  # the scripted expert of the scene's task (miss: its first grasp closes on air)
-    return task_module(world.scene["task"]).Expert(world, miss=miss)
-
-def run_expert(world, scene, max_steps, miss=False, keep_data=True):
-    """One expert episode -> dict(success, reason, steps, credit, data: the per-frame arrays a demo stores)."""
-    obs, scripted = world.reset(scene), expert(world, miss=miss)
-    data = {k: [] for k in ("third", "wrist", "seg", "actions", "ee_pos", "gripper_closed", "finger_width_m")}
-    done, success, reason, credit = False, False, "timeout", 0.0
-    for _ in range(max_steps * len(scene["pairs"])):
-        action = scripted.act(obs)
-        if keep_data:
-            for key in data:
-                data[key].append(action if key == "actions" else obs[key])
-        obs = world.step(action)
-        done, success, reason, credit = episode_status(world)
-        if done:
-            break
-    if keep_data:
-        data = {k: np.asarray(np.stack(v), np.int16 if k == "seg" else None) for k, v in data.items()}
-    return dict(success=success, reason=reason if done else timeout_reason(world), steps=world.t, credit=credit,
-                data=data if keep_data else None)
-
-
 # --- Recording demonstrations: the episode format ----------------------------------------------
 def jpeg_bytes(rgb):
     """RGB -> JPEG bytes at JPEG_QUALITY; a failed encoding is an error, never an empty frame."""
@@ -410,7 +329,7 @@ def record(out, episodes, seed=DEMO_SEED, split="id", task="one_step", max_steps
                 continue
             scene = sample_scene(split, rng, task=task)
             miss = bool(np.random.default_rng([seed, attempt - 1, 7]).random() < miss_fraction)
-            result = run_expert(world, scene, max_steps, miss=miss)
+            result = importlib.import_module("tasks.common").run_expert(world, scene, max_steps, miss=miss)
             if not result["success"]:  # train on successes only
                 failures[result["reason"]] = failures.get(result["reason"], 0) + 1
                 if sum(failures.values()) >= max_failures:
@@ -440,7 +359,7 @@ def main(cfg):
         return 0
     for episode in range(cfg.episodes):
         scene = sample_scene(cfg.split, episode_rng(cfg.seed, episode), task=cfg.task)
-        result = run_expert(world, scene, cfg.max_steps, miss=cfg.miss_fraction > 0)
+        result = importlib.import_module("tasks.common").run_expert(world, scene, cfg.max_steps, miss=cfg.miss_fraction > 0)
         frames += list(np.concatenate([result["data"]["third"], result["data"]["wrist"]], axis=2))  # side by side
         results.append(dict(instruction=scene["instruction"], success=result["success"], reason=result["reason"]))
     write_gif(cfg.gif, frames)

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 world_lib = importlib.import_module("00_world")  # the demo's scenes, and the command line (parse_flags)
+common_lib = importlib.import_module("tasks.common")  # the demo's expert episode
 planner_lib = importlib.import_module("01_planner")  # annotate() runs the System 2 planner
 
 
@@ -432,7 +433,7 @@ def main(cfg):
         return bench(cfg, world_lib)
     world = world_lib.World()
     scene = world_lib.sample_scene("id", world_lib.episode_rng(cfg.seed, 0))
-    result = world_lib.run_expert(world, scene, max_steps=120)
+    result = common_lib.run_expert(world, scene, max_steps=120)
     episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
     frames = annotate(episode, grounder=cfg.grounder, colors=world_lib.COLORS)
     place_ts = [t for t, f in enumerate(frames) if f["phase"] == "place"]

@@ -34,6 +34,7 @@ import torch
 from tqdm import tqdm
 
 world_lib = importlib.import_module("00_world")  # the robot, the scenes, scoring, the expert (tasks/)
+common_lib = importlib.import_module("tasks.common")  # the failures every task shares, the expert episode
 planner_lib = importlib.import_module("01_planner")  # System 2 (Sec. 3.2)
 prompts_lib = importlib.import_module("02_prompts")  # grounding and drawing (Sec. 3.2, Eq. 4)
 policy_lib = importlib.import_module("03_policy")  # System 1 (Sec. 3.3)
@@ -152,7 +153,7 @@ class ExpertAgent:
     name = "expert"
 
     def reset(self, world):
-        self.expert = world_lib.expert(world)
+        self.expert = common_lib.expert(world)
 
     def act(self, obs):
         action = self.expert.act(obs)
@@ -172,14 +173,14 @@ def run_episode(world, scene, agent, max_steps, keep_frames=False):
         if keep_frames:
             frames.append(gif_frame(obs, info, scene["instruction"]))
         obs = world.step(action)
-        done, success, reason, credit = world_lib.episode_status(world)
+        done, success, reason, credit = common_lib.episode_status(world)
         if done:
             break
-    reason = reason if done else world_lib.timeout_reason(world)
+    reason = reason if done else common_lib.timeout_reason(world)
     two_step = len(scene["pairs"]) > 1
     return dict(success=success, reason=reason, steps=world.t, credit=credit, frames=frames,
                 retried=bool(world.closings > len(scene["pairs"])),  # closed more often than there are objects to pick
-                first_half=success or (two_step and world_lib.placed(world, *scene["pairs"][0])))
+                first_half=success or (two_step and common_lib.placed(world, *scene["pairs"][0])))
 
 
 def gif_frame(obs, info, instruction):

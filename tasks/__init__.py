@@ -16,6 +16,9 @@ that a task builds what it likes with world.pb, the world's pybullet client: bin
 a mesh from pybullet_data (world.pb.loadURDF), a tool held from the first step. Its Expert may follow waypoints
 of its own (phase_name names each stage), and its status may name failures of its own.
 
+tasks/common.py is not a task: it holds what every task is scored with (touching, placed, the shared
+failures, SUCCESS / NOT_DONE, timeout_reason) and run_expert, one episode of the scene's task's expert.
+
 Imports, and why they cannot go in a circle: a task file imports 00_world at its top (for the World's shared
 pieces), while 00_world reads only this registry at import time and loads a task file when a scene of that task
 is first sampled, built or scored, by which time 00_world is completely defined."""

@@ -11,6 +11,7 @@ import re
 import numpy as np
 
 world_lib = importlib.import_module("00_world")
+common = importlib.import_module("tasks.common")  # the shared failures and success checks
 one_step = importlib.import_module("tasks.one_step")
 SPLITS = one_step.SPLITS  # its pools of colours and cells per split
 GRID_X_M, GRID_Y_M, CELL_HALF_M = one_step.GRID_X_M, one_step.GRID_Y_M, one_step.CELL_HALF_M
@@ -70,7 +71,7 @@ def status(world):
     """Once lifted, the target rests released on the table: success in the named cell, else wrong_cell with
     the partial credit of where it lies."""
     target = world.scene["target_object"]
-    if target not in world.lifted or not world_lib.placed(world, target, None):
-        return world_lib.NOT_DONE
+    if target not in world.lifted or not common.placed(world, target, None):
+        return common.NOT_DONE
     credit = partial_credit(cell_of(world.body_pos(target)[:2]), tuple(world.scene["place_cell"]))
     return True, credit == 1.0, "success" if credit == 1.0 else "wrong_cell", credit

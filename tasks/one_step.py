@@ -10,6 +10,7 @@ import numpy as np
 import pybullet
 
 world_lib = importlib.import_module("00_world")  # the shared pieces; 00_world loads this file only when asked
+common = importlib.import_module("tasks.common")  # the shared failures and success checks
 COLORS = world_lib.COLORS
 
 
@@ -188,10 +189,10 @@ class Expert:
 # --- Success and failure -----------------------------------------------------------------------
 def status(world):
     """Every object resting in its own tray, released: success. Released in another tray: wrong_container.
-    (00_world.episode_status asks the failures every task shares first.)"""
+    (tasks/common.py's episode_status asks the failures every task shares first.)"""
     trays = [c["name"] for c in world.scene["containers"]]
     for obj_name, tray_name in world.scene["pairs"]:
-        if any(world_lib.placed(world, obj_name, t) for t in trays if t != tray_name):
+        if any(common.placed(world, obj_name, t) for t in trays if t != tray_name):
             return True, False, "wrong_container", 0.0
-    done = all(world_lib.placed(world, *pair) for pair in world.scene["pairs"])
-    return world_lib.SUCCESS if done else world_lib.NOT_DONE
+    done = all(common.placed(world, *pair) for pair in world.scene["pairs"])
+    return common.SUCCESS if done else common.NOT_DONE

@@ -6,6 +6,7 @@ held out). No trays: the task ends with the object held up.
 import importlib
 
 world_lib = importlib.import_module("00_world")
+common = importlib.import_module("tasks.common")  # the shared failures and success checks
 one_step = importlib.import_module("tasks.one_step")
 
 # The egg protocol's pools: 4 training colours (purple and green held out) and 4 of the 16 cells in training,
@@ -46,5 +47,5 @@ def status(world):
     """The named object held in the fingers, its centre above HELD_ABOVE_M: success. Lifting another object
     fails as wrong_object (00_world's shared failures)."""
     target = world.scene["target_object"]
-    held = world.body_pos(target)[2] > HELD_ABOVE_M and world_lib.touching(world, target)
-    return world_lib.SUCCESS if held else world_lib.NOT_DONE
+    held = world.body_pos(target)[2] > HELD_ABOVE_M and common.touching(world, target)
+    return common.SUCCESS if held else common.NOT_DONE

@@ -23,6 +23,7 @@ from conftest import ROOT, load
 
 rollout = load("05_rollout")
 W = load("00_world")
+C = load("tasks.common")
 policy_lib = load("03_policy")
 planner_lib = load("01_planner")
 prompts_lib = load("02_prompts")
@@ -38,7 +39,7 @@ RESULT_KEYS = {"policy", "variant", "split", "episodes", "successes", "success_r
                "grounder", "planner_fallbacks"}
 
 
-# 00_world's failure reasons (episode_status, timeout_reason) and the agent's own (run_episode)
+# the failure reasons of tasks/common.py (episode_status, timeout_reason) and the agent's own (run_episode)
 FAILURE_REASONS = {"wrong_object", "wrong_container", "wrong_cell", "dropped_off_table", "arm_stuck", "dropped",
                    "missed_grasp", "timeout", "grounding_failed"}
 
@@ -94,7 +95,7 @@ class ExpertSystem1:
         self.prompt_images = []
 
     def reset(self):
-        self.expert = W.expert(self.world, miss=self.miss)
+        self.expert = C.expert(self.world, miss=self.miss)
 
     def predict_chunk(self, obs, instruction, prompt_image=None):
         self.prompt_images.append(prompt_image)
@@ -355,7 +356,7 @@ def test_user_box_placement_outside_the_users_region_is_no_success(world):
     scene["user_region"] = user_region_of(world, obs, other)  # the user wants it in the other tray
     result = rollout.run_episode(world, scene, rollout.ExpertAgent(), 45)  # the expert still uses its tray
     assert not result["success"], "placed in the named tray, outside the user's box"
-    assert W.placed(world, scene["target_object"], scene["target_location"])  # resting in its own tray
+    assert C.placed(world, scene["target_object"], scene["target_location"])  # resting in its own tray
 
 
 def test_user_box_placement_outside_the_users_region_says_wrong_region(world):

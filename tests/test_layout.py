@@ -84,6 +84,7 @@ LIFT_TASK = '''
 import importlib
 import numpy as np
 world_lib = importlib.import_module("00_world")
+common = importlib.import_module("tasks.common")
 SPLITS = {"id": (0.46, 0.04), "ood_position": (0.54, -0.12)}  # where the cube stands
 
 def sample(split, rng, colors=None, shapes=None):
@@ -115,8 +116,8 @@ class Expert:
         return np.array([*delta, grip], dtype=np.float32)
 
 def status(world):
-    held = world.body_pos("red cube")[2] > 0.10 and world_lib.touching(world, "red cube")
-    return world_lib.SUCCESS if held else world_lib.NOT_DONE
+    held = world.body_pos("red cube")[2] > 0.10 and common.touching(world, "red cube")
+    return common.SUCCESS if held else common.NOT_DONE
 '''
 
 
@@ -136,9 +137,9 @@ def test_a_new_task_is_its_file_and_one_registry_line(lift_task):
     for split in ("id", "ood_position"):
         scene = world_lib.sample_scene(split, world_lib.episode_rng(0, 0), task=lift_task)
         assert scene == world_lib.sample_scene(split, world_lib.episode_rng(0, 0), task=lift_task)  # seeded
-        result = world_lib.run_expert(world, scene, 60, keep_data=False)
+        result = load("tasks.common").run_expert(world, scene, 60, keep_data=False)
         assert result["success"] and result["reason"] == "success", (split, result["reason"])
         assert world.registry == {"red cube": world.bodies[0]}  # only the task's own body was built
     untouched = world_lib.sample_scene("id", world_lib.episode_rng(0, 0), task=lift_task)
     world.reset(untouched)
-    assert world_lib.episode_status(world)[:3] == (False, False, "")  # scored by its own rule: not lifted yet
+    assert load("tasks.common").episode_status(world)[:3] == (False, False, "")  # scored by its own rule: not lifted yet

@@ -376,9 +376,10 @@ def test_annotate_a_miss_and_retry_expert_episode():
     """The real thing: 00_world's expert misses its first grasp on purpose (miss=True), and the demo's
     annotation keeps the pick subtask, and the crosshair, until the grasp that holds the cube."""
     world_lib = importlib.import_module("00_world")
+    common_lib = importlib.import_module("tasks.common")
     world = world_lib.World()
     scene = world_lib.sample_scene("id", world_lib.episode_rng(3, 0))
-    result = world_lib.run_expert(world, scene, 120, miss=True)
+    result = common_lib.run_expert(world, scene, 120, miss=True)
     assert result["success"], result["reason"]
     episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
     frames = P.annotate(episode)

@@ -9,6 +9,7 @@ import pytest
 from conftest import load
 
 W = load("00_world")
+C = load("tasks.common")  # the failures every task shares, the expert episode
 one_step, grid_task, pick_task = load("tasks.one_step"), load("tasks.grid"), load("tasks.pick")
 rollout = load("05_rollout")
 
@@ -20,7 +21,7 @@ def world():
 
 @pytest.mark.parametrize("split", list(one_step.SPLITS))
 def test_expert_succeeds_on_each_split(world, split):
-    wins = [W.run_expert(world, W.sample_scene(split, W.episode_rng(7, i)), 120)["success"]
+    wins = [C.run_expert(world, W.sample_scene(split, W.episode_rng(7, i)), 120)["success"]
             for i in range(3)]
     assert all(wins)
 
@@ -58,8 +59,8 @@ def test_same_seed_same_episode(world):
     scene_b = W.sample_scene("id", W.episode_rng(5, 2))
     assert scene_a == scene_b
     assert scene_a != W.sample_scene("id", W.episode_rng(5, 3))
-    a = W.run_expert(world, scene_a, 120)
-    b = W.run_expert(world, scene_b, 120)
+    a = C.run_expert(world, scene_a, 120)
+    b = C.run_expert(world, scene_b, 120)
     assert a["success"] == b["success"] and a["steps"] == b["steps"]
     np.testing.assert_allclose(a["data"]["actions"], b["data"]["actions"], atol=1e-6)
 
@@ -144,8 +145,8 @@ def test_two_step_task_expert_places_both_objects(world):
         scene = W.sample_scene("id", W.episode_rng(11, i), task="two_step")
         assert len(scene["pairs"]) == 2 and scene["pairs"][0][1] != scene["pairs"][1][1]
         assert ", then put the" in scene["instruction"]
-        result = W.run_expert(world, scene, 120)
-        assert result["success"] and W.placed(world, *scene["pairs"][0])  # the first half stays done
+        result = C.run_expert(world, scene, 120)
+        assert result["success"] and C.placed(world, *scene["pairs"][0])  # the first half stays done
 
 
 def test_table_region_inverts_the_projection(world):
@@ -190,7 +191,7 @@ def test_grid_task_expert_places_in_the_named_free_cell(world, split, cells):
         u, v = W.project([one_step.GRID_X_M[cell[0]], one_step.GRID_Y_M[cell[1]], 0.0],
                                world.third_view, world.third_proj)
         assert mask[int(v), int(u)] and 200 < mask.sum() < 1200  # around the cell centre, about one cell big
-        result = W.run_expert(world, scene, 120)
+        result = C.run_expert(world, scene, 120)
         assert result["success"] and result["credit"] == 1.0
         assert grid_task.cell_of(world.body_pos(scene["target_object"])[:2]) == cell
 
@@ -201,13 +202,13 @@ def test_grid_task_scores_a_neighbouring_cell_with_half_credit(world, monkeypatc
     row, col = scene["place_cell"]
     world.reset(scene)
     wrong = (row, col + 1) if col < 3 else (row, col - 1)  # a side neighbour: an empty OOD cell
-    expert = W.expert(world)
+    expert = C.expert(world)
     wrong_xy = np.array([one_step.GRID_X_M[wrong[0]], one_step.GRID_Y_M[wrong[1]]])
     monkeypatch.setattr(expert, "place_xy", lambda name: wrong_xy)
     obs = world.observe()
     for _ in range(120):
         obs = world.step(expert.act(obs))
-        done, success, reason, credit = W.episode_status(world)
+        done, success, reason, credit = C.episode_status(world)
         if done:
             break
     assert done and not success and reason == "wrong_cell" and credit == 0.5
@@ -226,17 +227,17 @@ def test_an_idle_arm_times_out_with_a_reason_on_every_task(world, task):
     world.reset(W.sample_scene("id", W.episode_rng(0, 0), task=task))
     for _ in range(3):
         world.step([0.0, 0.0, 0.0, 0.0])
-    assert W.episode_status(world)[0] is False and W.timeout_reason(world) == "timeout"
+    assert C.episode_status(world)[0] is False and C.timeout_reason(world) == "timeout"
     for _ in range(4):  # closing on air above the objects: a missed grasp
         world.step([0.0, 0.0, 0.0, 1.0])
-    assert W.timeout_reason(world) == "missed_grasp"
+    assert C.timeout_reason(world) == "missed_grasp"
 
 
 # --- The pick task: the paper's coloured-egg protocol (tasks/pick.py) --------------------------------
 @pytest.mark.parametrize("split", ["id", "ood_color", "ood_position"])
 def test_pick_expert_solves_every_split(world, split):
     """>= 95% on every split (50/50 each with --episodes 50; here 5 episodes to stay fast)."""
-    wins = [W.run_expert(world, W.sample_scene(split, W.episode_rng(3, i), task="pick"), 60)["success"] for i in range(5)]
+    wins = [C.run_expert(world, W.sample_scene(split, W.episode_rng(3, i), task="pick"), 60)["success"] for i in range(5)]
     assert sum(wins) >= 5 * 0.95
 
 
@@ -273,7 +274,7 @@ def test_pick_success_rule_on_hand_made_cases(world, monkeypatch, case, expected
     target = scene["target_object"]
     other = next(o["name"] for o in scene["objects"] if o["name"] != target)
     held = {"right_held_high": True, "right_held_too_low": True}.get(case, False)
-    monkeypatch.setattr(W, "touching", lambda w, name: held and name == target)  # the fingers on the target
+    monkeypatch.setattr(C, "touching", lambda w, name: held and name == target)  # the fingers on the target
     if case == "right_held_high":
         lift(world, target, 0.14)
     elif case == "wrong_lifted":
@@ -284,9 +285,9 @@ def test_pick_success_rule_on_hand_made_cases(world, monkeypatch, case, expected
         world.lifted.add(target)
         world.closings = 1
     if expected == "dropped":
-        assert W.episode_status(world)[0] is False and W.timeout_reason(world) == "dropped"
+        assert C.episode_status(world)[0] is False and C.timeout_reason(world) == "dropped"
     else:
-        assert W.episode_status(world)[:3] == expected
+        assert C.episode_status(world)[:3] == expected
 
 
 def test_views_are_rendered_on_first_read_and_only_for_the_current_step(world):
