@@ -425,15 +425,17 @@ def test_the_optimizer_is_fused_and_gives_psi_its_rate():
 
 
 def test_train_ab_finds_the_slower_checkout_and_refuses_a_folder_that_is_not_one(root, tmp_path):
-    """The "before" arm is this checkout with 0.25 s of sleep added to every training step: train_ab must
-    load each arm's own chapters and report the after arm as several times faster (ratio = before / after)."""
+    """The "before" arm is this checkout whose timed step reports exactly 2 s: train_ab must load each arm's
+    own chapters and report the ratio before / after. No timing is asserted: the machine's load moves the
+    real arm, never the fixed one."""
     before = tmp_path / "before"
     before.mkdir()
     for chapter in ("00_world.py", "01_planner.py", "02_prompts.py", "03_policy.py"):
         text = open(os.path.join(root, chapter)).read()
         if chapter == "03_policy.py":
-            assert text.count("        opt.step()\n") == 1  # the step train_step_time times
-            text = text.replace("        opt.step()\n", "        opt.step()\n        time.sleep(0.25)\n")
+            timed = "        times.append(time.perf_counter() - start)\n    return float(np.median(times[2:]))"
+            assert text.count(timed) == 1  # the step train_step_time times, and its return
+            text = text.replace(timed, "        times.append(2.0)\n    return float(np.median(times[2:]))")
         (before / chapter).write_text(text)
     script = os.path.join(root, "tools", "train_ab.py")
     done = subprocess.run([sys.executable, script, "--before", str(before), "--rounds", "1", "--steps", "1",
@@ -443,9 +445,9 @@ def test_train_ab_finds_the_slower_checkout_and_refuses_a_folder_that_is_not_one
     assert before_line.startswith("before (") and before_line.endswith("x1.00")  # the reference arm
     assert after_line.startswith("after (this checkout)") and "samples/s" in after_line
     before_ms, after_ms = (float(line.split(" ms per step")[0].split()[-1]) for line in (before_line, after_line))
-    assert before_ms > 250 > after_ms  # each arm timed its own training step
+    assert before_ms == 2000.0 and after_ms != 2000.0  # each arm timed its own training step
     ratio = float(after_line.rsplit("x", 1)[1])  # how many times faster than the before arm
-    assert ratio == pytest.approx(before_ms / after_ms, rel=0.02) and ratio > 1.5
+    assert ratio == pytest.approx(before_ms / after_ms, rel=0.02)
     bad = subprocess.run([sys.executable, script, "--before", str(tmp_path)], cwd=root,
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "no 03_policy.py" in bad.stderr and "Traceback" not in bad.stderr

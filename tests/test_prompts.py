@@ -394,10 +394,10 @@ def test_annotate_a_miss_and_retry_expert_episode():
 
 
 def test_annotate_a_recorded_expert_episode():
-    rollout = importlib.import_module("00_world")
-    world = rollout.World()
-    scene = rollout.sample_scene("id", rollout.episode_rng(3, 0))
-    result = rollout.run_expert(world, scene, 120)
+    world_lib, common_lib = importlib.import_module("00_world"), importlib.import_module("tasks.common")
+    world = world_lib.World()
+    scene = world_lib.sample_scene("id", world_lib.episode_rng(3, 0))
+    result = common_lib.run_expert(world, scene, 120)
     episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
     frames = P.annotate(episode)
     g = episode["gripper_closed"]
