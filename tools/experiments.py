@@ -3,7 +3,7 @@ user would (one subprocess per training or evaluation), keeps every result as a 
 is already done (so an interrupted run resumes), and writes a RESULTS.md table from the JSON files.
 
     python tools/experiments.py demo            # full + no_prompt, 3 splits, 50 episodes: runs/demo/RESULTS.md
-    python tools/experiments.py paper           # every ablation, + two-step and user-box: results/RESULTS.md
+    python tools/experiments.py paper           # every ablation, 3 training seeds: results/paper/RESULTS.md
     python tools/experiments.py paper --dry-run # list the commands without running them
     python tools/experiments.py paper --report  # run nothing; RESULTS.md from the runs finished so far
 """
