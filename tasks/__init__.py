@@ -28,4 +28,5 @@ TASKS = {  # task name -> its module
     "two_step": "tasks.two_step",  # "put the red cube in the blue tray, then put the ... in the ..."
     "grid": "tasks.grid",  # "put the red cube in the cell at row 2, column 3" (egg-carton partial credit)
     "pick": "tasks.pick",  # "pick up the red cube" (the coloured-egg protocol)
+    "hook": "tasks.hook",  # "pick up the hook, then put the yellow basket in the red bin" (tool use, z-rise events)
 }
