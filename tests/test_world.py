@@ -221,7 +221,7 @@ def test_a_new_world_prints_nothing_on_stdout(capfd):
     assert capfd.readouterr().out == ""
 
 
-@pytest.mark.parametrize("task", ["one_step", "grid", "pick"])
+@pytest.mark.parametrize("task", ["one_step", "grid", "pick", "hook"])
 def test_an_idle_arm_times_out_with_a_reason_on_every_task(world, task):
     """A timeout is classified (here: the gripper never closed) on every task, the grid's named cell included."""
     world.reset(W.sample_scene("id", W.episode_rng(0, 0), task=task))
