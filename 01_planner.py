@@ -66,8 +66,17 @@ OTHER_RE = re.compile(rf"^(?P<verb>{OTHER_VERBS})\s+(?P<rest>.+)$")
 PRONOUNS = {"it", "them", "that", "this", "this one", "that one"}
 CONTAINERS = {"tray", "bowl", "basket", "box", "bin", "drawer", "pot", "pan", "sink", "jar", "cup", "mug", "bag",
               "cabinet", "container", "microwave", "oven", "bucket"}
-FORMS = ('"pick up the X and place it in the Y", "put the X in the Y", "move the X to the Y", '
+FORMS = ('"pick up the X and place it in the Y", "put the X in the Y", "move the X to the Y", "sort the X", '
          '"open/close the X", chained with ", then" or " and "')
+# Sorting (the paper's waste-sorting task): "sort the pear" names no bin; which bin is right is world knowledge.
+# A real VLM brings its own (the decomposition prompt names each category's bin); the stub carries this table,
+# novel objects included. System 1 never sees it.
+SORT_BINS = {"recyclables": "green bin", "kitchen waste": "red bin", "other waste": "navy bin"}
+CATEGORY_OF = {**dict.fromkeys(("bottle", "beige cup", "black shoe", "toy chicken", "blue cup", "red shoe"), "recyclables"),
+               **dict.fromkeys(("banana", "orange", "corn", "potato", "pear", "carrot"), "kitchen waste"),
+               **dict.fromkeys(("towel", "light bulb", "puzzle cube", "toilet paper", "scrambled cube", "sponge"),
+                               "other waste")}
+SORT_RE = re.compile(r"^(?:sort (?P<obj>.+)|(?:throw|put) (?P<held>.+?) in its bin)$")
 
 
 def _clean(text):
@@ -89,7 +98,14 @@ def decompose(instruction: str) -> list[str]:
     """Split an instruction into atomic subtasks; a place subtask names its object, never "it"."""
     subtasks, held, last_object = [], None, None
     for clause in [c for c in SPLIT_RE.split(_clean(instruction)) if c]:
-        if m := PLACE_RE.match(clause):
+        if m := SORT_RE.match(clause):  # pick the object up, place it in the bin of its category
+            obj = _noun(m["obj"] or m["held"])
+            if obj not in CATEGORY_OF:
+                raise ValueError(f"cannot sort '{obj}': it is not in the stub VLM's category table ({', '.join(CATEGORY_OF)}); "
+                                 "a real VLM (--vlm openai) sorts from its own knowledge")
+            subtasks += [f"pick up the {obj}", f"place the {obj} in the {SORT_BINS[CATEGORY_OF[obj]]}"]
+            held, last_object = None, obj
+        elif m := PLACE_RE.match(clause):
             obj = _noun(re.sub(r"\s+(?:down|up|back)$", "", m["obj"] or "it"))
             if obj in PRONOUNS:
                 obj = held or last_object
@@ -181,6 +197,9 @@ def gripper_phi(gripper_closed, finger_width_m=None) -> float:
 
 # --- Appendix, Table "task decomposition": the first prompt -----------------------------------
 def decomposition_prompt(instruction: str) -> str:
+    bins = ", ".join(f"the {name} for {category}" for category, name in SORT_BINS.items())
+    sorting = (f"\n- To sort an object, pick it up and place it in the bin of its category: {bins} (e.g. \"pick up"
+               f" the apple core\", \"place the apple core in the red bin\")." if SORT_RE.match(_clean(instruction)) else "")
     return f"""Task description: {" ".join(instruction.split())}
 
 Instruction: break this robot manipulation task into an ordered list of atomic subtasks.
@@ -192,7 +211,7 @@ Subtask types:
 
 Rules:
 - Keep each subtask short and plain.
-- Use the object and location names exactly as the task description spells them.
+- Use the object and location names exactly as the task description spells them.{sorting}
 
 Output format (one JSON object, nothing else):
 {{"subtasks": ["subtask 1", "subtask 2", ...]}}"""

@@ -29,4 +29,5 @@ TASKS = {  # task name -> its module
     "grid": "tasks.grid",  # "put the red cube in the cell at row 2, column 3" (egg-carton partial credit)
     "pick": "tasks.pick",  # "pick up the red cube" (the coloured-egg protocol)
     "hook": "tasks.hook",  # "pick up the hook, then put the yellow basket in the red bin" (tool use, z-rise events)
+    "sort": "tasks.sort",  # "sort the banana": into the bin of its waste category (the paper's categorisation)
 }
