@@ -237,6 +237,7 @@ def evaluate(cfg, agent, world=None):
     learned = isinstance(agent, VPVLAAgent)
     successes, first_halves, credit, steps, frames, failures, fallbacks = 0, 0, 0.0, 0, [], {}, 0
     outcomes, retried = [], []  # per episode: 1 = success (paired comparisons need them), and retries
+    per_object = {}  # target name -> {"successes", "trials"}: the paper's per-object table (its sorting task)
     start = time.perf_counter()
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
         scene = world_lib.sample_scene(cfg.split, world_lib.episode_rng(cfg.seed, episode), colors, shapes, cfg.task)
@@ -246,6 +247,8 @@ def evaluate(cfg, agent, world=None):
         result = run_episode(world, scene, agent, cfg.max_steps, keep_frames=keep)
         successes += result["success"]
         outcomes.append(int(result["success"]))
+        tally = per_object.setdefault(scene["target_object"], {"successes": 0, "trials": 0})
+        tally["successes"], tally["trials"] = tally["successes"] + result["success"], tally["trials"] + 1
         retried.append(result["retried"])
         first_halves += result["first_half"]
         credit += result["credit"]
@@ -262,7 +265,8 @@ def evaluate(cfg, agent, world=None):
                   success_rate=round(successes / max(cfg.episodes, 1), 4),
                   ci95=wilson_interval(successes, cfg.episodes), control_steps_per_s=round(steps / seconds, 1),
                   failures=failures, grounder=agent.grounder if learned else None, outcomes=outcomes,
-                  retried=sum(retried), retried_successes=sum(r and o for r, o in zip(retried, outcomes)))
+                  retried=sum(retried), retried_successes=sum(r and o for r, o in zip(retried, outcomes)),
+                  per_object=dict(sorted(per_object.items())))
     if cfg.task == "two_step":
         result["first_half_rate"] = round(first_halves / max(cfg.episodes, 1), 4)
     if cfg.task == "grid":  # the paper's egg-carton score: 1 / 0.5 / 0.25 for target / side / diagonal cell

@@ -102,7 +102,9 @@ def sample(split, rng, colors=None, shapes=None):
                                   "objects are named by what they are (tasks/sort.py)")
     spec = SPLITS[split]
     target, count = str(rng.choice(spec["targets"])), int(rng.integers(4, 7))
-    others = [str(o) for o in rng.choice([o for o in TRAIN if o != target], size=count - 1, replace=False)]
+    other = str(rng.choice([o for o in TRAIN if CATEGORY[o] != CATEGORY[target]]))  # a second category at least
+    others = [other] + [str(o) for o in rng.choice([o for o in TRAIN if o not in (target, other)], size=count - 2,
+                                                   replace=False)]
     objects = []
     for name, cell in zip([target] + others, one_step.sample_cells(spec["cells"], count, rng)):
         jitter = rng.uniform(-0.012, 0.012, size=2)  # +-1.2 cm inside an 8 cm cell

@@ -1,0 +1,181 @@
+"""The waste-sorting task (tasks/sort.py): its scenes, objects, success rule and expert, the planner's category
+knowledge (01_planner), and what System 1's vocabulary can know of a novel object (03_policy)."""
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pybullet
+import pytest
+
+from conftest import ROOT, load
+
+W = load("00_world")
+P = load("01_planner")
+policy_lib = load("03_policy")
+rollout = load("05_rollout")
+S = load("tasks.sort")
+
+
+@pytest.fixture(scope="module")
+def world():
+    return W.World()
+
+
+def scene(split="id", episode=0, seed=0):
+    return W.sample_scene(split, W.episode_rng(seed, episode), task="sort")
+
+
+# --- Scenes and objects ------------------------------------------------------------------------------
+@pytest.mark.parametrize("split, targets", [("id", S.TRAIN), ("ood_object", S.NOVEL), ("ood_position", S.TRAIN)])
+def test_scenes_follow_the_split(split, targets):
+    for i in range(40):
+        s = scene(split, i)
+        names = [o["name"] for o in s["objects"]]
+        assert s["target_object"] in targets and 4 <= len(names) <= 6 and len(set(names)) == len(names)
+        assert all(n in S.TRAIN for n in names if n != s["target_object"])  # novel objects only as targets
+        assert len({S.CATEGORY[n] for n in names}) >= 2  # a cluttered scene of several categories
+        assert {tuple(o["cell"]) for o in s["objects"]} <= set(S.SPLITS[split]["cells"])
+        assert sorted(c["name"] for c in s["containers"]) == ["green bin", "navy bin", "red bin"]
+        assert s["target_location"] == f"{S.BIN_COLORS[S.CATEGORY[s['target_object']]]} bin"
+        assert s["target_location"].split()[0] not in s["instruction"]  # the instruction names the object, not the bin
+
+
+def test_every_category_has_four_training_and_two_novel_objects_and_the_traps():
+    assert all(len(S.TRAIN_OBJECTS[c]) == 4 and len(S.NOVEL_OBJECTS[c]) == 2 for c in S.BIN_COLORS)
+    colour = lambda name: {p[3] for p in S.PARTS[name]}
+    shape = lambda name: [(p[0], p[1], p[2]) for p in S.PARTS[name]]
+    assert shape("red shoe") == shape("black shoe") and W.COLORS["red"] in colour("red shoe")  # the red bin's colour
+    assert S.CATEGORY["red shoe"] != "kitchen waste"  # ... while the red bin takes kitchen waste
+    assert shape("scrambled cube") == shape("puzzle cube") and colour("scrambled cube") != colour("puzzle cube")
+    assert len({json.dumps(shape(n)) for n in S.PARTS}) >= 14  # shapes differ, not only colours
+
+
+def test_every_object_fits_the_gripper_and_a_compound_shape(world):
+    for name in S.PARTS:
+        assert len(S.PARTS[name]) <= 16  # pybullet's limit for one compound shape (more crashes the process)
+        body = S.build_object(world, name, (0.46, 0.04), 0.0)
+        (x1, y1, z1), (x2, y2, z2) = world.pb.getAABB(body)
+        world.pb.removeBody(body)
+        assert y2 - y1 < 0.065 and x2 - x1 < 0.105 and z2 - z1 > 0.03, name  # the fingers open to 8 cm
+
+
+def with_target(s, name, yaw=None):
+    """The scene with its target object replaced by `name` (standing where the target stood), sent to its bin."""
+    others = [o for o in s["objects"] if o["name"] not in (name, s["target_object"])]
+    target = dict(next(o for o in s["objects"] if o["name"] == s["target_object"]), name=name)
+    target["yaw"] = target["yaw"] if yaw is None else yaw
+    bin_name = f"{S.BIN_COLORS[S.CATEGORY[name]]} bin"
+    return dict(s, objects=[target] + others, pairs=[[name, bin_name]], target_object=name, target_location=bin_name,
+                instruction=f"sort the {name}")
+
+
+def test_every_object_is_visible_at_the_policys_64_px(world):
+    """Each object covers at least 6 pixels of the policy's 64 x 64 view (its mask, averaged down as the image is)."""
+    for name in S.PARTS:
+        obs = world.reset(with_target(scene("id", 0), name))
+        mask = (obs["seg"] == world.registry[name]).astype(np.float32)
+        small = cv2.resize(mask, (64, 64), interpolation=cv2.INTER_AREA)
+        assert (small >= 0.5).sum() >= 6, (name, int((small >= 0.5).sum()))
+
+
+# --- The success rule on hand-made states ------------------------------------------------------------
+def put(world, name, xy, z_m=0.03):
+    """Set a body down at (x, y) on the table or a bin's floor, released, and remember that it was lifted."""
+    pybullet.resetBasePositionAndOrientation(world.registry[name], [*xy, z_m], [0, 0, 0, 1], physicsClientId=world.client)
+    world.lifted.add(name)
+
+
+@pytest.mark.parametrize("case, expected", [
+    ("right object, right bin", (True, True, "success")),
+    ("right object, wrong bin", (True, False, "wrong_container")),
+    ("wrong object, right bin", (True, False, "wrong_object")),
+    ("dropped", "dropped"),
+    ("missed grasp", "missed_grasp"),
+])
+def test_success_rule_on_hand_made_cases(world, case, expected):
+    s = scene("id", 3)
+    world.reset(s)
+    target, right = s["target_object"], s["target_location"]
+    wrong = next(c["name"] for c in s["containers"] if c["name"] != right)
+    other = next(o["name"] for o in s["objects"] if o["name"] != target)
+    bin_xy = lambda name: world.body_pos(name)[:2]
+    if case == "right object, right bin":
+        put(world, target, bin_xy(right))
+    elif case == "right object, wrong bin":
+        put(world, target, bin_xy(wrong))
+    elif case == "wrong object, right bin":
+        put(world, other, bin_xy(right))
+    elif case == "dropped":  # lifted once, now lying on the table away from every bin
+        put(world, target, (0.38, -0.04))
+    else:  # the gripper closed once and never lifted anything
+        world.closings = 1
+    if isinstance(expected, str):
+        assert W.episode_status(world)[0] is False and W.timeout_reason(world) == expected
+    else:
+        assert W.episode_status(world)[:3] == expected
+
+
+# --- The expert ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("split", list(S.SPLITS))
+def test_expert_sorts_on_every_split(world, split):
+    """50/50 on each split with `05_rollout.py --policy expert --task sort --split S --episodes 50 --seed 0`;
+    here 4 episodes each to stay fast."""
+    assert all(W.run_expert(world, scene(split, i), 120, keep_data=False)["success"] for i in range(4))
+
+
+def test_a_missed_grasp_closes_on_air_beside_a_long_object(world):
+    """The miss goes 8 cm past the object's centre; at one_step's 5.5 cm it catches a 10 cm corn by its end."""
+    for i in range(4):
+        result = W.run_expert(world, with_target(scene("id", i, seed=5), "corn", yaw=0.3), 120, miss=True)
+        closed = result["data"]["gripper_closed"] > 0.5
+        last_closed = int(np.argmax(closed[:-1] & ~closed[1:]))  # the miss's last closed step, before it reopens
+        assert result["data"]["finger_width_m"][last_closed] < P.EMPTY_BELOW_M, i  # the fingers met: nothing held
+        assert result["success"], i
+
+
+# --- System 2 knows the categories; System 1 does not --------------------------------------------------
+@pytest.mark.parametrize("template", S.TEMPLATES)
+def test_the_stub_names_the_bin_of_every_objects_category(template):
+    assert set(P.CATEGORY_OF) == set(S.CATEGORY)  # the stub's table holds every object, training and novel
+    for name, category in S.CATEGORY.items():
+        planner = P.Planner(template.format(obj=name))
+        assert planner.decomposition_source == "vlm"  # the stub answered; no rule-based fallback
+        assert planner.subtasks == [f"pick up the {name}", f"place the {name} in the {S.BIN_COLORS[category]} bin"]
+
+
+def test_a_real_vlm_is_asked_for_the_bin_of_the_objects_category():
+    prompt = P.decomposition_prompt("sort the pear")
+    assert all(f"the {S.BIN_COLORS[c]} bin for {c}" in prompt for c in S.BIN_COLORS)
+    assert "bin" not in P.decomposition_prompt("put the red cube in the blue tray")  # other tasks' prompt unchanged
+
+
+def test_an_object_outside_the_table_is_a_clear_planner_error():
+    with pytest.raises(ValueError, match="cannot sort 'widget': it is not in the stub VLM's category table"):
+        P.Planner("sort the widget")
+    proc = subprocess.run([sys.executable, "01_planner.py", "sort the widget"], capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("error: cannot sort 'widget'")
+
+
+def test_no_novel_objects_word_is_in_system_1s_vocabulary():
+    """The vocabulary of training on id demos (03_policy.Vocab.build over their instructions) lacks every word that
+    makes a novel object novel: "pear", "carrot", "sponge", and "red", "blue", "scrambled" of the shoe, cup and cube
+    whose kind ("shoe", "cup", "cube") the training objects share, as the paper's traps do."""
+    vocab = policy_lib.Vocab.build([scene("id", i, seed=1000)["instruction"] for i in range(300)])
+    training_words = {w for name in S.TRAIN for w in policy_lib.Vocab.split(name)}
+    assert training_words <= set(vocab.words)  # 300 demos saw every training object
+    for name in S.NOVEL:
+        novel_words = [w for w in policy_lib.Vocab.split(name) if w not in training_words]
+        assert novel_words, name  # a novel name never reads as a training name
+        assert not set(novel_words) & set(vocab.words), name
+        assert vocab.unk_id in vocab.encode(f"sort the {name}", 8)
+
+
+# --- The closed loop's per-object table ----------------------------------------------------------------
+def test_the_result_counts_successes_and_trials_per_object(world):
+    cfg = rollout.Config(task="sort", split="ood_object", episodes=3, seed=0)
+    result = rollout.evaluate(cfg, rollout.ExpertAgent(), world)
+    targets = [scene("ood_object", i)["target_object"] for i in range(3)]
+    assert result["per_object"] == {n: {"successes": targets.count(n), "trials": targets.count(n)} for n in set(targets)}
