@@ -126,9 +126,10 @@ def test_expert_sorts_on_every_split(world, split):
 
 
 def test_a_missed_grasp_closes_on_air_beside_a_long_object(world):
-    """The miss goes 8 cm past the object's centre; at one_step's 5.5 cm it catches a 10 cm corn by its end."""
-    for i in range(4):
-        result = W.run_expert(world, with_target(scene("id", i, seed=5), "corn", yaw=0.3), 120, miss=True)
+    """The miss goes 8 cm past the object's centre. At one_step's 5.5 cm it lands on the end of a 10 cm banana: of
+    these 6 episodes, one miss holds it and two knock it out of place (wrong_object, wrong_container)."""
+    for i in range(6):
+        result = W.run_expert(world, with_target(scene("id", i, seed=5), "banana", yaw=0.3), 120, miss=True)
         closed = result["data"]["gripper_closed"] > 0.5
         last_closed = int(np.argmax(closed[:-1] & ~closed[1:]))  # the miss's last closed step, before it reopens
         assert result["data"]["finger_width_m"][last_closed] < P.EMPTY_BELOW_M, i  # the fingers met: nothing held
