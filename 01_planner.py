@@ -68,16 +68,12 @@ CONTAINERS = {"tray", "bowl", "basket", "box", "bin", "drawer", "pot", "pan", "s
               "cabinet", "container", "microwave", "oven", "bucket"}
 FORMS = ('"pick up the X and place it in the Y", "put the X in the Y", "move the X to the Y", "sort the X", '
          '"open/close the X", chained with ", then" or " and "')
-# Sorting (the paper's waste-sorting task): "sort the pear" names no bin; which bin is right is world knowledge.
-# A real VLM brings its own (the decomposition prompt names each category's bin); the stub carries this table,
-# novel objects included. System 1 never sees it.
+# "sort the pear" names no bin: which is world knowledge (a real VLM's own; the stub knows these, novel ones too)
 SORT_BINS = {"recyclables": "green bin", "kitchen waste": "red bin", "other waste": "navy bin"}
-CATEGORY_OF = {**dict.fromkeys(("bottle", "beige cup", "black shoe", "toy chicken", "blue cup", "red shoe"), "recyclables"),
-               **dict.fromkeys(("banana", "orange", "corn", "potato", "pear", "carrot"), "kitchen waste"),
-               **dict.fromkeys(("towel", "light bulb", "puzzle cube", "toilet paper", "scrambled cube", "sponge"),
-                               "other waste")}
+CATEGORY_OF = {obj: category for category, objects in zip(SORT_BINS, (
+    "bottle, beige cup, black shoe, toy chicken, blue cup, red shoe", "banana, orange, corn, potato, pear, carrot",
+    "towel, light bulb, puzzle cube, toilet paper, scrambled cube, sponge")) for obj in objects.split(", ")}
 SORT_RE = re.compile(r"^(?:sort (?P<obj>.+)|(?:throw|put) (?P<held>.+?) in its bin)$")
-
 
 def _clean(text):
     """Lower case, single spaces, no trailing full stop, no leading "please"/"first"."""
@@ -98,14 +94,11 @@ def decompose(instruction: str) -> list[str]:
     """Split an instruction into atomic subtasks; a place subtask names its object, never "it"."""
     subtasks, held, last_object = [], None, None
     for clause in [c for c in SPLIT_RE.split(_clean(instruction)) if c]:
-        if m := SORT_RE.match(clause):  # pick the object up, place it in the bin of its category
-            obj = _noun(m["obj"] or m["held"])
-            if obj not in CATEGORY_OF:
-                raise ValueError(f"cannot sort '{obj}': it is not in the stub VLM's category table ({', '.join(CATEGORY_OF)}); "
-                                 "a real VLM (--vlm openai) sorts from its own knowledge")
-            subtasks += [f"pick up the {obj}", f"place the {obj} in the {SORT_BINS[CATEGORY_OF[obj]]}"]
-            held, last_object = None, obj
-        elif m := PLACE_RE.match(clause):
+        if (m := SORT_RE.match(clause)) and (obj := _noun(m["obj"] or m["held"])) not in CATEGORY_OF:
+            raise world_lib.UserError(f"cannot sort '{obj}': the stub VLM's category table has {', '.join(CATEGORY_OF)}")
+        if m:  # "sort the X" is "put the X in the bin of its category"
+            clause = f"put the {obj} in the {SORT_BINS[CATEGORY_OF[obj]]}"
+        if m := PLACE_RE.match(clause):
             obj = _noun(re.sub(r"\s+(?:down|up|back)$", "", m["obj"] or "it"))
             if obj in PRONOUNS:
                 obj = held or last_object
@@ -126,7 +119,6 @@ def decompose(instruction: str) -> list[str]:
     if not subtasks:
         raise world_lib.UserError(f"empty instruction; understood forms: {FORMS}")
     return subtasks
-
 
 def subtask_targets(subtask: str) -> tuple[str, str | None, str | None]:
     """(kind, target_object, target_location) by the paper's rules: PICK and OTHER name the object only."""
@@ -183,7 +175,6 @@ class EventDetector:
             self.peak_z, self.rising_steps = z, 0
         return fired
 
-
 EMPTY_BELOW_M = 0.01  # closed fingers nearer than 1 cm hold nothing (a 4.5 cm cube: ~0.045 m, air: ~0.000 m)
 OPEN, HOLDING, EMPTY = 0.0, 1.0, 2.0  # the values of phi: any two differ by more than eps = 0.5
 
@@ -197,9 +188,6 @@ def gripper_phi(gripper_closed, finger_width_m=None) -> float:
 
 # --- Appendix, Table "task decomposition": the first prompt -----------------------------------
 def decomposition_prompt(instruction: str) -> str:
-    bins = ", ".join(f"the {name} for {category}" for category, name in SORT_BINS.items())
-    sorting = (f"\n- To sort an object, pick it up and place it in the bin of its category: {bins} (e.g. \"pick up"
-               f" the apple core\", \"place the apple core in the red bin\")." if SORT_RE.match(_clean(instruction)) else "")
     return f"""Task description: {" ".join(instruction.split())}
 
 Instruction: break this robot manipulation task into an ordered list of atomic subtasks.
@@ -211,7 +199,8 @@ Subtask types:
 
 Rules:
 - Keep each subtask short and plain.
-- Use the object and location names exactly as the task description spells them.{sorting}
+- Use the object and location names exactly as the task description spells them.
+- To sort an object, put it in its category's bin: green for recyclables, red for kitchen waste, navy for other waste.
 
 Output format (one JSON object, nothing else):
 {{"subtasks": ["subtask 1", "subtask 2", ...]}}"""
@@ -250,7 +239,6 @@ Answer rules:
 Output format (one JSON object, nothing else):
 {{"reasoning": "...", "decision": "continue" or "proceed", "target_object": "...", "target_location": "..." or null}}"""
 
-
 def completion_prompt(task, current, next_subtask, gripper_closed, change=None, rise_m=None, finger_width_m=None) -> str:
     """change = (previous, current) gripper words if the state changed since the last call ("closed -> closed":
     a held object left the closed hand); rise_m = the end effector's rise (the tool-use appendix's z_rise)."""
@@ -265,7 +253,6 @@ def completion_prompt(task, current, next_subtask, gripper_closed, change=None, 
     return COMPLETION_PROMPT.format(task=" ".join(task.split()), current=current, notices=notices, opening=opening,
                                     next_subtask=next_subtask or "None (this is the last subtask)",
                                     state="closed" if gripper_closed else "open", empty_m=EMPTY_BELOW_M)
-
 
 def rule_based_answer(current, next_subtask, change=None, rose=False, finger_width_m=None) -> dict:
     """What a good VLM concludes from the gripper alone: a pick ends when the gripper closes on something
@@ -301,7 +288,6 @@ class StubVLM:
         return json.dumps(rule_based_answer(field_of("Current subtask"), None if nxt.startswith("None (") else nxt,
                                             change.groups() if change else None, "END EFFECTOR RISE DETECTED" in prompt,
                                             float(opening[1]) if opening else None))
-
 
 class VLMError(RuntimeError):
     """A VLM call that failed: the server is down, timed out, or answered something unusable."""
@@ -395,7 +381,6 @@ class PlannerOutput:
     target_location: str | None  # None while picking (the paper's PICK rule)
     advanced: bool  # this invocation moved on to the next subtask (or finished the task)
     done: bool  # the last subtask is complete
-
 
 class Planner:
     """Call .step() once per control step; the VLM runs only at t = 0 and on events (after the last subtask
@@ -491,7 +476,6 @@ def simulated_trace(subtasks):
         rows += [(grip, 0.12, ""), (grip, 0.20, "")]
     return rows
 
-
 def main(cfg: Config) -> int:
     vlm = OpenAIVLM(cfg.base_url, cfg.model, cfg.timeout_s, cfg.retries) if cfg.vlm == "openai" else StubVLM()
     planner = Planner(cfg.instruction, vlm, cfg.event, cfg.debounce, cfg.retries)  # UserError: an unparsable instruction
@@ -509,10 +493,8 @@ def main(cfg: Config) -> int:
     print(f"planner invoked {planner.calls} times in {t + 1} steps; done={planner.current.done}")
     return 0
 
-
 def parse_config(argv):
     return world_lib.parse_flags(argv, Config)
-
 
 if __name__ == "__main__":
     sys.exit(world_lib.run(main, parse_config))

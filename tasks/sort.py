@@ -171,6 +171,6 @@ class Expert(one_step.Expert):
 
 def status(world):
     """The target resting released in its category's bin: success; in another bin: wrong_container (the wrong
-    bin); lifting another object: wrong_object (00_world's shared failures); at a timeout, 00_world's
+    bin); lifting another object: wrong_object (tasks/common.py's shared failures); at a timeout, its
     timeout_reason tells missed_grasp, dropped and timeout apart."""
     return one_step.status(world)

@@ -16,6 +16,7 @@ P = load("01_planner")
 policy_lib = load("03_policy")
 rollout = load("05_rollout")
 S = load("tasks.sort")
+C = load("tasks.common")  # the failures every task shares, the expert episode
 
 
 @pytest.fixture(scope="module")
@@ -112,9 +113,9 @@ def test_success_rule_on_hand_made_cases(world, case, expected):
     else:  # the gripper closed once and never lifted anything
         world.closings = 1
     if isinstance(expected, str):
-        assert W.episode_status(world)[0] is False and W.timeout_reason(world) == expected
+        assert C.episode_status(world)[0] is False and C.timeout_reason(world) == expected
     else:
-        assert W.episode_status(world)[:3] == expected
+        assert C.episode_status(world)[:3] == expected
 
 
 # --- The expert ------------------------------------------------------------------------------------------
@@ -122,14 +123,14 @@ def test_success_rule_on_hand_made_cases(world, case, expected):
 def test_expert_sorts_on_every_split(world, split):
     """50/50 on each split with `05_rollout.py --policy expert --task sort --split S --episodes 50 --seed 0`;
     here 4 episodes each to stay fast."""
-    assert all(W.run_expert(world, scene(split, i), 120, keep_data=False)["success"] for i in range(4))
+    assert all(C.run_expert(world, scene(split, i), 120, keep_data=False)["success"] for i in range(4))
 
 
 def test_a_missed_grasp_closes_on_air_beside_a_long_object(world):
     """The miss goes 8 cm past the object's centre. At one_step's 5.5 cm it lands on the end of a 10 cm banana: of
     these 6 episodes, one miss holds it and two knock it out of place (wrong_object, wrong_container)."""
     for i in range(6):
-        result = W.run_expert(world, with_target(scene("id", i, seed=5), "banana", yaw=0.3), 120, miss=True)
+        result = C.run_expert(world, with_target(scene("id", i, seed=5), "banana", yaw=0.3), 120, miss=True)
         closed = result["data"]["gripper_closed"] > 0.5
         last_closed = int(np.argmax(closed[:-1] & ~closed[1:]))  # the miss's last closed step, before it reopens
         assert result["data"]["finger_width_m"][last_closed] < P.EMPTY_BELOW_M, i  # the fingers met: nothing held
@@ -147,13 +148,16 @@ def test_the_stub_names_the_bin_of_every_objects_category(template):
 
 
 def test_a_real_vlm_is_asked_for_the_bin_of_the_objects_category():
+    """The decomposition prompt names each category's bin, in the colours of the task's bins."""
     prompt = P.decomposition_prompt("sort the pear")
-    assert all(f"the {S.BIN_COLORS[c]} bin for {c}" in prompt for c in S.BIN_COLORS)
-    assert "bin" not in P.decomposition_prompt("put the red cube in the blue tray")  # other tasks' prompt unchanged
+    rule = next(line for line in prompt.splitlines() if line.startswith("- To sort an object"))
+    categories = [c.split()[0].rstrip("s") for c in S.BIN_COLORS]  # "recyclable", "kitchen", "other"
+    assert all(f"{S.BIN_COLORS[c]} for {word}" in rule for c, word in zip(S.BIN_COLORS, categories))
+    assert {f"{color} bin" for color in S.BIN_COLORS.values()} == set(P.SORT_BINS.values())
 
 
 def test_an_object_outside_the_table_is_a_clear_planner_error():
-    with pytest.raises(ValueError, match="cannot sort 'widget': it is not in the stub VLM's category table"):
+    with pytest.raises(W.UserError, match="cannot sort 'widget': the stub VLM's category table has bottle, "):
         P.Planner("sort the widget")
     proc = subprocess.run([sys.executable, "01_planner.py", "sort the widget"], capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
