@@ -50,10 +50,12 @@ class Config:
     variant: str = "full"  # a key of 03_policy.VARIANTS: which images, prompt style, grounding weight
     out: str = "runs/full"  # run folder: policy.pt, loss.csv, loss.png, log.txt
     demos_dir: str = "data/demos"  # recorded expert episodes (00_world.py record); shared by all variants
-    demos: int = 200  # one-step pick-and-place episodes to train on; recorded first if the folder holds fewer
+    demos: int = 200  # one-step pick-and-place episodes to train on; recorded first if the folder holds fewer; 0 with
+    #   another family only (make sort: --demos 0 --sort-demos 300)
     pick_demos: int = -1  # + pick-task demos (the paper's egg protocol), in demos_dir + "_pick"; -1 = as many as --demos
     two_step_demos: int = 0  # + this many two-step demos ("..., then put ..."), in demos_dir + "_two_step"
     grid_demos: int = 0  # + this many grid-cell demos (the egg-carton task), in demos_dir + "_grid"
+    sort_demos: int = 0  # + this many waste-sorting demos ("sort the banana", tasks/sort.py), in demos_dir + "_sort"
     demo_seed: int = 1000  # scene seed of the recordings (00_world.DEMO_SEED); evaluation refuses these seeds
     miss_fraction: float = 0.1  # share of demos whose first grasp misses on purpose and is retried (recoveries)
     word_dropout: float = 0.0  # share of samples whose colour and cell words become <unk> (0: both arms' headline)
@@ -78,8 +80,8 @@ class Config:
 
     def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
         at_least, between = world_lib.at_least, world_lib.between
-        world_lib.check(self, variant=world_lib.one_of(list(policy_lib.VARIANTS)), demos=at_least(1),
-                        pick_demos=at_least(-1), two_step_demos=at_least(0), grid_demos=at_least(0),
+        world_lib.check(self, variant=world_lib.one_of(list(policy_lib.VARIANTS)), demos=at_least(0),
+                        pick_demos=at_least(-1), two_step_demos=at_least(0), grid_demos=at_least(0), sort_demos=at_least(0),
                         demo_seed=at_least(world_lib.DEMO_SEED), miss_fraction=between(0, 1),
                         word_dropout=between(0, 1), shift_px=between(0, self.resolution // 2 - 1),
                         lambda_ground=at_least(0), precision=world_lib.one_of(("auto", "fp32", "bf16")),
@@ -87,6 +89,9 @@ class Config:
                         lr_psi=at_least(0), warmup=at_least(0), weight_decay=at_least(0), grad_clip=at_least(0),
                         resolution=at_least(16), chunk=at_least(1), seed=at_least(0), log_every=at_least(1),
                         save_every_s=at_least(0))
+        if not demo_families(self):
+            raise world_lib.UserError("no demos to train on: --demos 0 needs --pick-demos, --two-step-demos, "
+                                      "--grid-demos or --sort-demos")
 
 
 # --- Data: demos -> annotated, drawn, tensorised samples ------------------------------------------
@@ -98,7 +103,8 @@ def demo_families(cfg):
         ("one_step", cfg.demos, cfg.demos_dir, cfg.demo_seed),
         ("two_step", cfg.two_step_demos, cfg.demos_dir + "_two_step", cfg.demo_seed + 1),
         ("grid", cfg.grid_demos, cfg.demos_dir + "_grid", cfg.demo_seed + 2),
-        ("pick", pick, cfg.demos_dir + "_pick", cfg.demo_seed + 3)) if count > 0]
+        ("pick", pick, cfg.demos_dir + "_pick", cfg.demo_seed + 3),
+        ("sort", cfg.sort_demos, cfg.demos_dir + "_sort", cfg.demo_seed + 4)) if count > 0]
 
 
 def ensure_demos(cfg):

@@ -1,6 +1,7 @@
 """The waste-sorting task (tasks/sort.py): its scenes, objects, success rule and expert, the planner's category
 knowledge (01_planner), and what System 1's vocabulary can know of a novel object (03_policy)."""
 import json
+import os
 import subprocess
 import sys
 
@@ -184,3 +185,22 @@ def test_the_result_counts_successes_and_trials_per_object(world):
     result = rollout.evaluate(cfg, rollout.ExpertAgent(), world)
     targets = [scene("ood_object", i)["target_object"] for i in range(3)]
     assert result["per_object"] == {n: {"successes": targets.count(n), "trials": targets.count(n)} for n in set(targets)}
+
+
+def test_sort_demos_train_a_policy_that_never_saw_a_novel_word_and_the_loop_runs(tmp_path):
+    """04_train.py on sort demos alone (--demos 0 --sort-demos 2), then 05_rollout.py on ood_object with it."""
+    run = lambda *args: subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                                       env=dict(os.environ, OMP_NUM_THREADS="1"))
+    done = run("04_train.py", "--demos", "0", "--sort-demos", "2", "--steps", "2", "--log-every", "1",
+               "--demos-dir", str(tmp_path / "demos"), "--out", str(tmp_path / "run"))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert len(list((tmp_path / "demos_sort").glob("episode_*.npz"))) == 2 and not (tmp_path / "demos").exists()
+    policy, extra = policy_lib.load_checkpoint(str(tmp_path / "run" / "policy.pt"))
+    novel_words = {w for n in S.NOVEL for w in policy_lib.Vocab.split(n)} - {w for n in S.TRAIN for w in n.split()}
+    assert novel_words and not novel_words & set(policy.vocab.words)
+    assert extra["demo_families"] == [dict(task="sort", count=2, seed=W.DEMO_SEED + 4)]
+    done = run("05_rollout.py", "--policy", str(tmp_path / "run" / "policy.pt"), "--task", "sort", "--split",
+               "ood_object", "--episodes", "1", "--max-steps", "10")
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert sum(t["trials"] for t in result["per_object"].values()) == 1 and result["planner_fallbacks"] == 0
