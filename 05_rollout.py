@@ -44,9 +44,10 @@ UserError, IMAGE_SIZE = world_lib.UserError, world_lib.IMAGE_SIZE
 @dataclass
 class Config:
     policy: str = "expert"  # "expert" or the path of a checkpoint written by 04_train.py
-    split: str = "id"  # id | ood_color | ood_position | ood_cell (tasks/one_step.py: SPLITS)
+    split: str = "id"  # id | ood_color | ood_position | ood_cell (tasks/one_step.py: SPLITS); sort: ood_object too
     task: str = "one_step"  # one_step ("put the red cube in the blue tray") | two_step (", then put ...")
     #   | grid ("put the red cube in the cell at row 2, column 3": the egg-carton test, partial credit) | pick
+    #   | sort ("sort the banana": into the bin of its category, tasks/sort.py)
     episodes: int = 50  # episodes to evaluate
     seed: int = 0  # episode i of seed s always builds the same scene; demos use seeds >= 00_world.DEMO_SEED
     gif: str = ""  # write the first episodes as an animated GIF here ("" = no GIF)
@@ -322,6 +323,8 @@ def parse_config(argv):
     if cfg.policy == "expert" and for_learned:  # the expert has no planner, grounder or prompts
         raise UserError(f"{' and '.join(for_learned)} only {'apply' if len(for_learned) > 1 else 'applies'} to a "
                         "checkpoint's VP-VLA agent; --policy expert has no planner, grounder or prompt")
+    if cfg.task == "sort" and cfg.grounder == "color":  # "banana" has no colour word; "red shoe" would find the red bin
+        raise UserError("--grounder color finds an object by the colour word in its name; sort names objects by kind")
     if cfg.vlm != "openai" and (cfg.base_url != defaults.base_url or cfg.model != defaults.model):
         raise UserError("--base-url and --model choose the server of --vlm openai; add --vlm openai or drop them")
     if not cfg.gif and cfg.gif_episodes != defaults.gif_episodes:

@@ -71,24 +71,30 @@ def puzzle_cube(scrambled):
     return parts
 
 PARTS = {
-    "bottle": [("rod", (0.023, 0.065), (-0.01, 0, 0), (90, 190, 150)), ("rod", (0.01, 0.025), (0.033, 0, 0), (60, 140, 110))],
+    "bottle": [("rod", (0.023, 0.065), (-0.01, 0, 0), (90, 190, 150)),
+               ("rod", (0.01, 0.025), (0.033, 0, 0), (60, 140, 110))],
     "beige cup": cup(BEIGE), "blue cup": cup((40, 80, 220)),
     "black shoe": shoe((40, 40, 44)), "red shoe": shoe((220, 40, 40)),
     "toy chicken": [("ball", 0.021, (-0.006, 0, -0.004), CHICK), ("ball", 0.013, (0.017, 0, 0.016), CHICK),
-                    ("box", (0.007, 0.004, 0.003), (0.033, 0, 0.016), ORANGE), ("box", (0.008, 0.012, 0.008), (-0.026, 0, 0.006), CHICK)],
+                    ("box", (0.007, 0.004, 0.003), (0.033, 0, 0.016), ORANGE),
+                    ("box", (0.008, 0.012, 0.008), (-0.026, 0, 0.006), CHICK)],
     "banana": [("pill", (0.016, 0.025), (0, 0, 0), YELLOW), ("pill", (0.013, 0.016), (0.026, 0.007, 0), YELLOW, 0.45),
                ("pill", (0.013, 0.016), (-0.026, 0.007, 0), YELLOW, -0.45)],
     "orange": [("ball", 0.029, (0, 0, 0), ORANGE)],
-    "corn": [("rod", (0.02, 0.085), (0, 0, 0), (240, 215, 70)), ("box", (0.024, 0.014, 0.004), (-0.025, 0, 0.016), LEAF)],
+    "corn": [("rod", (0.02, 0.085), (0, 0, 0), (240, 215, 70)),
+             ("box", (0.024, 0.014, 0.004), (-0.025, 0, 0.016), LEAF)],
     "potato": [("pill", (0.023, 0.035), (0, 0, 0), (150, 105, 60))],
     "pear": [("ball", 0.027, (-0.012, 0, 0), (170, 200, 60)), ("ball", 0.018, (0.028, 0, -0.005), (170, 200, 60))],
     "carrot": [("rod", (0.018, 0.035), (-0.015, 0, 0), ORANGE), ("rod", (0.012, 0.025), (0.015, 0, -0.005), ORANGE),
                ("rod", (0.006, 0.02), (0.035, 0, -0.01), ORANGE), ("box", (0.01, 0.007, 0.007), (-0.04, 0, 0), LEAF)],
     "towel": [("box", (0.035, 0.028, 0.02), (0, 0, 0), (40, 190, 200))],
-    "light bulb": [("ball", 0.025, (0.014, 0, 0), (245, 240, 170)), ("rod", (0.012, 0.028), (-0.022, 0, 0), (170, 170, 170))],
+    "light bulb": [("ball", 0.025, (0.014, 0, 0), (245, 240, 170)),
+                   ("rod", (0.012, 0.028), (-0.022, 0, 0), (170, 170, 170))],
     "puzzle cube": puzzle_cube(False), "scrambled cube": puzzle_cube(True),
-    "toilet paper": [("up", (0.028, 0.05), (0, 0, 0), (215, 210, 225)), ("up", (0.009, 0.051), (0, 0, 0), (140, 120, 100))],
-    "sponge": [("box", (0.036, 0.025, 0.013), (0, 0, -0.007), (240, 210, 50)), ("box", (0.036, 0.025, 0.007), (0, 0, 0.013), LEAF)],
+    "toilet paper": [("up", (0.028, 0.05), (0, 0, 0), (215, 210, 225)),
+                     ("up", (0.009, 0.051), (0, 0, 0), (140, 120, 100))],  # its cardboard tube shows on top
+    "sponge": [("box", (0.036, 0.025, 0.013), (0, 0, -0.007), (240, 210, 50)),
+               ("box", (0.036, 0.025, 0.007), (0, 0, 0.013), LEAF)],  # a green scouring layer on top
 }
 SHAPES = {"box": pybullet.GEOM_BOX, "up": pybullet.GEOM_CYLINDER, "rod": pybullet.GEOM_CYLINDER,
           "pill": pybullet.GEOM_CAPSULE, "ball": pybullet.GEOM_SPHERE}
@@ -111,8 +117,8 @@ def sample(split, rng, colors=None, shapes=None):
         objects.append(dict(name=name, cell=cell, xy=(one_step.GRID_X_M[cell[0]] + jitter[0],
                                                       one_step.GRID_Y_M[cell[1]] + jitter[1]),
                             yaw=float(rng.uniform(-0.3, 0.3))))
-    containers = [dict(name=f"{color} bin", color=color, xy=tuple(np.add(BIN_SLOTS_M[slot], rng.uniform(-0.01, 0.01, 2))))
-                  for color, slot in zip(BIN_COLORS.values(), rng.permutation(3))]
+    containers = [dict(name=f"{c} bin", color=c, xy=tuple(np.add(BIN_SLOTS_M[slot], rng.uniform(-0.01, 0.01, 2)).tolist()))
+                  for c, slot in zip(BIN_COLORS.values(), rng.permutation(3))]  # bins in shuffled slots, +-1 cm
     bin_name = f"{BIN_COLORS[CATEGORY[target]]} bin"
     instruction = TEMPLATES[int(rng.integers(len(TEMPLATES)))].format(obj=target)
     return dict(split=split, task="sort", objects=[objects[i] for i in rng.permutation(count)], containers=containers,

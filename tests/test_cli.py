@@ -21,7 +21,7 @@ sys.path.insert(0, os.path.join(ROOT, "tools"))
 SCRIPTS = {"00_world.py": ("Config",), "01_planner.py": ("Config",), "02_prompts.py": ("Config",),
            "03_policy.py": ("Config", "DemoFlags"), "04_train.py": ("Config",), "05_rollout.py": ("Config",),
            "tools/bench.py": ("Config",), "tools/efficiency.py": ("Config",), "tools/experiments.py": ("Config",),
-           "tools/train_ab.py": ("Config",)}
+           "tools/sort_study.py": ("Config",), "tools/train_ab.py": ("Config",)}
 # One value per rule that each script checks, and the flag (or positional argument) the error must name.
 BAD_VALUES = {
     "00_world.py": [(["--episodes", "0"], "--episodes"), (["--miss-fraction", "1.5"], "--miss-fraction"),
@@ -33,17 +33,20 @@ BAD_VALUES = {
     "03_policy.py": [(["--variant", "nope"], "--variant"), (["--precision", "fp16"], "--precision"),
                      (["--latency-calls", "0"], "--latency-calls"), (["--conv-channels", "12"], "--conv-channels"),
                      (["--resolution", "8"], "--resolution")],
-    "04_train.py": [(["--lambda-ground", "-1"], "--lambda-ground"), (["--word-dropout", "2"], "--word-dropout"),
+    "04_train.py": [(["--lambda-ground", "-1"], "--lambda-ground"), (["--demos", "0"], "--demos"), (["--word-dropout", "2"], "--word-dropout"),
                     (["--demo-seed", "5"], "--demo-seed"), (["--shift-px", "40"], "--shift-px"),
                     (["--pick-demos", "-2"], "--pick-demos"), (["--variant", "nope"], "--variant"),
                     (["--steps", "0"], "--steps"), (["--precision", "fp16"], "--precision")],
     "05_rollout.py": [(["--episodes", "0"], "--episodes"), (["--split", "mars"], "--split"),
                       (["--colors", "red,chartreuse"], "--colors"), (["--shapes", "sphere"], "--shapes"),
-                      (["--user-box", "1,2"], "--user-box"), (["--completion", "magic"], "--completion")],
+                      (["--user-box", "1,2"], "--user-box"), (["--completion", "magic"], "--completion"),
+                      (["--task", "sort", "--split", "ood_color"], "--split"),
+                      (["--policy", "x.pt", "--task", "sort", "--grounder", "color"], "--grounder")],
     "tools/bench.py": [(["--episodes", "3"], "--episodes")],  # no flags at all
     "tools/efficiency.py": [(["--workers", "0"], "--workers")],
     "tools/experiments.py": [(["demo", "--workers", "0"], "--workers"), (["nope"], "plan"), ([], "plan"),
                              (["demo", "--seeds", "0,x"], "--seeds"), (["demo", "--episodes", "0"], "--episodes")],
+    "tools/sort_study.py": [(["--workers", "0"], "--workers")],
     "tools/train_ab.py": [(["--before", "/nonexistent"], "--before"), (["--before", ROOT, "--batch", "2"], "--batch")],
 }
 

@@ -100,6 +100,6 @@ def test_figure_and_report_are_written_from_fake_records(tmp_path, monkeypatch):
     for (arm, _, cell), record in records.items():
         (folder / f"{arm}_{cell}.json").write_text(json.dumps(record))
     monkeypatch.chdir(tmp_path)
-    assert study.main(["--report"]) == 0
+    assert study.main(study.parse_config(["--report"])) == 0
     assert (tmp_path / "results" / "sort" / "sort.png").read_bytes()[:4] == b"\x89PNG"
     assert "| ood_object | 40 / 1" in (tmp_path / "results" / "sort" / "RESULTS.md").read_text()

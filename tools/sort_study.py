@@ -16,17 +16,19 @@ Records (one JSON per cell, per-episode outcomes and per-object counts) go to re
 results/sort/RESULTS.md, the figure to results/sort/sort.png, a GIF of each arm on a novel object to
 results/sort/gifs/; checkpoints stay in runs/sort/ and the demos in data/demos_sort/ (neither committed).
 """
-import argparse
 import importlib
 import json
 import os
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader, the paired test, the failure table, the chart)
 import provenance as provenance_lib  # noqa: E402  (the records' commits, the study's wall time)
+
+world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tasks/ (no simulator is started)
 sort_task = importlib.import_module("tasks.sort")
@@ -159,19 +161,26 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--dry-run", action="store_true", help="list the commands, run nothing")
-    parser.add_argument("--report", action="store_true", help="run nothing; write RESULTS.md from the records so far")
-    parser.add_argument("--workers", type=int, default=1, help="jobs at a time, one thread each if > 1 (make sort: 2)")
-    parser.add_argument("--mix-commits", action="store_true",
-                        help="put records of commits whose code differs in one table (marked) instead of refusing")
-    args = parser.parse_args(argv)
-    if args.workers < 1:
-        parser.error("--workers must be at least 1")
+@dataclass
+class Config:
+    dry_run: bool = False  # list the commands, run nothing
+    report: bool = False  # run nothing; write RESULTS.md from the records so far
+    workers: int = 2  # jobs at a time, one thread each if > 1
+    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
+
+    def __post_init__(self):
+        world_lib.check(self, workers=world_lib.at_least(1))
+
+
+def parse_config(argv):
+    return world_lib.parse_flags(argv, Config)
+
+
+def main(args):
     start = time.time()
     try:
-        experiments.run_jobs(plan(), args.dry_run or args.report, args.workers, f"{RUNS}/logs")
+        if not args.report:  # a dry run lists the plan; a report only reads the records
+            experiments.run_jobs(plan(), args.dry_run, args.workers, f"{RUNS}/logs")
     except KeyboardInterrupt:  # trainings checkpoint on Ctrl-C; finished cells are kept
         print("\ninterrupted: `make sort` again resumes, skipping finished jobs", file=sys.stderr)
         return 130
@@ -203,4 +212,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(world_lib.run(main, parse_config))
