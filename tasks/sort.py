@@ -10,7 +10,8 @@ object's words, the images and, for VP-VLA, the crosshair on the object and the 
 Twelve training objects (4 per category, the paper's) and six novel ones (2 per category) for ood_object, with the
 paper's traps: the red shoe has the black shoe's shape and the red (kitchen waste) bin's colour; the blue cup is the
 beige cup in another colour; the scrambled cube is the puzzle cube with its stickers mixed up (the paper's scrambled
-Rubik's cube); the pear is the green bin's colour, the carrot the orange's, the sponge the banana's yellow.
+Rubik's cube); the sponge (other waste) is the yellow of the banana and the corn (kitchen waste), and the pear
+(kitchen waste) is green, the recyclables bin's colour. The carrot is new in shape only.
 Splits: id (a training object is the target), ood_object (a novel one is; the others are training objects),
 ood_position (training objects on the grid cells id never uses).
 """
