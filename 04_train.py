@@ -81,8 +81,8 @@ class Config:
     def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
         at_least, between = world_lib.at_least, world_lib.between
         world_lib.check(self, variant=world_lib.one_of(list(policy_lib.VARIANTS)), demos=at_least(0),
-                        pick_demos=at_least(-1), two_step_demos=at_least(0), grid_demos=at_least(0), sort_demos=at_least(0),
-                        demo_seed=at_least(world_lib.DEMO_SEED), miss_fraction=between(0, 1),
+                        pick_demos=at_least(-1), two_step_demos=at_least(0), grid_demos=at_least(0),
+                        sort_demos=at_least(0), demo_seed=at_least(world_lib.DEMO_SEED), miss_fraction=between(0, 1),
                         word_dropout=between(0, 1), shift_px=between(0, self.resolution // 2 - 1),
                         lambda_ground=at_least(0), precision=world_lib.one_of(("auto", "fp32", "bf16")),
                         steps=at_least(1), batch=at_least(1), key_batch=at_least(1), lr_omega=at_least(0),

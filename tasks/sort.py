@@ -118,8 +118,9 @@ def sample(split, rng, colors=None, shapes=None):
         objects.append(dict(name=name, cell=cell, xy=(one_step.GRID_X_M[cell[0]] + jitter[0],
                                                       one_step.GRID_Y_M[cell[1]] + jitter[1]),
                             yaw=float(rng.uniform(-0.3, 0.3))))
-    containers = [dict(name=f"{c} bin", color=c, xy=tuple(np.add(BIN_SLOTS_M[slot], rng.uniform(-0.01, 0.01, 2)).tolist()))
-                  for c, slot in zip(BIN_COLORS.values(), rng.permutation(3))]  # bins in shuffled slots, +-1 cm
+    slots = rng.permutation(3)  # the bins in shuffled slots, each +-1 cm
+    containers = [dict(name=f"{c} bin", color=c, xy=tuple((BIN_SLOTS_M[slot] + rng.uniform(-0.01, 0.01, 2)).tolist()))
+                  for c, slot in zip(BIN_COLORS.values(), slots)]
     bin_name = f"{BIN_COLORS[CATEGORY[target]]} bin"
     instruction = TEMPLATES[int(rng.integers(len(TEMPLATES)))].format(obj=target)
     return dict(split=split, task="sort", objects=[objects[i] for i in rng.permutation(count)], containers=containers,

@@ -33,7 +33,8 @@ BAD_VALUES = {
     "03_policy.py": [(["--variant", "nope"], "--variant"), (["--precision", "fp16"], "--precision"),
                      (["--latency-calls", "0"], "--latency-calls"), (["--conv-channels", "12"], "--conv-channels"),
                      (["--resolution", "8"], "--resolution")],
-    "04_train.py": [(["--lambda-ground", "-1"], "--lambda-ground"), (["--demos", "0"], "--demos"), (["--word-dropout", "2"], "--word-dropout"),
+    "04_train.py": [(["--lambda-ground", "-1"], "--lambda-ground"), (["--word-dropout", "2"], "--word-dropout"),
+                    (["--demos", "0"], "--demos"),  # and no other family: nothing to train on
                     (["--demo-seed", "5"], "--demo-seed"), (["--shift-px", "40"], "--shift-px"),
                     (["--pick-demos", "-2"], "--pick-demos"), (["--variant", "nope"], "--variant"),
                     (["--steps", "0"], "--steps"), (["--precision", "fp16"], "--precision")],

@@ -7,7 +7,6 @@ import sys
 
 import cv2
 import numpy as np
-import pybullet
 import pytest
 
 from conftest import ROOT, load
@@ -85,7 +84,7 @@ def test_every_object_is_visible_at_the_policys_64_px(world):
 # --- The success rule on hand-made states ------------------------------------------------------------
 def put(world, name, xy, z_m=0.03):
     """Set a body down at (x, y) on the table or a bin's floor, released, and remember that it was lifted."""
-    pybullet.resetBasePositionAndOrientation(world.registry[name], [*xy, z_m], [0, 0, 0, 1], physicsClientId=world.client)
+    world.pb.resetBasePositionAndOrientation(world.registry[name], [*xy, z_m], [0, 0, 0, 1])
     world.lifted.add(name)
 
 

@@ -51,7 +51,8 @@ def fake_record(arm, cell, outcomes, targets, failures):
         tally["successes"], tally["trials"] = tally["successes"] + outcome, tally["trials"] + 1
     train_config = dict(study.SORT_RULE["budget"], variant=arm)
     return dict(variant=arm, train_seed=0, cell=cell, episodes=len(outcomes), successes=sum(outcomes),
-                success_rate=sum(outcomes) / len(outcomes), ci95=list(rollout.wilson_interval(sum(outcomes), len(outcomes))),
+                success_rate=sum(outcomes) / len(outcomes),
+                ci95=list(rollout.wilson_interval(sum(outcomes), len(outcomes))),
                 outcomes=outcomes, per_object=per_object, failures=failures, control_steps_per_s=70.0,
                 provenance=dict(commit=None, eval_seed=0, checkpoint=dict(train_config=train_config)))
 

@@ -132,13 +132,14 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     lines += ["", "## Per object: successes / trials (the paper's: out of 10)", "",
               "Training objects from the id cell, novel ones from ood_object; the scenes draw each target at random, "
               "so trials differ between objects.", "",
-              "| bin | object | | VP-VLA (full) | baseline | paper VP-VLA | paper QwenOFT |", "|---|---|---|---|---|---|---|"]
+              "| bin | object | | VP-VLA (full) | baseline | paper VP-VLA | paper QwenOFT |",
+              "|---|---|---|---|---|---|---|"]
     for category, color in sort_task.BIN_COLORS.items():
         for kind, names in (("ID", sort_task.TRAIN_OBJECTS[category]), ("novel", sort_task.NOVEL_OBJECTS[category])):
             cell = "id" if kind == "ID" else "ood_object"
             for name in names:
-                lines.append(f"| {color} ({category}) | {name} | {kind} | {tally(get('full', cell), name)} | "
-                             f"{tally(get('no_prompt', cell), name)} | {PAPER_OBJECTS[name][0]} | {PAPER_OBJECTS[name][1]} |")
+                ours, paper = [tally(get(arm, cell), name) for arm in ARMS], PAPER_OBJECTS[name]
+                lines.append(f"| {color} ({category}) | {name} | {kind} | " + " | ".join([*ours, *map(str, paper)]) + " |")
     lines += ["", "## Why they fail (every failed episode has a reason)", "",
               "wrong_container: the right object in another bin; wrong_object: another object lifted; missed_grasp: "
               "the gripper closed on nothing; dropped: lifted, then lost; timeout: none of these.", ""]
@@ -146,14 +147,14 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
                                        list(CELLS))
     if records:
         lines += ["", "![make sort](sort.png)"]
-    gifs = [(a, f"gifs/{a}_ood_object.gif") for a in ARMS if os.path.exists(os.path.join(ROOT, "gifs", f"{a}_ood_object.gif"))]
+    gifs = [(a, f"gifs/{a}_ood_object.gif") for a in ARMS if os.path.exists(f"{ROOT}/gifs/{a}_ood_object.gif")]
     if gifs:
         lines += ["", "The first ood_object episode (a novel object), each arm:", ""]
         lines += [f"{LABELS[a]}: ![{a} on a novel object]({path})" for a, path in gifs]
     stats = train_stats or {}
     if stats or records:
-        lines += ["", "| method | training minutes | training samples per s | policy ms per chunk | control steps per s |",
-                  "|---|---|---|---|---|"]
+        lines += ["", "| method | training minutes | training samples per s | policy ms per chunk | "
+                  "control steps per s |", "|---|---|---|---|---|"]
         for arm in ARMS:
             r, s = get(arm, "id") or {}, stats.get(arm, {})
             lines.append(f"| {LABELS[arm]} | {s.get('train_minutes', '-')} | {s.get('samples_per_s', '-')} | "
