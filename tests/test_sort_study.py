@@ -37,7 +37,8 @@ def test_both_arms_share_one_budget_and_meet_the_same_scenes():
     evals = [flags_of(j["command"]) for j in jobs if j["kind"] == "eval"]
     assert {(e["--policy"].split("/")[-2], e["--split"]) for e in evals} == {
         (arm, cell) for arm in study.ARMS for cell in study.CELLS}
-    assert {(e["--task"], e["--episodes"], e["--seed"]) for e in evals} == {("sort", "60", "0")}  # >= 50 episodes
+    assert {(e["--task"], e["--seed"]) for e in evals} == {("sort", "0")}
+    assert {(e["--split"], e["--episodes"]) for e in evals} == {("id", "120"), ("ood_object", "60"), ("ood_position", "60")}
     assert all(j["needs"] == f"runs/sort/{j['key']['variant']}/train_done.json" for j in jobs if j["kind"] == "eval")
     gifs = [e["--gif"] for e in evals if "--gif" in e]
     assert sorted(gifs) == ["results/sort/gifs/full_ood_object.gif", "results/sort/gifs/no_prompt_ood_object.gif"]
@@ -57,7 +58,7 @@ def fake_record(arm, cell, outcomes, targets, failures):
                 provenance=dict(commit=None, eval_seed=0, checkpoint=dict(train_config=train_config)))
 
 
-def fake_records(episodes=60):
+def fake_records(episodes=60, id_episodes=120):
     """ood_object: full solves every episode but the first, the baseline every third one (0, 3, 6, ...); the novel
     objects take turns as the target. id: both solve everything."""
     records = {}
@@ -67,9 +68,9 @@ def fake_records(episodes=60):
     records[("full", 0, "ood_object")] = fake_record("full", "ood_object", full, novel, {"missed_grasp": 1})
     records[("no_prompt", 0, "ood_object")] = fake_record("no_prompt", "ood_object", baseline, novel,
                                                           {"wrong_object": 30, "wrong_container": 10})
-    trained = ["banana", "towel"] * (episodes // 2)
-    records[("full", 0, "id")] = fake_record("full", "id", [1] * episodes, trained, {})
-    records[("no_prompt", 0, "id")] = fake_record("no_prompt", "id", [1] * episodes, trained, {})
+    trained = ["banana", "towel"] * (id_episodes // 2)
+    records[("full", 0, "id")] = fake_record("full", "id", [1] * id_episodes, trained, {})
+    records[("no_prompt", 0, "id")] = fake_record("no_prompt", "id", [1] * id_episodes, trained, {})
     return records
 
 
@@ -77,10 +78,10 @@ def test_report_pairs_the_arms_and_counts_each_object():
     text = study.report_markdown(fake_records())
     # ood_object: episode 0 only the baseline solved; episodes 1..59 not divisible by 3 (40 of them) only full did
     assert "| ood_object | 40 / 1, p < 0.001 ** |" in text and "| id | 0 / 0, p = 1.000 |" in text
-    assert "| VP-VLA (full) | 100.0% [94, 100] | 98.3% [91, 100] | - | 87.5 / 85.0 |" in text
+    assert "| VP-VLA (full) | 100.0% [97, 100] | 98.3% [91, 100] | - | 87.5 / 85.0 |" in text
     # the red shoe is the target of episodes 0, 6, 12, ...: full misses episode 0, the baseline solves exactly those
     assert "| green (recyclables) | red shoe | novel | 9/10 | 10/10 | 9 | 7 |" in text
-    assert "| red (kitchen waste) | banana | ID | 30/30 | 30/30 | 8 | 6 |" in text
+    assert "| red (kitchen waste) | banana | ID | 60/60 | 60/60 | 8 | 6 |" in text
     assert "| navy (other waste) | scrambled cube | novel | 10/10 | 0/10 | 9 | 3 |" in text
     assert "| red (kitchen waste) | corn | ID | - | - | 10 | 9 |" in text  # never a target here
     assert "wrong_object 30, wrong_container 10" in text and "4 of 6 cells measured" in text
@@ -90,8 +91,9 @@ def test_report_pairs_the_arms_and_counts_each_object():
 def test_report_names_a_record_trained_under_another_budget():
     records = fake_records()
     records[("full", 0, "id")]["provenance"]["checkpoint"]["train_config"]["steps"] = 4000
+    records[("no_prompt", 0, "ood_object")]["episodes"] = 50
     text = study.report_markdown(records)
-    assert "**Records that break the rule:** full/0/id: steps 4000" in text
+    assert "**Records that break the rule:** full/0/id: steps 4000; no_prompt/0/ood_object: eval seed 0 / 50 episodes" in text
 
 
 def test_figure_and_report_are_written_from_fake_records(tmp_path, monkeypatch):

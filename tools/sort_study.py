@@ -37,11 +37,11 @@ PY = sys.executable
 ARMS, CELLS = ("full", "no_prompt"), ("id", "ood_object", "ood_position")
 # The rule of this study, fixed in code before its run; the report prints it and checks each record's checkpoint
 # against it. 300 demos are ~25 per training object (the paper recorded 50 per object); 6000 steps of 32 samples,
-# 1.5x make fair's 4000, for a task with four times as many objects. 60 episodes per cell: ~10 per novel object,
-# the paper's 10 trials each.
+# 1.5x make fair's 4000, for a task with four times as many objects. Episodes per cell are the paper's trials:
+# ~10 per object (120 over 12 training objects, 60 over 6 novel ones; the scenes draw the target at random).
 SORT_RULE = dict(budget=dict(demos=0, sort_demos=300, steps=6000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
                              word_dropout=0.0, miss_fraction=0.1, seed=0),
-                 eval_seed=0, episodes=60)
+                 eval_seed=0, episodes=dict(id=120, ood_object=60, ood_position=60))
 ROOT, RECORDS, RUNS = "results/sort", "results/sort/records", "runs/sort"
 # The paper's appendix table (10k steps, successes out of 10 trials): (VP-VLA, QwenOFT) per object, by our names
 # (its Rubik's cube is our puzzle cube), and its totals in % (ID, OOD).
@@ -71,7 +71,7 @@ def plan(rule=SORT_RULE):
             jobs.append(dict(kind="eval", result=f"{RECORDS}/{arm}_{cell}.json", needs=f"{RUNS}/{arm}/train_done.json",
                              key=dict(variant=arm, train_seed=rule["budget"]["seed"], cell=cell),
                              command=[PY, "05_rollout.py", "--policy", f"{RUNS}/{arm}/policy.pt", "--task", "sort",
-                                      "--split", cell, "--episodes", str(rule["episodes"]),
+                                      "--split", cell, "--episodes", str(rule["episodes"][cell]),
                                       "--seed", str(rule["eval_seed"]), *gif]))
     return jobs
 
@@ -84,7 +84,7 @@ def rule_problems(records, rule=SORT_RULE):
         source = record.get("provenance") or {}
         config = (source.get("checkpoint") or {}).get("train_config") or {}
         changed = [f"{k} {config.get(k)}" for k, v in rule["budget"].items() if config.get(k) != v]
-        if source.get("eval_seed") != rule["eval_seed"] or record.get("episodes") != rule["episodes"]:
+        if source.get("eval_seed") != rule["eval_seed"] or record.get("episodes") != rule["episodes"].get(key[-1]):
             changed.append(f"eval seed {source.get('eval_seed')} / {record.get('episodes')} episodes")
         if changed:
             problems.append(f"{'/'.join(map(str, key))}: {', '.join(changed)}")
@@ -112,8 +112,8 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
              "VP-VLA, the crosshair on the object and the box on its bin. A novel object's distinguishing word is "
              "unknown to System 1 (`<unk>`).", "",
              f"The rule, fixed in `tools/sort_study.py` (`SORT_RULE`) before the run: both arms get the same budget "
-             f"({budget}) and meet the same {rule['episodes']} seeded scenes per cell (evaluation seed "
-             f"{rule['eval_seed']}).", ""]
+             f"({budget}) and meet the same seeded scenes (evaluation seed {rule['eval_seed']}): "
+             + ", ".join(f"{n} episodes on {cell}" for cell, n in rule["episodes"].items()) + ".", ""]
     lines += provenance_lib.header(list(records.values()), "tools/sort_study.py", allow_mixed)
     problems = rule_problems(records, rule)
     lines += ["", "Every record was made under this rule (checked from each record's checkpoint and scenes)."
