@@ -104,7 +104,7 @@ def demo_families(cfg):
         ("two_step", cfg.two_step_demos, cfg.demos_dir + "_two_step", cfg.demo_seed + 1),
         ("grid", cfg.grid_demos, cfg.demos_dir + "_grid", cfg.demo_seed + 2),
         ("pick", pick, cfg.demos_dir + "_pick", cfg.demo_seed + 3),
-        ("sort", cfg.sort_demos, cfg.demos_dir + "_sort", cfg.demo_seed + 4)) if count > 0]
+        ("sort", cfg.sort_demos, cfg.demos_dir + "_sort", cfg.demo_seed + 5)) if count > 0]  # + 4: tasks/hook.py's
 
 
 def ensure_demos(cfg):

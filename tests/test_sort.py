@@ -197,7 +197,7 @@ def test_sort_demos_train_a_policy_that_never_saw_a_novel_word_and_the_loop_runs
     policy, extra = policy_lib.load_checkpoint(str(tmp_path / "run" / "policy.pt"))
     novel_words = {w for n in S.NOVEL for w in policy_lib.Vocab.split(n)} - {w for n in S.TRAIN for w in n.split()}
     assert novel_words and not novel_words & set(policy.vocab.words)
-    assert extra["demo_families"] == [dict(task="sort", count=2, seed=W.DEMO_SEED + 4)]
+    assert extra["demo_families"] == [dict(task="sort", count=2, seed=W.DEMO_SEED + 5)]  # its own seed family
     done = run("05_rollout.py", "--policy", str(tmp_path / "run" / "policy.pt"), "--task", "sort", "--split",
                "ood_object", "--episodes", "1", "--max-steps", "10")
     assert done.returncode == 0, done.stderr[-2000:]
