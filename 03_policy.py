@@ -466,7 +466,7 @@ def main(cfg, demo=DemoFlags()):
     n_omega, n_psi = (sum(map(torch.numel, ps)) for ps in (policy.omega_parameters(), policy.psi_parameters()))
     print(f"variant {cfg.variant}: images {list(policy.image_names)} at {cfg.resolution} px, "
           f"{len(policy.image_names) * (cfg.n_keypoints + 1)} image tokens, chunk K={cfg.chunk}")
-    print(f"parameters: omega (VLM) {n_omega:,} | psi (action head) {n_psi:,}")
+    print(f"parameters: {n_omega + n_psi:,} = omega (VLM) {n_omega:,} + psi (action head) {n_psi:,}")
     rng = np.random.default_rng(0)
     obs = {"third": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
            "wrist": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
