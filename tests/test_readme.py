@@ -1,14 +1,27 @@
-"""Every command in README.md runs: the test extracts the `python ...` lines of its code blocks and runs
-them in order, with outputs redirected to a temporary folder and tiny budgets appended (later flags
-override earlier ones), so the README cannot rot. `make` lines are what CI itself runs; `torchrun` is
-covered by the DDP test in test_train.py."""
+"""README.md and docs/ cannot rot: every `python ...` line of their bash blocks runs (in order, outputs
+redirected to a temporary folder, tiny budgets appended: later flags override earlier ones), every link
+and image path exists, the README keeps its outline and its length, and the parameter count it quotes is
+the one `python 03_policy.py` prints. `make` lines are what CI itself runs; `torchrun` is covered by the
+DDP test in test_train.py."""
+import glob
 import os
 import re
 import shlex
 import subprocess
 import sys
 
+import pytest
+
 from conftest import ROOT
+
+README = os.path.join(ROOT, "README.md")
+DOCS = sorted(glob.glob(os.path.join(ROOT, "docs", "*.md")))
+MAX_README_LINES = 300  # one page to read: the details live in docs/ and results/<study>/RESULTS.md
+OUTLINE = ("What VP-VLA is", "Quickstart", "Reading guide", "The world and its tasks",
+           "How this small version differs from the paper", "Results at a glance", "The studies and their cost",
+           "Scaling up")
+# Wording about the project's past: a reader of the repository has none of that context.
+HISTORY = re.compile(r"this round|last round|previous round|issue [0-9]|the speed issue|the old check", re.I)
 
 TINY = {  # what each command gets appended: seconds instead of minutes, same code paths
     "00_world.py": ["--episodes", "1"],
@@ -19,22 +32,28 @@ TINY = {  # what each command gets appended: seconds instead of minutes, same co
 }
 
 
-def readme_commands():
-    text = open(os.path.join(ROOT, "README.md")).read()
-    blocks = re.findall(r"```bash\n(.*?)```", text, flags=re.S)
+def read(path):
+    with open(path) as f:
+        return f.read()
+
+
+def commands(path):
+    blocks = re.findall(r"```bash\n(.*?)```", read(path), flags=re.S)
     return [line.strip() for block in blocks for line in block.splitlines() if line.strip().startswith("python ")]
 
 
-def test_readme_has_the_quickstart_and_commands():
-    text = open(os.path.join(ROOT, "README.md")).read()
-    assert "make demo" in text and "make test" in text
-    assert len(readme_commands()) >= 8
+def link_targets(text):
+    """Paths of markdown links and images, without web addresses and #anchors."""
+    targets = re.findall(r"!?\[[^\]]*\]\(([^)\s]+)\)", text)
+    return [t.split("#")[0] for t in targets if not re.match(r"[a-z]+://|mailto:|#", t)]
 
 
-def test_every_readme_command_runs(tmp_path):
+def run_commands(lines, tmp_path):
+    """Run each line as the README's reader would, small; returns {script: stdout}."""
     env = dict(os.environ, OMP_NUM_THREADS="1", TQDM_DISABLE="1", MPLBACKEND="Agg")
-    for line in readme_commands():
-        args = shlex.split(line)[1:]
+    outputs = {}
+    for line in lines:
+        args = shlex.split(line.split(" #")[0])[1:]
         args = [a.replace("runs/", f"{tmp_path}/runs/").replace("data/demos", f"{tmp_path}/demos") for a in args]
         args = [ROOT if a == "../vp-vla-before" else a for a in args]  # the A/B's other checkout: this one
         extra = list(TINY.get(args[0], []))
@@ -43,3 +62,36 @@ def test_every_readme_command_runs(tmp_path):
         proc = subprocess.run([sys.executable, *args, *extra], cwd=ROOT, env=env, capture_output=True,
                               text=True, timeout=600)
         assert proc.returncode == 0, f"{line}\n{proc.stderr[-2000:]}"
+        outputs[args[0]] = proc.stdout
+    return outputs
+
+
+def test_readme_is_one_page_in_the_outline_order():
+    text = read(README)
+    assert len(text.splitlines()) <= MAX_README_LINES
+    headings = [h.strip() for h in re.findall(r"^## (.+)$", text, flags=re.M)]
+    assert [h for h in headings if h in OUTLINE] == list(OUTLINE), headings
+    assert "make demo" in text and "make test" in text and "runs/demo/RESULTS.md" in text
+
+
+@pytest.mark.parametrize("path", [README, *DOCS], ids=lambda p: os.path.relpath(p, ROOT))
+def test_every_link_and_image_exists(path):
+    targets = link_targets(read(path))
+    assert targets or path != README
+    missing = [t for t in targets if not os.path.exists(os.path.join(os.path.dirname(path), t))]
+    assert not missing, f"{os.path.relpath(path, ROOT)} links to missing paths: {missing}"
+
+
+@pytest.mark.parametrize("path", [README, *DOCS], ids=lambda p: os.path.relpath(p, ROOT))
+def test_no_wording_about_the_projects_past(path):
+    hits = [line for line in read(path).splitlines() if HISTORY.search(line)]
+    assert not hits, hits
+
+
+def test_every_readme_and_docs_command_runs(tmp_path):
+    lines = commands(README)
+    assert len(lines) >= 6
+    outputs = run_commands(lines + [line for doc in DOCS for line in commands(doc)], tmp_path)
+    # the parameter count is quoted once, from what the chapter itself prints
+    printed = re.search(r"parameters: ([\d,]+)", outputs["03_policy.py"]).group(1)
+    assert f"{printed} parameters" in read(README)
