@@ -131,3 +131,17 @@ def test_figure_is_written_from_fake_records(tmp_path):
 def test_p_values_are_written_with_their_significance_mark():
     assert experiments.p_text(0.03125) == "p = 0.031 **" and experiments.p_text(0.5) == "p = 0.500"
     assert experiments.p_text(2e-6) == "p < 0.001 **" and experiments.p_text(0.05) == "p = 0.050"
+
+
+def test_findings_say_a_difference_whose_direction_follows_the_seed_is_not_consistent():
+    # seed 0: no_grounding ahead on 20 episodes; seed 1: full ahead on 15; the baseline behind everywhere
+    rates = {("full", 25, 0, "ood_color"): 0.50, ("no_grounding", 25, 0, "ood_color"): 0.70,
+             ("full", 25, 1, "ood_color"): 0.70, ("no_grounding", 25, 1, "ood_color"): 0.55,
+             ("no_prompt", 25, 0, "ood_color"): 0.05, ("no_prompt", 25, 1, "ood_color"): 0.10}
+    text = "\n".join(efficiency.findings(fake_records(rates), [0, 1]))
+    grounding = next(line for line in text.splitlines() if line.startswith("- **w/o grounding"))
+    assert "in 2 paired cells" in grounding and "no consistent difference" in grounding
+    assert "N = 25 ood_color seed 0: 0 / 20" in grounding and "N = 25 ood_color seed 1: 15 / 0" in grounding
+    baseline = next(line for line in text.splitlines() if line.startswith("- **no prompt"))
+    assert "full is ahead in every one, each with p < 0.001" in baseline
+    assert "by up to 20 points (VP-VLA (full), N = 25, ood_color)" in text

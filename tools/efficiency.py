@@ -34,8 +34,8 @@ SIZES = (25, 50, 100, 200)  # one-step demos; the pick task adds as many (04_tra
 CELLS = ("ood_color", "ood_position")
 SECOND_SEED_SIZES = (25, 50)  # where the spread between training seeds is largest
 # The same steps for every size, so every variant at every size sees the same number of samples. 1500
-# steps (48,000 action samples) was chosen to fit 30 trainings and 60 cells of 100 episodes in a budget of
-# 90 minutes on two cores; the run took 115 (README: "Data efficiency"). make fair and make paper train 4000.
+# steps (48,000 action samples) was chosen to fit 30 trainings and 60 cells of 100 episodes in about 90
+# minutes on two cores (the run's wall time is in RESULTS.md). make fair and make paper train 4000.
 STEPS = 1500
 EPISODES = 100
 ROOT, RECORDS = "results/efficiency", "results/efficiency/records"
@@ -85,14 +85,80 @@ def pct(record):
     return f"{100 * record['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+def paired_cells(records, variant, seeds):
+    """Every (N, cell, seed) where full and `variant` met the same scenes:
+    [(n, cell, seed, only full solved, only variant solved, p)]."""
+    found = []
+    for n in SIZES:
+        for cell in CELLS:
+            for s in seeds:
+                full, other = records.get(("full", n, s, cell)), records.get((variant, n, s, cell))
+                if full and other and "outcomes" in full and "outcomes" in other:
+                    found.append((n, cell, s, *experiments.paired_test(full["outcomes"], other["outcomes"])))
+    return found
+
+
+def findings(records, seeds):
+    """'What the records show': each variant against full, said from the paired tests, and the seed spread."""
+    lines = ["## What the records show", ""]
+    for v in VARIANTS[1:]:
+        paired = paired_cells(records, v, seeds)
+        found = [case for case in paired if case[-1] < 0.05]
+        head = f"- **{LABELS[v]} against full,** in {len(paired)} paired cells: "
+        if not found:
+            lines.append(head + "no difference with p < 0.05 in any of them.")
+            continue
+        ahead = {"full" if a > b else LABELS[v] for _, _, _, a, b, _ in found}
+        if len(found) == len(paired) and len(ahead) == 1:
+            worst = max(p for *_, p in found)
+            lines.append(head + f"{ahead.pop()} is ahead in every one, each with "
+                         + ("p < 0.001." if worst < 0.001 else f"p <= {worst:.3f}."))
+            continue
+        verdict = (f"{ahead.pop()} is ahead wherever the test finds a difference" if len(ahead) == 1 else
+                   "the direction changes between sizes, cells or seeds, so no consistent difference")
+        cases = "; ".join(f"N = {n} {cell} seed {s}: {a} / {b}, {experiments.p_text(p).replace(' **', '')}"
+                          for n, cell, s, a, b, p in found)
+        lines.append(head + f"{verdict}. p < 0.05 in {len(found)} of them (episodes only full solved / only "
+                     f"{LABELS[v]} solved): {cases}.")
+    spreads = [(abs(100 * records[(v, n, 0, c)]["success_rate"] - 100 * records[(v, n, s, c)]["success_rate"]), v, n, c)
+               for v in VARIANTS for n in SIZES for c in CELLS for s in seeds[1:]
+               if (v, n, 0, c) in records and (v, n, s, c) in records]
+    if spreads:
+        spread, v, n, c = max(spreads)
+        lines.append(f"- **Training seeds:** a second seed moves a variant by up to {spread:.0f} points ({LABELS[v]}, "
+                     f"N = {n}, {c}). McNemar's test removes the evaluation noise (which scenes were drawn), not the "
+                     "training noise (which seed trained the policy): read a paired test as a statement about two "
+                     "checkpoints, and a claim about a method as needing the seeds to agree.")
+    lines.append("- **The baseline learns to tie words to objects more slowly than full learns to follow the "
+                 "crosshair**, so the same steps for every arm leave it the more undertrained: read its curve as a "
+                 "lower bound (the check against make fair's 4000 steps is at the end).")
+    return lines
+
+
 def report_markdown(records, wall_minutes=None, fair=None):
     """fair: make fair's records {(variant, recipe, cell): record}, for the check at the largest size."""
     seeds = sorted({k[2] for k in records}) or [0]
     steps = sorted({r.get("steps", STEPS) for r in records.values()}) or [STEPS]
-    lines = ["# vp-vla-mini: data efficiency", "",
-             f"Each variant trained on N one-step demos plus N pick demos (nested: the 25 are among the 50, and so "
-             f"on), {', '.join(map(str, steps))} steps of 32 action samples for every N, then evaluated on "
-             f"{EPISODES} seeded episodes per cell (evaluation seed 0: every method meets the same scenes). "
+    lines = ["# make efficiency: where the design choices should differ", "",
+             "`make paper`'s cells sit near the ceiling, so they cannot tell the paper's design choices apart. The "
+             "paper argues that the grounding loss makes the model treat the overlays as anchors rather than noise, "
+             "which should matter most when data is scarce. This study measures it there.", "",
+             "    make efficiency                      # = python tools/efficiency.py --workers 2: run or resume, then this report",
+             "    python tools/efficiency.py --report  # this report and the figure from the records, running nothing", "",
+             f"- **Variants:** {', '.join(f'`{v}`' for v in VARIANTS)}.",
+             f"- **Data:** N = {', '.join(map(str, SIZES))} one-step demos, plus as many pick demos. The subsets are "
+             "nested (the first N files by name, `04_train.ensure_demos`: the 25 are among the 50), so the curve "
+             "changes only the amount of data, not which demos.",
+             f"- **Training:** {', '.join(map(str, steps))} steps of 32 action samples for every N, so every point has "
+             "seen the same number of samples (`make fair` and `make paper` train 4000).",
+             f"- **Seeds:** training seeds {' and '.join(map(str, seeds))}; the second seed only at N = "
+             f"{' and '.join(map(str, SECOND_SEED_SIZES))}, where the spread is largest.",
+             f"- **Evaluation:** {' and '.join(CELLS)}, {EPISODES} seeded episodes per cell (evaluation seed 0). Every "
+             "method meets the same scenes, so two methods are compared episode by episode: McNemar's exact test on "
+             "the episodes where exactly one of them succeeds (`experiments.paired_test`).",
+             "- **Records:** one JSON per cell with its per-episode outcomes, in `records/`.", "",
+             "![data efficiency](efficiency.png)", "",
+             *findings(records, seeds), "",
              "Success rate in %, with its 95% Wilson interval.", ""]
     for cell in CELLS:
         lines += [f"## {cell}", "", "| method | train seed | " + " | ".join(f"N = {n}" for n in SIZES) + " |",
