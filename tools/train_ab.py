@@ -1,9 +1,9 @@
 """tools/train_ab.py: training samples/s of this checkout against another one, measured in one process.
 
-    git worktree add ../vp-vla-before 0502e44             # the commit to compare with
+    git worktree add ../vp-vla-before HEAD~1              # the commit to compare with
     python tools/train_ab.py --before ../vp-vla-before     # ~2 min: the ratio, with the noise cancelled
 
-This machine's speed drifts by 15-30% between runs (README, "Speed"), more than most changes win. So
+This machine's speed drifts between runs by more than most changes win (docs/speed.md). So
 both checkouts' 03_policy.train_step_time (each one's own training step: model, precision, optimiser)
 run in the same process, in alternating rounds whose order flips every round, and the medians are
 compared. The default `full` configuration of each checkout is timed; --batch sets the action batch
