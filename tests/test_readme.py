@@ -21,7 +21,7 @@ OUTLINE = ("What VP-VLA is", "Quickstart", "Reading guide", "The world and its t
            "How this small version differs from the paper", "Results at a glance", "The studies and their cost",
            "Scaling up")
 # Wording about the project's past: a reader of the repository has none of that context.
-HISTORY = re.compile(r"this round|last round|previous round|issue [0-9]|the speed issue|the old check", re.I)
+HISTORY = re.compile(r"(this|last|previous) round|issue\s[0-9]|the speed\sissue|the old\scheck", re.I)
 
 TINY = {  # what each command gets appended: seconds instead of minutes, same code paths
     "00_world.py": ["--episodes", "1"],
