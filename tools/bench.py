@@ -1,4 +1,4 @@
-"""tools/bench.py: every speed number the README quotes, measured in one run (`make bench`, < 1 min on any CPU).
+"""tools/bench.py: every speed number docs/speed.md quotes, measured in one run (`make bench`, < 1 min on any CPU).
 
     render ms per frame, per camera       00_world.World.render (third-person with its cached table, wrist)
     control steps/s of the closed loop    05_rollout.evaluate: the expert, and VP-VLA with an untrained policy
