@@ -1,7 +1,7 @@
 """README.md and docs/ cannot rot: every `python ...` line of their bash blocks runs (in order, outputs
 redirected to a temporary folder, tiny budgets appended: later flags override earlier ones), every link
-and image path exists, the README keeps its outline and its length, and the parameter count it quotes is
-the one `python 03_policy.py` prints. `make` lines are what CI itself runs; `torchrun` is covered by the
+and image path exists, the README keeps its outline and its length, the parameter count it quotes is the
+one `python 03_policy.py` prints, and its results tables say what the results files say. `make` lines are what CI itself runs; `torchrun` is covered by the
 DDP test in test_train.py."""
 import glob
 import os
@@ -95,3 +95,38 @@ def test_every_readme_and_docs_command_runs(tmp_path):
     # the parameter count is quoted once, from what the chapter itself prints
     printed = re.search(r"parameters: ([\d,]+)", outputs["03_policy.py"]).group(1)
     assert f"{printed} parameters" in read(README)
+
+
+def percentages(cells):
+    """'100 [93, 100]' or '48 / 91' cells -> [100] / [48, 91]: the rates, without their intervals."""
+    return [int(v) for cell in cells for v in re.findall(r"\d+", re.sub(r"\[[^\]]*\]", "", cell))]
+
+
+def table_rows(text, heading):
+    """{label: [cells]} of the first table after `heading`, without its header row; a label's first row."""
+    lines = text.split(heading, 1)[1].splitlines()
+    first = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    rows = {}
+    for line in lines[first + 2:]:  # past the header and its |---| line
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        rows.setdefault(cells[0], cells[1:])  # the first row of a label: training seed 0
+    return rows
+
+
+def test_results_at_a_glance_are_copied_from_the_results_files():
+    """The README's tables of make fair and make efficiency say what their results files say."""
+    readme = read(README)
+    fair = table_rows(readme, "### `make fair`")
+    source = table_rows(read(os.path.join(ROOT, "results", "fair", "RESULTS.md")), "## Headline")
+    for label, source_label in (("VP-VLA (full)", "VP-VLA (full) ("), ("no prompt (baseline)", "no prompt (")):
+        match = [cells for name, cells in source.items() if name.startswith(source_label)]
+        assert len(match) == 1 and percentages(fair[label]) == percentages(match[0]), label
+    efficiency = table_rows(readme, "### `make efficiency`")
+    assert len(efficiency) == 5
+    source = {cell: table_rows(read(os.path.join(ROOT, "results", "efficiency", "RESULTS.md")), f"## {cell}")
+              for cell in ("ood_color", "ood_position")}
+    for label, cells in efficiency.items():
+        seed0 = [percentages(source[cell][label][1:]) for cell in ("ood_color", "ood_position")]  # row of seed 0
+        assert source["ood_color"][label][0] == "0" and [percentages([c]) for c in cells] == seed0, label
