@@ -108,7 +108,7 @@ LIFTED_ABOVE_M = 0.07  # an object's centre this high is off the table, in the h
 
 def low_poly_panda_urdf():
     """The stock panda.urdf with its collision meshes as visuals: ~3.4k instead of ~100k faces, a 224x224 frame in 7
-    ms instead of 25 on 2 CPU cores (README: "Fast rendering"; software rendering cost grows with the face count).
+    ms instead of 25 on 2 CPU cores (docs/world.md: "Fast rendering"; software rendering cost grows with the face count).
     The arm looks blockier; grasping is unchanged because collisions used these meshes anyway."""
     folder = os.path.join(pybullet_data.getDataPath(), "franka_panda")
     path = os.path.join(os.path.expanduser("~"), ".cache", "vp-vla-mini", "panda_low_poly.urdf")
@@ -157,7 +157,7 @@ class World:
         self.third_view = view_matrix(THIRD_EYE, THIRD_TARGET, (0, 0, 1))
         self.third_proj, self.wrist_proj = projection_matrix(THIRD_FOV_DEG), projection_matrix(80.0)
         # The table fills most pixels (~2/3 of a frame's cost) and never moves: rendered once, pasted behind what the
-        # cameras see (README: "Fast rendering"); the wrist camera, looking down at the table, gets its colour.
+        # cameras see (docs/world.md: "Fast rendering"); the wrist camera, looking down at the table, gets its colour.
         self.third_background, _ = self.render(self.third_view, self.third_proj, segmentation=False)
         self.table_rgb = np.median(self.third_background[IMAGE_SIZE // 2:], axis=(0, 1)).astype(np.uint8)
         self.pb.changeVisualShape(self.table, -1, rgbaColor=(0, 0, 0, 0))

@@ -23,7 +23,7 @@ GRID_X_M = (0.38, 0.46, 0.54, 0.62)  # cell centres, metres from the robot base 
 GRID_Y_M = (-0.12, -0.04, 0.04, 0.12)  # cell centres (columns)
 CELL_HALF_M = 0.04  # half an 8 cm cell
 ID_CELLS, OOD_CELLS = (tuple((r, c) for r in range(4) for c in range(4) if (r + c) % 2 == k) for k in (0, 1))
-# The splits (README: "Splits"): each OOD split is `id` with some pools swapped. A task file's SPLITS names
+# The splits (docs/world.md: "Splits"): each OOD split is `id` with some pools swapped. A task file's SPLITS names
 # the splits it samples for; two_step and grid use these, pick has its own pools.
 SPLITS = {"id": dict(object_colors=TRAIN_COLORS, target_colors=TRAIN_COLORS, cells=ID_CELLS,
                      place_cells=ID_CELLS)}  # place_cells: the grid task's targets
