@@ -201,8 +201,8 @@ def build_dataset(cfg, files, variant, vocab=None):
 # Word dropout replaces the colour words and the cell numbers of an instruction by <unk> in a share of
 # the training samples; then the prompt image (where there is one) is the channel that always says
 # where. `make fair` runs every recipe for both arms; each arm's headline recipe is its best on `id`
-# only, and for both full and no_prompt that is plain (no dropout, the variant's lambda): README, "A
-# fair fight". So the defaults below are the headline, and the other recipes are flags.
+# only, and for both full and no_prompt that is plain (no dropout, the variant's lambda): results/fair/
+# RESULTS.md. So the defaults below are the headline, and the other recipes are flags.
 DROPPED_WORDS = (*world_lib.COLORS, "1", "2", "3", "4")  # object and place words (colours, rows, columns)
 
 

@@ -34,7 +34,7 @@ rollout = importlib.import_module("05_rollout")
 
 @dataclass
 class Config:
-    """No flags: every number is measured at the budget the README quotes (`--help` says what is measured)."""
+    """No flags: every number is measured at the budget docs/speed.md quotes (`--help` says what is measured)."""
 
 
 def cpu_kind():
