@@ -107,8 +107,8 @@ THIRD_EYE, THIRD_TARGET, THIRD_FOV_DEG = (0.86, 0.0, 0.66), (0.49, 0.0, 0.0), 52
 LIFTED_ABOVE_M = 0.07  # an object's centre this high is off the table, in the hand (a resting cube's: 2.25 cm)
 
 def low_poly_panda_urdf():
-    """The stock panda.urdf with its collision meshes as visuals: ~3.4k instead of ~100k faces, a 224x224 frame in 7
-    ms instead of 25 on 2 CPU cores (docs/world.md: "Fast rendering"; software rendering cost grows with the face count).
+    """The stock panda.urdf with its collision meshes as visuals: ~3.4k instead of ~100k faces, and software
+    rendering's cost grows with the face count (docs/world.md: "Fast rendering"; `make bench` times a frame).
     The arm looks blockier; grasping is unchanged because collisions used these meshes anyway."""
     folder = os.path.join(pybullet_data.getDataPath(), "franka_panda")
     path = os.path.join(os.path.expanduser("~"), ".cache", "vp-vla-mini", "panda_low_poly.urdf")

@@ -40,7 +40,7 @@ CELL_FLAGS = {"id": ["--split", "id"], "ood_color": ["--split", "ood_color"], "o
 PICK_CELLS = ("pick_id", "pick_ood_color", "pick_ood_position")
 DEMO_CELLS = SPLITS + PICK_CELLS
 PAPER_CELLS = SPLITS + PICK_CELLS + ("two_step", "egg_id", "egg_ood")
-# make fair (issue 13): every training recipe for both arms of the headline comparison, the same data and
+# make fair: every training recipe for both arms of the headline comparison, the same data and
 # steps for all. A recipe is a set of 04_train.py flags; the arms share every recipe that applies to them
 # (no_prompt has no grounding loss and no prompt view, so the lambda and prompt-view recipes are full's).
 RECIPES = {"plain": ["--word-dropout", "0"], "wd30": ["--word-dropout", "0.3"],
@@ -126,7 +126,7 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs"):
     """Run the jobs not done yet, `workers` at a time; an evaluation waits for the training it needs.
 
     With one worker the progress bars come to the terminal. With two, each job gets one thread (two
-    torch processes that each take both cores run 10-40x slower: README) and writes its output to
+    torch processes that each take both cores slow each other down many times over) and writes its output to
     log_dir/<job>.log; each start and finish is printed. Evaluation is mostly rendering, one core, so
     an evaluation beside a training costs the training little."""
     todo = []
