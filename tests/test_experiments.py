@@ -433,8 +433,11 @@ def test_paper_report_flags_records_made_under_another_budget_or_scenes():
 
 def test_reports_refuse_records_of_different_code_unless_asked(tmp_path):
     # two commits of this repository whose chapters differ: the first commit that touched 05_rollout.py, and HEAD
-    first = subprocess.run(["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
-                           capture_output=True, text=True).stdout.split()[0]
+    history = subprocess.run(["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
+                             capture_output=True, text=True).stdout.split()
+    if len(history) < 2:
+        pytest.skip("a shallow clone: no second commit of 05_rollout.py to compare with")
+    first = history[0]
     records = paper_records(head(), lambda v, s, c: 40)
     records[("full", 0, "id")]["provenance"]["commit"] = first
     with pytest.raises(experiments.provenance_lib.MixedCommits):

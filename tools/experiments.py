@@ -353,7 +353,8 @@ def rule_problems(records):
         changed = [f"{k} {config.get(k)}" for k, v in PAPER_RULE["budget"].items() if config.get(k) != v]
         if source.get("eval_seed") != PAPER_RULE["eval_seed"] or record.get("episodes") != PAPER_RULE["episodes"]:
             changed.append(f"eval seed {source.get('eval_seed')} / {record.get('episodes')} episodes")
-        if source.get("commit") and rule_source(source["commit"]) != now:
+        then = rule_source(source["commit"]) if source.get("commit") else None  # None: a commit this clone lacks
+        if then is not None and then != now:
             changed.append(f"PAPER_RULE read differently at {source['commit'][:10]}")
         if changed:
             problems.append(f"{'/'.join(map(str, key))}: {', '.join(changed)}")
