@@ -460,3 +460,15 @@ def test_fair_report_says_what_its_records_lack_and_what_the_first_tie_break_wou
     assert "would have picked wd30 for full" in md
     with_outcomes = {k: rec(1.0, outcomes=True) for k in records}
     assert "no per-episode outcomes" not in experiments.fair_markdown(with_outcomes)
+
+
+def test_a_record_from_a_commit_without_the_rule_breaks_it():
+    history = subprocess.run(["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
+                             capture_output=True, text=True).stdout.split()
+    if len(history) < 2:
+        pytest.skip("a shallow clone: no commit from before PAPER_RULE")
+    records = paper_records(head(), lambda v, s, c: 40)
+    records[("point", 1, "id")]["provenance"]["commit"] = history[0]  # long before the rule was written
+    assert experiments.rule_problems(records) == [f"point/1/id: PAPER_RULE read differently at {history[0][:10]}"]
+    records[("point", 1, "id")]["provenance"]["commit"] = "f" * 40  # a commit this clone does not know
+    assert experiments.rule_problems(records) == []

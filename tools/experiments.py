@@ -328,7 +328,8 @@ def mean_sd(values):
 
 
 def rule_source(commit=None, root=ROOT):
-    """The text of the PAPER_RULE assignment in tools/experiments.py, now or at a commit (None if absent)."""
+    """The text of the PAPER_RULE assignment in tools/experiments.py, now or at a commit: "" where the file has
+    none, None for a commit this clone does not have (nothing to compare with)."""
     if commit is None:
         with open(os.path.abspath(__file__)) as f:
             source = f.read()
@@ -340,7 +341,7 @@ def rule_source(commit=None, root=ROOT):
     for node in ast.parse(source).body:
         if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", None) == "PAPER_RULE":
             return ast.get_source_segment(source, node)
-    return None
+    return ""
 
 
 def rule_problems(records):
