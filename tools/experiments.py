@@ -335,8 +335,9 @@ def rule_source(commit=None, root=ROOT):
             source = f.read()
     else:
         done = subprocess.run(["git", "-C", root, "show", f"{commit}:tools/experiments.py"], capture_output=True, text=True)
-        if done.returncode:
-            return None
+        if done.returncode:  # no such file at a known commit: no rule there; an unknown commit: nothing to compare
+            known = subprocess.run(["git", "-C", root, "cat-file", "-e", f"{commit}^{{commit}}"], capture_output=True)
+            return "" if known.returncode == 0 else None
         source = done.stdout
     for node in ast.parse(source).body:
         if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", None) == "PAPER_RULE":
