@@ -3,10 +3,9 @@
 VP-VLA's real-robot experiments (Sec. 4.4 of the paper) use a table-mounted Franka arm with two 224x224 RGB
 cameras, a fixed third-person view and a wrist view. This file builds that world in pybullet, small enough for a
 laptop CPU; every later chapter that needs a robot imports it (02's demo, 04's recording, 05's closed loop).
-  * an episode: 3 coloured objects on a 4x4 grid, (for placing) 2 coloured trays, and one instruction;
-  * splits: `id`, `ood_color` (a target colour never seen in training), `ood_position` (unseen grid cells);
-  * tasks: one file each in tasks/ (one_step "put the red cube in the blue tray", two_step, grid, pick) with its
-    scene, instruction, scripted expert and success rule; here: what they share, and the recorded episode format.
+  * tasks: one file each in tasks/ (one_step "put the red cube in the blue tray", two_step, grid, pick, sort, hook),
+    each with its scenes per split (id, ood_color, ...), instruction, scripted expert and success rule;
+  * here: what every task shares (robot, cameras, World, Observation) and the recorded episode format.
 
 Run it (inside the venv):
     python 00_world.py --task one_step --gif runs/expert.gif     # the expert's GIF (~10 s)
