@@ -47,7 +47,7 @@ class Config:
     split: str = "id"  # id | ood_color | ood_position | ood_cell (tasks/one_step.py: SPLITS); sort: ood_object too
     task: str = "one_step"  # one_step ("put the red cube in the blue tray") | two_step (", then put ...")
     #   | grid ("put the red cube in the cell at row 2, column 3": the egg-carton test, partial credit) | pick
-    #   | sort ("sort the banana": into the bin of its category, tasks/sort.py)
+    #   | sort ("sort the banana": into the bin of its category, tasks/sort.py) | hook (tool use, tasks/hook.py)
     episodes: int = 50  # episodes to evaluate
     seed: int = 0  # episode i of seed s always builds the same scene; demos use seeds >= 00_world.DEMO_SEED
     gif: str = ""  # write the first episodes as an animated GIF here ("" = no GIF)
@@ -63,12 +63,14 @@ class Config:
     user_box: str = ""  # "x1,y1,x2,y2" third-person pixels: a user-drawn placement box replaces the planner's
     completion: str = "finger"  # the stub judges a grasp by "finger" opening | "gripper" state only (blind to
     #   a grasp on air: it measures what the finger opening buys)
+    event: str = ""  # System 2's event (Eq. 2): gripper | z_rise (the hand rising); "" = the task's own (its EVENT)
 
     def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
         one_of, at_least = world_lib.one_of, world_lib.at_least
         world_lib.check(self, task=one_of(list(world_lib.TASKS)), episodes=at_least(1), seed=at_least(0),
                         gif_episodes=at_least(0), max_steps=at_least(1), vlm=one_of(("stub", "openai")),
-                        grounder=one_of(("sim", "color")), completion=one_of(("finger", "gripper")))
+                        grounder=one_of(("sim", "color")), completion=one_of(("finger", "gripper")),
+                        event=one_of(("", "gripper", "z_rise")))
         world_lib.check(self, split=one_of(list(world_lib.task_module(self.task).SPLITS)))  # this --task's splits
 
 
@@ -88,18 +90,20 @@ class VPVLAAgent:
 
     checkpoint_extra = None  # what 04_train stored beside the weights (make_agent sets it): the record's provenance
 
-    def __init__(self, policy, vlm=None, user_box=None, name="policy", grounder="sim", completion="finger"):
+    def __init__(self, policy, vlm=None, user_box=None, name="policy", grounder="sim", completion="finger", event=""):
         if grounder not in ("sim", "color"):
             raise ValueError(f'grounder must be "sim" or "color", got {grounder!r}')
         self.policy, self.vlm, self.user_box, self.name, self.grounder = policy, vlm, user_box, name, grounder
         self.completion = completion  # "gripper": the planner is not told the finger opening (blind to a grasp on air)
+        self.event = event  # "" = each scene's task says (tool use: z_rise, the gripper stays closed on the tool)
         self.variant = policy.variant
         self.planner_calls = 0
         self.chunk_seconds = []
 
     def reset(self, world):
         self.world, self.chunk, self.last_seen, self.last_prompt = world, [], {}, None
-        self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm)
+        event = self.event or getattr(world_lib.task_module(world.scene["task"]), "EVENT", "gripper")
+        self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm, event=event)
         self.policy.reset()
 
     def ground_name(self, name, obs):
@@ -319,7 +323,8 @@ def parse_config(argv):
     defaults = Config()
     for_learned = [flag for flag, given in (("--user-box", cfg.user_box), ("--vlm openai", cfg.vlm != "stub"),
                                             ("--grounder color", cfg.grounder != "sim"),
-                                            ("--completion gripper", cfg.completion != "finger")) if given]
+                                            ("--completion gripper", cfg.completion != "finger"),
+                                            ("--event", cfg.event)) if given]
     if cfg.policy == "expert" and for_learned:  # the expert has no planner, grounder or prompts
         raise UserError(f"{' and '.join(for_learned)} only {'apply' if len(for_learned) > 1 else 'applies'} to a "
                         "checkpoint's VP-VLA agent; --policy expert has no planner, grounder or prompt")
@@ -378,7 +383,7 @@ def make_agent(cfg):
     refuse_training_scenes(cfg.seed, extra)
     vlm = planner_lib.OpenAIVLM(base_url=cfg.base_url, model=cfg.model) if cfg.vlm == "openai" else None
     agent = VPVLAAgent(policy, vlm=vlm, user_box=user_box(cfg), name=cfg.policy, grounder=cfg.grounder,
-                       completion=cfg.completion)
+                       completion=cfg.completion, event=cfg.event)
     agent.checkpoint_extra = {k: v for k, v in extra.items() if k not in ("optimizer", "history")}  # provenance
     return agent
 

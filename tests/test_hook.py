@@ -89,3 +89,16 @@ def test_success_rule_on_hand_made_cases(world, case, expected):
     assert C.episode_status(world)[:3] == (False, False, "")  # the start: nothing done, nothing failed
     arrange(world, case)
     assert C.episode_status(world)[:3] == expected
+
+
+def test_the_closed_loop_takes_the_tasks_event_unless_told_otherwise():
+    """Tool use: the agent's planner watches the hand rising (the task's EVENT); --event gripper overrides it,
+    and a task without an EVENT keeps the gripper."""
+    rollout, world_lib, policy_lib = load("05_rollout"), load("00_world"), load("03_policy")
+    policy = policy_lib.VPPolicy(policy_lib.Config(), policy_lib.demo_vocab())
+    world = world_lib.World()
+    for task, event, expected in (("hook", "", "z_rise"), ("hook", "gripper", "gripper"), ("one_step", "", "gripper")):
+        agent = rollout.VPVLAAgent(policy, event=event)
+        world.reset(world_lib.sample_scene("id", world_lib.episode_rng(0, 0), task=task))
+        agent.reset(world)
+        assert agent.planner.detector.mode == expected, (task, event)
