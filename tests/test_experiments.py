@@ -417,9 +417,9 @@ def test_paper_report_calls_a_difference_only_when_every_seed_agrees_and_the_poo
     assert "PAPER_RULE" in md and "steps 4000" in md and f"`{head()[:10]}` (81 records)" in md
     assert "Every record was made under this rule" in md
     baseline = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['no_prompt']} | 20.0 (0.0) |"))
-    assert "+76 / +76 / +76" in baseline and "full better" in baseline
+    assert "+76.0 / +76.0 / +76.0" in baseline and "full better" in baseline
     ours = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['point']} | 86.7 (11.5) |"))
-    assert "-4 / +16 / +16" in ours and "144 / 18, p < 0.001" in ours and "not resolved with 3 seeds" in ours
+    assert "-4.0 / +16.0 / +16.0" in ours and "144 / 18, p < 0.001" in ours and "not resolved with 3 seeds" in ours
     # full's per-cell row: the mean over seeds beside each seed's value
     assert f"| {experiments.LABELS['full']} | 96.0 (96 / 96 / 96) |" in md
 

@@ -427,11 +427,12 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
             per_seed = [100 * sum(records[(v, s, c)]["successes"] for c in common) / sum(
                 records[(v, s, c)]["episodes"] for c in common) for s in seeds]
             mean, sd = mean_sd(per_seed)
+            spread = f"{mean:.1f} ({sd:.1f})" if len(per_seed) > 1 else f"{mean:.1f} (one seed)"
             if v == "full":
-                lines.append(f"| {LABELS[v]} | {mean:.1f} ({sd:.1f}) | - | - | - |")
+                lines.append(f"| {LABELS[v]} | {spread} | - | - | - |")
                 continue
             diffs, only_full, only_other, p, verdict = variant_verdict(records, v, common, seeds)
-            lines.append(f"| {LABELS[v]} | {mean:.1f} ({sd:.1f}) | {' / '.join(f'{d:+.0f}' for d in diffs)} | "
+            lines.append(f"| {LABELS[v]} | {spread} | {' / '.join(f'{d:+.1f}' for d in diffs)} | "
                          f"{only_full} / {only_other}, {p_text(p)} | {verdict} |")
         ablations = [v for v in ABLATION_ORDER if v in variants]
         lines += ["", "## Beside the paper's Table 3 (RoboCasa averages; ours: the mean over seeds of the average "
