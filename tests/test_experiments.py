@@ -416,9 +416,9 @@ def test_paper_report_calls_a_difference_only_when_every_seed_agrees_and_the_poo
     md = experiments.paper_markdown(records)
     assert "PAPER_RULE" in md and "steps 4000" in md and f"`{head()[:10]}` (81 records)" in md
     assert "Every record was made under this rule" in md
-    baseline = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['no_prompt']} | 20.0 (0.0) |"))
+    baseline = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['no_prompt']} | 20.0 (0.0, 3 seeds) |"))
     assert "+76.0 / +76.0 / +76.0" in baseline and "full better" in baseline
-    ours = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['point']} | 86.7 (11.5) |"))
+    ours = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['point']} | 86.7 (11.5, 3 seeds) |"))
     assert "-4.0 / +16.0 / +16.0" in ours and "144 / 18, p < 0.001" in ours and "not resolved with 3 seeds" in ours
     # full's per-cell row: the mean over seeds beside each seed's value
     assert f"| {experiments.LABELS['full']} | 96.0 (96 / 96 / 96) |" in md
@@ -472,3 +472,12 @@ def test_a_record_from_a_commit_without_the_rule_breaks_it():
     assert experiments.rule_problems(records) == [f"point/1/id: PAPER_RULE read differently at {history[0][:10]}"]
     records[("point", 1, "id")]["provenance"]["commit"] = "f" * 40  # a commit this clone does not know
     assert experiments.rule_problems(records) == []
+
+
+def test_paper_report_compares_a_run_in_progress_over_the_seeds_each_variant_has():
+    records = paper_records(head(), lambda v, s, c: {"full": 48, "no_prompt": 10, "point": 45}[v])
+    for key in [k for k in records if k[1] > 0 and k[0] != "full"]:  # only full has reached seeds 1 and 2
+        del records[key]
+    md = experiments.paper_markdown(records)
+    assert f"| {experiments.LABELS['full']} | 96.0 (0.0, 3 seeds) |" in md
+    assert f"| {experiments.LABELS['point']} | 90.0 (one seed) | +6.0 | 27 / 0, p < 0.001 ** | not resolved with 1 seed" in md

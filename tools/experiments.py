@@ -415,7 +415,11 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
             rates = [100 * records[(v, s, c)]["success_rate"] for s in seeds if (v, s, c) in records]
             row.append(f"{mean_sd(rates)[0]:.1f} ({' / '.join(f'{r:.0f}' for r in rates)})" if rates else "-")
         lines.append(f"| {LABELS[v]} | " + " | ".join(row) + " |")
-    common = [c for c in PAPER_CELLS if all((v, s, c) in records for v in variants for s in seeds)]
+    # the cells every variant has at every seed it has so far (a run in progress has more seeds of some)
+    seeds_of = {v: [s for s in seeds if any(k[:2] == (v, s) for k in records)] for v in variants}
+    common = [c for c in PAPER_CELLS if all((v, s, c) in records for v in variants for s in seeds_of[v])]
+    average = lambda v: [100 * sum(records[(v, s, c)]["successes"] for c in common) / sum(
+        records[(v, s, c)]["episodes"] for c in common) for s in seeds_of[v]]  # one value per seed
     if "full" in variants and common:
         lines += ["", f"## Each variant against full, over the cells every variant has ({', '.join(common)})", "",
                   "Per seed: full's success minus the variant's, in points, over all episodes of these cells. "
@@ -424,10 +428,9 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
                   "| variant | mean % (sd) | full minus variant, per seed | pooled only full / only variant, p | verdict |",
                   "|---|---|---|---|---|"]
         for v in variants:
-            per_seed = [100 * sum(records[(v, s, c)]["successes"] for c in common) / sum(
-                records[(v, s, c)]["episodes"] for c in common) for s in seeds]
+            per_seed = average(v)
             mean, sd = mean_sd(per_seed)
-            spread = f"{mean:.1f} ({sd:.1f})" if len(per_seed) > 1 else f"{mean:.1f} (one seed)"
+            spread = f"{mean:.1f} ({sd:.1f}, {len(per_seed)} seeds)" if len(per_seed) > 1 else f"{mean:.1f} (one seed)"
             if v == "full":
                 lines.append(f"| {LABELS[v]} | {spread} | - | - | - |")
                 continue
@@ -437,8 +440,7 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
         ablations = [v for v in ABLATION_ORDER if v in variants]
         lines += ["", "## Beside the paper's Table 3 (RoboCasa averages; ours: the mean over seeds of the average "
                   "above)", "", "| | " + " | ".join(LABELS[v] for v in ablations) + " |", "|---|" + "---|" * len(ablations)]
-        ours = {v: mean_sd([100 * sum(records[(v, s, c)]["successes"] for c in common) / sum(
-            records[(v, s, c)]["episodes"] for c in common) for s in seeds])[0] for v in ablations}
+        ours = {v: mean_sd(average(v))[0] for v in ablations}
         lines.append("| ours | " + " | ".join(f"{ours[v]:.1f}" for v in ablations) + " |")
         lines.append("| paper, Table 3 | " + " | ".join(str(PAPER_ABLATION.get(v, "-")) for v in ablations) + " |")
     summed = {}
