@@ -143,6 +143,7 @@ def report_markdown(records, wall_minutes=None, fair=None):
              "`make paper`'s cells sit near the ceiling, so they cannot tell the paper's design choices apart. The "
              "paper argues that the grounding loss makes the model treat the overlays as anchors rather than noise, "
              "which should matter most when data is scarce. This study measures it there.", "",
+             *provenance_lib.header(list(records.values()), "tools/efficiency.py", True), "",
              "    make efficiency                      # = python tools/efficiency.py --workers 2: run or resume, then this report",
              "    python tools/efficiency.py --report  # this report and the figure from the records, running nothing", "",
              f"- **Variants:** {', '.join(f'`{v}`' for v in VARIANTS)}.",
