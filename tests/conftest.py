@@ -15,6 +15,15 @@ def load(name):
     return importlib.import_module(name)
 
 
+def flags_of(command):
+    """[python, script, --flag, value, --switch, ...] -> {"--flag": value, "--switch": True}: a planned job's flags."""
+    words, flags = command[2:], {}
+    for i, word in enumerate(words):
+        if word.startswith("--"):
+            flags[word] = words[i + 1] if i + 1 < len(words) and not words[i + 1].startswith("--") else True
+    return flags
+
+
 @pytest.fixture(scope="session")
 def root():
     return ROOT

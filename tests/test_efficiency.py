@@ -6,20 +6,12 @@ import sys
 
 import pytest
 
-from conftest import ROOT, load
+from conftest import flags_of, ROOT, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 efficiency = load("efficiency")
 experiments = load("experiments")
 train = load("04_train")
-
-
-def flags_of(command):
-    words, flags = command[2:], {}
-    for i, word in enumerate(words):
-        if word.startswith("--"):
-            flags[word] = words[i + 1] if i + 1 < len(words) and not words[i + 1].startswith("--") else True
-    return flags
 
 
 def test_dry_run_lists_every_training_and_cell_and_runs_nothing(tmp_path):

@@ -5,19 +5,11 @@ import os
 import subprocess
 import sys
 
-from conftest import ROOT, load
+from conftest import flags_of, ROOT, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 study = load("sort_study")
 rollout = load("05_rollout")
-
-
-def flags_of(command):
-    words, flags = command[2:], {}
-    for i, word in enumerate(words):
-        if word.startswith("--"):
-            flags[word] = words[i + 1] if i + 1 < len(words) and not words[i + 1].startswith("--") else True
-    return flags
 
 
 def test_dry_run_lists_both_trainings_and_every_cell_and_runs_nothing(tmp_path):
