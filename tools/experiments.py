@@ -363,9 +363,11 @@ def rule_problems(records):
     return problems
 
 
-def variant_verdict(records, variant, cells, seeds):
+def variant_verdict(records, variant, cells, seeds, rule=None):
     """`variant` against full over `cells`, stratified by seed -> (per-seed differences in points, only full,
-    only variant, p, verdict). Called only when every seed points the same way and p < alpha (PAPER_RULE)."""
+    only variant, p, verdict). Called only when every seed of the rule (PAPER_RULE unless another study's rule
+    is given) points the same way and p < its alpha."""
+    rule = rule or PAPER_RULE
     diffs, pairs = [], []
     for seed in seeds:
         both = [(records[("full", seed, c)], records[(variant, seed, c)]) for c in cells
@@ -380,7 +382,7 @@ def variant_verdict(records, variant, cells, seeds):
         return diffs, 0, 0, 1.0, "not measured"
     only_full, only_other, p = stratified_paired_test(pairs)
     agree = all(d > 0 for d in diffs) or all(d < 0 for d in diffs)
-    if len(diffs) == len(PAPER_RULE["training_seeds"]) and agree and p < PAPER_RULE["alpha"]:
+    if len(diffs) == len(rule["training_seeds"]) and agree and p < rule["alpha"]:
         verdict = "full better" if diffs[0] > 0 else f"{variant} better"
     else:
         needed = seeds_needed(diffs)

@@ -3,10 +3,11 @@ its appendix table "Categorization results").
 
 Both arms, `full` (VP-VLA) and `no_prompt` (the QwenOFT-style baseline), are trained on the same sorting demos
 (tasks/sort.py: 12 training objects, 4 per bin) with one budget, fixed below in SORT_RULE before any run: the same
-demos, steps, learning rates and training seed. Each is then evaluated on the same seeded scenes of id (a training
-object is the target), ood_object (a novel one: the red shoe, the scrambled cube, ...) and ood_position, and the two
-are compared episode by episode (McNemar's exact test, experiments.paired_test). The report keeps the paper's
-per-object table beside ours.
+demos, steps and learning rates, and the same three training seeds. Each checkpoint is then evaluated on the same
+seeded scenes of id (a training object is the target), ood_object (a novel one: the red shoe, the scrambled cube,
+...) and ood_position, and the arms are compared episode by episode, stratified by seed; a difference is called only
+when every seed shows it (make paper's claim rule, experiments.variant_verdict). The report keeps the paper's
+per-object table beside ours, counted over the three seeds.
 
     python tools/sort_study.py --workers 2      # run (or resume) the study, then write the report
     python tools/sort_study.py --dry-run        # the plan: both trainings and every evaluation, in order
@@ -37,11 +38,15 @@ PY = sys.executable
 ARMS, CELLS = ("full", "no_prompt"), ("id", "ood_object", "ood_position")
 # The rule of this study, fixed in code before its run; the report prints it and checks each record's checkpoint
 # against it. 300 demos are ~25 per training object (the paper recorded 50 per object); 6000 steps of 32 samples,
-# 1.5x make fair's 4000, for a task with four times as many objects. Episodes per cell are the paper's trials:
-# ~10 per object (120 over 12 training objects, 60 over 6 novel ones; the scenes draw the target at random).
+# 1.5x make fair's 4000, for a task with four times as many objects. Three training seeds per arm, because one seed
+# moves a variant by up to 38 points at small demo counts (make efficiency). 60 episodes per cell and seed: over the
+# three seeds ~15 trials per training object and ~30 per novel one (the paper's table has 10; the scenes draw the
+# target at random).
 SORT_RULE = dict(budget=dict(demos=0, sort_demos=300, steps=6000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
-                             word_dropout=0.0, miss_fraction=0.1, seed=0),
-                 eval_seed=0, episodes=dict(id=120, ood_object=60, ood_position=60))
+                             word_dropout=0.0, miss_fraction=0.1),
+                 training_seeds=(0, 1, 2), eval_seed=0, episodes=dict(id=60, ood_object=60, ood_position=60), alpha=0.05,
+                 claim="an arm is called better on a cell only when every training seed shows it in the same direction "
+                       "and the exact McNemar test stratified by seed (pooled discordant episodes) gives p < 0.05")
 ROOT, RECORDS, RUNS = "results/sort", "results/sort/records", "runs/sort"
 # The paper's appendix table (10k steps, successes out of 10 trials): (VP-VLA, QwenOFT) per object, by our names
 # (its Rubik's cube is our puzzle cube), and its totals in % (ID, OOD).
@@ -59,20 +64,24 @@ def flags(budget):
 
 
 def plan(rule=SORT_RULE):
-    """The jobs, in experiments.run_jobs' format: both trainings first (they share the demos), then each cell."""
+    """The jobs, in experiments.run_jobs' format, seed by seed (a run stopped early has whole seeds): both
+    trainings of a seed (they share the demos), then each of their cells."""
     jobs = []
-    for arm in ARMS:
-        jobs.append(dict(kind="train", result=f"{RUNS}/{arm}/train_done.json",
-                         command=[PY, "04_train.py", "--variant", arm, "--out", f"{RUNS}/{arm}", "--resume",
-                                  *flags(rule["budget"])]))
-    for cell in CELLS:
+    for seed in rule["training_seeds"]:
         for arm in ARMS:
-            gif = ["--gif", f"{ROOT}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"] if cell == "ood_object" else []
-            jobs.append(dict(kind="eval", result=f"{RECORDS}/{arm}_{cell}.json", needs=f"{RUNS}/{arm}/train_done.json",
-                             key=dict(variant=arm, train_seed=rule["budget"]["seed"], cell=cell),
-                             command=[PY, "05_rollout.py", "--policy", f"{RUNS}/{arm}/policy.pt", "--task", "sort",
-                                      "--split", cell, "--episodes", str(rule["episodes"][cell]),
-                                      "--seed", str(rule["eval_seed"]), *gif]))
+            jobs.append(dict(kind="train", result=f"{RUNS}/{arm}_s{seed}/train_done.json",
+                             command=[PY, "04_train.py", "--variant", arm, "--out", f"{RUNS}/{arm}_s{seed}", "--resume",
+                                      *flags(rule["budget"]), "--seed", str(seed)]))
+        for cell in CELLS:
+            for arm in ARMS:
+                gif = (["--gif", f"{ROOT}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
+                       if cell == "ood_object" and seed == rule["training_seeds"][0] else [])
+                jobs.append(dict(kind="eval", result=f"{RECORDS}/{arm}_s{seed}_{cell}.json",
+                                 needs=f"{RUNS}/{arm}_s{seed}/train_done.json",
+                                 key=dict(variant=arm, train_seed=seed, cell=cell),
+                                 command=[PY, "05_rollout.py", "--policy", f"{RUNS}/{arm}_s{seed}/policy.pt", "--task",
+                                          "sort", "--split", cell, "--episodes", str(rule["episodes"][cell]),
+                                          "--seed", str(rule["eval_seed"]), *gif]))
     return jobs
 
 
@@ -83,7 +92,9 @@ def rule_problems(records, rule=SORT_RULE):
     for key, record in sorted(records.items()):
         source = record.get("provenance") or {}
         config = (source.get("checkpoint") or {}).get("train_config") or {}
-        changed = [f"{k} {config.get(k)}" for k, v in rule["budget"].items() if config.get(k) != v]
+        changed = [f"{k} {config.get(k)}" for k, v in {**rule["budget"], "seed": key[1]}.items() if config.get(k) != v]
+        if key[1] not in rule["training_seeds"]:
+            changed.append(f"training seed {key[1]} is not one of the rule's")
         if source.get("eval_seed") != rule["eval_seed"] or record.get("episodes") != rule["episodes"].get(key[-1]):
             changed.append(f"eval seed {source.get('eval_seed')} / {record.get('episodes')} episodes")
         if changed:
@@ -91,20 +102,33 @@ def rule_problems(records, rule=SORT_RULE):
     return problems
 
 
-def rate(record):
-    lo, hi = record["ci95"]
-    return f"{100 * record['success_rate']:.1f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+def pooled(records, arm, cell):
+    """One arm's records of one cell, summed over training seeds: per-object tallies and failure counts."""
+    found = [r for (a, _, c), r in sorted(records.items()) if (a, c) == (arm, cell)]
+    per_object, failures = {}, {}
+    for record in found:
+        for name, t in record.get("per_object", {}).items():
+            mine = per_object.setdefault(name, {"successes": 0, "trials": 0})
+            mine["successes"], mine["trials"] = mine["successes"] + t["successes"], mine["trials"] + t["trials"]
+        for reason, count in record.get("failures", {}).items():
+            failures[reason] = failures.get(reason, 0) + count
+    return dict(per_object=per_object, failures=failures) if found else None
 
 
-def tally(record, name):
-    counts = (record or {}).get("per_object", {}).get(name)
+def tally(summed, name):
+    counts = (summed or {}).get("per_object", {}).get(name)
     return f"{counts['successes']}/{counts['trials']}" if counts else "-"
+
+
+def rates(records, arm, cell, seeds):
+    """'93.3 (95 / 92 / 93)': the mean over seeds of one arm's success rate in %, and each seed's."""
+    values = [100 * records[(arm, s, cell)]["success_rate"] for s in seeds if (arm, s, cell) in records]
+    return f"{experiments.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
 
 
 def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, rule=SORT_RULE):
     """records: {(arm, training seed, cell): record} -> RESULTS.md."""
-    seed = rule["budget"]["seed"]
-    get = lambda arm, cell: records.get((arm, seed, cell))
+    seeds = sorted({k[1] for k in records})
     budget = ", ".join(f"{k} {v}" for k, v in rule["budget"].items())
     lines = ["# make sort: the paper's waste-sorting task, VP-VLA against the baseline", "",
              "The instruction names an object (\"sort the pear\"), never its bin. System 2 knows the object's category "
@@ -112,24 +136,34 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
              "VP-VLA, the crosshair on the object and the box on its bin. A novel object's distinguishing word is "
              "unknown to System 1 (`<unk>`).", "",
              f"The rule, fixed in `tools/sort_study.py` (`SORT_RULE`) before the run: both arms get the same budget "
-             f"({budget}) and meet the same seeded scenes (evaluation seed {rule['eval_seed']}): "
-             + ", ".join(f"{n} episodes on {cell}" for cell, n in rule["episodes"].items()) + ".", ""]
+             f"({budget}), training seeds {', '.join(map(str, rule['training_seeds']))}, and meet the same seeded "
+             f"scenes (evaluation seed {rule['eval_seed']}): "
+             + ", ".join(f"{n} episodes on {cell}" for cell, n in rule["episodes"].items())
+             + f" per checkpoint. A claim: {rule['claim']}.", ""]
     lines += provenance_lib.header(list(records.values()), "tools/sort_study.py", allow_mixed)
     problems = rule_problems(records, rule)
     lines += ["", "Every record was made under this rule (checked from each record's checkpoint and scenes)."
               if not problems else "**Records that break the rule:** " + "; ".join(problems)]
-    lines += ["", f"{len(records)} of {len(ARMS) * len(CELLS)} cells measured"
+    total = len(ARMS) * len(CELLS) * len(rule["training_seeds"])
+    lines += ["", f"{len(records)} of {total} cells measured"
               + (f"; wall time {wall_minutes:.0f} min." if wall_minutes else "."), "",
-              "## Success rate (95% Wilson interval), beside the paper's real-robot numbers", "",
-              "| method | " + " | ".join(CELLS) + " | paper: ID / OOD |", "|---|" + "---|" * (len(CELLS) + 1)]
+              "## Success rate in %: the mean over training seeds (each seed's), beside the paper's real-robot numbers",
+              "", "| method | " + " | ".join(CELLS) + " | paper: ID / OOD |", "|---|" + "---|" * (len(CELLS) + 1)]
     for arm in ARMS:
-        cells = [rate(get(arm, c)) if get(arm, c) else "-" for c in CELLS]
-        lines.append(f"| {LABELS[arm]} | " + " | ".join(cells) + " | {} / {} |".format(*PAPER_TOTALS[arm]))
-    lines += ["", "## Paired on the same scenes (McNemar's exact test)", "",
-              "Episodes only VP-VLA solved / episodes only the baseline solved, and the two-sided exact p; "
-              "** marks p < 0.05.", "", "| cell | only full / only no_prompt, p |", "|---|---|"]
-    lines += [f"| {c} | {experiments.paired_text(get('full', c), get('no_prompt', c))} |" for c in CELLS]
-    lines += ["", "## Per object: successes / trials (the paper's: out of 10)", "",
+        lines.append(f"| {LABELS[arm]} | " + " | ".join(rates(records, arm, c, seeds) for c in CELLS)
+                     + " | {} / {} |".format(*PAPER_TOTALS[arm]))
+    lines += ["", "## Paired on the same scenes, stratified by training seed", "",
+              "Per seed: full's success minus the baseline's, in points. Pooled: episodes only VP-VLA solved / only "
+              "the baseline solved, summed over seeds, and the exact McNemar test stratified by seed "
+              "(`experiments.stratified_paired_test`); ** marks p < 0.05.", "",
+              "| cell | full minus baseline, per seed | pooled only full / only baseline, p | verdict |", "|---|---|---|---|"]
+    for c in CELLS:
+        diffs, only_full, only_other, p, verdict = experiments.variant_verdict(records, "no_prompt", [c], seeds, rule)
+        verdict = verdict.replace("no_prompt better", "baseline better")
+        pooled_text = f"{only_full} / {only_other}, {experiments.p_text(p)}" if diffs else "-"
+        lines.append(f"| {c} | {' / '.join(f'{d:+.1f}' for d in diffs) or '-'} | {pooled_text} | {verdict} |")
+    summed = {(arm, c): pooled(records, arm, c) for arm in ARMS for c in CELLS}
+    lines += ["", "## Per object: successes / trials over all seeds (the paper's: out of 10)", "",
               "Training objects from the id cell, novel ones from ood_object; the scenes draw each target at random, "
               "so trials differ between objects.", "",
               "| bin | object | | VP-VLA (full) | baseline | paper VP-VLA | paper QwenOFT |",
@@ -138,27 +172,31 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
         for kind, names in (("ID", sort_task.TRAIN_OBJECTS[category]), ("novel", sort_task.NOVEL_OBJECTS[category])):
             cell = "id" if kind == "ID" else "ood_object"
             for name in names:
-                ours, paper = [tally(get(arm, cell), name) for arm in ARMS], PAPER_OBJECTS[name]
+                ours, paper = [tally(summed[(arm, cell)], name) for arm in ARMS], PAPER_OBJECTS[name]
                 lines.append(f"| {color} ({category}) | {name} | {kind} | " + " | ".join([*ours, *map(str, paper)]) + " |")
-    lines += ["", "## Why they fail (every failed episode has a reason)", "",
+    lines += ["", "## Why they fail (failed episodes summed over seeds, by reason)", "",
               "wrong_container: the right object in another bin; wrong_object: another object lifted; missed_grasp: "
               "the gripper closed on nothing; dropped: lifted, then lost; timeout: none of these.", ""]
-    lines += experiments.failure_table([(LABELS[a], {c: get(a, c) for c in CELLS if get(a, c)}) for a in ARMS],
+    lines += experiments.failure_table([(LABELS[a], {c: summed[(a, c)] for c in CELLS if summed[(a, c)]}) for a in ARMS],
                                        list(CELLS))
     if records:
-        lines += ["", "![make sort](sort.png)"]
+        lines += ["", f"![make sort](sort.png) (training seed {seeds[0]})"]
     gifs = [(a, f"gifs/{a}_ood_object.gif") for a in ARMS if os.path.exists(f"{ROOT}/gifs/{a}_ood_object.gif")]
     if gifs:
-        lines += ["", "The first ood_object episode (a novel object), each arm:", ""]
+        lines += ["", f"The first ood_object episode (a novel object), each arm's seed-{rule['training_seeds'][0]} "
+                  "checkpoint:", ""]
         lines += [f"{LABELS[a]}: ![{a} on a novel object]({path})" for a, path in gifs]
     stats = train_stats or {}
     if stats or records:
-        lines += ["", "| method | training minutes | training samples per s | policy ms per chunk | "
+        lines += ["", "| checkpoint | training minutes | training samples per s | policy ms per chunk | "
                   "control steps per s |", "|---|---|---|---|---|"]
         for arm in ARMS:
-            r, s = get(arm, "id") or {}, stats.get(arm, {})
-            lines.append(f"| {LABELS[arm]} | {s.get('train_minutes', '-')} | {s.get('samples_per_s', '-')} | "
-                         f"{r.get('policy_ms_per_chunk', '-')} | {r.get('control_steps_per_s', '-')} |")
+            for seed in rule["training_seeds"]:
+                r, st = records.get((arm, seed, "id")) or {}, stats.get((arm, seed), {})
+                if r or st:
+                    lines.append(f"| {LABELS[arm]}, seed {seed} | {st.get('train_minutes', '-')} | "
+                                 f"{st.get('samples_per_s', '-')} | {r.get('policy_ms_per_chunk', '-')} | "
+                                 f"{r.get('control_steps_per_s', '-')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -194,9 +232,10 @@ def main(args):
     records = experiments.load_records(RECORDS)
     train_stats = {}
     for arm in ARMS:
-        if os.path.exists(f"{RUNS}/{arm}/train_stats.json"):
-            with open(f"{RUNS}/{arm}/train_stats.json") as f:
-                train_stats[arm] = json.load(f)
+        for seed in SORT_RULE["training_seeds"]:
+            if os.path.exists(f"{RUNS}/{arm}_s{seed}/train_stats.json"):
+                with open(f"{RUNS}/{arm}_s{seed}/train_stats.json") as f:
+                    train_stats[(arm, seed)] = json.load(f)
     os.makedirs(ROOT, exist_ok=True)
     wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{ROOT}/run.json")
     try:
