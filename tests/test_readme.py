@@ -116,7 +116,8 @@ def table_rows(text, heading):
 
 
 def test_results_at_a_glance_are_copied_from_the_results_files():
-    """The README's tables of make fair and make efficiency say what their results files say."""
+    """The README's tables of make fair, make efficiency and make paper say what their results files say (which
+    test_results_files.py regenerates from the committed records)."""
     readme = read(README)
     fair = table_rows(readme, "### `make fair`")
     source = table_rows(read(os.path.join(ROOT, "results", "fair", "RESULTS.md")), "## Headline")
@@ -130,3 +131,12 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
     for label, cells in efficiency.items():
         seed0 = [percentages(source[cell][label][1:]) for cell in ("ood_color", "ood_position")]  # row of seed 0
         assert source["ood_color"][label][0] == "0" and [percentages([c]) for c in cells] == seed0, label
+    paper = read(os.path.join(ROOT, "results", "paper", "RESULTS.md"))
+    verdicts = table_rows(paper, "## Each variant against full")
+    readme_paper = table_rows(readme, "### `make paper`")
+    assert {label for label in readme_paper if not label.startswith("*")} == set(verdicts)
+    for label, (mean, differences, _, verdict) in verdicts.items():
+        assert readme_paper[label] == [mean, differences, verdict], label
+    measured = re.search(r"(\d+) of (\d+) cells measured", paper).groups()
+    in_progress = re.search(r"in progress \((\d+) of (\d+) cells\)", readme.split("### `make paper`", 1)[1])
+    assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured
