@@ -51,8 +51,7 @@ class Config:
 
 
 # --- Data preparation: rule-based decomposition ----------------------------------------------
-# The released code splits on ", and", "," and " and "; we split there too, but only when a verb
-# follows, so "the salt and pepper shaker" stays one object.
+# The released code splits on ", and", "," and " and "; so do we, but only before a verb ("salt and pepper" stays).
 PICK_VERBS = r"pick up|pick|grab|grasp|lift up|lift|take|get"
 PLACE_VERBS = r"put|place|set|drop|move|bring|transfer|carry|stack|take"
 OTHER_VERBS = r"open|close|shut|push|pull|turn on|turn off|turn|press|slide|rotate|flip|wipe|pour|scoop|stir"
@@ -207,8 +206,7 @@ Output format (one JSON object, nothing else):
 
 
 # --- Appendix, Table "subtask completion detection": the prompt at every event -----------------
-# Our robot has one gripper: it is LEFT, and RIGHT is marked absent (the paper's template also serves
-# bimanual robots). We add the finger opening the robot measures.
+# One gripper: LEFT; RIGHT is marked absent (the paper's template also serves two arms). We add the finger opening.
 COMPLETION_PROMPT = """Task: {task}
 Current subtask: {current}
 Next subtask: {next_subtask}
@@ -240,27 +238,29 @@ Output format (one JSON object, nothing else):
 {{"reasoning": "...", "decision": "continue" or "proceed", "target_object": "...", "target_location": "..." or null}}"""
 
 def completion_prompt(task, current, next_subtask, gripper_closed, change=None, rise_m=None, finger_width_m=None) -> str:
-    """change = (previous, current) gripper words if the state changed since the last call ("closed -> closed":
-    a held object left the closed hand); rise_m = the end effector's rise (the tool-use appendix's z_rise)."""
+    """change = (previous, current) gripper words if the state changed since the last call ("closed -> closed": the
+    closed hand lost what it held, or gained it); rise_m = the end effector's rise (the tool-use appendix's z_rise)."""
     notices = ""
     if change is not None:
         notices += (f"\nGRIPPER STATE CHANGE DETECTED:\nLEFT_GRIPPER: {change[0]} -> {change[1]}\n"
                     "A change like this often means the current subtask has just been finished;\n"
                     "weigh it together with the images before you decide.\n")
-    if rise_m is not None:
-        notices += f"\nEND EFFECTOR RISE DETECTED: the gripper rose {rise_m:.3f} m since the last check.\n"
+    if rise_m is not None:  # tool use: a gripper closed on a tool cannot show a stage ending, a rise can
+        notices += (f"\nEND EFFECTOR RISE DETECTED: the gripper rose {rise_m:.3f} m since the last check.\n"
+                    "The gripper stays closed on a held tool from its grasp on, so once the tool is held,\n"
+                    "judge progress from the images and this rise, not from the gripper state.\n")
     opening = "" if finger_width_m is None else f"\nLEFT_FINGER_OPENING = {finger_width_m:.3f} m"
     return COMPLETION_PROMPT.format(task=" ".join(task.split()), current=current, notices=notices, opening=opening,
                                     next_subtask=next_subtask or "None (this is the last subtask)",
                                     state="closed" if gripper_closed else "open", empty_m=EMPTY_BELOW_M)
 
 def rule_based_answer(current, next_subtask, change=None, rose=False, finger_width_m=None) -> dict:
-    """What a good VLM concludes from the gripper alone: a pick ends when the gripper closes on something
-    (not on air), a place (or other action) ends when it opens; in the z_rise variant a rise ends a phase."""
+    """What a good VLM concludes from the gripper alone: a pick ends when the gripper comes to hold something (under
+    z_rise also "closed -> closed": air at the last rise), a place or other action when it opens; else a rise does."""
     kind = subtask_targets(current)[0]
     if change is not None:
         empty = change[1] == "closed" and gripper_phi(1, finger_width_m) == EMPTY
-        finished = change == (("open", "closed") if kind == "pick" else ("closed", "open")) and not empty
+        finished = (change[1] == "closed" if kind == "pick" else change == ("closed", "open")) and not empty
         why = f"gripper {change[0]} -> {change[1]}" + (f" on nothing ({finger_width_m:.3f} m)" if empty else "")
         why += f" {'ends' if finished else 'does not end'} '{current}'"
     else:

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 world_lib = importlib.import_module("00_world")  # the demo's scenes, and the command line (parse_flags)
-common_lib = importlib.import_module("tasks.common")  # the demo's expert episode
+common_lib = importlib.import_module("tasks.common")  # the event a task needs (annotate), the demo's expert episode
 planner_lib = importlib.import_module("01_planner")  # annotate() runs the System 2 planner
 
 
@@ -346,7 +346,7 @@ def ground_plan(plan, subtasks, ground, last_seen=None):
     return dict(geometry, phase="place" if plan.target_location is not None else "pick")
 
 
-def annotate(episode, planner_factory=None, grounder="sim", colors=None):
+def annotate(episode, planner_factory=None, grounder="sim", colors=None, event=None):
     """Per-frame prompts for a recorded episode (the paper's data preparation).
 
     Key frames are the first frame and every frame where the planner's event detector fires; there
@@ -359,13 +359,24 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None):
         subtask:  0 pick ---------- 1 place ------------ done      01_planner's debounce)
         drawn:    crosshair         box ------------------------- (the last targets stay)
 
+    The event is the one the episode's task needs (tasks/common.planner_event of its stored scene, as the
+    closed loop asks; `event` overrides it; an episode without a scene: "gripper"). Tool use (tasks/hook.py)
+    keeps the gripper closed on the hook, so its key frames are where the hand rises:
+
+        hand z:   . . . . ^ lift . . . . ^ hook lift . . . . ^ retreat
+        key:      K        K              K                   K
+        subtask:  0 pick the hook 1 pick the basket 2 place it in the bin  done
+        drawn:    crosshair       crosshair          box on the bin
+
     A demo whose first grasp closes on air (00_world's Expert(miss=True)) stays in "0 pick" through
     the miss and the reopening, so the crosshair stays on the object while the expert retries.
 
     The box of the pick phase and the crosshair of the place phase are stored too (no_decomposition
     draws both); "phase" says which one the decomposed prompt image shows.
     """
-    planner = (planner_factory or planner_lib.Planner)(episode["instruction"])
+    if event is None:
+        event = common_lib.planner_event(episode["scene"]["task"]) if "scene" in episode else "gripper"
+    planner = (planner_factory or planner_lib.Planner)(episode["instruction"], event=event)
     if grounder not in ("sim", "color") or (grounder == "color" and colors is None):
         raise ValueError('grounder must be "sim", or "color" with the colour table passed as colors=')
     frames, warned, plan, last_seen = [], set(), None, {}
@@ -434,7 +445,7 @@ def main(cfg):
     world = world_lib.World()
     scene = world_lib.sample_scene("id", world_lib.episode_rng(cfg.seed, 0))
     result = common_lib.run_expert(world, scene, max_steps=120)
-    episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
+    episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry), scene=scene)
     frames = annotate(episode, grounder=cfg.grounder, colors=world_lib.COLORS)
     place_ts = [t for t, f in enumerate(frames) if f["phase"] == "place"]
     if not place_ts:

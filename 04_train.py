@@ -42,6 +42,7 @@ from tqdm import tqdm
 prompts = importlib.import_module("02_prompts")
 policy_lib = importlib.import_module("03_policy")
 world_lib = importlib.import_module("00_world")  # demos are recorded in chapter zero's simulator
+common_lib = importlib.import_module("tasks.common")  # the planner event each demo's task needs
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -51,11 +52,12 @@ class Config:
     out: str = "runs/full"  # run folder: policy.pt, loss.csv, loss.png, log.txt
     demos_dir: str = "data/demos"  # recorded expert episodes (00_world.py record); shared by all variants
     demos: int = 200  # one-step pick-and-place episodes to train on; recorded first if the folder holds fewer; 0 with
-    #   another family only (make sort: --demos 0 --sort-demos 300)
+    #   another family only (make sort: --demos 0 --sort-demos 300; make scoop: --demos 0 --hook-demos N)
     pick_demos: int = -1  # + pick-task demos (the paper's egg protocol), in demos_dir + "_pick"; -1 = as many as --demos
     two_step_demos: int = 0  # + this many two-step demos ("..., then put ..."), in demos_dir + "_two_step"
     grid_demos: int = 0  # + this many grid-cell demos (the egg-carton task), in demos_dir + "_grid"
     sort_demos: int = 0  # + this many waste-sorting demos ("sort the banana", tasks/sort.py), in demos_dir + "_sort"
+    hook_demos: int = 0  # + this many tool-use demos (tasks/hook.py: z_rise key frames), in demos_dir + "_hook"
     demo_seed: int = 1000  # scene seed of the recordings (00_world.DEMO_SEED); evaluation refuses these seeds
     miss_fraction: float = 0.1  # share of demos whose first grasp misses on purpose and is retried (recoveries)
     word_dropout: float = 0.0  # share of samples whose colour and cell words become <unk> (0: both arms' headline)
@@ -82,7 +84,7 @@ class Config:
         at_least, between = world_lib.at_least, world_lib.between
         world_lib.check(self, variant=world_lib.one_of(list(policy_lib.VARIANTS)), demos=at_least(0),
                         pick_demos=at_least(-1), two_step_demos=at_least(0), grid_demos=at_least(0),
-                        sort_demos=at_least(0), demo_seed=at_least(world_lib.DEMO_SEED), miss_fraction=between(0, 1),
+                        sort_demos=at_least(0), hook_demos=at_least(0), demo_seed=at_least(world_lib.DEMO_SEED), miss_fraction=between(0, 1),
                         word_dropout=between(0, 1), shift_px=between(0, self.resolution // 2 - 1),
                         lambda_ground=at_least(0), precision=world_lib.one_of(("auto", "fp32", "bf16")),
                         steps=at_least(1), batch=at_least(1), key_batch=at_least(1), lr_omega=at_least(0),
@@ -91,7 +93,7 @@ class Config:
                         save_every_s=at_least(0))
         if not demo_families(self):
             raise world_lib.UserError("no demos to train on: --demos 0 needs --pick-demos, --two-step-demos, "
-                                      "--grid-demos or --sort-demos")
+                                      "--grid-demos, --sort-demos or --hook-demos")
 
 
 # --- Data: demos -> annotated, drawn, tensorised samples ------------------------------------------
@@ -104,7 +106,8 @@ def demo_families(cfg):
         ("two_step", cfg.two_step_demos, cfg.demos_dir + "_two_step", cfg.demo_seed + 1),
         ("grid", cfg.grid_demos, cfg.demos_dir + "_grid", cfg.demo_seed + 2),
         ("pick", pick, cfg.demos_dir + "_pick", cfg.demo_seed + 3),
-        ("sort", cfg.sort_demos, cfg.demos_dir + "_sort", cfg.demo_seed + 5)) if count > 0]  # + 4: tasks/hook.py's
+        ("hook", cfg.hook_demos, cfg.demos_dir + "_hook", cfg.demo_seed + 4),  # + 4: tasks/hook.py's DEMO_SEED
+        ("sort", cfg.sort_demos, cfg.demos_dir + "_sort", cfg.demo_seed + 5)) if count > 0]
 
 
 def ensure_demos(cfg):
@@ -146,15 +149,17 @@ def chunk_targets(actions, K):
 def annotations(path):
     """02_prompts.annotate of one demo, cached beside it: every variant of a run (and every run on the
     same demos) reads the same annotation, so it is computed once. The cache is keyed by the source of
-    the planner and the prompt chapters, so editing either one re-annotates."""
-    sources = [os.path.join(HERE, f"{name}.py") for name in ("01_planner", "02_prompts")]
-    key = hashlib.sha1(b"".join(open(source, "rb").read() for source in sources)).hexdigest()[:12]
-    cache = os.path.join(os.path.dirname(path), ".annotations", key, os.path.basename(path) + ".json")
+    the planner and the prompt chapters and by the event the demo's task needs (tool use: z_rise), so
+    editing either chapter, or a task's EVENT, re-annotates."""
     episode = world_lib.load_episode(path)
+    event = common_lib.planner_event(episode["scene"]["task"])  # what 05_rollout's planner runs with
+    sources = [os.path.join(HERE, f"{name}.py") for name in ("01_planner", "02_prompts")]
+    key = hashlib.sha1(b"".join(open(source, "rb").read() for source in sources) + event.encode()).hexdigest()[:12]
+    cache = os.path.join(os.path.dirname(path), ".annotations", key, os.path.basename(path) + ".json")
     if os.path.exists(cache):
         with open(cache) as f:
             return episode, json.load(f)
-    frames = prompts.annotate(episode)  # the paper's data preparation (02_prompts.py)
+    frames = prompts.annotate(episode, event=event)  # the paper's data preparation (02_prompts.py)
     os.makedirs(os.path.dirname(cache), exist_ok=True)
     tmp = f"{cache}.{os.getpid()}.tmp"  # two trainings may annotate the same demo at once: one file each
     with open(tmp, "w") as f:

@@ -102,7 +102,7 @@ class VPVLAAgent:
 
     def reset(self, world):
         self.world, self.chunk, self.last_seen, self.last_prompt = world, [], {}, None
-        event = self.event or getattr(world_lib.task_module(world.scene["task"]), "EVENT", "gripper")
+        event = self.event or common_lib.planner_event(world.scene["task"])
         self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm, event=event)
         self.policy.reset()
 

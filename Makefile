@@ -1,7 +1,7 @@
 # What a course needs: `make demo` (the whole loop) and `make test` (the test suite); the rest are studies.
 PY := .venv/bin/python
 
-.PHONY: demo test paper fair efficiency sort bench clean
+.PHONY: demo test paper fair efficiency sort scoop bench clean
 
 .venv/.installed: requirements.txt
 	test -d .venv || python3 -m venv .venv
@@ -25,6 +25,9 @@ fair: .venv/.installed
 
 sort: .venv/.installed
 	$(PY) tools/sort_study.py --workers 2
+
+scoop: .venv/.installed
+	$(PY) tools/scoop_study.py --workers 2
 
 bench: .venv/.installed
 	$(PY) tools/bench.py

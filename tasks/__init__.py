@@ -7,6 +7,7 @@ _load_scene, _initialize_episode, evaluate):
     load(world, scene)   -> builds the scene's bodies in the world and names them in world.registry
     Expert(world, miss)  -> the scripted expert (.act(obs) -> action, .phase_name), with privileged positions
     status(world)        -> (done, success, reason, credit): the task's own rule; reason names the failure
+    EVENT (optional)     -> the planner's event it needs (tool use: "z_rise"); without one, "gripper"
 A scene keeps the keys every chapter reads: task, split, objects, containers, pairs, target_object,
 target_location, instruction. Adding a task is adding its file here and one line to TASKS.
 
@@ -17,7 +18,8 @@ a mesh from pybullet_data (world.pb.loadURDF), a tool held from the first step. 
 of its own (phase_name names each stage), and its status may name failures of its own.
 
 tasks/common.py is not a task: it holds what every task is scored with (touching, placed, the shared
-failures, SUCCESS / NOT_DONE, timeout_reason) and run_expert, one episode of the scene's task's expert.
+failures, SUCCESS / NOT_DONE, timeout_reason), run_expert, one episode of the scene's task's expert,
+and planner_event, the EVENT of a task (or "gripper").
 
 Imports, and why they cannot go in a circle: a task file imports 00_world at its top (for the World's shared
 pieces), while 00_world reads only this registry at import time and loads a task file when a scene of that task

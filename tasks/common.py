@@ -4,6 +4,7 @@ A task's own rule (its `status`) says when its goal is reached; the failures bel
 object off the table, another object lifted than the instruction named, the arm pinned against something.
 At a timeout, timeout_reason names what went wrong (a missed grasp, a drop). run_expert plays the scene's
 task's scripted expert for one episode: 00_world records demos with it, 05_rollout scores it as a baseline.
+planner_event names the event the scene's task needs (02_prompts annotates with it, 05_rollout runs with it).
 """
 import importlib
 
@@ -66,6 +67,12 @@ def timeout_reason(world):
     if obj not in world.lifted and world.closings > 0:
         return "missed_grasp"
     return "timeout"
+
+
+def planner_event(task):
+    """The planner's event (01_planner.EventDetector) a task needs: its EVENT (tool use: "z_rise", the gripper stays
+    closed on the tool), else "gripper". Annotation (02_prompts) and the closed loop (05_rollout) both ask here."""
+    return getattr(world_lib.task_module(task), "EVENT", "gripper")
 
 
 def expert(world, miss=False):  # the scripted expert of the scene's task (miss: its first grasp closes on air)
