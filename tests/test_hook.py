@@ -8,6 +8,7 @@ W = load("00_world")
 C = load("tasks.common")
 planner = load("01_planner")
 hook = load("tasks.hook")
+prompts = load("02_prompts")
 
 
 @pytest.fixture(scope="module")
@@ -35,13 +36,39 @@ def test_the_instruction_splits_into_one_subtask_per_rise():
     assert len(hook.RISES) == 3
 
 
-def test_z_rise_events_fire_at_the_plans_rises_and_the_gripper_only_at_the_grasp(world, tmp_path, monkeypatch):
+def expert_phases():
+    """Within the context, every hook Expert.act appends its phase name to the list it yields."""
+    phases, act = [], hook.Expert.act
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(hook.Expert, "act", lambda self, obs: (act(self, obs), phases.append(self.phase_name))[0])
+        yield phases
+
+
+@pytest.fixture(scope="module")
+def demo(world, tmp_path_factory):
+    """One recorded demo of the task's own seed family (00_world.record, as 04_train records them), and the expert's
+    phase at each of its frames."""
+    folder = tmp_path_factory.mktemp("hook_demo")
+    for phases in expert_phases():
+        assert W.record(str(folder), 1, seed=hook.DEMO_SEED, task="hook", world=world)["recorded"] == 1
+    return W.load_episode(str(folder / "episode_00000.npz")), phases
+
+
+@pytest.fixture(scope="module")
+def miss_demo(world):
+    """An expert episode whose first grasp closes on air behind the handle, rises, reopens and tries again, as an
+    episode dict with its scene (what a recorded one holds), and the expert's phases."""
+    scene = W.sample_scene("id", W.episode_rng(5, 0), task="hook")
+    for phases in expert_phases():
+        result = C.run_expert(world, scene, 120, miss=True)
+    assert result["success"], result["reason"]
+    return dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry), scene=scene), phases
+
+
+def test_z_rise_events_fire_at_the_plans_rises_and_the_gripper_only_at_the_grasp(demo):
     """A recorded demo (the task's own seed family): the z_rise detector fires once in each of the expert's RISES
     phases, in order, and nowhere else; the gripper detector fires once, while grasping the hook, before them."""
-    phases, act = [], hook.Expert.act
-    monkeypatch.setattr(hook.Expert, "act", lambda self, obs: (act(self, obs), phases.append(self.phase_name))[0])
-    assert W.record(str(tmp_path), 1, seed=hook.DEMO_SEED, task="hook", world=world)["recorded"] == 1
-    episode = W.load_episode(str(tmp_path / "episode_00000.npz"))
+    episode, phases = demo
     assert len(phases) == len(episode["ee_pos"]) and episode["meta"]["seed"] == hook.DEMO_SEED
     rise, grip = planner.EventDetector("z_rise"), planner.EventDetector("gripper")
     rises = [t for t, z in enumerate(episode["ee_pos"][:, 2]) if rise.update(0.0, z)]
@@ -50,6 +77,56 @@ def test_z_rise_events_fire_at_the_plans_rises_and_the_gripper_only_at_the_grasp
     assert [phases[t] for t in rises] == list(hook.RISES)
     assert len(grips) == 1 and phases[grips[0]] in ("grasp", "lift") and grips[0] < rises[0]
     assert planner.gripper_phi(1.0, episode["finger_width_m"][-1]) == planner.HOLDING  # the hook is still held
+
+
+# --- The annotation of a demo (02_prompts.annotate, what 04_train trains on) ----------------------------------
+def key_frames(frames):
+    return [t for t, f in enumerate(frames) if f["key_frame"]]
+
+def test_a_demos_key_frames_are_at_its_rises_and_its_targets_go_hook_basket_bin(demo):
+    """annotate picks the z_rise event from the demo's stored scene: key frames at t = 0 and at the three rises, and
+    the grounding targets (the JSON the policy learns) go: a point on the hook, a point on the basket once the hook
+    is held, the destination bin's box once the basket is lifted, and never the other bin."""
+    episode, phases = demo
+    frames = prompts.annotate(episode)
+    keys = key_frames(frames)
+    assert keys[0] == 0 and [phases[t] for t in keys[1:]] == list(hook.RISES)
+    basket, bin_name = episode["scene"]["pairs"][1]
+    other_bin = next(c["name"] for c in episode["scene"]["containers"] if c["name"] != bin_name)
+    mask = lambda name, t: episode["seg"][t] == episode["registry"][name]
+    for t, f in enumerate(frames):
+        stage = sum(t >= k for k in keys[1:3])  # 0 before the first rise, 1 after it, 2 after the second
+        assert f["subtask_index"] == stage and f["target_location"] == (bin_name if stage == 2 else None), t
+        assert f["target_object"] == ("hook" if stage == 0 else basket)
+        if stage < 2:  # the crosshair on the object of the pick, inside its box where it is now (while in view)
+            assert f["phase"] == "pick" and f["json"] == prompts.grounding_json(f["crosshair"], None)
+            if mask(f["target_object"], t).any():
+                x1, y1, x2, y2 = prompts.mask_box(mask(f["target_object"], t))
+                assert x1 <= f["crosshair"][0] <= x2 and y1 <= f["crosshair"][1] <= y2, t
+        else:
+            assert f["phase"] == "place" and f["json"] == prompts.grounding_json(None, f["box"])
+    assert frames[keys[2]]["box"] == prompts.mask_box(mask(bin_name, keys[2]))
+    assert all(f["box"] != prompts.mask_box(mask(other_bin, 0)) for f in frames)
+
+
+def test_a_missed_grasp_rises_too_and_the_hooks_pick_waits_for_the_real_one(miss_demo):
+    """The miss demos (04_train records 10% of them): the hand closes on air, rises, reopens and grasps again. That
+    first rise is a key frame that keeps "pick up the hook" (closed on nothing); the rise after the real grasp ends
+    it, though the gripper read "closed" at both rises; then the basket's two subtasks as in any demo."""
+    episode, phases = miss_demo
+    frames = prompts.annotate(episode)
+    keys = key_frames(frames)
+    assert [phases[t] for t in keys[1:]] == ["miss lift", *hook.RISES]
+    assert [frames[t]["subtask_index"] for t in keys] == [0, 0, 1, 2, 2]
+    assert all(f["target_object"] == "hook" and f["phase"] == "pick" for f in frames[:keys[2]])
+
+
+def test_annotate_with_gripper_events_never_moves_past_the_basket(demo):
+    """event="gripper" overrides the task's: one event, at the grasp, so the prompts stay on the basket (what the
+    closed loop's --event gripper does)."""
+    episode, _ = demo
+    frames = prompts.annotate(episode, event="gripper")
+    assert len(key_frames(frames)) == 2 and frames[-1]["subtask_index"] == 1 and frames[-1]["phase"] == "pick"
 
 
 # --- The success rule on hand-made states -------------------------------------------------------------------
@@ -102,3 +179,68 @@ def test_the_closed_loop_takes_the_tasks_event_unless_told_otherwise():
         world.reset(world_lib.sample_scene("id", world_lib.episode_rng(0, 0), task=task))
         agent.reset(world)
         assert agent.planner.detector.mode == expected, (task, event)
+
+
+# --- The closed loop: which event the planner watches decides where the prompts go ---------------------------
+class ExpertChunks:
+    """Stands in for a trained `full` System 1: each chunk is the scripted expert's next action, so the arm really
+    grasps the hook, lifts the basket and sets it in the bin while 05_rollout's agent runs its planner, grounding and
+    prompt images around it (no training needed). .phases: the expert's phase at each chunk."""
+
+    def __init__(self, world):
+        self.world, self.variant, self.resolution = world, load("03_policy").VARIANTS["full"], 64
+        self.phases = []
+
+    def reset(self):
+        self.expert = C.expert(self.world)
+
+    def predict_chunk(self, obs, instruction, prompt_image=None):
+        action = self.expert.act(obs)
+        self.phases.append(self.expert.phase_name)
+        return action[None]  # (1, 4): one action per chunk, so the prompt is drawn at every step
+
+
+def run_loop(world, event):
+    """One hook episode in the agent's loop -> (result, and at each step: the expert's phase, the planner's subtask
+    index, the grounded prompts with "boxes", where the basket and the destination bin are in that step's image)."""
+    rollout = load("05_rollout")
+    scene = W.sample_scene("id", W.episode_rng(0, 3), task="hook")
+    system1 = ExpertChunks(world)
+    agent = rollout.VPVLAAgent(system1, event=event)
+    ground, frames, indices = agent.ground, [], []
+
+    def grounding_seen(plan, obs):  # the agent's own grounding, and the boxes of the two bodies in the same image
+        boxes = {name: prompts.mask_box(obs["seg"] == world.registry[name]) for name in scene["pairs"][1]}
+        frames.append(dict(ground(plan, obs), boxes=boxes))
+        return frames[-1]
+    agent.ground, act = grounding_seen, agent.act
+    agent.act = lambda obs: (act(obs), indices.append(agent.planner.index))[0]
+    result = rollout.run_episode(world, scene, agent, 120)
+    assert result["success"], result["reason"]  # the expert ignores the prompts; what it was shown is the point
+    assert len(system1.phases) == len(frames) == len(indices) == result["steps"]
+    return system1.phases, indices, frames, scene["pairs"][1]
+
+def inside(xy, box):
+    return box[0] <= xy[0] <= box[2] and box[1] <= xy[1] <= box[3]
+
+
+def test_the_loop_with_z_rise_events_moves_the_prompt_to_the_bin_once_the_basket_is_lifted(world):
+    """The task's own event (z_rise): the planner proceeds at the hook's lift and at the basket's (the expert's
+    "hook lift"); before that the prompt is a crosshair, from then on the destination bin's box."""
+    phases, indices, frames, (basket, bin_name) = run_loop(world, "")
+    to_place = indices.index(2)
+    assert phases[to_place] == "hook lift" and 0 < indices.index(1) < to_place
+    assert all(f["phase"] == "pick" and f["crosshair"] is not None for f in frames[:to_place])
+    for f in frames[to_place:]:
+        centre = ((f["box"][0] + f["box"][2]) / 2, (f["box"][1] + f["box"][3]) / 2)
+        assert f["phase"] == "place" and inside(centre, f["boxes"][bin_name])
+
+
+def test_the_loop_with_gripper_events_keeps_the_prompt_on_the_basket(world):
+    """--event gripper on the same scene: the only event is the grasp of the hook, so the planner moves on to the
+    basket once and never again; the crosshair stays on the basket while the expert carries it to the bin."""
+    phases, indices, frames, (basket, _) = run_loop(world, "gripper")
+    assert max(indices) == 1 and phases[indices.index(1)] in ("grasp", "lift")
+    assert all(f["phase"] == "pick" for f in frames)
+    carried = [f for f, p in zip(frames, phases) if p in ("carry", "above bin", "lower in")]
+    assert carried and all(inside(f["crosshair"], f["boxes"][basket]) for f in carried)

@@ -400,6 +400,37 @@ def test_z_rise_planner_on_a_tool_use_trace():
     assert [o.subtask_index for o in outs] == [0, 1, 2, 2] and outs[-1].done
 
 
+def test_a_rise_prompt_tells_the_vlm_that_a_held_tool_keeps_the_gripper_closed():
+    """Tool use: with a rise as the notice, a real VLM is told to judge progress from the images and the rise, since
+    the gripper stays closed on the tool; the paper's sections stay, and a gripper-event prompt says nothing of it."""
+    rise = P.completion_prompt("t", "pick up the yellow basket", "place the yellow basket in the red bin", True,
+                               None, rise_m=0.061, finger_width_m=0.022)
+    for part in ("Image A", "Image B", "LEFT_GRIPPER = closed", "LEFT_FINGER_OPENING = 0.022 m", '"decision"',
+                 "END EFFECTOR RISE DETECTED: the gripper rose 0.061 m", "stays closed on a held tool",
+                 "judge progress from the images and this rise, not from the gripper state"):
+        assert part in rise
+    grip = P.completion_prompt("t", "pick up the red cube", "place the red cube in the blue tray", True, ("open", "closed"))
+    assert "RISE" not in grip and "held tool" not in grip
+
+
+HOOK_PICK, BASKET_PICK, BASKET_PLACE = "pick up the hook", "pick up the yellow basket", "place the yellow basket in the red bin"
+
+@pytest.mark.parametrize("current, nxt, change, width, decision, obj, loc", [
+    (HOOK_PICK, BASKET_PICK, ("open", "closed"), 0.022, "proceed", "yellow basket", None),  # the lift: the hook held
+    (HOOK_PICK, BASKET_PICK, ("open", "closed"), 0.0, "continue", "hook", None),  # a miss: closed on air, then rose
+    (HOOK_PICK, BASKET_PICK, ("closed", "closed"), 0.022, "proceed", "yellow basket", None),  # the retry after a miss
+    (BASKET_PICK, BASKET_PLACE, None, 0.022, "proceed", "yellow basket", "red bin"),  # the hook lifted the basket
+    (BASKET_PLACE, None, None, 0.022, "proceed", "yellow basket", "red bin"),  # set down, the hook drawn out, risen
+])
+def test_the_stub_judges_a_held_tools_rises(current, nxt, change, width, decision, obj, loc):
+    """z_rise events on the hook task (tasks/hook.py): the first rise ends the hook's pick if the hand holds it
+    (the gripper closed since the last call, on the hook, not on air); later rises, with the gripper closed on the
+    hook all along (no change), each end a subtask."""
+    prompt = P.completion_prompt("some task", current, nxt, True, change, rise_m=0.06, finger_width_m=width)
+    answer = json.loads(P.StubVLM()(prompt, []))
+    assert (answer["decision"], answer["target_object"], answer["target_location"]) == (decision, obj, loc)
+
+
 def test_a_step_without_an_event_never_asks_the_vlm_nor_renders_the_frame():
     asked, rendered = [], []
     stub = P.StubVLM()
