@@ -21,7 +21,7 @@ sys.path.insert(0, os.path.join(ROOT, "tools"))
 SCRIPTS = {"00_world.py": ("Config",), "01_planner.py": ("Config",), "02_prompts.py": ("Config",),
            "03_policy.py": ("Config", "DemoFlags"), "04_train.py": ("Config",), "05_rollout.py": ("Config",),
            "tools/bench.py": ("Config",), "tools/efficiency.py": ("Config",), "tools/experiments.py": ("Config",),
-           "tools/sort_study.py": ("Config",), "tools/train_ab.py": ("Config",)}
+           "tools/scoop_study.py": ("Config",), "tools/sort_study.py": ("Config",), "tools/train_ab.py": ("Config",)}
 # One value per rule that each script checks, and the flag (or positional argument) the error must name.
 BAD_VALUES = {
     "00_world.py": [(["--episodes", "0"], "--episodes"), (["--miss-fraction", "1.5"], "--miss-fraction"),
@@ -37,6 +37,7 @@ BAD_VALUES = {
                     (["--demos", "0"], "--demos"),  # and no other family: nothing to train on
                     (["--demo-seed", "5"], "--demo-seed"), (["--shift-px", "40"], "--shift-px"),
                     (["--pick-demos", "-2"], "--pick-demos"), (["--variant", "nope"], "--variant"),
+                    (["--hook-demos", "-1"], "--hook-demos"),
                     (["--steps", "0"], "--steps"), (["--precision", "fp16"], "--precision")],
     "05_rollout.py": [(["--episodes", "0"], "--episodes"), (["--split", "mars"], "--split"),
                       (["--colors", "red,chartreuse"], "--colors"), (["--shapes", "sphere"], "--shapes"),
@@ -47,6 +48,7 @@ BAD_VALUES = {
     "tools/efficiency.py": [(["--workers", "0"], "--workers")],
     "tools/experiments.py": [(["demo", "--workers", "0"], "--workers"), (["nope"], "plan"), ([], "plan"),
                              (["demo", "--seeds", "0,x"], "--seeds"), (["demo", "--episodes", "0"], "--episodes")],
+    "tools/scoop_study.py": [(["--workers", "0"], "--workers")],
     "tools/sort_study.py": [(["--workers", "0"], "--workers")],
     "tools/train_ab.py": [(["--before", "/nonexistent"], "--before"), (["--before", ROOT, "--batch", "2"], "--batch")],
 }

@@ -409,11 +409,13 @@ def test_a_rise_prompt_tells_the_vlm_that_a_held_tool_keeps_the_gripper_closed()
                  "END EFFECTOR RISE DETECTED: the gripper rose 0.061 m", "stays closed on a held tool",
                  "judge progress from the images and this rise, not from the gripper state"):
         assert part in rise
-    grip = P.completion_prompt("t", "pick up the red cube", "place the red cube in the blue tray", True, ("open", "closed"))
+    grip = P.completion_prompt("t", "pick up the red cube", "place the red cube in the blue tray", True,
+                               ("open", "closed"))
     assert "RISE" not in grip and "held tool" not in grip
 
 
-HOOK_PICK, BASKET_PICK, BASKET_PLACE = "pick up the hook", "pick up the yellow basket", "place the yellow basket in the red bin"
+HOOK_PICK, BASKET_PICK = "pick up the hook", "pick up the yellow basket"
+BASKET_PLACE = "place the yellow basket in the red bin"
 
 @pytest.mark.parametrize("current, nxt, change, width, decision, obj, loc", [
     (HOOK_PICK, BASKET_PICK, ("open", "closed"), 0.022, "proceed", "yellow basket", None),  # the lift: the hook held

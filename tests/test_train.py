@@ -354,3 +354,28 @@ def test_the_baseline_batch_holds_no_prompt_image(full_run):
     assert data["images"].shape[1] == 2 and torch.equal(data["images"], raw)
     full = train.build_dataset(cfg, files, policy_lib.VARIANTS["full"])
     assert not torch.equal(full["images"][:, 1], raw[:, 0])  # the prompt view differs from the raw view
+
+
+def test_hook_demos_are_a_family_of_their_own_annotated_with_the_tasks_event(tmp_path, monkeypatch):
+    """--hook-demos records tool-use demos (tasks/hook.py) with that task's seed into demos_dir + "_hook"; their
+    annotation runs the planner on the task's z_rise event (key frames at t = 0 and the three rises), and the
+    cache is keyed by that event too: a task whose EVENT changed is annotated again, not read from the cache."""
+    hook, world_lib = load("tasks.hook"), load("00_world")
+    cfg = train.Config(demos_dir=str(tmp_path / "demos"), demos=0, hook_demos=1)
+    assert train.demo_families(cfg) == [("hook", 1, str(tmp_path / "demos_hook"), hook.DEMO_SEED)]
+    files = train.ensure_demos(cfg)
+    assert files == [str(tmp_path / "demos_hook" / "episode_00000.npz")]
+    episode, frames = train.annotations(files[0])
+    assert episode["scene"]["task"] == "hook" and episode["meta"]["seed"] == hook.DEMO_SEED
+    assert sum(f["key_frame"] for f in frames) == 1 + len(hook.RISES) and frames[-1]["phase"] == "place"
+    monkeypatch.setattr(train.common_lib, "planner_event", lambda task: "gripper")  # as if the task's EVENT changed
+    _, by_grip = train.annotations(files[0])
+    assert sum(f["key_frame"] for f in by_grip) == 2 and by_grip[-1]["phase"] == "pick"
+    assert len(list((tmp_path / "demos_hook" / ".annotations").iterdir())) == 2  # one cache per event
+    monkeypatch.undo()
+    assert train.annotations(files[0])[1] == frames
+
+
+def test_no_family_to_train_on_names_every_family_flag():
+    with pytest.raises(load("00_world").UserError, match="--sort-demos or --hook-demos"):
+        train.Config(demos=0)

@@ -39,7 +39,7 @@ world_lib = experiments.world_lib  # the command line every script shares (parse
 
 PY = sys.executable
 CELLS = ("id", "ood_color", "ood_position")  # tasks/hook.py's SPLITS
-# arm -> (the checkpoint's variant, 05_rollout's --event: "" = the task's, z_rise); the gripper arm runs full's checkpoints
+# arm -> (its checkpoint's variant, 05_rollout's --event: "" = the task's own, z_rise): the gripper arm runs full's
 ARMS = {"full": ("full", ""), "full_gripper_events": ("full", "gripper"), "no_prompt": ("no_prompt", "")}
 TRAINED = ("full", "no_prompt")
 # The rule of this study, fixed in code before its run; the report prints it and checks each record against it.
@@ -130,11 +130,11 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     seeds = list(rule["training_seeds"])
     budget = ", ".join(f"{k} {v}" for k, v in rule["budget"].items())
     lines = ["# make scoop: tool use, with the planner's events at the hand's rises", "",
-             "\"Pick up the hook, then put the yellow basket in the red bin\" (`tasks/hook.py`): the gripper closes once, "
-             "on the hook, and stays closed while the hook lifts a basket of beans into one of two bins. The planner's "
-             "gripper event fires once, at that grasp; the paper's tool-use appendix marks the later subtask boundaries "
-             "by the end effector rising (`01_planner.py`'s `z_rise`). `full_gripper_events` runs full's checkpoints "
-             "with `--event gripper`: its prompts never move past the basket.", "",
+             "\"Pick up the hook, then put the yellow basket in the red bin\" (`tasks/hook.py`): the gripper closes "
+             "once, on the hook, and stays closed while the hook lifts a basket of beans into one of two bins. The "
+             "planner's gripper event fires once, at that grasp; the paper's tool-use appendix marks the later subtask "
+             "boundaries by the end effector rising (`01_planner.py`'s `z_rise`). `full_gripper_events` runs full's "
+             "checkpoints with `--event gripper`: its prompts never move past the basket.", "",
              f"The rule, fixed in `tools/scoop_study.py` (`SCOOP_RULE`) before the run: both trained arms get the same "
              f"budget ({budget}) at training seeds {', '.join(map(str, seeds))}, and every arm meets the same "
              f"{rule['episodes']} seeded scenes per cell (evaluation seed {rule['eval_seed']}). A claim: "
@@ -149,12 +149,14 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     if key_frames:
         lines += ["", "## The key frames of one demo (the annotation the policies train on)", "",
                   "At t = 0 and at each rise the stub VLM names the next subtask; the crosshair marks the object to "
-                  "act on, the box the place to put it (`02_prompts.annotate`, the JSON targets of the grounding loss):",
+                  "act on, the box the place to put it (`02_prompts.annotate`; the JSON is the grounding loss's "
+                  "target):",
                   "", "![key frames of a hook demo](key_frames.png)", "", "| t | hand z (m) | subtask | target JSON |",
                   "|---|---|---|---|"]
         lines += [f"| {row['t']} | {row['z_m']:.3f} | {row['subtask']} | `{row['json']}` |" for row in key_frames]
     lines += ["", "## Success rate, in %: the mean over seeds (seed 0 / 1 / 2), beside the paper's", "",
-              "| arm | " + " | ".join(CELLS) + " | all cells | paper (real robot) |", "|---|" + "---|" * (len(CELLS) + 2)]
+              "| arm | " + " | ".join(CELLS) + " | all cells | paper (real robot) |",
+              "|---|" + "---|" * (len(CELLS) + 2)]
     for arm in ARMS:
         every = pooled(records, arm, CELLS, seeds)
         lines.append(f"| {LABELS[arm]} | " + " | ".join(rate_cell(records, arm, c, seeds) for c in CELLS)
@@ -184,7 +186,8 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
                          f"{only_full} / {only_other}, {experiments.p_text(p)} | {verdict} |")
     if records:
         lines += ["", "![make scoop](scoop.png)"]
-    gifs = [(a, f"gifs/{a}_{rule['gif_cell']}.gif") for a in ARMS if os.path.exists(f"{ROOT}/gifs/{a}_{rule['gif_cell']}.gif")]
+    gifs = [(a, f"gifs/{a}_{rule['gif_cell']}.gif") for a in ARMS]
+    gifs = [(a, path) for a, path in gifs if os.path.exists(f"{ROOT}/{path}")]
     if gifs:
         lines += ["", f"The first {rule['gif_cell']} episode of training seed {seeds[0]}, each arm. The phase line "
                   "under the images turns red at a planner event: with z_rise events at each rise, the prompt moving "
@@ -213,9 +216,11 @@ def write_figure(records, path, rule=SCOOP_RULE):
     width = 0.8 / len(ARMS)
     for i, arm in enumerate(ARMS):
         for j, cell in enumerate(CELLS):
-            rates = [100 * records[(arm, s, cell)]["success_rate"] for s in rule["training_seeds"] if (arm, s, cell) in records]
+            rates = [100 * records[(arm, s, cell)]["success_rate"] for s in rule["training_seeds"]
+                     if (arm, s, cell) in records]
             if rates:  # no bar: not measured yet
-                ax.bar(j + i * width, sum(rates) / len(rates), width, color=f"C{i}", label=LABELS[arm] if j == 0 else None)
+                ax.bar(j + i * width, sum(rates) / len(rates), width, color=f"C{i}",
+                       label=LABELS[arm] if j == 0 else None)
                 ax.plot([j + i * width] * len(rates), rates, "k.", markersize=4)
     for arm, value in PAPER.items():  # the paper's real-robot numbers, as lines across the plot
         ax.axhline(value, color=f"C{list(ARMS).index(arm)}", linestyle="--", linewidth=0.8,
@@ -245,7 +250,8 @@ def write_key_frames(demo_path, png_path):
             caption = [f"t={t}, hand z {rows[-1]['z_m']:.2f} m", frame["subtask"]]
             panels.append(cv2.copyMakeBorder(panel, 36, 0, 0, 4, cv2.BORDER_CONSTANT, value=(255, 255, 255)))
             for k, text in enumerate(caption):
-                cv2.putText(panels[-1], text, (4, 14 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+                cv2.putText(panels[-1], text, (4, 14 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                            cv2.LINE_AA)
     os.makedirs(os.path.dirname(os.path.abspath(png_path)), exist_ok=True)
     cv2.imwrite(png_path, cv2.cvtColor(cv2.hconcat(panels), cv2.COLOR_RGB2BGR))
     return rows
