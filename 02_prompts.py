@@ -363,10 +363,10 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None, event=N
     closed loop asks; `event` overrides it; an episode without a scene: "gripper"). Tool use (tasks/hook.py)
     keeps the gripper closed on the hook, so its key frames are where the hand rises:
 
-        hand z:   . . . . ^ lift . . . . ^ hook lift . . . . ^ retreat
-        key:      K        K              K                   K
-        subtask:  0 pick the hook 1 pick the basket 2 place it in the bin  done
-        drawn:    crosshair       crosshair          box on the bin
+        hand z:   . . . . . . ^ lift . . . . ^ hook lift  . . . ^ retreat   (tasks/hook.py's RISES)
+        key:      K           K              K                  K
+        subtask:  0 hook ---- 1 basket ----- 2 basket in bin -- done         (pick, pick, place)
+        drawn:    crosshair   crosshair      box on the bin ---------
 
     A demo whose first grasp closes on air (00_world's Expert(miss=True)) stays in "0 pick" through
     the miss and the reopening, so the crosshair stays on the object while the expert retries.

@@ -10,7 +10,7 @@ parameters omega; the action head psi learns from the L1 action loss alone.
         --(03_policy.VPPolicy)--> K actions + grounding logits --> Eq. 6 --> AdamW (omega, psi)
 
     frame t:    o_t ...................  one sample: the chunk a_t .. a_{t+K-1} (K = 8)
-    key frames: K . . . . . . K . . . .  (first frame, gripper events): + lambda * CE(JSON)
+    key frames: K . . . . . . K . . . .  (first frame, planner events): + lambda * CE(JSON)
 
 Run:
     python 04_train.py --variant full --out runs/full       # records demos first if data/demos is short
@@ -52,7 +52,7 @@ class Config:
     out: str = "runs/full"  # run folder: policy.pt, loss.csv, loss.png, log.txt
     demos_dir: str = "data/demos"  # recorded expert episodes (00_world.py record); shared by all variants
     demos: int = 200  # one-step pick-and-place episodes to train on; recorded first if the folder holds fewer; 0 with
-    #   another family only (make sort: --demos 0 --sort-demos 300; make scoop: --demos 0 --hook-demos N)
+    #   another family only (make sort: --demos 0 --sort-demos 300; make scoop: --demos 0 --hook-demos 120)
     pick_demos: int = -1  # + pick-task demos (the paper's egg protocol), in demos_dir + "_pick"; -1 = as many as --demos
     two_step_demos: int = 0  # + this many two-step demos ("..., then put ..."), in demos_dir + "_two_step"
     grid_demos: int = 0  # + this many grid-cell demos (the egg-carton task), in demos_dir + "_grid"
