@@ -53,10 +53,13 @@ def test_every_arm_meets_the_same_scenes_and_the_gripper_arm_runs_fulls_checkpoi
     assert all(evals[(a, 0, "id")][1]["--gif-episodes"] == "1" for a in study.ARMS)
 
 
-def test_the_rule_has_make_papers_seeds_and_alpha_which_decide_the_verdicts():
-    """experiments.variant_verdict reads make paper's rule for how many seeds must agree and for alpha."""
-    rule, paper = study.SCOOP_RULE, experiments.PAPER_RULE
-    assert rule["training_seeds"] == paper["training_seeds"] == SEEDS and rule["alpha"] == paper["alpha"]
+def test_the_verdicts_follow_the_studys_own_rule():
+    """The claims are make paper's kind (experiments.variant_verdict) under SCOOP_RULE's seeds and alpha: with an
+    alpha no p reaches, the gripper-events gap of the fake records below is no longer called."""
+    assert study.SCOOP_RULE["training_seeds"] == SEEDS and study.SCOOP_RULE["alpha"] == 0.05
+    strict = dict(study.SCOOP_RULE, alpha=1e-300)
+    assert "| full better |" in study.report_markdown(fake_records())
+    assert "| full better |" not in study.report_markdown(fake_records(), rule=strict)
 
 
 # --- The report from fake records --------------------------------------------------------------------------

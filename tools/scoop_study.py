@@ -46,10 +46,13 @@ TRAINED = ("full", "no_prompt")
 # 120 demos: a little over the paper's 106 episodes; recording one costs ~2.8 s (~80 control steps), so all of them
 # ~6 min. 4000 steps of 32 samples: make fair's and make paper's budget (~13 passes over ~9,600 frames), ~10 min for
 # full and ~5 for no_prompt with one thread; the paper trained 50k steps of 32 on its 106 episodes. Training seeds
-# and alpha are make paper's, whose experiments.variant_verdict decides the claims (tests/test_scoop_study.py).
+# and alpha as make paper's: experiments.variant_verdict decides each claim by them.
 SCOOP_RULE = dict(budget=dict(demos=0, hook_demos=120, steps=4000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
                               word_dropout=0.0, miss_fraction=0.1),
-                  training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05, gif_cell="id")
+                  training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05, gif_cell="id",
+                  claim="full is called better or worse than another arm (on a cell, or over all three) only when "
+                        "every training seed shows it in the same direction and the exact McNemar test stratified by "
+                        "seed (pooled discordant episodes) gives p < 0.05: make paper's rule")
 ROOT, RECORDS, RUNS, DEMO = "results/scoop", "results/scoop/records", "runs/scoop", "data/demos_hook/episode_00000.npz"
 PAPER = {"full": 50, "no_prompt": 30}  # the paper's scoop-beans table: VP-VLA 50%, QwenOFT 30% (real robot)
 LABELS = {"full": "VP-VLA (full), z_rise events", "full_gripper_events": "VP-VLA (full), gripper events only",
@@ -138,7 +141,7 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
              f"The rule, fixed in `tools/scoop_study.py` (`SCOOP_RULE`) before the run: both trained arms get the same "
              f"budget ({budget}) at training seeds {', '.join(map(str, seeds))}, and every arm meets the same "
              f"{rule['episodes']} seeded scenes per cell (evaluation seed {rule['eval_seed']}). A claim: "
-             f"{experiments.PAPER_RULE['claim']} (make paper's rule).", ""]
+             f"{rule['claim']}.", ""]
     lines += provenance_lib.header(list(records.values()), "tools/scoop_study.py", allow_mixed)
     problems = rule_problems(records, rule)
     lines += ["", "Every record was made under this rule (checked from each record's checkpoint, scenes and command)."
@@ -180,7 +183,7 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
               "|---|---|---|---|---|"]
     for arm in ("full_gripper_events", "no_prompt"):
         for cells in [[c] for c in CELLS] + [list(CELLS)]:
-            diffs, only_full, only_other, p, verdict = experiments.variant_verdict(records, arm, cells, seeds)
+            diffs, only_full, only_other, p, verdict = experiments.variant_verdict(records, arm, cells, seeds, rule)
             lines.append(f"| {LABELS[arm]} | {', '.join(cells) if len(cells) == 1 else 'all cells'} | "
                          f"{' / '.join(f'{d:+.1f}' for d in diffs) or '-'} | "
                          f"{only_full} / {only_other}, {experiments.p_text(p)} | {verdict} |")
