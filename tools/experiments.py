@@ -417,6 +417,8 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
             rates = [100 * records[(v, s, c)]["success_rate"] for s in seeds if (v, s, c) in records]
             row.append(f"{mean_sd(rates)[0]:.1f} ({' / '.join(f'{r:.0f}' for r in rates)})" if rates else "-")
         lines.append(f"| {LABELS[v]} | " + " | ".join(row) + " |")
+    if records:
+        lines += ["", "![make paper: every cell, bars the mean over seeds, dots each seed](results.png)"]
     # the cells every variant has at every seed it has so far (a run in progress has more seeds of some)
     seeds_of = {v: [s for s in seeds if any(k[:2] == (v, s) for k in records)] for v in variants}
     common = [c for c in PAPER_CELLS if all((v, s, c) in records for v in variants for s in seeds_of[v])]
@@ -631,23 +633,33 @@ def load_extra(folder="results/fair_extra"):
 
 
 def write_chart(records, splits, path):
-    """Grouped bars: one group per cell, one bar per method (training seed = the lowest), 95% intervals."""
+    """Grouped bars: one group per cell, one bar per method. One training seed: its rate with the 95% interval;
+    several: the mean over seeds, with a dot for each seed (the spread a claim has to beat)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    seed = min(k[1] for k in records)
-    variants = [v for v in PAPER_VARIANTS if any(k[0] == v and k[1] == seed for k in records)]
+    seeds = sorted({k[1] for k in records})
+    variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
     width = 0.8 / max(1, len(variants))
     fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(splits), 3.4))
+    labelled = set()  # each method named once in the legend
     for i, v in enumerate(variants):
-        cells = [(j, records[(v, seed, s)]) for j, s in enumerate(splits) if (v, seed, s) in records]  # no bar: not run
-        rate = [100 * c["success_rate"] for _, c in cells]
-        err = [[100 * (c["success_rate"] - c["ci95"][0]) for _, c in cells],
-               [100 * (c["ci95"][1] - c["success_rate"]) for _, c in cells]]
-        ax.bar([j + i * width for j, _ in cells], rate, width, yerr=err, capsize=2, label=LABELS[v])
+        for j, s in enumerate(splits):
+            found = [records[(v, seed, s)] for seed in seeds if (v, seed, s) in records]  # no bar: not run
+            if not found:
+                continue
+            rates, x = [100 * r["success_rate"] for r in found], j + i * width
+            err = None if len(found) > 1 else [[rates[0] - 100 * found[0]["ci95"][0]], [100 * found[0]["ci95"][1] - rates[0]]]
+            ax.bar(x, sum(rates) / len(rates), width, yerr=err, capsize=2, color=f"C{i}",
+                   label=None if v in labelled else LABELS[v])
+            labelled.add(v)
+            if len(found) > 1:
+                ax.plot([x] * len(rates), rates, "k.", markersize=3)
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(splits))], splits)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
+    if len(seeds) > 1:
+        ax.set_title(f"bars: the mean over training seeds {', '.join(map(str, seeds))}; dots: each seed", fontsize=8)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -180,7 +180,7 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     lines += experiments.failure_table([(LABELS[a], {c: summed[(a, c)] for c in CELLS if summed[(a, c)]}) for a in ARMS],
                                        list(CELLS))
     if records:
-        lines += ["", f"![make sort](sort.png) (training seed {seeds[0]})"]
+        lines += ["", "![make sort: bars the mean over training seeds, dots each seed](sort.png)"]
     gifs = [(a, f"gifs/{a}_ood_object.gif") for a in ARMS if os.path.exists(f"{ROOT}/gifs/{a}_ood_object.gif")]
     if gifs:
         lines += ["", f"The first ood_object episode (a novel object), each arm's seed-{rule['training_seeds'][0]} "
