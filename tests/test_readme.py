@@ -135,8 +135,16 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
     verdicts = table_rows(paper, "## Each variant against full")
     readme_paper = table_rows(readme, "### `make paper`")
     assert {label for label in readme_paper if not label.startswith("*")} == set(verdicts)
-    for label, (mean, differences, _, verdict) in verdicts.items():
-        assert readme_paper[label] == [mean, differences, verdict], label
+    for label, cells in verdicts.items():
+        assert readme_paper[label] == cells, label
+    # the sentence that reads the verdict column out loud names each variant under its verdict
+    section = " ".join(readme.split("### `make paper`", 1)[1].split("###", 1)[0].split())
+    said = re.search(r'the verdict is "full better" against: (.*?)\. Not resolved: (.*?);', section)
+    if said:
+        names = lambda text: {n.strip() for n in re.split(r",| and ", text) if n.strip()}
+        short = lambda label: label.split(" (")[0]
+        assert names(said[1]) == {short(l) for l, c in verdicts.items() if c[-1] == "full better"}
+        assert names(said[2]) == {short(l) for l, c in verdicts.items() if c[-1].startswith("not resolved")}
     measured = re.search(r"(\d+) of (\d+) cells measured", paper).groups()
     in_progress = re.search(r"in progress \((\d+) of (\d+) cells\)", readme.split("### `make paper`", 1)[1])
     assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured
