@@ -11,6 +11,7 @@ from conftest import ROOT
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 import experiments  # noqa: E402
 import efficiency  # noqa: E402
+import sort_study  # noqa: E402
 
 
 def committed(path):
@@ -44,3 +45,13 @@ def test_make_paper_results_file_is_written_from_its_records(monkeypatch):
         wall = json.load(f)["wall_minutes"]
     expected = experiments.paper_markdown(experiments.load_records("results/paper/records"), wall_minutes=wall)
     assert committed("results/paper/RESULTS.md") == expected
+
+
+def test_make_sort_results_file_is_written_from_its_records(monkeypatch):
+    in_root(monkeypatch)
+    if not os.path.isdir("results/sort/records"):
+        pytest.skip("make sort has no committed records yet")
+    wall = json.load(open("results/sort/run.json"))["wall_minutes"] if os.path.exists("results/sort/run.json") else None
+    expected = sort_study.report_markdown(experiments.load_records(sort_study.RECORDS), sort_study.load_train_stats(),
+                                          wall)
+    assert committed("results/sort/RESULTS.md") == expected

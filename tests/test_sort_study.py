@@ -121,3 +121,20 @@ def test_figure_and_report_are_written_from_fake_records(tmp_path, monkeypatch):
     assert study.main(study.parse_config(["--report"])) == 0
     assert (tmp_path / "results" / "sort" / "sort.png").read_bytes()[:4] == b"\x89PNG"
     assert "| ood_object | +65.0 / +65.0 / +65.0 | 120 / 3" in (tmp_path / "results" / "sort" / "RESULTS.md").read_text()
+
+
+def test_training_stats_are_kept_in_results_once_runs_is_gone(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "results" / "sort").mkdir(parents=True)
+    (tmp_path / "runs" / "sort" / "full_s1").mkdir(parents=True)
+    (tmp_path / "runs" / "sort" / "full_s1" / "train_stats.json").write_text(
+        json.dumps(dict(train_minutes=21.5, samples_per_s=190.0, peak_memory_mb=900)))
+    assert study.collect_train_stats() == {("full", 1): dict(train_minutes=21.5, samples_per_s=190.0)}
+    (tmp_path / "runs" / "sort" / "full_s1" / "train_stats.json").unlink()  # runs/ cleaned; another training ends
+    (tmp_path / "runs" / "sort" / "no_prompt_s0").mkdir()
+    (tmp_path / "runs" / "sort" / "no_prompt_s0" / "train_stats.json").write_text(
+        json.dumps(dict(train_minutes=9.0, samples_per_s=400.0)))
+    both = {("full", 1): dict(train_minutes=21.5, samples_per_s=190.0),
+            ("no_prompt", 0): dict(train_minutes=9.0, samples_per_s=400.0)}
+    assert study.collect_train_stats() == study.load_train_stats() == both
+    assert "| VP-VLA (full), seed 1 | 21.5 | 190.0 |" in study.report_markdown({}, study.load_train_stats())

@@ -200,6 +200,33 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     return "\n".join(lines) + "\n"
 
 
+STATS = f"{ROOT}/train_stats.json"  # each checkpoint's training time and speed, committed beside the records
+
+
+def load_train_stats(path=STATS):
+    """{(arm, seed): {"train_minutes", "samples_per_s"}} as kept in results/sort/train_stats.json."""
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return {(name.rsplit("_s", 1)[0], int(name.rsplit("_s", 1)[1])): v for name, v in json.load(f).items()}
+
+
+def collect_train_stats(path=STATS):
+    """load_train_stats, with the trainings finished in runs/ added (runs/ is not committed, and the report must be
+    regenerated from what is)."""
+    kept = {f"{arm}_s{seed}": stats for (arm, seed), stats in load_train_stats(path).items()}
+    for arm in ARMS:
+        for seed in SORT_RULE["training_seeds"]:
+            if os.path.exists(f"{RUNS}/{arm}_s{seed}/train_stats.json"):
+                with open(f"{RUNS}/{arm}_s{seed}/train_stats.json") as f:
+                    stats = json.load(f)
+                kept[f"{arm}_s{seed}"] = {k: stats[k] for k in ("train_minutes", "samples_per_s")}
+    if kept:
+        with open(path, "w") as f:
+            json.dump(kept, f, indent=1, sort_keys=True)
+    return load_train_stats(path)
+
+
 @dataclass
 class Config:
     dry_run: bool = False  # list the commands, run nothing
@@ -230,13 +257,8 @@ def main(args):
     if args.dry_run:
         return 0
     records = experiments.load_records(RECORDS)
-    train_stats = {}
-    for arm in ARMS:
-        for seed in SORT_RULE["training_seeds"]:
-            if os.path.exists(f"{RUNS}/{arm}_s{seed}/train_stats.json"):
-                with open(f"{RUNS}/{arm}_s{seed}/train_stats.json") as f:
-                    train_stats[(arm, seed)] = json.load(f)
     os.makedirs(ROOT, exist_ok=True)
+    train_stats = collect_train_stats()
     wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{ROOT}/run.json")
     try:
         text = report_markdown(records, train_stats, wall, args.mix_commits)
