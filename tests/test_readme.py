@@ -139,7 +139,7 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
         assert readme_paper[label] == cells, label
     # the sentence that reads the verdict column out loud names each variant under its verdict
     section = " ".join(readme.split("### `make paper`", 1)[1].split("###", 1)[0].split())
-    said = re.search(r'the verdict is "full better" against: (.*?)\. Not resolved: (.*?);', section)
+    said = re.search(r'the verdict is "full better" against: (.*?)\. Not resolved: (.*?) \(', section)
     if said:
         names = lambda text: {n.strip() for n in re.split(r",| and ", text) if n.strip()}
         short = lambda label: label.split(" (")[0]
