@@ -148,3 +148,11 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
     measured = re.search(r"(\d+) of (\d+) cells measured", paper).groups()
     in_progress = re.search(r"in progress \((\d+) of (\d+) cells\)", readme.split("### `make paper`", 1)[1])
     assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured
+    if "### `make sort`" in readme:  # one row per cell: both arms' rates and the paired verdict, as RESULTS.md has them
+        sort = read(os.path.join(ROOT, "results", "sort", "RESULTS.md"))
+        rates, paired = table_rows(sort, "## Success rate in %"), table_rows(sort, "## Paired on the same scenes")
+        readme_sort = table_rows(readme, "### `make sort`")
+        for i, cell in enumerate(("id", "ood_object", "ood_position")):
+            assert readme_sort[cell] == [rates["VP-VLA (full)"][i], rates["no prompt (baseline)"][i], *paired[cell]], cell
+        measured = re.search(r"(\d+) of (\d+) cells measured", sort).groups()
+        assert re.search(r"\((\d+) of (\d+) cells\)", readme.split("### `make sort`", 1)[1]).groups() == measured
