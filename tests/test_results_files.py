@@ -11,6 +11,8 @@ from conftest import ROOT
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 import experiments  # noqa: E402
 import efficiency  # noqa: E402
+import provenance  # noqa: E402
+import scoop_study  # noqa: E402
 import sort_study  # noqa: E402
 
 
@@ -55,3 +57,15 @@ def test_make_sort_results_file_is_written_from_its_records(monkeypatch):
     expected = sort_study.report_markdown(experiments.load_records(sort_study.RECORDS), sort_study.load_train_stats(),
                                           wall)
     assert committed("results/sort/RESULTS.md") == expected
+
+
+def test_make_scoop_results_file_is_written_from_its_records(monkeypatch):
+    in_root(monkeypatch)
+    if not os.path.isdir("results/scoop/records"):
+        pytest.skip("make scoop has no committed records yet")
+    wall = json.load(open("results/scoop/run.json"))["wall_minutes"] if os.path.exists("results/scoop/run.json") else None
+    key_frames = json.load(open("results/scoop/key_frames.json")) if os.path.exists("results/scoop/key_frames.json") else None
+    records = experiments.load_records(scoop_study.RECORDS, key=("arm", "train_seed", "cell"))
+    expected = scoop_study.report_markdown(records, provenance.kept_train_stats("results/scoop/train_stats.json"), wall,
+                                           key_frames=key_frames)
+    assert committed("results/scoop/RESULTS.md") == expected

@@ -151,3 +151,13 @@ def test_the_key_frame_strip_of_a_recorded_demo_shows_the_prompt_at_each_rise(tm
     text = study.report_markdown({}, key_frames=rows)
     assert "![key frames of a hook demo](key_frames.png)" in text
     assert f"| {rows[1]['t']} | {rows[1]['z_m']:.3f} | pick up the {basket} | `{rows[1]['json']}` |" in text
+
+
+def test_key_frames_are_kept_in_results_for_a_checkout_without_demos(tmp_path, monkeypatch):
+    """data/ is not committed: the report of a fresh checkout reads the key-frame rows the run kept in results/."""
+    kept = tmp_path / "key_frames.json"
+    monkeypatch.setattr(study, "DEMO", str(tmp_path / "no_demos" / "episode_00000.npz"))
+    assert study.kept_key_frames(str(kept)) is None
+    rows = [dict(t=0, z_m=0.2, subtask="pick up the hook", json='{"point": [1, 2]}')]
+    kept.write_text(json.dumps(rows))
+    assert study.kept_key_frames(str(kept)) == rows

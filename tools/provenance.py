@@ -76,3 +76,27 @@ def run_minutes(minutes, path):
         with open(path, "w") as f:
             json.dump({"wall_minutes": round(total, 1)}, f)
     return total or None
+
+
+def kept_train_stats(path):
+    """{checkpoint name: {"train_minutes", "samples_per_s"}} as a study keeps them in results/ (see keep_train_stats)."""
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return json.load(f)
+
+
+def keep_train_stats(runs, names, path):
+    """Each named checkpoint's training time and speed, from runs/<name>/train_stats.json where the training has
+    finished, added to what `path` (in results/) already keeps: runs/ is not committed, and a report must be
+    regenerated from what is. -> kept_train_stats(path)."""
+    kept = kept_train_stats(path)
+    for name in names:
+        if os.path.exists(f"{runs}/{name}/train_stats.json"):
+            with open(f"{runs}/{name}/train_stats.json") as f:
+                stats = json.load(f)
+            kept[name] = {k: stats[k] for k in ("train_minutes", "samples_per_s")}
+    if kept:
+        with open(path, "w") as f:
+            json.dump(kept, f, indent=1, sort_keys=True)
+    return kept

@@ -203,7 +203,7 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
                   "| arm | training minutes | training samples per s | policy ms per chunk | control steps per s | "
                   "planner calls per episode |", "|---|---|---|---|---|---|"]
         for arm, (variant, _) in ARMS.items():
-            r, s = records.get((arm, seeds[0], "id")) or {}, stats.get(variant, {})
+            r, s = records.get((arm, seeds[0], "id")) or {}, stats.get(f"{variant}_s{seeds[0]}", {})
             lines.append(f"| {LABELS[arm]} | {s.get('train_minutes', '-')} | {s.get('samples_per_s', '-')} | "
                          f"{r.get('policy_ms_per_chunk', '-')} | {r.get('control_steps_per_s', '-')} | "
                          f"{r.get('planner_calls_per_episode', '-')} |")
@@ -260,6 +260,19 @@ def write_key_frames(demo_path, png_path):
     return rows
 
 
+def kept_key_frames(path=f"{ROOT}/key_frames.json"):
+    """write_key_frames of the first hook demo where data/ has it (the rows kept in results/ beside the PNG), else
+    the rows kept by an earlier run: data/ is not committed, and the report must be regenerated from what is."""
+    if os.path.exists(DEMO):
+        rows = write_key_frames(DEMO, f"{ROOT}/key_frames.png")
+        with open(path, "w") as f:
+            json.dump(rows, f, indent=1)
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
 @dataclass
 class Config:
     dry_run: bool = False  # list the commands, run nothing
@@ -290,15 +303,11 @@ def main(args):
     if args.dry_run:
         return 0
     records = experiments.load_records(RECORDS, key=("arm", "train_seed", "cell"))
-    train_stats = {}
-    for variant in TRAINED:
-        path = f"{RUNS}/{variant}_s{SCOOP_RULE['training_seeds'][0]}/train_stats.json"
-        if os.path.exists(path):
-            with open(path) as f:
-                train_stats[variant] = json.load(f)
     os.makedirs(ROOT, exist_ok=True)
+    train_stats = provenance_lib.keep_train_stats(RUNS, [f"{v}_s{s}" for v in TRAINED for s in SCOOP_RULE["training_seeds"]],
+                                                  f"{ROOT}/train_stats.json")
     wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{ROOT}/run.json")
-    key_frames = write_key_frames(DEMO, f"{ROOT}/key_frames.png") if os.path.exists(DEMO) else None
+    key_frames = kept_key_frames()
     try:
         text = report_markdown(records, train_stats, wall, args.mix_commits, key_frames)
     except provenance_lib.MixedCommits as error:

@@ -205,25 +205,13 @@ STATS = f"{ROOT}/train_stats.json"  # each checkpoint's training time and speed,
 
 def load_train_stats(path=STATS):
     """{(arm, seed): {"train_minutes", "samples_per_s"}} as kept in results/sort/train_stats.json."""
-    if not os.path.exists(path):
-        return {}
-    with open(path) as f:
-        return {(name.rsplit("_s", 1)[0], int(name.rsplit("_s", 1)[1])): v for name, v in json.load(f).items()}
+    return {(name.rsplit("_s", 1)[0], int(name.rsplit("_s", 1)[1])): stats
+            for name, stats in provenance_lib.kept_train_stats(path).items()}
 
 
 def collect_train_stats(path=STATS):
-    """load_train_stats, with the trainings finished in runs/ added (runs/ is not committed, and the report must be
-    regenerated from what is)."""
-    kept = {f"{arm}_s{seed}": stats for (arm, seed), stats in load_train_stats(path).items()}
-    for arm in ARMS:
-        for seed in SORT_RULE["training_seeds"]:
-            if os.path.exists(f"{RUNS}/{arm}_s{seed}/train_stats.json"):
-                with open(f"{RUNS}/{arm}_s{seed}/train_stats.json") as f:
-                    stats = json.load(f)
-                kept[f"{arm}_s{seed}"] = {k: stats[k] for k in ("train_minutes", "samples_per_s")}
-    if kept:
-        with open(path, "w") as f:
-            json.dump(kept, f, indent=1, sort_keys=True)
+    """load_train_stats, with the trainings finished in runs/sort/ added (provenance.keep_train_stats)."""
+    provenance_lib.keep_train_stats(RUNS, [f"{a}_s{s}" for a in ARMS for s in SORT_RULE["training_seeds"]], path)
     return load_train_stats(path)
 
 
