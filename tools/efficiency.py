@@ -17,7 +17,6 @@ runs/efficiency/ (not committed).
 """
 import json
 import os
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -285,16 +284,9 @@ def parse_config(argv):
 
 def main(args):
     start = time.time()
-    try:
-        if not args.report:  # a dry run lists the plan; a report only reads the records
-            experiments.run_jobs(plan(), args.dry_run, args.workers, "runs/efficiency/logs")
-    except KeyboardInterrupt:
-        print("\ninterrupted: `make efficiency` again resumes, skipping finished jobs", file=sys.stderr)
-        return 130
-    except subprocess.CalledProcessError as error:
-        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in "
-              "runs/efficiency/logs/", file=sys.stderr)
-        return 1
+    failed = None if args.report else experiments.run_study(plan(), args.dry_run, args.workers, "runs/efficiency/logs", "make efficiency")
+    if failed is not None:  # a dry run lists the plan; a report only reads the records
+        return failed
     if args.dry_run:
         return 0
     records = load()

@@ -174,6 +174,21 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs"):
                   f"{(time.time() - t0) / 60:.1f} min)", flush=True)
 
 
+def run_study(jobs, dry_run, workers, log_dir, again):
+    """run_jobs for a study's main -> None when every job ran, else its exit code: 130 on Ctrl-C (the jobs save what
+    they have: 04_train.py checkpoints), 1 when a job failed. `again`: the command that resumes."""
+    try:
+        run_jobs(jobs, dry_run, workers, log_dir)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: `{again}` again resumes, skipping finished jobs", file=sys.stderr)
+        return 130
+    except subprocess.CalledProcessError as error:
+        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in {log_dir}/",
+              file=sys.stderr)
+        return 1
+    return None
+
+
 def finish(job, out_path, start):
     """A finished job's result file: written last and atomically, so it exists only for a finished run."""
     result = job["result"]
@@ -693,16 +708,10 @@ def main(args):
     seeds = [int(s) for s in args.seeds.split(",")]
     root, jobs = plan(args.plan, args.episodes, seeds)
     start = time.time()
-    try:
-        run_jobs(jobs, args.dry_run or args.report, args.workers, f"runs/{args.plan}/logs")
-    except KeyboardInterrupt:  # the jobs save what they have (04_train.py checkpoints on Ctrl-C)
-        print(f"\ninterrupted: `python tools/experiments.py {args.plan}` again resumes, skipping finished jobs",
-              file=sys.stderr)
-        return 130
-    except subprocess.CalledProcessError as error:
-        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in "
-              f"runs/{args.plan}/logs/", file=sys.stderr)
-        return 1
+    failed = run_study(jobs, args.dry_run or args.report, args.workers, f"runs/{args.plan}/logs",
+                       f"python tools/experiments.py {args.plan}")
+    if failed is not None:
+        return failed
     if args.dry_run:
         return 0
     if args.plan == "fair":

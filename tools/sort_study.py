@@ -20,7 +20,6 @@ results/sort/gifs/; checkpoints stay in runs/sort/ and the demos in data/demos_s
 import importlib
 import json
 import os
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -232,16 +231,9 @@ def parse_config(argv):
 
 def main(args):
     start = time.time()
-    try:
-        if not args.report:  # a dry run lists the plan; a report only reads the records
-            experiments.run_jobs(plan(), args.dry_run, args.workers, f"{RUNS}/logs")
-    except KeyboardInterrupt:  # trainings checkpoint on Ctrl-C; finished cells are kept
-        print("\ninterrupted: `make sort` again resumes, skipping finished jobs", file=sys.stderr)
-        return 130
-    except subprocess.CalledProcessError as error:
-        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in {RUNS}/logs/",
-              file=sys.stderr)
-        return 1
+    failed = None if args.report else experiments.run_study(plan(), args.dry_run, args.workers, f"{RUNS}/logs", "make sort")
+    if failed is not None:  # a dry run lists the plan; a report only reads the records
+        return failed
     if args.dry_run:
         return 0
     records = experiments.load_records(RECORDS)
