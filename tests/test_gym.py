@@ -57,27 +57,26 @@ def test_a_split_the_task_does_not_have_is_a_clear_error():
 
 
 # --- Seeding: reset(seed=s) is episode 0 of seed s, reset() the next one ----------------------------------
-def test_reset_seed_replays_an_episode_exactly_after_other_episodes():
-    """The same seed and actions give the same observations, also after episodes in which the hand pressed on
-    the table (pybullet keeps contact state across World.reset: why a seeded reset builds a new world)."""
-    env, down_and_close = make("one_step"), np.array([0.01, 0.0, -0.03, 1.0], np.float32)
+def test_reset_seed_replays_an_episode_exactly_after_another():
+    """The same seed and actions give the same observations, also right after an episode in which the hand
+    pushed a cube over the table (pybullet keeps some contact state across World.reset: why a seeded reset
+    builds a new world; in a reused world this replay differs from step 14 on); reset() gives the next episode."""
+    env, forward_and_down = make("one_step"), np.array([0.01, 0.0, -0.02, 0.0], np.float32)
     runs = []
     for _ in range(2):
-        obs, info = env.reset(seed=7)
-        observations, scenes = [obs], [copy.deepcopy(env.unwrapped.scene)]
-        for _ in range(14):  # the hand reaches the table (z 1.5 cm) at step 8 and presses on it
-            observations.append(env.step(down_and_close)[0])
-        env.reset()  # episode 1, then the next seeded reset starts over
-        scenes.append(copy.deepcopy(env.unwrapped.scene))
-        runs.append((observations, scenes))
-    (first, first_scenes), (again, again_scenes) = runs
-    assert first_scenes == again_scenes and first_scenes[0] != first_scenes[1]
-    assert env.unwrapped.episode == 1
+        observations = [env.reset(seed=5)[0]]
+        for _ in range(18):  # the hand reaches the table at step 12 and pushes the pink cube from step 14
+            observations.append(env.step(forward_and_down)[0])
+        runs.append((observations, copy.deepcopy(env.unwrapped.scene)))
+    (first, first_scene), (again, again_scene) = runs
+    assert first_scene == again_scene
     for a, b in zip(first, again):
         assert all(np.array_equal(a[key], b[key]) for key in a)
-    assert first[-1]["ee_pos"][2] < 0.03  # the replay did press on the table
+    assert first[-1]["ee_pos"][2] < 0.03  # the replay did reach the table
+    env.reset()
+    assert env.unwrapped.episode == 1 and env.unwrapped.scene != first_scene
     env.reset(seed=8)
-    assert env.unwrapped.scene != first_scenes[0]
+    assert env.unwrapped.episode == 0 and env.unwrapped.scene != first_scene
     env.close()
 
 
