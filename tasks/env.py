@@ -95,8 +95,8 @@ def observation_space():
 
 def action_space():
     """World.step's action: an end-effector move of at most MAX_STEP_M per axis (the world clips to it), and
-    the grip command (above 0.5 closes). Not normalised to [-1, 1]: metres are what the expert, the demos
-    and our policy's chunks use (check_env recommends normalising; a wrapper can rescale)."""
+    the grip command (above 0.5 closes). In metres, as the expert, the demos and our policy's chunks are,
+    not rescaled to [-1, 1] (gymnasium.wrappers.RescaleAction does that for a learner that wants it)."""
     step_m = world_lib.MAX_STEP_M
     return spaces.Box(np.array([-step_m] * 3 + [0.0], np.float32), np.array([step_m] * 3 + [1.0], np.float32),
                       dtype=np.float32)
@@ -142,8 +142,8 @@ class TaskEnv(gymnasium.Env):
         super().reset(seed=seed)  # seeds self.np_random; self.np_random_seed is s, or the entropy's seed
         if seed is not None or self.world is None:
             # A new pybullet world, as 05_rollout starts its run with one. Why not World.reset alone: pybullet
-            # keeps contact state across it (a hand that touched the table leaves some), so the same scene
-            # steps a little differently after another episode than in a new world.
+            # keeps some contact state across it, so after an episode in which the hand pushed a cube the same
+            # scene steps a little differently than in a new world (tests/test_gym.py replays one).
             self.close()
             self.world, self.episode = world_lib.World(), -1
         self.episode += 1

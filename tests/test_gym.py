@@ -1,7 +1,7 @@
-"""Tests of tasks/env.py, every registered task as a gymnasium.Env: Gymnasium's own check_env for every id;
-reset's seeding (reset(seed=s) is episode 0 of seed s, reset() the next, replayed exactly); the scenes
-05_rollout.py builds for the same seed and episodes; the observations 05_rollout's closed loop hands its agent,
-step by step; a split the task does not have; reward, termination, truncation, render and close.
+"""Tests of tasks/env.py, every registered task as a gymnasium.Env: Gymnasium's own check_env for every
+id; reset's seeding (reset(seed=s) is episode 0 of seed s, reset() the next, replayed exactly); the scenes
+05_rollout.py builds for the same seed and episodes; the observations 05_rollout's closed loop hands its
+agent, step by step; a split the task does not have; reward, termination, truncation, render and close.
 
 Every step of an Env renders both cameras (~13 ms a frame): the episodes here are a few dozen steps."""
 import copy
@@ -60,7 +60,7 @@ def test_a_split_the_task_does_not_have_is_a_clear_error():
 def test_reset_seed_replays_an_episode_exactly_after_another():
     """The same seed and actions give the same observations, also right after an episode in which the hand
     pushed a cube over the table (pybullet keeps some contact state across World.reset: why a seeded reset
-    builds a new world; in a reused world this replay differs from step 14 on); reset() gives the next episode."""
+    builds a new world; in a reused world this replay differs from step 14 on). reset(): the next episode."""
     env, forward_and_down = make("one_step"), np.array([0.01, 0.0, -0.02, 0.0], np.float32)
     runs = []
     for _ in range(2):
@@ -141,13 +141,13 @@ def test_env_observations_are_what_the_closed_loop_feeds_its_agent(task, max_ste
     env = make(task, max_steps=max_steps)
     assert set(env.observation_space.spaces) == {"third", "wrist", *STATE_KEYS}
     for episode, (seen, actions) in enumerate(spy.episodes):
-        obs, info = env.reset(seed=cfg.seed if episode == 0 else None)
+        obs, _ = env.reset(seed=cfg.seed if episode == 0 else None)
         for step, (agent_obs, action) in enumerate(zip(seen, actions)):
             assert set(obs) == set(agent_obs)
             for key in obs:
                 assert np.array_equal(obs[key], agent_obs[key]), (episode, step, key)
             assert obs in env.observation_space
-            obs, reward, terminated, truncated, info = env.step(action)
+            obs, _, terminated, truncated, _ = env.step(action)
         assert truncated or terminated  # the Env's episode ends where 05_rollout's did
     assert any(o["gripper_closed"] == 1.0 for seen, _ in spy.episodes for o in seen)  # a grasp was compared
     env.close()
@@ -178,8 +178,8 @@ def test_the_step_budget_truncates_with_the_timeout_reason():
     env = make("two_step", max_steps=2)  # two pairs: a budget of 4 control steps, as 05_rollout's run_episode
     env.reset(seed=0)
     steps = [env.step(np.zeros(4, np.float32)) for _ in range(4)]
-    assert [(terminated, truncated) for _, _, terminated, truncated, _ in steps] == [(False, False)] * 3 + [
-        (False, True)]
-    assert [info["reason"] for *_, info in steps] == ["", "", "", "timeout"]  # never grasped: 05_rollout's timeout
+    ends = [(terminated, truncated) for _, _, terminated, truncated, _ in steps]
+    assert ends == [(False, False)] * 3 + [(False, True)]
+    assert [info["reason"] for *_, info in steps] == ["", "", "", "timeout"]  # never grasped: "timeout"
     assert env.unwrapped.world.t == 4
     env.close()
