@@ -1,15 +1,28 @@
-"""tools/provenance.py: which code a set of records came from, and whether they may share one table.
+"""tools/provenance.py: where a record came from, which code a set of records came from, and whether a table of
+them still describes the current code.
 
 Every record that 05_rollout.py writes names its commit (`provenance.commit`, with a `dirty` flag when a .py
-file differed from it). A report prints the commits its records come from, and refuses to put records of
-different commits in one table unless the code they ran is the same at those commits: the chapters, tasks/
-and the tool that ran them (checked with `git diff`). So other work can land while a long study runs, and a table never
-silently mixes two versions of the method. `allow_mixed=True` (the reports' `--mix-commits`) puts them in
-one table anyway, and the header says so.
+file differed from it), its command, seeds and checkpoint. The job runner (experiments.finish) adds what only
+the study knows: the machine (CPU model, torch's capability, AMX), a timestamp, and the training run's commit,
+wall time, threads, precision actually used and the sha256 of its checkpoint and demo set (complete_training,
+complete_evaluation).
+
+A report prints the commits its records come from and the machine, and refuses to put records of different
+commits in one table unless the code they ran is the same at those commits: the chapters, tasks/ and the tool
+that ran them (checked with `git diff`). `allow_mixed=True` (the reports' `--mix-commits`) puts them in one table
+anyway, and the header says so. `stale` says whether the chapters or tasks/ changed between the records' commit
+and HEAD (tests/test_stale_tables.py), unless the study's same_episodes.json names a later commit whose code gives
+byte-identical episodes (tools/dump.py).
 """
+import datetime
+import glob
+import hashlib
+import importlib
 import json
 import os
+import platform
 import subprocess
+import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CODE = ("[0-9][0-9]_*.py", "tasks")  # what a record's numbers depend on, with the tool that ran it (not tests, docs)
@@ -17,6 +30,106 @@ CODE = ("[0-9][0-9]_*.py", "tasks")  # what a record's numbers depend on, with t
 
 class MixedCommits(Exception):
     """Records of different code in one table: the message says which commits and how to proceed."""
+
+
+# --- What a record keeps beyond 05_rollout.py's own provenance -----------------------------------------
+def machine():
+    """The CPU model, torch's CPU capability and whether the CPU has AMX tiles (bf16 training is fast only there)."""
+    import torch
+    model = platform.processor() or platform.machine()
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        model = names[0] if names else model
+    return dict(cpu=model, capability=torch.backends.cpu.get_cpu_capability(),
+                amx=bool(torch.cpu._is_amx_tile_supported()), cores=os.cpu_count())
+
+
+def machine_text(found):
+    """'AMD EPYC (AVX512, no AMX)' from machine(), or from a record that kept only torch's capability."""
+    if not found.get("cpu"):
+        return f"a CPU with torch capability {found.get('capability', 'unknown')} (model and AMX not recorded)"
+    return f"{found['cpu']} ({found['capability']}, {'AMX' if found['amx'] else 'no AMX'})"
+
+
+def now():
+    return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+def commit_now(root=ROOT):
+    done = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True)
+    return done.stdout.strip() or None
+
+
+def sha256_files(paths):
+    """One sha256 over the files' names and contents, in the order given."""
+    digest = hashlib.sha256()
+    for path in paths:
+        digest.update(os.path.basename(path).encode())
+        with open(path, "rb") as f:
+            digest.update(f.read())
+    return digest.hexdigest()
+
+
+def complete_training(record, checkpoint, threads):
+    """A finished training's train_done.json record, completed: the precision its policy actually trains in on this
+    machine (03_policy resolves `auto` when the policy is built), the checkpoint's and the demo set's sha256, the
+    threads, the machine and a timestamp."""
+    sys.path.insert(0, ROOT)
+    policy_lib, train_lib = importlib.import_module("03_policy"), importlib.import_module("04_train")
+    policy, extra = policy_lib.load_checkpoint(checkpoint)
+    config = train_lib.Config(**{k: v for k, v in extra["train_config"].items()
+                                 if k in train_lib.Config.__dataclass_fields__})
+    demos = [p for _, count, folder, _ in train_lib.demo_families(config)
+             for p in sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]]
+    return dict(record, precision="bf16" if policy.bf16 else "fp32", threads=threads, machine=machine(),
+                finished=now(), checkpoint_sha256=sha256_files([checkpoint]), demo_files=len(demos),
+                demo_set_sha256=sha256_files(demos))
+
+
+def complete_evaluation(record, training_path):
+    """An evaluation record, completed: the machine, a timestamp, the sha256 of the checkpoint it ran (which must
+    be the one its training wrote) and that training's record (train_done.json)."""
+    source = record.setdefault("provenance", {})
+    source.update(machine=machine(), finished=now())
+    if training_path and os.path.exists(training_path):
+        with open(training_path) as f:
+            source["training"] = json.load(f)
+        command = source.get("command") or []
+        if "--policy" in command[:-1]:
+            source["checkpoint_sha256"] = sha256_files([command[command.index("--policy") + 1]])
+    return record
+
+
+def training_text(records):
+    """'training precision fp32, 1 thread' from the records' training provenance, or what is missing."""
+    trainings = [(r.get("provenance") or {}).get("training") for r in records]
+    kinds = sorted({(t.get("precision"), t.get("threads")) for t in trainings if t})
+    if not kinds:
+        said = sorted({str(((r.get("provenance") or {}).get("checkpoint") or {}).get("precision")) for r in records})
+        return f"training precision `{'/'.join(said)}` as configured (the precision it resolved to was not recorded)"
+    return "training precision " + "; ".join(f"{p}, {t} thread{'s' * (str(t) != '1')}" for p, t in kinds)
+
+
+def rule_problems(records, rule, extra=None):
+    """Records whose checkpoint was trained (budget, training seed) or whose scenes were drawn (evaluation seed,
+    episodes) otherwise than `rule` says; `extra(key, record)` -> what else a study checks. Keys end in
+    (..., training seed, cell); rule["episodes"] is a count, or a count per cell."""
+    problems = []
+    for key, record in sorted(records.items()):
+        seed, cell = key[-2], key[-1]
+        source = record.get("provenance") or {}
+        config = (source.get("checkpoint") or {}).get("train_config") or {}
+        changed = [f"{k} {config.get(k)}" for k, v in {**rule["budget"], "seed": seed}.items() if config.get(k) != v]
+        if seed not in rule["training_seeds"]:
+            changed.append(f"training seed {seed} is not one of the rule's")
+        episodes = rule["episodes"] if isinstance(rule["episodes"], int) else rule["episodes"].get(cell)
+        if source.get("eval_seed") != rule["eval_seed"] or record.get("episodes") != episodes:
+            changed.append(f"eval seed {source.get('eval_seed')} / {record.get('episodes')} episodes")
+        changed += extra(key, record) if extra else []
+        if changed:
+            problems.append(f"{'/'.join(map(str, key))}: {', '.join(changed)}")
+    return problems
 
 
 def commit_of(record):
@@ -35,9 +148,10 @@ def same_code(commit_a, commit_b, tool, root=ROOT):
     return done.returncode == 0
 
 
-def header(records, tool, allow_mixed=False, root=ROOT):
+def header(records, tool, allow_mixed=False, root=ROOT, statement=None):
     """The lines a report opens with: the commits of its records (short hashes, with counts), records that name
-    none, dirty trees. Raises MixedCommits when two commits ran different code, unless allow_mixed."""
+    none, dirty trees, the machine, and the study's same-episodes statement. Raises MixedCommits when two commits
+    ran different code, unless allow_mixed."""
     counts = {}
     for record in records:
         counts[commit_of(record)] = counts.get(commit_of(record), 0) + 1
@@ -51,6 +165,13 @@ def header(records, tool, allow_mixed=False, root=ROOT):
     dirty = sum(1 for r in records if (r.get("provenance") or {}).get("dirty"))
     if dirty:
         lines.append(f"{dirty} records ran with uncommitted changes to .py files (`dirty`).")
+    machines = sorted({machine_text((r.get("provenance") or {}).get("machine")
+                                    or dict(capability=(r.get("provenance") or {}).get("cpu_capability")))
+                       for r in records})
+    if machines:
+        lines.append(f"Machine: {'; '.join(machines)}; {training_text(records)}.")
+    if statement:
+        lines.append(statement_line(statement))
     differing = [(a, b) for i, a in enumerate(named) for b in named[i + 1:] if not same_code(a, b, tool, root)]
     if differing and not allow_mixed:
         a, b = differing[0]
@@ -63,6 +184,42 @@ def header(records, tool, allow_mixed=False, root=ROOT):
         lines.append(f"The chapters, tasks/ and {tool} are the same at these commits (`git diff`), so their "
                      "records share one table.")
     return lines
+
+
+# --- Stale tables: the records' code against HEAD --------------------------------------------------------
+def same_episodes(folder):
+    """A study's statement that a later commit gives the same episodes as its records' commit, or None:
+    <folder>/same_episodes.json = {"records": commit, "same_as": later commit, "why": "..."}."""
+    path = os.path.join(folder, "same_episodes.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def statement_line(statement):
+    """The report's line for a same_episodes.json statement."""
+    return (f"The code at `{statement['same_as'][:10]}` gives the same episodes as at `{statement['records'][:10]}`: "
+            f"{statement['why']}")
+
+
+def stale(commits, statement=None, root=ROOT):
+    """The files of the chapters and tasks/ that differ between each records' commit and HEAD -> {commit: [paths]},
+    empty when every table is current. A statement (same_episodes) moves the comparison of its records' commit to
+    its later commit. Raises MixedCommits, naming the commit, when this clone lacks one (a shallow clone)."""
+    found = {}
+    for commit in sorted(set(commits)):
+        start = statement["same_as"] if statement and commit.startswith(statement["records"]) else commit
+        for name in (commit, start):
+            known = subprocess.run(["git", "-C", root, "cat-file", "-e", f"{name}^{{commit}}"], capture_output=True)
+            if known.returncode:
+                raise MixedCommits(f"commit {name[:10]} is not in this clone (git fetch --unshallow): cannot tell "
+                                   "whether the code changed since")
+        done = subprocess.run(["git", "-C", root, "diff", "--name-only", start, "HEAD", "--", *CODE],
+                              capture_output=True, text=True, check=True)
+        if done.stdout.split():
+            found[commit] = done.stdout.split()
+    return found
 
 
 def run_minutes(minutes, path):

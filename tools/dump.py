@@ -1,0 +1,192 @@
+"""tools/dump.py: a fingerprint of the episodes one commit's code gives, so that a study's records from an older
+commit can be shown to hold at a later one, or shown not to.
+
+    python tools/dump.py --commits b3038b1,HEAD     # ~10 min: results/dump/<commit>.json each, then the comparison
+
+For each commit, in a temporary `git worktree` of it (this checkout is not touched), one process with one thread:
+  - the scene and the expert's actions of 3 episodes of every make paper cell (evaluation seed 0, as the study);
+  - a few demo files of each family of make paper's demo mix (04_train.py records them), array by array;
+  - a short training on them (20 steps): the weights, tensor by tensor, and the loss curve; and the same training
+    with --precision bf16 (the precision `auto` picks on a CPU with AMX), its weights;
+  - 2 closed-loop episodes of that checkpoint per cell: the actions, the outcome and its reason;
+  - the same 2 episodes guided: the checkpoint's agent (planner, grounding, prompt image, policy) runs at every
+    step, but the expert's action is executed, so every planner event of a successful episode happens; its
+    actions, phases and prompt images are recorded.
+Each item is a sha256, so a difference names the cell, episode, file or tensor where the code parted.
+
+The probe below runs inside each worktree and uses only what 04_train.py and 05_rollout.py have had throughout
+(the training flags, parse_config, make_agent, evaluate and run_episode); a commit that renames one of them
+needs the probe to follow. Run it again at each new HEAD a study's report relies on (tests/test_stale_tables.py).
+"""
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import importlib  # noqa: E402
+
+world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
+import experiments  # noqa: E402  (make paper's cells)
+
+# make paper's demo mix, a few of each family: one-step (pick follows it: -1), two-step and grid demos
+TRAIN_FLAGS = ["--variant", "full", "--demos", "3", "--pick-demos", "-1", "--two-step-demos", "3", "--grid-demos",
+               "3", "--steps", "20", "--log-every", "10", "--seed", "0"]
+EXPERT_EPISODES, POLICY_EPISODES = 3, 2
+
+PROBE = r'''
+import glob, hashlib, importlib, json, os, subprocess, sys
+import numpy as np
+import torch
+args = json.loads(sys.argv[1])
+sha = lambda data: hashlib.sha256(data).hexdigest()[:16]
+def array_sha(value):
+    value = np.asarray(value)
+    return sha(str((value.dtype.str, value.shape)).encode() + np.ascontiguousarray(value).tobytes())
+rollout = importlib.import_module("05_rollout")
+torch.set_num_threads(1)
+run_episode, episodes = rollout.run_episode, []
+guide = []  # [ExpertAgent] while guided: the expert's action is executed, the agent's only recorded
+def recording_episode(world, scene, agent, max_steps, keep_frames=False):
+    actions, prompts, act, reset = [], [], agent.act, agent.reset
+    def recording_reset(world):
+        reset(world)
+        for expert in guide:
+            expert.reset(world)
+    def recording_act(obs):
+        action, info = act(obs)
+        actions.append(np.asarray(action, np.float64))
+        image = info.get("prompt_image")
+        prompts.append(info.get("phase", "") + (array_sha(image) if image is not None else ""))
+        return (guide[0].act(obs)[0] if guide else action), info
+    agent.act, agent.reset = recording_act, recording_reset
+    try:
+        result = run_episode(world, scene, agent, max_steps, keep_frames)
+    finally:
+        del agent.act, agent.reset
+    scene_text = json.dumps(scene, sort_keys=True, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    episodes.append(dict(scene=sha(scene_text.encode()), actions=array_sha(np.array(actions)), steps=len(actions),
+                         prompts=sha("\n".join(prompts).encode()), success=bool(result["success"]),
+                         reason=result["reason"]))
+    return result
+rollout.run_episode = recording_episode
+def cells(policy, n):
+    out = {}
+    for cell, flags in args["cells"].items():
+        episodes.clear()
+        cfg = rollout.parse_config(["--policy", policy, *flags, "--episodes", str(n), "--seed", "0"])
+        result = rollout.evaluate(cfg, rollout.make_agent(cfg))
+        out[cell] = dict(episodes=list(episodes), outcomes=result["outcomes"], failures=result["failures"])
+        print(f"{policy} {cell}: {result['outcomes']}", file=sys.stderr, flush=True)
+    return out
+dump = dict(expert=cells("expert", args["expert_episodes"]))
+demos, run = os.path.abspath("probe_demos/demos"), os.path.abspath("probe_run")
+subprocess.run([sys.executable, "04_train.py", *args["train"], "--demos-dir", demos, "--out", run], check=True,
+               stdout=sys.stderr)
+dump["demos"] = {}
+for path in sorted(glob.glob(demos + "*/episode_*.npz")):
+    with np.load(path) as npz:
+        dump["demos"][os.path.relpath(path, os.path.dirname(demos))] = {k: array_sha(npz[k]) for k in sorted(npz.files)}
+state = torch.load(os.path.join(run, "policy.pt"), map_location="cpu", weights_only=True)["state_dict"]
+dump["weights"] = {name: array_sha(t.detach().view(torch.int16).numpy() if t.dtype == torch.bfloat16 else t.numpy())
+                   for name, t in sorted(state.items())}
+with open(os.path.join(run, "loss.csv")) as f:  # step, action_l1, ground_ce (not samples/s: a timing)
+    dump["loss"] = [line.split(",")[:3] for line in f.read().split()[1:]]
+subprocess.run([sys.executable, "04_train.py", *args["train"], "--demos-dir", demos, "--out", run + "_bf16",
+                "--precision", "bf16"], check=True, stdout=sys.stderr)
+state = torch.load(os.path.join(run + "_bf16", "policy.pt"), map_location="cpu", weights_only=True)["state_dict"]
+dump["weights_bf16"] = {name: array_sha(t.numpy()) for name, t in sorted(state.items())}
+dump["policy"] = cells(os.path.join(run, "policy.pt"), args["policy_episodes"])
+guide.append(rollout.ExpertAgent())  # the planner's events and prompts along episodes that succeed
+dump["guided"] = cells(os.path.join(run, "policy.pt"), args["policy_episodes"])
+print(json.dumps(dump))
+'''
+
+
+def git(*args, check=True):
+    return subprocess.run(["git", "-C", ROOT, *args], capture_output=True, text=True, check=check).stdout.strip()
+
+
+def dump_commit(commit):
+    """The probe's JSON for one commit, run in a temporary worktree of it that is removed afterwards."""
+    full = subprocess.run(["git", "-C", ROOT, "rev-parse", "--verify", f"{commit}^{{commit}}"], capture_output=True,
+                          text=True)
+    if full.returncode:
+        raise world_lib.UserError(f"--commits: {commit!r} is not a commit of this clone (a shallow clone lacks old "
+                                  "commits: git fetch --unshallow)")
+    full = full.stdout.strip()
+    folder = tempfile.mkdtemp(prefix=f"dump_{full[:10]}_")
+    git("worktree", "add", "--detach", folder, full)
+    start = time.time()
+    try:
+        args = dict(cells={c: experiments.CELL_FLAGS[c] for c in experiments.PAPER_CELLS}, train=TRAIN_FLAGS,
+                    expert_episodes=EXPERT_EPISODES, policy_episodes=POLICY_EPISODES)
+        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1", PYTHONHASHSEED="0")
+        done = subprocess.run([sys.executable, "-c", PROBE, json.dumps(args)], cwd=folder, env=env,
+                              stdout=subprocess.PIPE, text=True, check=True)
+    finally:
+        git("worktree", "remove", "--force", folder, check=False)
+    dump = json.loads(done.stdout.strip().splitlines()[-1])
+    return dict(commit=full, wall_s=round(time.time() - start, 1), **dump)
+
+
+def differences(a, b, path=""):
+    """Paths (cell/episode/field, demo file/array, tensor) where two dumps differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b)) for d in differences(a.get(k), b.get(k), f"{path}/{k}")]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b) and any(isinstance(x, dict) for x in a):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in differences(x, y, f"{path}/{i}")]
+    return [] if a == b else [path]
+
+
+COMPARED = ("expert", "demos", "weights", "weights_bf16", "loss", "policy", "guided")  # not commit or wall time
+
+
+@dataclass
+class Config:
+    commits: str = "b3038b1,HEAD"  # two or more commits, comma-separated: each is dumped, then each compared to the first
+    out: str = "results/dump"  # a folder: <commit>.json per commit and RESULTS.md, the comparison
+
+    def __post_init__(self):
+        if len(self.commits.split(",")) < 2:
+            raise world_lib.UserError(f"--commits needs two commits to compare, such as b3038b1,HEAD; got "
+                                      f"{self.commits!r}")
+
+
+def parse_config(argv):
+    return world_lib.parse_flags(argv, Config)
+
+
+def main(args):
+    os.makedirs(args.out, exist_ok=True)
+    dumps = []
+    for commit in args.commits.split(","):
+        print(f"dumping {commit} ...", flush=True)
+        dumps.append(dump_commit(commit))
+        with open(os.path.join(args.out, f"{dumps[-1]['commit'][:10]}.json"), "w") as f:
+            json.dump(dumps[-1], f, indent=1, sort_keys=True)
+        print(f"  {dumps[-1]['commit'][:10]}: {dumps[-1]['wall_s'] / 60:.1f} min", flush=True)
+    first, lines = dumps[0], []
+    for other in dumps[1:]:
+        found = differences({k: first[k] for k in COMPARED}, {k: other[k] for k in COMPARED})
+        items = sum(len(differences({}, {k: first[k]})) for k in COMPARED)
+        verdict = "identical" if not found else f"{len(found)} of {items} items differ"
+        lines.append(f"`{first['commit'][:10]}` against `{other['commit'][:10]}`: {verdict}"
+                     + (": " + ", ".join(f"`{p}`" for p in found[:20]) if found else "") + ".")
+        print(lines[-1])
+    with open(os.path.join(args.out, "RESULTS.md"), "w") as f:
+        f.write("# The same episodes at two commits\n\n" + "`python tools/dump.py --commits " + args.commits
+                + "` (" + ", ".join(f"`{d['commit'][:10]}` {d['wall_s'] / 60:.1f} min" for d in dumps)
+                + ", one thread): scenes and expert actions of every make paper cell, make paper's demo mix, a "
+                "20-step training and its closed-loop episodes, as sha256 hashes (`<commit>.json`).\n\n"
+                + "\n".join(lines) + "\n")
+    return 0 if all("identical" in line for line in lines) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(world_lib.run(main, parse_config))
