@@ -1,7 +1,7 @@
 # What a course needs: `make demo` (the whole loop) and `make test` (the test suite); the rest are studies.
 PY := .venv/bin/python
 
-.PHONY: demo test paper fair efficiency sort scoop bench clean
+.PHONY: demo test paper sort hook stats bench clean
 
 .venv/.installed: requirements.txt
 	test -d .venv || python3 -m venv .venv
@@ -17,17 +17,14 @@ test: .venv/.installed
 paper: .venv/.installed
 	$(PY) tools/experiments.py paper --seeds 0,1,2 --workers 2
 
-efficiency: .venv/.installed
-	$(PY) tools/efficiency.py --workers 2
-
-fair: .venv/.installed
-	$(PY) tools/experiments.py fair --workers 2
-
 sort: .venv/.installed
 	$(PY) tools/sort_study.py --workers 2
 
-scoop: .venv/.installed
-	$(PY) tools/scoop_study.py --workers 2
+hook: .venv/.installed
+	$(PY) tools/hook_study.py --workers 2
+
+stats: .venv/.installed
+	nice -n 10 $(PY) tools/stats.py
 
 bench: .venv/.installed
 	$(PY) tools/bench.py

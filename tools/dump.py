@@ -33,6 +33,7 @@ import importlib  # noqa: E402
 
 world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
 import experiments  # noqa: E402  (make paper's cells)
+import provenance  # noqa: E402  (the machine)
 
 # make paper's demo mix, a few of each family: one-step (pick follows it: -1), two-step and grid demos
 TRAIN_FLAGS = ["--variant", "full", "--demos", "3", "--pick-demos", "-1", "--two-step-demos", "3", "--grid-demos",
@@ -132,7 +133,7 @@ def dump_commit(commit):
     finally:
         git("worktree", "remove", "--force", folder, check=False)
     dump = json.loads(done.stdout.strip().splitlines()[-1])
-    return dict(commit=full, wall_s=round(time.time() - start, 1), **dump)
+    return dict(commit=full, wall_s=round(time.time() - start, 1), machine=provenance.machine(), **dump)
 
 
 def differences(a, b, path=""):
@@ -171,21 +172,28 @@ def main(args):
         with open(os.path.join(args.out, f"{dumps[-1]['commit'][:10]}.json"), "w") as f:
             json.dump(dumps[-1], f, indent=1, sort_keys=True)
         print(f"  {dumps[-1]['commit'][:10]}: {dumps[-1]['wall_s'] / 60:.1f} min", flush=True)
+    text = dump_markdown(dumps, args.commits)
+    print(text.splitlines()[-1])
+    with open(os.path.join(args.out, "RESULTS.md"), "w") as f:
+        f.write(text)
+    return 0 if text.rstrip().endswith("identical.") else 1
+
+
+def dump_markdown(dumps, commits):
+    """RESULTS.md: the command, each dump's wall time, the machine, and each dump against the first."""
     first, lines = dumps[0], []
     for other in dumps[1:]:
         found = differences({k: first[k] for k in COMPARED}, {k: other[k] for k in COMPARED})
         items = sum(len(differences({}, {k: first[k]})) for k in COMPARED)
-        verdict = "identical" if not found else f"{len(found)} of {items} items differ"
-        lines.append(f"`{first['commit'][:10]}` against `{other['commit'][:10]}`: {verdict}"
-                     + (": " + ", ".join(f"`{p}`" for p in found[:20]) if found else "") + ".")
-        print(lines[-1])
-    with open(os.path.join(args.out, "RESULTS.md"), "w") as f:
-        f.write("# The same episodes at two commits\n\n" + "`python tools/dump.py --commits " + args.commits
-                + "` (" + ", ".join(f"`{d['commit'][:10]}` {d['wall_s'] / 60:.1f} min" for d in dumps)
-                + ", one thread): scenes and expert actions of every make paper cell, make paper's demo mix, a "
-                "20-step training and its closed-loop episodes, as sha256 hashes (`<commit>.json`).\n\n"
-                + "\n".join(lines) + "\n")
-    return 0 if all("identical" in line for line in lines) else 1
+        verdict = "identical." if not found else f"{len(found)} of {items} items differ: " + ", ".join(
+            f"`{p}`" for p in found[:20]) + "."
+        lines.append(f"`{first['commit'][:10]}` against `{other['commit'][:10]}`: {verdict}")
+    machine = provenance.machine_text(first["machine"]) if "machine" in first else "not recorded"
+    return ("# The same episodes at two commits\n\n" + f"`python tools/dump.py --commits {commits}` ("
+            + ", ".join(f"`{d['commit'][:10]}` {d['wall_s'] / 60:.1f} min" for d in dumps) + f"; one thread, {machine}): "
+            "the scenes and expert actions of every make paper cell, make paper's demo mix, a 20-step training "
+            "(fp32, and bf16), its closed-loop episodes, and the same episodes guided by the expert, as sha256 hashes "
+            "(`<commit>.json`).\n\n" + "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

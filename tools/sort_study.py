@@ -5,9 +5,9 @@ Both arms, `full` (VP-VLA) and `no_prompt` (the QwenOFT-style baseline), are tra
 (tasks/sort.py: 12 training objects, 4 per bin) with one budget, fixed below in SORT_RULE before any run: the same
 demos, steps and learning rates, and the same three training seeds. Each checkpoint is then evaluated on the same
 seeded scenes of id (a training object is the target), ood_object (a novel one: the red shoe, the scrambled cube,
-...) and ood_position, and the arms are compared episode by episode, stratified by seed; a difference is called only
-when every seed shows it (make paper's claim rule, experiments.variant_verdict). The report keeps the paper's
-per-object table beside ours, counted over the three seeds.
+...) and ood_position, and the arms are compared on the same scenes over training seeds (stats.compare: a difference
+counts when its 95% interval over seeds and scenes excludes 0). The report keeps the paper's per-object table beside
+ours, counted over the three seeds.
 
     python tools/sort_study.py --workers 2      # run (or resume) the study, then write the report
     python tools/sort_study.py --dry-run        # the plan: both trainings and every evaluation, in order
@@ -25,8 +25,9 @@ import time
 from dataclasses import dataclass
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import experiments  # noqa: E402  (the job runner, the record loader, the paired test, the failure table, the chart)
+import experiments  # noqa: E402  (the job runner, the record loader, the failure table, the chart)
 import provenance as provenance_lib  # noqa: E402  (the records' commits, the study's wall time)
+import stats  # noqa: E402  (the seed-level verdict)
 
 world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
 
@@ -37,8 +38,8 @@ PY = sys.executable
 ARMS, CELLS = ("full", "no_prompt"), ("id", "ood_object", "ood_position")
 # The rule of this study, fixed in code before its run; the report prints it and checks each record's checkpoint
 # against it. 300 demos are ~25 per training object (the paper recorded 50 per object); 6000 steps of 32 samples,
-# 1.5x make fair's 4000, for a task with four times as many objects. Three training seeds per arm, because one seed
-# moves a variant by up to 38 points at small demo counts (make efficiency). 60 episodes per cell and seed: over the
+# 1.5x make paper's 4000, for a task with four times as many objects. Three training seeds per arm, because one seed
+# can move a variant by tens of points at small demo counts. 60 episodes per cell and seed: over the
 # three seeds ~15 trials per training object and ~30 per novel one (the paper's table has 10; the scenes draw the
 # target at random).
 SORT_RULE = dict(budget=dict(demos=0, sort_demos=300, steps=6000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
@@ -87,18 +88,7 @@ def plan(rule=SORT_RULE):
 # --- The report ----------------------------------------------------------------------------------------
 def rule_problems(records, rule=SORT_RULE):
     """Records whose checkpoint was trained, or whose scenes were drawn, otherwise than the rule says."""
-    problems = []
-    for key, record in sorted(records.items()):
-        source = record.get("provenance") or {}
-        config = (source.get("checkpoint") or {}).get("train_config") or {}
-        changed = [f"{k} {config.get(k)}" for k, v in {**rule["budget"], "seed": key[1]}.items() if config.get(k) != v]
-        if key[1] not in rule["training_seeds"]:
-            changed.append(f"training seed {key[1]} is not one of the rule's")
-        if source.get("eval_seed") != rule["eval_seed"] or record.get("episodes") != rule["episodes"].get(key[-1]):
-            changed.append(f"eval seed {source.get('eval_seed')} / {record.get('episodes')} episodes")
-        if changed:
-            problems.append(f"{'/'.join(map(str, key))}: {', '.join(changed)}")
-    return problems
+    return provenance_lib.rule_problems(records, rule)
 
 
 def pooled(records, arm, cell):
@@ -122,7 +112,7 @@ def tally(summed, name):
 def rates(records, arm, cell, seeds):
     """'93.3 (95 / 92 / 93)': the mean over seeds of one arm's success rate in %, and each seed's."""
     values = [100 * records[(arm, s, cell)]["success_rate"] for s in seeds if (arm, s, cell) in records]
-    return f"{experiments.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
+    return f"{stats.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
 
 
 def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, rule=SORT_RULE):
@@ -137,8 +127,7 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
              f"The rule, fixed in `tools/sort_study.py` (`SORT_RULE`) before the run: both arms get the same budget "
              f"({budget}), training seeds {', '.join(map(str, rule['training_seeds']))}, and meet the same seeded "
              f"scenes (evaluation seed {rule['eval_seed']}): "
-             + ", ".join(f"{n} episodes on {cell}" for cell, n in rule["episodes"].items())
-             + f" per checkpoint. A claim: {rule['claim']}.", ""]
+             + ", ".join(f"{n} episodes on {cell}" for cell, n in rule["episodes"].items()) + " per checkpoint.", ""]
     lines += provenance_lib.header(list(records.values()), "tools/sort_study.py", allow_mixed)
     problems = rule_problems(records, rule)
     lines += ["", "Every record was made under this rule (checked from each record's checkpoint and scenes)."
@@ -151,16 +140,13 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     for arm in ARMS:
         lines.append(f"| {LABELS[arm]} | " + " | ".join(rates(records, arm, c, seeds) for c in CELLS)
                      + " | {} / {} |".format(*PAPER_TOTALS[arm]))
-    lines += ["", "## Paired on the same scenes, stratified by training seed", "",
-              "Per seed: full's success minus the baseline's, in points. Pooled: episodes only VP-VLA solved / only "
-              "the baseline solved, summed over seeds, and the exact McNemar test stratified by seed "
-              "(`experiments.stratified_paired_test`); ** marks p < 0.05.", "",
-              "| cell | full minus baseline, per seed | pooled only full / only baseline, p | verdict |", "|---|---|---|---|"]
+    lines += ["", "## Paired on the same scenes, over training seeds", "", stats.reanalysis(rule), "",
+              "Per seed: full's success minus the baseline's, in points. P(full > other): the chance that a random "
+              "training seed of full scores above one of the baseline (rliable's probability of improvement).", "",
+              "| cell | " + stats.VERDICT_COLUMNS + " |", "|---|---|---|---|---|"]
     for c in CELLS:
-        diffs, only_full, only_other, p, verdict = experiments.variant_verdict(records, "no_prompt", [c], seeds, rule)
-        verdict = verdict.replace("no_prompt better", "baseline better")
-        pooled_text = f"{only_full} / {only_other}, {experiments.p_text(p)}" if diffs else "-"
-        lines.append(f"| {c} | {' / '.join(f'{d:+.1f}' for d in diffs) or '-'} | {pooled_text} | {verdict} |")
+        result = stats.compare(records, "full", "no_prompt", [c], seeds)
+        lines.append(f"| {c} | " + " | ".join(stats.verdict_cells(result, {"no_prompt": "baseline"})) + " |")
     summed = {(arm, c): pooled(records, arm, c) for arm in ARMS for c in CELLS}
     lines += ["", "## Per object: successes / trials over all seeds (the paper's: out of 10)", "",
               "Training objects from the id cell, novel ones from ood_object; the scenes draw each target at random, "
@@ -185,13 +171,13 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
         lines += ["", f"The first ood_object episode (a novel object), each arm's seed-{rule['training_seeds'][0]} "
                   "checkpoint:", ""]
         lines += [f"{LABELS[a]}: ![{a} on a novel object]({path})" for a, path in gifs]
-    stats = train_stats or {}
-    if stats or records:
+    kept = train_stats or {}
+    if kept or records:
         lines += ["", "| checkpoint | training minutes | training samples per s | policy ms per chunk | "
                   "control steps per s |", "|---|---|---|---|---|"]
         for arm in ARMS:
             for seed in rule["training_seeds"]:
-                r, st = records.get((arm, seed, "id")) or {}, stats.get((arm, seed), {})
+                r, st = records.get((arm, seed, "id")) or {}, kept.get((arm, seed), {})
                 if r or st:
                     lines.append(f"| {LABELS[arm]}, seed {seed} | {st.get('train_minutes', '-')} | "
                                  f"{st.get('samples_per_s', '-')} | {r.get('policy_ms_per_chunk', '-')} | "

@@ -80,15 +80,15 @@ def bootstrap_differences(plus, minus, n, resamples, rng):
 
 
 def seed_interval(plus, minus, n, resamples=BOOTSTRAP, rng=None):
-    """-> (difference in points, lo, hi) of a's success minus b's, the 95% interval over seeds and scenes;
-    lo = hi = None with one seed (there is no spread of seeds to measure)."""
+    """-> (difference in points, lo, hi) of a's success minus b's, the 95% interval over seeds and scenes (clipped
+    to the -100..100 a difference can take); lo = hi = None with one seed (there is no spread of seeds to measure)."""
     difference = float(100 * np.mean((plus - minus).sum(axis=1) / n.sum(axis=1)))
     seeds = len(n)
     if seeds < 2:
         return difference, None, None
     draws = bootstrap_differences(plus, minus, n, resamples, rng or np.random.default_rng(0))
     half = scipy_stats.t.ppf(0.975, seeds - 1) * np.sqrt(seeds / (seeds - 1)) * draws.std(ddof=1)
-    return difference, difference - half, difference + half
+    return difference, max(-100.0, difference - half), min(100.0, difference + half)  # a gap cannot pass 100
 
 
 def probability_of_improvement(rates_a, rates_b):
@@ -128,20 +128,45 @@ def interval_text(result):
     return f"{result['difference']:+.1f} [{result['lo']:+.1f}, {result['hi']:+.1f}]"
 
 
+# What a report prints as its decision rule, beside the rule its run was fixed with.
+RULE = ("a difference counts when its 95% interval excludes 0; the interval is over training seeds and scenes (a "
+        "two-level bootstrap: the seeds, then the paired scenes within each seed; `tools/stats.py`, checked on "
+        "simulated studies in results/stats/)")
+VERDICT_COLUMNS = "full minus the other, per seed | difference [95% interval], points | P(full > other) | verdict"
+
+
+def reanalysis(rule):
+    """The sentence a study's report opens its verdicts with: the procedure, and the rule its run was fixed with."""
+    return f"Re-analysed with the seed-level procedure: {RULE}. The run's own rule was: {rule['claim']}."
+
+
+def verdict_cells(result, labels):
+    """The cells of VERDICT_COLUMNS for one compare() result; labels: {arm: how the verdict names it}."""
+    if not result["seeds"]:
+        return ["-", "-", "-", "not measured"]
+    verdict = result["verdict"]
+    for arm, label in sorted(labels.items(), key=lambda kv: -len(kv[0])):  # no_prompt before a shorter name
+        verdict = verdict.replace(f"{arm} better", f"{label} better")
+    return [" / ".join(f"{d:+.1f}" for d in result["per_seed"]), interval_text(result),
+            "-" if result.get("lo") is None else f"{result['poi']:.2f}", verdict]
+
+
 def seeds_needed(gap, simulation=None, power=0.8):
-    """The fewest training seeds whose simulated power reaches `power` at a gap no larger than |gap| points
-    (results/stats/simulation.json) -> (seeds or None when none simulated does, the gap it was read at)."""
+    """How many training seeds a study of make paper's shape needs for `power` at a gap of |gap| points, read from
+    the simulation (results/stats/simulation.json) at the largest simulated gap not above it, or at the smallest
+    when |gap| is below every one (then a lower bound: a smaller gap needs at least as many) -> text, or None
+    without a simulation."""
     if simulation is None:
         if not os.path.exists(SIMULATION):
-            return None, None
+            return None
         with open(SIMULATION) as f:
             simulation = json.load(f)
-    gaps = [g for g in simulation["gaps"] if 0 < g <= abs(gap) + 1e-9]
-    if not gaps:
-        return None, None
-    at = max(gaps)
+    positive = sorted(g for g in simulation["gaps"] if g > 0)
+    at = max([g for g in positive if g <= abs(gap) + 1e-9], default=positive[0])
     found = [s for s in simulation["seeds"] if simulation["resolved"][f"{s}/{at}"] >= power]
-    return (min(found) if found else None), at
+    if not found:
+        return f"more than {max(simulation['seeds'])} (read at {at} points)"
+    return f"{'more than ' if at > abs(gap) else ''}{min(found)} (read at {at} points)"
 
 
 # --- The check: simulated studies with make paper's structure and a known gap ---------------------------
@@ -239,8 +264,7 @@ def simulation_markdown(result):
              "| true gap (points) | " + " | ".join(f"{s} seeds" for s in result["seeds"]) + " |",
              "|---|" + "---|" * len(result["seeds"])]
     lines += [f"| {gap} | {table(gap)} |" for gap in result["gaps"]]
-    five, _ = seeds_needed(5, result)
-    lines += ["", f"Seeds needed for 80% power at a 5-point gap: {five or 'more than ' + str(max(result['seeds']))}. "
+    lines += ["", f"Seeds needed for 80% power at a 5-point gap: {seeds_needed(5, result)}. "
               "A study's report reads the seeds needed for its own observed gap from this table (at the largest "
               "simulated gap not above it)."]
     return "\n".join(lines) + "\n"
@@ -274,7 +298,7 @@ def main(args):
     resolved, sigma = simulate(scene_p, seed_sd, seeds, gaps, args.studies, args.resamples,
                                np.random.default_rng(0), progress=lambda line: print(line, flush=True))
     every = np.concatenate(list(scene_p.values()))
-    result = dict(command="python tools/stats.py " + " ".join(sys.argv[1:]), commit=provenance.commit_now(),
+    result = dict(command=" ".join(["python tools/stats.py", *sys.argv[1:]]), commit=provenance.commit_now(),
                   machine=provenance.machine_text(provenance.machine()), studies=args.studies,
                   resamples=args.resamples, seeds=seeds, gaps=gaps, arms=list(arms), cells=list(scene_p),
                   episodes=len(every) // len(scene_p), mean_success=round(100 * float(every.mean()), 1),

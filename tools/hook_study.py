@@ -1,0 +1,306 @@
+"""tools/hook_study.py: the tool-use study behind `make hook` (the paper's appendix "Additional Demonstration to
+Tool-Use Manipulation Tasks": pick up a spoon, scoop beans from one bowl, pour them into another).
+
+Here the task is tasks/hook.py (its docstring says why a hook and not a spoon): the hand grasps a hook once and
+keeps it closed while the hook lifts a basket of beans into one of two bins. The gripper's event of Eq. 2 fires
+once, at the grasp; the paper marks the later subtask boundaries by the hand rising (01_planner's z_rise). The arms,
+evaluated on the same seeded scenes of id, ood_color and ood_position:
+
+    full                 VP-VLA, its planner on the task's z_rise events: the prompts move hook -> basket -> bin
+    full_gripper_events  the same checkpoints with --event gripper: one event, at the grasp, so the prompts never
+                         move past the basket (the crosshair stays on it while it is carried to a bin)
+    no_prompt            the QwenOFT-style baseline, trained on the same demos with the same budget
+
+Each trained arm gets the budget fixed below in HOOK_RULE before any run, at training seeds 0, 1 and 2; a
+difference is decided over training seeds (stats.compare: its 95% interval over seeds and scenes excludes 0).
+
+    python tools/hook_study.py --workers 2      # run (or resume) the study, then write the report
+    python tools/hook_study.py --dry-run        # the plan: every training and evaluation, in order
+    python tools/hook_study.py --report         # run nothing; the report from the records so far
+
+Records (one JSON per cell, per-episode outcomes) go to results/hook/records/, the report to results/hook/RESULTS.md,
+the figure to results/hook/hook.png, the key frames of one demo to results/hook/key_frames.png, a GIF of each arm
+to results/hook/gifs/; checkpoints stay in runs/hook/ and the demos in data/demos_hook/ (neither committed).
+"""
+import importlib
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import experiments  # noqa: E402  (the job runner, the record loader, the failure table)
+import provenance as provenance_lib  # noqa: E402  (the records' commits, the study's wall time)
+import stats  # noqa: E402  (the seed-level verdict)
+
+world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
+
+PY = sys.executable
+CELLS = ("id", "ood_color", "ood_position")  # tasks/hook.py's SPLITS
+# arm -> (its checkpoint's variant, 05_rollout's --event: "" = the task's own, z_rise): the gripper arm runs full's
+ARMS = {"full": ("full", ""), "full_gripper_events": ("full", "gripper"), "no_prompt": ("no_prompt", "")}
+TRAINED = ("full", "no_prompt")
+SHORT = {"full_gripper_events": "gripper events", "no_prompt": "baseline"}  # how a verdict names the other arm
+# The rule of this study, fixed in code before its run; the report prints it and checks each record against it.
+# 120 demos: a little over the paper's 106 episodes; recording one costs ~2.8 s (~80 control steps), so all of them
+# ~6 min. 4000 steps of 32 samples: make paper's budget (~13 passes over ~9,600 frames), ~10 min for full and ~5 for
+# no_prompt with one thread; the paper trained 50k steps of 32 on its 106 episodes. Training seeds as make paper's.
+# `claim` is the decision rule the run was fixed with; the report re-analyses by stats.compare and says so.
+HOOK_RULE = dict(budget=dict(demos=0, hook_demos=120, steps=4000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
+                             word_dropout=0.0, miss_fraction=0.1),
+                 training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05, gif_cell="id",
+                 claim="full is called better or worse than another arm (on a cell, or over all three) only when "
+                       "every training seed shows it in the same direction and the exact McNemar test stratified by "
+                       "seed (pooled discordant episodes) gives p < 0.05: make paper's rule")
+ROOT, RECORDS, RUNS, DEMO = "results/hook", "results/hook/records", "runs/hook", "data/demos_hook/episode_00000.npz"
+PAPER = {"full": 50, "no_prompt": 30}  # the paper's scoop-beans table: VP-VLA 50%, QwenOFT 30% (real robot)
+LABELS = {"full": "VP-VLA (full), z_rise events", "full_gripper_events": "VP-VLA (full), gripper events only",
+          "no_prompt": "no prompt (baseline)"}
+
+
+def flags(budget):
+    """The budget as 04_train.py flags, every value spelled out so each command shows the whole rule."""
+    return [word for key, value in budget.items() for word in (f"--{key.replace('_', '-')}", str(value))]
+
+
+def plan(rule=HOOK_RULE):
+    """The jobs, in experiments.run_jobs' format, seed by seed (a run cut short has every arm at the first seeds):
+    both trainings of a seed, then each cell of each arm; the gripper-events arm needs full's training."""
+    jobs = []
+    for seed in rule["training_seeds"]:
+        for variant in TRAINED:
+            jobs.append(dict(kind="train", result=f"{RUNS}/{variant}_s{seed}/train_done.json",
+                             command=[PY, "04_train.py", "--variant", variant, "--out", f"{RUNS}/{variant}_s{seed}",
+                                      "--seed", str(seed), "--resume", *flags(rule["budget"])]))
+        for cell in CELLS:
+            for arm, (variant, event) in ARMS.items():
+                gif = (["--gif", f"{ROOT}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
+                       if seed == rule["training_seeds"][0] and cell == rule["gif_cell"] else [])
+                jobs.append(dict(kind="eval", result=f"{RECORDS}/{arm}_s{seed}_{cell}.json",
+                                 needs=f"{RUNS}/{variant}_s{seed}/train_done.json",
+                                 key=dict(arm=arm, train_seed=seed, cell=cell),
+                                 command=[PY, "05_rollout.py", "--policy", f"{RUNS}/{variant}_s{seed}/policy.pt",
+                                          "--task", "hook", "--split", cell, "--episodes", str(rule["episodes"]),
+                                          "--seed", str(rule["eval_seed"]), *(["--event", event] if event else []),
+                                          *gif]))
+    return jobs
+
+
+# --- The report ----------------------------------------------------------------------------------------
+def rule_problems(records, rule=HOOK_RULE):
+    """Records whose checkpoint was trained, whose scenes were drawn, or whose planner event was chosen otherwise
+    than the rule and the arm say."""
+    def arm_and_task(key, record):
+        arm, seed, cell = key
+        source = record.get("provenance") or {}
+        config = (source.get("checkpoint") or {}).get("train_config") or {}
+        changed = [] if config.get("variant") == ARMS[arm][0] else [f"checkpoint {config.get('variant')}"]
+        if (source.get("task"), source.get("split")) != ("hook", cell):
+            changed.append(f"task {source.get('task')} {source.get('split')}")
+        command = source.get("command") or []
+        event = command[command.index("--event") + 1] if "--event" in command[:-1] else ""
+        return changed + ([f"--event {event or 'not given'}"] if event != ARMS[arm][1] else [])
+    return provenance_lib.rule_problems(records, rule, arm_and_task)
+
+
+def rate_cell(records, arm, cell, seeds):
+    """'62.0 (60 / 64 / 62)': the mean success over seeds, in %, and each seed's."""
+    rates = [100 * records[(arm, s, cell)]["success_rate"] for s in seeds if (arm, s, cell) in records]
+    if not rates:
+        return "-"
+    return f"{stats.mean_sd(rates)[0]:.1f} ({' / '.join(f'{r:.0f}' for r in rates)})"
+
+
+def pooled(records, arm, cells, seeds):
+    """Success over every episode of these cells and seeds, in % (or None when one is missing)."""
+    got = [records.get((arm, s, c)) for s in seeds for c in cells]
+    if not all(got):
+        return None
+    return 100 * sum(r["successes"] for r in got) / sum(r["episodes"] for r in got)
+
+
+def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, key_frames=None, rule=HOOK_RULE):
+    """records: {(arm, training seed, cell): record} -> RESULTS.md. key_frames: the rows write_key_frames returned."""
+    seeds = list(rule["training_seeds"])
+    budget = ", ".join(f"{k} {v}" for k, v in rule["budget"].items())
+    lines = ["# make hook: tool use, with the planner's events at the hand's rises", "",
+             "\"Pick up the hook, then put the yellow basket in the red bin\" (`tasks/hook.py`): the gripper closes "
+             "once, on the hook, and stays closed while the hook lifts a basket of beans into one of two bins. The "
+             "planner's gripper event fires once, at that grasp; the paper's tool-use appendix marks the later subtask "
+             "boundaries by the end effector rising (`01_planner.py`'s `z_rise`). `full_gripper_events` runs full's "
+             "checkpoints with `--event gripper`: its prompts never move past the basket.", "",
+             f"The rule, fixed in `tools/hook_study.py` (`HOOK_RULE`) before the run: both trained arms get the same "
+             f"budget ({budget}) at training seeds {', '.join(map(str, seeds))}, and every arm meets the same "
+             f"{rule['episodes']} seeded scenes per cell (evaluation seed {rule['eval_seed']}).", ""]
+    lines += provenance_lib.header(list(records.values()), "tools/hook_study.py", allow_mixed)
+    problems = rule_problems(records, rule)
+    lines += ["", "Every record was made under this rule (checked from each record's checkpoint, scenes and command)."
+              if not problems else "**Records that break the rule:** " + "; ".join(problems)]
+    total = len(ARMS) * len(seeds) * len(CELLS)
+    lines += ["", f"{len(records)} of {total} cells measured" + (f"; wall time {wall_minutes:.0f} min."
+                                                                 if wall_minutes else ".")]
+    if key_frames:
+        lines += ["", "## The key frames of one demo (the annotation the policies train on)", "",
+                  "At t = 0 and at each rise the stub VLM names the next subtask; the crosshair marks the object to "
+                  "act on, the box the place to put it (`02_prompts.annotate`; the JSON is the grounding loss's "
+                  "target):",
+                  "", "![key frames of a hook demo](key_frames.png)", "", "| t | hand z (m) | subtask | target JSON |",
+                  "|---|---|---|---|"]
+        lines += [f"| {row['t']} | {row['z_m']:.3f} | {row['subtask']} | `{row['json']}` |" for row in key_frames]
+    lines += ["", "## Success rate, in %: the mean over seeds (seed 0 / 1 / 2), beside the paper's", "",
+              "| arm | " + " | ".join(CELLS) + " | all cells | paper (real robot) |",
+              "|---|" + "---|" * (len(CELLS) + 2)]
+    for arm in ARMS:
+        every = pooled(records, arm, CELLS, seeds)
+        lines.append(f"| {LABELS[arm]} | " + " | ".join(rate_cell(records, arm, c, seeds) for c in CELLS)
+                     + f" | {'-' if every is None else f'{every:.1f}'} | {PAPER.get(arm, '-')} |")
+    summed = {}
+    for (arm, _, cell), record in records.items():
+        for reason, count in record.get("failures", {}).items():
+            into = summed.setdefault(arm, {}).setdefault(cell, {"failures": {}})["failures"]
+            into[reason] = into.get(reason, 0) + count
+    lines += ["", "Why they fail (failed episodes summed over seeds): tool_dropped, the hook left the hand; spilled, "
+              "beans outside the basket and the bin; wrong_container, the basket in the other bin; missed_grasp, the "
+              "hand closed on nothing; timeout, none of these.", ""]
+    lines += experiments.failure_table([(LABELS[a], {c: summed.get(a, {}).get(c, {"failures": {}}) for c in CELLS
+                                                     if any((a, s, c) in records for s in seeds)}) for a in ARMS],
+                                       list(CELLS))
+    lines += ["", "## Paired on the same scenes: full against each other arm", "", stats.reanalysis(rule), "",
+              "Per seed: full's success minus the other arm's, in points. P(full > other): the chance that a random "
+              "training seed of full scores above one of the other arm (rliable's probability of improvement).", "",
+              "| full against | cells | " + stats.VERDICT_COLUMNS + " |", "|---|---|---|---|---|---|"]
+    for arm in ("full_gripper_events", "no_prompt"):
+        for cells in [[c] for c in CELLS] + [list(CELLS)]:
+            result = stats.compare(records, "full", arm, cells, seeds)
+            lines.append(f"| {LABELS[arm]} | {', '.join(cells) if len(cells) == 1 else 'all cells'} | "
+                         + " | ".join(stats.verdict_cells(result, {arm: SHORT[arm]})) + " |")
+    if records:
+        lines += ["", "![make hook](hook.png)"]
+    gifs = [(a, f"gifs/{a}_{rule['gif_cell']}.gif") for a in ARMS]
+    gifs = [(a, path) for a, path in gifs if os.path.exists(f"{ROOT}/{path}")]
+    if gifs:
+        lines += ["", f"The first {rule['gif_cell']} episode of training seed {seeds[0]}, each arm. The phase line "
+                  "under the images turns red at a planner event: with z_rise events at each rise, the prompt moving "
+                  "from the hook to the basket to the bin; with gripper events once, at the grasp, and the crosshair "
+                  "stays on the basket while it is carried. The baseline has no prompt panel.", ""]
+        lines += [f"{LABELS[a]}: ![{a}]({path})" for a, path in gifs]
+    kept = train_stats or {}
+    if kept or records:
+        lines += ["", f"Costs (training seed {seeds[0]}, the id cell):", "",
+                  "| arm | training minutes | training samples per s | policy ms per chunk | control steps per s | "
+                  "planner calls per episode |", "|---|---|---|---|---|---|"]
+        for arm, (variant, _) in ARMS.items():
+            r, s = records.get((arm, seeds[0], "id")) or {}, kept.get(f"{variant}_s{seeds[0]}", {})
+            lines.append(f"| {LABELS[arm]} | {s.get('train_minutes', '-')} | {s.get('samples_per_s', '-')} | "
+                         f"{r.get('policy_ms_per_chunk', '-')} | {r.get('control_steps_per_s', '-')} | "
+                         f"{r.get('planner_calls_per_episode', '-')} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_figure(records, path, rule=HOOK_RULE):
+    """Grouped bars: one group per cell, one bar per arm (the mean over seeds), each seed a dot."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7.0, 3.4))
+    width = 0.8 / len(ARMS)
+    for i, arm in enumerate(ARMS):
+        for j, cell in enumerate(CELLS):
+            rates = [100 * records[(arm, s, cell)]["success_rate"] for s in rule["training_seeds"]
+                     if (arm, s, cell) in records]
+            if rates:  # no bar: not measured yet
+                ax.bar(j + i * width, sum(rates) / len(rates), width, color=f"C{i}",
+                       label=LABELS[arm] if j == 0 else None)
+                ax.plot([j + i * width] * len(rates), rates, "k.", markersize=4)
+    for arm, value in PAPER.items():  # the paper's real-robot numbers, as lines across the plot
+        ax.axhline(value, color=f"C{list(ARMS).index(arm)}", linestyle="--", linewidth=0.8,
+                   label=f"paper, {'VP-VLA' if arm == 'full' else 'QwenOFT'}: {value}%")
+    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(CELLS))], CELLS)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title("make hook (tasks/hook.py): bars the mean over training seeds, dots each seed", fontsize=8)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_key_frames(demo_path, png_path):
+    """The key frames of one recorded hook demo, each with the prompt the policy sees drawn on it, as one PNG strip.
+    -> [{"t", "z_m", "subtask", "json"}] of each key frame (02_prompts.annotate picks the task's z_rise events)."""
+    import cv2
+    prompts = importlib.import_module("02_prompts")
+    episode = world_lib.load_episode(demo_path)
+    frames = prompts.annotate(episode)
+    rows, panels = [], []
+    for t, frame in enumerate(frames):
+        if frame["key_frame"]:
+            rows.append(dict(t=t, z_m=float(episode["ee_pos"][t][2]), subtask=frame["subtask"], json=frame["json"]))
+            panel = prompts.prompt_image(episode["third"][t], frame)  # (224, 224, 3), the prompt at full size
+            caption = [f"t={t}, hand z {rows[-1]['z_m']:.2f} m", frame["subtask"]]
+            panels.append(cv2.copyMakeBorder(panel, 36, 0, 0, 4, cv2.BORDER_CONSTANT, value=(255, 255, 255)))
+            for k, text in enumerate(caption):
+                cv2.putText(panels[-1], text, (4, 14 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                            cv2.LINE_AA)
+    os.makedirs(os.path.dirname(os.path.abspath(png_path)), exist_ok=True)
+    cv2.imwrite(png_path, cv2.cvtColor(cv2.hconcat(panels), cv2.COLOR_RGB2BGR))
+    return rows
+
+
+def kept_key_frames(path=f"{ROOT}/key_frames.json"):
+    """write_key_frames of the first hook demo where data/ has it (the rows kept in results/ beside the PNG), else
+    the rows kept by an earlier run: data/ is not committed, and the report must be regenerated from what is."""
+    if os.path.exists(DEMO):
+        rows = write_key_frames(DEMO, f"{ROOT}/key_frames.png")
+        with open(path, "w") as f:
+            json.dump(rows, f, indent=1)
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+@dataclass
+class Config:
+    dry_run: bool = False  # list the commands, run nothing
+    report: bool = False  # run nothing; write RESULTS.md from the records so far
+    workers: int = 2  # jobs at a time, one thread each if > 1
+    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
+
+    def __post_init__(self):
+        world_lib.check(self, workers=world_lib.at_least(1))
+
+
+def parse_config(argv):
+    return world_lib.parse_flags(argv, Config)
+
+
+def main(args):
+    start = time.time()
+    failed = None if args.report else experiments.run_study(plan(), args.dry_run, args.workers, f"{RUNS}/logs", "make hook")
+    if failed is not None:  # a dry run lists the plan; a report only reads the records
+        return failed
+    if args.dry_run:
+        return 0
+    records = experiments.load_records(RECORDS, key=("arm", "train_seed", "cell"))
+    os.makedirs(ROOT, exist_ok=True)
+    train_stats = provenance_lib.keep_train_stats(RUNS, [f"{v}_s{s}" for v in TRAINED for s in HOOK_RULE["training_seeds"]],
+                                                  f"{ROOT}/train_stats.json")
+    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{ROOT}/run.json")
+    key_frames = kept_key_frames()
+    try:
+        text = report_markdown(records, train_stats, wall, args.mix_commits, key_frames)
+    except provenance_lib.MixedCommits as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    with open(os.path.join(ROOT, "RESULTS.md"), "w") as f:
+        f.write(text)
+    if records:
+        write_figure(records, os.path.join(ROOT, "hook.png"))
+    print(f"wrote {ROOT}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(world_lib.run(main, parse_config))
