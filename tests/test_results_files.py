@@ -9,11 +9,12 @@ import pytest
 from conftest import ROOT
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
+import dump  # noqa: E402
 import experiments  # noqa: E402
-import efficiency  # noqa: E402
+import hook_study  # noqa: E402
 import provenance  # noqa: E402
-import scoop_study  # noqa: E402
 import sort_study  # noqa: E402
+import stats  # noqa: E402
 
 
 def committed(path):
@@ -21,51 +22,59 @@ def committed(path):
         return f.read()
 
 
+def wall(path):
+    return json.load(open(path))["wall_minutes"] if os.path.exists(path) else None
+
+
+@pytest.fixture(autouse=True)
 def in_root(monkeypatch):
     monkeypatch.chdir(ROOT)  # the tools read their records by paths relative to the checkout
 
 
-def test_make_fair_results_file_is_written_from_its_records(monkeypatch):
-    in_root(monkeypatch)
-    expected = experiments.fair_markdown(experiments.load_fair("results/fair"), experiments.load_extra())
-    assert committed("results/fair/RESULTS.md") == expected
+def test_make_demo_results_file_is_written_from_its_records():
+    records = experiments.load_records("results/demo/records")
+    if not records:
+        pytest.skip("results/demo/ has no records yet: `make demo` writes them (the README's demo table is then "
+                    "checked against them by test_readme.py)")
+    planned = sum(job["kind"] == "eval" for job in experiments.plan("demo", 50, [0])[1])
+    expected = experiments.demo_markdown(records, provenance.kept_train_stats("results/demo/train_stats.json"),
+                                         wall("results/demo/run.json"), planned=planned)
+    assert committed("results/demo/RESULTS.md") == expected
 
 
-def test_make_efficiency_results_file_is_written_from_its_records(monkeypatch):
-    in_root(monkeypatch)
-    with open("results/efficiency/run.json") as f:
-        wall = json.load(f)["wall_minutes"]
-    expected = efficiency.report_markdown(efficiency.load(), wall, experiments.load_fair("results/fair"))
-    assert committed("results/efficiency/RESULTS.md") == expected
-
-
-def test_make_paper_results_file_is_written_from_its_records(monkeypatch):
-    in_root(monkeypatch)
-    if not os.path.isdir("results/paper/records"):
-        pytest.skip("make paper has no committed records yet")
-    with open("results/paper/run.json") as f:
-        wall = json.load(f)["wall_minutes"]
-    expected = experiments.paper_markdown(experiments.load_records("results/paper/records"), wall_minutes=wall)
+def test_make_paper_results_file_is_written_from_its_records():
+    expected = experiments.paper_markdown(experiments.load_records("results/paper/records"),
+                                          wall_minutes=wall("results/paper/run.json"))
     assert committed("results/paper/RESULTS.md") == expected
 
 
-def test_make_sort_results_file_is_written_from_its_records(monkeypatch):
-    in_root(monkeypatch)
-    if not os.path.isdir("results/sort/records"):
-        pytest.skip("make sort has no committed records yet")
-    wall = json.load(open("results/sort/run.json"))["wall_minutes"] if os.path.exists("results/sort/run.json") else None
+def test_make_sort_results_file_is_written_from_its_records():
     expected = sort_study.report_markdown(experiments.load_records(sort_study.RECORDS), sort_study.load_train_stats(),
-                                          wall)
+                                          wall("results/sort/run.json"))
     assert committed("results/sort/RESULTS.md") == expected
 
 
-def test_make_scoop_results_file_is_written_from_its_records(monkeypatch):
-    in_root(monkeypatch)
-    if not os.path.isdir("results/scoop/records"):
-        pytest.skip("make scoop has no committed records yet")
-    wall = json.load(open("results/scoop/run.json"))["wall_minutes"] if os.path.exists("results/scoop/run.json") else None
-    key_frames = json.load(open("results/scoop/key_frames.json")) if os.path.exists("results/scoop/key_frames.json") else None
-    records = experiments.load_records(scoop_study.RECORDS, key=("arm", "train_seed", "cell"))
-    expected = scoop_study.report_markdown(records, provenance.kept_train_stats("results/scoop/train_stats.json"), wall,
-                                           key_frames=key_frames)
-    assert committed("results/scoop/RESULTS.md") == expected
+def test_make_hook_results_file_is_written_from_its_records():
+    key_frames = json.load(open("results/hook/key_frames.json"))
+    records = experiments.load_records(hook_study.RECORDS, key=("arm", "train_seed", "cell"))
+    expected = hook_study.report_markdown(records, provenance.kept_train_stats("results/hook/train_stats.json"),
+                                          wall("results/hook/run.json"), key_frames=key_frames)
+    assert committed("results/hook/RESULTS.md") == expected
+
+
+def test_the_simulation_and_the_dump_reports_are_written_from_their_json():
+    with open("results/stats/simulation.json") as f:
+        assert committed("results/stats/RESULTS.md") == stats.simulation_markdown(json.load(f))
+    dumps = [json.load(open(f"results/dump/{c}.json")) for c in ("b3038b1b44", "543d67d4ed")]
+    assert committed("results/dump/RESULTS.md") == dump.dump_markdown(dumps, "b3038b1,543d67d")
+
+
+@pytest.mark.parametrize("study", ["demo", "paper", "sort", "hook"])
+def test_every_results_file_names_its_records_commit_and_machine(study):
+    text = committed(f"results/{study}/RESULTS.md") if os.path.exists(f"results/{study}/RESULTS.md") else None
+    records = experiments.load_records(f"results/{study}/records", key=("policy", "cell", "wall_s"))
+    if not records:
+        pytest.skip(f"results/{study}/ has no records yet")
+    for commit in {provenance.commit_of(r) for r in records.values()}:
+        assert f"`{commit[:10]}`" in text
+    assert "Machine: " in text

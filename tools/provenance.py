@@ -204,7 +204,8 @@ def statement_line(statement):
 
 
 def stale(commits, statement=None, root=ROOT):
-    """The files of the chapters and tasks/ that differ between each records' commit and HEAD -> {commit: [paths]},
+    """The files of the chapters and tasks/ that differ between each records' commit and the checkout (HEAD and any
+    uncommitted edit) -> {commit: [paths]},
     empty when every table is current. A statement (same_episodes) moves the comparison of its records' commit to
     its later commit. Raises MixedCommits, naming the commit, when this clone lacks one (a shallow clone)."""
     found = {}
@@ -215,7 +216,7 @@ def stale(commits, statement=None, root=ROOT):
             if known.returncode:
                 raise MixedCommits(f"commit {name[:10]} is not in this clone (git fetch --unshallow): cannot tell "
                                    "whether the code changed since")
-        done = subprocess.run(["git", "-C", root, "diff", "--name-only", start, "HEAD", "--", *CODE],
+        done = subprocess.run(["git", "-C", root, "diff", "--name-only", start, "--", *CODE],  # to the working tree
                               capture_output=True, text=True, check=True)
         if done.stdout.split():
             found[commit] = done.stdout.split()
