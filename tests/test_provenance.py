@@ -1,5 +1,7 @@
 """Every record 05_rollout.py writes says where it came from (commit, command, seeds, checkpoint, torch and
-threads), and one checkpoint on one scene gives one outcome whatever the machine's thread count."""
+threads), the study's job runner completes it (machine, timestamp, the training's commit, wall time, threads,
+precision used and hashes), and one checkpoint on one scene gives one outcome whatever the thread count."""
+import hashlib
 import json
 import os
 import subprocess
@@ -8,6 +10,9 @@ import sys
 import pytest
 
 from conftest import ROOT
+
+sys.path.insert(0, os.path.join(ROOT, "tools"))
+import experiments  # noqa: E402
 
 
 def run(args, threads, timeout=300):
@@ -57,3 +62,33 @@ def test_the_expert_record_has_provenance_without_a_checkpoint():
     assert done.returncode == 0, done.stderr[-3000:]
     source = json.loads(done.stdout.strip().splitlines()[-1])["provenance"]
     assert source["eval_seed"] == 0 and "checkpoint" not in source
+
+
+def test_a_study_record_is_complete(tmp_path, monkeypatch):
+    """A tiny training and a 2-episode rollout through the job runner every study uses: the record names the
+    machine, a timestamp, and its training's commit, wall time, threads, the precision it actually trained in and
+    the sha256 of the checkpoint (the one the rollout ran) and of the demo set."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    run = tmp_path / "run"
+    train = dict(kind="train", result=str(run / "train_done.json"),
+                 command=[sys.executable, os.path.join(ROOT, "04_train.py"), "--variant", "full", "--demos", "2",
+                          "--pick-demos", "1", "--steps", "4", "--log-every", "2", "--seed", "5",
+                          "--demos-dir", str(tmp_path / "demos"), "--out", str(run)])
+    evaluation = dict(kind="eval", result=str(tmp_path / "records" / "full_s5_id.json"), needs=train["result"],
+                      key=dict(variant="full", train_seed=5, cell="id"),
+                      command=[sys.executable, os.path.join(ROOT, "05_rollout.py"), "--policy", str(run / "policy.pt"),
+                               "--episodes", "2", "--seed", "7", "--max-steps", "20"])
+    experiments.run_jobs([train, evaluation], dry_run=False, workers=2, log_dir=str(tmp_path / "logs"))
+    record = json.load(open(evaluation["result"]))
+    source = record["provenance"]
+    head = subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert source["machine"]["cpu"] and source["machine"]["capability"] and isinstance(source["machine"]["amx"], bool)
+    assert source["finished"].endswith("UTC") and len(record["outcomes"]) == 2
+    training = source["training"]
+    assert training["commit"] == head and training["wall_s"] > 0 and training["threads"] == 1  # two workers
+    assert training["precision"] in ("fp32", "bf16")  # what `auto` resolved to, never "auto"
+    assert training["precision"] == ("bf16" if source["machine"]["amx"] else "fp32")
+    checkpoint = hashlib.sha256(open(run / "policy.pt", "rb").read()).hexdigest()
+    assert training["checkpoint_sha256"] == source["checkpoint_sha256"] == checkpoint
+    assert training["demo_files"] == 3 and len(training["demo_set_sha256"]) == 64

@@ -61,14 +61,19 @@ def commit_now(root=ROOT):
     return done.stdout.strip() or None
 
 
-def sha256_files(paths):
-    """One sha256 over the files' names and contents, in the order given."""
+def sha256_file(path):
+    """The file's sha256, as `sha256sum` prints it."""
     digest = hashlib.sha256()
-    for path in paths:
-        digest.update(os.path.basename(path).encode())
-        with open(path, "rb") as f:
-            digest.update(f.read())
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
     return digest.hexdigest()
+
+
+def sha256_files(paths):
+    """One sha256 for a set of files: of the lines "<sha256>  <name>" in the order given (`sha256sum` of each)."""
+    lines = "".join(f"{sha256_file(p)}  {os.path.basename(p)}\n" for p in paths)
+    return hashlib.sha256(lines.encode()).hexdigest()
 
 
 def complete_training(record, checkpoint, threads):
@@ -83,7 +88,7 @@ def complete_training(record, checkpoint, threads):
     demos = [p for _, count, folder, _ in train_lib.demo_families(config)
              for p in sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]]
     return dict(record, precision="bf16" if policy.bf16 else "fp32", threads=threads, machine=machine(),
-                finished=now(), checkpoint_sha256=sha256_files([checkpoint]), demo_files=len(demos),
+                finished=now(), checkpoint_sha256=sha256_file(checkpoint), demo_files=len(demos),
                 demo_set_sha256=sha256_files(demos))
 
 
@@ -97,7 +102,7 @@ def complete_evaluation(record, training_path):
             source["training"] = json.load(f)
         command = source.get("command") or []
         if "--policy" in command[:-1]:
-            source["checkpoint_sha256"] = sha256_files([command[command.index("--policy") + 1]])
+            source["checkpoint_sha256"] = sha256_file(command[command.index("--policy") + 1])
     return record
 
 
