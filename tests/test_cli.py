@@ -20,8 +20,9 @@ sys.path.insert(0, os.path.join(ROOT, "tools"))
 # Every script with a command line, and the dataclasses its flags come from.
 SCRIPTS = {"00_world.py": ("Config",), "01_planner.py": ("Config",), "02_prompts.py": ("Config",),
            "03_policy.py": ("Config", "DemoFlags"), "04_train.py": ("Config",), "05_rollout.py": ("Config",),
-           "tools/bench.py": ("Config",), "tools/efficiency.py": ("Config",), "tools/experiments.py": ("Config",),
-           "tools/scoop_study.py": ("Config",), "tools/sort_study.py": ("Config",), "tools/train_ab.py": ("Config",)}
+           "tools/bench.py": ("Config",), "tools/dump.py": ("Config",), "tools/experiments.py": ("Config",),
+           "tools/hook_study.py": ("Config",), "tools/sort_study.py": ("Config",), "tools/stats.py": ("Config",),
+           "tools/train_ab.py": ("Config",)}
 # One value per rule that each script checks, and the flag (or positional argument) the error must name.
 BAD_VALUES = {
     "00_world.py": [(["--episodes", "0"], "--episodes"), (["--miss-fraction", "1.5"], "--miss-fraction"),
@@ -45,11 +46,12 @@ BAD_VALUES = {
                       (["--task", "sort", "--split", "ood_color"], "--split"),
                       (["--policy", "x.pt", "--task", "sort", "--grounder", "color"], "--grounder")],
     "tools/bench.py": [(["--episodes", "3"], "--episodes")],  # no flags at all
-    "tools/efficiency.py": [(["--workers", "0"], "--workers")],
+    "tools/dump.py": [(["--commits", "HEAD"], "--commits")],
     "tools/experiments.py": [(["demo", "--workers", "0"], "--workers"), (["nope"], "plan"), ([], "plan"),
                              (["demo", "--seeds", "0,x"], "--seeds"), (["demo", "--episodes", "0"], "--episodes")],
-    "tools/scoop_study.py": [(["--workers", "0"], "--workers")],
+    "tools/hook_study.py": [(["--workers", "0"], "--workers")],
     "tools/sort_study.py": [(["--workers", "0"], "--workers")],
+    "tools/stats.py": [(["--studies", "0"], "--studies"), (["--seeds", "3,x"], "--seeds"), (["--seeds", "1,3"], "--seeds")],
     "tools/train_ab.py": [(["--before", "/nonexistent"], "--before"), (["--before", ROOT, "--batch", "2"], "--batch")],
 }
 

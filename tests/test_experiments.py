@@ -1,10 +1,10 @@
 """Tests of tools/experiments.py, the driver of `make demo` and `make paper`: the dry runs
-list the right commands in the right order and run nothing, the results writer puts values in the
-right cells, and an interrupted run resumes without redoing finished jobs (fake commands, no training)."""
+list the right commands in the right order and run nothing, the reports put values in the right cells and
+decide over training seeds, and an interrupted run resumes without redoing finished jobs (fake commands, no
+training)."""
 import json
 import os
 import re
-import statistics
 import subprocess
 import sys
 
@@ -102,35 +102,6 @@ def test_paper_plan_trains_every_variant_on_one_demo_mix_and_evaluates_after_tra
     assert not any("--grid-demos" in job["command"] for job in demo)  # make demo: one-step demos only
 
 
-def test_fair_plan_gives_every_arm_every_recipe_that_applies_on_the_same_budget():
-    _, jobs = experiments.plan("fair", 50, [0])
-    trains = [job["command"] for job in jobs if job["kind"] == "train"]
-    runs = {(c[c.index("--variant") + 1], c[c.index("--out") + 1].rsplit("_", 0)[0]) for c in trains}
-    assert len(trains) == len(experiments.FAIR_RUNS) == len(runs)
-    assert not any("--steps" in c or "--demos" in c or "--seed" in c for c in trains)  # the defaults, for all
-    baseline = [c for c in trains if c[c.index("--variant") + 1] == "no_prompt"]
-    assert baseline and not any("--lambda-ground" in c or "--film-skip-prompt" in c for c in baseline)
-    for recipe in experiments.FAIR_RECIPES["no_prompt"]:  # each baseline recipe is one full also runs
-        assert recipe in experiments.FAIR_RECIPES["full"]
-    evals = [job for job in jobs if job["kind"] == "eval"]
-    assert len(evals) == 6 * len(trains) and all(job["command"][-2:] == ["--seed", "0"] for job in evals)
-
-
-def test_headline_is_chosen_on_id_cells_only_and_a_tie_goes_to_plain():
-    def rec(rate):
-        return dict(success_rate=rate, ci95=[0, 1], failures={})
-    records = {("full", r, c): rec(1.0) for r in ("plain", "wd30") for c in experiments.DEMO_CELLS}
-    records[("full", "wd30", "ood_color")] = rec(0.1)  # out of distribution: must not decide
-    records.update({("no_prompt", "plain", c): rec(0.9) for c in experiments.DEMO_CELLS})
-    records.update({("no_prompt", "wd30", c): rec(0.5 if c == "id" else 1.0) for c in experiments.DEMO_CELLS})
-    assert experiments.headline_recipes(records) == {"full": "plain", "no_prompt": "plain"}
-    records[("full", "wd30", "pick_id")] = rec(1.0)
-    records[("full", "plain", "pick_id")] = rec(0.96)  # now wd30 is better in distribution
-    assert experiments.headline_recipes(records)["full"] == "wd30"
-    md = experiments.fair_markdown(records)
-    assert "| full | wd30 (`--word-dropout 0.3`) | 100 | 10 |" in md
-
-
 # --- RESULTS.md from a tiny fake set of run records ------------------------------------------------
 def record(rate, lo, hi, ms=None, steps_per_s=None, calls=None):
     r = dict(success_rate=rate, ci95=[lo, hi])
@@ -162,49 +133,6 @@ def table(markdown, header_start):
             break
         rows.append([c.strip() for c in line.strip().strip("|").split("|")])
     return [c.strip() for c in lines[start].strip().strip("|").split("|")], rows
-
-
-def test_results_markdown_puts_each_value_in_its_cell():
-    md = experiments.results_markdown(FAKE, "fake results", SPLITS)
-    assert md.startswith("# fake results\n")
-    header, rows = table(md, "| method | train seed |")
-    assert header == ["method", "train seed", *SPLITS]
-    cells = {(row[0], row[1]): dict(zip(SPLITS, row[2:])) for row in rows}
-    full, baseline = experiments.LABELS["full"], experiments.LABELS["no_prompt"]
-    assert cells[(full, "0")] == {"id": "84% [71, 92]", "ood_color": "72% [58, 83]",
-                                  "ood_position": "60% [46, 72]", "two_step": "-"}
-    assert cells[(full, "1")] == {"id": "80% [67, 89]", "ood_color": "-", "ood_position": "-", "two_step": "-"}
-    assert cells[(baseline, "0")]["ood_color"] == "0% [0, 7]"  # an empty cell: 0 and its interval
-    assert cells[(experiments.LABELS["point"], "0")]["id"] == "66% [52, 78]"
-    assert [row[0] for row in rows] == [full] * 3 + [baseline, experiments.LABELS["point"]]  # paper order
-    assert len(rows) == 5
-
-
-def test_results_markdown_seed_spread_and_reference_numbers():
-    md = experiments.results_markdown(FAKE, "fake", SPLITS)
-    header, rows = table(md, "| method | split | seeds |")
-    assert header == ["method", "split", "seeds", "mean %", "sd (points)"]
-    mean, sd = statistics.mean([84, 80, 76]), statistics.stdev([84, 80, 76])  # 80.0, 4.0
-    assert rows == [[experiments.LABELS["full"], "id", "3", f"{mean:.1f}", f"{sd:.1f}"]]  # one seed: no row
-    _, timing = table(md, "| method | training minutes |")
-    assert [experiments.LABELS["full"], "-", "-", "4.48", "78.9", "3.02"] in timing  # seed 0, split id
-    # a single training seed: no spread table at all
-    single = experiments.results_markdown({k: v for k, v in FAKE.items() if k[1] == 0}, "fake", SPLITS)
-    assert "Spread over training seeds" not in single and "Spread over training seeds" in md
-
-
-def test_the_papers_numbers_stand_beside_their_own_method(monkeypatch):
-    """Reference values unlike any real one, so each can only be found where the report put it: the egg
-    task's (in-domain, novel colour, novel position) after its method, Table 3's under its method."""
-    monkeypatch.setattr(experiments, "PAPER_EGG", {"full": (1.1, 2.2, 3.3), "no_prompt": (4.4, 5.5, 6.6)})
-    monkeypatch.setattr(experiments, "PAPER_ABLATION", {"full": 11.5, "point": 22.5})
-    md = experiments.results_markdown(FAKE, "fake", SPLITS)
-    assert f"{experiments.LABELS['full']} 1.1 / 2.2 / 3.3" in md
-    assert f"{experiments.LABELS['no_prompt']} 4.4 / 5.5 / 6.6" in md
-    header, rows = table(md, "| cell |")
-    paper = next(r for r in rows if r[0].startswith("paper"))
-    assert paper[header.index(experiments.LABELS["full"])] == "11.5"
-    assert paper[header.index(experiments.LABELS["point"])] == "22.5"
 
 
 # --- resume: finished jobs are skipped ------------------------------------------------------------
@@ -254,11 +182,11 @@ def test_run_jobs_skips_finished_jobs_and_writes_results_atomically(tmp_path, ca
 
 def test_main_writes_results_md_from_the_records_of_its_jobs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    jobs = [fake_eval("runs/demo/eval/full_s0_id.json", "full", 0.75),
-            fake_eval("runs/demo/eval/no_prompt_s0_id.json", "no_prompt", 0.25)]
-    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("runs/demo", jobs))
+    jobs = [fake_eval("results/demo/records/full_s0_id.json", "full", 0.75),
+            fake_eval("results/demo/records/no_prompt_s0_id.json", "no_prompt", 0.25)]
+    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("results/demo", jobs))
     assert experiments.main(experiments.parse_config(["demo"])) == 0
-    md = (tmp_path / "runs" / "demo" / "RESULTS.md").read_text()
+    md = (tmp_path / "results" / "demo" / "RESULTS.md").read_text()
     _, rows = table(md, "| method | train seed |")
     assert rows[0][:3] == [experiments.LABELS["full"], "0", "75% [10, 90]"]
     assert rows[1][:3] == [experiments.LABELS["no_prompt"], "0", "25% [10, 90]"]
@@ -283,26 +211,18 @@ def test_chart_is_written_from_the_records(tmp_path):
     assert path.stat().st_size > 5_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_ablation_table_puts_each_rate_under_its_method():
-    md = experiments.results_markdown(FAKE, "fake", SPLITS)
-    header, rows = table(md, "| cell |")
-    row = next(r for r in rows if r[0] == "id")
-    assert row[header.index(experiments.LABELS["full"])] == "84"
-    assert row[header.index(experiments.LABELS["point"])] == "66"
-
-
 def test_report_runs_nothing_and_marks_a_partial_run(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     marker = tmp_path / "ran"
-    jobs = [fake_eval("runs/demo/eval/full_s0_id.json", "full", 0.75, marker=marker),
-            fake_eval("runs/demo/eval/no_prompt_s0_id.json", "no_prompt", 0.25)]
-    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("runs/demo", jobs))
+    jobs = [fake_eval("results/demo/records/full_s0_id.json", "full", 0.75, marker=marker),
+            fake_eval("results/demo/records/no_prompt_s0_id.json", "no_prompt", 0.25)]
+    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("results/demo", jobs))
     experiments.run_jobs(jobs[:1], dry_run=False)  # one of two cells finished
     marker.unlink()
     assert experiments.main(experiments.parse_config(["demo", "--report"])) == 0
-    assert not marker.exists() and not os.path.exists("runs/demo/eval/no_prompt_s0_id.json")
-    md = (tmp_path / "runs" / "demo" / "RESULTS.md").read_text()
-    assert "75% [10, 90]" in md and "Partial run: 1 of 2 evaluation cells finished" in md
+    assert not marker.exists() and not os.path.exists("results/demo/records/no_prompt_s0_id.json")
+    md = (tmp_path / "results" / "demo" / "RESULTS.md").read_text()
+    assert "75% [10, 90]" in md and "1 of 2 cells measured" in md
 
 
 def test_two_workers_run_side_by_side_and_an_evaluation_waits_for_its_training(tmp_path, capsys):
@@ -325,65 +245,13 @@ def test_two_workers_run_side_by_side_and_an_evaluation_waits_for_its_training(t
     assert "finished in" in capsys.readouterr().out
 
 
-def test_egg_and_two_step_cells_show_their_score_and_first_half():
-    records = dict(FAKE)
-    records[("full", 0, "egg_ood")] = dict(record(0.6, 0.4618, 0.7239), mean_credit=0.775)
-    records[("full", 0, "two_step")] = dict(record(0.3, 0.1910, 0.4375), first_half_rate=0.62)
-    cells = experiments.PAPER_CELLS
-    md = experiments.results_markdown(records, "fake", cells)
-    header, rows = table(md, "| method | train seed |")
-    full = dict(zip(header, next(r for r in rows if r[:2] == [experiments.LABELS["full"], "0"])))
-    assert full["egg_ood"] == "60% [46, 72], score 0.78" and full["egg_id"] == "-"
-    assert full["two_step"] == "30% [19, 44], first half 62%"
-
-
-def test_ablation_average_uses_only_the_cells_every_ablation_has():
-    records = dict(FAKE)
-    records[("full", 0, "egg_id")] = dict(record(1.0, 0.93, 1.0), mean_credit=1.0)  # only full has it
-    header, rows = table(experiments.results_markdown(records, "fake", experiments.PAPER_CELLS), "| cell |")
-    average = next(r for r in rows if r[0].startswith("**average**"))
-    assert average[0] == "**average** (id)"  # point has id only
-    assert average[header.index(experiments.LABELS["full"])] == "**84.0**"
-    assert average[header.index(experiments.LABELS["point"])] == "**66.0**"
-
-
 def test_main_reports_a_failed_job_in_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    broken = dict(fake_eval("runs/demo/eval/full_s0_id.json", "full", 0.5), command=fake_command("raise SystemExit(3)"))
-    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("runs/demo", [broken]))
+    broken = dict(fake_eval("results/demo/records/full_s0_id.json", "full", 0.5), command=fake_command("raise SystemExit(3)"))
+    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("results/demo", [broken]))
     assert experiments.main(experiments.parse_config(["demo"])) == 1
     err = capsys.readouterr().err
     assert "error: a job failed (exit 3)" in err and "Traceback" not in err
-
-
-def test_ablation_table_pairs_each_ablation_with_full_episode_by_episode():
-    records = {("full", 0, "id"): dict(record(0.6, 0.3, 0.8), outcomes=[1] * 6 + [0] * 4),
-               ("point", 0, "id"): dict(record(0.0, 0.0, 0.3), outcomes=[0] * 10),
-               ("no_grounding", 0, "id"): record(0.5, 0.2, 0.8)}  # an old record: no per-episode outcomes
-    md = experiments.results_markdown(records, "fake", ["id"])
-    paired = md.split("Paired against full")[1].split("\n\n")[1]
-    header, _, row = paired.splitlines()[:3]
-    cells = dict(zip([c.strip() for c in header.split("|")[2:-1]], [c.strip() for c in row.split("|")[2:-1]]))
-    assert cells == {"w/o grounding": "-", "w/ point": "6 / 0, p = 0.031 **"}
-
-
-def test_stratified_paired_test_pools_the_discordant_episodes_of_every_seed():
-    # seed 0: full alone solves 3, the other alone 1; seed 1: 2 and 0; seed 2: 1 and 0 -> 6 vs 1 discordant,
-    # p = 2 * (C(7,0) + C(7,1)) / 2**7 = 16 / 128 = 0.125, which no seed alone (4, 2, 1 discordant) can show
-    seed0 = ([1, 1, 1, 0, 1, 0], [0, 0, 0, 1, 1, 0])
-    seed1 = ([1, 1, 0, 0], [0, 0, 0, 0])
-    seed2 = ([1, 1], [0, 1])
-    assert experiments.stratified_paired_test([seed0, seed1, seed2]) == (6, 1, 0.125)
-    # 0 vs 6 over two seeds: 2 / 64 = 0.03125, the same as one seed with all six
-    assert experiments.stratified_paired_test([([0] * 3, [1] * 3), ([0] * 3, [1] * 3)]) == (0, 6, 0.03125)
-    assert experiments.stratified_paired_test([([1, 0], [1, 0])]) == (0, 0, 1.0)  # no discordant episode
-
-
-def test_seeds_needed_follows_the_normal_approximation():
-    # differences 10, 20, 30 points: sd 10 -> ((1.96 + 0.84) * 10 / 10)^2 = 7.84 -> 8 seeds
-    assert experiments.seeds_needed([10, 20, 30]) == 8
-    assert experiments.seeds_needed([12, 12, 12]) == 2  # no spread: the minimum that can show one
-    assert experiments.seeds_needed([5]) is None
 
 
 # --- make paper's report on fake records: the rule, the commits, the verdicts --------------------------
@@ -407,21 +275,26 @@ def head():
     return subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
 
 
-def test_paper_report_calls_a_difference_only_when_every_seed_agrees_and_the_pooled_test_rejects():
+def test_paper_report_decides_over_training_seeds_and_keeps_the_runs_own_rule_in_view():
     rates = {"full": 48, "no_prompt": 10}
-    # point beats full on seed 0 and loses clearly on seeds 1 and 2: the pooled test alone would call it
-    # (144 against 18 discordant episodes), but the seeds disagree, so it is not resolved
+    # point beats full on seed 0 and loses clearly on seeds 1 and 2: pooled over seeds, 144 against 18 discordant
+    # episodes; over seeds, +9.3 points with a spread of 11.5, which three seeds cannot tell from zero
     point = {0: 50, 1: 40, 2: 40}
     records = paper_records(head(), lambda v, s, c: point[s] if v == "point" else rates[v])
     md = experiments.paper_markdown(records)
     assert "PAPER_RULE" in md and "steps 4000" in md and f"`{head()[:10]}` (81 records)" in md
     assert "Every record was made under this rule" in md
+    assert "Re-analysed with the seed-level procedure" in md and PAPER_RULE_CLAIM in md
     baseline = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['no_prompt']} | 20.0 (0.0, 3 seeds) |"))
-    assert "+76.0 / +76.0 / +76.0" in baseline and "full better" in baseline
+    assert "+76.0 / +76.0 / +76.0 | +76.0 [+" in baseline and "| full better |" in baseline
     ours = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['point']} | 86.7 (11.5, 3 seeds) |"))
-    assert "-4.0 / +16.0 / +16.0" in ours and "144 / 18, p < 0.001" in ours and "not resolved with 3 seeds" in ours
+    low, high = map(float, re.search(r"\+9\.3 \[([-+][\d.]+), ([-+][\d.]+)\]", ours).groups())
+    assert low < 0 < high and "-4.0 / +16.0 / +16.0" in ours and "| not resolved |" in ours
     # full's per-cell row: the mean over seeds beside each seed's value
     assert f"| {experiments.LABELS['full']} | 96.0 (96 / 96 / 96) |" in md
+
+
+PAPER_RULE_CLAIM = experiments.PAPER_RULE["claim"]
 
 
 def test_paper_report_flags_records_made_under_another_budget_or_scenes():
@@ -447,21 +320,6 @@ def test_reports_refuse_records_of_different_code_unless_asked(tmp_path):
     assert experiments.provenance_lib.same_code(head(), head(), "tools/experiments.py")
 
 
-def test_fair_report_says_what_its_records_lack_and_what_the_first_tie_break_would_have_picked():
-    def rec(rate, outcomes=False):
-        r = dict(success_rate=rate, ci95=[0, 1], failures={})
-        return dict(r, outcomes=[1] * int(50 * rate) + [0] * (50 - int(50 * rate))) if outcomes else r
-    records = {(v, r, c): rec(1.0) for v in ("full", "no_prompt") for r in experiments.FAIR_RECIPES[v]
-               for c in experiments.DEMO_CELLS}
-    md = experiments.fair_markdown(records)
-    assert "no per-episode outcomes" in md
-    # a tie in distribution: plain now, wd30 (full's first recipe in run order) under the rule the run started with
-    assert experiments.headline_recipes(records)["full"] == "plain"
-    assert "would have picked wd30 for full" in md
-    with_outcomes = {k: rec(1.0, outcomes=True) for k in records}
-    assert "no per-episode outcomes" not in experiments.fair_markdown(with_outcomes)
-
-
 def test_a_record_from_a_commit_without_the_rule_breaks_it():
     history = subprocess.run(["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
                              capture_output=True, text=True).stdout.split()
@@ -480,4 +338,4 @@ def test_paper_report_compares_a_run_in_progress_over_the_seeds_each_variant_has
         del records[key]
     md = experiments.paper_markdown(records)
     assert f"| {experiments.LABELS['full']} | 96.0 (0.0, 3 seeds) |" in md
-    assert f"| {experiments.LABELS['point']} | 90.0 (one seed) | +6.0 | 27 / 0, p < 0.001 ** | not resolved with 1 seed" in md
+    assert f"| {experiments.LABELS['point']} | 90.0 (one seed) | +6.0 | +6.0 (one seed) | - | not resolved: one training seed" in md

@@ -1,4 +1,4 @@
-"""Tests of the tool-use study (tools/scoop_study.py, `make scoop`): its plan in a dry run, one budget for both trained
+"""Tests of the tool-use study (tools/hook_study.py, `make hook`): its plan in a dry run, one budget for both trained
 arms at seeds 0, 1, 2, the gripper-events arm on full's checkpoints, the report and figure on fake records (nothing is
 trained), and the key-frame strip of one recorded demo."""
 import json
@@ -11,14 +11,14 @@ import cv2
 from conftest import flags_of, ROOT, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
-study = load("scoop_study")
+study = load("hook_study")
 experiments = load("experiments")
 rollout = load("05_rollout")
 SEEDS = (0, 1, 2)
 
 
 def test_dry_run_lists_every_training_and_cell_and_runs_nothing(tmp_path):
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "scoop_study.py"), "--dry-run"], cwd=tmp_path,
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "hook_study.py"), "--dry-run"], cwd=tmp_path,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     lines = [l for l in out.stdout.splitlines() if l.startswith("[")]
@@ -33,7 +33,7 @@ def test_both_trained_arms_share_one_budget_at_three_seeds():
     assert all(s == shared[0] for s in shared)
     assert (shared[0]["--demos"], shared[0]["--hook-demos"], shared[0]["--steps"], shared[0]["--batch"]) == (
         "0", "120", "4000", "32")
-    assert all(f["--out"] == f"runs/scoop/{f['--variant']}_s{f['--seed']}" for f in trainings)
+    assert all(f["--out"] == f"runs/hook/{f['--variant']}_s{f['--seed']}" for f in trainings)
 
 
 def test_every_arm_meets_the_same_scenes_and_the_gripper_arm_runs_fulls_checkpoints_with_gripper_events():
@@ -44,32 +44,34 @@ def test_every_arm_meets_the_same_scenes_and_the_gripper_arm_runs_fulls_checkpoi
     for (arm, seed, cell), (job, f) in evals.items():
         assert (f["--task"], f["--split"], f["--seed"], f["--episodes"]) == ("hook", cell, "0", "50")
         variant = "no_prompt" if arm == "no_prompt" else "full"
-        assert f["--policy"] == f"runs/scoop/{variant}_s{seed}/policy.pt"
-        assert job["needs"] == f"runs/scoop/{variant}_s{seed}/train_done.json"
+        assert f["--policy"] == f"runs/hook/{variant}_s{seed}/policy.pt"
+        assert job["needs"] == f"runs/hook/{variant}_s{seed}/train_done.json"
         assert jobs.index(job) > next(i for i, j in enumerate(jobs) if j["result"] == job["needs"])  # trained first
         assert f.get("--event") == ("gripper" if arm == "full_gripper_events" else None)
     gifs = sorted(f["--gif"] for _, f in evals.values() if "--gif" in f)
-    assert gifs == sorted(f"results/scoop/gifs/{a}_id.gif" for a in study.ARMS)
+    assert gifs == sorted(f"results/hook/gifs/{a}_id.gif" for a in study.ARMS)
     assert all(evals[(a, 0, "id")][1]["--gif-episodes"] == "1" for a in study.ARMS)
 
 
-def test_the_verdicts_follow_the_studys_own_rule():
-    """The claims are make paper's kind (experiments.variant_verdict) under SCOOP_RULE's seeds and alpha: with an
-    alpha no p reaches, the gripper-events gap of the fake records below is no longer called."""
-    assert study.SCOOP_RULE["training_seeds"] == SEEDS and study.SCOOP_RULE["alpha"] == 0.05
-    strict = dict(study.SCOOP_RULE, alpha=1e-300)
-    assert "| full better |" in study.report_markdown(fake_records())
-    assert "| full better |" not in study.report_markdown(fake_records(), rule=strict)
+def test_the_verdicts_are_over_training_seeds():
+    """The report decides by stats.compare over HOOK_RULE's three seeds and names the rule the run was fixed with;
+    the same gap at one seed only is no verdict."""
+    assert study.HOOK_RULE["training_seeds"] == SEEDS
+    text = study.report_markdown(fake_records())
+    assert "| full better |" in text and "Re-analysed with the seed-level procedure" in text
+    assert study.HOOK_RULE["claim"] in text
+    one_seed = {k: r for k, r in fake_records().items() if k[1] == 0}
+    assert "| full better |" not in study.report_markdown(one_seed)
 
 
 # --- The report from fake records --------------------------------------------------------------------------
 def fake_record(arm, seed, cell, outcomes, failures, **overrides):
-    """A record as 05_rollout.py writes it (with the job's key), made under SCOOP_RULE."""
+    """A record as 05_rollout.py writes it (with the job's key), made under HOOK_RULE."""
     variant = "no_prompt" if arm == "no_prompt" else "full"
-    command = ["05_rollout.py", "--policy", f"runs/scoop/{variant}_s{seed}/policy.pt", "--task", "hook",
+    command = ["05_rollout.py", "--policy", f"runs/hook/{variant}_s{seed}/policy.pt", "--task", "hook",
                "--split", cell]
     command += ["--event", "gripper"] if arm == "full_gripper_events" else []
-    train_config = dict(study.SCOOP_RULE["budget"], variant=variant, seed=seed)
+    train_config = dict(study.HOOK_RULE["budget"], variant=variant, seed=seed)
     record = dict(arm=arm, variant=variant, train_seed=seed, cell=cell, episodes=len(outcomes),
                   successes=sum(outcomes), success_rate=sum(outcomes) / len(outcomes),
                   ci95=list(rollout.wilson_interval(sum(outcomes), len(outcomes))), outcomes=outcomes,
@@ -101,13 +103,13 @@ def test_report_pairs_full_with_each_arm_by_make_papers_rule_and_names_the_failu
     # failures summed over the three seeds, beside the rates
     assert "| VP-VLA (full), gripper events only | wrong_container 75, timeout 45 |" in text
     assert "| VP-VLA (full), z_rise events | timeout 36, spilled 24 |" in text
-    # gripper events: 20 episodes only full solved per seed and cell, every seed the same way: called
-    assert ("| VP-VLA (full), gripper events only | id | +40.0 / +40.0 / +40.0 | 60 / 0, p < 0.001 ** | full better |"
-            in text)
-    assert "| VP-VLA (full), gripper events only | all cells | +40.0 / +40.0 / +40.0 | 180 / 0, p < 0.001 ** |" in text
-    # the baseline: seed 0 goes the other way (-4 points over the three cells), so no claim whatever p says
-    row = next(l for l in text.splitlines() if l.startswith("| no prompt (baseline) | all cells |"))
-    assert "| -4.0 / +10.0 / +10.0 | 30 / 6, p < 0.001 ** | not resolved with 3 seeds" in row
+    # gripper events: 20 scenes only full solved per seed and cell, every seed alike: the interval is the scenes'
+    assert ("| VP-VLA (full), gripper events only | id | +40.0 / +40.0 / +40.0 | +40.0 [+19.1, +60.9] | 1.00 | "
+            "full better |" in text)
+    assert "| VP-VLA (full), gripper events only | all cells | +40.0 / +40.0 / +40.0 | +40.0 [+27.8, +52.2] |" in text
+    # the baseline: seed 0 goes the other way (-4 points over the three cells): three seeds cannot resolve +5.3
+    row = next(line for line in text.splitlines() if line.startswith("| no prompt (baseline) | all cells |"))
+    assert "| -4.0 / +10.0 / +10.0 | +5.3 [-15.8, +26.5] | 0.67 | not resolved |" in row
     assert "27 of 27 cells measured" in text and "Every record was made under this rule" in text
     assert "## The key frames" not in text  # none given
 
@@ -119,19 +121,19 @@ def test_report_names_records_made_otherwise_than_the_rule_says():
     records[("no_prompt", 2, "id")]["provenance"]["checkpoint"]["train_config"]["steps"] = 2000
     records[("full", 0, "ood_position")]["provenance"]["checkpoint"]["train_config"]["seed"] = 1
     text = study.report_markdown(records)
-    assert ("**Records that break the rule:** full/0/ood_position: checkpoint full seed 1; full/1/ood_color: --event "
+    assert ("**Records that break the rule:** full/0/ood_position: seed 1; full/1/ood_color: --event "
             "gripper; full_gripper_events/0/id: --event not given; no_prompt/2/id: steps 2000") in text
 
 
 def test_figure_and_report_are_written_from_fake_records(tmp_path, monkeypatch):
-    folder = tmp_path / "results" / "scoop" / "records"
+    folder = tmp_path / "results" / "hook" / "records"
     folder.mkdir(parents=True)
     for (arm, seed, cell), record in fake_records().items():
         (folder / f"{arm}_s{seed}_{cell}.json").write_text(json.dumps(record))
     monkeypatch.chdir(tmp_path)
     assert study.main(study.parse_config(["--report"])) == 0
-    assert (tmp_path / "results" / "scoop" / "scoop.png").read_bytes()[:4] == b"\x89PNG"
-    assert "| 180 / 0, p < 0.001 **" in (tmp_path / "results" / "scoop" / "RESULTS.md").read_text()
+    assert (tmp_path / "results" / "hook" / "hook.png").read_bytes()[:4] == b"\x89PNG"
+    assert "| +40.0 [+27.8, +52.2] |" in (tmp_path / "results" / "hook" / "RESULTS.md").read_text()
 
 
 def test_the_key_frame_strip_of_a_recorded_demo_shows_the_prompt_at_each_rise(tmp_path):

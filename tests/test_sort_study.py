@@ -81,9 +81,9 @@ def fake_records(episodes=60, seeds=(0, 1, 2)):
 def test_report_pairs_the_arms_over_seeds_and_counts_each_object():
     text = study.report_markdown(fake_records())
     # ood_object: per seed, episode 0 only the baseline solved and the 40 of 1..59 not divisible by 3 only full did
-    assert "| ood_object | +65.0 / +65.0 / +65.0 | 120 / 3, p < 0.001 ** | full better |" in text
-    # id: only seed 1 differs (6 episodes, p = 0.031): one seed is not every seed, so no claim
-    assert "| id | +0.0 / +10.0 / +0.0 | 6 / 0, p = 0.031 ** | not resolved with 3 seeds" in text
+    assert "| ood_object | +65.0 / +65.0 / +65.0 | +65.0 [+45.1, +84.9] | 1.00 | full better |" in text
+    # id: only seed 1 differs (6 episodes): over three seeds +3.3 points, an interval that holds 0
+    assert "| id | +0.0 / +10.0 / +0.0 | +3.3 [-12.4, +19.1] | 0.67 | not resolved |" in text
     assert "| VP-VLA (full) | 100.0 (100 / 100 / 100) | 98.3 (98 / 98 / 98) | - | 87.5 / 85.0 |" in text
     assert "| no prompt (baseline) | 96.7 (100 / 90 / 100) | 33.3 (33 / 33 / 33) | - | 80.0 / 63.3 |" in text
     # the red shoe is the target of episodes 0, 6, 12, ...: full misses episode 0, the baseline solves exactly those
@@ -91,14 +91,14 @@ def test_report_pairs_the_arms_over_seeds_and_counts_each_object():
     assert "| red (kitchen waste) | banana | ID | 90/90 | 87/90 | 8 | 6 |" in text
     assert "| navy (other waste) | scrambled cube | novel | 30/30 | 0/30 | 9 | 3 |" in text
     assert "| red (kitchen waste) | corn | ID | - | - | 10 | 9 |" in text  # never a target here
-    assert "| ood_position | - | - | not measured |" in text
+    assert "| ood_position | - | - | - | not measured |" in text
     assert "wrong_object 90, wrong_container 30" in text and "12 of 18 cells measured" in text
     assert "Every record was made under this rule" in text
 
 
 def test_one_seed_alone_is_never_a_verdict():
     text = study.report_markdown(fake_records(seeds=(0,)))
-    assert "| ood_object | +65.0 | 40 / 1, p < 0.001 ** | not resolved with 1 seed |" in text
+    assert "| ood_object | +65.0 | +65.0 (one seed) | - | not resolved: one training seed |" in text
 
 
 def test_report_names_a_record_trained_under_another_budget():
@@ -120,7 +120,7 @@ def test_figure_and_report_are_written_from_fake_records(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert study.main(study.parse_config(["--report"])) == 0
     assert (tmp_path / "results" / "sort" / "sort.png").read_bytes()[:4] == b"\x89PNG"
-    assert "| ood_object | +65.0 / +65.0 / +65.0 | 120 / 3" in (tmp_path / "results" / "sort" / "RESULTS.md").read_text()
+    assert "| ood_object | +65.0 / +65.0 / +65.0 | +65.0 [+45.1, +84.9] |" in (tmp_path / "results" / "sort" / "RESULTS.md").read_text()
 
 
 def test_training_stats_are_kept_in_results_once_runs_is_gone(tmp_path, monkeypatch):

@@ -82,7 +82,10 @@ def complete_training(record, checkpoint, threads):
     threads, the machine and a timestamp."""
     sys.path.insert(0, ROOT)
     policy_lib, train_lib = importlib.import_module("03_policy"), importlib.import_module("04_train")
-    policy, extra = policy_lib.load_checkpoint(checkpoint)
+    try:
+        policy, extra = policy_lib.load_checkpoint(checkpoint)
+    except policy_lib.CheckpointError as error:  # its evaluations will fail on it too; the record says why
+        return dict(record, threads=threads, machine=machine(), finished=now(), checkpoint_error=str(error))
     config = train_lib.Config(**{k: v for k, v in extra["train_config"].items()
                                  if k in train_lib.Config.__dataclass_fields__})
     demos = [p for _, count, folder, _ in train_lib.demo_families(config)

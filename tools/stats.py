@@ -22,8 +22,10 @@ known (the false-positive rate at a gap of 0, the power at 2-10 points, for 3 to
     python tools/stats.py                    # ~5 min: results/stats/RESULTS.md and simulation.json
     python tools/stats.py --studies 100      # a quick, rougher check
 """
+import importlib
 import json
 import os
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -32,6 +34,8 @@ import numpy as np
 from scipy import stats as scipy_stats
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
 SIMULATION = os.path.join(ROOT, "results", "stats", "simulation.json")
 BOOTSTRAP = 10_000  # resamples per interval in a report; fixed generator seed: a report is reproducible
 
@@ -278,11 +282,19 @@ class Config:
     gaps: str = "0,2,5,10"  # true gaps in points, comma-separated; 0 measures the false-positive rate
     out: str = "results/stats"  # a folder: RESULTS.md and simulation.json
 
+    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
+        world_lib.check(self, studies=world_lib.at_least(10), resamples=world_lib.at_least(100))
+        for name in ("seeds", "gaps"):
+            if not re.fullmatch(r"\d+(\.\d+)?(,\d+(\.\d+)?)*", getattr(self, name)):
+                raise world_lib.UserError(f"--{name} must be comma-separated numbers such as 3,5,10, got "
+                                          f"{getattr(self, name)!r}")
+        if any(int(s) < 2 for s in self.seeds.split(",") if s.isdigit()):
+            raise world_lib.UserError(f"--seeds: every count must be at least 2 (one seed has no spread), got "
+                                      f"{self.seeds!r}")
+
 
 def parse_config(argv):
-    sys.path.insert(0, ROOT)
-    import importlib
-    return importlib.import_module("00_world").parse_flags(argv, Config)
+    return world_lib.parse_flags(argv, Config)
 
 
 def main(args):
@@ -314,6 +326,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, ROOT)
-    import importlib
-    sys.exit(importlib.import_module("00_world").run(main, parse_config))
+    sys.exit(world_lib.run(main, parse_config))
