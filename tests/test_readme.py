@@ -71,7 +71,7 @@ def test_readme_is_one_page_in_the_outline_order():
     assert len(text.splitlines()) <= MAX_README_LINES
     headings = [h.strip() for h in re.findall(r"^## (.+)$", text, flags=re.M)]
     assert [h for h in headings if h in OUTLINE] == list(OUTLINE), headings
-    assert "make demo" in text and "make test" in text and "runs/demo/RESULTS.md" in text
+    assert "make demo" in text and "make test" in text and "results/demo/RESULTS.md" in text
 
 
 @pytest.mark.parametrize("path", [README, *DOCS], ids=lambda p: os.path.relpath(p, ROOT))
@@ -116,21 +116,9 @@ def table_rows(text, heading):
 
 
 def test_results_at_a_glance_are_copied_from_the_results_files():
-    """The README's tables of make fair, make efficiency and make paper say what their results files say (which
+    """The README's tables of make paper and make sort say what their results files say (which
     test_results_files.py regenerates from the committed records)."""
     readme = read(README)
-    fair = table_rows(readme, "### `make fair`")
-    source = table_rows(read(os.path.join(ROOT, "results", "fair", "RESULTS.md")), "## Headline")
-    for label, source_label in (("VP-VLA (full)", "VP-VLA (full) ("), ("no prompt (baseline)", "no prompt (")):
-        match = [cells for name, cells in source.items() if name.startswith(source_label)]
-        assert len(match) == 1 and percentages(fair[label]) == percentages(match[0]), label
-    efficiency = table_rows(readme, "### `make efficiency`")
-    assert len(efficiency) == 5
-    source = {cell: table_rows(read(os.path.join(ROOT, "results", "efficiency", "RESULTS.md")), f"## {cell}")
-              for cell in ("ood_color", "ood_position")}
-    for label, cells in efficiency.items():
-        seed0 = [percentages(source[cell][label][1:]) for cell in ("ood_color", "ood_position")]  # row of seed 0
-        assert source["ood_color"][label][0] == "0" and [percentages([c]) for c in cells] == seed0, label
     paper = read(os.path.join(ROOT, "results", "paper", "RESULTS.md"))
     verdicts = table_rows(paper, "## Each variant against full")
     readme_paper = table_rows(readme, "### `make paper`")
@@ -140,11 +128,12 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
     # the sentence that reads the verdict column out loud names each variant under its verdict
     section = " ".join(readme.split("### `make paper`", 1)[1].split("###", 1)[0].split())
     said = re.search(r'the verdict is "full better" against: (.*?)\. Not resolved: (.*?) \(', section)
+    assert said, "the sentence that reads the verdicts out loud"
     if said:
         names = lambda text: {n.strip() for n in re.split(r",| and ", text) if n.strip()}
         short = lambda label: label.split(" (")[0]
-        assert names(said[1]) == {short(l) for l, c in verdicts.items() if c[-1] == "full better"}
-        assert names(said[2]) == {short(l) for l, c in verdicts.items() if c[-1].startswith("not resolved")}
+        assert names(said[1]) == {short(l) for l, c in verdicts.items() if c[-2] == "full better"}
+        assert names(said[2]) == {short(l) for l, c in verdicts.items() if c[-2].startswith("not resolved")}
     measured = re.search(r"(\d+) of (\d+) cells measured", paper).groups()
     in_progress = re.search(r"in progress \((\d+) of (\d+) cells\)", readme.split("### `make paper`", 1)[1])
     assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured
@@ -155,4 +144,25 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
         for i, cell in enumerate(("id", "ood_object", "ood_position")):
             assert readme_sort[cell] == [rates["VP-VLA (full)"][i], rates["no prompt (baseline)"][i], *paired[cell]], cell
         measured = re.search(r"(\d+) of (\d+) cells measured", sort).groups()
-        assert re.search(r"\((\d+) of (\d+) cells\)", readme.split("### `make sort`", 1)[1]).groups() == measured
+        said = " ".join(readme.split("### `make sort`", 1)[1].split())  # a sentence may wrap anywhere
+        assert re.search(r"\((\d+) of (\d+) cells\)", said).groups() == measured
+
+
+def test_the_demo_table_is_copied_from_results_demo_and_names_its_commit_and_cpu():
+    """Once `make demo` has committed its records to results/demo/, the README's demo table is that report's
+    rates, and the sentence above it names the records' commit and the machine the report names."""
+    source = os.path.join(ROOT, "results", "demo", "RESULTS.md")
+    records = glob.glob(os.path.join(ROOT, "results", "demo", "records", "*.json"))
+    if not records:
+        pytest.skip("results/demo/ has no records yet: the README's demo table is checked once `make demo` has "
+                    "written them")
+    report, readme = read(source), read(README)
+    section = readme.split("## Quickstart", 1)[1].split("## Reading guide", 1)[0]
+    ours = table_rows(section, "run's results")
+    theirs = table_rows(report, "Success rate over 50 seeded episodes per cell")
+    for label, source_label in (("VP-VLA (full)", "VP-VLA (full)"), ("no prompt (baseline)",
+                                                                    "no prompt (QwenOFT-style baseline)")):
+        assert percentages(ours[label]) == percentages(theirs[source_label][1:]), label
+    commit = re.search(r"Records from commits? `([0-9a-f]{7})", report).group(1)
+    machine = re.search(r"^Machine: (.*?) \(", report, re.M).group(1)
+    assert f"`{commit}" in section and machine in section, (commit, machine)
