@@ -3,19 +3,20 @@
 VP-VLA's real-robot experiments (Sec. 4.4 of the paper) use a table-mounted Franka arm with two 224x224 RGB
 cameras, a fixed third-person view and a wrist view. This file builds that world in pybullet, small enough for a
 laptop CPU; every later chapter that needs a robot imports it (02's demo, 04's recording, 05's closed loop).
-  * tasks: one file each in tasks/ (one_step "put the red cube in the blue tray", two_step, grid, pick, sort, hook),
-    each with its scenes per split (id, ood_color, ...), instruction, scripted expert and success rule;
-  * here: what every task shares (robot, cameras, World, Observation) and the recorded episode format.
+  * here: what every task shares (robot, cameras, World, Observation), the recorded episode format and the
+    command line of every chapter. It imports no task: World.reset is handed the task's `load`;
+  * tasks/: one file per task family (one_step "put the red cube in the blue tray", two_step, grid, pick, sort,
+    hook), each with its scenes per split (id, ood_color, ...), instruction, scripted expert and success rule.
+    Each imports this file; `python -m tasks` plays their experts and records their demos.
 
 Run it (inside the venv):
-    python 00_world.py --task one_step --gif runs/expert.gif     # the expert's GIF (~10 s)
-    python 00_world.py record --episodes 200 --out data/demos    # demonstrations (seed 1000)
+    python 00_world.py --out runs/world.png                        # the empty world through both cameras
+    python -m tasks --task one_step --gif runs/expert.gif          # a task's expert, as a GIF (~10 s)
+    python -m tasks record --episodes 200 --out data/demos         # demonstrations (seed 1000)
 """
 import argparse
 import dataclasses
 import functools
-import glob
-import importlib
 import inspect
 import io
 import json
@@ -28,7 +29,6 @@ import zipfile
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 stderr_fd, devnull_fd = os.dup(2), os.open(os.devnull, os.O_WRONLY)  # pybullet prints a build-time banner on
 os.dup2(devnull_fd, 2)  # stderr when it loads: muted, so that a script's one-line error is all a user sees
@@ -43,22 +43,12 @@ DEMO_SEED = 1000  # recordings use scene seeds from here on; evaluation uses see
 
 @dataclasses.dataclass
 class Config:
-    command: str = "demo"  # demo: a GIF of the expert | record: demonstrations into --out
-    task: str = "one_step"  # one_step | two_step | grid | pick (see TASKS)
-    split: str = "id"  # id | ood_color | ood_position | ood_cell: a key of the task's SPLITS (tasks/one_step.py)
-    episodes: int = 2  # `record`: demos to record; otherwise episodes in the GIF
-    seed: int = DEMO_SEED  # scene seed; the default keeps demos apart from evaluation scenes
-    out: str = "data/demos"  # `record`: where the episode files go
-    gif: str = "runs/expert.gif"  # the demo's GIF of the expert
-    max_steps: int = 120  # control steps per (object, place) pair before a timeout (the expert needs ~35)
-    miss_fraction: float = 0.0  # `record`: share of episodes where the expert misses its first grasp on purpose
+    out: str = "runs/world.png"  # the demo's picture: both cameras, side by side, after the hand's tour
+    steps: int = 20  # control steps of the hand's tour (down toward the table's centre, then right)
     gui: bool = False  # open a pybullet window instead of rendering off-screen
-    POSITIONAL = ("command",)  # not a field (no annotation): `python 00_world.py record --episodes 5`
 
     def __post_init__(self):  # each value against what it means (check: a UserError naming the flag)
-        check(self, command=one_of(("demo", "record")), task=one_of(list(TASKS)), seed=at_least(0),
-              episodes=at_least(1), max_steps=at_least(1), miss_fraction=between(0, 1))
-        check(self, split=one_of(list(task_module(self.task).SPLITS)))  # the splits of this --task
+        check(self, steps=at_least(1))
 
 
 class UserError(ValueError):
@@ -74,19 +64,7 @@ COLORS = {"red": (220, 40, 40), "green": (40, 170, 60), "blue": (40, 80, 220), "
 SHAPES = ("cube", "cylinder")
 
 
-# --- The tasks: one file each, listed in tasks/__init__.py --------------------------------------
-# A task file is imported when first asked for, as it imports this file (tasks/__init__.py: no circle). Run as a
-# script this module is __main__; under its own name too, task files get this module, not a second copy.
-sys.modules.setdefault("00_world", sys.modules[__name__])
-TASKS = importlib.import_module("tasks").TASKS
-
-def task_module(name):
-    """The module of a task family: sample, load, Expert, status (tasks/__init__.py)."""
-    return importlib.import_module(TASKS[name])
-
-def sample_scene(split, rng, colors=None, shapes=None, task="one_step"):  # colors / shapes: --colors / --shapes
-    return task_module(task).sample(split, rng, colors, shapes)
-
+# --- Scenes: a task samples one from a seeded generator (tasks/base.py) --------------------------
 def episode_rng(seed, episode):  # episode i of seed s: its own generator, so episodes reproduce one by one
     return np.random.default_rng([seed, episode])
 
@@ -168,12 +146,13 @@ class World:
             self.pb.changeDynamics(self.robot, finger, lateralFriction=1.5)
         self.arm_joints, self.rest_pose, self.bodies = list(range(7)), [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785], []
 
-    def reset(self, scene):
-        """Build the scene described by `sample_scene` (its task loads the bodies) and put the arm at home."""
+    def reset(self, scene, load):
+        """Build a scene that a task sampled, with that task's load(world, scene) (tasks/__init__.py's `load`
+        serves every registered task), and put the arm at home."""
         for body in self.bodies:
             self.pb.removeBody(body)
         self.scene, self.registry = scene, {}
-        task_module(scene["task"]).load(self, scene)  # a registry entry is a body id, or a named region's pixel box
+        load(self, scene)  # a registry entry is a body id, or a named region's pixel box
         self.bodies = [body for body in self.registry.values() if isinstance(body, int)]
         self.lifted = set()  # names of the objects that have left the table this episode (scoring reads it)
         self.closings = 0  # how often the gripper has closed this episode (a missed grasp closes on air)
@@ -310,39 +289,8 @@ def load_episode(path):
     episode.update((k, info[k]) for k in ("instruction", "registry", "target_object", "target_location", "meta", "scene"))
     return episode
 
-def record(out, episodes, seed=DEMO_SEED, split="id", task="one_step", max_steps=120, miss_fraction=0.0,
-           max_failures=None, world=None):
-    """Record successful expert episodes into `out`; episodes already on disk are kept (resume). Episode i misses its
-    first grasp on purpose when its own draw falls under miss_fraction. Gives up (UserError) after max_failures."""
-    if seed < DEMO_SEED:
-        raise UserError(f"demo seeds start at {DEMO_SEED} (evaluation uses the seeds below); got --seed {seed}")
-    os.makedirs(out, exist_ok=True)
-    world, attempt, failures = world or World(), 0, {}
-    saved = len(glob.glob(os.path.join(out, "episode_*.npz")))
-    max_failures = max(10, episodes) if max_failures is None else max_failures
-    with tqdm(total=episodes, initial=min(saved, episodes), desc="recording", file=sys.stderr, disable=None) as bar:
-        while saved < episodes:
-            path = os.path.join(out, f"episode_{attempt:05d}.npz")
-            rng, attempt = episode_rng(seed, attempt), attempt + 1
-            if os.path.exists(path):
-                continue
-            scene = sample_scene(split, rng, task=task)
-            miss = bool(np.random.default_rng([seed, attempt - 1, 7]).random() < miss_fraction)
-            result = importlib.import_module("tasks.common").run_expert(world, scene, max_steps, miss=miss)
-            if not result["success"]:  # train on successes only
-                failures[result["reason"]] = failures.get(result["reason"], 0) + 1
-                if sum(failures.values()) >= max_failures:
-                    raise UserError(f"the expert failed {sum(failures.values())} times ({failures}) after "
-                                    f"{saved} saved episodes; giving up (task {task}, split {split})")
-                continue
-            meta = dict(split=split, seed=seed, episode=attempt - 1, steps=result["steps"], missed_on_purpose=miss)
-            save_episode(path, result["data"], scene, dict(world.registry), meta)
-            saved += 1
-            bar.update(1)
-    return dict(recorded=saved, failed=sum(failures.values()), failures=failures, out=out, split=split, task=task)
 
-
-# --- Demo: the expert's GIF, or `record` --------------------------------------------------------
+# --- Demo: the empty world; GIFs (of a task's expert: python -m tasks; of a rollout: 05) ---------
 def write_gif(path, frames, fps=CONTROL_HZ):
     """Frames (H, W, 3) uint8 -> an animated GIF at the cameras' resolution."""
     from PIL import Image  # pillow writes animated GIFs; OpenCV does not
@@ -350,19 +298,21 @@ def write_gif(path, frames, fps=CONTROL_HZ):
     images = [Image.fromarray(f) for f in frames]
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True)
 
+def empty_scene(world, scene):  # the demo's `load`: a scene with no bodies (chapter zero knows no task)
+    pass
+
 def main(cfg):
-    world, frames, results = World(gui=cfg.gui), [], []
-    if cfg.command == "record":
-        print(json.dumps(record(cfg.out, cfg.episodes, cfg.seed, cfg.split, cfg.task, cfg.max_steps,
-                                cfg.miss_fraction, world=world)))
-        return 0
-    for episode in range(cfg.episodes):
-        scene = sample_scene(cfg.split, episode_rng(cfg.seed, episode), task=cfg.task)
-        result = importlib.import_module("tasks.common").run_expert(world, scene, cfg.max_steps, miss=cfg.miss_fraction > 0)
-        frames += list(np.concatenate([result["data"]["third"], result["data"]["wrist"]], axis=2))  # side by side
-        results.append(dict(instruction=scene["instruction"], success=result["success"], reason=result["reason"]))
-    write_gif(cfg.gif, frames)
-    print(json.dumps(dict(gif=cfg.gif, episodes=results)))
+    """The empty world: the hand tours from home toward the table, both cameras watch; one PNG."""
+    world = World(gui=cfg.gui)
+    scene = dict(task="none", split="none", objects=[], containers=[], pairs=[], target_object=None,
+                 target_location=None, instruction="")
+    obs = world.reset(scene, empty_scene)
+    for t in range(cfg.steps):
+        obs = world.step([0.0, MAX_STEP_M * (t >= cfg.steps // 2), -MAX_STEP_M * (t < cfg.steps // 2), 0.0])
+    from PIL import Image  # pillow writes the PNG (RGB in, as the cameras give it)
+    os.makedirs(os.path.dirname(os.path.abspath(cfg.out)), exist_ok=True)
+    Image.fromarray(np.concatenate([obs["third"], obs["wrist"]], axis=1)).save(cfg.out)  # (224, 448, 3)
+    print(json.dumps(dict(png=cfg.out, steps=cfg.steps, ee_pos=[round(float(v), 3) for v in obs["ee_pos"]])))
     return 0
 
 

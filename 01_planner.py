@@ -67,12 +67,7 @@ CONTAINERS = {"tray", "bowl", "basket", "box", "bin", "drawer", "pot", "pan", "s
               "cabinet", "container", "microwave", "oven", "bucket"}
 FORMS = ('"pick up the X and place it in the Y", "put the X in the Y", "move the X to the Y", "sort the X", '
          '"open/close the X", chained with ", then" or " and "')
-# "sort the pear" names no bin: which is world knowledge (a real VLM's own; the stub knows these, novel ones too)
-SORT_BINS = {"recyclables": "green bin", "kitchen waste": "red bin", "other waste": "navy bin"}
-CATEGORY_OF = {obj: category for category, objects in zip(SORT_BINS, (
-    "bottle, beige cup, black shoe, toy chicken, blue cup, red shoe", "banana, orange, corn, potato, pear, carrot",
-    "towel, light bulb, puzzle cube, toilet paper, scrambled cube, sponge")) for obj in objects.split(", ")}
-SORT_RE = re.compile(r"^(?:sort (?P<obj>.+)|(?:throw|put) (?P<held>.+?) in its bin)$")
+SORT_RE = re.compile(r"^(?:sort (?P<obj>.+)|(?:throw|put) (?P<held>.+?) in its bin)$")  # no bin named: knowledge
 
 def _clean(text):
     """Lower case, single spaces, no trailing full stop, no leading "please"/"first"."""
@@ -89,14 +84,16 @@ def _preposition(prep, location):
         return "in" if location.split()[-1] in CONTAINERS else "on"
     return {"into": "in", "in to": "in", "inside": "in", "onto": "on", "on top of": "on"}.get(prep, prep)
 
-def decompose(instruction: str) -> list[str]:
-    """Split an instruction into atomic subtasks; a place subtask names its object, never "it"."""
+def decompose(instruction: str, knowledge=None) -> list[str]:
+    """Split an instruction into atomic subtasks; a place subtask names its object, never "it". "sort the X": the
+    bin of X's category in the task's knowledge ({"category_of": {obj: category}, "bins": {category: bin}})."""
     subtasks, held, last_object = [], None, None
+    category_of = (knowledge or {}).get("category_of", {})
     for clause in [c for c in SPLIT_RE.split(_clean(instruction)) if c]:
-        if (m := SORT_RE.match(clause)) and (obj := _noun(m["obj"] or m["held"])) not in CATEGORY_OF:
-            raise world_lib.UserError(f"cannot sort '{obj}': the stub VLM's category table has {', '.join(CATEGORY_OF)}")
+        if (m := SORT_RE.match(clause)) and (obj := _noun(m["obj"] or m["held"])) not in category_of:
+            raise world_lib.UserError(f"cannot sort '{obj}': the stub VLM's category table has {', '.join(category_of)}")
         if m:  # "sort the X" is "put the X in the bin of its category"
-            clause = f"put the {obj} in the {SORT_BINS[CATEGORY_OF[obj]]}"
+            clause = f"put the {obj} in the {knowledge['bins'][category_of[obj]]}"
         if m := PLACE_RE.match(clause):
             obj = _noun(re.sub(r"\s+(?:down|up|back)$", "", m["obj"] or "it"))
             if obj in PRONOUNS:
@@ -186,7 +183,8 @@ def gripper_phi(gripper_closed, finger_width_m=None) -> float:
 
 
 # --- Appendix, Table "task decomposition": the first prompt -----------------------------------
-def decomposition_prompt(instruction: str) -> str:
+def decomposition_prompt(instruction: str, knowledge=None) -> str:
+    rules = "".join(f"\n- {rule}" for rule in (knowledge or {}).get("prompt_rules", ()))  # the task's (sort: bins)
     return f"""Task description: {" ".join(instruction.split())}
 
 Instruction: break this robot manipulation task into an ordered list of atomic subtasks.
@@ -198,8 +196,7 @@ Subtask types:
 
 Rules:
 - Keep each subtask short and plain.
-- Use the object and location names exactly as the task description spells them.
-- To sort an object, put it in its category's bin: green for recyclables, red for kitchen waste, navy for other waste.
+- Use the object and location names exactly as the task description spells them.{rules}
 
 Output format (one JSON object, nothing else):
 {{"subtasks": ["subtask 1", "subtask 2", ...]}}"""
@@ -275,10 +272,13 @@ class StubVLM:
     """Offline VLM: reads the prompt text (nothing else) and answers in the paper's JSON formats. It
     judges a grasp by LEFT_FINGER_OPENING, what a real VLM sees as a full or empty closed gripper."""
 
+    def __init__(self, knowledge=None):  # the task's world knowledge (sort's categories); a real VLM has its own
+        self.knowledge = knowledge or {}
+
     def __call__(self, prompt: str, images: list) -> str:
         if m := re.search(r"^Task description: (.*)$", prompt, re.M):  # decomposition prompt
             try:
-                return json.dumps({"subtasks": decompose(m[1])})
+                return json.dumps({"subtasks": decompose(m[1], self.knowledge)})
             except ValueError:
                 return json.dumps({"subtasks": []})
         field_of = lambda label: re.search(rf"^{label}: (.*)$", prompt, re.M)[1]
@@ -388,13 +388,13 @@ class Planner:
     keeps one dict per call, .fallbacks the answers (the decomposition's too) the VLM failed to give: an
     invalid answer is retried `retries` times, a failed call (VLM_CALL_ERRORS) falls back at once."""
 
-    def __init__(self, instruction, vlm=None, event="gripper", debounce=2, retries=2):
-        self.instruction, self.vlm, self.retries = instruction, vlm or StubVLM(), retries
+    def __init__(self, instruction, vlm=None, event="gripper", debounce=2, retries=2, knowledge=None):
+        self.instruction, self.vlm, self.retries = instruction, vlm or StubVLM(knowledge), retries
         self.detector = EventDetector(event, debounce=debounce)
-        self.subtasks, problem = self._ask(decomposition_prompt(instruction), [], parse_subtasks)
+        self.subtasks, problem = self._ask(decomposition_prompt(instruction, knowledge), [], parse_subtasks)
         self.decomposition_source = "vlm" if self.subtasks else "rule"
         if not self.subtasks:
-            self.subtasks = decompose(instruction)  # raises UserError: bad input, before any rollout
+            self.subtasks = decompose(instruction, knowledge)  # raises UserError: bad input, before any rollout
             warnings.warn(f"planner: {problem} for the decomposition; using the rule-based split")
         self.reset()
 

@@ -31,6 +31,7 @@ import numpy as np
 
 world_lib = importlib.import_module("00_world")  # the demo's scenes, and the command line (parse_flags)
 common_lib = importlib.import_module("tasks.common")  # the event a task needs (annotate), the demo's expert episode
+tasks = importlib.import_module("tasks")  # the registry: the demo's one_step scenes
 planner_lib = importlib.import_module("01_planner")  # annotate() runs the System 2 planner
 
 
@@ -376,7 +377,8 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None, event=N
     """
     if event is None:
         event = common_lib.planner_event(episode["scene"]["task"]) if "scene" in episode else "gripper"
-    planner = (planner_factory or planner_lib.Planner)(episode["instruction"], event=event)
+    knowledge = common_lib.planner_knowledge(episode["scene"]["task"]) if "scene" in episode else {}
+    planner = (planner_factory or planner_lib.Planner)(episode["instruction"], event=event, knowledge=knowledge)
     if grounder not in ("sim", "color") or (grounder == "color" and colors is None):
         raise ValueError('grounder must be "sim", or "color" with the colour table passed as colors=')
     frames, warned, plan, last_seen = [], set(), None, {}
@@ -414,7 +416,7 @@ def bench(cfg, world_lib):
     jpeg = lambda rgb: world_lib.decode_jpeg(world_lib.jpeg_bytes(rgb))  # what a recorded demo stores
     errors, seconds, box_px = {"sim": [], "color": [], "color, jpeg q90": []}, {"sim": [], "color": []}, []
     for seed in range(cfg.bench):
-        obs = world.reset(world_lib.sample_scene("id", world_lib.episode_rng(seed, 0)))
+        obs = world.reset(tasks.get("one_step").sample("id", world_lib.episode_rng(seed, 0)), tasks.load)
         images = {"color": obs["third"], "color, jpeg q90": jpeg(obs["third"])}
         for name in world.registry:
             masks = {}
@@ -443,7 +445,7 @@ def main(cfg):
     if cfg.bench:  # the demo borrows the world of chapter zero to have a scene; nothing above needs it
         return bench(cfg, world_lib)
     world = world_lib.World()
-    scene = world_lib.sample_scene("id", world_lib.episode_rng(cfg.seed, 0))
+    scene = tasks.get("one_step").sample("id", world_lib.episode_rng(cfg.seed, 0))
     result = common_lib.run_expert(world, scene, max_steps=120)
     episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry), scene=scene)
     frames = annotate(episode, grounder=cfg.grounder, colors=world_lib.COLORS)

@@ -15,7 +15,8 @@ parameters omega; the action head psi learns from the L1 action loss alone.
 Run:
     python 04_train.py --variant full --out runs/full       # records demos first if data/demos is short
     python 04_train.py --variant no_prompt --out runs/no_prompt
-    python 04_train.py --demos 4 --steps 20 --out runs/tiny  # seconds: what the tests run
+    python 04_train.py --demos one_step=4,pick=4 --steps 20 --out runs/tiny  # seconds: what the tests run
+    python 04_train.py --demos sort=300 --out runs/sort        # any registered task's demos (tasks/__init__.py)
     torchrun --nproc_per_node=2 04_train.py --variant full --out runs/full_ddp
 """
 import contextlib
@@ -42,7 +43,8 @@ from tqdm import tqdm
 prompts = importlib.import_module("02_prompts")
 policy_lib = importlib.import_module("03_policy")
 world_lib = importlib.import_module("00_world")  # demos are recorded in chapter zero's simulator
-common_lib = importlib.import_module("tasks.common")  # the planner event each demo's task needs
+tasks = importlib.import_module("tasks")  # the registry: each family's demo seed (TASK.demo_seed)
+common_lib = importlib.import_module("tasks.common")  # recording, and the planner event each demo's task needs
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -51,14 +53,8 @@ class Config:
     variant: str = "full"  # a key of 03_policy.VARIANTS: which images, prompt style, grounding weight
     out: str = "runs/full"  # run folder: policy.pt, loss.csv, loss.png, log.txt
     demos_dir: str = "data/demos"  # recorded expert episodes (00_world.py record); shared by all variants
-    demos: int = 200  # one-step pick-and-place episodes to train on; recorded first if the folder holds fewer; 0 with
-    #   another family only (make sort: --demos 0 --sort-demos 300; make scoop: --demos 0 --hook-demos 120)
-    pick_demos: int = -1  # + pick-task demos (the paper's egg protocol), in demos_dir + "_pick"; -1 = as many as --demos
-    two_step_demos: int = 0  # + this many two-step demos ("..., then put ..."), in demos_dir + "_two_step"
-    grid_demos: int = 0  # + this many grid-cell demos (the egg-carton task), in demos_dir + "_grid"
-    sort_demos: int = 0  # + this many waste-sorting demos ("sort the banana", tasks/sort.py), in demos_dir + "_sort"
-    hook_demos: int = 0  # + this many tool-use demos (tasks/hook.py: z_rise key frames), in demos_dir + "_hook"
-    demo_seed: int = 1000  # scene seed of the recordings (00_world.DEMO_SEED); evaluation refuses these seeds
+    demos: str = "one_step=200,pick=200"  # TASK=COUNT,...: demos per family, recorded first where a folder holds
+    #   fewer; any task of tasks/__init__.py (make sort: sort=300; make scoop: hook=120). Seeds: each TASK.demo_seed
     miss_fraction: float = 0.1  # share of demos whose first grasp misses on purpose and is retried (recoveries)
     word_dropout: float = 0.0  # share of samples whose colour and cell words become <unk> (0: both arms' headline)
     shift_px: int = 0  # random-shift augmentation of the action batch: each sample's views move by up to this many px
@@ -82,9 +78,7 @@ class Config:
 
     def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
         at_least, between = world_lib.at_least, world_lib.between
-        world_lib.check(self, variant=world_lib.one_of(list(policy_lib.VARIANTS)), demos=at_least(0),
-                        pick_demos=at_least(-1), two_step_demos=at_least(0), grid_demos=at_least(0),
-                        sort_demos=at_least(0), hook_demos=at_least(0), demo_seed=at_least(world_lib.DEMO_SEED), miss_fraction=between(0, 1),
+        world_lib.check(self, variant=world_lib.one_of(list(policy_lib.VARIANTS)), miss_fraction=between(0, 1),
                         word_dropout=between(0, 1), shift_px=between(0, self.resolution // 2 - 1),
                         lambda_ground=at_least(0), precision=world_lib.one_of(("auto", "fp32", "bf16")),
                         steps=at_least(1), batch=at_least(1), key_batch=at_least(1), lr_omega=at_least(0),
@@ -92,26 +86,34 @@ class Config:
                         resolution=at_least(16), chunk=at_least(1), seed=at_least(0), log_every=at_least(1),
                         save_every_s=at_least(0))
         if not demo_families(self):
-            raise world_lib.UserError("no demos to train on: --demos 0 needs --pick-demos, --two-step-demos, "
-                                      "--grid-demos, --sort-demos or --hook-demos")
+            raise world_lib.UserError(f"--demos must name at least one family with demos, got {self.demos!r}")
 
 
 # --- Data: demos -> annotated, drawn, tensorised samples ------------------------------------------
+def demo_counts(text):
+    """--demos "one_step=200,pick=200" -> {"one_step": 200, "pick": 200}; a UserError names what is wrong."""
+    counts = {}
+    for item in text.split(","):
+        name, _, count = item.strip().partition("=")
+        if not count.strip().isdigit():
+            raise world_lib.UserError(f"--demos must be TASK=COUNT,... (e.g. one_step=200,pick=200), got {text!r}")
+        if name.strip() not in tasks.TASKS:
+            raise world_lib.UserError(f"--demos: unknown task {name.strip()!r}; one of {', '.join(tasks.TASKS)}")
+        counts[name.strip()] = int(count)
+    return counts
+
 def demo_families(cfg):
-    """(task, count, folder, scene seed) of every family of demos this run trains on. Each family has
-    its own folder and seed, so adding one never changes another."""
-    pick = cfg.demos if cfg.pick_demos < 0 else cfg.pick_demos
-    return [(task, count, folder, seed) for task, count, folder, seed in (
-        ("one_step", cfg.demos, cfg.demos_dir, cfg.demo_seed),
-        ("two_step", cfg.two_step_demos, cfg.demos_dir + "_two_step", cfg.demo_seed + 1),
-        ("grid", cfg.grid_demos, cfg.demos_dir + "_grid", cfg.demo_seed + 2),
-        ("pick", pick, cfg.demos_dir + "_pick", cfg.demo_seed + 3),
-        ("hook", cfg.hook_demos, cfg.demos_dir + "_hook", cfg.demo_seed + 4),  # + 4: tasks/hook.py's DEMO_SEED
-        ("sort", cfg.sort_demos, cfg.demos_dir + "_sort", cfg.demo_seed + 5)) if count > 0]
+    """(task, count, folder, scene seed) of every family of demos this run trains on, in the registry's order
+    (however --demos lists them: the same demos give the same samples). Each family has its own folder and
+    seed (its TASK.demo_seed), so adding one never changes another. The registry's first family (one_step)
+    lives in demos_dir itself, where `python -m tasks record` puts demos by default; the others beside it."""
+    counts, first = demo_counts(cfg.demos), next(iter(tasks.TASKS))
+    return [(task, counts[task], cfg.demos_dir if task == first else f"{cfg.demos_dir}_{task}",
+             tasks.get(task).TASK.demo_seed) for task in tasks.TASKS if counts.get(task, 0) > 0]
 
 
 def ensure_demos(cfg):
-    """The demo files of every family, recorded with 00_world.record where a folder holds too few. The first
+    """The demo files of every family, recorded with tasks/common.record where a folder holds too few. The first
     `count` files by name: a smaller run's demos are always among a larger run's (nested subsets)."""
     pending = demo_families(cfg)
     while pending:
@@ -128,7 +130,8 @@ def ensure_demos(cfg):
                 have = len(glob.glob(os.path.join(folder, "episode_*.npz")))
                 if have < count:
                     print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
-                    world_lib.record(folder, count, seed=seed, split="id", task=task, miss_fraction=cfg.miss_fraction)
+                    common_lib.record(folder, count, seed=seed, split="id", task=task,
+                                      miss_fraction=cfg.miss_fraction)
             pending.remove(family)  # the lock is released when the file closes, or when its process dies
         if pending:
             time.sleep(0.2)  # the families left are another process's: look again shortly

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 world_lib = importlib.import_module("00_world")  # the robot, the scenes, scoring, the expert (tasks/)
 common_lib = importlib.import_module("tasks.common")  # the failures every task shares, the expert episode
+tasks = importlib.import_module("tasks")  # the registry: each task's scenes, bodies and declaration
 planner_lib = importlib.import_module("01_planner")  # System 2 (Sec. 3.2)
 prompts_lib = importlib.import_module("02_prompts")  # grounding and drawing (Sec. 3.2, Eq. 4)
 policy_lib = importlib.import_module("03_policy")  # System 1 (Sec. 3.3)
@@ -44,7 +45,7 @@ UserError, IMAGE_SIZE = world_lib.UserError, world_lib.IMAGE_SIZE
 @dataclass
 class Config:
     policy: str = "expert"  # "expert" or the path of a checkpoint written by 04_train.py
-    split: str = "id"  # id | ood_color | ood_position | ood_cell (tasks/one_step.py: SPLITS); sort: ood_object too
+    split: str = "id"  # id | ood_color | ood_position | ood_cell (the task's TASK.splits); sort: ood_object too
     task: str = "one_step"  # one_step ("put the red cube in the blue tray") | two_step (", then put ...")
     #   | grid ("put the red cube in the cell at row 2, column 3": the egg-carton test, partial credit) | pick
     #   | sort ("sort the banana": into the bin of its category, tasks/sort.py) | hook (tool use, tasks/hook.py)
@@ -67,11 +68,11 @@ class Config:
 
     def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
         one_of, at_least = world_lib.one_of, world_lib.at_least
-        world_lib.check(self, task=one_of(list(world_lib.TASKS)), episodes=at_least(1), seed=at_least(0),
+        world_lib.check(self, task=one_of(list(tasks.TASKS)), episodes=at_least(1), seed=at_least(0),
                         gif_episodes=at_least(0), max_steps=at_least(1), vlm=one_of(("stub", "openai")),
                         grounder=one_of(("sim", "color")), completion=one_of(("finger", "gripper")),
                         event=one_of(("", "gripper", "z_rise")))
-        world_lib.check(self, split=one_of(list(world_lib.task_module(self.task).SPLITS)))  # this --task's splits
+        world_lib.check(self, split=one_of(list(tasks.get(self.task).TASK.splits)))  # this --task's splits
 
 
 # --- The closed loop of VP-VLA (Sec. 3.2-3.3) -----------------------------------------------
@@ -103,7 +104,8 @@ class VPVLAAgent:
     def reset(self, world):
         self.world, self.chunk, self.last_seen, self.last_prompt = world, [], {}, None
         event = self.event or common_lib.planner_event(world.scene["task"])
-        self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm, event=event)
+        knowledge = common_lib.planner_knowledge(world.scene["task"])  # sort: its categories; else none
+        self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm, event=event, knowledge=knowledge)
         self.policy.reset()
 
     def ground_name(self, name, obs):
@@ -167,7 +169,7 @@ class ExpertAgent:
 
 def run_episode(world, scene, agent, max_steps, keep_frames=False):
     """One closed-loop episode -> dict(success, reason, steps, first_half, credit, frames)."""
-    obs = world.reset(scene)
+    obs = world.reset(scene, tasks.load)
     agent.reset(world)
     frames, done, success, reason, credit = [], False, False, "timeout", 0.0
     for _ in range(max_steps * len(scene["pairs"])):
@@ -178,7 +180,8 @@ def run_episode(world, scene, agent, max_steps, keep_frames=False):
         if keep_frames:
             frames.append(gif_frame(obs, info, scene["instruction"]))
         obs = world.step(action)
-        done, success, reason, credit = common_lib.episode_status(world)
+        verdict = common_lib.episode_status(world)  # named facts: success, done, reason, credit, the task's own
+        done, success, reason, credit = (verdict[k] for k in ("done", "success", "reason", "credit"))
         if done:
             break
     reason = reason if done else common_lib.timeout_reason(world)
@@ -230,7 +233,7 @@ def scene_names(cfg):
         except UserError as error:
             raise UserError(f"--{flag}: {error}") from None
     colors, shapes = names["colors"], names["shapes"]
-    if colors and len(colors) > 3:  # sample_scene fills up fewer; more would be dropped without a word
+    if colors and len(colors) > 3:  # a task's sample fills up fewer; more would be dropped without a word
         raise UserError(f"--colors names {len(colors)} colours; a scene has 3 objects")
     return colors, shapes
 
@@ -245,7 +248,7 @@ def evaluate(cfg, agent, world=None):
     per_object = {}  # target name -> {"successes", "trials"}: the paper's per-object table (its sorting task)
     start = time.perf_counter()
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
-        scene = world_lib.sample_scene(cfg.split, world_lib.episode_rng(cfg.seed, episode), colors, shapes, cfg.task)
+        scene = tasks.get(cfg.task).sample(cfg.split, world_lib.episode_rng(cfg.seed, episode), colors, shapes)
         if learned and agent.user_box is not None:
             scene["user_region"] = table_region(agent.user_box, world.third_view, world.third_proj)
         keep = bool(cfg.gif) and episode < cfg.gif_episodes

@@ -1,29 +1,18 @@
 """tasks/: one file per task family, and the registry that names them.
 
-Every task file has the same few pieces, in reading order (ManiSkill's pick_cube.py has the same shape:
-_load_scene, _initialize_episode, evaluate):
-    SPLITS               -> the splits it samples for: split name -> its pools (colours, cells, ...)
-    sample(split, rng, colors=None, shapes=None) -> a scene as plain data: objects, places, pairs, the instruction
-    load(world, scene)   -> builds the scene's bodies in the world and names them in world.registry
-    Expert(world, miss)  -> the scripted expert (.act(obs) -> action, .phase_name), with privileged positions
-    status(world)        -> (done, success, reason, credit): the task's own rule; reason names the failure
-    EVENT (optional)     -> the planner's event it needs (tool use: "z_rise"); without one, "gripper"
-A scene keeps the keys every chapter reads: task, split, objects, containers, pairs, target_object,
-target_location, instruction. Adding a task is adding its file here and one line to TASKS.
+Every task file meets the contract of tasks/base.py (its docstring is the template to copy): TASK, a
+base.TaskSpec declaring its name, splits, instruction templates, demo seed, planner event and planner
+knowledge; sample(split, rng, colors=None, shapes=None) -> a scene; load(world, scene) -> its bodies;
+Expert, a base.WaypointExpert; evaluate(world) -> named facts (success, done, reason, credit, its own).
+Adding a task is adding its file here and one line to TASKS.
 
-What 00_world asks of a task's bodies: each is named in world.registry and each movable one is listed in
-scene["objects"] (World.step records which were lifted; the shared failures watch the pairs' objects). Beyond
-that a task builds what it likes with world.pb, the world's pybullet client: bins listed as scene["containers"],
-a mesh from pybullet_data (world.pb.loadURDF), a tool held from the first step. Its Expert may follow waypoints
-of its own (phase_name names each stage), and its status may name failures of its own.
+Not tasks: base.py (the contract), tabletop.py (the cube tabletop four tasks share), common.py (the shared
+failures, one expert episode, recording demos) and __main__.py (python -m tasks: the expert's GIF, record).
 
-tasks/common.py is not a task: it holds what every task is scored with (touching, placed, the shared
-failures, SUCCESS / NOT_DONE, timeout_reason), run_expert, one episode of the scene's task's expert,
-and planner_event, the EVENT of a task (or "gripper").
-
-Imports, and why they cannot go in a circle: a task file imports 00_world at its top (for the World's shared
-pieces), while 00_world reads only this registry at import time and loads a task file when a scene of that task
-is first sampled, built or scored, by which time 00_world is completely defined."""
+Imports point one way: a task file imports 00_world (the robot, cameras and World); 00_world imports no task,
+and is handed a task's `load` when it builds a scene (World.reset(scene, load)).
+"""
+import importlib
 
 TASKS = {  # task name -> its module
     "one_step": "tasks.one_step",  # "put the red cube in the blue tray"
@@ -33,3 +22,12 @@ TASKS = {  # task name -> its module
     "hook": "tasks.hook",  # "pick up the hook, then put the yellow basket in the red bin" (tool use, z-rise events)
     "sort": "tasks.sort",  # "sort the banana": into the bin of its waste category (the paper's categorisation)
 }
+
+
+def get(name):
+    """The module of a registered task (sample, load, Expert, evaluate, TASK)."""
+    return importlib.import_module(TASKS[name])
+
+def load(world, scene):
+    """World.reset's `load` for a scene of any registered task: its task's load."""
+    get(scene["task"]).load(world, scene)

@@ -3,7 +3,7 @@
 The place to put an object is a free cell of the same 4x4 grid the objects stand on (row 1 nearest the robot,
 column 1 on the camera image's left). Scoring gives the paper's partial credit: 1 in the target cell, 0.5 in a
 side neighbour, 0.25 in a diagonal one. Split ood_cell names only cells no demo ever placed into. The trays of
-one_step stay on the table as distractors.
+the cube tabletop (tasks/tabletop.py) stay on the table as distractors.
 """
 import importlib
 import re
@@ -11,10 +11,13 @@ import re
 import numpy as np
 
 world_lib = importlib.import_module("00_world")
+base = importlib.import_module("tasks.base")
 common = importlib.import_module("tasks.common")  # the shared failures and success checks
-one_step = importlib.import_module("tasks.one_step")
-SPLITS = one_step.SPLITS  # its pools of colours and cells per split
-GRID_X_M, GRID_Y_M, CELL_HALF_M = one_step.GRID_X_M, one_step.GRID_Y_M, one_step.CELL_HALF_M
+tabletop = importlib.import_module("tasks.tabletop")
+GRID_X_M, GRID_Y_M, CELL_HALF_M = tabletop.GRID_X_M, tabletop.GRID_Y_M, tabletop.CELL_HALF_M
+
+TASK = base.TaskSpec(name="grid", gym_id="vp_vla/Grid-v0", splits=tabletop.SPLITS,  # with place_cells per split
+                     templates=tabletop.TEMPLATES, demo_seed=world_lib.DEMO_SEED + 2)
 
 
 # --- The cells: names, table positions, partial credit -----------------------------------------
@@ -40,38 +43,41 @@ def partial_credit(cell, target):
 
 # --- The scene ----------------------------------------------------------------------------------
 def sample(split, rng, colors=None, shapes=None):
-    """one_step's layout; the place is a cell of the split's place_cells that no object stands in."""
-    spec = SPLITS[split]
-    layout = one_step.sample_layout(rng, spec["target_colors"], spec["object_colors"], spec["cells"], 2, colors, shapes)
+    """The tabletop's layout; the place is a cell of the split's place_cells that no object stands in."""
+    spec = TASK.splits[split]
+    layout = tabletop.sample_layout(rng, spec["target_colors"], spec["object_colors"], spec["cells"], 2, colors,
+                                    shapes, phrasings=len(TASK.templates))
     free = [c for c in spec["place_cells"] if c not in {o["cell"] for o in layout["objects"]}]
     place_cell = tuple(int(v) for v in free[int(rng.integers(len(free)))])
     pairs = [[layout["objects"][0]["name"], cell_name(place_cell)]]
-    instruction = one_step.TEMPLATES[layout["phrasing"]].format(obj=pairs[0][0], loc=pairs[0][1])
-    return one_step.finish_scene(split, "grid", rng, layout, pairs, instruction, place_cell=place_cell)
+    instruction = TASK.templates[layout["phrasing"]].format(obj=pairs[0][0], loc=pairs[0][1])
+    return tabletop.finish_scene(split, "grid", rng, layout, pairs, instruction, place_cell=place_cell)
 
 def load(world, scene):
-    """one_step's bodies, and the target cell as a named region: the camera never moves, so the cell's box on the
+    """The tabletop's bodies, and the target cell as a named region: the camera never moves, so the cell's box on the
     third-person image goes in the registry, and the grounder (02_prompts) finds it as it finds a body."""
-    one_step.load(world, scene)
+    tabletop.load(world, scene)
     row, col = scene["place_cell"]
     corners = [world_lib.project((GRID_X_M[row] + dx, GRID_Y_M[col] + dy, 0.0), world.third_view, world.third_proj)
                for dx in (-CELL_HALF_M, CELL_HALF_M) for dy in (-CELL_HALF_M, CELL_HALF_M)]
     world.registry[cell_name(scene["place_cell"])] = [int(v) for v in (*np.min(corners, 0), *np.max(corners, 0))]
 
 
-# --- The expert: one_step's, lowering over the cell's centre ---------------------------------------
-class Expert(one_step.Expert):
+# --- The expert: the tabletop's pick and place, lowering over the cell's centre ------------------------
+class Expert(tabletop.PickAndPlaceExpert):
     def place_xy(self, place_name):
         row, col = parse_cell(place_name)
         return np.array([GRID_X_M[row], GRID_Y_M[col]])
 
 
 # --- Success and failure ------------------------------------------------------------------------
-def status(world):
+def evaluate(world):
     """Once lifted, the target rests released on the table: success in the named cell, else wrong_cell with
-    the partial credit of where it lies."""
+    the partial credit of where it lies. Facts: cell, the cell (row, column) it rests in (None off the grid)."""
     target = world.scene["target_object"]
     if target not in world.lifted or not common.placed(world, target, None):
-        return common.NOT_DONE
-    credit = partial_credit(cell_of(world.body_pos(target)[:2]), tuple(world.scene["place_cell"]))
-    return True, credit == 1.0, "success" if credit == 1.0 else "wrong_cell", credit
+        return base.facts(cell=None)
+    cell = cell_of(world.body_pos(target)[:2])
+    credit = partial_credit(cell, tuple(world.scene["place_cell"]))
+    return base.facts(success=credit == 1.0, done=True, reason="success" if credit == 1.0 else "wrong_cell",
+                      credit=credit, cell=cell)

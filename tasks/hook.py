@@ -20,18 +20,22 @@ import numpy as np
 import pybullet
 
 world_lib = importlib.import_module("00_world")
+base = importlib.import_module("tasks.base")
 common = importlib.import_module("tasks.common")  # the shared success helpers
-one_step = importlib.import_module("tasks.one_step")  # the training colours, the expert's stepping
-COLORS, TRAIN_COLORS = world_lib.COLORS, one_step.TRAIN_COLORS
+tabletop = importlib.import_module("tasks.tabletop")  # the training colours
+COLORS, TRAIN_COLORS = world_lib.COLORS, tabletop.TRAIN_COLORS
 
 # --- Splits. id: the baskets stand 5.5-8.5 cm either side of the centre line; ood_position: 11.5-13.5 cm, where no
 # demo put one; ood_color: the named basket and the destination bin take colours no demo showed (purple, green).
 SPLITS = {"id": dict(named_colors=TRAIN_COLORS, basket_y_m=(0.055, 0.085))}
 SPLITS["ood_color"] = {**SPLITS["id"], "named_colors": ("purple", "green")}
 SPLITS["ood_position"] = {**SPLITS["id"], "basket_y_m": (0.115, 0.135)}
-TEMPLATES = ("pick up the hook, then put the {obj} in the {loc}", "grab the hook, then move the {obj} to the {loc}",
-             "pick up the hook, then place the {obj} in the {loc}")
-DEMO_SEED = world_lib.DEMO_SEED + 4  # this family's demos (one_step 1000, two_step 1001, grid 1002, pick 1003)
+TASK = base.TaskSpec(name="hook", gym_id="vp_vla/Hook-v0", splits=SPLITS,
+                     templates=("pick up the hook, then put the {obj} in the {loc}",
+                                "grab the hook, then move the {obj} to the {loc}",
+                                "pick up the hook, then place the {obj} in the {loc}"),
+                     demo_seed=world_lib.DEMO_SEED + 4,  # one_step 1000, two_step 1001, grid 1002, pick 1003
+                     planner_event="z_rise")  # the gripper closes once, on the hook: a stage ends with a rise
 
 # --- Geometry (metres). The hook's frame is its grip point on the handle, where its mass sits. -------------
 HANDLE_M, HANDLE_HALF_M = 0.10, (0.011, 0.02)  # grip -> stem; half width (y) and half height (z) of the handle
@@ -43,14 +47,13 @@ BEAN_RADIUS_M = 0.008  # four beans per basket, 8 spheres in all: the scene cost
 DELIVERED_FRACTION = 0.75  # success: 3 of the 4 beans in the bin (the expert delivers all 4; a tipped basket spills 2+)
 RAISED_Z_M = 0.19  # the task ends with the hook carried back up (its grip this high), as the other experts retreat
 RISES = ("lift", "hook lift", "retreat")  # the expert phases whose rise ends a subtask (the z_rise events)
-EVENT = "z_rise"  # the planner's event (01_planner.EventDetector) this task needs; the others use "gripper"
 
 
 def sample(split, rng, colors=None, shapes=None):
     """Two baskets (the named one first), two bins (the destination first), the hook in front of them."""
     if shapes:
         raise world_lib.UserError("--shapes: the hook task has no shapes to choose")
-    spec = SPLITS[split]
+    spec = TASK.splits[split]
     named = list(colors[:2]) if colors else [str(c) for c in rng.choice(spec["named_colors"], 2, replace=False)]
     rest = [str(c) for c in rng.choice([c for c in TRAIN_COLORS if c not in named], 2, replace=False)]
     side = rng.choice([-1.0, 1.0])  # which side the named basket stands on
@@ -63,7 +66,7 @@ def sample(split, rng, colors=None, shapes=None):
     hook = dict(name="hook", color="olive", shape="hook", cell=None, yaw=0.0,
                 xy=(float(rng.uniform(0.29, 0.31)), float(rng.uniform(-0.12, 0.12))))
     pairs = [["hook", None], [baskets[0]["name"], bins[0]["name"]]]
-    instruction = TEMPLATES[int(rng.integers(len(TEMPLATES)))].format(obj=pairs[1][0], loc=pairs[1][1])
+    instruction = TASK.templates[int(rng.integers(len(TASK.templates)))].format(obj=pairs[1][0], loc=pairs[1][1])
     return dict(split=split, task="hook", objects=[hook, *baskets], containers=bins, pairs=pairs, target_object="hook",
                 target_location=None, instruction=instruction, place_cell=None)
 
@@ -120,19 +123,22 @@ def load(world, scene):
 
 
 # --- The scripted expert -----------------------------------------------------------------------
-class Expert(one_step.Expert):
-    """Waypoints (name, xyz, gripper, settle steps, speed m/step) from the positions at the first step: grasp the
-    hook, lower the tine beside the basket, slide it under the arch's bar, lift, carry, set the basket down in the
-    bin, draw the tine out, rise. Until the lift xyz is the hand's, then the notch's: the waypoints allow for where
-    the 40 N fingers hold the handle (up to 1 cm off centre). miss=True: the first grasp closes on air behind the
-    handle, rises, opens and tries again (as one_step's)."""
+class Expert(base.WaypointExpert):
+    """Waypoints (name, xyz, gripper, settle steps, speed m/step) from the positions at the first step, one plan
+    for the whole episode: grasp the hook, lower the tine beside the basket, slide it under the arch's bar, lift,
+    carry, set the basket down in the bin, draw the tine out, rise. Until the lift xyz is the hand's, then the
+    notch's: the waypoints allow for where the 40 N fingers hold the handle (up to 1 cm off centre). miss=True:
+    the first grasp closes on air behind the handle, rises, opens and tries again (as the tabletop's)."""
 
     CARRY_Z_M, HOOK_Z_M, SET_Z_M = 0.17, 0.033, 0.032  # notch heights: carrying, 1 cm under the bar, basket set down
     SLOW_M = 0.015  # m per step while the tine is in contact
 
     def __init__(self, world, miss=False):
         super().__init__(world, miss)
-        self.waypoints = self.plan()
+        self.waypoints = self.frozen = self.plan()  # planned once: the basket moves only on the hook
+
+    def plans(self):
+        return 1  # the hook's pair and the basket's, in one grasp of the tool
 
     def notch(self):
         """Where the arch's bar sits on the tine (its underside), in the world."""
@@ -156,19 +162,10 @@ class Expert(one_step.Expert):
             ("lower in", [dx, dy, low], 1.0, 2, slow), ("withdraw", [dx - 0.055, dy, low], 1.0, 0, slow),
             ("retreat", [dx - 0.055, dy, up], 1.0, 0, fast)]
 
-    def act(self, obs):
-        self.phase_name, goal, grip, settle, speed = self.waypoints[self.phase]
-        if self.phase >= self.held_from:  # the notch's goal -> the hand's
-            goal = np.asarray(goal) - (self.notch() - self.world.ee_pos())
-        delta = np.asarray(goal) - self.world.ee_target
-        dist = np.linalg.norm(delta)
-        if dist > speed:
-            delta *= speed / dist
-        reached = dist <= speed and self.wait >= settle
-        self.wait += int(dist <= speed and not reached)  # at the waypoint: wait for the fingers or the basket
-        if reached and self.phase < len(self.waypoints) - 1:
-            self.phase, self.wait = self.phase + 1, 0
-        return np.array([*delta, grip], dtype=np.float32)
+    def hand_goal(self, goal):
+        if self.phase < self.held_from:
+            return goal
+        return np.asarray(goal) - (self.notch() - self.world.ee_pos())  # the notch's goal -> the hand's
 
 
 # --- Success and failure -----------------------------------------------------------------------
@@ -177,24 +174,27 @@ def inside(world, xyz, box_name, half, below_m):
     xyz, centre = np.asarray(xyz), world.body_pos(box_name)[:2]
     return np.all(np.abs(xyz[..., :2] - centre) < half - 0.01, axis=-1) & (xyz[..., 2] < below_m)
 
-def status(world):
+def evaluate(world):
     """Success: the basket rests in the named bin, DELIVERED_FRACTION of its beans in that bin, and the hook is
     carried back up (RAISED_Z_M). Failures: tool_dropped (the hook left the hand after the lift), spilled (too many
-    beans outside the basket and the bin for success), wrong_container (the basket released in the other bin)."""
+    beans outside the basket and the bin for success), wrong_container (the basket released in the other bin).
+    Facts: beans_delivered (in the named bin), beans_lost (on the table), basket_in_bin, hook_raised."""
     (_, _), (basket, bin_name) = world.scene["pairs"]
     other_bin = next(c["name"] for c in world.scene["containers"] if c["name"] != bin_name)
     if "hook" in world.lifted and not common.touching(world, "hook"):
-        return True, False, "tool_dropped", 0.0
+        return base.facts(done=True, reason="tool_dropped")
     beans = np.array([world.body_pos(n) for n in world.registry if n.startswith(basket + " bean")])
     in_basket = inside(world, beans, basket, BASKET_HALF_M + 0.01, world.body_pos(basket)[2] + BASKET_WALL_M + 0.01)
     delivered = inside(world, beans, bin_name, BIN_HALF_M, BIN_WALL_M)
     lost = int(np.sum(~in_basket & ~delivered & (beans[:, 2] < common.RESTING_BELOW_M)))
+    beans_facts = dict(beans_delivered=int(np.sum(delivered)), beans_lost=lost)
     if lost > len(beans) * (1 - DELIVERED_FRACTION):
-        return True, False, "spilled", 0.0
+        return base.facts(done=True, reason="spilled", **beans_facts)
     pos, held = world.body_pos(basket), bool(world.pb.getContactPoints(world.registry["hook"], world.registry[basket]))
     if held or pos[2] > 0.02:  # still on the hook, or on a wall
-        return common.NOT_DONE
+        return base.facts(**beans_facts)
     if inside(world, pos, other_bin, BIN_HALF_M, 0.02):
-        return True, False, "wrong_container", 0.0
-    raised, there = world.body_pos("hook")[2] >= RAISED_Z_M, inside(world, pos, bin_name, BIN_HALF_M, 0.02)
-    return common.SUCCESS if raised and there and np.mean(delivered) >= DELIVERED_FRACTION else common.NOT_DONE
+        return base.facts(done=True, reason="wrong_container", **beans_facts)
+    raised, there = world.body_pos("hook")[2] >= RAISED_Z_M, bool(inside(world, pos, bin_name, BIN_HALF_M, 0.02))
+    return base.facts(success=raised and there and np.mean(delivered) >= DELIVERED_FRACTION, basket_in_bin=there,
+                      hook_raised=bool(raised), **beans_facts)

@@ -1,198 +1,39 @@
 """tasks/one_step.py: "put the red cube in the blue tray". Three coloured objects on the 4x4 grid, two trays.
 
-The file reads as every task file does (tasks/__init__.py): the objects, sample, load, Expert, status. It is also
-the tabletop that the other three task families vary: two_step, grid and pick take its objects, its trays and
-its pick-and-place expert, and change only what they ask for and how they score it.
+The file reads as every task file does (tasks/base.py): TASK, sample, load, Expert, evaluate. Its table, trays and
+pick-and-place expert are the cube tabletop's (tasks/tabletop.py), which two_step, grid and pick share too.
 """
 import importlib
 
-import numpy as np
-import pybullet
-
-world_lib = importlib.import_module("00_world")  # the shared pieces; 00_world loads this file only when asked
+world_lib = importlib.import_module("00_world")
+base = importlib.import_module("tasks.base")
 common = importlib.import_module("tasks.common")  # the shared failures and success checks
-COLORS = world_lib.COLORS
+tabletop = importlib.import_module("tasks.tabletop")  # the grid, the colour pools, the trays, the expert
+
+TASK = base.TaskSpec(name="one_step", gym_id="vp_vla/OneStep-v0", splits=tabletop.SPLITS,
+                     templates=tabletop.TEMPLATES, demo_seed=world_lib.DEMO_SEED)
 
 
-# --- The table's grid, the colour pools and the splits -----------------------------------------
-TRAIN_COLORS = ("red", "blue", "yellow", "orange", "pink", "cyan")  # the only colours demos ever show
-# The objects stand on a 4x4 grid of 8 cm cells in front of the robot. Training uses the "white"
-# squares of a checkerboard, ood_position the "black" ones: no object ever stands in a held-out cell
-# during training, and two objects of one split are never side by side (no finger collisions).
-GRID_X_M = (0.38, 0.46, 0.54, 0.62)  # cell centres, metres from the robot base (rows)
-GRID_Y_M = (-0.12, -0.04, 0.04, 0.12)  # cell centres (columns)
-CELL_HALF_M = 0.04  # half an 8 cm cell
-ID_CELLS, OOD_CELLS = (tuple((r, c) for r in range(4) for c in range(4) if (r + c) % 2 == k) for k in (0, 1))
-# The splits (docs/world.md: "Splits"): each OOD split is `id` with some pools swapped. A task file's SPLITS names
-# the splits it samples for; two_step and grid use these, pick has its own pools.
-SPLITS = {"id": dict(object_colors=TRAIN_COLORS, target_colors=TRAIN_COLORS, cells=ID_CELLS,
-                     place_cells=ID_CELLS)}  # place_cells: the grid task's targets
-SPLITS["ood_color"] = {**SPLITS["id"], "target_colors": ("purple", "green")}
-SPLITS["ood_position"] = {**SPLITS["id"], "cells": OOD_CELLS}
-SPLITS["ood_cell"] = {**SPLITS["id"], "place_cells": OOD_CELLS}  # grid targets no demo placed into (the egg test)
-CONTAINER_COLORS = TRAIN_COLORS  # trays take training colours in every split
-TRAY_SLOTS_Y_M = (-0.27, 0.27)  # the two trays stand left and right of the grid
-TRAY_WALL_M = 0.02  # 2 cm walls (low: the hand passes over); 00_world.TRAY_HALF_M: 12 cm trays
-TEMPLATES = ("pick up the {obj} and place it in the {loc}", "put the {obj} in the {loc}",
-             "move the {obj} to the {loc}")
-
-
-# --- The scene: objects on grid cells and two trays, as plain data ------------------------------
-def sample_cells(cells, n, rng):
-    """n distinct cells, no two sharing an edge (the fingers would hit the neighbour); the checkerboard splits
-    never share an edge, so their first draw is always kept."""
-    while True:
-        picked = [tuple(int(v) for v in cells[i]) for i in rng.choice(len(cells), size=n, replace=False)]
-        if all(abs(a[0] - b[0]) + abs(a[1] - b[1]) > 1 for i, a in enumerate(picked) for b in picked[i + 1:]):
-            return picked
-
-def sample_layout(rng, target_pool, pool, cells, trays=2, colors=None, shapes=None):
-    """The draws every tabletop task makes, in this order: 3 objects (the target first, its colour from
-    target_pool, the others' from pool, all distinct so a colour name means one thing) on `cells`, `trays`
-    trays in training colours, which tray comes first, and which of three phrasings the instruction uses.
-    `colors` / `shapes` (--colors / --shapes) override the split: the first colour is the target's; too few
-    colours are filled up from the pool, never with one already in the scene."""
-    target_color = colors[0] if colors else str(rng.choice(target_pool))
-    given = list(colors[1:3]) if colors else []
-    fill = [c for c in pool if c != target_color and c not in given] or [c for c in COLORS if c not in colors]
-    object_colors = [target_color] + given + [str(c) for c in rng.choice(fill, size=2 - len(given), replace=False)]
-    tray_pool = [c for c in CONTAINER_COLORS if c not in object_colors]
-    if len(tray_pool) < 2:  # the user's --colors took the training colours: borrow from the table
-        tray_pool = [c for c in COLORS if c not in object_colors]
-    tray_colors = [str(c) for c in rng.choice(tray_pool, size=trays, replace=False)] if trays else []
-    shapes, objects = shapes or ["cube"], []
-    for i, (color, cell) in enumerate(zip(object_colors, sample_cells(cells, 3, rng))):
-        jitter, shape = rng.uniform(-0.012, 0.012, size=2), shapes[i % len(shapes)]  # +-1.2 cm inside an 8 cm cell
-        objects.append(dict(name=f"{color} {shape}", color=color, shape=shape, cell=cell,
-                            xy=(GRID_X_M[cell[0]] + jitter[0], GRID_Y_M[cell[1]] + jitter[1]),
-                            yaw=float(rng.uniform(-0.3, 0.3))))
-    containers = [dict(name=f"{c} tray", color=c, xy=(0.50 + rng.uniform(-0.06, 0.06), y + rng.uniform(-0.02, 0.02)))
-                  for c, y in zip(tray_colors, TRAY_SLOTS_Y_M)]
-    return dict(objects=objects, containers=containers, first_tray=int(rng.integers(2)),
-                phrasing=int(rng.integers(len(TEMPLATES))))
-
-def finish_scene(split, task, rng, layout, pairs, instruction, place_cell=None):
-    """The scene dict every chapter reads; the objects in a random order, so the target is not always the
-    first body created."""
-    order = rng.permutation(3)
-    return dict(split=split, task=task, objects=[layout["objects"][i] for i in order],
-                containers=layout["containers"], pairs=pairs, target_object=pairs[0][0],
-                target_location=pairs[0][1], instruction=instruction, place_cell=place_cell)
-
+# --- The scene: three objects on grid cells and two trays, as plain data -----------------------------
 def sample(split, rng, colors=None, shapes=None):
     """One pair: the target object into one of the two trays."""
-    spec = SPLITS[split]
-    layout = sample_layout(rng, spec["target_colors"], spec["object_colors"], spec["cells"], 2, colors, shapes)
+    spec = TASK.splits[split]
+    layout = tabletop.sample_layout(rng, spec["target_colors"], spec["object_colors"], spec["cells"], 2, colors,
+                                    shapes, phrasings=len(TASK.templates))
     pairs = [[layout["objects"][0]["name"], layout["containers"][layout["first_tray"]]["name"]]]
-    instruction = TEMPLATES[layout["phrasing"]].format(obj=pairs[0][0], loc=pairs[0][1])
-    return finish_scene(split, "one_step", rng, layout, pairs, instruction)
+    instruction = TASK.templates[layout["phrasing"]].format(obj=pairs[0][0], loc=pairs[0][1])
+    return tabletop.finish_scene(split, "one_step", rng, layout, pairs, instruction)
 
 
-# --- Building the scene in the world ------------------------------------------------------------
-def create_body(world, pos, rgb, mass=0.0, yaw=0.0, half=None, radius=None):
-    """A box of half extents `half`, or an upright cylinder of `radius` as tall as it is wide."""
-    rgba = [c / 255 for c in rgb] + [1]
-    if half is not None:
-        col = world.pb.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half)
-        vis = world.pb.createVisualShape(pybullet.GEOM_BOX, halfExtents=half, rgbaColor=rgba)
-    else:  # the two calls name a cylinder's length differently
-        col = world.pb.createCollisionShape(pybullet.GEOM_CYLINDER, radius=radius, height=2 * radius)
-        vis = world.pb.createVisualShape(pybullet.GEOM_CYLINDER, radius=radius, length=2 * radius, rgbaColor=rgba)
-    orientation = world.pb.getQuaternionFromEuler([0, 0, yaw])
-    return world.pb.createMultiBody(mass, col, vis, basePosition=pos, baseOrientation=orientation)
-
-def build_tray(world, xy, rgb):
-    """A flat tray with four low walls, one rigid body (so one id in the segmentation buffer)."""
-    h, w, wall_x = world_lib.TRAY_HALF_M, TRAY_WALL_M, world_lib.TRAY_HALF_M - 0.004  # 8 mm walls
-    centres = [[0, 0, 0.003], [-wall_x, 0, w / 2], [wall_x, 0, w / 2], [0, -wall_x, w / 2], [0, wall_x, w / 2]]
-    halves = [[h, h, 0.003], [0.004, h, w / 2], [0.004, h, w / 2], [h, 0.004, w / 2], [h, 0.004, w / 2]]
-    col = world.pb.createCollisionShapeArray([pybullet.GEOM_BOX] * 5, halfExtents=halves,
-                                             collisionFramePositions=centres)
-    vis = world.pb.createVisualShapeArray([pybullet.GEOM_BOX] * 5, halfExtents=halves,
-                                          visualFramePositions=centres, rgbaColors=[[c / 255 for c in rgb] + [1]] * 5)
-    return world.pb.createMultiBody(0, col, vis, basePosition=[xy[0], xy[1], 0.0])
-
-def load(world, scene):
-    """The objects (50 g, as grippy as the fingertips), then the trays, each named in the registry."""
-    half = world_lib.CUBE_HALF_M
-    for obj in scene["objects"]:
-        size = dict(half=[half] * 3) if obj["shape"] == "cube" else dict(radius=half)
-        body = create_body(world, [*obj["xy"], half + 0.001], COLORS[obj["color"]], 0.05, obj["yaw"], **size)
-        world.pb.changeDynamics(body, -1, lateralFriction=1.5, spinningFriction=0.01)
-        world.registry[obj["name"]] = body
-    for tray in scene["containers"]:
-        world.registry[tray["name"]] = build_tray(world, tray["xy"], COLORS[tray["color"]])
+load = tabletop.load  # the objects (50 g, as grippy as the fingertips), then the trays
 
 
-# --- The scripted expert -----------------------------------------------------------------------
-class Expert:
-    """Waypoints with privileged object positions: above object, descend, close, lift, above tray, descend, open,
-    retreat. Each move goes at constant speed in a straight line (MAX_STEP_M per step), so the actions a policy
-    must imitate are smooth, bounded and alike across episodes. Each of world.scene["pairs"] in turn.
-
-    miss=True: the first grasp closes on air MISS_OFFSET_M beside the object, lifts, opens and tries again.
-    Recorded demos contain a few such recoveries (Config.miss_fraction), so the policy has seen what a retry
-    looks like after the planner answers "continue" (01_planner)."""
-
-    GRASP_Z_M, HOVER_Z_M, CARRY_Z_M, RELEASE_Z_M = 0.022, 0.13, 0.16, 0.08
-    SETTLE_STEPS = 3  # control steps to wait while the fingers close or open
-    MISS_OFFSET_M = 0.055  # beside the cube: the fingers close on air, not on its edge
-
-    def __init__(self, world, miss=False):
-        self.world, self.miss = world, miss
-        self.pair, self.phase, self.wait, self.frozen = 0, 0, 0, None
-
-    def grasp(self, obj_name):
-        """Reach, descend, close, lift: waypoints (name, xyz, gripper command, settle steps)."""
-        (x, y, _), settle = self.world.body_pos(obj_name), self.SETTLE_STEPS
-        steps = [("reach", [x, y, self.HOVER_Z_M], 0.0, 0), ("descend", [x, y, self.GRASP_Z_M], 0.0, 0),
-                 ("grasp", [x, y, self.GRASP_Z_M], 1.0, settle), ("lift", [x, y, self.CARRY_Z_M], 1.0, 0)]
-        if self.miss and self.pair == 0:  # toward the robot, unless that leaves the grid
-            miss_x = x + (self.MISS_OFFSET_M if x < GRID_X_M[1] else -self.MISS_OFFSET_M)
-            steps = [(f"miss {name}", [miss_x, xyz[1], xyz[2]], grip, s) for name, xyz, grip, s in steps] + [
-                ("miss reopen", [miss_x, y, self.CARRY_Z_M], 0.0, settle)] + steps
-        return steps
-
-    def place_xy(self, place_name):
-        """Where the held object goes down: the tray's centre."""
-        return self.world.body_pos(place_name)[:2]
-
-    def plan(self):
-        """The waypoints of the current pair: grasp its object, carry it over its place, lower, open, retreat."""
-        obj_name, place_name = self.world.scene["pairs"][self.pair]
-        steps, (px, py) = self.grasp(obj_name), self.place_xy(place_name)
-        return steps + [
-            ("carry", [px, py, self.CARRY_Z_M], 1.0, 0), ("lower", [px, py, self.RELEASE_Z_M], 1.0, 0),
-            ("release", [px, py, self.RELEASE_Z_M], 0.0, self.SETTLE_STEPS),
-            ("retreat", [px, py, self.CARRY_Z_M], 0.0, 0)]
-
-    def act(self, obs):
-        # once descending to the real grasp, the waypoints stay fixed (the object moves with the hand)
-        waypoints = self.frozen or self.plan()
-        self.phase_name, goal, grip, settle = waypoints[min(self.phase, len(waypoints) - 1)]
-        if self.phase_name == "descend":
-            self.frozen = waypoints
-        delta = np.asarray(goal) - self.world.ee_target
-        dist = np.linalg.norm(delta)
-        if dist > world_lib.MAX_STEP_M:
-            delta *= world_lib.MAX_STEP_M / dist
-        reached = dist <= world_lib.MAX_STEP_M and self.wait >= settle
-        if dist <= world_lib.MAX_STEP_M and not reached:  # at the waypoint: wait for the fingers to settle
-            self.wait += 1
-        if reached and self.phase < len(waypoints) - 1:
-            self.phase, self.wait = self.phase + 1, 0
-        elif reached and self.pair + 1 < len(self.world.scene["pairs"]):
-            self.pair, self.phase, self.wait, self.frozen = self.pair + 1, 0, 0, None  # two_step: the next pair
-        return np.array([*delta, grip], dtype=np.float32)
+# --- The scripted expert: above object, descend, close, lift, above tray, descend, open, retreat -------
+Expert = tabletop.PickAndPlaceExpert
 
 
 # --- Success and failure -----------------------------------------------------------------------
-def status(world):
-    """Every object resting in its own tray, released: success. Released in another tray: wrong_container.
-    (tasks/common.py's episode_status asks the failures every task shares first.)"""
-    trays = [c["name"] for c in world.scene["containers"]]
-    for obj_name, tray_name in world.scene["pairs"]:
-        if any(common.placed(world, obj_name, t) for t in trays if t != tray_name):
-            return True, False, "wrong_container", 0.0
-    done = all(common.placed(world, *pair) for pair in world.scene["pairs"])
-    return common.SUCCESS if done else common.NOT_DONE
+def evaluate(world):
+    """The object resting in its tray, released: success. Released in the other tray: wrong_container.
+    Facts: placed (pairs done). (tasks/common.py's episode_status asks the failures every task shares first.)"""
+    return common.placed_in_trays(world)

@@ -6,8 +6,9 @@ held out). No trays: the task ends with the object held up.
 import importlib
 
 world_lib = importlib.import_module("00_world")
+base = importlib.import_module("tasks.base")
 common = importlib.import_module("tasks.common")  # the shared failures and success checks
-one_step = importlib.import_module("tasks.one_step")
+tabletop = importlib.import_module("tasks.tabletop")
 
 # The egg protocol's pools: 4 training colours (purple and green held out) and 4 of the 16 cells in training,
 # 12 held out. These 4 share no edge or corner. Split ood_cell holds out grid targets only: for pick it is `id`.
@@ -18,34 +19,37 @@ SPLITS["ood_color"] = {**SPLITS["id"], "target_colors": ("purple", "green")}
 SPLITS["ood_position"] = {**SPLITS["id"], "cells": PICK_OOD_CELLS}
 SPLITS["ood_cell"] = SPLITS["id"]
 
-TEMPLATES = ("pick up the {obj}", "lift the {obj}", "grab the {obj}")  # three phrasings, as one_step has
+TASK = base.TaskSpec(name="pick", gym_id="vp_vla/Pick-v0", splits=SPLITS,
+                     templates=("pick up the {obj}", "lift the {obj}", "grab the {obj}"),
+                     demo_seed=world_lib.DEMO_SEED + 3)
 HELD_ABOVE_M = 0.10  # the success height of the object's centre: clearly lifted (a resting cube's is at 2.25 cm)
 
 
 def sample(split, rng, colors=None, shapes=None):
-    """one_step's layout without trays (the coin for the first tray is tossed and unused), on the egg
+    """The tabletop's layout without trays (the coin for the first tray is tossed and unused), on the egg
     protocol's colours and cells; the only pair is (target, None): nowhere to put it."""
-    spec = SPLITS[split]
-    layout = one_step.sample_layout(rng, spec["target_colors"], PICK_COLORS, spec["cells"], 0, colors, shapes)
+    spec = TASK.splits[split]
+    layout = tabletop.sample_layout(rng, spec["target_colors"], PICK_COLORS, spec["cells"], 0, colors, shapes,
+                                    phrasings=len(TASK.templates))
     pairs = [[layout["objects"][0]["name"], None]]
-    instruction = TEMPLATES[layout["phrasing"]].format(obj=pairs[0][0])
-    return one_step.finish_scene(split, "pick", rng, layout, pairs, instruction)
+    instruction = TASK.templates[layout["phrasing"]].format(obj=pairs[0][0])
+    return tabletop.finish_scene(split, "pick", rng, layout, pairs, instruction)
 
 
-load = one_step.load  # the three objects (the scene has no containers)
+load = tabletop.load  # the three objects (the scene has no containers)
 
 
-class Expert(one_step.Expert):
-    """one_step's grasp and lift, then hold the object up where it was lifted."""
+class Expert(tabletop.PickAndPlaceExpert):
+    """The tabletop's grasp and lift, then hold the object up where it was lifted."""
 
     def plan(self):
         steps = self.grasp(self.world.scene["pairs"][self.pair][0])
         return steps + [("hold", steps[-1][1], 1.0, 0)]
 
 
-def status(world):
+def evaluate(world):
     """The named object held in the fingers, its centre above HELD_ABOVE_M: success. Lifting another object
-    fails as wrong_object (00_world's shared failures)."""
+    fails as wrong_object (tasks/common.py's shared failures). Facts: height_m, touching."""
     target = world.scene["target_object"]
-    held = world.body_pos(target)[2] > HELD_ABOVE_M and common.touching(world, target)
-    return common.SUCCESS if held else common.NOT_DONE
+    height_m, touching = float(world.body_pos(target)[2]), common.touching(world, target)
+    return base.facts(success=height_m > HELD_ABOVE_M and touching, height_m=height_m, touching=touching)

@@ -4,7 +4,7 @@
 Three bins, one per waste category: green for recyclables, red for kitchen waste, navy for other waste (the paper's
 box is black, but the prompts are drawn in black and white, so no scene entity is). Four to six objects of several
 categories stand on the table; the instruction names one and never its bin: which bin is right is world knowledge.
-System 2 has it (01_planner's stub VLM carries a category table, a real VLM its own knowledge); System 1 sees the
+System 2 has it (TASK.knowledge gives 01_planner's stub VLM the category table, a real VLM has its own); System 1 sees the
 object's words, the images and, for VP-VLA, the crosshair on the object and the box on its bin.
 
 Twelve training objects (4 per category, the paper's) and six novel ones (2 per category) for ood_object, with the
@@ -21,7 +21,9 @@ import numpy as np
 import pybullet
 
 world_lib = importlib.import_module("00_world")
-one_step = importlib.import_module("tasks.one_step")
+base = importlib.import_module("tasks.base")
+common = importlib.import_module("tasks.common")
+tabletop = importlib.import_module("tasks.tabletop")  # the grid, the trays, the pick-and-place expert
 
 # --- The categories, their bins and their objects ------------------------------------------------
 BIN_COLORS = {"recyclables": "green", "kitchen waste": "red", "other waste": "navy"}
@@ -37,11 +39,19 @@ TRAIN, NOVEL = (tuple(n for names in table.values() for n in names) for table in
 # The objects stand on rows 1-3 of the 4x4 grid (its fourth row would touch the front bin): id on the
 # checkerboard's "white" cells, ood_position on its "black" ones, 6 cells each, never two side by side.
 ROWS = 3
-SPLITS = {"id": dict(targets=TRAIN, cells=tuple(c for c in one_step.ID_CELLS if c[0] < ROWS))}
+SPLITS = {"id": dict(targets=TRAIN, cells=tuple(c for c in tabletop.ID_CELLS if c[0] < ROWS))}
 SPLITS["ood_object"] = {**SPLITS["id"], "targets": NOVEL}
-SPLITS["ood_position"] = {**SPLITS["id"], "cells": tuple(c for c in one_step.OOD_CELLS if c[0] < ROWS)}
+SPLITS["ood_position"] = {**SPLITS["id"], "cells": tuple(c for c in tabletop.OOD_CELLS if c[0] < ROWS)}
 BIN_SLOTS_M = ((0.46, -0.27), (0.46, 0.27), (0.69, 0.0))  # left, right, in front of the grid: reachable and in view
-TEMPLATES = ("sort the {obj}", "throw the {obj} in its bin", "put the {obj} in its bin")
+
+# The planner's world knowledge (01_planner): "sort the pear" names no bin, so System 2 needs each object's
+# category (novel ones too: a real VLM knows them) and each category's bin.
+TASK = base.TaskSpec(name="sort", gym_id="vp_vla/Sort-v0", splits=SPLITS,
+                     templates=("sort the {obj}", "throw the {obj} in its bin", "put the {obj} in its bin"),
+                     demo_seed=world_lib.DEMO_SEED + 5,
+                     knowledge=dict(category_of=CATEGORY, bins={c: f"{color} bin" for c, color in BIN_COLORS.items()},
+                                    prompt_rules=("To sort an object, put it in its category's bin: " + ", ".join(
+                                        f"{color} for {c}" for c, color in BIN_COLORS.items()) + ".",)))
 
 
 # --- The objects' shapes: pybullet primitives, a few parts each -------------------------------------
@@ -107,28 +117,29 @@ def sample(split, rng, colors=None, shapes=None):
     if colors or shapes:
         raise world_lib.UserError("--colors and --shapes choose the cubes of the tabletop tasks; the sort task's "
                                   "objects are named by what they are (tasks/sort.py)")
-    spec = SPLITS[split]
+    spec = TASK.splits[split]
     target, count = str(rng.choice(spec["targets"])), int(rng.integers(4, 7))
     other = str(rng.choice([o for o in TRAIN if CATEGORY[o] != CATEGORY[target]]))  # a second category at least
     others = [other] + [str(o) for o in rng.choice([o for o in TRAIN if o not in (target, other)], size=count - 2,
                                                    replace=False)]
     objects = []
-    for name, cell in zip([target] + others, one_step.sample_cells(spec["cells"], count, rng)):
+    for name, cell in zip([target] + others, tabletop.sample_cells(spec["cells"], count, rng)):
         jitter = rng.uniform(-0.012, 0.012, size=2)  # +-1.2 cm inside an 8 cm cell
-        objects.append(dict(name=name, cell=cell, xy=(one_step.GRID_X_M[cell[0]] + jitter[0],
-                                                      one_step.GRID_Y_M[cell[1]] + jitter[1]),
+        # many colours, no one colour name: a sort object is named by what it is, and its shape is its own
+        objects.append(dict(name=name, color=None, shape=name, cell=cell,
+                            xy=(tabletop.GRID_X_M[cell[0]] + jitter[0], tabletop.GRID_Y_M[cell[1]] + jitter[1]),
                             yaw=float(rng.uniform(-0.3, 0.3))))
     slots = rng.permutation(3)  # the bins in shuffled slots, each +-1 cm
     containers = [dict(name=f"{c} bin", color=c, xy=tuple((BIN_SLOTS_M[slot] + rng.uniform(-0.01, 0.01, 2)).tolist()))
                   for c, slot in zip(BIN_COLORS.values(), slots)]
     bin_name = f"{BIN_COLORS[CATEGORY[target]]} bin"
-    instruction = TEMPLATES[int(rng.integers(len(TEMPLATES)))].format(obj=target)
+    instruction = TASK.templates[int(rng.integers(len(TASK.templates)))].format(obj=target)
     return dict(split=split, task="sort", objects=[objects[i] for i in rng.permutation(count)], containers=containers,
                 pairs=[[target, bin_name]], target_object=target, target_location=bin_name, instruction=instruction,
                 place_cell=None)
 
 
-# --- Building the scene: each object one body, the bins one_step's trays -----------------------------
+# --- Building the scene: each object one body, the bins the tabletop's trays ---------------------------
 def part_half_extents(shape, size, yaw):
     """Half extents (x, y, z) of a part's bounding box, turned by yaw about z."""
     if shape in ("box", "ball"):
@@ -167,18 +178,18 @@ def load(world, scene):
     for obj in scene["objects"]:
         world.registry[obj["name"]] = build_object(world, obj["name"], obj["xy"], obj["yaw"])
     for tray in scene["containers"]:
-        world.registry[tray["name"]] = one_step.build_tray(world, tray["xy"], world_lib.COLORS[tray["color"]])
+        world.registry[tray["name"]] = tabletop.build_tray(world, tray["xy"], world_lib.COLORS[tray["color"]])
 
 
-# --- The expert and the success rule: one_step's ------------------------------------------------------
-class Expert(one_step.Expert):
-    """one_step's pick and place. A missed grasp closes 8 cm beside the object, past the end of a 10 cm one (at
-    one_step's 5.5 cm, 5 of 72 misses caught a banana or a corn by its end)."""
+# --- The expert and the success rule: the tabletop's ---------------------------------------------------
+class Expert(tabletop.PickAndPlaceExpert):
+    """The tabletop's pick and place. A missed grasp closes 8 cm beside the object, past the end of a 10 cm one
+    (at the cubes' 5.5 cm, 5 of 72 misses caught a banana or a corn by its end)."""
     MISS_OFFSET_M = 0.08
 
 
-def status(world):
+def evaluate(world):
     """The target resting released in its category's bin: success; in another bin: wrong_container (the wrong
     bin); lifting another object: wrong_object (tasks/common.py's shared failures); at a timeout, its
-    timeout_reason tells missed_grasp, dropped and timeout apart."""
-    return one_step.status(world)
+    timeout_reason tells missed_grasp, dropped and timeout apart. Facts: placed."""
+    return common.placed_in_trays(world)

@@ -15,6 +15,11 @@ def load(name):
     return importlib.import_module(name)
 
 
+def dsr(facts):
+    """(done, success, reason) of the named facts an evaluation returns (tasks/base.py's facts)."""
+    return facts["done"], facts["success"], facts["reason"]
+
+
 def flags_of(command):
     """[python, script, --flag, value, --switch, ...] -> {"--flag": value, "--switch": True}: a planned job's flags."""
     words, flags = command[2:], {}

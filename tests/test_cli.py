@@ -18,14 +18,16 @@ W = load("00_world")
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 
 # Every script with a command line, and the dataclasses its flags come from.
-SCRIPTS = {"00_world.py": ("Config",), "01_planner.py": ("Config",), "02_prompts.py": ("Config",),
+SCRIPTS = {"00_world.py": ("Config",), "tasks/__main__.py": ("Config",), "01_planner.py": ("Config",),
+           "02_prompts.py": ("Config",),
            "03_policy.py": ("Config", "DemoFlags"), "04_train.py": ("Config",), "05_rollout.py": ("Config",),
            "tools/bench.py": ("Config",), "tools/efficiency.py": ("Config",), "tools/experiments.py": ("Config",),
            "tools/scoop_study.py": ("Config",), "tools/sort_study.py": ("Config",), "tools/train_ab.py": ("Config",)}
 # One value per rule that each script checks, and the flag (or positional argument) the error must name.
 BAD_VALUES = {
-    "00_world.py": [(["--episodes", "0"], "--episodes"), (["--miss-fraction", "1.5"], "--miss-fraction"),
-                    (["--split", "mars"], "--split"), (["--task", "juggle"], "--task"), (["recrd"], "command")],
+    "00_world.py": [(["--steps", "0"], "--steps")],
+    "tasks/__main__.py": [(["--episodes", "0"], "--episodes"), (["--miss-fraction", "1.5"], "--miss-fraction"),
+                          (["--split", "mars"], "--split"), (["--task", "juggle"], "--task"), (["recrd"], "command")],
     "01_planner.py": [(["--event", "force"], "--event"), (["--debounce", "0"], "--debounce"),
                       (["--vlm", "gpt"], "--vlm"), (["--timeout-s", "0"], "--timeout-s")],
     "02_prompts.py": [(["--style", "star"], "--style"), (["--overlay", "top"], "--overlay"),
@@ -34,10 +36,9 @@ BAD_VALUES = {
                      (["--latency-calls", "0"], "--latency-calls"), (["--conv-channels", "12"], "--conv-channels"),
                      (["--resolution", "8"], "--resolution")],
     "04_train.py": [(["--lambda-ground", "-1"], "--lambda-ground"), (["--word-dropout", "2"], "--word-dropout"),
-                    (["--demos", "0"], "--demos"),  # and no other family: nothing to train on
-                    (["--demo-seed", "5"], "--demo-seed"), (["--shift-px", "40"], "--shift-px"),
-                    (["--pick-demos", "-2"], "--pick-demos"), (["--variant", "nope"], "--variant"),
-                    (["--hook-demos", "-1"], "--hook-demos"),
+                    (["--demos", "one_step=0"], "--demos"),  # and no other family: nothing to train on
+                    (["--demos", "one_step"], "--demos"), (["--demos", "juggle=3"], "--demos"),
+                    (["--shift-px", "40"], "--shift-px"), (["--variant", "nope"], "--variant"),
                     (["--steps", "0"], "--steps"), (["--precision", "fp16"], "--precision")],
     "05_rollout.py": [(["--episodes", "0"], "--episodes"), (["--split", "mars"], "--split"),
                       (["--colors", "red,chartreuse"], "--colors"), (["--shapes", "sphere"], "--shapes"),
@@ -55,7 +56,13 @@ BAD_VALUES = {
 
 
 def module_of(script):
+    if script == "tasks/__main__.py":  # python -m tasks
+        return importlib.import_module("tasks.__main__")
     return load(script[:-3]) if "/" not in script else importlib.import_module(os.path.basename(script)[:-3])
+
+
+def command_of(script):
+    return [sys.executable, "-m", "tasks"] if script == "tasks/__main__.py" else [sys.executable, script]
 
 
 def configs_of(script):
@@ -82,13 +89,14 @@ def exit_and_stderr(script, argv, capsys):
 
 def test_every_script_with_a_command_line_is_listed():
     paths = glob.glob(os.path.join(ROOT, "[0-9][0-9]_*.py")) + glob.glob(os.path.join(ROOT, "tools", "*.py"))
+    paths += glob.glob(os.path.join(ROOT, "tasks", "*.py"))
     with_main = [os.path.relpath(p, ROOT) for p in paths if 'if __name__ == "__main__":' in open(p).read()]
     assert sorted(with_main) == sorted(SCRIPTS)
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_help_shows_every_field_as_a_flag_with_its_comment_and_default(script):
-    done = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    done = subprocess.run([*command_of(script), "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stderr == "", done.stderr
     lines = done.stdout.splitlines()
     for cls in configs_of(script):
@@ -124,7 +132,7 @@ def test_a_number_flag_given_text_an_unknown_flag_and_a_missing_value_are_one_li
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_the_script_itself_exits_2_with_one_line_and_no_traceback(script):
     argv, flag = BAD_VALUES[script][0]
-    done = subprocess.run([sys.executable, script, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    done = subprocess.run([*command_of(script), *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and done.stdout == "" and "Traceback" not in done.stderr
     assert done.stderr.count("\n") == 1 and done.stderr.startswith("error: ") and flag in done.stderr, done.stderr
 

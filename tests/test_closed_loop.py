@@ -5,7 +5,7 @@ replaces the planner's, scoring inside the user's region), and the GIF layout; a
 air keeps the pick prompt, a drop goes back to the pick, --grounder color, counted planner fallbacks,
 every flag validated, and no evaluation on the checkpoint's own demo seeds.
 
-The checkpoint comes from `04_train.py --demos 2 --steps 6` run once per module; it does not pick
+The checkpoint comes from `04_train.py --demos one_step=2,pick=2 --steps 6` run once per module; it does not pick
 anything up, which is fine: these tests check the loop, not the learning (make demo's success table does)."""
 import json
 import os
@@ -23,6 +23,7 @@ from conftest import ROOT, load
 
 rollout = load("05_rollout")
 W = load("00_world")
+tasks_lib = load("tasks")
 C = load("tasks.common")
 policy_lib = load("03_policy")
 planner_lib = load("01_planner")
@@ -57,8 +58,8 @@ def run_rollout(*args, timeout=300):
 def trained(tmp_path_factory):
     """A tiny `full` checkpoint and the 2 demos it was trained on."""
     base = tmp_path_factory.mktemp("closed_loop")
-    done = subprocess.run([sys.executable, "04_train.py", "--variant", "full", "--demos", "2", "--steps", "6",
-                           "--log-every", "3", "--demos-dir", str(base / "demos"), "--out", str(base / "run")],
+    done = subprocess.run([sys.executable, "04_train.py", "--variant", "full", "--demos", "one_step=2,pick=2",
+                           "--steps", "6", "--log-every", "3", "--demos-dir", str(base / "demos"), "--out", str(base / "run")],
                           cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     return dict(base=base, ckpt=str(base / "run" / "policy.pt"), demos=sorted((base / "demos").glob("*.npz")))
@@ -194,7 +195,7 @@ def test_cli_with_a_tiny_checkpoint_prints_the_json_line_and_writes_the_gif(trai
 
 
 def test_gif_frame_has_one_panel_per_view(world):
-    obs = world.reset(W.sample_scene("id", W.episode_rng(0, 0)))
+    obs = world.reset(tasks_lib.get("one_step").sample("id", W.episode_rng(0, 0)), tasks_lib.load)
     prompt = np.zeros((64, 64, 3), np.uint8)  # the policy's own low-resolution copy: scaled up to 224
     with_prompt = rollout.gif_frame(obs, {"prompt_image": prompt, "phase": "1/2 pick"}, "instr")
     without = rollout.gif_frame(obs, {"prompt_image": None}, "instr")  # no_prompt and the expert
@@ -254,7 +255,7 @@ def test_planner_is_called_at_t0_and_on_each_gripper_event_only(world, task):
     inside the episode); the planner calls must sit exactly at t = 0 and at the debounced changes."""
     system1 = ExpertSystem1(world)
     agent = rollout.VPVLAAgent(system1)
-    scene = W.sample_scene("id", W.episode_rng(0, 1), task=task)
+    scene = tasks_lib.get(task).sample("id", W.episode_rng(0, 1))
     result, closed, call_steps = run_counting_planner_calls(world, scene, agent)
     events = debounced_gripper_changes(closed)
     assert result["success"], result["reason"]  # the loop itself loses nothing the expert does right
@@ -270,7 +271,7 @@ def test_planner_calls_follow_gripper_events_with_the_tiny_policy(trained, world
     opens at step 20, so there are real events: both on air, high above the table. The planner is
     called exactly at t = 0 and at the two debounced changes, and a grasp on air never proceeds."""
     agent = tiny_agent(trained)
-    scene = W.sample_scene("id", W.episode_rng(0, 0))
+    scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, 0))
     states = []
     schedule = lambda t: (0.0, 0.0, 0.0, 1.0 if 8 <= t < 20 else 0.0)
     _, closed, call_steps = run_counting_planner_calls(world, scene, agent, 30, schedule, states)
@@ -297,7 +298,7 @@ def test_grounding_nothing_ends_the_episode_as_grounding_failed(trained, world, 
 
 
 def test_instruction_naming_an_absent_object_fails_grounding_not_crashes(trained, world):
-    scene = W.sample_scene("id", W.episode_rng(0, 2))
+    scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, 2))
     present = {o["name"] for o in scene["objects"]}
     absent = next(f"{c} cylinder" for c in W.COLORS if f"{c} cylinder" not in present)
     scene["instruction"] = f"put the {absent} in the {scene['target_location']}"
@@ -315,8 +316,8 @@ def test_bad_user_box_exits_2_with_one_line(trained, bad, capsys):
 
 
 def test_user_box_replaces_the_planners_box(trained, world):
-    scene = W.sample_scene("id", W.episode_rng(0, 3))
-    obs = world.reset(scene)
+    scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, 3))
+    obs = world.reset(scene, tasks_lib.load)
     with_box, without = tiny_agent(trained, argv=["--user-box", "20,30,80,90"]), tiny_agent(trained)
     assert with_box.user_box == (20, 30, 80, 90)
     frames = {}
@@ -342,16 +343,16 @@ def user_region_of(world, obs, name):
 
 
 def test_user_box_scores_placement_inside_the_users_region(world):
-    scene = W.sample_scene("id", W.episode_rng(0, 4))
-    obs = world.reset(scene)
+    scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, 4))
+    obs = world.reset(scene, tasks_lib.load)
     scene["user_region"] = user_region_of(world, obs, scene["target_location"])
     result = rollout.run_episode(world, scene, rollout.ExpertAgent(), 60)  # the expert needs ~37 steps
     assert result["success"], result["reason"]
 
 
 def test_user_box_placement_outside_the_users_region_is_no_success(world):
-    scene = W.sample_scene("id", W.episode_rng(0, 4))
-    obs = world.reset(scene)
+    scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, 4))
+    obs = world.reset(scene, tasks_lib.load)
     other = next(c["name"] for c in scene["containers"] if c["name"] != scene["target_location"])
     scene["user_region"] = user_region_of(world, obs, other)  # the user wants it in the other tray
     result = rollout.run_episode(world, scene, rollout.ExpertAgent(), 45)  # the expert still uses its tray
@@ -360,8 +361,8 @@ def test_user_box_placement_outside_the_users_region_is_no_success(world):
 
 
 def test_user_box_placement_outside_the_users_region_says_wrong_region(world):
-    scene = W.sample_scene("id", W.episode_rng(0, 4))
-    obs = world.reset(scene)
+    scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, 4))
+    obs = world.reset(scene, tasks_lib.load)
     other = next(c["name"] for c in scene["containers"] if c["name"] != scene["target_location"])
     scene["user_region"] = user_region_of(world, obs, other)
     result = rollout.run_episode(world, scene, rollout.ExpertAgent(), 45)
@@ -377,7 +378,7 @@ def test_a_grasp_on_air_keeps_the_pick_prompt_and_the_retry_succeeds(world):
     agent = rollout.VPVLAAgent(system1)
     ground, phases = agent.ground, []
     agent.ground = lambda plan, obs: phases.append(ground(plan, obs)) or phases[-1]
-    scene = W.sample_scene("id", W.episode_rng(0, 1))
+    scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, 1))
     states = []
     result, _, call_steps = run_counting_planner_calls(world, scene, agent, states=states)
     assert result["success"], result["reason"]
@@ -394,8 +395,8 @@ def test_a_drop_while_carrying_sends_the_planner_back_to_the_pick(world):
     nothing, the planner is asked again and goes back to the pick, and the crosshair finds the cube where
     it now lies."""
     agent = rollout.VPVLAAgent(ExpertSystem1(world))
-    scene = W.sample_scene("id", W.episode_rng(0, 1))
-    obs = world.reset(scene)
+    scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, 1))
+    obs = world.reset(scene, tasks_lib.load)
     agent.reset(world)
     target = scene["target_object"]
     spot = next(o["xy"] for o in scene["objects"] if o["name"] == target)  # where it stood
@@ -423,8 +424,8 @@ def test_color_grounder_runs_the_loop_from_pixels_alone(world, monkeypatch):
         raise AssertionError(f"the segmentation oracle was asked for {name!r}")
     system1 = ExpertSystem1(world)
     agent = rollout.VPVLAAgent(system1, grounder="color")
-    scene = W.sample_scene("id", W.episode_rng(0, 1))
-    obs = world.reset(scene)
+    scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, 1))
+    obs = world.reset(scene, tasks_lib.load)
     agent.reset(world)
     agent.planner.step(obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]), obs["finger_width_m"])
     exact = prompts_lib.mask_centroid(obs["seg"] == world.registry[scene["target_object"]])
@@ -493,7 +494,7 @@ def test_two_colours_fill_up_to_three_and_no_body_is_left_behind(world):
     cfg = rollout.parse_config(["--policy", "expert", "--colors", "purple,red", "--episodes", "3", "--max-steps", "1"])
     rollout.evaluate(cfg, rollout.make_agent(cfg), world)
     for episode in range(3):  # the scenes evaluate built
-        scene = W.sample_scene("id", W.episode_rng(0, episode), ["purple", "red"], None, "one_step")
+        scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, episode), ["purple", "red"], None)
         objects = [o["color"] for o in scene["objects"]]
         trays = [c["color"] for c in scene["containers"]]
         assert len(set(objects)) == 3 and {"purple", "red"} <= set(objects), objects

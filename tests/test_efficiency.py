@@ -27,7 +27,8 @@ def test_plan_has_every_variant_size_seed_and_cell_with_the_same_steps():
     jobs = efficiency.plan()
     trainings = [flags_of(j["command"]) for j in jobs if j["kind"] == "train"]
     assert {t["--steps"] for t in trainings} == {str(efficiency.STEPS)}  # the same budget for every size
-    runs = {(t["--variant"], int(t["--demos"]), int(t["--seed"])) for t in trainings}
+    assert all(t["--demos"] == "one_step={0},pick={0}".format(t["--demos"].split(",")[0][9:]) for t in trainings)
+    runs = {(t["--variant"], int(t["--demos"].split(",")[0][len("one_step="):]), int(t["--seed"])) for t in trainings}
     expected = {(v, n, 0) for v in efficiency.VARIANTS for n in efficiency.SIZES}
     expected |= {(v, n, 1) for v in efficiency.VARIANTS for n in efficiency.SECOND_SEED_SIZES}
     assert runs == expected and len(trainings) == len(expected)
@@ -69,7 +70,8 @@ def test_demo_subsets_are_nested(tmp_path):
         (tmp_path / folder).mkdir()
         for i in [7, 3, 150, 0, 42, *range(200, 400)]:  # out of order and with gaps, as failed attempts leave them
             (tmp_path / folder / f"episode_{i:05d}.npz").write_bytes(b"")
-    subsets = {n: train.ensure_demos(train.Config(demos_dir=str(tmp_path / "demos"), demos=n))
+    subsets = {n: train.ensure_demos(train.Config(demos_dir=str(tmp_path / "demos"),
+                                                     demos=f"one_step={n},pick={n}"))
                for n in efficiency.SIZES}
     for small, large in zip(efficiency.SIZES, efficiency.SIZES[1:]):
         assert set(subsets[small]) < set(subsets[large])

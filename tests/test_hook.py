@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
-from conftest import load
+from conftest import dsr, load
 
 W = load("00_world")
+tasks_lib = load("tasks")
 C = load("tasks.common")
 planner = load("01_planner")
 hook = load("tasks.hook")
@@ -21,7 +22,7 @@ def test_expert_solves_every_split(world, split):
     """>= 95% on every split (50/50 each with 05_rollout --episodes 50); here 4 episodes, one of them with the
     first grasp missed on purpose, which must close twice and still succeed."""
     for i in range(4):
-        result = C.run_expert(world, W.sample_scene(split, W.episode_rng(5, i), task="hook"), 120, miss=i == 0,
+        result = C.run_expert(world, tasks_lib.get("hook").sample(split, W.episode_rng(5, i)), 120, miss=i == 0,
                               keep_data=False)
         assert result["reason"] == "success", (split, i, result)
         assert world.closings == (2 if i == 0 else 1)  # the gripper closes once on the hook, and never opens again
@@ -29,7 +30,7 @@ def test_expert_solves_every_split(world, split):
 
 def test_the_instruction_splits_into_one_subtask_per_rise():
     for i in range(6):
-        scene = W.sample_scene("id", W.episode_rng(0, i), task="hook")
+        scene = tasks_lib.get("hook").sample("id", W.episode_rng(0, i))
         basket, bin_name = scene["pairs"][1]
         assert planner.decompose(scene["instruction"]) == [
             "pick up the hook", f"pick up the {basket}", f"place the {basket} in the {bin_name}"]
@@ -50,7 +51,7 @@ def demo(world, tmp_path_factory):
     phase at each of its frames."""
     folder = tmp_path_factory.mktemp("hook_demo")
     for phases in expert_phases():
-        assert W.record(str(folder), 1, seed=hook.DEMO_SEED, task="hook", world=world)["recorded"] == 1
+        assert C.record(str(folder), 1, seed=hook.TASK.demo_seed, task="hook", world=world)["recorded"] == 1
     return W.load_episode(str(folder / "episode_00000.npz")), phases
 
 
@@ -58,7 +59,7 @@ def demo(world, tmp_path_factory):
 def miss_demo(world):
     """An expert episode whose first grasp closes on air behind the handle, rises, reopens and tries again, as an
     episode dict with its scene (what a recorded one holds), and the expert's phases."""
-    scene = W.sample_scene("id", W.episode_rng(5, 0), task="hook")
+    scene = tasks_lib.get("hook").sample("id", W.episode_rng(5, 0))
     for phases in expert_phases():
         result = C.run_expert(world, scene, 120, miss=True)
     assert result["success"], result["reason"]
@@ -69,7 +70,7 @@ def test_z_rise_events_fire_at_the_plans_rises_and_the_gripper_only_at_the_grasp
     """A recorded demo (the task's own seed family): the z_rise detector fires once in each of the expert's RISES
     phases, in order, and nowhere else; the gripper detector fires once, while grasping the hook, before them."""
     episode, phases = demo
-    assert len(phases) == len(episode["ee_pos"]) and episode["meta"]["seed"] == hook.DEMO_SEED
+    assert len(phases) == len(episode["ee_pos"]) and episode["meta"]["seed"] == hook.TASK.demo_seed
     rise, grip = planner.EventDetector("z_rise"), planner.EventDetector("gripper")
     rises = [t for t, z in enumerate(episode["ee_pos"][:, 2]) if rise.update(0.0, z)]
     grips = [t for t, (closed, width) in enumerate(zip(episode["gripper_closed"], episode["finger_width_m"]))
@@ -162,10 +163,10 @@ def arrange(world, case):
     ("hook_still_low", (False, False, "")),  # set down, but the hook is not carried back up yet
 ])
 def test_success_rule_on_hand_made_cases(world, case, expected):
-    world.reset(W.sample_scene("id", W.episode_rng(2, 0), task="hook"))
-    assert C.episode_status(world)[:3] == (False, False, "")  # the start: nothing done, nothing failed
+    world.reset(tasks_lib.get("hook").sample("id", W.episode_rng(2, 0)), tasks_lib.load)
+    assert dsr(C.episode_status(world)) == (False, False, "")  # the start: nothing done, nothing failed
     arrange(world, case)
-    assert C.episode_status(world)[:3] == expected
+    assert dsr(C.episode_status(world)) == expected
 
 
 def test_the_closed_loop_takes_the_tasks_event_unless_told_otherwise():
@@ -176,7 +177,7 @@ def test_the_closed_loop_takes_the_tasks_event_unless_told_otherwise():
     world = world_lib.World()
     for task, event, expected in (("hook", "", "z_rise"), ("hook", "gripper", "gripper"), ("one_step", "", "gripper")):
         agent = rollout.VPVLAAgent(policy, event=event)
-        world.reset(world_lib.sample_scene("id", world_lib.episode_rng(0, 0), task=task))
+        world.reset(tasks_lib.get(task).sample("id", world_lib.episode_rng(0, 0)), tasks_lib.load)
         agent.reset(world)
         assert agent.planner.detector.mode == expected, (task, event)
 
@@ -204,7 +205,7 @@ def run_loop(world, event):
     """One hook episode in the agent's loop -> (result, and at each step: the expert's phase, the planner's subtask
     index, the grounded prompts with "boxes", where the basket and the destination bin are in that step's image)."""
     rollout = load("05_rollout")
-    scene = W.sample_scene("id", W.episode_rng(0, 3), task="hook")
+    scene = tasks_lib.get("hook").sample("id", W.episode_rng(0, 3))
     system1 = ExpertChunks(world)
     agent = rollout.VPVLAAgent(system1, event=event)
     ground, frames, indices = agent.ground, [], []

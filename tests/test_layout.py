@@ -3,12 +3,16 @@ the top level holds only the chapters, each chapter and each task file stays rea
 task family is its file plus one line in the registry."""
 import ast
 import glob
+import json
 import os
 import re
+import shutil
+import subprocess
+import sys
 
 import pytest
 
-from conftest import ROOT, load
+from conftest import ROOT, dsr, load
 
 CHAPTERS = sorted(os.path.basename(p) for p in glob.glob(os.path.join(ROOT, "[0-9][0-9]_*.py")))
 TASK_FILES = sorted(p for p in glob.glob(os.path.join(ROOT, "tasks", "*.py")) if not p.endswith("__init__.py"))
@@ -78,20 +82,23 @@ def test_the_line_rule_sees_a_long_file(tmp_path):
 
 
 # --- A new task family: its file and one registry line ---------------------------------------------------------
-# Written only against the task interface of tasks/__init__.py and 00_world's World: one cube, lift it. It builds
-# its own body, gives its own waypoints and scores with its own rule; nothing else in the project changes.
+# Written only against the contract of tasks/base.py and 00_world's World: one cube, lift it. It builds its own
+# body, gives its own waypoints and scores with its own rule; nothing else in the project changes.
 LIFT_TASK = '''
 import importlib
 import numpy as np
 world_lib = importlib.import_module("00_world")
+base = importlib.import_module("tasks.base")
 common = importlib.import_module("tasks.common")
-SPLITS = {"id": (0.46, 0.04), "ood_position": (0.54, -0.12)}  # where the cube stands
+TASK = base.TaskSpec(name="lift_lone_cube", gym_id="vp_vla/LiftLoneCube-v0",
+                     splits={"id": (0.46, 0.04), "ood_position": (0.54, -0.12)},  # where the cube stands
+                     templates=("lift the {obj}",), demo_seed=world_lib.DEMO_SEED + 40)
 
 def sample(split, rng, colors=None, shapes=None):
-    x, y = np.array(SPLITS[split]) + rng.uniform(-0.01, 0.01, size=2)
-    cube = dict(name="red cube", color="red", shape="cube", cell=None, xy=(float(x), float(y)), yaw=0.0)
+    x, y = np.array(TASK.splits[split]) + rng.uniform(-0.01, 0.01, size=2)
+    cube = dict(name="red cube", color="red", shape="cube", xy=(float(x), float(y)), yaw=0.0)
     return dict(split=split, task="lift_lone_cube", objects=[cube], containers=[], pairs=[["red cube", None]],
-                target_object="red cube", target_location=None, instruction="lift the red cube", place_cell=None)
+                target_object="red cube", target_location=None, instruction=TASK.templates[0].format(obj="red cube"))
 
 def load(world, scene):
     half = [world_lib.CUBE_HALF_M] * 3
@@ -102,22 +109,15 @@ def load(world, scene):
     world.pb.changeDynamics(body, -1, lateralFriction=1.5)
     world.registry["red cube"] = body
 
-class Expert:
-    def __init__(self, world, miss=False):
-        self.world, self.step, self.phase_name = world, 0, "reach"
-        x, y, _ = world.body_pos("red cube")
-        self.waypoints = [("reach", [x, y, 0.13], 0.0), ("descend", [x, y, 0.022], 0.0),
-                          ("grasp", [x, y, 0.022], 1.0), ("lift", [x, y, 0.16], 1.0)]
+class Expert(base.WaypointExpert):
+    def plan(self):
+        x, y, _ = self.world.body_pos("red cube")
+        return [("reach", [x, y, 0.13], 0.0, 0), ("descend", [x, y, 0.022], 0.0, 0),
+                ("grasp", [x, y, 0.022], 1.0, 3), ("lift", [x, y, 0.16], 1.0, 0)]
 
-    def act(self, obs):
-        self.phase_name, goal, grip = self.waypoints[min(self.step // 12, 3)]  # 12 steps per waypoint
-        self.step += 1
-        delta = np.clip(np.asarray(goal) - self.world.ee_target, -world_lib.MAX_STEP_M, world_lib.MAX_STEP_M)
-        return np.array([*delta, grip], dtype=np.float32)
-
-def status(world):
-    held = world.body_pos("red cube")[2] > 0.10 and common.touching(world, "red cube")
-    return common.SUCCESS if held else common.NOT_DONE
+def evaluate(world):
+    height_m = float(world.body_pos("red cube")[2])
+    return base.facts(success=height_m > 0.10 and common.touching(world, "red cube"), height_m=height_m)
 '''
 
 
@@ -131,15 +131,85 @@ def lift_task(tmp_path, monkeypatch):
 
 
 def test_a_new_task_is_its_file_and_one_registry_line(lift_task):
-    world_lib = load("00_world")
-    assert world_lib.TASKS is load("tasks").TASKS  # the one registry: 00_world reads the same dict
+    world_lib, tasks_lib = load("00_world"), load("tasks")
     world = world_lib.World()
     for split in ("id", "ood_position"):
-        scene = world_lib.sample_scene(split, world_lib.episode_rng(0, 0), task=lift_task)
-        assert scene == world_lib.sample_scene(split, world_lib.episode_rng(0, 0), task=lift_task)  # seeded
+        scene = tasks_lib.get(lift_task).sample(split, world_lib.episode_rng(0, 0))
+        assert scene == tasks_lib.get(lift_task).sample(split, world_lib.episode_rng(0, 0))  # seeded
         result = load("tasks.common").run_expert(world, scene, 60, keep_data=False)
         assert result["success"] and result["reason"] == "success", (split, result["reason"])
         assert world.registry == {"red cube": world.bodies[0]}  # only the task's own body was built
-    untouched = world_lib.sample_scene("id", world_lib.episode_rng(0, 0), task=lift_task)
-    world.reset(untouched)
-    assert load("tasks.common").episode_status(world)[:3] == (False, False, "")  # scored by its own rule: not lifted yet
+    untouched = tasks_lib.get(lift_task).sample("id", world_lib.episode_rng(0, 0))
+    world.reset(untouched, tasks_lib.load)
+    facts = load("tasks.common").episode_status(world)
+    assert dsr(facts) == (False, False, "") and facts["height_m"] < 0.05  # its own rule, its own facts
+
+
+def test_every_registered_task_meets_the_contract():
+    """TASK declared with its own name, the four pieces there, objects with the same keys in every task."""
+    tasks_lib, world_lib, base = load("tasks"), load("00_world"), load("tasks.base")
+    seeds = set()
+    for name in tasks_lib.TASKS:
+        task = tasks_lib.get(name)
+        assert isinstance(task.TASK, base.TaskSpec) and task.TASK.name == name, name
+        assert callable(task.sample) and callable(task.load) and callable(task.evaluate), name
+        assert issubclass(task.Expert, base.WaypointExpert), name
+        assert task.TASK.demo_seed >= world_lib.DEMO_SEED and task.TASK.planner_event in ("gripper", "z_rise")
+        seeds.add(task.TASK.demo_seed)
+        for split in task.TASK.splits:
+            scene = task.sample(split, world_lib.episode_rng(0, 0))
+            assert {"task", "split", "objects", "containers", "pairs", "target_object", "target_location",
+                    "instruction"} <= set(scene), (name, split)
+            for obj in scene["objects"]:
+                assert {"name", "color", "shape", "xy", "yaw"} <= set(obj), (name, obj)
+    assert len(seeds) == len(tasks_lib.TASKS)  # every family its own demo scenes
+
+
+# --- Imports point one way: chapter zero knows no task ------------------------------------------------------------
+def test_chapter_zero_loads_with_no_task_module_imported():
+    """00_world imported alone leaves `tasks` and every task file unimported, and needs no sys.modules trick."""
+    code = ("import importlib, sys; importlib.import_module('00_world'); "
+            "print(sorted(m for m in sys.modules if m == 'tasks' or m.startswith('tasks.')))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]", done.stdout
+    assert "sys.modules.setdefault" not in open(os.path.join(ROOT, "00_world.py")).read()
+
+
+def test_no_task_is_imported_by_chapter_zero_in_its_source():
+    imported = [node for node in ast.walk(ast.parse(open(os.path.join(ROOT, "00_world.py")).read()))
+                if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "import_module"
+                and "tasks" in str(getattr(node.args[0], "value", ""))]
+    assert not imported
+
+
+# --- The contract end to end: a task written into a copy of the repository ---------------------------------------
+def test_a_new_task_records_trains_and_runs_in_the_closed_loop(tmp_path):
+    """A copy of the repository with one new file, tasks/lift_lone_cube.py, and one registry line: recorded (3
+    demos), trained on (5 steps) and evaluated in the closed loop (2 episodes) with no other edit."""
+    copy = tmp_path / "repo"
+    shutil.copytree(ROOT, copy, ignore=shutil.ignore_patterns(".git", ".venv", "data", "runs", "results", "*.ipynb",
+                                                              "__pycache__", ".pytest_cache"))
+    (copy / "tasks" / "lift_lone_cube.py").write_text(LIFT_TASK)
+    registry = (copy / "tasks" / "__init__.py").read_text()
+    line = '    "sort": "tasks.sort",'
+    assert line in registry
+    one_line = '\n    "lift_lone_cube": "tasks.lift_lone_cube",'
+    (copy / "tasks" / "__init__.py").write_text(registry.replace(line, line + one_line))
+    env = dict(os.environ, OMP_NUM_THREADS="1", TQDM_DISABLE="1", MPLBACKEND="Agg")
+    run = lambda *args: subprocess.run([sys.executable, *args], cwd=copy, env=env, capture_output=True, text=True,
+                                       timeout=900)
+    demos = str(tmp_path / "demos")
+    done = run("-m", "tasks", "record", "--task", "lift_lone_cube", "--episodes", "3",
+               "--out", demos + "_lift_lone_cube")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads(done.stdout.strip().splitlines()[-1])["recorded"] == 3
+    done = run("04_train.py", "--demos", "lift_lone_cube=3", "--steps", "5", "--log-every", "5",
+               "--demos-dir", demos, "--out", str(tmp_path / "run"))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "recording" not in done.stdout  # the 3 demos recorded above, found by the task's own folder
+    done = run("05_rollout.py", "--policy", str(tmp_path / "run" / "policy.pt"), "--task", "lift_lone_cube",
+               "--episodes", "2", "--max-steps", "30")
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0  # scored by the task's own evaluate

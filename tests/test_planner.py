@@ -17,7 +17,10 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import ROOT, load
+
 P = importlib.import_module("01_planner")
+W = load("00_world")
 SCRIPT = [sys.executable, "01_planner.py"]
 
 # --- Rule-based decomposition ----------------------------------------------------------------
@@ -605,3 +608,24 @@ def test_cli_with_the_openai_client(server, root):
               "--model", "served-model", "--event", "z_rise")
     assert out.returncode == 0 and "DONE" in out.stdout, out.stderr
     assert {r["body"]["model"] for r in server.requests} == {"served-model"}
+
+
+# --- World knowledge comes from the task: the planner itself knows no categories ----------------------------
+def test_the_planner_of_a_task_without_categories_knows_none_and_its_prompt_says_nothing_of_them():
+    """Sorting's table reaches the stub only through the task (tasks/sort.py's TASK.knowledge): planning any
+    other task, the planner has no category table and its decomposition prompt no rule about categories."""
+    tasks_lib = load("tasks")
+    for name in tasks_lib.TASKS:
+        knowledge = tasks_lib.get(name).TASK.knowledge
+        scene = tasks_lib.get(name).sample("id", load("00_world").episode_rng(0, 0))
+        prompt = P.decomposition_prompt(scene["instruction"], knowledge)
+        planner = P.Planner(scene["instruction"], knowledge=knowledge)
+        assert planner.decomposition_source == "vlm"
+        if name == "sort":
+            assert "category" in prompt and planner.vlm.knowledge["category_of"]
+            continue
+        assert "categor" not in prompt.lower() and "sort" not in prompt.lower(), name
+        assert not planner.vlm.knowledge, name
+    assert not any(word in open(os.path.join(ROOT, "01_planner.py")).read() for word in ("banana", "recyclables"))
+    with pytest.raises(W.UserError, match="cannot sort 'banana'"):  # with no task's knowledge: no category
+        P.Planner("sort the banana")

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 P = importlib.import_module("02_prompts")
+tasks_lib = importlib.import_module("tasks")
 
 
 # --- binning ---------------------------------------------------------------------------------
@@ -342,7 +343,7 @@ def test_grounders_land_on_the_projected_object_centre():
     rollout = importlib.import_module("00_world")
     world = rollout.World()
     for seed in range(5):
-        obs = world.reset(rollout.sample_scene("id", rollout.episode_rng(seed, 0)))
+        obs = world.reset(tasks_lib.get("one_step").sample("id", rollout.episode_rng(seed, 0)), tasks_lib.load)
         for obj in world.scene["objects"]:  # all unoccluded at the start of an episode
             # project(): pixel j spans [j, j+1); our convention puts the centre of pixel j at j
             uv = rollout.project(world.body_pos(obj["name"]), world.third_view, world.third_proj) - 0.5
@@ -378,7 +379,7 @@ def test_annotate_a_miss_and_retry_expert_episode():
     world_lib = importlib.import_module("00_world")
     common_lib = importlib.import_module("tasks.common")
     world = world_lib.World()
-    scene = world_lib.sample_scene("id", world_lib.episode_rng(3, 0))
+    scene = tasks_lib.get("one_step").sample("id", world_lib.episode_rng(3, 0))
     result = common_lib.run_expert(world, scene, 120, miss=True)
     assert result["success"], result["reason"]
     episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
@@ -396,7 +397,7 @@ def test_annotate_a_miss_and_retry_expert_episode():
 def test_annotate_a_recorded_expert_episode():
     world_lib, common_lib = importlib.import_module("00_world"), importlib.import_module("tasks.common")
     world = world_lib.World()
-    scene = world_lib.sample_scene("id", world_lib.episode_rng(3, 0))
+    scene = tasks_lib.get("one_step").sample("id", world_lib.episode_rng(3, 0))
     result = common_lib.run_expert(world, scene, 120)
     episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry))
     frames = P.annotate(episode)

@@ -18,7 +18,7 @@ def run(args, threads, timeout=300):
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     base = tmp_path_factory.mktemp("provenance")
-    done = run(["04_train.py", "--variant", "full", "--demos", "2", "--pick-demos", "1", "--steps", "6",
+    done = run(["04_train.py", "--variant", "full", "--demos", "one_step=2,pick=1", "--steps", "6",
                 "--log-every", "3", "--seed", "3", "--demos-dir", str(base / "demos"), "--out", str(base / "run")], 1)
     assert done.returncode == 0, done.stderr[-3000:]
     return str(base / "run" / "policy.pt")

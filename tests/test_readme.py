@@ -24,9 +24,10 @@ OUTLINE = ("What VP-VLA is", "Quickstart", "Reading guide", "The world and its t
 HISTORY = re.compile(r"(this|last|previous) round|issue\s[0-9]|the speed\sissue|the old\scheck", re.I)
 
 TINY = {  # what each command gets appended: seconds instead of minutes, same code paths
-    "00_world.py": ["--episodes", "1"],
+    "00_world.py": ["--steps", "2"],
+    "-m": ["--episodes", "1"],  # python -m tasks: one expert episode
     "03_policy.py": ["--latency-calls", "5"],
-    "04_train.py": ["--demos", "1", "--steps", "2", "--log-every", "1"],
+    "04_train.py": ["--demos", "one_step=1,pick=1", "--steps", "2", "--log-every", "1"],
     "05_rollout.py": ["--episodes", "1"],
     "tools/train_ab.py": ["--rounds", "1", "--steps", "1", "--batch", "4"],
 }

@@ -9,9 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import ROOT, load
+from conftest import ROOT, dsr, load
 
 W = load("00_world")
+tasks_lib = load("tasks")
 P = load("01_planner")
 policy_lib = load("03_policy")
 rollout = load("05_rollout")
@@ -25,7 +26,7 @@ def world():
 
 
 def scene(split="id", episode=0, seed=0):
-    return W.sample_scene(split, W.episode_rng(seed, episode), task="sort")
+    return tasks_lib.get("sort").sample(split, W.episode_rng(seed, episode))
 
 
 # --- Scenes and objects ------------------------------------------------------------------------------
@@ -75,7 +76,7 @@ def with_target(s, name, yaw=None):
 def test_every_object_is_visible_at_the_policys_64_px(world):
     """Each object covers at least 6 pixels of the policy's 64 x 64 view (its mask, averaged down as the image is)."""
     for name in S.PARTS:
-        obs = world.reset(with_target(scene("id", 0), name))
+        obs = world.reset(with_target(scene("id", 0), name), tasks_lib.load)
         mask = (obs["seg"] == world.registry[name]).astype(np.float32)
         small = cv2.resize(mask, (64, 64), interpolation=cv2.INTER_AREA)
         assert (small >= 0.5).sum() >= 6, (name, int((small >= 0.5).sum()))
@@ -97,7 +98,7 @@ def put(world, name, xy, z_m=0.03):
 ])
 def test_success_rule_on_hand_made_cases(world, case, expected):
     s = scene("id", 3)
-    world.reset(s)
+    world.reset(s, tasks_lib.load)
     target, right = s["target_object"], s["target_location"]
     wrong = next(c["name"] for c in s["containers"] if c["name"] != right)
     other = next(o["name"] for o in s["objects"] if o["name"] != target)
@@ -113,9 +114,9 @@ def test_success_rule_on_hand_made_cases(world, case, expected):
     else:  # the gripper closed once and never lifted anything
         world.closings = 1
     if isinstance(expected, str):
-        assert C.episode_status(world)[0] is False and C.timeout_reason(world) == expected
+        assert C.episode_status(world)["done"] is False and C.timeout_reason(world) == expected
     else:
-        assert C.episode_status(world)[:3] == expected
+        assert dsr(C.episode_status(world)) == expected
 
 
 # --- The expert ------------------------------------------------------------------------------------------
@@ -138,29 +139,30 @@ def test_a_missed_grasp_closes_on_air_beside_a_long_object(world):
 
 
 # --- System 2 knows the categories; System 1 does not --------------------------------------------------
-@pytest.mark.parametrize("template", S.TEMPLATES)
+@pytest.mark.parametrize("template", S.TASK.templates)
 def test_the_stub_names_the_bin_of_every_objects_category(template):
-    assert set(P.CATEGORY_OF) == set(S.CATEGORY)  # the stub's table holds every object, training and novel
+    """The task hands the planner its table (TASK.knowledge): every object, training and novel."""
+    assert set(S.TASK.knowledge["category_of"]) == set(S.CATEGORY)
     for name, category in S.CATEGORY.items():
-        planner = P.Planner(template.format(obj=name))
+        planner = P.Planner(template.format(obj=name), knowledge=S.TASK.knowledge)
         assert planner.decomposition_source == "vlm"  # the stub answered; no rule-based fallback
         assert planner.subtasks == [f"pick up the {name}", f"place the {name} in the {S.BIN_COLORS[category]} bin"]
 
 
 def test_a_real_vlm_is_asked_for_the_bin_of_the_objects_category():
     """The decomposition prompt names each category's bin, in the colours of the task's bins."""
-    prompt = P.decomposition_prompt("sort the pear")
+    prompt = P.decomposition_prompt("sort the pear", S.TASK.knowledge)
     rule = next(line for line in prompt.splitlines() if line.startswith("- To sort an object"))
     categories = [c.split()[0].rstrip("s") for c in S.BIN_COLORS]  # "recyclable", "kitchen", "other"
     assert all(f"{S.BIN_COLORS[c]} for {word}" in rule for c, word in zip(S.BIN_COLORS, categories))
-    assert {f"{color} bin" for color in S.BIN_COLORS.values()} == set(P.SORT_BINS.values())
+    assert {f"{color} bin" for color in S.BIN_COLORS.values()} == set(S.TASK.knowledge["bins"].values())
 
 
 def test_an_object_outside_the_table_is_a_clear_planner_error():
     with pytest.raises(W.UserError, match="cannot sort 'widget': the stub VLM's category table has bottle, "):
-        P.Planner("sort the widget")
+        P.Planner("sort the widget", knowledge=S.TASK.knowledge)
     proc = subprocess.run([sys.executable, "01_planner.py", "sort the widget"], capture_output=True, text=True, cwd=ROOT)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr  # no task given: the stub knows no category
     assert proc.stderr.strip().splitlines()[-1].startswith("error: cannot sort 'widget'")
 
 
@@ -187,10 +189,10 @@ def test_the_result_counts_successes_and_trials_per_object(world):
 
 
 def test_sort_demos_train_a_policy_that_never_saw_a_novel_word_and_the_loop_runs(tmp_path):
-    """04_train.py on sort demos alone (--demos 0 --sort-demos 2), then 05_rollout.py on ood_object with it."""
+    """04_train.py on sort demos alone (--demos sort=2), then 05_rollout.py on ood_object with it."""
     run = lambda *args: subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=600,
                                        env=dict(os.environ, OMP_NUM_THREADS="1"))
-    done = run("04_train.py", "--demos", "0", "--sort-demos", "2", "--steps", "2", "--log-every", "1",
+    done = run("04_train.py", "--demos", "sort=2", "--steps", "2", "--log-every", "1",
                "--demos-dir", str(tmp_path / "demos"), "--out", str(tmp_path / "run"))
     assert done.returncode == 0, done.stderr[-2000:]
     assert len(list((tmp_path / "demos_sort").glob("episode_*.npz"))) == 2 and not (tmp_path / "demos").exists()

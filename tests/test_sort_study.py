@@ -26,7 +26,7 @@ def test_both_arms_share_one_budget_and_three_seeds_and_meet_the_same_scenes():
     assert sorted((f["--variant"], f["--seed"]) for f in trainings) == [
         (arm, seed) for arm in ("full", "no_prompt") for seed in ("0", "1", "2")]
     shared = [{k: v for k, v in f.items() if k not in ("--variant", "--out", "--seed")} for f in trainings]
-    assert all(s == shared[0] for s in shared) and shared[0]["--sort-demos"] == "300" and shared[0]["--demos"] == "0"
+    assert all(s == shared[0] for s in shared) and shared[0]["--demos"] == "sort=300"
     assert {f["--out"] for f in trainings} == {f"runs/sort/{f['--variant']}_s{f['--seed']}" for f in trainings}
     evals = [(j, flags_of(j["command"])) for j in jobs if j["kind"] == "eval"]
     assert sorted((j["key"]["variant"], j["key"]["train_seed"], e["--split"]) for j, e in evals) == sorted(

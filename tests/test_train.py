@@ -21,7 +21,7 @@ from conftest import ROOT, load
 train = load("04_train")
 policy_lib = load("03_policy")
 
-TINY = ["--demos", "2", "--steps", "6", "--log-every", "2"]
+TINY = ["--demos", "one_step=2,pick=2", "--steps", "6", "--log-every", "2"]
 
 
 def env():
@@ -53,7 +53,7 @@ def full_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def dataset(full_run):
     """build_dataset on the 2 recorded demos, as 04_train.main builds it for the `full` variant."""
-    cfg = train.Config(demos_dir=str(full_run["demos"]), demos=2)
+    cfg = train.Config(demos_dir=str(full_run["demos"]), demos="one_step=2,pick=2")
     files = sorted(str(p) for p in full_run["demos"].glob("episode_*.npz"))
     return train.build_dataset(cfg, files, policy_lib.VARIANTS["full"]), cfg
 
@@ -71,7 +71,7 @@ def test_full_records_demos_trains_and_writes_the_run_folder(full_run):
     policy, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
     assert isinstance(policy, policy_lib.VPPolicy)
     assert policy.cfg.variant == "full" and policy.image_names == ("third", "prompt", "wrist")
-    assert extra["step"] == 6 and extra["demos"] == 4  # 2 one-step + as many pick demos (--pick-demos -1)
+    assert extra["step"] == 6 and extra["demos"] == 4  # 2 one-step + 2 pick demos
     assert extra["demo_seeds"] == [1000, 1003]  # evaluation refuses these scene seeds (05_rollout)
     assert [row[0] for row in extra["history"]] == [2, 4, 6]
     assert extra["train_config"]["variant"] == "full"
@@ -81,7 +81,7 @@ def test_full_records_demos_trains_and_writes_the_run_folder(full_run):
 
 def test_no_prompt_trains_without_grounding_and_skips_the_curve_for_one_row(full_run, tmp_path):
     out = tmp_path / "no_prompt"
-    done = run_train("--variant", "no_prompt", "--demos", "2", "--steps", "2", "--log-every", "5",
+    done = run_train("--variant", "no_prompt", "--demos", "one_step=2,pick=2", "--steps", "2", "--log-every", "5",
                      "--demos-dir", str(full_run["demos"]), "--out", str(out))
     assert done.returncode == 0, done.stderr[-3000:]
     assert "recording" not in done.stdout  # the demos on disk are enough
@@ -97,7 +97,8 @@ def test_resume_continues_from_the_saved_step_and_keeps_the_history(full_run, tm
     out = tmp_path / "resumed"
     shutil.copytree(full_run["out"], out)
     _, before = policy_lib.load_checkpoint(str(out / "policy.pt"))
-    done = run_train("--variant", "full", "--demos", "2", "--steps", "10", "--log-every", "2", "--resume",
+    done = run_train("--variant", "full", "--demos", "one_step=2,pick=2", "--steps", "10", "--log-every", "2",
+                     "--resume",
                      "--demos-dir", str(full_run["demos"]), "--out", str(out))
     assert done.returncode == 0, done.stderr[-3000:]
     assert "resumed from step 6" in done.stdout
@@ -132,7 +133,7 @@ def test_a_bad_variant_exits_2_with_one_line():
 
 def test_a_negative_grounding_weight_exits_2_before_recording_anything(tmp_path):
     demos = tmp_path / "demos"
-    done = run_train("--lambda-ground", "-1", "--demos", "1", "--pick-demos", "0", "--steps", "1",
+    done = run_train("--lambda-ground", "-1", "--demos", "one_step=1", "--steps", "1",
                      "--demos-dir", str(demos), "--out", str(tmp_path / "out"))
     assert done.returncode == 2 and done.stderr == "error: --lambda-ground must be >= 0, got -1\n"
     assert not demos.exists() and not (tmp_path / "out").exists()
@@ -144,7 +145,7 @@ def test_a_damaged_demo_file_ends_training_in_one_line_naming_it_and_stays_as_it
     damaged = demos / "episode_00001.npz"
     damaged.write_bytes(damaged.read_bytes()[:5000])  # an interrupted copy, say
     before = {p.name: p.read_bytes() for p in demos.glob("episode_*.npz")}
-    done = run_train("--demos", "2", "--pick-demos", "0", "--steps", "1", "--demos-dir", str(demos),
+    done = run_train("--demos", "one_step=2", "--steps", "1", "--demos-dir", str(demos),
                      "--out", str(tmp_path / "out"))
     assert done.returncode == 2 and "Traceback" not in done.stderr
     lines = done.stderr.strip().splitlines()
@@ -278,7 +279,7 @@ def test_two_process_ddp_on_gloo_trains_a_few_steps(full_run, tmp_path, variant)
     for attempt in range(3):
         out = tmp_path / f"ddp{attempt}"
         command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-                   "04_train.py", "--variant", variant, "--demos", "2", "--steps", "4", "--log-every", "2",
+                   "04_train.py", "--variant", variant, "--demos", "one_step=2,pick=2", "--steps", "4", "--log-every", "2",
                    "--demos-dir", str(full_run["demos"]), "--out", str(out)]
         done = subprocess.run(command, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
         output = done.stdout + done.stderr
@@ -291,11 +292,11 @@ def test_two_process_ddp_on_gloo_trains_a_few_steps(full_run, tmp_path, variant)
 
 
 def test_demo_mix_records_each_task_family_in_its_own_folder(full_run):
-    """--two-step-demos / --grid-demos add families beside the one-step demos (make paper's mix); the
-    grid demos' place frames carry the named cell's box as their prompt."""
+    """--demos two_step=1,grid=1 add families beside the one-step demos (make paper's mix), in the registry's
+    order however the flag lists them; the grid demos' place frames carry the named cell's box as their prompt."""
     rollout, prompts = load("00_world"), load("02_prompts")
     one_step = sorted(full_run["demos"].glob("episode_*.npz"))
-    cfg = train.Config(demos_dir=str(full_run["demos"]), demos=2, two_step_demos=1, grid_demos=1, pick_demos=1)
+    cfg = train.Config(demos_dir=str(full_run["demos"]), demos="pick=1,grid=1,one_step=2,two_step=1")
     files = train.ensure_demos(cfg)
     assert len(files) == 5 and sorted(full_run["demos"].glob("episode_*.npz")) == one_step  # untouched
     tasks = [rollout.load_episode(f)["scene"]["task"] for f in files]
@@ -326,7 +327,7 @@ def ensure_demos_side_by_side(tmp_path, config, printed):
 def test_two_trainings_started_together_record_the_demos_once(tmp_path):
     """make paper --workers 2 starts two trainings at once on an empty demo folder: a lock lets one
     record while the other waits, then both read the same files (without it, both wrote episode 0)."""
-    outs = ensure_demos_side_by_side(tmp_path, dict(demos=2, pick_demos=0), "len(files)")
+    outs = ensure_demos_side_by_side(tmp_path, dict(demos="one_step=2"), "len(files)")
     assert [out.strip().splitlines()[-1] for out, _ in outs] == ["2", "2"]
     assert sum("recording" in out for out, _ in outs) == 1  # one recorded, the other found them on disk
     assert sorted(p.name for p in (tmp_path / "demos").glob("episode_*")) == ["episode_00000.npz", "episode_00001.npz"]
@@ -335,7 +336,7 @@ def test_two_trainings_started_together_record_the_demos_once(tmp_path):
 def test_two_trainings_record_each_family_once_and_list_the_same_files(tmp_path):
     """Side by side, a family another process is recording is skipped for now and waited for at the end:
     both families get recorded once (in parallel when the two processes overlap), and both list the same files."""
-    outs = ensure_demos_side_by_side(tmp_path, dict(demos=2, pick_demos=2), "files")
+    outs = ensure_demos_side_by_side(tmp_path, dict(demos="one_step=2,pick=2"), "files")
     assert outs[0][0].strip().splitlines()[-1] == outs[1][0].strip().splitlines()[-1]
     printed = "".join(out for out, _ in outs)
     assert printed.count("demos (one_step)") == 1 and printed.count("demos (pick)") == 1
@@ -345,7 +346,7 @@ def test_two_trainings_record_each_family_once_and_list_the_same_files(tmp_path)
 def test_the_baseline_batch_holds_no_prompt_image(full_run):
     """no_prompt trains on the raw third-person and wrist views only: on real demos, its two images per
     sample are exactly those camera frames, so no crosshair or box can reach it."""
-    cfg = train.Config(demos_dir=str(full_run["demos"]), demos=2)
+    cfg = train.Config(demos_dir=str(full_run["demos"]), demos="one_step=2,pick=2")
     files = sorted(str(p) for p in full_run["demos"].glob("episode_*.npz"))[:1]
     data = train.build_dataset(cfg, files, policy_lib.VARIANTS["no_prompt"])
     episode = load("00_world").load_episode(files[0])
@@ -357,16 +358,16 @@ def test_the_baseline_batch_holds_no_prompt_image(full_run):
 
 
 def test_hook_demos_are_a_family_of_their_own_annotated_with_the_tasks_event(tmp_path, monkeypatch):
-    """--hook-demos records tool-use demos (tasks/hook.py) with that task's seed into demos_dir + "_hook"; their
+    """--demos hook=1 records tool-use demos (tasks/hook.py) with that task's seed into demos_dir + "_hook"; their
     annotation runs the planner on the task's z_rise event (key frames at t = 0 and the three rises), and the
     cache is keyed by that event too: a task whose EVENT changed is annotated again, not read from the cache."""
     hook, world_lib = load("tasks.hook"), load("00_world")
-    cfg = train.Config(demos_dir=str(tmp_path / "demos"), demos=0, hook_demos=1)
-    assert train.demo_families(cfg) == [("hook", 1, str(tmp_path / "demos_hook"), hook.DEMO_SEED)]
+    cfg = train.Config(demos_dir=str(tmp_path / "demos"), demos="hook=1")
+    assert train.demo_families(cfg) == [("hook", 1, str(tmp_path / "demos_hook"), hook.TASK.demo_seed)]
     files = train.ensure_demos(cfg)
     assert files == [str(tmp_path / "demos_hook" / "episode_00000.npz")]
     episode, frames = train.annotations(files[0])
-    assert episode["scene"]["task"] == "hook" and episode["meta"]["seed"] == hook.DEMO_SEED
+    assert episode["scene"]["task"] == "hook" and episode["meta"]["seed"] == hook.TASK.demo_seed
     assert sum(f["key_frame"] for f in frames) == 1 + len(hook.RISES) and frames[-1]["phase"] == "place"
     monkeypatch.setattr(train.common_lib, "planner_event", lambda task: "gripper")  # as if the task's EVENT changed
     _, by_grip = train.annotations(files[0])
@@ -376,6 +377,21 @@ def test_hook_demos_are_a_family_of_their_own_annotated_with_the_tasks_event(tmp
     assert train.annotations(files[0])[1] == frames
 
 
-def test_no_family_to_train_on_names_every_family_flag():
-    with pytest.raises(load("00_world").UserError, match="--sort-demos or --hook-demos"):
-        train.Config(demos=0)
+@pytest.mark.parametrize("demos, message", [("one_step=0", "at least one family"), ("200", "TASK=COUNT"),
+                                            ("one_step=2,pick=x", "TASK=COUNT"), ("juggle=3", "unknown task 'juggle'")])
+def test_the_demos_flag_names_registered_tasks_with_counts(demos, message):
+    """--demos TASK=COUNT,...: a bad syntax or a task the registry lacks is one line saying what was expected,
+    exit code 2, from the command line as from Config."""
+    with pytest.raises(load("00_world").UserError, match=message):
+        train.Config(demos=demos)
+    done = run_train("--demos", demos, "--steps", "1")
+    assert done.returncode == 2 and "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1
+
+
+def test_the_demos_flag_takes_each_familys_seed_and_folder_from_its_task():
+    """The seeds are each task's TASK.demo_seed (one_step 1000 ... sort 1005: the demos recorded before the
+    registry gave them stay the same files), the folders demos_dir and demos_dir_<task>."""
+    cfg = train.Config(demos_dir="d", demos=",".join(f"{name}=1" for name in reversed(load("tasks").TASKS)))
+    assert train.demo_families(cfg) == [("one_step", 1, "d", 1000), ("two_step", 1, "d_two_step", 1001),
+                                        ("grid", 1, "d_grid", 1002), ("pick", 1, "d_pick", 1003),
+                                        ("hook", 1, "d_hook", 1004), ("sort", 1, "d_sort", 1005)]

@@ -6,11 +6,12 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import load
+from conftest import dsr, load
 
 W = load("00_world")
+tasks_lib = load("tasks")
 C = load("tasks.common")  # the failures every task shares, the expert episode
-one_step, grid_task, pick_task = load("tasks.one_step"), load("tasks.grid"), load("tasks.pick")
+one_step, grid_task, pick_task = load("tasks.tabletop"), load("tasks.grid"), load("tasks.pick")  # tabletop: grid, pools
 rollout = load("05_rollout")
 
 
@@ -21,20 +22,20 @@ def world():
 
 @pytest.mark.parametrize("split", list(one_step.SPLITS))
 def test_expert_succeeds_on_each_split(world, split):
-    wins = [C.run_expert(world, W.sample_scene(split, W.episode_rng(7, i)), 120)["success"]
+    wins = [C.run_expert(world, tasks_lib.get("one_step").sample(split, W.episode_rng(7, i)), 120)["success"]
             for i in range(3)]
     assert all(wins)
 
 
 def test_splits_keep_colours_and_cells_apart():
     for i in range(30):
-        scene = W.sample_scene("ood_color", W.episode_rng(0, i))
+        scene = tasks_lib.get("one_step").sample("ood_color", W.episode_rng(0, i))
         target = next(o for o in scene["objects"] if o["name"] == scene["target_object"])
         assert target["color"] in ("purple", "green")
         assert all(o["color"] in one_step.TRAIN_COLORS for o in scene["objects"] if o is not target)
-        scene = W.sample_scene("ood_position", W.episode_rng(0, i))
+        scene = tasks_lib.get("one_step").sample("ood_position", W.episode_rng(0, i))
         assert all(tuple(o["cell"]) in one_step.OOD_CELLS for o in scene["objects"])
-        scene = W.sample_scene("id", W.episode_rng(0, i))
+        scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, i))
         assert all(tuple(o["cell"]) in one_step.ID_CELLS for o in scene["objects"])
         names = [o["color"] for o in scene["objects"]] + [c["color"] for c in scene["containers"]]
         assert len(set(names)) == 5
@@ -44,7 +45,7 @@ def test_projection_lands_on_the_object_in_the_segmentation(world):
     """Independent check of intrinsics and extrinsics: the pybullet projection of each body's centre
     is a pixel the segmentation buffer assigns to that body."""
     for i in range(3):
-        obs = world.reset(W.sample_scene("id", W.episode_rng(3, i)))
+        obs = world.reset(tasks_lib.get("one_step").sample("id", W.episode_rng(3, i)), tasks_lib.load)
         for name, body in world.registry.items():
             centre = world.body_pos(name)
             if "tray" in name:
@@ -55,10 +56,10 @@ def test_projection_lands_on_the_object_in_the_segmentation(world):
 
 
 def test_same_seed_same_episode(world):
-    scene_a = W.sample_scene("id", W.episode_rng(5, 2))
-    scene_b = W.sample_scene("id", W.episode_rng(5, 2))
+    scene_a = tasks_lib.get("one_step").sample("id", W.episode_rng(5, 2))
+    scene_b = tasks_lib.get("one_step").sample("id", W.episode_rng(5, 2))
     assert scene_a == scene_b
-    assert scene_a != W.sample_scene("id", W.episode_rng(5, 3))
+    assert scene_a != tasks_lib.get("one_step").sample("id", W.episode_rng(5, 3))
     a = C.run_expert(world, scene_a, 120)
     b = C.run_expert(world, scene_b, 120)
     assert a["success"] == b["success"] and a["steps"] == b["steps"]
@@ -66,7 +67,7 @@ def test_same_seed_same_episode(world):
 
 
 def test_observation_and_actions_follow_the_contract(world):
-    obs = world.reset(W.sample_scene("id", W.episode_rng(0, 0)))
+    obs = world.reset(tasks_lib.get("one_step").sample("id", W.episode_rng(0, 0)), tasks_lib.load)
     assert obs["third"].shape == (224, 224, 3) and obs["third"].dtype == np.uint8
     assert obs["wrist"].shape == (224, 224, 3) and obs["seg"].shape == (224, 224)
     assert obs["gripper_closed"] == 0.0
@@ -81,14 +82,14 @@ def test_observation_and_actions_follow_the_contract(world):
 
 def test_record_and_load_round_trip(tmp_path):
     out = str(tmp_path / "demos")
-    assert W.record(out, 2)["recorded"] == 2
+    assert C.record(out, 2)["recorded"] == 2
     files = sorted((tmp_path / "demos").glob("episode_*.npz"))
     on_disk = {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in files}
 
     class NoWorld:  # resuming with every episode on disk must not simulate one more
-        def reset(self, scene):
+        def reset(self, scene, load):
             raise AssertionError("record() ran an episode although all were on disk")
-    assert W.record(out, 2, world=NoWorld()) == dict(recorded=2, failed=0, failures={}, out=out, split="id",
+    assert C.record(out, 2, world=NoWorld()) == dict(recorded=2, failed=0, failures={}, out=out, split="id",
                                                      task="one_step")
     assert {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in files} == on_disk  # nor rewrite one
     assert sorted((tmp_path / "demos").glob("episode_*.npz")) == files and len(files) == 2
@@ -102,7 +103,7 @@ def test_record_and_load_round_trip(tmp_path):
 @pytest.mark.parametrize("damage", ["truncated", "not a zip"])
 def test_a_damaged_episode_file_is_an_error_that_names_it_and_is_left_alone(tmp_path, damage):
     out = str(tmp_path / "demos")
-    W.record(out, 1)
+    C.record(out, 1)
     path = tmp_path / "demos" / "episode_00000.npz"
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2] if damage == "truncated" else b"not an episode")
@@ -142,7 +143,7 @@ def test_wilson_interval_against_the_formula():
 
 def test_two_step_task_expert_places_both_objects(world):
     for i in range(2):
-        scene = W.sample_scene("id", W.episode_rng(11, i), task="two_step")
+        scene = tasks_lib.get("two_step").sample("id", W.episode_rng(11, i))
         assert len(scene["pairs"]) == 2 and scene["pairs"][0][1] != scene["pairs"][1][1]
         assert ", then put the" in scene["instruction"]
         result = C.run_expert(world, scene, 120)
@@ -182,11 +183,11 @@ def test_cells_have_names_and_table_positions():
 def test_grid_task_expert_places_in_the_named_free_cell(world, split, cells):
     prompts = load("02_prompts")
     for i in range(2):
-        scene = W.sample_scene(split, W.episode_rng(5, i), task="grid")
+        scene = tasks_lib.get("grid").sample(split, W.episode_rng(5, i))
         cell = tuple(scene["place_cell"])
         assert cell in cells and cell not in {tuple(o["cell"]) for o in scene["objects"]}
         assert scene["instruction"].endswith(grid_task.cell_name(cell))
-        obs = world.reset(scene)
+        obs = world.reset(scene, tasks_lib.load)
         mask, _ = prompts.ground_sim(grid_task.cell_name(cell), obs["seg"], world.registry)  # the cell's box
         u, v = W.project([one_step.GRID_X_M[cell[0]], one_step.GRID_Y_M[cell[1]], 0.0],
                                world.third_view, world.third_proj)
@@ -198,9 +199,9 @@ def test_grid_task_expert_places_in_the_named_free_cell(world, split, cells):
 
 def test_grid_task_scores_a_neighbouring_cell_with_half_credit(world, monkeypatch):
     """An expert sent one cell off (to a side neighbour) ends the episode with credit 0.5, not success."""
-    scene = W.sample_scene("id", W.episode_rng(5, 0), task="grid")
+    scene = tasks_lib.get("grid").sample("id", W.episode_rng(5, 0))
     row, col = scene["place_cell"]
-    world.reset(scene)
+    world.reset(scene, tasks_lib.load)
     wrong = (row, col + 1) if col < 3 else (row, col - 1)  # a side neighbour: an empty OOD cell
     expert = C.expert(world)
     wrong_xy = np.array([one_step.GRID_X_M[wrong[0]], one_step.GRID_Y_M[wrong[1]]])
@@ -208,7 +209,8 @@ def test_grid_task_scores_a_neighbouring_cell_with_half_credit(world, monkeypatc
     obs = world.observe()
     for _ in range(120):
         obs = world.step(expert.act(obs))
-        done, success, reason, credit = C.episode_status(world)
+        facts = C.episode_status(world)
+        done, success, reason, credit = (facts[k] for k in ("done", "success", "reason", "credit"))
         if done:
             break
     assert done and not success and reason == "wrong_cell" and credit == 0.5
@@ -224,10 +226,10 @@ def test_a_new_world_prints_nothing_on_stdout(capfd):
 @pytest.mark.parametrize("task", ["one_step", "grid", "pick", "hook"])
 def test_an_idle_arm_times_out_with_a_reason_on_every_task(world, task):
     """A timeout is classified (here: the gripper never closed) on every task, the grid's named cell included."""
-    world.reset(W.sample_scene("id", W.episode_rng(0, 0), task=task))
+    world.reset(tasks_lib.get(task).sample("id", W.episode_rng(0, 0)), tasks_lib.load)
     for _ in range(3):
         world.step([0.0, 0.0, 0.0, 0.0])
-    assert C.episode_status(world)[0] is False and C.timeout_reason(world) == "timeout"
+    assert C.episode_status(world)["done"] is False and C.timeout_reason(world) == "timeout"
     for _ in range(4):  # closing on air above the objects: a missed grasp
         world.step([0.0, 0.0, 0.0, 1.0])
     assert C.timeout_reason(world) == "missed_grasp"
@@ -237,7 +239,7 @@ def test_an_idle_arm_times_out_with_a_reason_on_every_task(world, task):
 @pytest.mark.parametrize("split", ["id", "ood_color", "ood_position"])
 def test_pick_expert_solves_every_split(world, split):
     """>= 95% on every split (50/50 each with --episodes 50; here 5 episodes to stay fast)."""
-    wins = [C.run_expert(world, W.sample_scene(split, W.episode_rng(3, i), task="pick"), 60)["success"] for i in range(5)]
+    wins = [C.run_expert(world, tasks_lib.get("pick").sample(split, W.episode_rng(3, i)), 60)["success"] for i in range(5)]
     assert sum(wins) >= 5 * 0.95
 
 
@@ -246,7 +248,7 @@ def test_pick_splits_follow_the_egg_protocol():
         for split, colors, cells in (("id", pick_task.PICK_COLORS, pick_task.PICK_CELLS),
                                      ("ood_color", ("purple", "green"), pick_task.PICK_CELLS),
                                      ("ood_position", pick_task.PICK_COLORS, pick_task.PICK_OOD_CELLS)):
-            scene = W.sample_scene(split, W.episode_rng(0, i), task="pick")
+            scene = tasks_lib.get("pick").sample(split, W.episode_rng(0, i))
             target = next(o for o in scene["objects"] if o["name"] == scene["target_object"])
             assert target["color"] in colors and all(tuple(o["cell"]) in cells for o in scene["objects"])
             assert scene["containers"] == [] and scene["pairs"] == [[scene["target_object"], None]]
@@ -269,8 +271,8 @@ def lift(world, name, z_m, grasped=True):
     ("right_dropped", "dropped"),
 ])
 def test_pick_success_rule_on_hand_made_cases(world, monkeypatch, case, expected):
-    scene = W.sample_scene("id", W.episode_rng(1, 0), task="pick")
-    world.reset(scene)
+    scene = tasks_lib.get("pick").sample("id", W.episode_rng(1, 0))
+    world.reset(scene, tasks_lib.load)
     target = scene["target_object"]
     other = next(o["name"] for o in scene["objects"] if o["name"] != target)
     held = {"right_held_high": True, "right_held_too_low": True}.get(case, False)
@@ -285,13 +287,13 @@ def test_pick_success_rule_on_hand_made_cases(world, monkeypatch, case, expected
         world.lifted.add(target)
         world.closings = 1
     if expected == "dropped":
-        assert C.episode_status(world)[0] is False and C.timeout_reason(world) == "dropped"
+        assert C.episode_status(world)["done"] is False and C.timeout_reason(world) == "dropped"
     else:
-        assert C.episode_status(world)[:3] == expected
+        assert dsr(C.episode_status(world)) == expected
 
 
 def test_views_are_rendered_on_first_read_and_only_for_the_current_step(world):
-    obs = world.reset(W.sample_scene("id", W.episode_rng(0, 0)))
+    obs = world.reset(tasks_lib.get("one_step").sample("id", W.episode_rng(0, 0)), tasks_lib.load)
     assert "third" not in obs and obs["gripper_closed"] == 0.0  # the state is there, the views not yet
     assert obs["third"].shape == (224, 224, 3) and obs["wrist"].shape == (224, 224, 3) and "seg" in obs
     stale = world.step([0.0, 0.0, 0.0, 0.0])

@@ -27,6 +27,7 @@ from torch.utils.flop_counter import FlopCounterMode
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 world_lib = importlib.import_module("00_world")
+tasks = importlib.import_module("tasks")
 planner_lib = importlib.import_module("01_planner")
 policy_lib = importlib.import_module("03_policy")
 rollout = importlib.import_module("05_rollout")
@@ -66,7 +67,7 @@ def matmul_peak_gflops(dtype, n=2048, repeats=10):
 
 
 def render_ms(world):
-    world.reset(world_lib.sample_scene("id", world_lib.episode_rng(0, 0)))
+    world.reset(tasks.get("one_step").sample("id", world_lib.episode_rng(0, 0)), tasks.load)
     third = median_ms(lambda: world.render(world.third_view, world.third_proj, True, background=world.third_background), 30)
     wrist = median_ms(lambda: world.render(world.wrist_view(), world.wrist_proj, False, background=world.table_rgb), 30)
     return round(third, 2), round(wrist, 2)

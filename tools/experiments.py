@@ -52,10 +52,10 @@ FAIR_RUNS = (("no_prompt", "plain"), ("full", "wd30"), ("full", "plain"), ("no_p
              ("full", "lambda0"), ("full", "lambda1"), ("full", "film_no_prompt_view"))
 FAIR_RECIPES = {v: tuple(r for arm, r in FAIR_RUNS if arm == v) for v in ("full", "no_prompt")}
 # make paper trains every variant on one mix of demos: the 200 one-step demos of make demo, plus 100
-# two-step and 100 grid-cell demos (00_world.py record --task ...), so the two-step and egg cells test
+# two-step and 100 grid-cell demos (python -m tasks record --task ...), so the two-step and egg cells test
 # tasks the policies have seen. Frames are sampled uniformly, so the mix is by frames: 6700 one-step
 # (38%), 7744 two-step (44%: their episodes are twice as long) and 2985 grid (17%) of 17429.
-PAPER_DEMO_MIX = ["--two-step-demos", "100", "--grid-demos", "100"]
+PAPER_DEMO_MIX = ["--demos", "one_step=200,pick=200,two_step=100,grid=100"]
 # The rule that decides make paper's claims, fixed in code before its run (the report prints it and checks
 # every record against it): the budget every variant gets, the scenes, and when a difference counts.
 PAPER_RULE = dict(

@@ -46,7 +46,7 @@ TRAINED = ("full", "no_prompt")
 # ~6 min. 4000 steps of 32 samples: make fair's and make paper's budget (~13 passes over ~9,600 frames), ~10 min for
 # full and ~5 for no_prompt with one thread; the paper trained 50k steps of 32 on its 106 episodes. Training seeds
 # and alpha as make paper's: experiments.variant_verdict decides each claim by them.
-SCOOP_RULE = dict(budget=dict(demos=0, hook_demos=120, steps=4000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
+SCOOP_RULE = dict(budget=dict(demos="hook=120", steps=4000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
                               word_dropout=0.0, miss_fraction=0.1),
                   training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05, gif_cell="id",
                   claim="full is called better or worse than another arm (on a cell, or over all three) only when "

@@ -41,7 +41,7 @@ ARMS, CELLS = ("full", "no_prompt"), ("id", "ood_object", "ood_position")
 # moves a variant by up to 38 points at small demo counts (make efficiency). 60 episodes per cell and seed: over the
 # three seeds ~15 trials per training object and ~30 per novel one (the paper's table has 10; the scenes draw the
 # target at random).
-SORT_RULE = dict(budget=dict(demos=0, sort_demos=300, steps=6000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
+SORT_RULE = dict(budget=dict(demos="sort=300", steps=6000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
                              word_dropout=0.0, miss_fraction=0.1),
                  training_seeds=(0, 1, 2), eval_seed=0, episodes=dict(id=60, ood_object=60, ood_position=60), alpha=0.05,
                  claim="an arm is called better on a cell only when every training seed shows it in the same direction "
