@@ -5,9 +5,9 @@ cameras, a fixed third-person view and a wrist view. This file builds that world
 laptop CPU; every later chapter that needs a robot imports it (02's demo, 04's recording, 05's closed loop).
   * here: what every task shares (robot, cameras, World, Observation), the recorded episode format and the
     command line of every chapter. It imports no task: World.reset is handed the task's `load`;
-  * tasks/: one file per task family (one_step "put the red cube in the blue tray", two_step, grid, pick, sort,
-    hook), each with its scenes per split (id, ood_color, ...), instruction, scripted expert and success rule.
-    Each imports this file; `python -m tasks` plays their experts and records their demos.
+  * tasks/: one file per task family (one_step "put the red cube in the blue tray", two_step, grid, pick,
+    sort, hook), each with its scenes per split (id, ood_color, ...), instruction, scripted expert and success
+    rule. Each imports this file; `python -m tasks` plays their experts and records their demos.
 
 Run it (inside the venv):
     python 00_world.py --out runs/world.png                        # the empty world through both cameras

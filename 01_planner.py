@@ -67,7 +67,7 @@ CONTAINERS = {"tray", "bowl", "basket", "box", "bin", "drawer", "pot", "pan", "s
               "cabinet", "container", "microwave", "oven", "bucket"}
 FORMS = ('"pick up the X and place it in the Y", "put the X in the Y", "move the X to the Y", "sort the X", '
          '"open/close the X", chained with ", then" or " and "')
-SORT_RE = re.compile(r"^(?:sort (?P<obj>.+)|(?:throw|put) (?P<held>.+?) in its bin)$")  # no bin named: knowledge
+SORT_RE = re.compile(r"^(?:sort (?P<obj>.+)|(?:throw|put) (?P<held>.+?) in its bin)$")  # knowledge
 
 def _clean(text):
     """Lower case, single spaces, no trailing full stop, no leading "please"/"first"."""
@@ -85,15 +85,15 @@ def _preposition(prep, location):
     return {"into": "in", "in to": "in", "inside": "in", "onto": "on", "on top of": "on"}.get(prep, prep)
 
 def decompose(instruction: str, knowledge=None) -> list[str]:
-    """Split an instruction into atomic subtasks; a place subtask names its object, never "it". "sort the X": the
-    bin of X's category in the task's knowledge ({"category_of": {obj: category}, "bins": {category: bin}})."""
+    """Split an instruction into atomic subtasks; a place subtask names its object, never "it"."""
     subtasks, held, last_object = [], None, None
-    category_of = (knowledge or {}).get("category_of", {})
+    table = (knowledge or {}).get("category_of", {})  # the task's {object: category}; "bins": {category: bin}
     for clause in [c for c in SPLIT_RE.split(_clean(instruction)) if c]:
-        if (m := SORT_RE.match(clause)) and (obj := _noun(m["obj"] or m["held"])) not in category_of:
-            raise world_lib.UserError(f"cannot sort '{obj}': the stub VLM's category table has {', '.join(category_of)}")
+        if (m := SORT_RE.match(clause)) and (obj := _noun(m["obj"] or m["held"])) not in table:
+            known = ", ".join(table) or "no object (the task being planned gives no categories)"
+            raise world_lib.UserError(f"cannot sort '{obj}': the stub VLM's category table has {known}")
         if m:  # "sort the X" is "put the X in the bin of its category"
-            clause = f"put the {obj} in the {knowledge['bins'][category_of[obj]]}"
+            clause = f"put the {obj} in the {knowledge['bins'][table[obj]]}"
         if m := PLACE_RE.match(clause):
             obj = _noun(re.sub(r"\s+(?:down|up|back)$", "", m["obj"] or "it"))
             if obj in PRONOUNS:
@@ -184,7 +184,7 @@ def gripper_phi(gripper_closed, finger_width_m=None) -> float:
 
 # --- Appendix, Table "task decomposition": the first prompt -----------------------------------
 def decomposition_prompt(instruction: str, knowledge=None) -> str:
-    rules = "".join(f"\n- {rule}" for rule in (knowledge or {}).get("prompt_rules", ()))  # the task's (sort: bins)
+    rules = "".join(f"\n- {rule}" for rule in (knowledge or {}).get("prompt_rules", ()))  # sort: bins
     return f"""Task description: {" ".join(instruction.split())}
 
 Instruction: break this robot manipulation task into an ordered list of atomic subtasks.
@@ -272,7 +272,7 @@ class StubVLM:
     """Offline VLM: reads the prompt text (nothing else) and answers in the paper's JSON formats. It
     judges a grasp by LEFT_FINGER_OPENING, what a real VLM sees as a full or empty closed gripper."""
 
-    def __init__(self, knowledge=None):  # the task's world knowledge (sort's categories); a real VLM has its own
+    def __init__(self, knowledge=None):  # the task's world knowledge (sort: categories); a VLM has its own
         self.knowledge = knowledge or {}
 
     def __call__(self, prompt: str, images: list) -> str:
@@ -394,7 +394,7 @@ class Planner:
         self.subtasks, problem = self._ask(decomposition_prompt(instruction, knowledge), [], parse_subtasks)
         self.decomposition_source = "vlm" if self.subtasks else "rule"
         if not self.subtasks:
-            self.subtasks = decompose(instruction, knowledge)  # raises UserError: bad input, before any rollout
+            self.subtasks = decompose(instruction, knowledge)  # UserError: bad input, before any rollout
             warnings.warn(f"planner: {problem} for the decomposition; using the rule-based split")
         self.reset()
 

@@ -378,7 +378,8 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None, event=N
     if event is None:
         event = common_lib.planner_event(episode["scene"]["task"]) if "scene" in episode else "gripper"
     knowledge = common_lib.planner_knowledge(episode["scene"]["task"]) if "scene" in episode else {}
-    planner = (planner_factory or planner_lib.Planner)(episode["instruction"], event=event, knowledge=knowledge)
+    make_planner = planner_factory or planner_lib.Planner
+    planner = make_planner(episode["instruction"], event=event, knowledge=knowledge)
     if grounder not in ("sim", "color") or (grounder == "color" and colors is None):
         raise ValueError('grounder must be "sim", or "color" with the colour table passed as colors=')
     frames, warned, plan, last_seen = [], set(), None, {}

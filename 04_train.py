@@ -16,7 +16,7 @@ Run:
     python 04_train.py --variant full --out runs/full       # records demos first if data/demos is short
     python 04_train.py --variant no_prompt --out runs/no_prompt
     python 04_train.py --demos one_step=4,pick=4 --steps 20 --out runs/tiny  # seconds: what the tests run
-    python 04_train.py --demos sort=300 --out runs/sort        # any registered task's demos (tasks/__init__.py)
+    python 04_train.py --demos sort=300 --out runs/sort     # any registered task's demos (tasks/__init__.py)
     torchrun --nproc_per_node=2 04_train.py --variant full --out runs/full_ddp
 """
 import contextlib
@@ -44,7 +44,7 @@ prompts = importlib.import_module("02_prompts")
 policy_lib = importlib.import_module("03_policy")
 world_lib = importlib.import_module("00_world")  # demos are recorded in chapter zero's simulator
 tasks = importlib.import_module("tasks")  # the registry: each family's demo seed (TASK.demo_seed)
-common_lib = importlib.import_module("tasks.common")  # recording, and the planner event each demo's task needs
+common_lib = importlib.import_module("tasks.common")  # recording, the planner event each demo's task needs
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -53,8 +53,9 @@ class Config:
     variant: str = "full"  # a key of 03_policy.VARIANTS: which images, prompt style, grounding weight
     out: str = "runs/full"  # run folder: policy.pt, loss.csv, loss.png, log.txt
     demos_dir: str = "data/demos"  # recorded expert episodes (00_world.py record); shared by all variants
-    demos: str = "one_step=200,pick=200"  # TASK=COUNT,...: demos per family, recorded first where a folder holds
-    #   fewer; any task of tasks/__init__.py (make sort: sort=300; make scoop: hook=120). Seeds: each TASK.demo_seed
+    demos: str = "one_step=200,pick=200"  # TASK=COUNT,...: demos per family, recorded first where a folder
+    #   holds fewer; any task of tasks/__init__.py (make sort: sort=300; make scoop: hook=120); the scene
+    #   seeds are each task's TASK.demo_seed
     miss_fraction: float = 0.1  # share of demos whose first grasp misses on purpose and is retried (recoveries)
     word_dropout: float = 0.0  # share of samples whose colour and cell words become <unk> (0: both arms' headline)
     shift_px: int = 0  # random-shift augmentation of the action batch: each sample's views move by up to this many px
@@ -78,7 +79,8 @@ class Config:
 
     def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
         at_least, between = world_lib.at_least, world_lib.between
-        world_lib.check(self, variant=world_lib.one_of(list(policy_lib.VARIANTS)), miss_fraction=between(0, 1),
+        world_lib.check(self, variant=world_lib.one_of(list(policy_lib.VARIANTS)),
+                        miss_fraction=between(0, 1),
                         word_dropout=between(0, 1), shift_px=between(0, self.resolution // 2 - 1),
                         lambda_ground=at_least(0), precision=world_lib.one_of(("auto", "fp32", "bf16")),
                         steps=at_least(1), batch=at_least(1), key_batch=at_least(1), lr_omega=at_least(0),
@@ -96,9 +98,11 @@ def demo_counts(text):
     for item in text.split(","):
         name, _, count = item.strip().partition("=")
         if not count.strip().isdigit():
-            raise world_lib.UserError(f"--demos must be TASK=COUNT,... (e.g. one_step=200,pick=200), got {text!r}")
+            raise world_lib.UserError(f"--demos must be TASK=COUNT,... (e.g. one_step=200,pick=200), "
+                                      f"got {text!r}")
         if name.strip() not in tasks.TASKS:
-            raise world_lib.UserError(f"--demos: unknown task {name.strip()!r}; one of {', '.join(tasks.TASKS)}")
+            raise world_lib.UserError(f"--demos: unknown task {name.strip()!r}; "
+                                      f"one of {', '.join(tasks.TASKS)}")
         counts[name.strip()] = int(count)
     return counts
 
@@ -113,7 +117,7 @@ def demo_families(cfg):
 
 
 def ensure_demos(cfg):
-    """The demo files of every family, recorded with tasks/common.record where a folder holds too few. The first
+    """The demo files of every family, recorded (tasks/common.record) where a folder holds too few. The first
     `count` files by name: a smaller run's demos are always among a larger run's (nested subsets)."""
     pending = demo_families(cfg)
     while pending:

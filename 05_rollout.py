@@ -45,7 +45,7 @@ UserError, IMAGE_SIZE = world_lib.UserError, world_lib.IMAGE_SIZE
 @dataclass
 class Config:
     policy: str = "expert"  # "expert" or the path of a checkpoint written by 04_train.py
-    split: str = "id"  # id | ood_color | ood_position | ood_cell (the task's TASK.splits); sort: ood_object too
+    split: str = "id"  # id | ood_color | ood_position | ood_cell (its TASK.splits); sort: ood_object too
     task: str = "one_step"  # one_step ("put the red cube in the blue tray") | two_step (", then put ...")
     #   | grid ("put the red cube in the cell at row 2, column 3": the egg-carton test, partial credit) | pick
     #   | sort ("sort the banana": into the bin of its category, tasks/sort.py) | hook (tool use, tasks/hook.py)
@@ -105,7 +105,8 @@ class VPVLAAgent:
         self.world, self.chunk, self.last_seen, self.last_prompt = world, [], {}, None
         event = self.event or common_lib.planner_event(world.scene["task"])
         knowledge = common_lib.planner_knowledge(world.scene["task"])  # sort: its categories; else none
-        self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm, event=event, knowledge=knowledge)
+        self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm, event=event,
+                                           knowledge=knowledge)
         self.policy.reset()
 
     def ground_name(self, name, obs):
@@ -180,7 +181,7 @@ def run_episode(world, scene, agent, max_steps, keep_frames=False):
         if keep_frames:
             frames.append(gif_frame(obs, info, scene["instruction"]))
         obs = world.step(action)
-        verdict = common_lib.episode_status(world)  # named facts: success, done, reason, credit, the task's own
+        verdict = common_lib.episode_status(world)  # named facts: success, done, reason, credit, its own
         done, success, reason, credit = (verdict[k] for k in ("done", "success", "reason", "credit"))
         if done:
             break
@@ -248,7 +249,8 @@ def evaluate(cfg, agent, world=None):
     per_object = {}  # target name -> {"successes", "trials"}: the paper's per-object table (its sorting task)
     start = time.perf_counter()
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
-        scene = tasks.get(cfg.task).sample(cfg.split, world_lib.episode_rng(cfg.seed, episode), colors, shapes)
+        rng = world_lib.episode_rng(cfg.seed, episode)
+        scene = tasks.get(cfg.task).sample(cfg.split, rng, colors, shapes)
         if learned and agent.user_box is not None:
             scene["user_region"] = table_region(agent.user_box, world.third_view, world.third_proj)
         keep = bool(cfg.gif) and episode < cfg.gif_episodes

@@ -25,7 +25,7 @@ class Config:
     task: str = "one_step"  # a key of tasks/__init__.py's TASKS
     split: str = "id"  # a split of the task's TASK.splits (one_step: id, ood_color, ood_position, ood_cell)
     episodes: int = 2  # `record`: demos to record; otherwise episodes in the GIF
-    seed: int | None = None  # scene seed; unset: the task's TASK.demo_seed, which keeps demos apart from evaluation
+    seed: int | None = None  # scene seed; unset: the task's TASK.demo_seed (demos apart from evaluation)
     out: str = "data/demos"  # `record`: where the episode files go
     gif: str = "runs/expert.gif"  # the demo's GIF of the expert
     max_steps: int = 120  # control steps per (object, place) pair before a timeout (the expert needs ~35)
@@ -34,9 +34,10 @@ class Config:
     POSITIONAL = ("command",)  # not a field (no annotation): `python -m tasks record --episodes 5`
 
     def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
-        world_lib.check(self, command=one_of(("demo", "record")), task=one_of(list(tasks.TASKS)), seed=at_least(0),
-                        episodes=at_least(1), max_steps=at_least(1), miss_fraction=between(0, 1))
-        world_lib.check(self, split=one_of(list(tasks.get(self.task).TASK.splits)))  # the splits of this --task
+        world_lib.check(self, command=one_of(("demo", "record")), task=one_of(list(tasks.TASKS)),
+                        seed=at_least(0), episodes=at_least(1), max_steps=at_least(1),
+                        miss_fraction=between(0, 1))
+        world_lib.check(self, split=one_of(list(tasks.get(self.task).TASK.splits)))  # this --task's splits
 
 
 def main(cfg):

@@ -8,7 +8,7 @@ closed loop (05_rollout.py --task NAME).
 
     \"\"\"tasks/lift.py: "lift the red cube": one cube to lift.\"\"\"
     import importlib
-    world_lib = importlib.import_module("00_world")  # a task imports chapter zero; chapter zero imports no task
+    world_lib = importlib.import_module("00_world")  # a task imports chapter zero, never the reverse
     base = importlib.import_module("tasks.base")
     common = importlib.import_module("tasks.common")
 
@@ -47,14 +47,14 @@ class TaskSpec:
     splits: dict  # split name -> its pools (colours, cells, objects ...): what sample() draws from
     templates: tuple  # the instruction's phrasings
     demo_seed: int  # the scene seed of its first demo (>= 00_world.DEMO_SEED): each family its own scenes
-    planner_event: str = "gripper"  # 01_planner's event (Eq. 2): "z_rise" for tool use (the gripper stays shut)
+    planner_event: str = "gripper"  # 01_planner's event (Eq. 2); "z_rise" for tool use (the hand stays shut)
     knowledge: dict = dataclasses.field(default_factory=dict)  # world knowledge its planner needs (sort: the
     #   category of every object and the bin of each category); empty for a task whose instruction says it all
 
 
 def facts(success=False, done=None, reason=None, credit=None, **own):
     """The dict evaluate() returns: success, done (the episode is over), reason ("" while running, "success"
-    or the failure's name), credit (the grid's partial credit; else 1 on success), plus the task's own facts."""
+    or the failure's name), credit (the grid's partial credit; else 1 on success), and the task's own."""
     done = success if done is None else done
     reason = ("success" if success else "") if reason is None else reason
     credit = float(success) if credit is None else credit

@@ -1,7 +1,7 @@
 """tasks/common.py: what every task file is scored with, one expert episode, and recording demos.
 
-A task's own rule (its `evaluate`) says when its goal is reached; the failures below can end any task first: an
-object off the table, another object lifted than the instruction named, the arm pinned against something.
+A task's own rule (its `evaluate`) says when its goal is reached; the failures below can end any task first:
+an object off the table, another object lifted than the instruction named, the arm pinned against something.
 episode_status asks both, in that order. At a timeout, timeout_reason names what went wrong (a missed grasp, a
 drop). run_expert plays the scene's task's scripted expert for one episode: `record` saves demos with it
 (04_train, python -m tasks record), 05_rollout scores it as a baseline.
@@ -122,13 +122,13 @@ def run_expert(world, scene, max_steps, miss=False, keep_data=True):
     return dict(success=verdict["success"], reason=reason, steps=world.t, credit=verdict["credit"],
                 data=data if keep_data else None)
 
-def record(out, episodes, seed=world_lib.DEMO_SEED, split="id", task="one_step", max_steps=120, miss_fraction=0.0,
-           max_failures=None, world=None):
+def record(out, episodes, seed=world_lib.DEMO_SEED, split="id", task="one_step", max_steps=120,
+           miss_fraction=0.0, max_failures=None, world=None):
     """Record successful expert episodes into `out`; episodes already on disk are kept (resume). Episode i misses its
     first grasp on purpose when its own draw falls under miss_fraction. Gives up (UserError) after max_failures."""
     if seed < world_lib.DEMO_SEED:
-        raise world_lib.UserError(f"demo seeds start at {world_lib.DEMO_SEED} (evaluation uses the seeds below); "
-                                  f"got --seed {seed}")
+        raise world_lib.UserError(f"demo seeds start at {world_lib.DEMO_SEED} (evaluation uses the seeds "
+                                  f"below); got --seed {seed}")
     os.makedirs(out, exist_ok=True)
     world, attempt, failures = world or world_lib.World(), 0, {}
     saved = len(glob.glob(os.path.join(out, "episode_*.npz")))
@@ -145,8 +145,9 @@ def record(out, episodes, seed=world_lib.DEMO_SEED, split="id", task="one_step",
             if not result["success"]:  # train on successes only
                 failures[result["reason"]] = failures.get(result["reason"], 0) + 1
                 if sum(failures.values()) >= max_failures:
-                    raise world_lib.UserError(f"the expert failed {sum(failures.values())} times ({failures}) after "
-                                              f"{saved} saved episodes; giving up (task {task}, split {split})")
+                    raise world_lib.UserError(f"the expert failed {sum(failures.values())} times ({failures}) "
+                                              f"after {saved} saved episodes; giving up (task {task}, "
+                                              f"split {split})")
                 continue
             meta = dict(split=split, seed=seed, episode=attempt - 1, steps=result["steps"], missed_on_purpose=miss)
             world_lib.save_episode(path, result["data"], scene, dict(world.registry), meta)

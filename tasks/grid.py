@@ -16,7 +16,7 @@ common = importlib.import_module("tasks.common")  # the shared failures and succ
 tabletop = importlib.import_module("tasks.tabletop")
 GRID_X_M, GRID_Y_M, CELL_HALF_M = tabletop.GRID_X_M, tabletop.GRID_Y_M, tabletop.CELL_HALF_M
 
-TASK = base.TaskSpec(name="grid", gym_id="vp_vla/Grid-v0", splits=tabletop.SPLITS,  # with place_cells per split
+TASK = base.TaskSpec(name="grid", gym_id="vp_vla/Grid-v0", splits=tabletop.SPLITS,  # with place_cells
                      templates=tabletop.TEMPLATES, demo_seed=world_lib.DEMO_SEED + 2)
 
 
@@ -45,8 +45,8 @@ def partial_credit(cell, target):
 def sample(split, rng, colors=None, shapes=None):
     """The tabletop's layout; the place is a cell of the split's place_cells that no object stands in."""
     spec = TASK.splits[split]
-    layout = tabletop.sample_layout(rng, spec["target_colors"], spec["object_colors"], spec["cells"], 2, colors,
-                                    shapes, phrasings=len(TASK.templates))
+    layout = tabletop.sample_layout(rng, spec["target_colors"], spec["object_colors"], spec["cells"], 2,
+                                    colors, shapes, phrasings=len(TASK.templates))
     free = [c for c in spec["place_cells"] if c not in {o["cell"] for o in layout["objects"]}]
     place_cell = tuple(int(v) for v in free[int(rng.integers(len(free)))])
     pairs = [[layout["objects"][0]["name"], cell_name(place_cell)]]
@@ -54,8 +54,8 @@ def sample(split, rng, colors=None, shapes=None):
     return tabletop.finish_scene(split, "grid", rng, layout, pairs, instruction, place_cell=place_cell)
 
 def load(world, scene):
-    """The tabletop's bodies, and the target cell as a named region: the camera never moves, so the cell's box on the
-    third-person image goes in the registry, and the grounder (02_prompts) finds it as it finds a body."""
+    """The tabletop's bodies and the target cell as a named region: the camera never moves, so the cell's box
+    on the third-person image goes in the registry, and the grounder (02_prompts) finds it as it finds a body."""
     tabletop.load(world, scene)
     row, col = scene["place_cell"]
     corners = [world_lib.project((GRID_X_M[row] + dx, GRID_Y_M[col] + dy, 0.0), world.third_view, world.third_proj)
@@ -73,7 +73,7 @@ class Expert(tabletop.PickAndPlaceExpert):
 # --- Success and failure ------------------------------------------------------------------------
 def evaluate(world):
     """Once lifted, the target rests released on the table: success in the named cell, else wrong_cell with
-    the partial credit of where it lies. Facts: cell, the cell (row, column) it rests in (None off the grid)."""
+    the partial credit of where it lies. Facts: cell, the (row, column) it rests in (None off the grid)."""
     target = world.scene["target_object"]
     if target not in world.lifted or not common.placed(world, target, None):
         return base.facts(cell=None)

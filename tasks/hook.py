@@ -34,8 +34,7 @@ TASK = base.TaskSpec(name="hook", gym_id="vp_vla/Hook-v0", splits=SPLITS,
                      templates=("pick up the hook, then put the {obj} in the {loc}",
                                 "grab the hook, then move the {obj} to the {loc}",
                                 "pick up the hook, then place the {obj} in the {loc}"),
-                     demo_seed=world_lib.DEMO_SEED + 4,  # one_step 1000, two_step 1001, grid 1002, pick 1003
-                     planner_event="z_rise")  # the gripper closes once, on the hook: a stage ends with a rise
+                     demo_seed=world_lib.DEMO_SEED + 4, planner_event="z_rise")  # the hand shuts once
 
 # --- Geometry (metres). The hook's frame is its grip point on the handle, where its mass sits. -------------
 HANDLE_M, HANDLE_HALF_M = 0.10, (0.011, 0.02)  # grip -> stem; half width (y) and half height (z) of the handle
@@ -66,7 +65,8 @@ def sample(split, rng, colors=None, shapes=None):
     hook = dict(name="hook", color="olive", shape="hook", cell=None, yaw=0.0,
                 xy=(float(rng.uniform(0.29, 0.31)), float(rng.uniform(-0.12, 0.12))))
     pairs = [["hook", None], [baskets[0]["name"], bins[0]["name"]]]
-    instruction = TASK.templates[int(rng.integers(len(TASK.templates)))].format(obj=pairs[1][0], loc=pairs[1][1])
+    template = TASK.templates[int(rng.integers(len(TASK.templates)))]
+    instruction = template.format(obj=pairs[1][0], loc=pairs[1][1])
     return dict(split=split, task="hook", objects=[hook, *baskets], containers=bins, pairs=pairs, target_object="hook",
                 target_location=None, instruction=instruction, place_cell=None)
 
@@ -124,11 +124,10 @@ def load(world, scene):
 
 # --- The scripted expert -----------------------------------------------------------------------
 class Expert(base.WaypointExpert):
-    """Waypoints (name, xyz, gripper, settle steps, speed m/step) from the positions at the first step, one plan
-    for the whole episode: grasp the hook, lower the tine beside the basket, slide it under the arch's bar, lift,
-    carry, set the basket down in the bin, draw the tine out, rise. Until the lift xyz is the hand's, then the
-    notch's: the waypoints allow for where the 40 N fingers hold the handle (up to 1 cm off centre). miss=True:
-    the first grasp closes on air behind the handle, rises, opens and tries again (as the tabletop's)."""
+    """Waypoints (name, xyz, gripper, settle steps, speed m/step), one plan from the first step's positions:
+    grasp the hook, lower the tine beside the basket, slide it under the arch's bar, lift, carry, set the
+    basket down in the bin, draw the tine out, rise. Up to the lift the xyz is the hand's, then the notch's
+    (the fingers hold the handle up to 1 cm off centre). miss=True: the first grasp closes on air first."""
 
     CARRY_Z_M, HOOK_Z_M, SET_Z_M = 0.17, 0.033, 0.032  # notch heights: carrying, 1 cm under the bar, basket set down
     SLOW_M = 0.015  # m per step while the tine is in contact
@@ -195,6 +194,7 @@ def evaluate(world):
         return base.facts(**beans_facts)
     if inside(world, pos, other_bin, BIN_HALF_M, 0.02):
         return base.facts(done=True, reason="wrong_container", **beans_facts)
-    raised, there = world.body_pos("hook")[2] >= RAISED_Z_M, bool(inside(world, pos, bin_name, BIN_HALF_M, 0.02))
-    return base.facts(success=raised and there and np.mean(delivered) >= DELIVERED_FRACTION, basket_in_bin=there,
-                      hook_raised=bool(raised), **beans_facts)
+    raised = bool(world.body_pos("hook")[2] >= RAISED_Z_M)
+    there = bool(inside(world, pos, bin_name, BIN_HALF_M, 0.02))
+    success = raised and there and np.mean(delivered) >= DELIVERED_FRACTION
+    return base.facts(success=success, basket_in_bin=there, hook_raised=raised, **beans_facts)

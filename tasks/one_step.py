@@ -1,7 +1,7 @@
 """tasks/one_step.py: "put the red cube in the blue tray". Three coloured objects on the 4x4 grid, two trays.
 
-The file reads as every task file does (tasks/base.py): TASK, sample, load, Expert, evaluate. Its table, trays and
-pick-and-place expert are the cube tabletop's (tasks/tabletop.py), which two_step, grid and pick share too.
+The file reads as every task file does (tasks/base.py): TASK, sample, load, Expert, evaluate. Its table, trays
+and pick-and-place expert are the cube tabletop's (tasks/tabletop.py), which two_step, grid and pick share.
 """
 import importlib
 
@@ -18,8 +18,8 @@ TASK = base.TaskSpec(name="one_step", gym_id="vp_vla/OneStep-v0", splits=tableto
 def sample(split, rng, colors=None, shapes=None):
     """One pair: the target object into one of the two trays."""
     spec = TASK.splits[split]
-    layout = tabletop.sample_layout(rng, spec["target_colors"], spec["object_colors"], spec["cells"], 2, colors,
-                                    shapes, phrasings=len(TASK.templates))
+    layout = tabletop.sample_layout(rng, spec["target_colors"], spec["object_colors"], spec["cells"], 2,
+                                    colors, shapes, phrasings=len(TASK.templates))
     pairs = [[layout["objects"][0]["name"], layout["containers"][layout["first_tray"]]["name"]]]
     instruction = TASK.templates[layout["phrasing"]].format(obj=pairs[0][0], loc=pairs[0][1])
     return tabletop.finish_scene(split, "one_step", rng, layout, pairs, instruction)
@@ -35,5 +35,5 @@ Expert = tabletop.PickAndPlaceExpert
 # --- Success and failure -----------------------------------------------------------------------
 def evaluate(world):
     """The object resting in its tray, released: success. Released in the other tray: wrong_container.
-    Facts: placed (pairs done). (tasks/common.py's episode_status asks the failures every task shares first.)"""
+    Facts: placed (pairs done). tasks/common.py's episode_status asks the failures every task shares first."""
     return common.placed_in_trays(world)

@@ -4,8 +4,8 @@
 Three bins, one per waste category: green for recyclables, red for kitchen waste, navy for other waste (the paper's
 box is black, but the prompts are drawn in black and white, so no scene entity is). Four to six objects of several
 categories stand on the table; the instruction names one and never its bin: which bin is right is world knowledge.
-System 2 has it (TASK.knowledge gives 01_planner's stub VLM the category table, a real VLM has its own); System 1 sees the
-object's words, the images and, for VP-VLA, the crosshair on the object and the box on its bin.
+System 2 has it (TASK.knowledge gives 01_planner's stub VLM the category table; a real VLM has its own);
+System 1 sees the object's words, the images and, for VP-VLA, the crosshair on the object and the box on its bin.
 
 Twelve training objects (4 per category, the paper's) and six novel ones (2 per category) for ood_object, with the
 paper's traps: the red shoe has the black shoe's shape and the red (kitchen waste) bin's colour; the blue cup is the
@@ -49,9 +49,11 @@ BIN_SLOTS_M = ((0.46, -0.27), (0.46, 0.27), (0.69, 0.0))  # left, right, in fron
 TASK = base.TaskSpec(name="sort", gym_id="vp_vla/Sort-v0", splits=SPLITS,
                      templates=("sort the {obj}", "throw the {obj} in its bin", "put the {obj} in its bin"),
                      demo_seed=world_lib.DEMO_SEED + 5,
-                     knowledge=dict(category_of=CATEGORY, bins={c: f"{color} bin" for c, color in BIN_COLORS.items()},
-                                    prompt_rules=("To sort an object, put it in its category's bin: " + ", ".join(
-                                        f"{color} for {c}" for c, color in BIN_COLORS.items()) + ".",)))
+                     knowledge=dict(category_of=CATEGORY,
+                                    bins={c: f"{color} bin" for c, color in BIN_COLORS.items()},
+                                    prompt_rules=("To sort an object, put it in its category's bin: "
+                                                  + ", ".join(f"{color} for {c}" for c, color in BIN_COLORS.items())
+                                                  + ".",)))
 
 
 # --- The objects' shapes: pybullet primitives, a few parts each -------------------------------------
@@ -127,7 +129,8 @@ def sample(split, rng, colors=None, shapes=None):
         jitter = rng.uniform(-0.012, 0.012, size=2)  # +-1.2 cm inside an 8 cm cell
         # many colours, no one colour name: a sort object is named by what it is, and its shape is its own
         objects.append(dict(name=name, color=None, shape=name, cell=cell,
-                            xy=(tabletop.GRID_X_M[cell[0]] + jitter[0], tabletop.GRID_Y_M[cell[1]] + jitter[1]),
+                            xy=(tabletop.GRID_X_M[cell[0]] + jitter[0],
+                                tabletop.GRID_Y_M[cell[1]] + jitter[1]),
                             yaw=float(rng.uniform(-0.3, 0.3))))
     slots = rng.permutation(3)  # the bins in shuffled slots, each +-1 cm
     containers = [dict(name=f"{c} bin", color=c, xy=tuple((BIN_SLOTS_M[slot] + rng.uniform(-0.01, 0.01, 2)).tolist()))
@@ -183,8 +186,8 @@ def load(world, scene):
 
 # --- The expert and the success rule: the tabletop's ---------------------------------------------------
 class Expert(tabletop.PickAndPlaceExpert):
-    """The tabletop's pick and place. A missed grasp closes 8 cm beside the object, past the end of a 10 cm one
-    (at the cubes' 5.5 cm, 5 of 72 misses caught a banana or a corn by its end)."""
+    """The tabletop's pick and place. A missed grasp closes 8 cm beside the object, past the end of a 10 cm
+    one (at the cubes' 5.5 cm, 5 of 72 misses caught a banana or a corn by its end)."""
     MISS_OFFSET_M = 0.08
 
 

@@ -122,8 +122,8 @@ class PickAndPlaceExpert(base.WaypointExpert):
     world.scene["pairs"] in turn (base.WaypointExpert steps through the waypoints).
 
     miss=True: the first grasp closes on air MISS_OFFSET_M beside the object, lifts, opens and tries again.
-    Recorded demos contain a few such recoveries (04_train's miss_fraction), so the policy has seen what a retry
-    looks like after the planner answers "continue" (01_planner)."""
+    Recorded demos contain a few such recoveries (04_train's miss_fraction), so the policy has seen what a
+    retry looks like after the planner answers "continue" (01_planner)."""
 
     GRASP_Z_M, HOVER_Z_M, CARRY_Z_M, RELEASE_Z_M = 0.022, 0.13, 0.16, 0.08
     MISS_OFFSET_M = 0.055  # beside the cube: the fingers close on air, not on its edge

@@ -19,8 +19,8 @@ def sample(split, rng, colors=None, shapes=None):
     """Two pairs, one per tray, in the order the instruction names them (the layout's phrasing draw, one of
     three as for one_step, goes unused: a two-step instruction has one form)."""
     spec = TASK.splits[split]
-    layout = tabletop.sample_layout(rng, spec["target_colors"], spec["object_colors"], spec["cells"], 2, colors,
-                                    shapes, phrasings=3)
+    layout = tabletop.sample_layout(rng, spec["target_colors"], spec["object_colors"], spec["cells"], 2,
+                                    colors, shapes, phrasings=3)
     objects, trays, first = layout["objects"], layout["containers"], layout["first_tray"]
     pairs = [[objects[0]["name"], trays[first]["name"]], [objects[1]["name"], trays[1 - first]["name"]]]
     instruction = TASK.templates[0].format(*pairs[0], *pairs[1])

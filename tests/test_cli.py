@@ -26,8 +26,9 @@ SCRIPTS = {"00_world.py": ("Config",), "tasks/__main__.py": ("Config",), "01_pla
 # One value per rule that each script checks, and the flag (or positional argument) the error must name.
 BAD_VALUES = {
     "00_world.py": [(["--steps", "0"], "--steps")],
-    "tasks/__main__.py": [(["--episodes", "0"], "--episodes"), (["--miss-fraction", "1.5"], "--miss-fraction"),
-                          (["--split", "mars"], "--split"), (["--task", "juggle"], "--task"), (["recrd"], "command")],
+    "tasks/__main__.py": [(["--episodes", "0"], "--episodes"),
+                          (["--miss-fraction", "1.5"], "--miss-fraction"), (["--split", "mars"], "--split"),
+                          (["--task", "juggle"], "--task"), (["recrd"], "command")],
     "01_planner.py": [(["--event", "force"], "--event"), (["--debounce", "0"], "--debounce"),
                       (["--vlm", "gpt"], "--vlm"), (["--timeout-s", "0"], "--timeout-s")],
     "02_prompts.py": [(["--style", "star"], "--style"), (["--overlay", "top"], "--overlay"),
@@ -96,7 +97,8 @@ def test_every_script_with_a_command_line_is_listed():
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_help_shows_every_field_as_a_flag_with_its_comment_and_default(script):
-    done = subprocess.run([*command_of(script), "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    done = subprocess.run([*command_of(script), "--help"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
     assert done.returncode == 0 and done.stderr == "", done.stderr
     lines = done.stdout.splitlines()
     for cls in configs_of(script):

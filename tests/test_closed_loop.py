@@ -5,8 +5,8 @@ replaces the planner's, scoring inside the user's region), and the GIF layout; a
 air keeps the pick prompt, a drop goes back to the pick, --grounder color, counted planner fallbacks,
 every flag validated, and no evaluation on the checkpoint's own demo seeds.
 
-The checkpoint comes from `04_train.py --demos one_step=2,pick=2 --steps 6` run once per module; it does not pick
-anything up, which is fine: these tests check the loop, not the learning (make demo's success table does)."""
+The checkpoint comes from `04_train.py --demos one_step=2,pick=2 --steps 6` run once per module; it does not
+pick anything up, which is fine: these tests check the loop, not the learning (make demo's success table does)."""
 import json
 import os
 import subprocess
@@ -59,7 +59,8 @@ def trained(tmp_path_factory):
     """A tiny `full` checkpoint and the 2 demos it was trained on."""
     base = tmp_path_factory.mktemp("closed_loop")
     done = subprocess.run([sys.executable, "04_train.py", "--variant", "full", "--demos", "one_step=2,pick=2",
-                           "--steps", "6", "--log-every", "3", "--demos-dir", str(base / "demos"), "--out", str(base / "run")],
+                           "--steps", "6", "--log-every", "3", "--demos-dir", str(base / "demos"),
+                           "--out", str(base / "run")],
                           cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     return dict(base=base, ckpt=str(base / "run" / "policy.pt"), demos=sorted((base / "demos").glob("*.npz")))

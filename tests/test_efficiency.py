@@ -27,8 +27,9 @@ def test_plan_has_every_variant_size_seed_and_cell_with_the_same_steps():
     jobs = efficiency.plan()
     trainings = [flags_of(j["command"]) for j in jobs if j["kind"] == "train"]
     assert {t["--steps"] for t in trainings} == {str(efficiency.STEPS)}  # the same budget for every size
-    assert all(t["--demos"] == "one_step={0},pick={0}".format(t["--demos"].split(",")[0][9:]) for t in trainings)
-    runs = {(t["--variant"], int(t["--demos"].split(",")[0][len("one_step="):]), int(t["--seed"])) for t in trainings}
+    counts = [t["--demos"].split(",")[0].removeprefix("one_step=") for t in trainings]
+    assert all(t["--demos"] == f"one_step={n},pick={n}" for t, n in zip(trainings, counts))  # as many pick demos
+    runs = {(t["--variant"], int(n), int(t["--seed"])) for t, n in zip(trainings, counts)}
     expected = {(v, n, 0) for v in efficiency.VARIANTS for n in efficiency.SIZES}
     expected |= {(v, n, 1) for v in efficiency.VARIANTS for n in efficiency.SECOND_SEED_SIZES}
     assert runs == expected and len(trainings) == len(expected)

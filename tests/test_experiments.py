@@ -93,13 +93,14 @@ def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_p
 
 def test_paper_plan_trains_every_variant_on_one_demo_mix_and_evaluates_after_training():
     _, jobs = experiments.plan("paper", 50, [0, 1])
-    mixes = {tuple(job["command"][job["command"].index("--demos"):]) for job in jobs if job["kind"] == "train"}
+    trains = [job["command"] for job in jobs if job["kind"] == "train"]
+    mixes = {tuple(command[command.index("--demos"):]) for command in trains}
     assert mixes == {("--demos", "one_step=200,pick=200,two_step=100,grid=100")}  # the same demos for all
     trained = {job["result"] for job in jobs if job["kind"] == "train"}
     assert all(job["needs"] in trained and job["needs"].startswith(job["command"][3].rsplit("/", 1)[0])
                for job in jobs if job["kind"] == "eval")
     _, demo = experiments.plan("demo", 50, [0])
-    assert not any("--demos" in job["command"] for job in demo)  # make demo: the default one-step and pick demos
+    assert not any("--demos" in job["command"] for job in demo)  # make demo: the default demos
 
 
 def test_fair_plan_gives_every_arm_every_recipe_that_applies_on_the_same_budget():

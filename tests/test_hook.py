@@ -22,8 +22,8 @@ def test_expert_solves_every_split(world, split):
     """>= 95% on every split (50/50 each with 05_rollout --episodes 50); here 4 episodes, one of them with the
     first grasp missed on purpose, which must close twice and still succeed."""
     for i in range(4):
-        result = C.run_expert(world, tasks_lib.get("hook").sample(split, W.episode_rng(5, i)), 120, miss=i == 0,
-                              keep_data=False)
+        scene = tasks_lib.get("hook").sample(split, W.episode_rng(5, i))
+        result = C.run_expert(world, scene, 120, miss=i == 0, keep_data=False)
         assert result["reason"] == "success", (split, i, result)
         assert world.closings == (2 if i == 0 else 1)  # the gripper closes once on the hook, and never opens again
 

@@ -82,8 +82,8 @@ def test_the_line_rule_sees_a_long_file(tmp_path):
 
 
 # --- A new task family: its file and one registry line ---------------------------------------------------------
-# Written only against the contract of tasks/base.py and 00_world's World: one cube, lift it. It builds its own
-# body, gives its own waypoints and scores with its own rule; nothing else in the project changes.
+# Written only against the contract of tasks/base.py and 00_world's World: one cube, lift it. It builds its
+# own body, gives its own waypoints and scores with its own rule; nothing else in the project changes.
 LIFT_TASK = '''
 import importlib
 import numpy as np
@@ -98,7 +98,8 @@ def sample(split, rng, colors=None, shapes=None):
     x, y = np.array(TASK.splits[split]) + rng.uniform(-0.01, 0.01, size=2)
     cube = dict(name="red cube", color="red", shape="cube", xy=(float(x), float(y)), yaw=0.0)
     return dict(split=split, task="lift_lone_cube", objects=[cube], containers=[], pairs=[["red cube", None]],
-                target_object="red cube", target_location=None, instruction=TASK.templates[0].format(obj="red cube"))
+                target_object="red cube", target_location=None,
+                instruction=TASK.templates[0].format(obj="red cube"))
 
 def load(world, scene):
     half = [world_lib.CUBE_HALF_M] * 3
@@ -165,9 +166,9 @@ def test_every_registered_task_meets_the_contract():
     assert len(seeds) == len(tasks_lib.TASKS)  # every family its own demo scenes
 
 
-# --- Imports point one way: chapter zero knows no task ------------------------------------------------------------
+# --- Imports point one way: chapter zero knows no task ---------------------------------------------------
 def test_chapter_zero_loads_with_no_task_module_imported():
-    """00_world imported alone leaves `tasks` and every task file unimported, and needs no sys.modules trick."""
+    """00_world imported alone leaves `tasks` and every task file unimported; it needs no sys.modules trick."""
     code = ("import importlib, sys; importlib.import_module('00_world'); "
             "print(sorted(m for m in sys.modules if m == 'tasks' or m.startswith('tasks.')))")
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -183,13 +184,14 @@ def test_no_task_is_imported_by_chapter_zero_in_its_source():
     assert not imported
 
 
-# --- The contract end to end: a task written into a copy of the repository ---------------------------------------
+# --- The contract end to end: a task written into a copy of the repository ------------------------------
 def test_a_new_task_records_trains_and_runs_in_the_closed_loop(tmp_path):
     """A copy of the repository with one new file, tasks/lift_lone_cube.py, and one registry line: recorded (3
     demos), trained on (5 steps) and evaluated in the closed loop (2 episodes) with no other edit."""
     copy = tmp_path / "repo"
-    shutil.copytree(ROOT, copy, ignore=shutil.ignore_patterns(".git", ".venv", "data", "runs", "results", "*.ipynb",
-                                                              "__pycache__", ".pytest_cache"))
+    skipped = shutil.ignore_patterns(".git", ".venv", "data", "runs", "results", "*.ipynb", "__pycache__",
+                                     ".pytest_cache")
+    shutil.copytree(ROOT, copy, ignore=skipped)
     (copy / "tasks" / "lift_lone_cube.py").write_text(LIFT_TASK)
     registry = (copy / "tasks" / "__init__.py").read_text()
     line = '    "sort": "tasks.sort",'
@@ -197,8 +199,8 @@ def test_a_new_task_records_trains_and_runs_in_the_closed_loop(tmp_path):
     one_line = '\n    "lift_lone_cube": "tasks.lift_lone_cube",'
     (copy / "tasks" / "__init__.py").write_text(registry.replace(line, line + one_line))
     env = dict(os.environ, OMP_NUM_THREADS="1", TQDM_DISABLE="1", MPLBACKEND="Agg")
-    run = lambda *args: subprocess.run([sys.executable, *args], cwd=copy, env=env, capture_output=True, text=True,
-                                       timeout=900)
+    run = lambda *args: subprocess.run([sys.executable, *args], cwd=copy, env=env, capture_output=True,
+                                       text=True, timeout=900)
     demos = str(tmp_path / "demos")
     done = run("-m", "tasks", "record", "--task", "lift_lone_cube", "--episodes", "3",
                "--out", demos + "_lift_lone_cube")
@@ -212,4 +214,4 @@ def test_a_new_task_records_trains_and_runs_in_the_closed_loop(tmp_path):
                "--episodes", "2", "--max-steps", "30")
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    assert result["episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0  # scored by the task's own evaluate
+    assert result["episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0  # by the task's own evaluate

@@ -626,6 +626,7 @@ def test_the_planner_of_a_task_without_categories_knows_none_and_its_prompt_says
             continue
         assert "categor" not in prompt.lower() and "sort" not in prompt.lower(), name
         assert not planner.vlm.knowledge, name
-    assert not any(word in open(os.path.join(ROOT, "01_planner.py")).read() for word in ("banana", "recyclables"))
+    source = open(os.path.join(ROOT, "01_planner.py")).read()
+    assert "banana" not in source and "recyclables" not in source  # no category table of its own
     with pytest.raises(W.UserError, match="cannot sort 'banana'"):  # with no task's knowledge: no category
         P.Planner("sort the banana")

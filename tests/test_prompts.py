@@ -343,7 +343,8 @@ def test_grounders_land_on_the_projected_object_centre():
     rollout = importlib.import_module("00_world")
     world = rollout.World()
     for seed in range(5):
-        obs = world.reset(tasks_lib.get("one_step").sample("id", rollout.episode_rng(seed, 0)), tasks_lib.load)
+        scene = tasks_lib.get("one_step").sample("id", rollout.episode_rng(seed, 0))
+        obs = world.reset(scene, tasks_lib.load)
         for obj in world.scene["objects"]:  # all unoccluded at the start of an episode
             # project(): pixel j spans [j, j+1); our convention puts the centre of pixel j at j
             uv = rollout.project(world.body_pos(obj["name"]), world.third_view, world.third_proj) - 0.5

@@ -162,7 +162,7 @@ def test_an_object_outside_the_table_is_a_clear_planner_error():
     with pytest.raises(W.UserError, match="cannot sort 'widget': the stub VLM's category table has bottle, "):
         P.Planner("sort the widget", knowledge=S.TASK.knowledge)
     proc = subprocess.run([sys.executable, "01_planner.py", "sort the widget"], capture_output=True, text=True, cwd=ROOT)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr  # no task given: the stub knows no category
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr  # no task given: no category known
     assert proc.stderr.strip().splitlines()[-1].startswith("error: cannot sort 'widget'")
 
 

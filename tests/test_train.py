@@ -81,8 +81,8 @@ def test_full_records_demos_trains_and_writes_the_run_folder(full_run):
 
 def test_no_prompt_trains_without_grounding_and_skips_the_curve_for_one_row(full_run, tmp_path):
     out = tmp_path / "no_prompt"
-    done = run_train("--variant", "no_prompt", "--demos", "one_step=2,pick=2", "--steps", "2", "--log-every", "5",
-                     "--demos-dir", str(full_run["demos"]), "--out", str(out))
+    done = run_train("--variant", "no_prompt", "--demos", "one_step=2,pick=2", "--steps", "2",
+                     "--log-every", "5", "--demos-dir", str(full_run["demos"]), "--out", str(out))
     assert done.returncode == 0, done.stderr[-3000:]
     assert "recording" not in done.stdout  # the demos on disk are enough
     policy, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
@@ -279,7 +279,8 @@ def test_two_process_ddp_on_gloo_trains_a_few_steps(full_run, tmp_path, variant)
     for attempt in range(3):
         out = tmp_path / f"ddp{attempt}"
         command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-                   "04_train.py", "--variant", variant, "--demos", "one_step=2,pick=2", "--steps", "4", "--log-every", "2",
+                   "04_train.py", "--variant", variant, "--demos", "one_step=2,pick=2", "--steps", "4",
+                   "--log-every", "2",
                    "--demos-dir", str(full_run["demos"]), "--out", str(out)]
         done = subprocess.run(command, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
         output = done.stdout + done.stderr
@@ -293,7 +294,7 @@ def test_two_process_ddp_on_gloo_trains_a_few_steps(full_run, tmp_path, variant)
 
 def test_demo_mix_records_each_task_family_in_its_own_folder(full_run):
     """--demos two_step=1,grid=1 add families beside the one-step demos (make paper's mix), in the registry's
-    order however the flag lists them; the grid demos' place frames carry the named cell's box as their prompt."""
+    order however the flag lists them; the grid demos' place frames carry the named cell's box as prompt."""
     rollout, prompts = load("00_world"), load("02_prompts")
     one_step = sorted(full_run["demos"].glob("episode_*.npz"))
     cfg = train.Config(demos_dir=str(full_run["demos"]), demos="pick=1,grid=1,one_step=2,two_step=1")
@@ -358,7 +359,7 @@ def test_the_baseline_batch_holds_no_prompt_image(full_run):
 
 
 def test_hook_demos_are_a_family_of_their_own_annotated_with_the_tasks_event(tmp_path, monkeypatch):
-    """--demos hook=1 records tool-use demos (tasks/hook.py) with that task's seed into demos_dir + "_hook"; their
+    """--demos hook=1 records tool-use demos (tasks/hook.py) with that task's seed into demos_dir_hook; their
     annotation runs the planner on the task's z_rise event (key frames at t = 0 and the three rises), and the
     cache is keyed by that event too: a task whose EVENT changed is annotated again, not read from the cache."""
     hook, world_lib = load("tasks.hook"), load("00_world")
@@ -378,19 +379,21 @@ def test_hook_demos_are_a_family_of_their_own_annotated_with_the_tasks_event(tmp
 
 
 @pytest.mark.parametrize("demos, message", [("one_step=0", "at least one family"), ("200", "TASK=COUNT"),
-                                            ("one_step=2,pick=x", "TASK=COUNT"), ("juggle=3", "unknown task 'juggle'")])
+                                            ("one_step=2,pick=x", "TASK=COUNT"),
+                                            ("juggle=3", "unknown task 'juggle'")])
 def test_the_demos_flag_names_registered_tasks_with_counts(demos, message):
     """--demos TASK=COUNT,...: a bad syntax or a task the registry lacks is one line saying what was expected,
     exit code 2, from the command line as from Config."""
     with pytest.raises(load("00_world").UserError, match=message):
         train.Config(demos=demos)
     done = run_train("--demos", demos, "--steps", "1")
-    assert done.returncode == 2 and "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
 
 
 def test_the_demos_flag_takes_each_familys_seed_and_folder_from_its_task():
-    """The seeds are each task's TASK.demo_seed (one_step 1000 ... sort 1005: the demos recorded before the
-    registry gave them stay the same files), the folders demos_dir and demos_dir_<task>."""
+    """The seeds are each task's TASK.demo_seed (one_step 1000 ... sort 1005, fixed: a demo folder on disk stays
+    valid), the folders demos_dir and demos_dir_<task>, in the registry's order whatever the flag's."""
     cfg = train.Config(demos_dir="d", demos=",".join(f"{name}=1" for name in reversed(load("tasks").TASKS)))
     assert train.demo_families(cfg) == [("one_step", 1, "d", 1000), ("two_step", 1, "d_two_step", 1001),
                                         ("grid", 1, "d_grid", 1002), ("pick", 1, "d_pick", 1003),

@@ -11,7 +11,8 @@ from conftest import dsr, load
 W = load("00_world")
 tasks_lib = load("tasks")
 C = load("tasks.common")  # the failures every task shares, the expert episode
-one_step, grid_task, pick_task = load("tasks.tabletop"), load("tasks.grid"), load("tasks.pick")  # tabletop: grid, pools
+one_step = load("tasks.tabletop")  # the cube tabletop one_step plays on: its grid, colour pools and splits
+grid_task, pick_task = load("tasks.grid"), load("tasks.pick")
 rollout = load("05_rollout")
 
 
@@ -239,7 +240,8 @@ def test_an_idle_arm_times_out_with_a_reason_on_every_task(world, task):
 @pytest.mark.parametrize("split", ["id", "ood_color", "ood_position"])
 def test_pick_expert_solves_every_split(world, split):
     """>= 95% on every split (50/50 each with --episodes 50; here 5 episodes to stay fast)."""
-    wins = [C.run_expert(world, tasks_lib.get("pick").sample(split, W.episode_rng(3, i)), 60)["success"] for i in range(5)]
+    scenes = [tasks_lib.get("pick").sample(split, W.episode_rng(3, i)) for i in range(5)]
+    wins = [C.run_expert(world, scene, 60)["success"] for scene in scenes]
     assert sum(wins) >= 5 * 0.95
 
 

@@ -29,7 +29,7 @@ world_lib = experiments.world_lib  # the command line every script shares (parse
 
 PY = sys.executable
 VARIANTS = ("full", "no_grounding", "point", "direct_overlay", "no_prompt")
-SIZES = (25, 50, 100, 200)  # one-step demos; the pick task adds as many (04_train.py --demos one_step=N,pick=N)
+SIZES = (25, 50, 100, 200)  # one-step demos, and as many pick demos (04_train.py --demos one_step=N,pick=N)
 CELLS = ("ood_color", "ood_position")
 SECOND_SEED_SIZES = (25, 50)  # where the spread between training seeds is largest
 # The same steps for every size, so every variant at every size sees the same number of samples. 1500
@@ -62,7 +62,8 @@ def plan(steps=STEPS, episodes=EPISODES):
     for variant, demos, seed in runs_in_order():
         run = f"runs/efficiency/{variant}_n{demos}_s{seed}"
         jobs.append(dict(kind="train", result=f"{run}/train_done.json",
-                         command=[PY, "04_train.py", "--variant", variant, "--demos", f"one_step={demos},pick={demos}", "--steps", str(steps),
+                         command=[PY, "04_train.py", "--variant", variant, "--demos",
+                                  f"one_step={demos},pick={demos}", "--steps", str(steps),
                                   "--seed", str(seed), "--out", run, "--resume"]))
         for cell in CELLS:
             jobs.append(dict(kind="eval", result=f"{RECORDS}/{variant}_n{demos}_s{seed}_{cell}.json",
