@@ -31,8 +31,7 @@ def test_both_trained_arms_share_one_budget_at_three_seeds():
         (v, str(s)) for v in ("full", "no_prompt") for s in SEEDS)
     shared = [{k: v for k, v in f.items() if k not in ("--variant", "--out", "--seed")} for f in trainings]
     assert all(s == shared[0] for s in shared)
-    assert (shared[0]["--demos"], shared[0]["--hook-demos"], shared[0]["--steps"], shared[0]["--batch"]) == (
-        "0", "120", "4000", "32")
+    assert (shared[0]["--demos"], shared[0]["--steps"], shared[0]["--batch"]) == ("hook=120", "4000", "32")
     assert all(f["--out"] == f"runs/hook/{f['--variant']}_s{f['--seed']}" for f in trainings)
 
 

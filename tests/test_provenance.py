@@ -23,7 +23,7 @@ def run(args, threads, timeout=300):
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     base = tmp_path_factory.mktemp("provenance")
-    done = run(["04_train.py", "--variant", "full", "--demos", "2", "--pick-demos", "1", "--steps", "6",
+    done = run(["04_train.py", "--variant", "full", "--demos", "one_step=2,pick=1", "--steps", "6",
                 "--log-every", "3", "--seed", "3", "--demos-dir", str(base / "demos"), "--out", str(base / "run")], 1)
     assert done.returncode == 0, done.stderr[-3000:]
     return str(base / "run" / "policy.pt")
@@ -72,8 +72,8 @@ def test_a_study_record_is_complete(tmp_path, monkeypatch):
     monkeypatch.setenv("TQDM_DISABLE", "1")
     run = tmp_path / "run"
     train = dict(kind="train", result=str(run / "train_done.json"),
-                 command=[sys.executable, os.path.join(ROOT, "04_train.py"), "--variant", "full", "--demos", "2",
-                          "--pick-demos", "1", "--steps", "4", "--log-every", "2", "--seed", "5",
+                 command=[sys.executable, os.path.join(ROOT, "04_train.py"), "--variant", "full", "--demos", "one_step=2,pick=1",
+                          "--steps", "4", "--log-every", "2", "--seed", "5",
                           "--demos-dir", str(tmp_path / "demos"), "--out", str(run)])
     evaluation = dict(kind="eval", result=str(tmp_path / "records" / "full_s5_id.json"), needs=train["result"],
                       key=dict(variant="full", train_seed=5, cell="id"),

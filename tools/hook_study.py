@@ -59,11 +59,6 @@ LABELS = {"full": "VP-VLA (full), z_rise events", "full_gripper_events": "VP-VLA
           "no_prompt": "no prompt (baseline)"}
 
 
-def flags(budget):
-    """The budget as 04_train.py flags, every value spelled out so each command shows the whole rule."""
-    return [word for key, value in budget.items() for word in (f"--{key.replace('_', '-')}", str(value))]
-
-
 def plan(rule=HOOK_RULE):
     """The jobs, in experiments.run_jobs' format, seed by seed (a run cut short has every arm at the first seeds):
     both trainings of a seed, then each cell of each arm; the gripper-events arm needs full's training."""
@@ -72,7 +67,7 @@ def plan(rule=HOOK_RULE):
         for variant in TRAINED:
             jobs.append(dict(kind="train", result=f"{RUNS}/{variant}_s{seed}/train_done.json",
                              command=[PY, "04_train.py", "--variant", variant, "--out", f"{RUNS}/{variant}_s{seed}",
-                                      "--seed", str(seed), "--resume", *flags(rule["budget"])]))
+                                      "--seed", str(seed), "--resume", *provenance_lib.train_flags(rule["budget"])]))
         for cell in CELLS:
             for arm, (variant, event) in ARMS.items():
                 gif = (["--gif", f"{ROOT}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]

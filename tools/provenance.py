@@ -119,6 +119,33 @@ def training_text(records):
     return "training precision " + "; ".join(f"{p}, {t} thread{'s' * (str(t) != '1')}" for p, t in kinds)
 
 
+# The rules of the studies name a training's demos as its budget did when they were fixed: one field per family
+# (demos = one-step, pick_demos -1 = as many as demos). 04_train.py now takes one --demos TASK=COUNT,... flag;
+# both spellings mean one mix of demos, so a rule and a record are compared, and a command is built, by the mix.
+FAMILY_FIELDS = {"pick_demos": "pick", "two_step_demos": "two_step", "grid_demos": "grid", "sort_demos": "sort",
+                 "hook_demos": "hook"}
+
+
+def demo_mix(budget):
+    """{task: count} of the demos a budget (a rule's, or a checkpoint's train_config) trains on."""
+    if isinstance(budget.get("demos"), str):
+        pairs = (item.split("=") for item in budget["demos"].split(",") if item.strip())
+        mix = {name.strip(): int(count) for name, count in pairs}
+    else:
+        mix = {"one_step": budget.get("demos", 200)}
+        for field, task in FAMILY_FIELDS.items():
+            count = budget.get(field, -1 if field == "pick_demos" else 0)
+            mix[task] = mix["one_step"] if count == -1 else count
+    return {task: count for task, count in mix.items() if count > 0}
+
+
+def train_flags(budget):
+    """A rule's budget as 04_train.py flags, every value spelled out so each command shows the whole rule."""
+    rest = {k: v for k, v in budget.items() if k != "demos" and k not in FAMILY_FIELDS}
+    mix = ",".join(f"{task}={count}" for task, count in demo_mix(budget).items())
+    return ["--demos", mix, *[w for k, v in rest.items() for w in (f"--{k.replace('_', '-')}", str(v))]]
+
+
 def rule_problems(records, rule, extra=None):
     """Records whose checkpoint was trained (budget, training seed) or whose scenes were drawn (evaluation seed,
     episodes) otherwise than `rule` says; `extra(key, record)` -> what else a study checks. Keys end in
@@ -128,7 +155,10 @@ def rule_problems(records, rule, extra=None):
         seed, cell = key[-2], key[-1]
         source = record.get("provenance") or {}
         config = (source.get("checkpoint") or {}).get("train_config") or {}
-        changed = [f"{k} {config.get(k)}" for k, v in {**rule["budget"], "seed": seed}.items() if config.get(k) != v]
+        plain = {k: v for k, v in rule["budget"].items() if k != "demos" and k not in FAMILY_FIELDS}
+        changed = [f"{k} {config.get(k)}" for k, v in {**plain, "seed": seed}.items() if config.get(k) != v]
+        if demo_mix(config) != demo_mix(rule["budget"]):
+            changed.append(f"demos {demo_mix(config)}")
         if seed not in rule["training_seeds"]:
             changed.append(f"training seed {seed} is not one of the rule's")
         episodes = rule["episodes"] if isinstance(rule["episodes"], int) else rule["episodes"].get(cell)

@@ -58,11 +58,6 @@ PAPER_TOTALS = {"full": (87.5, 85.0), "no_prompt": (80.0, 63.3)}
 LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (baseline)"}
 
 
-def flags(budget):
-    """The budget as 04_train.py flags, every value spelled out so each command shows the whole rule."""
-    return [word for key, value in budget.items() for word in (f"--{key.replace('_', '-')}", str(value))]
-
-
 def plan(rule=SORT_RULE):
     """The jobs, in experiments.run_jobs' format, seed by seed (a run stopped early has whole seeds): both
     trainings of a seed (they share the demos), then each of their cells."""
@@ -71,7 +66,7 @@ def plan(rule=SORT_RULE):
         for arm in ARMS:
             jobs.append(dict(kind="train", result=f"{RUNS}/{arm}_s{seed}/train_done.json",
                              command=[PY, "04_train.py", "--variant", arm, "--out", f"{RUNS}/{arm}_s{seed}", "--resume",
-                                      *flags(rule["budget"]), "--seed", str(seed)]))
+                                      *provenance_lib.train_flags(rule["budget"]), "--seed", str(seed)]))
         for cell in CELLS:
             for arm in ARMS:
                 gif = (["--gif", f"{ROOT}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
