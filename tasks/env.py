@@ -31,44 +31,44 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-# 00_world imports the task registry at its top, and this file may be imported from it: so nothing of
-# world_lib is read at import time, only inside the functions below (as in every task file).
 world_lib = importlib.import_module("00_world")
+tasks = importlib.import_module("tasks")  # the registry and each task's contract (tasks/base.py)
+common = importlib.import_module("tasks.common")  # the shared failures, the timeout's reason
 
 
 # --- The task layer: every call into tasks/ goes through these functions ---------------------------------
 def task_names():
     """The registered tasks (tasks/__init__.py: TASKS), in the registry's order."""
-    return list(importlib.import_module("tasks").TASKS)
+    return list(tasks.TASKS)
 
 def gym_id(task):
-    """The Gymnasium id of a task: "one_step" -> "vp_vla/OneStep-v0"."""
-    return "vp_vla/" + "".join(word.capitalize() for word in task.split("_")) + "-v0"
+    """The Gymnasium id a task declares (TASK.gym_id), e.g. "vp_vla/Sort-v0"."""
+    return tasks.get(task).TASK.gym_id
 
 def task_splits(task):
     """The splits a task samples scenes for."""
-    return list(world_lib.task_module(task).SPLITS)
+    return list(tasks.get(task).TASK.splits)
 
 def sample_scene(task, split, seed, episode):
     """Episode `episode` of seed `seed`: the scene 05_rollout.py --seed builds for that episode index."""
-    return world_lib.sample_scene(split, world_lib.episode_rng(seed, episode), task=task)
+    return tasks.get(task).sample(split, world_lib.episode_rng(seed, episode))
 
 def build_scene(world, scene):
     """The task loads the scene's bodies, the arm goes home: -> the first 00_world.Observation."""
-    return world.reset(scene)
+    return world.reset(scene, tasks.load)
 
 def evaluate(world):
-    """The task's facts after a control step: done, success, reason (of a failure), credit (grid: partial)."""
-    done, success, reason, credit = importlib.import_module("tasks.common").episode_status(world)
-    return {"done": bool(done), "success": bool(success), "reason": reason, "credit": float(credit)}
+    """The facts after a control step, as the closed loop scores it (tasks/common.episode_status: a shared
+    failure first, then the task's evaluate): done, success, reason, credit and the task's own facts."""
+    return common.episode_status(world)
 
 def timeout_reason(world):
     """Why the step budget ran out (missed_grasp, dropped, timeout), as 05_rollout reports it."""
-    return importlib.import_module("tasks.common").timeout_reason(world)
+    return common.timeout_reason(world)
 
 def expert(world):
     """The task's scripted expert for the world's current scene (.act(obs) -> action)."""
-    return world_lib.task_module(world.scene["task"]).Expert(world)
+    return tasks.get(world.scene["task"]).Expert(world)
 
 
 # --- The spaces -------------------------------------------------------------------------------------------

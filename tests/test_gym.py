@@ -88,9 +88,9 @@ class SceneRecorder(W.World):
         super().__init__()
         self.scenes = []
 
-    def reset(self, scene):
+    def reset(self, scene, load):
         self.scenes.append(copy.deepcopy(scene))
-        return super().reset(scene)
+        return super().reset(scene, load)
 
 
 @pytest.mark.parametrize("task, split, seed", [(task, "id", 3) for task in TASKS]
@@ -157,8 +157,9 @@ def test_env_observations_are_what_the_closed_loop_feeds_its_agent(task, max_ste
 def test_an_expert_episode_terminates_with_reward_one_and_the_facts_in_info():
     env = make("pick", render_mode="rgb_array")
     obs, info = env.reset(seed=0)
-    assert info == {"done": False, "success": False, "reason": "", "credit": 0.0,
-                    "instruction": env.unwrapped.scene["instruction"]}
+    # the facts of the task's evaluate (tasks/base.py), its own included (pick: the cube's height, touching)
+    assert info == {"done": False, "success": False, "reason": "", "credit": 0.0, "height_m": info["height_m"],
+                    "touching": False, "instruction": env.unwrapped.scene["instruction"]}
     expert, rewards = env_lib.expert(env.unwrapped.world), []
     for _ in range(60):
         obs, reward, terminated, truncated, info = env.step(expert.act(obs))

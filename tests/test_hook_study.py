@@ -139,7 +139,7 @@ def test_the_key_frame_strip_of_a_recorded_demo_shows_the_prompt_at_each_rise(tm
     """One demo of the task's seed family: a panel at t = 0 and at each of the three rises, with the crosshair on the
     hook, then on the basket, then the bin's box; the report shows the strip and a row per key frame."""
     world_lib, hook = load("00_world"), load("tasks.hook")
-    world_lib.record(str(tmp_path / "demos_hook"), 1, seed=hook.DEMO_SEED, task="hook")
+    load("tasks.common").record(str(tmp_path / "demos_hook"), 1, seed=hook.TASK.demo_seed, task="hook")
     png = str(tmp_path / "key_frames.png")
     rows = study.write_key_frames(str(tmp_path / "demos_hook" / "episode_00000.npz"), png)
     assert rows[0]["t"] == 0 and len(rows) == 1 + len(hook.RISES)

@@ -215,3 +215,10 @@ def test_a_new_task_records_trains_and_runs_in_the_closed_loop(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result["episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0  # by the task's own evaluate
+    # ... and it is a Gymnasium environment under the id it declares, which Gymnasium's checker accepts
+    probe = ("import gymnasium, tasks.env; from gymnasium.utils.env_checker import check_env; "
+             "env = gymnasium.make('vp_vla/LiftLoneCube-v0'); check_env(env.unwrapped, skip_render_check=True); "
+             "obs, info = env.reset(seed=0); print(info['instruction'])")
+    done = run("-c", probe)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1].startswith("lift the")
