@@ -32,4 +32,5 @@ TASKS = {  # task name -> its module
     "pick": "tasks.pick",  # "pick up the red cube" (the coloured-egg protocol)
     "hook": "tasks.hook",  # "pick up the hook, then put the yellow basket in the red bin" (tool use, z-rise events)
     "sort": "tasks.sort",  # "sort the banana": into the bin of its waste category (the paper's categorisation)
+    "pnp": "tasks.pnp",  # "pick up the red mug from the plate and place it in the teal bowl" (cluttered, RoboCasa-style)
 }
