@@ -80,8 +80,11 @@ def _clean(text):
     return re.sub(r"^(?:please|first|now)\s+", "", text)
 
 def _noun(phrase):
-    """'the red cube' -> 'red cube': the grounder looks names up without articles."""
-    return re.sub(r"^(?:the|a|an)\s+", "", phrase.strip()).strip() if phrase else None
+    """'the red cube' -> 'red cube': the grounder looks names up without articles. A source after "from"
+    ('the red mug from the plate') says where the object stands, not what it is: the name is 'red mug'."""
+    if not phrase:
+        return None
+    return re.sub(r"^(?:the|a|an)\s+", "", re.sub(r"\s+from\s+.*$", "", phrase.strip())).strip()
 
 def _preposition(prep, location):
     """'into'/'to' become 'in' for containers, 'onto'/'to' become 'on' for surfaces: subtasks read alike."""

@@ -80,6 +80,12 @@ DIFFICULTY = dict(
 KNOB_RANGES = dict(objects=(2, 8), lookalike_share=(0.0, 1.0), goal_distractors=(0, 3), container_gap_m=(0.01, 0.06),
                    other_sources=(0, 2))  # what the layout can hold: more would not fit the camera's view
 DIFFICULTY_ENV = "PNP_DIFFICULTY"
+GOAL_ROW_HALF_MAX_M = 0.28  # the goal row's outer walls this far from the centre line: inside the camera's view
+
+def goal_row_half_m(knobs):
+    """Half the goal row's width (outer walls) for these knobs, before its random shift sideways."""
+    pitch = 2 * (INNER_HALF_M + WALL_T_M) + knobs["container_gap_m"]
+    return knobs["goal_distractors"] * pitch / 2 + INNER_HALF_M + WALL_T_M
 
 def difficulty():
     """DIFFICULTY with the knob values of the environment variable PNP_DIFFICULTY (JSON) on top. A value out of
@@ -100,6 +106,9 @@ def difficulty():
         if not all(low <= v <= high for v in values):
             raise world_lib.UserError(f"{DIFFICULTY_ENV}: {name} must be in [{low}, {high}], got {value!r}")
         knobs[name] = tuple(value) if isinstance(value, list) else value
+    if goal_row_half_m(knobs) > GOAL_ROW_HALF_MAX_M:
+        raise world_lib.UserError(f"{DIFFICULTY_ENV}: {knobs['goal_distractors']} goal distractors "
+                                  f"{knobs['container_gap_m']} m apart make a goal row wider than the camera sees")
     return knobs
 
 
@@ -122,8 +131,8 @@ SHAPE_PARTS = {  # shape name -> rgb -> parts
     "shoe": lambda rgb: sort.shoe(rgb),
     "duck": lambda rgb: [("ball", 0.021, (-0.006, 0, -0.004), rgb), ("ball", 0.013, (0.017, 0, 0.016), rgb),
                          ("box", (0.007, 0.004, 0.003), (0.033, 0, 0.016), sort.ORANGE)],
-    "dumbbell": lambda rgb: [("ball", 0.02, (-0.03, 0, 0), rgb), ("ball", 0.02, (0.03, 0, 0), rgb),
-                             ("rod", (0.008, 0.04), (0, 0, 0), darker(rgb))],
+    "dumbbell": lambda rgb: [("ball", 0.019, (-0.025, 0, 0), rgb), ("ball", 0.019, (0.025, 0, 0), rgb),
+                             ("rod", (0.008, 0.032), (0, 0, 0), darker(rgb))],
     "light bulb": lambda rgb: [("ball", 0.025, (0.014, 0, 0), rgb), ("rod", (0.012, 0.028), (-0.022, 0, 0),
                                                                          (170, 170, 170))],
 }
@@ -257,7 +266,8 @@ def sample_variant(variant, split, rng, knobs=None):
         containers.append(dict(name=spoken(kind), kind=kind, role="source", color=None, xy=tuple(map(float, xy))))
     row = draw_goal_row(rng, goal_kind, knobs["goal_distractors"])
     pitch = 2 * (INNER_HALF_M + WALL_T_M) + knobs["container_gap_m"]
-    centre_y = float(rng.uniform(-0.03, 0.03))
+    shift = min(0.03, GOAL_ROW_HALF_MAX_M - goal_row_half_m(knobs))  # up to 3 cm sideways, never out of view
+    centre_y = float(rng.uniform(-shift, shift))
     order = rng.permutation(len(row))  # where the goal stands in the row
     for i, ((color, kind), k) in enumerate(zip(row, order)):
         y = centre_y + (k - (len(row) - 1) / 2) * pitch
