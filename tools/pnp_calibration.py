@@ -16,7 +16,8 @@ seeds that no evaluation uses:
     python tools/pnp_calibration.py run        # walk the ladder (resumable: finished trainings and records are kept)
     python tools/pnp_calibration.py plan       # the commands of the next point, run nothing
     python tools/pnp_calibration.py report     # results/pnp_calibration/RESULTS.md from the records so far
-    python tools/pnp_calibration.py cost       # time the expert closed loop; the evaluation cost of one checkpoint
+    python tools/pnp_calibration.py cost       # time the world's closed loop; the evaluation cost of one checkpoint
+    python tools/pnp_calibration.py expert     # the expert on every variant x split: results/pnp/EXPERT.md
 
 The chapters run as subprocesses; a knob point reaches them through tasks/pnp.py's PNP_DIFFICULTY variable. Records
 (05_rollout's JSON line, with the knob point and the wall time) go to results/pnp_calibration/records/; demos and
@@ -29,6 +30,8 @@ import os
 import subprocess
 import sys
 import time
+
+import numpy as np
 
 ROOT_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT_DIR)
@@ -227,39 +230,86 @@ def run(rule=CALIBRATION, dry_run=False):
             return 0
 
 
-def cost(episodes=20):
-    """The expert closed loop's time per episode (05_rollout --policy expert, no rendering) and the arithmetic of
-    one checkpoint's evaluation over the proposed cells (tasks/pnp.py's docstring)."""
-    command = [PY, "05_rollout.py", "--policy", "expert", "--task", "pnp", "--split", "id",
-               "--episodes", str(episodes), "--seed", "0"]
-    start = time.time()
-    done = subprocess.run(command, cwd=ROOT_DIR, env=knob_env(pnp.DIFFICULTY), capture_output=True, text=True)
-    seconds, result = time.time() - start, json.loads(done.stdout.strip().splitlines()[-1])
-    steps_per_s = result["control_steps_per_s"]
-    render_ms, policy_ms, chunk = 13.0, 6.0, 8  # both views once per chunk (docs/speed.md), one policy chunk
-    steps = 55  # a policy's episode: the expert's ~35 steps and slack; a failure runs to the 120-step timeout
-    policy_episode_s = steps / steps_per_s + steps / chunk * (render_ms + policy_ms) / 1e3
-    failed_s = 120 / steps_per_s + 120 / chunk * (render_ms + policy_ms) / 1e3
-    per_checkpoint_min = len(pnp.EVAL_SPLITS) * 50 * (policy_episode_s + failed_s) / 2 / 60  # at 50% success
-    print(f"expert: {result['success_rate']:.0%} of {episodes}, {steps_per_s} control steps/s, "
-          f"{seconds / episodes:.2f} s an episode with start-up")
-    print(f"policy episode ~{policy_episode_s:.2f} s (success), ~{failed_s:.2f} s (timeout); "
-          f"{len(pnp.EVAL_SPLITS)} cells x 50 episodes at 50% success: ~{per_checkpoint_min:.1f} min a checkpoint")
+def cost(episodes=20, max_steps=80, policy_ms=6.0, chunk=8):
+    """The world's cost of a policy's closed loop, measured: the expert acting, both views rendered once per
+    8-step chunk (a policy reads them once per chunk). Then one checkpoint's evaluation over the proposed cells
+    (tasks/pnp.py's docstring): 50 episodes a cell, half of them successes (~36 steps), half timeouts (max_steps),
+    each chunk costing policy_ms more."""
+    common, world, steps = importlib.import_module("tasks.common"), world_lib.World(), 0
+    start = time.perf_counter()
+    for i in range(episodes):
+        obs = world.reset(world_lib.sample_scene("id", world_lib.episode_rng(0, i), task="pnp"))
+        scripted = common.expert(world)
+        for t in range(max_steps):
+            if t % chunk == 0:
+                obs["third"], obs["wrist"]  # rendered on first read
+            obs = world.step(scripted.act(obs))
+            steps += 1
+            if common.episode_status(world)[0]:
+                break
+    seconds = time.perf_counter() - start
+    step_s, success_steps = seconds / steps, steps / episodes
+    episode_s = lambda n: n * step_s + np.ceil(n / chunk) * policy_ms / 1e3
+    mean_s = (episode_s(success_steps) + episode_s(max_steps)) / 2
+    cells = len(pnp.EVAL_SPLITS)
+    print(f"world with chunked rendering: {1 / step_s:.1f} control steps/s, {success_steps:.0f} steps an expert "
+          f"episode, {seconds / episodes:.2f} s an episode (with its reset)")
+    print(f"a policy episode: ~{episode_s(success_steps):.2f} s (success), ~{episode_s(max_steps):.2f} s (timeout at "
+          f"{max_steps} steps); {cells} cells x 50 episodes at 50% success: ~{cells * 50 * mean_s / 60:.1f} min of "
+          f"one core a checkpoint; 35 checkpoints: ~{35 * cells * 50 * mean_s / 3600:.1f} h")
+    return 0
+
+
+def expert(episodes):
+    """The expert (tasks/common.run_expert, no rendering) on every task variant x split, `episodes` each, at the
+    default DIFFICULTY, evaluation seed 0 -> results/pnp/EXPERT.md and expert.json (per-episode reasons)."""
+    common, world = importlib.import_module("tasks.common"), world_lib.World()
+    splits, rows, cells = ("id", "ood_object", "ood_position"), [], {}
+    for split in splits:
+        for variant in pnp.VARIANTS:
+            reasons, steps, misses = [], 0, []
+            for i in range(episodes):
+                scene = dict(pnp.sample_variant(variant, split, world_lib.episode_rng(0, i), dict(pnp.DIFFICULTY)),
+                             split=split)
+                result = common.run_expert(world, scene, 120, keep_data=False)
+                reasons.append(result["reason"])
+                steps += result["steps"]
+                if i < episodes // 4:  # a quarter of the scenes again with a missed first grasp (the demos' retries)
+                    misses.append(common.run_expert(world, scene, 120, miss=True, keep_data=False)["reason"])
+            cells[f"{variant}/{split}"] = dict(reasons=reasons, miss_reasons=misses)
+            rows.append(f"| {variant} | {split} | {reasons.count('success')}/{episodes} | "
+                        f"{misses.count('success')}/{len(misses)} | {steps / episodes:.0f} |")
+            print(rows[-1], flush=True)
+    total = sum(c["reasons"].count("success") for c in cells.values())
+    lines = ["# The pnp suite's expert", "", f"`python tools/pnp_calibration.py expert --episodes {episodes}`: the "
+             f"scripted expert (tasks/pnp.py) at the default DIFFICULTY, episodes 0-{episodes - 1} of seed 0 per cell; "
+             "the miss column replays the first quarter with a missed first grasp and its retry.", "",
+             "| variant | split | success | with a miss | steps / episode |", "|---|---|---|---|---|", *rows, "",
+             f"All cells: {total}/{episodes * len(cells)}."]
+    os.makedirs("results/pnp", exist_ok=True)
+    with open("results/pnp/EXPERT.md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open("results/pnp/expert.json", "w") as f:
+        json.dump(dict(episodes=episodes, seed=0, knobs=pnp.DIFFICULTY, cells=cells), f, indent=1)
     return 0
 
 
 @dataclasses.dataclass
 class Config:
-    command: str = "run"  # run: walk the ladder (resumable) | plan: print the next commands | report | cost
+    command: str = "run"  # run: walk the ladder (resumable) | plan: print the next commands | report | cost | expert
+    episodes: int = 40  # `expert`: episodes per variant x split
     POSITIONAL = ("command",)
 
     def __post_init__(self):
-        world_lib.check(self, command=world_lib.one_of(("run", "plan", "report", "cost")))
+        world_lib.check(self, command=world_lib.one_of(("run", "plan", "report", "cost", "expert")),
+                        episodes=world_lib.at_least(1))
 
 
 def main(cfg):
     if cfg.command == "cost":
         return cost()
+    if cfg.command == "expert":
+        return expert(cfg.episodes)
     if cfg.command == "report":
         report()
         return 0
