@@ -1,6 +1,7 @@
 """The cluttered pick-and-place suite (tasks/pnp.py): its success rule on hand-made scenes, instructions that single
 out their target, the expert on every variant and split, the camera's view, and the calibration rule's seeds
 (tools/pnp_calibration.py)."""
+
 import json
 import os
 import subprocess
@@ -94,7 +95,11 @@ def test_every_instruction_singles_out_its_target_and_needs_both_words():
                 s = scene(variant, split, episode)
                 subtasks = planner.decompose(s["instruction"])
                 (_, picked, _), (kind, placed_obj, loc) = map(planner.subtask_targets, subtasks)
-                assert picked == placed_obj == s["target_object"] and kind == "place" and loc == s["target_location"]
+                assert (
+                    picked == placed_obj == s["target_object"]
+                    and kind == "place"
+                    and loc == s["target_location"]
+                )
                 names = [o["name"] for o in s["objects"]] + [c["name"] for c in s["containers"]]
                 assert len(set(names)) == len(names)  # a name means one body
                 assert s["source"] in s["instruction"] and P.spoken(P.VARIANTS[variant][0]) == s["source"]
@@ -104,7 +109,9 @@ def test_every_instruction_singles_out_its_target_and_needs_both_words():
                 assert any(o["shape"] == target["shape"] for o in others)  # nor the shape alone
                 goal = next(c for c in s["containers"] if c["name"] == s["target_location"])
                 rest = [c for c in s["containers"] if c["role"] == "distractor"]
-                assert any(c["kind"] == goal["kind"] for c in rest) and any(c["color"] == goal["color"] for c in rest)
+                assert any(c["kind"] == goal["kind"] for c in rest) and any(
+                    c["color"] == goal["color"] for c in rest
+                )
                 assert goal["kind"] == P.VARIANTS[variant][1] and 5 <= len(s["objects"]) <= 8
                 source_slots = [o for o in s["objects"] if o["on"] == P.VARIANTS[variant][0]]
                 assert target in source_slots  # picked *from* its source
@@ -112,8 +119,12 @@ def test_every_instruction_singles_out_its_target_and_needs_both_words():
 
 def test_splits_hold_their_pools_apart():
     for episode in range(40):
-        shapes = {split: {o["shape"] for o in scene("tray_to_bowl", split, episode)["objects"]} for split in SPLITS}
-        target = {split: scene("tray_to_bowl", split, episode)["target_object"].split(" ", 1)[1] for split in SPLITS}
+        shapes = {
+            split: {o["shape"] for o in scene("tray_to_bowl", split, episode)["objects"]} for split in SPLITS
+        }
+        target = {
+            split: scene("tray_to_bowl", split, episode)["target_object"].split(" ", 1)[1] for split in SPLITS
+        }
         assert shapes["id"] <= set(P.TRAIN_SHAPES) and target["ood_object"] in P.NOVEL_SHAPES
         rows = {round(o["xy"][0], 1) for o in scene("tray_to_bowl", "ood_position", episode)["objects"]}
         ids = [o["xy"] for o in scene("tray_to_bowl", "id", episode)["objects"]]
@@ -122,8 +133,9 @@ def test_splits_hold_their_pools_apart():
         id_slots = [(r, c) for r in P.ID_ROWS_M for c in P.ID_COLS_M]
         assert all(min(np.hypot(x - r, y - c) for r, c in id_slots) > 0.04 for x, y in oods), rows
         assert all(min(np.hypot(x - r, y - c) for r, c in id_slots) < 0.02 for x, y in ids)
-    assert {W.sample_scene(v, W.episode_rng(0, i), task="pnp")["variant"] for v in P.VARIANTS for i in range(3)} \
-        == set(P.VARIANTS)  # each variant's split samples that variant
+    assert {
+        W.sample_scene(v, W.episode_rng(0, i), task="pnp")["variant"] for v in P.VARIANTS for i in range(3)
+    } == set(P.VARIANTS)  # each variant's split samples that variant
 
 
 def test_every_shape_fits_the_open_fingers(world):
@@ -135,11 +147,18 @@ def test_every_shape_fits_the_open_fingers(world):
 
 
 def test_difficulty_knobs_come_from_the_environment(monkeypatch):
-    monkeypatch.setenv(P.DIFFICULTY_ENV, json.dumps(dict(objects=[8, 8], goal_distractors=3, container_gap_m=0.01)))
+    monkeypatch.setenv(
+        P.DIFFICULTY_ENV, json.dumps(dict(objects=[8, 8], goal_distractors=3, container_gap_m=0.01))
+    )
     s = W.sample_scene("id", W.episode_rng(0, 0), task="pnp")
     assert len(s["objects"]) == 8 and len(s["containers"]) == 4 + 1 + P.DIFFICULTY["other_sources"]
     assert s["knobs"]["objects"] == (8, 8)
-    for bad in ('{"objekts": 3}', '{"goal_distractors": 9}', '{"goal_distractors": 3, "container_gap_m": 0.06}', "hard"):
+    for bad in (
+        '{"objekts": 3}',
+        '{"goal_distractors": 9}',
+        '{"goal_distractors": 3, "container_gap_m": 0.06}',
+        "hard",
+    ):
         monkeypatch.setenv(P.DIFFICULTY_ENV, bad)
         with pytest.raises(W.UserError):
             W.sample_scene("id", W.episode_rng(0, 0), task="pnp")
@@ -160,10 +179,15 @@ def test_every_body_is_in_view_and_the_goal_box_inside_the_image(world, knobs):
             obs = world.reset(s)
             for name in [o["name"] for o in s["objects"]] + [c["name"] for c in s["containers"]]:
                 px = corners_px(world, name)
-                assert px.min() >= 0 and px.max() < W.IMAGE_SIZE, (name, split, episode)  # whole body in frame
+                assert px.min() >= 0 and px.max() < W.IMAGE_SIZE, (
+                    name,
+                    split,
+                    episode,
+                )  # whole body in frame
                 assert (obs["seg"] == world.registry[name]).sum() >= 20, (name, split, episode)  # not hidden
             box = C.world_lib.importlib.import_module("02_prompts").mask_box(
-                obs["seg"] == world.registry[s["target_location"]])
+                obs["seg"] == world.registry[s["target_location"]]
+            )
             assert 0 <= box[0] < box[2] < W.IMAGE_SIZE and 0 <= box[1] < box[3] < W.IMAGE_SIZE
 
 
@@ -173,7 +197,9 @@ def test_the_expert_on_every_variant_and_split(world, split):
     """5 episodes per cell here (~10 s a split); 40 per cell: tasks/pnp.py's docstring."""
     outcomes = {}
     for variant in P.VARIANTS:
-        results = [C.run_expert(world, scene(variant, split, 100 + i), 120, keep_data=False) for i in range(5)]
+        results = [
+            C.run_expert(world, scene(variant, split, 100 + i), 120, keep_data=False) for i in range(5)
+        ]
         outcomes[variant] = [r["reason"] for r in results]
         assert sum(r["success"] for r in results) >= 4, (split, variant, outcomes[variant])
     everything = [reason for reasons in outcomes.values() for reason in reasons]
@@ -187,9 +213,26 @@ def test_the_expert_recovers_from_a_missed_grasp(world):
 
 
 def test_the_closed_loop_runs_it_from_the_command_line():
-    done = subprocess.run([sys.executable, "05_rollout.py", "--policy", "expert", "--task", "pnp", "--split",
-                           "cutting_board_to_tray", "--episodes", "3", "--seed", "0"], cwd=ROOT, capture_output=True,
-                          text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    done = subprocess.run(
+        [
+            sys.executable,
+            "05_rollout.py",
+            "--policy",
+            "expert",
+            "--task",
+            "pnp",
+            "--split",
+            "cutting_board_to_tray",
+            "--episodes",
+            "3",
+            "--seed",
+            "0",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert done.returncode == 0 and result["success_rate"] == 1.0 and result["control_steps_per_s"] >= 40
 
@@ -224,7 +267,9 @@ def test_the_calibration_walk():
     assert calibration.next_step({2: s("above")}, rule) == ("train", 3)  # too easy: one step harder
     assert calibration.next_step({2: s("below")}, rule) == ("train", 1)
     assert calibration.next_step({2: s("above"), 3: s("in")}, rule) == ("chosen", 3)
-    assert calibration.next_step({2: s("above"), 3: s("below")}, rule)[0] == "none"  # the band between two points
+    assert (
+        calibration.next_step({2: s("above"), 3: s("below")}, rule)[0] == "none"
+    )  # the band between two points
     assert calibration.next_step({2: s("in", grasp_ok=False)}, rule)[0] == "none"  # hard by grasp physics
     records = [dict(episodes=20, successes=10, failures={"missed_grasp": 4, "wrong_object": 6})]
     summary = calibration.point_summary(records, rule)

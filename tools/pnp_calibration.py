@@ -23,6 +23,7 @@ The chapters run as subprocesses; a knob point reaches them through tasks/pnp.py
 (05_rollout's JSON line, with the knob point and the wall time) go to results/pnp_calibration/records/; demos and
 checkpoints to data/pnp_calibration/ and runs/pnp_calibration/ (neither committed).
 """
+
 import dataclasses
 import importlib
 import json
@@ -48,17 +49,26 @@ CALIBRATION_SEED = 9000
 LADDER = (  # knob points, easy -> hard: more objects, more look-alikes, more and closer goal distractors
     dict(objects=(5, 6), lookalike_share=0.25, goal_distractors=1, container_gap_m=0.05, other_sources=1),
     dict(objects=(5, 7), lookalike_share=0.4, goal_distractors=2, container_gap_m=0.04, other_sources=1),
-    dict(objects=(5, 8), lookalike_share=0.5, goal_distractors=2, container_gap_m=0.03, other_sources=1),  # default
+    dict(
+        objects=(5, 8), lookalike_share=0.5, goal_distractors=2, container_gap_m=0.03, other_sources=1
+    ),  # default
     dict(objects=(6, 8), lookalike_share=0.75, goal_distractors=2, container_gap_m=0.02, other_sources=2),
     dict(objects=(7, 8), lookalike_share=1.0, goal_distractors=3, container_gap_m=0.01, other_sources=2),
 )
 CALIBRATION = dict(
-    ladder=LADDER, start=2,  # tasks/pnp.py's DIFFICULTY is the ladder's middle point
-    variant="full", train_seed=0,  # the only arm and seed whose results set the knobs
-    demos=400, steps=4000, miss_fraction=0.1,  # ~67 demos per task variant; make paper's training budget
-    seed=CALIBRATION_SEED, episodes=20, cells=pnp.EVAL_SPLITS,  # 8 cells x 20 episodes = 160 per point
+    ladder=LADDER,
+    start=2,  # tasks/pnp.py's DIFFICULTY is the ladder's middle point
+    variant="full",
+    train_seed=0,  # the only arm and seed whose results set the knobs
+    demos=400,
+    steps=4000,
+    miss_fraction=0.1,  # ~67 demos per task variant; make paper's training budget
+    seed=CALIBRATION_SEED,
+    episodes=20,
+    cells=pnp.EVAL_SPLITS,  # 8 cells x 20 episodes = 160 per point
     band=(0.45, 0.75),  # full's mean success over the cells
-    max_grasp_failure_share=1 / 3, grasp_failures=("missed_grasp", "dropped"),  # difficulty is not grasp physics
+    max_grasp_failure_share=1 / 3,
+    grasp_failures=("missed_grasp", "dropped"),  # difficulty is not grasp physics
     baseline=dict(variant="no_prompt", cell="id", above=0.20),  # checked once, at the chosen point
 )
 OUT, RUNS, DATA = "results/pnp_calibration", "runs/pnp_calibration", "data/pnp_calibration"
@@ -67,11 +77,15 @@ OUT, RUNS, DATA = "results/pnp_calibration", "runs/pnp_calibration", "data/pnp_c
 def check_calibration_seed(seed):
     """A calibration seed must build scenes that neither evaluation nor any demo family ever builds."""
     if seed < world_lib.DEMO_SEED:
-        raise world_lib.UserError(f"seed {seed} is an evaluation seed (evaluation uses seeds below "
-                                  f"{world_lib.DEMO_SEED}); calibrate on seed {CALIBRATION_SEED}")
+        raise world_lib.UserError(
+            f"seed {seed} is an evaluation seed (evaluation uses seeds below "
+            f"{world_lib.DEMO_SEED}); calibrate on seed {CALIBRATION_SEED}"
+        )
     if seed in DEMO_FAMILY_SEEDS:
-        raise world_lib.UserError(f"seed {seed} is reserved for demos (seeds {DEMO_FAMILY_SEEDS.start}-"
-                                  f"{DEMO_FAMILY_SEEDS.stop - 1}); calibrate on seed {CALIBRATION_SEED}")
+        raise world_lib.UserError(
+            f"seed {seed} is reserved for demos (seeds {DEMO_FAMILY_SEEDS.start}-"
+            f"{DEMO_FAMILY_SEEDS.stop - 1}); calibrate on seed {CALIBRATION_SEED}"
+        )
     return seed
 
 
@@ -79,35 +93,76 @@ def check_calibration_seed(seed):
 def point_name(index):
     return f"K{index}"
 
+
 def knob_env(point):
     """The environment the chapters run in at this knob point (tasks/pnp.py reads PNP_DIFFICULTY)."""
-    return {**os.environ, pnp.DIFFICULTY_ENV: json.dumps(point), "OMP_NUM_THREADS": os.environ.get(
-        "OMP_NUM_THREADS", "1")}
+    return {
+        **os.environ,
+        pnp.DIFFICULTY_ENV: json.dumps(point),
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+    }
+
 
 def demo_flags(rule):
     """04_train's demo flags for pnp demos only: one entry per task family, `--demos task=N`."""
     return ["--demos", f"pnp={rule['demos']}"]
 
+
 def train_argv(rule, index, variant, seed):
     """04_train's command for one arm at one knob point: its own demo folder, so points never share demos."""
     run = f"{RUNS}/{point_name(index)}/{variant}_s{seed}"
-    return [PY, "04_train.py", "--variant", variant, "--seed", str(seed), "--out", run, "--steps", str(rule["steps"]),
-            "--miss-fraction", str(rule["miss_fraction"]), "--demos-dir", f"{DATA}/{point_name(index)}/demos",
-            "--resume", *demo_flags(rule)]
+    return [
+        PY,
+        "04_train.py",
+        "--variant",
+        variant,
+        "--seed",
+        str(seed),
+        "--out",
+        run,
+        "--steps",
+        str(rule["steps"]),
+        "--miss-fraction",
+        str(rule["miss_fraction"]),
+        "--demos-dir",
+        f"{DATA}/{point_name(index)}/demos",
+        "--resume",
+        *demo_flags(rule),
+    ]
+
 
 def eval_argv(rule, index, variant, seed, cell):
     run = f"{RUNS}/{point_name(index)}/{variant}_s{seed}"
-    return [PY, "05_rollout.py", "--policy", f"{run}/policy.pt", "--task", "pnp", "--split", cell,
-            "--episodes", str(rule["episodes"]), "--seed", str(check_calibration_seed(rule["seed"]))]
+    return [
+        PY,
+        "05_rollout.py",
+        "--policy",
+        f"{run}/policy.pt",
+        "--task",
+        "pnp",
+        "--split",
+        cell,
+        "--episodes",
+        str(rule["episodes"]),
+        "--seed",
+        str(check_calibration_seed(rule["seed"])),
+    ]
+
 
 def record_path(index, variant, seed, cell):
     return f"{OUT}/records/{point_name(index)}_{variant}_s{seed}_{cell}.json"
 
+
 def jobs(rule, index, variant, cells):
     """(output file, command) pairs: the training, then one evaluation per cell."""
     seed = rule["train_seed"]
-    train = (f"{RUNS}/{point_name(index)}/{variant}_s{seed}/train_done.json", train_argv(rule, index, variant, seed))
-    return [train] + [(record_path(index, variant, seed, c), eval_argv(rule, index, variant, seed, c)) for c in cells]
+    train = (
+        f"{RUNS}/{point_name(index)}/{variant}_s{seed}/train_done.json",
+        train_argv(rule, index, variant, seed),
+    )
+    return [train] + [
+        (record_path(index, variant, seed, c), eval_argv(rule, index, variant, seed, c)) for c in cells
+    ]
 
 
 # --- Running: each job once, its output the proof it ran -------------------------------------------------
@@ -119,16 +174,24 @@ def run_job(output, command, point, index):
     start = time.time()
     done = subprocess.run(command, cwd=ROOT_DIR, env=knob_env(point), capture_output=True, text=True)
     if done.returncode != 0:
-        raise world_lib.UserError(f"{' '.join(command[1:3])} failed (exit {done.returncode}): "
-                                  f"{(done.stderr.strip().splitlines() or [''])[-1][:200]}")
+        raise world_lib.UserError(
+            f"{' '.join(command[1:3])} failed (exit {done.returncode}): "
+            f"{(done.stderr.strip().splitlines() or [''])[-1][:200]}"
+        )
     if command[1] == "05_rollout.py":
         record = json.loads(done.stdout.strip().splitlines()[-1])
-        record.update(knobs=point, point=point_name(index), wall_s=round(time.time() - start, 1),
-                      command=command[1:], calibration=True)
+        record.update(
+            knobs=point,
+            point=point_name(index),
+            wall_s=round(time.time() - start, 1),
+            command=command[1:],
+            calibration=True,
+        )
         os.makedirs(os.path.dirname(output), exist_ok=True)
         with open(output + ".tmp", "w") as f:
             json.dump(record, f, indent=1)
         os.replace(output + ".tmp", output)  # a record is whole or absent
+
 
 def load_record(index, variant, seed, cell):
     path = record_path(index, variant, seed, cell)
@@ -147,8 +210,14 @@ def point_summary(records, rule):
     grasp = sum(failures.get(k, 0) for k in rule["grasp_failures"]) / max(sum(failures.values()), 1)
     low, high = rule["band"]
     where = "below" if mean < low else "above" if mean > high else "in"
-    return dict(mean=mean, grasp_share=grasp, where=where, failures=failures,
-                grasp_ok=grasp <= rule["max_grasp_failure_share"])
+    return dict(
+        mean=mean,
+        grasp_share=grasp,
+        where=where,
+        failures=failures,
+        grasp_ok=grasp <= rule["max_grasp_failure_share"],
+    )
+
 
 def next_step(summaries, rule):
     """The walk: {point index: summary} -> ("train", index) | ("chosen", index) | ("none", reason)."""
@@ -158,12 +227,18 @@ def next_step(summaries, rule):
         if summary["where"] == "in":
             if summary["grasp_ok"]:
                 return "chosen", index
-            return "none", f"{point_name(index)} is in the band, but {summary['grasp_share']:.0%} of its failures " \
-                           f"are grasp failures (at most {rule['max_grasp_failure_share']:.0%})"
+            return (
+                "none",
+                f"{point_name(index)} is in the band, but {summary['grasp_share']:.0%} of its failures "
+                f"are grasp failures (at most {rule['max_grasp_failure_share']:.0%})",
+            )
         step = 1 if summary["where"] == "above" else -1
         if direction and step != direction:
-            return "none", f"no knob point puts full in {rule['band']}: the band lies between " \
-                           f"{point_name(index - step)} and {point_name(index)}"
+            return (
+                "none",
+                f"no knob point puts full in {rule['band']}: the band lies between "
+                f"{point_name(index - step)} and {point_name(index)}",
+            )
         direction, index = step, index + step
         if not 0 <= index < len(rule["ladder"]):
             return "none", f"no knob point puts full in {rule['band']}: the band lies beyond the ladder"
@@ -173,14 +248,18 @@ def next_step(summaries, rule):
 # --- The report ----------------------------------------------------------------------------------------
 def report(rule=CALIBRATION, write=True):
     """RESULTS.md from the records (printed; written unless write=False) -> the walk's next step."""
-    lines = ["# The pnp suite's calibration", "",
-             f"Rule (`tools/pnp_calibration.py`, `CALIBRATION`): `{rule['variant']}` at training seed "
-             f"{rule['train_seed']} only, {rule['demos']} demos, {rule['steps']} steps; {rule['episodes']} episodes "
-             f"per cell on calibration seed {rule['seed']} (evaluation never uses it); target band "
-             f"{rule['band'][0]:.0%}-{rule['band'][1]:.0%} for the mean over {len(rule['cells'])} cells; at most "
-             f"{rule['max_grasp_failure_share']:.0%} of the failures missed_grasp or dropped.", "",
-             "| point | knobs | " + " | ".join(rule["cells"]) + " | mean | grasp failures | verdict |",
-             "|---|---|" + "---|" * (len(rule["cells"]) + 3)]
+    lines = [
+        "# The pnp suite's calibration",
+        "",
+        f"Rule (`tools/pnp_calibration.py`, `CALIBRATION`): `{rule['variant']}` at training seed "
+        f"{rule['train_seed']} only, {rule['demos']} demos, {rule['steps']} steps; {rule['episodes']} episodes "
+        f"per cell on calibration seed {rule['seed']} (evaluation never uses it); target band "
+        f"{rule['band'][0]:.0%}-{rule['band'][1]:.0%} for the mean over {len(rule['cells'])} cells; at most "
+        f"{rule['max_grasp_failure_share']:.0%} of the failures missed_grasp or dropped.",
+        "",
+        "| point | knobs | " + " | ".join(rule["cells"]) + " | mean | grasp failures | verdict |",
+        "|---|---|" + "---|" * (len(rule["cells"]) + 3),
+    ]
     summaries = {}
     for index, point in enumerate(rule["ladder"]):
         records = [load_record(index, rule["variant"], rule["train_seed"], c) for c in rule["cells"]]
@@ -189,18 +268,31 @@ def report(rule=CALIBRATION, write=True):
         summaries[index] = s = point_summary(records, rule)
         knobs = ", ".join(f"{k} {v}" for k, v in point.items())
         rates = " | ".join(f"{100 * r['success_rate']:.0f}" for r in records)
-        lines.append(f"| {point_name(index)} | {knobs} | {rates} | {100 * s['mean']:.1f} | "
-                     f"{100 * s['grasp_share']:.0f}% | {s['where']} the band |")
+        lines.append(
+            f"| {point_name(index)} | {knobs} | {rates} | {100 * s['mean']:.1f} | "
+            f"{100 * s['grasp_share']:.0f}% | {s['where']} the band |"
+        )
     verdict, value = next_step(summaries, rule)
-    lines += ["", {"chosen": f"Chosen: {point_name(value)} ({rule['ladder'][value] if verdict == 'chosen' else ''}).",
-                   "train": f"Not finished: {point_name(value)} is the next point to train.",
-                   "none": f"No point fits: {value}."}[verdict]]
+    lines += [
+        "",
+        {
+            "chosen": f"Chosen: {point_name(value)} ({rule['ladder'][value] if verdict == 'chosen' else ''}).",
+            "train": f"Not finished: {point_name(value)} is the next point to train.",
+            "none": f"No point fits: {value}.",
+        }[verdict],
+    ]
     if verdict == "chosen":
         base = rule["baseline"]
         record = load_record(value, base["variant"], rule["train_seed"], base["cell"])
-        lines.append("Baseline check: " + ("not run yet." if record is None else
-                     f"{base['variant']} {100 * record['success_rate']:.0f}% in {base['cell']} "
-                     f"({'above' if record['success_rate'] > base['above'] else 'NOT above'} {base['above']:.0%})."))
+        lines.append(
+            "Baseline check: "
+            + (
+                "not run yet."
+                if record is None
+                else f"{base['variant']} {100 * record['success_rate']:.0f}% in {base['cell']} "
+                f"({'above' if record['success_rate'] > base['above'] else 'NOT above'} {base['above']:.0%})."
+            )
+        )
     if write:
         os.makedirs(OUT, exist_ok=True)
         with open(f"{OUT}/RESULTS.md", "w") as f:
@@ -252,11 +344,15 @@ def cost(episodes=20, max_steps=80, policy_ms=6.0, chunk=8):
     episode_s = lambda n: n * step_s + np.ceil(n / chunk) * policy_ms / 1e3
     mean_s = (episode_s(success_steps) + episode_s(max_steps)) / 2
     cells = len(pnp.EVAL_SPLITS)
-    print(f"world with chunked rendering: {1 / step_s:.1f} control steps/s, {success_steps:.0f} steps an expert "
-          f"episode, {seconds / episodes:.2f} s an episode (with its reset)")
-    print(f"a policy episode: ~{episode_s(success_steps):.2f} s (success), ~{episode_s(max_steps):.2f} s (timeout at "
-          f"{max_steps} steps); {cells} cells x 50 episodes at 50% success: ~{cells * 50 * mean_s / 60:.1f} min of "
-          f"one core a checkpoint; 35 checkpoints: ~{35 * cells * 50 * mean_s / 3600:.1f} h")
+    print(
+        f"world with chunked rendering: {1 / step_s:.1f} control steps/s, {success_steps:.0f} steps an expert "
+        f"episode, {seconds / episodes:.2f} s an episode (with its reset)"
+    )
+    print(
+        f"a policy episode: ~{episode_s(success_steps):.2f} s (success), ~{episode_s(max_steps):.2f} s (timeout at "
+        f"{max_steps} steps); {cells} cells x 50 episodes at 50% success: ~{cells * 50 * mean_s / 60:.1f} min of "
+        f"one core a checkpoint; 35 checkpoints: ~{35 * cells * 50 * mean_s / 3600:.1f} h"
+    )
     return 0
 
 
@@ -269,23 +365,37 @@ def expert(episodes):
         for variant in pnp.VARIANTS:
             reasons, steps, misses = [], 0, []
             for i in range(episodes):
-                scene = dict(pnp.sample_variant(variant, split, world_lib.episode_rng(0, i), dict(pnp.DIFFICULTY)),
-                             split=split)
+                scene = dict(
+                    pnp.sample_variant(variant, split, world_lib.episode_rng(0, i), dict(pnp.DIFFICULTY)),
+                    split=split,
+                )
                 result = common.run_expert(world, scene, 120, keep_data=False)
                 reasons.append(result["reason"])
                 steps += result["steps"]
-                if i < episodes // 4:  # a quarter of the scenes again with a missed first grasp (the demos' retries)
+                if (
+                    i < episodes // 4
+                ):  # a quarter of the scenes again with a missed first grasp (the demos' retries)
                     misses.append(common.run_expert(world, scene, 120, miss=True, keep_data=False)["reason"])
             cells[f"{variant}/{split}"] = dict(reasons=reasons, miss_reasons=misses)
-            rows.append(f"| {variant} | {split} | {reasons.count('success')}/{episodes} | "
-                        f"{misses.count('success')}/{len(misses)} | {steps / episodes:.0f} |")
+            rows.append(
+                f"| {variant} | {split} | {reasons.count('success')}/{episodes} | "
+                f"{misses.count('success')}/{len(misses)} | {steps / episodes:.0f} |"
+            )
             print(rows[-1], flush=True)
     total = sum(c["reasons"].count("success") for c in cells.values())
-    lines = ["# The pnp suite's expert", "", f"`python tools/pnp_calibration.py expert --episodes {episodes}`: the "
-             f"scripted expert (tasks/pnp.py) at the default DIFFICULTY, episodes 0-{episodes - 1} of seed 0 per cell; "
-             "the miss column replays the first quarter with a missed first grasp and its retry.", "",
-             "| variant | split | success | with a miss | steps / episode |", "|---|---|---|---|---|", *rows, "",
-             f"All cells: {total}/{episodes * len(cells)}."]
+    lines = [
+        "# The pnp suite's expert",
+        "",
+        f"`python tools/pnp_calibration.py expert --episodes {episodes}`: the "
+        f"scripted expert (tasks/pnp.py) at the default DIFFICULTY, episodes 0-{episodes - 1} of seed 0 per cell; "
+        "the miss column replays the first quarter with a missed first grasp and its retry.",
+        "",
+        "| variant | split | success | with a miss | steps / episode |",
+        "|---|---|---|---|---|",
+        *rows,
+        "",
+        f"All cells: {total}/{episodes * len(cells)}.",
+    ]
     os.makedirs("results/pnp", exist_ok=True)
     with open("results/pnp/EXPERT.md", "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -296,13 +406,18 @@ def expert(episodes):
 
 @dataclasses.dataclass
 class Config:
-    command: str = "run"  # run: walk the ladder (resumable) | plan: print the next commands | report | cost | expert
+    command: str = (
+        "run"  # run: walk the ladder (resumable) | plan: print the next commands | report | cost | expert
+    )
     episodes: int = 40  # `expert`: episodes per variant x split
     POSITIONAL = ("command",)
 
     def __post_init__(self):
-        world_lib.check(self, command=world_lib.one_of(("run", "plan", "report", "cost", "expert")),
-                        episodes=world_lib.at_least(1))
+        world_lib.check(
+            self,
+            command=world_lib.one_of(("run", "plan", "report", "cost", "expert")),
+            episodes=world_lib.at_least(1),
+        )
 
 
 def main(cfg):
