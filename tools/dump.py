@@ -2,6 +2,7 @@
 commit can be shown to hold at a later one, or shown not to.
 
     python tools/dump.py --commits b3038b1,HEAD     # ~10 min: results/dump/<commit>.json each, then the comparison
+    python tools/dump.py --commits 543d67d,HEAD --studies paper,sort,hook --out results/dump/all   # + their cells
 
 For each commit, in a temporary `git worktree` of it (this checkout is not touched), one process with one thread:
   - the scene and the expert's actions of 3 episodes of every make paper cell (evaluation seed 0, as the study);
@@ -35,9 +36,13 @@ world_lib = importlib.import_module("00_world")  # the command line every script
 import experiments  # noqa: E402  (make paper's cells)
 import provenance  # noqa: E402  (the machine)
 
-# make paper's demo mix, a few of each family: one-step (pick follows it: -1), two-step and grid demos
-TRAIN_FLAGS = ["--variant", "full", "--demos", "3", "--pick-demos", "-1", "--two-step-demos", "3", "--grid-demos",
-               "3", "--steps", "20", "--log-every", "10", "--seed", "0"]
+# The studies a dump can vouch for: their cells (05_rollout.py flags) and the demo families they train on, a
+# few demos of each. make paper's are the default; sort and hook add their tasks' cells and demos.
+STUDY_CELLS = {"paper": {c: experiments.CELL_FLAGS[c] for c in experiments.PAPER_CELLS},
+               "sort": {f"sort_{s}": ["--task", "sort", "--split", s] for s in ("id", "ood_object", "ood_position")},
+               "hook": {f"hook_{s}": ["--task", "hook", "--split", s] for s in ("id", "ood_color", "ood_position")}}
+STUDY_DEMOS = {"paper": dict(one_step=3, pick=3, two_step=3, grid=3), "sort": dict(sort=3), "hook": dict(hook=3)}
+TRAIN_FLAGS = ["--variant", "full", "--steps", "20", "--log-every", "10", "--seed", "0"]
 EXPERT_EPISODES, POLICY_EPISODES = 3, 2
 
 PROBE = r'''
@@ -50,6 +55,13 @@ def array_sha(value):
     value = np.asarray(value)
     return sha(str((value.dtype.str, value.shape)).encode() + np.ascontiguousarray(value).tobytes())
 rollout = importlib.import_module("05_rollout")
+# the demo mix in this commit's spelling: one --demos TASK=COUNT flag, or (before it) a flag per family
+if "pick_demos" in importlib.import_module("04_train").Config.__dataclass_fields__:
+    mix = dict(args["mix"])
+    args["train"] += ["--demos", str(mix.pop("one_step", 0)), "--pick-demos", str(mix.pop("pick", 0))]
+    args["train"] += [w for task, n in mix.items() for w in (f"--{task.replace('_', '-')}-demos", str(n))]
+else:
+    args["train"] += ["--demos", ",".join(f"{task}={n}" for task, n in args["mix"].items())]
 torch.set_num_threads(1)
 run_episode, episodes = rollout.run_episode, []
 guide = []  # [ExpertAgent] while guided: the expert's action is executed, the agent's only recorded
@@ -113,7 +125,7 @@ def git(*args, check=True):
     return subprocess.run(["git", "-C", ROOT, *args], capture_output=True, text=True, check=check).stdout.strip()
 
 
-def dump_commit(commit):
+def dump_commit(commit, studies=("paper",)):
     """The probe's JSON for one commit, run in a temporary worktree of it that is removed afterwards."""
     full = subprocess.run(["git", "-C", ROOT, "rev-parse", "--verify", f"{commit}^{{commit}}"], capture_output=True,
                           text=True)
@@ -125,7 +137,8 @@ def dump_commit(commit):
     git("worktree", "add", "--detach", folder, full)
     start = time.time()
     try:
-        args = dict(cells={c: experiments.CELL_FLAGS[c] for c in experiments.PAPER_CELLS}, train=TRAIN_FLAGS,
+        args = dict(cells={c: f for s in studies for c, f in STUDY_CELLS[s].items()}, train=TRAIN_FLAGS,
+                    mix={t: n for s in studies for t, n in STUDY_DEMOS[s].items()},
                     expert_episodes=EXPERT_EPISODES, policy_episodes=POLICY_EPISODES)
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1", PYTHONHASHSEED="0")
         done = subprocess.run([sys.executable, "-c", PROBE, json.dumps(args)], cwd=folder, env=env,
@@ -133,7 +146,8 @@ def dump_commit(commit):
     finally:
         git("worktree", "remove", "--force", folder, check=False)
     dump = json.loads(done.stdout.strip().splitlines()[-1])
-    return dict(commit=full, wall_s=round(time.time() - start, 1), machine=provenance.machine(), **dump)
+    return dict(commit=full, studies=list(studies), wall_s=round(time.time() - start, 1),
+                machine=provenance.machine(), **dump)
 
 
 def differences(a, b, path=""):
@@ -152,8 +166,11 @@ COMPARED = ("expert", "demos", "weights", "weights_bf16", "loss", "policy", "gui
 class Config:
     commits: str = "b3038b1,HEAD"  # two or more commits, comma-separated: each is dumped, then each compared to the first
     out: str = "results/dump"  # a folder: <commit>.json per commit and RESULTS.md, the comparison
+    studies: str = "paper"  # whose cells and demos the dump covers: paper, sort, hook, comma-separated
 
     def __post_init__(self):
+        if not set(self.studies.split(",")) <= set(STUDY_CELLS):
+            raise world_lib.UserError(f"--studies must name some of {', '.join(STUDY_CELLS)}, got {self.studies!r}")
         if len(self.commits.split(",")) < 2:
             raise world_lib.UserError(f"--commits needs two commits to compare, such as b3038b1,HEAD; got "
                                       f"{self.commits!r}")
@@ -167,19 +184,28 @@ def main(args):
     os.makedirs(args.out, exist_ok=True)
     dumps = []
     for commit in args.commits.split(","):
+        full = git("rev-parse", "--verify", f"{commit}^{{commit}}", check=False)
+        path = os.path.join(args.out, f"{full[:10]}.json")
+        if os.path.exists(path):  # a commit's dump does not change: an interrupted comparison resumes
+            with open(path) as f:
+                kept = json.load(f)
+            if kept.get("studies", ["paper"]) == args.studies.split(","):
+                print(f"{commit}: kept {path}", flush=True)
+                dumps.append(kept)
+                continue
         print(f"dumping {commit} ...", flush=True)
-        dumps.append(dump_commit(commit))
-        with open(os.path.join(args.out, f"{dumps[-1]['commit'][:10]}.json"), "w") as f:
+        dumps.append(dump_commit(commit, args.studies.split(",")))
+        with open(path, "w") as f:
             json.dump(dumps[-1], f, indent=1, sort_keys=True)
         print(f"  {dumps[-1]['commit'][:10]}: {dumps[-1]['wall_s'] / 60:.1f} min", flush=True)
-    text = dump_markdown(dumps, args.commits)
+    text = dump_markdown(dumps, args.commits, args.studies)
     print(text.splitlines()[-1])
     with open(os.path.join(args.out, "RESULTS.md"), "w") as f:
         f.write(text)
     return 0 if text.rstrip().endswith("identical.") else 1
 
 
-def dump_markdown(dumps, commits):
+def dump_markdown(dumps, commits, studies="paper"):
     """RESULTS.md: the command, each dump's wall time, the machine, and each dump against the first."""
     first, lines = dumps[0], []
     for other in dumps[1:]:
@@ -189,9 +215,10 @@ def dump_markdown(dumps, commits):
             f"`{p}`" for p in found[:20]) + "."
         lines.append(f"`{first['commit'][:10]}` against `{other['commit'][:10]}`: {verdict}")
     machine = provenance.machine_text(first["machine"]) if "machine" in first else "not recorded"
-    return ("# The same episodes at two commits\n\n" + f"`python tools/dump.py --commits {commits}` ("
+    flag = "" if studies == "paper" else f" --studies {studies}"
+    return ("# The same episodes at two commits\n\n" + f"`python tools/dump.py --commits {commits}{flag}` ("
             + ", ".join(f"`{d['commit'][:10]}` {d['wall_s'] / 60:.1f} min" for d in dumps) + f"; one thread, {machine}): "
-            "the scenes and expert actions of every make paper cell, make paper's demo mix, a 20-step training "
+            f"the scenes and expert actions of every {studies} cell, their demo mix, a 20-step training "
             "(fp32, and bf16), its closed-loop episodes, and the same episodes guided by the expert, as sha256 hashes "
             "(`<commit>.json`).\n\n" + "\n".join(lines) + "\n")
 
