@@ -333,8 +333,9 @@ def parse_config(argv):
     if cfg.policy == "expert" and for_learned:  # the expert has no planner, grounder or prompts
         raise UserError(f"{' and '.join(for_learned)} only {'apply' if len(for_learned) > 1 else 'applies'} to a "
                         "checkpoint's VP-VLA agent; --policy expert has no planner, grounder or prompt")
-    if cfg.task == "sort" and cfg.grounder == "color":  # "banana" has no colour word; "red shoe" would find the red bin
-        raise UserError("--grounder color finds an object by the colour word in its name; sort names objects by kind")
+    refused = tasks.get(cfg.task).TASK.no_color_grounder  # sort: "banana" has no colour word; pnp: twins
+    if cfg.grounder == "color" and refused:
+        raise UserError(f"--grounder color finds an object by the colour word in its name; {refused}")
     if cfg.vlm != "openai" and (cfg.base_url != defaults.base_url or cfg.model != defaults.model):
         raise UserError("--base-url and --model choose the server of --vlm openai; add --vlm openai or drop them")
     if not cfg.gif and cfg.gif_episodes != defaults.gif_episodes:

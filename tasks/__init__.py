@@ -6,8 +6,9 @@ knowledge; sample(split, rng, colors=None, shapes=None) -> a scene; load(world, 
 Expert, a base.WaypointExpert; evaluate(world) -> named facts (success, done, reason, credit, its own).
 Adding a task is adding its file here and one line to TASKS.
 
-Not tasks: base.py (the contract), tabletop.py (the cube tabletop four tasks share), common.py (the shared
-failures, one expert episode, recording demos) and __main__.py (python -m tasks: the expert's GIF, record).
+Not tasks: base.py (the contract), tabletop.py (the cube tabletop four tasks share), kitchen.py and clutter.py
+(the pnp suite's objects and containers, and how cluttered its scenes are), common.py (the shared failures, one
+expert episode, recording demos) and __main__.py (python -m tasks: the expert's GIF, record).
 
 Imports point one way: a task file imports 00_world (the robot, cameras and World); 00_world imports no task,
 and is handed a task's `load` when it builds a scene (World.reset(scene, load)).

@@ -50,6 +50,8 @@ class TaskSpec:
     planner_event: str = "gripper"  # 01_planner's event (Eq. 2); "z_rise" for tool use (the hand stays shut)
     knowledge: dict = dataclasses.field(default_factory=dict)  # world knowledge its planner needs (sort: the
     #   category of every object and the bin of each category); empty for a task whose instruction says it all
+    no_color_grounder: str = ""  # why 05_rollout's --grounder color (a colour word -> pixels) cannot find
+    #   this task's bodies, and so refuses it; "" where a colour word singles out every named body
 
 
 def facts(success=False, done=None, reason=None, credit=None, **own):

@@ -48,7 +48,7 @@ BIN_SLOTS_M = ((0.46, -0.27), (0.46, 0.27), (0.69, 0.0))  # left, right, in fron
 # category (novel ones too: a real VLM knows them) and each category's bin.
 TASK = base.TaskSpec(name="sort", gym_id="vp_vla/Sort-v0", splits=SPLITS,
                      templates=("sort the {obj}", "throw the {obj} in its bin", "put the {obj} in its bin"),
-                     demo_seed=world_lib.DEMO_SEED + 5,
+                     demo_seed=world_lib.DEMO_SEED + 5, no_color_grounder="sort names objects by kind",
                      knowledge=dict(category_of=CATEGORY,
                                     bins={c: f"{color} bin" for c, color in BIN_COLORS.items()},
                                     prompt_rules=("To sort an object, put it in its category's bin: "
@@ -153,12 +153,14 @@ def part_half_extents(shape, size, yaw):
     c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
     return np.array([hx * c + hy * s, hx * s + hy * c, hz])
 
-def build_object(world, name, xy, yaw):
+def build_object(world, name, xy, yaw, parts=None, base_z=0.0):
     """The parts as one visual shape, their bounding box as the one collision shape: a box rests without rolling
     and costs the physics what a cube does (rolling friction on round parts made a control step ~3x slower). The
-    body's origin is the box's centre, so scoring's heights (lifted, resting) mean what they mean for a cube."""
+    body's origin is the box's centre, so scoring's heights (lifted, resting) mean what they mean for a cube.
+    parts: PARTS[name] unless given (tasks/kitchen.py's objects); base_z: the height it stands on (a
+    plate's top)."""
     parts = [(shape, size, np.array(offset, float), rgb, turn[0] if turn else 0.0)
-             for shape, size, offset, rgb, *turn in PARTS[name]]
+             for shape, size, offset, rgb, *turn in (PARTS[name] if parts is None else parts)]
     lo = np.min([p[2] - part_half_extents(p[0], p[1], p[4]) for p in parts], axis=0)
     hi = np.max([p[2] + part_half_extents(p[0], p[1], p[4]) for p in parts], axis=0)
     lying = pybullet.getQuaternionFromEuler([0, np.pi / 2, 0])  # a cylinder's axis is its z: rods and pills lie on x
@@ -172,7 +174,7 @@ def build_object(world, name, xy, yaw):
         visualFrameOrientations=[pybullet.multiplyTransforms([0] * 3, q, [0] * 3, lying)[1] if p[0] in ("rod", "pill")
                                  else q for p, q in zip(parts, turns)])
     col = world.pb.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list((hi - lo) / 2))
-    body = world.pb.createMultiBody(0.05, col, vis, basePosition=[*xy, (hi - lo)[2] / 2 + 0.001],
+    body = world.pb.createMultiBody(0.05, col, vis, basePosition=[*xy, base_z + (hi - lo)[2] / 2 + 0.001],
                                     baseOrientation=world.pb.getQuaternionFromEuler([0, 0, yaw]))
     world.pb.changeDynamics(body, -1, lateralFriction=1.5, spinningFriction=0.01)  # 50 g, as grippy as the fingers
     return body

@@ -143,11 +143,16 @@ class PickAndPlaceExpert(base.WaypointExpert):
         """Where the held object goes down: the tray's centre."""
         return self.world.body_pos(place_name)[:2]
 
+    def release_z(self, obj_name, place_name):
+        """How high the hand opens (tasks/pnp.py: over a container's walls)."""
+        return self.RELEASE_Z_M
+
     def plan(self):
         """The waypoints of the current pair: grasp its object, carry it over its place, lower, open, retreat."""
         obj_name, place_name = self.world.scene["pairs"][self.pair]
         steps, (px, py) = self.grasp(obj_name), self.place_xy(place_name)
+        release_z = self.release_z(obj_name, place_name)
         return steps + [
-            ("carry", [px, py, self.CARRY_Z_M], 1.0, 0), ("lower", [px, py, self.RELEASE_Z_M], 1.0, 0),
-            ("release", [px, py, self.RELEASE_Z_M], 0.0, self.SETTLE_STEPS),
+            ("carry", [px, py, self.CARRY_Z_M], 1.0, 0), ("lower", [px, py, release_z], 1.0, 0),
+            ("release", [px, py, release_z], 0.0, self.SETTLE_STEPS),
             ("retreat", [px, py, self.CARRY_Z_M], 0.0, 0)]
