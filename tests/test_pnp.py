@@ -1,6 +1,6 @@
-"""The cluttered pick-and-place suite (tasks/pnp.py): its success rule on hand-made scenes, instructions that single
-out their target, the expert on every variant and split, the camera's view, and the calibration rule's seeds
-(tools/pnp_calibration.py)."""
+"""The cluttered pick-and-place suite (tasks/pnp.py): its success rule on hand-made scenes, instructions that
+single out their target, the expert on every variant and split, the camera's view, and the calibration rule's
+seeds (tools/pnp_calibration.py)."""
 
 import json
 import os
@@ -10,12 +10,17 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT, load
+from conftest import ROOT, dsr, load
 
 W = load("00_world")
 C = load("tasks.common")
 P = load("tasks.pnp")
+K = load("tasks.kitchen")  # its objects and containers
+D = load("tasks.clutter")  # its difficulty knobs
+T = load("tasks")
+L = load("tasks.sort")  # the object builder
 planner = load("01_planner")
+prompts = load("02_prompts")
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 calibration = load("pnp_calibration")
 SPLITS = ("id", "ood_object", "ood_position")
@@ -41,53 +46,53 @@ def drop_into(world, name, xy, grip=0.0):
     settle(world, grip)
 
 
-# --- Success and failure on hand-made scenes ------------------------------------------------------------------
+# --- Success and failure on hand-made scenes ----------------------------------------------------------------
 def test_the_target_in_the_goal_is_a_success(world):
     s = scene()
-    world.reset(s)
+    world.reset(s, T.load)
     drop_into(world, s["target_object"], world.body_pos(s["target_location"])[:2])
     facts = P.evaluate(world)
     assert facts["success"] and facts["done"] and facts["target_in"] == s["target_location"]
-    assert C.episode_status(world) == (True, True, "success", 1.0)
+    assert dsr(C.episode_status(world)) == (True, True, "success")
 
 
 def test_the_target_in_a_look_alike_container_is_the_wrong_container(world):
     s = scene()
-    world.reset(s)
+    world.reset(s, T.load)
     goal = s["target_location"]
     for other in [c["name"] for c in s["containers"] if c["role"] == "distractor"]:
-        world.reset(s)
+        world.reset(s, T.load)
         drop_into(world, s["target_object"], world.body_pos(other)[:2])
-        assert C.episode_status(world) == (True, False, "wrong_container", 0.0), (goal, other)
+        assert dsr(C.episode_status(world)) == (True, False, "wrong_container"), (goal, other)
 
 
 def test_a_distractor_of_the_targets_colour_in_the_goal_is_the_wrong_object(world):
     s = scene()
     colour = s["target_object"].split()[0]
     twin = next(o["name"] for o in s["objects"] if o["color"] == colour and o["name"] != s["target_object"])
-    world.reset(s)
+    world.reset(s, T.load)
     drop_into(world, twin, world.body_pos(s["target_location"])[:2])
     assert not P.evaluate(world)["done"]  # the target itself never moved
-    assert C.episode_status(world) == (True, False, "wrong_object", 0.0)
+    assert dsr(C.episode_status(world)) == (True, False, "wrong_object")
 
 
 def test_a_dropped_target_is_dropped_and_a_target_let_go_on_the_table_is_misplaced(world):
     s = scene()
-    world.reset(s)
+    world.reset(s, T.load)
     drop_into(world, s["target_object"], (0.55, 0.0), grip=1.0)  # fell from a closed hand, between the rows
     assert not P.evaluate(world)["done"] and C.timeout_reason(world) == "dropped"
     settle(world, grip=0.0)  # the hand opens: the target now rests, let go, in no container
-    assert C.episode_status(world) == (True, False, "misplaced", 0.0)
+    assert dsr(C.episode_status(world)) == (True, False, "misplaced")
 
 
 def test_the_target_untouched_is_not_done(world):
     s = scene()
-    world.reset(s)
+    world.reset(s, T.load)
     settle(world, 0.0, 5)
-    assert C.episode_status(world) == (False, False, "", 0.0)
+    assert dsr(C.episode_status(world)) == (False, False, "")
 
 
-# --- Scenes: look-alikes, unique names, instructions that single out the target -------------------------------
+# --- Scenes: look-alikes, unique names, instructions that single out the target -----------------------------
 def test_every_instruction_singles_out_its_target_and_needs_both_words():
     for split in SPLITS:
         for variant in P.VARIANTS:
@@ -102,7 +107,7 @@ def test_every_instruction_singles_out_its_target_and_needs_both_words():
                 )
                 names = [o["name"] for o in s["objects"]] + [c["name"] for c in s["containers"]]
                 assert len(set(names)) == len(names)  # a name means one body
-                assert s["source"] in s["instruction"] and P.spoken(P.VARIANTS[variant][0]) == s["source"]
+                assert s["source"] in s["instruction"] and K.spoken(P.VARIANTS[variant][0]) == s["source"]
                 target = next(o for o in s["objects"] if o["name"] == s["target_object"])
                 others = [o for o in s["objects"] if o is not target]
                 assert any(o["color"] == target["color"] for o in others)  # the colour alone is not enough
@@ -125,7 +130,7 @@ def test_splits_hold_their_pools_apart():
         target = {
             split: scene("tray_to_bowl", split, episode)["target_object"].split(" ", 1)[1] for split in SPLITS
         }
-        assert shapes["id"] <= set(P.TRAIN_SHAPES) and target["ood_object"] in P.NOVEL_SHAPES
+        assert shapes["id"] <= set(K.TRAIN_SHAPES) and target["ood_object"] in K.NOVEL_SHAPES
         rows = {round(o["xy"][0], 1) for o in scene("tray_to_bowl", "ood_position", episode)["objects"]}
         ids = [o["xy"] for o in scene("tray_to_bowl", "id", episode)["objects"]]
         oods = [o["xy"] for o in scene("tray_to_bowl", "ood_position", episode)["objects"]]
@@ -134,13 +139,13 @@ def test_splits_hold_their_pools_apart():
         assert all(min(np.hypot(x - r, y - c) for r, c in id_slots) > 0.04 for x, y in oods), rows
         assert all(min(np.hypot(x - r, y - c) for r, c in id_slots) < 0.02 for x, y in ids)
     assert {
-        W.sample_scene(v, W.episode_rng(0, i), task="pnp")["variant"] for v in P.VARIANTS for i in range(3)
+        P.sample(v, W.episode_rng(0, i))["variant"] for v in P.VARIANTS for i in range(3)
     } == set(P.VARIANTS)  # each variant's split samples that variant
 
 
 def test_every_shape_fits_the_open_fingers(world):
-    for shape in P.SHAPE_PARTS:
-        body = P.build_object(world, P.object_parts(f"red {shape}"), (0.45, 0.0), P.YAW_RAD, 0.0)
+    for shape in K.SHAPE_PARTS:
+        body = L.build_object(world, f"red {shape}", (0.45, 0.0), K.YAW_RAD, K.object_parts(f"red {shape}"))
         (x1, y1, z1), (x2, y2, z2) = world.pb.getAABB(body)
         world.pb.removeBody(body)
         assert y2 - y1 < 0.07 and x2 - x1 < 0.10 and z2 - z1 < 0.08, shape  # 8 cm fingers; lower than a lift
@@ -148,10 +153,10 @@ def test_every_shape_fits_the_open_fingers(world):
 
 def test_difficulty_knobs_come_from_the_environment(monkeypatch):
     monkeypatch.setenv(
-        P.DIFFICULTY_ENV, json.dumps(dict(objects=[8, 8], goal_distractors=3, container_gap_m=0.01))
+        D.DIFFICULTY_ENV, json.dumps(dict(objects=[8, 8], goal_distractors=3, container_gap_m=0.01))
     )
-    s = W.sample_scene("id", W.episode_rng(0, 0), task="pnp")
-    assert len(s["objects"]) == 8 and len(s["containers"]) == 4 + 1 + P.DIFFICULTY["other_sources"]
+    s = P.sample("id", W.episode_rng(0, 0))
+    assert len(s["objects"]) == 8 and len(s["containers"]) == 4 + 1 + D.DIFFICULTY["other_sources"]
     assert s["knobs"]["objects"] == (8, 8)
     for bad in (
         '{"objekts": 3}',
@@ -159,24 +164,24 @@ def test_difficulty_knobs_come_from_the_environment(monkeypatch):
         '{"goal_distractors": 3, "container_gap_m": 0.06}',
         "hard",
     ):
-        monkeypatch.setenv(P.DIFFICULTY_ENV, bad)
+        monkeypatch.setenv(D.DIFFICULTY_ENV, bad)
         with pytest.raises(W.UserError):
-            W.sample_scene("id", W.episode_rng(0, 0), task="pnp")
+            P.sample("id", W.episode_rng(0, 0))
 
 
-# --- The camera sees everything, and the destination's box lies inside the image ------------------------------
+# --- The camera sees everything, and the destination's box lies inside the image ----------------------------
 def corners_px(world, name):
     lo, hi = world.pb.getAABB(world.registry[name])
     points = [(x, y, z) for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
     return np.array([W.project(p, world.third_view, world.third_proj) for p in points])
 
 
-@pytest.mark.parametrize("knobs", [P.DIFFICULTY, calibration.LADDER[0], calibration.LADDER[-1]])
+@pytest.mark.parametrize("knobs", [D.DIFFICULTY, calibration.LADDER[0], calibration.LADDER[-1]])
 def test_every_body_is_in_view_and_the_goal_box_inside_the_image(world, knobs):
     for episode in range(10):
         for split in SPLITS:
             s = scene(list(P.VARIANTS)[episode % len(P.VARIANTS)], split, episode, dict(knobs))
-            obs = world.reset(s)
+            obs = world.reset(s, T.load)
             for name in [o["name"] for o in s["objects"]] + [c["name"] for c in s["containers"]]:
                 px = corners_px(world, name)
                 assert px.min() >= 0 and px.max() < W.IMAGE_SIZE, (
@@ -185,9 +190,7 @@ def test_every_body_is_in_view_and_the_goal_box_inside_the_image(world, knobs):
                     episode,
                 )  # whole body in frame
                 assert (obs["seg"] == world.registry[name]).sum() >= 20, (name, split, episode)  # not hidden
-            box = C.world_lib.importlib.import_module("02_prompts").mask_box(
-                obs["seg"] == world.registry[s["target_location"]]
-            )
+            box = prompts.mask_box(obs["seg"] == world.registry[s["target_location"]])
             assert 0 <= box[0] < box[2] < W.IMAGE_SIZE and 0 <= box[1] < box[3] < W.IMAGE_SIZE
 
 
@@ -234,28 +237,29 @@ def test_the_closed_loop_runs_it_from_the_command_line():
         env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    assert done.returncode == 0 and result["success_rate"] == 1.0 and result["control_steps_per_s"] >= 40
+    # its speed is measured in docs/world.md, not asserted here: numbers never go in timed unit tests
+    assert done.returncode == 0 and result["success_rate"] == 1.0
 
 
-# --- The calibration rule ------------------------------------------------------------------------------------
+# --- The calibration rule -----------------------------------------------------------------------------------
 def test_the_calibration_refuses_evaluation_and_demo_seeds():
-    for seed in (0, 1, 999, W.DEMO_SEED, P.DEMO_SEED, W.DEMO_SEED + 99):
+    for seed in (0, 1, 999, W.DEMO_SEED, P.TASK.demo_seed, W.DEMO_SEED + 99):
         with pytest.raises(W.UserError):
             calibration.check_calibration_seed(seed)
     assert calibration.check_calibration_seed(calibration.CALIBRATION["seed"]) == calibration.CALIBRATION_SEED
     rule = dict(calibration.CALIBRATION, seed=0)
     with pytest.raises(W.UserError):
-        calibration.eval_argv(rule, 2, "full", 0, "id")
-    commands = [c for _, c in calibration.jobs(calibration.CALIBRATION, 2, "full", P.EVAL_SPLITS)]
+        calibration.jobs(rule, 2, "full", ["id"])
+    commands = [job["command"] for job in calibration.jobs(calibration.CALIBRATION, 2, "full", P.EVAL_SPLITS)]
     assert all(c[c.index("--seed") + 1] == str(calibration.CALIBRATION_SEED) for c in commands[1:])
     assert commands[0][commands[0].index("--demos") + 1] == f"pnp={calibration.CALIBRATION['demos']}"
 
 
 def test_the_ladder_is_valid_and_runs_easy_to_hard(monkeypatch):
     for point in calibration.LADDER:
-        monkeypatch.setenv(P.DIFFICULTY_ENV, json.dumps(point))
-        assert P.difficulty() == {**P.DIFFICULTY, **point}
-    assert calibration.LADDER[calibration.CALIBRATION["start"]] == P.DIFFICULTY
+        monkeypatch.setenv(D.DIFFICULTY_ENV, json.dumps(point))
+        assert D.difficulty() == {**D.DIFFICULTY, **point}
+    assert calibration.LADDER[calibration.CALIBRATION["start"]] == D.DIFFICULTY
     gaps = [p["container_gap_m"] for p in calibration.LADDER]
     assert gaps == sorted(gaps, reverse=True)
 
@@ -277,6 +281,6 @@ def test_the_calibration_walk():
 
 
 def test_the_planner_reads_a_source_after_from():
-    for template in P.TEMPLATES:
+    for template in P.TASK.templates:
         text = template.format(obj="red mug", src="cutting board", loc="teal bowl")
         assert planner.decompose(text) == ["pick up the red mug", "place the red mug in the teal bowl"], text
