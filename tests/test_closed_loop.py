@@ -41,8 +41,8 @@ RESULT_KEYS = {"policy", "variant", "split", "episodes", "successes", "success_r
 
 
 # the failure reasons of tasks/common.py (episode_status, timeout_reason) and the agent's own (run_episode)
-FAILURE_REASONS = {"wrong_object", "wrong_container", "wrong_cell", "dropped_off_table", "arm_stuck", "dropped",
-                   "missed_grasp", "timeout", "grounding_failed"}
+FAILURE_REASONS = {"wrong_object", "wrong_container", "wrong_cell", "misplaced", "dropped_off_table", "arm_stuck",
+                   "dropped", "missed_grasp", "timeout", "grounding_failed"}
 
 
 def env():

@@ -347,8 +347,8 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
     return "\n".join(lines) + "\n"
 
 
-REASONS = ("wrong_object", "wrong_container", "wrong_cell", "missed_grasp", "dropped", "dropped_off_table",
-           "timeout", "arm_stuck", "grounding_failed")
+REASONS = ("wrong_object", "wrong_container", "wrong_cell", "misplaced", "missed_grasp", "dropped",
+           "dropped_off_table", "timeout", "arm_stuck", "grounding_failed")
 
 
 def failures_text(record):
