@@ -340,3 +340,60 @@ def test_paper_report_compares_a_run_in_progress_over_the_seeds_each_variant_has
     md = experiments.paper_markdown(records)
     assert f"| {experiments.LABELS['full']} | 96.0 (0.0, 3 seeds) |" in md
     assert f"| {experiments.LABELS['point']} | 90.0 (one seed) | +6.0 | +6.0 (one seed) | - | not resolved: one training seed" in md
+
+
+# --- Live progress: a bar per running job, read from what the job writes ---------------------------------
+FAKE_JOB = """import json, sys, time
+kind, n = sys.argv[1], int(sys.argv[2])
+for k in range(1, n + 1):
+    time.sleep(0.3)
+    if kind == "train":  # 04_train.py's log line every log_every steps
+        print(f"step {10 * k} | action_l1 0.1 | ground_ce 0.2 | {300 + k} samples/s", flush=True)
+    else:  # the line the runner's wrapper of 05_rollout.py writes after each episode
+        print(f"episode {k}: {(k + 1) // 2} successes", file=sys.stderr, flush=True)
+print(json.dumps(dict(success_rate=0.5, successes=n // 2, episodes=n, ci95=[0.1, 0.9])))
+"""
+
+
+def test_two_workers_show_each_jobs_progress_in_place(tmp_path, capsys):
+    """A fake training (its step lines) and a fake evaluation (its episode lines) run side by side; the screen shows
+    the training's step of its 100 and samples/s, the evaluation's episodes of its 6 and the success so far, and
+    the bar of the jobs done. Off when the screen is not a terminal (tqdm's own rule)."""
+    import io
+    script = tmp_path / "fake_job.py"
+    script.write_text(FAKE_JOB)
+    jobs = [dict(kind="train", result=str(tmp_path / "run" / "train_done.json"),
+                 command=[sys.executable, str(script), "train", "8", "--steps", "100"]),
+            dict(kind="eval", result=str(tmp_path / "records" / "full_s0_id.json"),
+                 key=dict(variant="full", train_seed=0, cell="id"),
+                 command=[sys.executable, str(script), "eval", "6", "--episodes", "6"])]
+    screen = io.StringIO()
+    experiments.run_jobs(jobs, dry_run=False, workers=2, log_dir=str(tmp_path / "logs"), screen=screen)
+    drawn = screen.getvalue()
+    assert re.search(r"run\.train: +\d+%.*\| ?[1-7]0/100 \[.*<.*steps/s, 30\d samples/s\]", drawn), drawn[-2000:]
+    assert re.search(r"full_s0_id\.eval: +\d+%.*\| ?[1-5]/6 \[.*<.*episodes/s, success \d/[1-5]\]", drawn)
+    assert re.search(r"jobs: +50%.*1/2", drawn) and "success 2/4" in drawn
+    assert json.loads((tmp_path / "records" / "full_s0_id.json").read_text())["success_rate"] == 0.5
+    capsys.readouterr()
+    experiments.run_jobs([dict(jobs[1], result=str(tmp_path / "again.json"))], dry_run=False, workers=2,
+                         log_dir=str(tmp_path / "logs"), screen=io.StringIO())
+    off = io.StringIO()  # not a terminal, and no screen asked for: no bars, only the start and finish lines
+    off.isatty = lambda: False
+    sys_err, sys.stderr = sys.stderr, off
+    try:
+        experiments.run_jobs([dict(jobs[1], result=str(tmp_path / "third.json"))], dry_run=False, workers=2,
+                             log_dir=str(tmp_path / "logs"))
+    finally:
+        sys.stderr = sys_err
+    assert off.getvalue() == "" and "finished in" in capsys.readouterr().out
+
+
+def test_job_progress_reads_the_chapters_lines():
+    train = dict(kind="train", command=[sys.executable, "04_train.py", "--variant", "full"])
+    text = "variant full: 400 demos\nstep 100 | action_l1 0.2 | ground_ce 1.3 | 412 samples/s\nstep 200 | a | 398 samples/s\n"
+    assert experiments.job_progress(train, text) == (200, experiments.TRAIN_STEPS, "398 samples/s")
+    assert experiments.job_progress(train, "recording 200 expert demos (one_step)\n") == (
+        0, experiments.TRAIN_STEPS, "recording 200 expert demos (one_step)")
+    evaluation = dict(kind="eval", command=[sys.executable, "05_rollout.py", "--episodes", "50"])
+    assert experiments.job_progress(evaluation, "episode 1: 1 successes\nepisode 2: 1 successes\n") == (
+        2, 50, "success 1/2")

@@ -85,6 +85,9 @@ def test_a_study_record_is_complete(tmp_path, monkeypatch):
     head = subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     assert source["machine"]["cpu"] and source["machine"]["capability"] and isinstance(source["machine"]["amx"], bool)
     assert source["finished"].endswith("UTC") and len(record["outcomes"]) == 2
+    # the runner's progress wrapper runs the chapter as itself: the same command, one line per episode in its log
+    assert source["command"][0] == "05_rollout.py" and source["command"][1:3] == ["--policy", str(run / "policy.pt")]
+    assert "episode 2: " in (tmp_path / "logs" / "full_s5_id.eval.log").read_text()
     training = source["training"]
     assert training["commit"] == head and training["wall_s"] > 0 and training["threads"] == 1  # two workers
     assert training["precision"] in ("fp32", "bf16")  # what `auto` resolved to, never "auto"

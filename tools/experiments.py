@@ -18,9 +18,12 @@ import sys
 import time
 from dataclasses import dataclass
 
+from tqdm import tqdm
+
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the chapters
 world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
 rollout_lib = importlib.import_module("05_rollout")  # code_version: the commit a record names
+TRAIN_STEPS = importlib.import_module("04_train").Config.steps  # a training's length when its command sets none
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
 import provenance as provenance_lib  # noqa: E402  (which commits a report's records come from)
 import stats  # noqa: E402  (the seed-level verdict)
@@ -92,13 +95,65 @@ def plan(name, episodes, seeds):
     return root, jobs
 
 
-def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs"):
+# --- The job runner --------------------------------------------------------------------------------
+# An evaluation runs 05_rollout.py as itself (its __main__ block, its argv: the record names the same command), with
+# one line on stderr per finished episode, so that the runner can show the success so far: the chapter stays as a
+# student reads it, and nothing it computes changes.
+EVAL_PROGRESS = r'''
+import ast, importlib, os, sys
+sys.argv = sys.argv[1:]
+sys.path.insert(0, os.path.dirname(os.path.abspath(sys.argv[0])))
+rollout = importlib.import_module("05_rollout")
+run_episode, outcomes = rollout.run_episode, []
+def counted_episode(*args, **kwargs):
+    result = run_episode(*args, **kwargs)
+    outcomes.append(int(result["success"]))
+    print(f"episode {len(outcomes)}: {sum(outcomes)} successes", file=sys.stderr, flush=True)
+    return result
+rollout.run_episode = counted_episode
+with open(rollout.__file__) as f:
+    block = [node for node in ast.parse(f.read()).body if isinstance(node, ast.If)][-1]  # if __name__ == "__main__"
+exec(compile(ast.Module(block.body, []), rollout.__file__, "exec"), vars(rollout))
+'''
+TRAIN_LINE = re.compile(r"^step (\d+) \|.*\| (\d+) samples/s", re.M)  # 04_train.py's log line
+EPISODE_LINE = re.compile(r"^episode (\d+): (\d+) successes", re.M)  # EVAL_PROGRESS's line
+
+
+def flag_value(command, name, default=None):
+    return command[command.index(name) + 1] if name in command[:-1] else default
+
+
+def job_progress(job, text):
+    """(done, total, what to show beside the bar) of a running job, from what its output holds so far: a training's
+    step and samples/s (04_train.py's log line every log_every steps), an evaluation's episodes and successes."""
+    command, last = job["command"], (text.strip().splitlines() or [""])[-1][:40]
+    if job["kind"] == "train":
+        found = TRAIN_LINE.findall(text)
+        total = int(flag_value(command, "--steps", TRAIN_STEPS))
+        return (int(found[-1][0]), total, f"{found[-1][1]} samples/s") if found else (0, total, last)
+    found = EPISODE_LINE.findall(text)
+    total = int(flag_value(command, "--episodes", 0)) or None
+    return (int(found[-1][0]), total, f"success {found[-1][1]}/{found[-1][0]}") if found else (0, total, last)
+
+
+def read_text(*paths):
+    text = ""
+    for path in paths:
+        if path and os.path.exists(path):
+            with open(path, errors="replace") as f:
+                text += f.read()
+    return text
+
+
+def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
     """Run the jobs not done yet, `workers` at a time; an evaluation waits for the training it needs.
 
-    With one worker the progress bars come to the terminal. With two, each job gets one thread (two
+    With one worker the jobs' own progress bars come to the terminal. With two, each job gets one thread (two
     torch processes that each take both cores slow each other down many times over) and writes its output to
-    log_dir/<job>.log; each start and finish is printed. Evaluation is mostly rendering, one core, so
-    an evaluation beside a training costs the training little."""
+    log_dir/<job>.out and .log; the runner then draws a bar per running job in place (tqdm, on stderr or `screen`,
+    off when it is not a terminal): a training's step and samples/s, an evaluation's episodes and success so far,
+    each with its ETA, under one bar of the jobs done. Each start and finish is printed. Evaluation is mostly
+    rendering, one core, so an evaluation beside a training costs the training little."""
     todo = []
     for i, job in enumerate(jobs, 1):
         done = os.path.exists(job["result"])
@@ -109,39 +164,65 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs"):
         return
     env = dict(os.environ, **({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"} if workers > 1 else {}))
     os.makedirs(log_dir, exist_ok=True)
-    running, finished, t0 = {}, 0, time.time()  # running: job number -> (process, stdout file, start time)
-    while todo or running:
-        ready = [i for i in todo if not jobs[i - 1].get("needs") or os.path.exists(jobs[i - 1]["needs"])]
-        for i in ready[:workers - len(running)]:
-            todo.remove(i)
-            job = jobs[i - 1]
-            # runs/paper/eval/full_s0_id.json -> full_s0_id.eval; runs/paper/full_s0/train_done.json -> full_s0.train
-            name = (os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval"
-                    else os.path.basename(os.path.dirname(job["result"]))) + "." + job["kind"]
-            out_path = os.path.join(log_dir, name + ".out")  # an evaluation's JSON line is its last line
-            to_file = job["kind"] == "eval" or workers > 1  # one worker: the training log on the terminal
-            stdout = open(out_path, "w") if to_file else None
-            stderr = open(os.path.join(log_dir, name + ".log"), "w") if workers > 1 else None  # progress bars
-            if workers > 1:
-                print(f"[{i}/{len(jobs)}] started (log: {stderr.name})", flush=True)
-            running[i] = (subprocess.Popen(job["command"], stdout=stdout, stderr=stderr, env=env), out_path, time.time())
-        if not running:  # what is left waits for a training that is not in this list of jobs
-            missing = sorted({jobs[i - 1]["needs"] for i in todo})
-            raise RuntimeError(f"jobs wait for {', '.join(missing)}, which no job produces")
-        time.sleep(0.5)
-        for i, (process, out_path, start) in list(running.items()):
-            if process.poll() is None:
-                continue
-            del running[i]
-            if process.returncode != 0:  # 04_train.py exits 130 when interrupted: no marker then
-                for other, *_ in running.values():
-                    other.terminate()
-                raise subprocess.CalledProcessError(process.returncode, jobs[i - 1]["command"])
-            finish(jobs[i - 1], out_path, start, int(env.get("OMP_NUM_THREADS") or os.cpu_count()))
-            finished += 1
-            left = len(todo) + len(running)
-            print(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to go, "
-                  f"{(time.time() - t0) / 60:.1f} min)", flush=True)
+    bars = dict(file=screen or sys.stderr, disable=None if screen is None or workers == 1 else False,
+                dynamic_ncols=True)
+    overall = tqdm(total=len(todo), desc="jobs", unit=" jobs", position=0, **bars)
+    say = lambda line: tqdm.write(line, file=sys.stdout)  # above the bars
+    running, finished, t0 = {}, 0, time.time()  # running: job number -> (process, output files, start, bar)
+    try:
+        while todo or running:
+            ready = [i for i in todo if not jobs[i - 1].get("needs") or os.path.exists(jobs[i - 1]["needs"])]
+            for i in ready[:workers - len(running)]:
+                todo.remove(i)
+                job = jobs[i - 1]
+                # runs/paper/eval/full_s0_id.json -> full_s0_id.eval; runs/paper/full_s0/train_done.json -> full_s0.train
+                name = (os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval"
+                        else os.path.basename(os.path.dirname(job["result"]))) + "." + job["kind"]
+                out_path = os.path.join(log_dir, name + ".out")  # an evaluation's JSON line is its last line
+                log_path = os.path.join(log_dir, name + ".log") if workers > 1 else None  # progress and warnings
+                stdout = open(out_path, "w") if job["kind"] == "eval" or workers > 1 else None  # else the terminal
+                stderr = open(log_path, "w") if log_path else None
+                command = job["command"]
+                if log_path and job["kind"] == "eval" and os.path.basename(command[1]) == "05_rollout.py":
+                    command = [command[0], "-c", EVAL_PROGRESS, *command[1:]]
+                if workers > 1:
+                    say(f"[{i}/{len(jobs)}] started (log: {log_path})")
+                slot = min(set(range(1, workers + 1)) - {r[4] for r in running.values()})  # a free line
+                unit = " steps" if job["kind"] == "train" else " episodes"
+                bar = tqdm(desc=name, unit=unit, position=slot, leave=False, **bars) if workers > 1 else None
+                process = subprocess.Popen(command, stdout=stdout, stderr=stderr, env=env)
+                running[i] = (process, (out_path, log_path), time.time(), bar, slot)
+            if not running:  # what is left waits for a training that is not in this list of jobs
+                missing = sorted({jobs[i - 1]["needs"] for i in todo})
+                raise RuntimeError(f"jobs wait for {', '.join(missing)}, which no job produces")
+            time.sleep(0.5)
+            for i, (process, paths, start, bar, _) in list(running.items()):
+                if bar is not None and not bar.disable:
+                    done, total, note = job_progress(jobs[i - 1], read_text(*paths))
+                    bar.total = total
+                    bar.set_postfix_str(note, refresh=False)
+                    bar.update(done - bar.n)
+                    bar.refresh()  # the elapsed time runs on between a job's log lines
+                if process.poll() is None:
+                    continue
+                del running[i]
+                if bar is not None:
+                    bar.close()
+                if process.returncode != 0:  # 04_train.py exits 130 when interrupted: no marker then
+                    for other, *_ in running.values():
+                        other.terminate()
+                    raise subprocess.CalledProcessError(process.returncode, jobs[i - 1]["command"])
+                finish(jobs[i - 1], paths[0], start, int(env.get("OMP_NUM_THREADS") or os.cpu_count()))
+                finished += 1
+                overall.update(1)
+                left = len(todo) + len(running)
+                say(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to go, "
+                    f"{(time.time() - t0) / 60:.1f} min)")
+    finally:
+        for _, _, _, bar, _ in running.values():
+            if bar is not None:
+                bar.close()
+        overall.close()
 
 
 def run_study(jobs, dry_run, workers, log_dir, again):
