@@ -72,6 +72,19 @@ def test_demo_dry_run_lists_train_then_eval_and_runs_nothing(tmp_path):
     assert os.listdir(tmp_path) == []  # no run folder, no RESULTS.md: nothing ran
 
 
+@pytest.mark.parametrize("script, trained_arms, evaluated_arms", [("sort_study", 2, 2), ("hook_study", 2, 3)])
+def test_a_studys_dry_run_lists_every_training_and_cell_and_runs_nothing(tmp_path, script, trained_arms,
+                                                                         evaluated_arms):
+    """make sort and make hook: three training seeds, each with its trainings and every arm on every cell."""
+    study = load(script)
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "tools", f"{script}.py"), "--dry-run"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    listed = [line for line in out.stdout.splitlines() if line.startswith("[")]
+    assert len(listed) == len(study.plan()) == 3 * (trained_arms + evaluated_arms * len(study.CELLS))
+    assert not os.listdir(tmp_path)
+
+
 def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_path, monkeypatch, capsys):
     def no_subprocess(*args, **kwargs):
         raise AssertionError(f"a dry run started {args[0]}")

@@ -3,7 +3,6 @@ arms at seeds 0, 1, 2, the gripper-events arm on full's checkpoints, the report 
 trained), and the key-frame strip of one recorded demo."""
 import json
 import os
-import subprocess
 import sys
 
 import cv2
@@ -15,14 +14,6 @@ study = load("hook_study")
 experiments = load("experiments")
 rollout = load("05_rollout")
 SEEDS = (0, 1, 2)
-
-
-def test_dry_run_lists_every_training_and_cell_and_runs_nothing(tmp_path):
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "hook_study.py"), "--dry-run"], cwd=tmp_path,
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    lines = [l for l in out.stdout.splitlines() if l.startswith("[")]
-    assert len(lines) == len(study.plan()) == 3 * (2 + 3 * len(study.CELLS)) and not os.listdir(tmp_path)
 
 
 def test_both_trained_arms_share_one_budget_at_three_seeds():

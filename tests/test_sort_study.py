@@ -2,7 +2,6 @@
 training seeds for both arms, and the report and figure on fake records (nothing is trained)."""
 import json
 import os
-import subprocess
 import sys
 
 from conftest import flags_of, ROOT, load
@@ -10,14 +9,6 @@ from conftest import flags_of, ROOT, load
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 study = load("sort_study")
 rollout = load("05_rollout")
-
-
-def test_dry_run_lists_every_training_and_every_cell_and_runs_nothing(tmp_path):
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "sort_study.py"), "--dry-run"], cwd=tmp_path,
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    lines = [l for l in out.stdout.splitlines() if l.startswith("[")]
-    assert len(lines) == len(study.plan()) == 3 * (2 + 2 * len(study.CELLS)) and not os.listdir(tmp_path)
 
 
 def test_both_arms_share_one_budget_and_three_seeds_and_meet_the_same_scenes():

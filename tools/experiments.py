@@ -376,11 +376,7 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
     lines += ["", "## Success rate per cell, in %: mean over seeds (seed 0 / 1 / 2)", "",
               "| variant | " + " | ".join(PAPER_CELLS) + " |", "|---|" + "---|" * len(PAPER_CELLS)]
     for v in variants:
-        row = []
-        for c in PAPER_CELLS:
-            rates = [100 * records[(v, s, c)]["success_rate"] for s in seeds if (v, s, c) in records]
-            row.append(f"{stats.mean_sd(rates)[0]:.1f} ({' / '.join(f'{r:.0f}' for r in rates)})" if rates else "-")
-        lines.append(f"| {LABELS[v]} | " + " | ".join(row) + " |")
+        lines.append(f"| {LABELS[v]} | " + " | ".join(rates_text(records, v, c, seeds) for c in PAPER_CELLS) + " |")
     if records:
         lines += ["", "![make paper: every cell, bars the mean over seeds, dots each seed](results.png)"]
     # the cells every variant has at every seed it has so far (a run in progress has more seeds of some)
@@ -415,14 +411,9 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
         ours = {v: stats.mean_sd(average(v))[0] for v in ablations}
         lines.append("| ours | " + " | ".join(f"{ours[v]:.1f}" for v in ablations) + " |")
         lines.append("| paper, Table 3 | " + " | ".join(str(PAPER_ABLATION.get(v, "-")) for v in ablations) + " |")
-    summed = {}
-    for (v, s, c), r in records.items():
-        for reason, count in r.get("failures", {}).items():
-            summed.setdefault(v, {}).setdefault(c, {}).setdefault("failures", {})
-            summed[v][c]["failures"][reason] = summed[v][c]["failures"].get(reason, 0) + count
     lines += ["", "## Why they fail (failed episodes summed over seeds, by reason)", ""]
-    lines += failure_table([(LABELS[v], {c: summed.get(v, {}).get(c, {"failures": {}}) for c in PAPER_CELLS
-                                         if any((v, s, c) in records for s in seeds)}) for v in variants], list(PAPER_CELLS))
+    lines += failure_table([(LABELS[v], by_cell) for v, by_cell in summed_failures(records, variants, PAPER_CELLS)],
+                           list(PAPER_CELLS))
     fallbacks = sum(r.get("planner_fallbacks", 0) for r in records.values())
     lines += ["", f"Planner fallbacks (VLM answers replaced by the rule-based ones) over all cells: {fallbacks}."]
     return "\n".join(lines) + "\n"
@@ -438,6 +429,22 @@ def failures_text(record):
     return ", ".join(f"{reason} {count}" for reason, count in failures) or "none"
 
 
+def rates_text(records, arm, cell, seeds):
+    """'93.3 (95 / 92 / 93)': the mean over seeds of one arm's success rate on one cell, in %, and each seed's."""
+    values = [100 * records[(arm, s, cell)]["success_rate"] for s in seeds if (arm, s, cell) in records]
+    return f"{stats.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
+
+
+def summed_failures(records, arms, cells):
+    """[(arm, {cell: {"failures": {reason: count summed over seeds}}})] for failure_table, with every measured cell."""
+    summed = {arm: {} for arm in arms}
+    for (arm, _, cell), record in sorted(records.items()):
+        into = summed[arm].setdefault(cell, {"failures": {}})["failures"] if arm in summed else {}
+        for reason, count in record.get("failures", {}).items():
+            into[reason] = into.get(reason, 0) + count
+    return [(arm, {c: summed[arm][c] for c in cells if c in summed[arm]}) for arm in arms]
+
+
 def failure_table(rows, cells):
     """rows: [(label, {cell: record})] -> a markdown table of failure reasons per cell."""
     lines = ["| method | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells)]
@@ -446,18 +453,19 @@ def failure_table(rows, cells):
     return lines
 
 
-def write_chart(records, splits, path):
-    """Grouped bars: one group per cell, one bar per method. One training seed: its rate with the 95% interval;
-    several: the mean over seeds, with a dot for each seed (the spread a claim has to beat)."""
+def write_chart(records, splits, path, arms=PAPER_VARIANTS, labels=LABELS, reference=None, title=None):
+    """Grouped bars: one group per cell, one bar per arm. One training seed: its rate with the 95% interval;
+    several: the mean over seeds, with a dot for each seed (the spread a claim has to beat). reference: {arm:
+    (label, %)}, drawn as a dashed line across the plot in the arm's colour (the paper's number)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     seeds = sorted({k[1] for k in records})
-    variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
-    width = 0.8 / max(1, len(variants))
+    arms = [a for a in arms if any(k[0] == a for k in records) or a in (reference or {})]
+    width = 0.8 / max(1, len(arms))
     fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(splits), 3.4))
-    labelled = set()  # each method named once in the legend
-    for i, v in enumerate(variants):
+    labelled = set()  # each arm named once in the legend
+    for i, v in enumerate(arms):
         for j, s in enumerate(splits):
             found = [records[(v, seed, s)] for seed in seeds if (v, seed, s) in records]  # no bar: not run
             if not found:
@@ -465,19 +473,57 @@ def write_chart(records, splits, path):
             rates, x = [100 * r["success_rate"] for r in found], j + i * width
             err = None if len(found) > 1 else [[rates[0] - 100 * found[0]["ci95"][0]], [100 * found[0]["ci95"][1] - rates[0]]]
             ax.bar(x, sum(rates) / len(rates), width, yerr=err, capsize=2, color=f"C{i}",
-                   label=None if v in labelled else LABELS[v])
+                   label=None if v in labelled else labels[v])
             labelled.add(v)
             if len(found) > 1:
                 ax.plot([x] * len(rates), rates, "k.", markersize=3)
+    for arm, (label, value) in (reference or {}).items():
+        ax.axhline(value, color=f"C{arms.index(arm)}", linestyle="--", linewidth=0.8, label=label)
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(splits))], splits)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
-    if len(seeds) > 1:
-        ax.set_title(f"bars: the mean over training seeds {', '.join(map(str, seeds))}; dots: each seed", fontsize=8)
+    if title or len(seeds) > 1:
+        ax.set_title(title or f"bars: the mean over training seeds {', '.join(map(str, seeds))}; dots: each seed",
+                     fontsize=8)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+@dataclass
+class StudyConfig:
+    """The flags of a study that is declared in one file (make sort, make hook)."""
+    dry_run: bool = False  # list the commands, run nothing
+    report: bool = False  # run nothing; write RESULTS.md from the records so far
+    workers: int = 2  # jobs at a time, one thread each if > 1
+    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
+
+    def __post_init__(self):
+        world_lib.check(self, workers=world_lib.at_least(1))
+
+
+def run_and_report(args, jobs, root, again, report):
+    """A study's main: run (or resume) its jobs unless --report, then write root/RESULTS.md from
+    report(wall_minutes, allow_mixed) -> the report's text (it draws its figure too) -> exit code."""
+    start = time.time()
+    failed = None if args.report else run_study(jobs, args.dry_run, args.workers, f"runs/{os.path.basename(root)}/logs",
+                                                 again)
+    if failed is not None:  # a dry run lists the plan; a report only reads the records
+        return failed
+    if args.dry_run:
+        return 0
+    os.makedirs(root, exist_ok=True)
+    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{root}/run.json")
+    try:
+        text = report(wall, args.mix_commits)
+    except provenance_lib.MixedCommits as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    with open(os.path.join(root, "RESULTS.md"), "w") as f:
+        f.write(text)
+    print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
+    return 0
 
 
 @dataclass
@@ -505,33 +551,19 @@ def parse_config(argv):
 def main(args):
     seeds = [int(s) for s in args.seeds.split(",")]
     root, jobs = plan(args.plan, args.episodes, seeds)
-    start = time.time()
-    failed = run_study(jobs, args.dry_run or args.report, args.workers, f"runs/{args.plan}/logs",
-                       f"python tools/experiments.py {args.plan}")
-    if failed is not None:
-        return failed
-    if args.dry_run:
-        return 0
-    records = load_records(f"{root}/records")
-    os.makedirs(root, exist_ok=True)
-    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{root}/run.json")
-    if args.plan == "paper":
-        try:
-            text = paper_markdown(records, args.mix_commits, wall)
-        except provenance_lib.MixedCommits as error:
-            print(f"error: {error}", file=sys.stderr)
-            return 2
-    else:  # runs/ is not committed: each checkpoint's training time and speed are kept beside the records
-        names = [f"{v}_s{s}" for v in ("full", "no_prompt") for s in seeds]
-        train_stats = provenance_lib.keep_train_stats(f"runs/{args.plan}", names, f"{root}/train_stats.json")
-        text = demo_markdown(records, train_stats, wall, planned=sum(job["kind"] == "eval" for job in jobs))
-    with open(os.path.join(root, "RESULTS.md"), "w") as f:
-        f.write(text)
-    if records:
-        write_chart(records, PAPER_CELLS if args.plan == "paper" else DEMO_CELLS,
-                    os.path.join(root, "results.png"))
-    print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
-    return 0
+
+    def report(wall, allow_mixed):
+        records = load_records(f"{root}/records")
+        if args.plan == "paper":
+            text = paper_markdown(records, allow_mixed, wall)
+        else:  # runs/ is not committed: each checkpoint's training time and speed are kept beside the records
+            names = [f"{v}_s{s}" for v in ("full", "no_prompt") for s in seeds]
+            train_stats = provenance_lib.keep_train_stats(f"runs/{args.plan}", names, f"{root}/train_stats.json")
+            text = demo_markdown(records, train_stats, wall, planned=sum(job["kind"] == "eval" for job in jobs))
+        if records:
+            write_chart(records, PAPER_CELLS if args.plan == "paper" else DEMO_CELLS, os.path.join(root, "results.png"))
+        return text
+    return run_and_report(args, jobs, root, f"python tools/experiments.py {args.plan}", report)
 
 
 if __name__ == "__main__":

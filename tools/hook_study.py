@@ -26,8 +26,6 @@ import importlib
 import json
 import os
 import sys
-import time
-from dataclasses import dataclass
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader, the failure table)
@@ -99,14 +97,6 @@ def rule_problems(records, rule=HOOK_RULE):
     return provenance_lib.rule_problems(records, rule, arm_and_task)
 
 
-def rate_cell(records, arm, cell, seeds):
-    """'62.0 (60 / 64 / 62)': the mean success over seeds, in %, and each seed's."""
-    rates = [100 * records[(arm, s, cell)]["success_rate"] for s in seeds if (arm, s, cell) in records]
-    if not rates:
-        return "-"
-    return f"{stats.mean_sd(rates)[0]:.1f} ({' / '.join(f'{r:.0f}' for r in rates)})"
-
-
 def pooled(records, arm, cells, seeds):
     """Success over every episode of these cells and seeds, in % (or None when one is missing)."""
     got = [records.get((arm, s, c)) for s in seeds for c in cells]
@@ -148,19 +138,13 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
               "|---|" + "---|" * (len(CELLS) + 2)]
     for arm in ARMS:
         every = pooled(records, arm, CELLS, seeds)
-        lines.append(f"| {LABELS[arm]} | " + " | ".join(rate_cell(records, arm, c, seeds) for c in CELLS)
+        lines.append(f"| {LABELS[arm]} | " + " | ".join(experiments.rates_text(records, arm, c, seeds) for c in CELLS)
                      + f" | {'-' if every is None else f'{every:.1f}'} | {PAPER.get(arm, '-')} |")
-    summed = {}
-    for (arm, _, cell), record in records.items():
-        for reason, count in record.get("failures", {}).items():
-            into = summed.setdefault(arm, {}).setdefault(cell, {"failures": {}})["failures"]
-            into[reason] = into.get(reason, 0) + count
     lines += ["", "Why they fail (failed episodes summed over seeds): tool_dropped, the hook left the hand; spilled, "
               "beans outside the basket and the bin; wrong_container, the basket in the other bin; missed_grasp, the "
               "hand closed on nothing; timeout, none of these.", ""]
-    lines += experiments.failure_table([(LABELS[a], {c: summed.get(a, {}).get(c, {"failures": {}}) for c in CELLS
-                                                     if any((a, s, c) in records for s in seeds)}) for a in ARMS],
-                                       list(CELLS))
+    lines += experiments.failure_table([(LABELS[a], by_cell) for a, by_cell in experiments.summed_failures(
+        records, ARMS, CELLS)], list(CELLS))
     lines += ["", "## Paired on the same scenes: full against each other arm", "", stats.reanalysis(rule), "",
               "Per seed: full's success minus the other arm's, in points. P(full > other): the chance that a random "
               "training seed of full scores above one of the other arm (rliable's probability of improvement).", "",
@@ -193,32 +177,13 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     return "\n".join(lines) + "\n"
 
 
-def write_figure(records, path, rule=HOOK_RULE):
-    """Grouped bars: one group per cell, one bar per arm (the mean over seeds), each seed a dot."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7.0, 3.4))
-    width = 0.8 / len(ARMS)
-    for i, arm in enumerate(ARMS):
-        for j, cell in enumerate(CELLS):
-            rates = [100 * records[(arm, s, cell)]["success_rate"] for s in rule["training_seeds"]
-                     if (arm, s, cell) in records]
-            if rates:  # no bar: not measured yet
-                ax.bar(j + i * width, sum(rates) / len(rates), width, color=f"C{i}",
-                       label=LABELS[arm] if j == 0 else None)
-                ax.plot([j + i * width] * len(rates), rates, "k.", markersize=4)
-    for arm, value in PAPER.items():  # the paper's real-robot numbers, as lines across the plot
-        ax.axhline(value, color=f"C{list(ARMS).index(arm)}", linestyle="--", linewidth=0.8,
-                   label=f"paper, {'VP-VLA' if arm == 'full' else 'QwenOFT'}: {value}%")
-    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(CELLS))], CELLS)
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
-    ax.set_title("make hook (tasks/hook.py): bars the mean over training seeds, dots each seed", fontsize=8)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def write_figure(records, path):
+    """Grouped bars: one group per cell, one bar per arm (the mean over seeds), each seed a dot; the paper's
+    real-robot numbers as dashed lines."""
+    reference = {arm: (f"paper, {'VP-VLA' if arm == 'full' else 'QwenOFT'}: {value}%", value)
+                 for arm, value in PAPER.items()}
+    experiments.write_chart(records, list(CELLS), path, list(ARMS), LABELS, reference,
+                            "make hook (tasks/hook.py): bars the mean over training seeds, dots each seed")
 
 
 def write_key_frames(demo_path, png_path):
@@ -256,15 +221,7 @@ def kept_key_frames(path=f"{ROOT}/key_frames.json"):
         return json.load(f)
 
 
-@dataclass
-class Config:
-    dry_run: bool = False  # list the commands, run nothing
-    report: bool = False  # run nothing; write RESULTS.md from the records so far
-    workers: int = 2  # jobs at a time, one thread each if > 1
-    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
-
-    def __post_init__(self):
-        world_lib.check(self, workers=world_lib.at_least(1))
+Config = experiments.StudyConfig
 
 
 def parse_config(argv):
@@ -272,29 +229,14 @@ def parse_config(argv):
 
 
 def main(args):
-    start = time.time()
-    failed = None if args.report else experiments.run_study(plan(), args.dry_run, args.workers, f"{RUNS}/logs", "make hook")
-    if failed is not None:  # a dry run lists the plan; a report only reads the records
-        return failed
-    if args.dry_run:
-        return 0
-    records = experiments.load_records(RECORDS, key=("arm", "train_seed", "cell"))
-    os.makedirs(ROOT, exist_ok=True)
-    train_stats = provenance_lib.keep_train_stats(RUNS, [f"{v}_s{s}" for v in TRAINED for s in HOOK_RULE["training_seeds"]],
-                                                  f"{ROOT}/train_stats.json")
-    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{ROOT}/run.json")
-    key_frames = kept_key_frames()
-    try:
-        text = report_markdown(records, train_stats, wall, args.mix_commits, key_frames)
-    except provenance_lib.MixedCommits as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    with open(os.path.join(ROOT, "RESULTS.md"), "w") as f:
-        f.write(text)
-    if records:
-        write_figure(records, os.path.join(ROOT, "hook.png"))
-    print(f"wrote {ROOT}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
-    return 0
+    def report(wall, allow_mixed):
+        records = experiments.load_records(RECORDS, key=("arm", "train_seed", "cell"))
+        names = [f"{v}_s{s}" for v in TRAINED for s in HOOK_RULE["training_seeds"]]
+        train_stats = provenance_lib.keep_train_stats(RUNS, names, f"{ROOT}/train_stats.json")
+        if records:
+            write_figure(records, os.path.join(ROOT, "hook.png"))
+        return report_markdown(records, train_stats, wall, allow_mixed, kept_key_frames())
+    return experiments.run_and_report(args, plan(), ROOT, "make hook", report)
 
 
 if __name__ == "__main__":

@@ -18,11 +18,8 @@ results/sort/RESULTS.md, the figure to results/sort/sort.png, a GIF of each arm 
 results/sort/gifs/; checkpoints stay in runs/sort/ and the demos in data/demos_sort/ (neither committed).
 """
 import importlib
-import json
 import os
 import sys
-import time
-from dataclasses import dataclass
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader, the failure table, the chart)
@@ -104,12 +101,6 @@ def tally(summed, name):
     return f"{counts['successes']}/{counts['trials']}" if counts else "-"
 
 
-def rates(records, arm, cell, seeds):
-    """'93.3 (95 / 92 / 93)': the mean over seeds of one arm's success rate in %, and each seed's."""
-    values = [100 * records[(arm, s, cell)]["success_rate"] for s in seeds if (arm, s, cell) in records]
-    return f"{stats.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
-
-
 def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, rule=SORT_RULE):
     """records: {(arm, training seed, cell): record} -> RESULTS.md."""
     seeds = sorted({k[1] for k in records})
@@ -133,7 +124,7 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
               "## Success rate in %: the mean over training seeds (each seed's), beside the paper's real-robot numbers",
               "", "| method | " + " | ".join(CELLS) + " | paper: ID / OOD |", "|---|" + "---|" * (len(CELLS) + 1)]
     for arm in ARMS:
-        lines.append(f"| {LABELS[arm]} | " + " | ".join(rates(records, arm, c, seeds) for c in CELLS)
+        lines.append(f"| {LABELS[arm]} | " + " | ".join(experiments.rates_text(records, arm, c, seeds) for c in CELLS)
                      + " | {} / {} |".format(*PAPER_TOTALS[arm]))
     lines += ["", "## Paired on the same scenes, over training seeds", "", stats.reanalysis(rule), "",
               "Per seed: full's success minus the baseline's, in points. P(full > other): the chance that a random "
@@ -195,15 +186,7 @@ def collect_train_stats(path=STATS):
     return load_train_stats(path)
 
 
-@dataclass
-class Config:
-    dry_run: bool = False  # list the commands, run nothing
-    report: bool = False  # run nothing; write RESULTS.md from the records so far
-    workers: int = 2  # jobs at a time, one thread each if > 1
-    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
-
-    def __post_init__(self):
-        world_lib.check(self, workers=world_lib.at_least(1))
+Config = experiments.StudyConfig
 
 
 def parse_config(argv):
@@ -211,27 +194,12 @@ def parse_config(argv):
 
 
 def main(args):
-    start = time.time()
-    failed = None if args.report else experiments.run_study(plan(), args.dry_run, args.workers, f"{RUNS}/logs", "make sort")
-    if failed is not None:  # a dry run lists the plan; a report only reads the records
-        return failed
-    if args.dry_run:
-        return 0
-    records = experiments.load_records(RECORDS)
-    os.makedirs(ROOT, exist_ok=True)
-    train_stats = collect_train_stats()
-    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{ROOT}/run.json")
-    try:
-        text = report_markdown(records, train_stats, wall, args.mix_commits)
-    except provenance_lib.MixedCommits as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    with open(os.path.join(ROOT, "RESULTS.md"), "w") as f:
-        f.write(text)
-    if records:
-        experiments.write_chart(records, list(CELLS), os.path.join(ROOT, "sort.png"))
-    print(f"wrote {ROOT}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
-    return 0
+    def report(wall, allow_mixed):
+        records = experiments.load_records(RECORDS)
+        if records:
+            experiments.write_chart(records, list(CELLS), os.path.join(ROOT, "sort.png"))
+        return report_markdown(records, collect_train_stats(), wall, allow_mixed)
+    return experiments.run_and_report(args, plan(), ROOT, "make sort", report)
 
 
 if __name__ == "__main__":
