@@ -4,6 +4,7 @@ with code 2 and one line that names the flag, never a traceback."""
 import dataclasses
 import glob
 import importlib
+import inspect
 import os
 import re
 import subprocess
@@ -78,7 +79,7 @@ def flag_of(cls, name):
 
 def trailing_comment(script, cls, name):
     """The comment ending a field's line in the script's source: the oracle for its --help text."""
-    source = open(os.path.join(ROOT, script)).read()
+    source = open(inspect.getsourcefile(cls)).read()  # a shared Config is read where it is defined
     body = source[source.index(f"class {cls.__name__}"):]
     return re.search(rf"^    {name}: [^\n]*?  # ([^\n]*)$", body, re.M)[1]
 
