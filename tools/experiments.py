@@ -18,9 +18,12 @@ import sys
 import time
 from dataclasses import dataclass
 
+from tqdm import tqdm
+
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the chapters
 world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
 rollout_lib = importlib.import_module("05_rollout")  # code_version: the commit a record names
+TRAIN_STEPS = importlib.import_module("04_train").Config.steps  # a training's length when its command sets none
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
 import provenance as provenance_lib  # noqa: E402  (which commits a report's records come from)
 import stats  # noqa: E402  (the seed-level verdict)
@@ -92,13 +95,65 @@ def plan(name, episodes, seeds):
     return root, jobs
 
 
-def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs"):
+# --- The job runner --------------------------------------------------------------------------------
+# An evaluation runs 05_rollout.py as itself (its __main__ block, its argv: the record names the same command), with
+# one line on stderr per finished episode, so that the runner can show the success so far: the chapter stays as a
+# student reads it, and nothing it computes changes.
+EVAL_PROGRESS = r'''
+import ast, importlib, os, sys
+sys.argv = sys.argv[1:]
+sys.path.insert(0, os.path.dirname(os.path.abspath(sys.argv[0])))
+rollout = importlib.import_module("05_rollout")
+run_episode, outcomes = rollout.run_episode, []
+def counted_episode(*args, **kwargs):
+    result = run_episode(*args, **kwargs)
+    outcomes.append(int(result["success"]))
+    print(f"episode {len(outcomes)}: {sum(outcomes)} successes", file=sys.stderr, flush=True)
+    return result
+rollout.run_episode = counted_episode
+with open(rollout.__file__) as f:
+    block = [node for node in ast.parse(f.read()).body if isinstance(node, ast.If)][-1]  # if __name__ == "__main__"
+exec(compile(ast.Module(block.body, []), rollout.__file__, "exec"), vars(rollout))
+'''
+TRAIN_LINE = re.compile(r"^step (\d+) \|.*\| (\d+) samples/s", re.M)  # 04_train.py's log line
+EPISODE_LINE = re.compile(r"^episode (\d+): (\d+) successes", re.M)  # EVAL_PROGRESS's line
+
+
+def flag_value(command, name, default=None):
+    return command[command.index(name) + 1] if name in command[:-1] else default
+
+
+def job_progress(job, text):
+    """(done, total, what to show beside the bar) of a running job, from what its output holds so far: a training's
+    step and samples/s (04_train.py's log line every log_every steps), an evaluation's episodes and successes."""
+    command, last = job["command"], (text.strip().splitlines() or [""])[-1][:40]
+    if job["kind"] == "train":
+        found = TRAIN_LINE.findall(text)
+        total = int(flag_value(command, "--steps", TRAIN_STEPS))
+        return (int(found[-1][0]), total, f"{found[-1][1]} samples/s") if found else (0, total, last)
+    found = EPISODE_LINE.findall(text)
+    total = int(flag_value(command, "--episodes", 0)) or None
+    return (int(found[-1][0]), total, f"success {found[-1][1]}/{found[-1][0]}") if found else (0, total, last)
+
+
+def read_text(*paths):
+    text = ""
+    for path in paths:
+        if path and os.path.exists(path):
+            with open(path, errors="replace") as f:
+                text += f.read()
+    return text
+
+
+def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
     """Run the jobs not done yet, `workers` at a time; an evaluation waits for the training it needs.
 
-    With one worker the progress bars come to the terminal. With two, each job gets one thread (two
+    With one worker the jobs' own progress bars come to the terminal. With two, each job gets one thread (two
     torch processes that each take both cores slow each other down many times over) and writes its output to
-    log_dir/<job>.log; each start and finish is printed. Evaluation is mostly rendering, one core, so
-    an evaluation beside a training costs the training little."""
+    log_dir/<job>.out and .log; the runner then draws a bar per running job in place (tqdm, on stderr or `screen`,
+    off when it is not a terminal): a training's step and samples/s, an evaluation's episodes and success so far,
+    each with its ETA, under one bar of the jobs done. Each start and finish is printed. Evaluation is mostly
+    rendering, one core, so an evaluation beside a training costs the training little."""
     todo = []
     for i, job in enumerate(jobs, 1):
         done = os.path.exists(job["result"])
@@ -109,39 +164,65 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs"):
         return
     env = dict(os.environ, **({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"} if workers > 1 else {}))
     os.makedirs(log_dir, exist_ok=True)
-    running, finished, t0 = {}, 0, time.time()  # running: job number -> (process, stdout file, start time)
-    while todo or running:
-        ready = [i for i in todo if not jobs[i - 1].get("needs") or os.path.exists(jobs[i - 1]["needs"])]
-        for i in ready[:workers - len(running)]:
-            todo.remove(i)
-            job = jobs[i - 1]
-            # runs/paper/eval/full_s0_id.json -> full_s0_id.eval; runs/paper/full_s0/train_done.json -> full_s0.train
-            name = (os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval"
-                    else os.path.basename(os.path.dirname(job["result"]))) + "." + job["kind"]
-            out_path = os.path.join(log_dir, name + ".out")  # an evaluation's JSON line is its last line
-            to_file = job["kind"] == "eval" or workers > 1  # one worker: the training log on the terminal
-            stdout = open(out_path, "w") if to_file else None
-            stderr = open(os.path.join(log_dir, name + ".log"), "w") if workers > 1 else None  # progress bars
-            if workers > 1:
-                print(f"[{i}/{len(jobs)}] started (log: {stderr.name})", flush=True)
-            running[i] = (subprocess.Popen(job["command"], stdout=stdout, stderr=stderr, env=env), out_path, time.time())
-        if not running:  # what is left waits for a training that is not in this list of jobs
-            missing = sorted({jobs[i - 1]["needs"] for i in todo})
-            raise RuntimeError(f"jobs wait for {', '.join(missing)}, which no job produces")
-        time.sleep(0.5)
-        for i, (process, out_path, start) in list(running.items()):
-            if process.poll() is None:
-                continue
-            del running[i]
-            if process.returncode != 0:  # 04_train.py exits 130 when interrupted: no marker then
-                for other, *_ in running.values():
-                    other.terminate()
-                raise subprocess.CalledProcessError(process.returncode, jobs[i - 1]["command"])
-            finish(jobs[i - 1], out_path, start, int(env.get("OMP_NUM_THREADS") or os.cpu_count()))
-            finished += 1
-            left = len(todo) + len(running)
-            print(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to go, "
-                  f"{(time.time() - t0) / 60:.1f} min)", flush=True)
+    bars = dict(file=screen or sys.stderr, disable=None if screen is None or workers == 1 else False,
+                dynamic_ncols=True)
+    overall = tqdm(total=len(todo), desc="jobs", unit=" jobs", position=0, **bars)
+    say = lambda line: tqdm.write(line, file=sys.stdout)  # above the bars
+    running, finished, t0 = {}, 0, time.time()  # running: job number -> (process, output files, start, bar)
+    try:
+        while todo or running:
+            ready = [i for i in todo if not jobs[i - 1].get("needs") or os.path.exists(jobs[i - 1]["needs"])]
+            for i in ready[:workers - len(running)]:
+                todo.remove(i)
+                job = jobs[i - 1]
+                # runs/paper/eval/full_s0_id.json -> full_s0_id.eval; runs/paper/full_s0/train_done.json -> full_s0.train
+                name = (os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval"
+                        else os.path.basename(os.path.dirname(job["result"]))) + "." + job["kind"]
+                out_path = os.path.join(log_dir, name + ".out")  # an evaluation's JSON line is its last line
+                log_path = os.path.join(log_dir, name + ".log") if workers > 1 else None  # progress and warnings
+                stdout = open(out_path, "w") if job["kind"] == "eval" or workers > 1 else None  # else the terminal
+                stderr = open(log_path, "w") if log_path else None
+                command = job["command"]
+                if log_path and job["kind"] == "eval" and os.path.basename(command[1]) == "05_rollout.py":
+                    command = [command[0], "-c", EVAL_PROGRESS, *command[1:]]
+                if workers > 1:
+                    say(f"[{i}/{len(jobs)}] started (log: {log_path})")
+                slot = min(set(range(1, workers + 1)) - {r[4] for r in running.values()})  # a free line
+                unit = " steps" if job["kind"] == "train" else " episodes"
+                bar = tqdm(desc=name, unit=unit, position=slot, leave=False, **bars) if workers > 1 else None
+                process = subprocess.Popen(command, stdout=stdout, stderr=stderr, env=env)
+                running[i] = (process, (out_path, log_path), time.time(), bar, slot)
+            if not running:  # what is left waits for a training that is not in this list of jobs
+                missing = sorted({jobs[i - 1]["needs"] for i in todo})
+                raise RuntimeError(f"jobs wait for {', '.join(missing)}, which no job produces")
+            time.sleep(0.5)
+            for i, (process, paths, start, bar, _) in list(running.items()):
+                if bar is not None and not bar.disable:
+                    done, total, note = job_progress(jobs[i - 1], read_text(*paths))
+                    bar.total = total
+                    bar.set_postfix_str(note, refresh=False)
+                    bar.update(done - bar.n)
+                    bar.refresh()  # the elapsed time runs on between a job's log lines
+                if process.poll() is None:
+                    continue
+                del running[i]
+                if bar is not None:
+                    bar.close()
+                if process.returncode != 0:  # 04_train.py exits 130 when interrupted: no marker then
+                    for other, *_ in running.values():
+                        other.terminate()
+                    raise subprocess.CalledProcessError(process.returncode, jobs[i - 1]["command"])
+                finish(jobs[i - 1], paths[0], start, int(env.get("OMP_NUM_THREADS") or os.cpu_count()))
+                finished += 1
+                overall.update(1)
+                left = len(todo) + len(running)
+                say(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to go, "
+                    f"{(time.time() - t0) / 60:.1f} min)")
+    finally:
+        for _, _, _, bar, _ in running.values():
+            if bar is not None:
+                bar.close()
+        overall.close()
 
 
 def run_study(jobs, dry_run, workers, log_dir, again):
@@ -295,11 +376,7 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
     lines += ["", "## Success rate per cell, in %: mean over seeds (seed 0 / 1 / 2)", "",
               "| variant | " + " | ".join(PAPER_CELLS) + " |", "|---|" + "---|" * len(PAPER_CELLS)]
     for v in variants:
-        row = []
-        for c in PAPER_CELLS:
-            rates = [100 * records[(v, s, c)]["success_rate"] for s in seeds if (v, s, c) in records]
-            row.append(f"{stats.mean_sd(rates)[0]:.1f} ({' / '.join(f'{r:.0f}' for r in rates)})" if rates else "-")
-        lines.append(f"| {LABELS[v]} | " + " | ".join(row) + " |")
+        lines.append(f"| {LABELS[v]} | " + " | ".join(rates_text(records, v, c, seeds) for c in PAPER_CELLS) + " |")
     if records:
         lines += ["", "![make paper: every cell, bars the mean over seeds, dots each seed](results.png)"]
     # the cells every variant has at every seed it has so far (a run in progress has more seeds of some)
@@ -334,14 +411,9 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
         ours = {v: stats.mean_sd(average(v))[0] for v in ablations}
         lines.append("| ours | " + " | ".join(f"{ours[v]:.1f}" for v in ablations) + " |")
         lines.append("| paper, Table 3 | " + " | ".join(str(PAPER_ABLATION.get(v, "-")) for v in ablations) + " |")
-    summed = {}
-    for (v, s, c), r in records.items():
-        for reason, count in r.get("failures", {}).items():
-            summed.setdefault(v, {}).setdefault(c, {}).setdefault("failures", {})
-            summed[v][c]["failures"][reason] = summed[v][c]["failures"].get(reason, 0) + count
     lines += ["", "## Why they fail (failed episodes summed over seeds, by reason)", ""]
-    lines += failure_table([(LABELS[v], {c: summed.get(v, {}).get(c, {"failures": {}}) for c in PAPER_CELLS
-                                         if any((v, s, c) in records for s in seeds)}) for v in variants], list(PAPER_CELLS))
+    lines += failure_table([(LABELS[v], by_cell) for v, by_cell in summed_failures(records, variants, PAPER_CELLS)],
+                           list(PAPER_CELLS))
     fallbacks = sum(r.get("planner_fallbacks", 0) for r in records.values())
     lines += ["", f"Planner fallbacks (VLM answers replaced by the rule-based ones) over all cells: {fallbacks}."]
     return "\n".join(lines) + "\n"
@@ -357,6 +429,22 @@ def failures_text(record):
     return ", ".join(f"{reason} {count}" for reason, count in failures) or "none"
 
 
+def rates_text(records, arm, cell, seeds):
+    """'93.3 (95 / 92 / 93)': the mean over seeds of one arm's success rate on one cell, in %, and each seed's."""
+    values = [100 * records[(arm, s, cell)]["success_rate"] for s in seeds if (arm, s, cell) in records]
+    return f"{stats.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
+
+
+def summed_failures(records, arms, cells):
+    """[(arm, {cell: {"failures": {reason: count summed over seeds}}})] for failure_table, with every measured cell."""
+    summed = {arm: {} for arm in arms}
+    for (arm, _, cell), record in sorted(records.items()):
+        into = summed[arm].setdefault(cell, {"failures": {}})["failures"] if arm in summed else {}
+        for reason, count in record.get("failures", {}).items():
+            into[reason] = into.get(reason, 0) + count
+    return [(arm, {c: summed[arm][c] for c in cells if c in summed[arm]}) for arm in arms]
+
+
 def failure_table(rows, cells):
     """rows: [(label, {cell: record})] -> a markdown table of failure reasons per cell."""
     lines = ["| method | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells)]
@@ -365,18 +453,19 @@ def failure_table(rows, cells):
     return lines
 
 
-def write_chart(records, splits, path):
-    """Grouped bars: one group per cell, one bar per method. One training seed: its rate with the 95% interval;
-    several: the mean over seeds, with a dot for each seed (the spread a claim has to beat)."""
+def write_chart(records, splits, path, arms=PAPER_VARIANTS, labels=LABELS, reference=None, title=None):
+    """Grouped bars: one group per cell, one bar per arm. One training seed: its rate with the 95% interval;
+    several: the mean over seeds, with a dot for each seed (the spread a claim has to beat). reference: {arm:
+    (label, %)}, drawn as a dashed line across the plot in the arm's colour (the paper's number)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     seeds = sorted({k[1] for k in records})
-    variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
-    width = 0.8 / max(1, len(variants))
+    arms = [a for a in arms if any(k[0] == a for k in records) or a in (reference or {})]
+    width = 0.8 / max(1, len(arms))
     fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(splits), 3.4))
-    labelled = set()  # each method named once in the legend
-    for i, v in enumerate(variants):
+    labelled = set()  # each arm named once in the legend
+    for i, v in enumerate(arms):
         for j, s in enumerate(splits):
             found = [records[(v, seed, s)] for seed in seeds if (v, seed, s) in records]  # no bar: not run
             if not found:
@@ -384,19 +473,57 @@ def write_chart(records, splits, path):
             rates, x = [100 * r["success_rate"] for r in found], j + i * width
             err = None if len(found) > 1 else [[rates[0] - 100 * found[0]["ci95"][0]], [100 * found[0]["ci95"][1] - rates[0]]]
             ax.bar(x, sum(rates) / len(rates), width, yerr=err, capsize=2, color=f"C{i}",
-                   label=None if v in labelled else LABELS[v])
+                   label=None if v in labelled else labels[v])
             labelled.add(v)
             if len(found) > 1:
                 ax.plot([x] * len(rates), rates, "k.", markersize=3)
+    for arm, (label, value) in (reference or {}).items():
+        ax.axhline(value, color=f"C{arms.index(arm)}", linestyle="--", linewidth=0.8, label=label)
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(splits))], splits)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
-    if len(seeds) > 1:
-        ax.set_title(f"bars: the mean over training seeds {', '.join(map(str, seeds))}; dots: each seed", fontsize=8)
+    if title or len(seeds) > 1:
+        ax.set_title(title or f"bars: the mean over training seeds {', '.join(map(str, seeds))}; dots: each seed",
+                     fontsize=8)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+@dataclass
+class StudyConfig:
+    """The flags of a study that is declared in one file (make sort, make hook)."""
+    dry_run: bool = False  # list the commands, run nothing
+    report: bool = False  # run nothing; write RESULTS.md from the records so far
+    workers: int = 2  # jobs at a time, one thread each if > 1
+    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
+
+    def __post_init__(self):
+        world_lib.check(self, workers=world_lib.at_least(1))
+
+
+def run_and_report(args, jobs, root, again, report):
+    """A study's main: run (or resume) its jobs unless --report, then write root/RESULTS.md from
+    report(wall_minutes, allow_mixed) -> the report's text (it draws its figure too) -> exit code."""
+    start = time.time()
+    failed = None if args.report else run_study(jobs, args.dry_run, args.workers, f"runs/{os.path.basename(root)}/logs",
+                                                 again)
+    if failed is not None:  # a dry run lists the plan; a report only reads the records
+        return failed
+    if args.dry_run:
+        return 0
+    os.makedirs(root, exist_ok=True)
+    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{root}/run.json")
+    try:
+        text = report(wall, args.mix_commits)
+    except provenance_lib.MixedCommits as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    with open(os.path.join(root, "RESULTS.md"), "w") as f:
+        f.write(text)
+    print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
+    return 0
 
 
 @dataclass
@@ -424,33 +551,19 @@ def parse_config(argv):
 def main(args):
     seeds = [int(s) for s in args.seeds.split(",")]
     root, jobs = plan(args.plan, args.episodes, seeds)
-    start = time.time()
-    failed = run_study(jobs, args.dry_run or args.report, args.workers, f"runs/{args.plan}/logs",
-                       f"python tools/experiments.py {args.plan}")
-    if failed is not None:
-        return failed
-    if args.dry_run:
-        return 0
-    records = load_records(f"{root}/records")
-    os.makedirs(root, exist_ok=True)
-    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{root}/run.json")
-    if args.plan == "paper":
-        try:
-            text = paper_markdown(records, args.mix_commits, wall)
-        except provenance_lib.MixedCommits as error:
-            print(f"error: {error}", file=sys.stderr)
-            return 2
-    else:  # runs/ is not committed: each checkpoint's training time and speed are kept beside the records
-        names = [f"{v}_s{s}" for v in ("full", "no_prompt") for s in seeds]
-        train_stats = provenance_lib.keep_train_stats(f"runs/{args.plan}", names, f"{root}/train_stats.json")
-        text = demo_markdown(records, train_stats, wall, planned=sum(job["kind"] == "eval" for job in jobs))
-    with open(os.path.join(root, "RESULTS.md"), "w") as f:
-        f.write(text)
-    if records:
-        write_chart(records, PAPER_CELLS if args.plan == "paper" else DEMO_CELLS,
-                    os.path.join(root, "results.png"))
-    print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
-    return 0
+
+    def report(wall, allow_mixed):
+        records = load_records(f"{root}/records")
+        if args.plan == "paper":
+            text = paper_markdown(records, allow_mixed, wall)
+        else:  # runs/ is not committed: each checkpoint's training time and speed are kept beside the records
+            names = [f"{v}_s{s}" for v in ("full", "no_prompt") for s in seeds]
+            train_stats = provenance_lib.keep_train_stats(f"runs/{args.plan}", names, f"{root}/train_stats.json")
+            text = demo_markdown(records, train_stats, wall, planned=sum(job["kind"] == "eval" for job in jobs))
+        if records:
+            write_chart(records, PAPER_CELLS if args.plan == "paper" else DEMO_CELLS, os.path.join(root, "results.png"))
+        return text
+    return run_and_report(args, jobs, root, f"python tools/experiments.py {args.plan}", report)
 
 
 if __name__ == "__main__":
