@@ -24,7 +24,7 @@ SCRIPTS = {"00_world.py": ("Config",), "tasks/__main__.py": ("Config",), "01_pla
            "03_policy.py": ("Config", "DemoFlags"), "04_train.py": ("Config",), "05_rollout.py": ("Config",),
            "tools/bench.py": ("Config",), "tools/dump.py": ("Config",), "tools/experiments.py": ("Config",),
            "tools/hook_study.py": ("Config",), "tools/sort_study.py": ("Config",), "tools/stats.py": ("Config",),
-           "tools/train_ab.py": ("Config",)}
+           "tools/train_ab.py": ("Config",), "tools/pnp_calibration.py": ("Config",)}
 # One value per rule that each script checks, and the flag (or positional argument) the error must name.
 BAD_VALUES = {
     "00_world.py": [(["--steps", "0"], "--steps")],
@@ -56,6 +56,7 @@ BAD_VALUES = {
     "tools/sort_study.py": [(["--workers", "0"], "--workers")],
     "tools/stats.py": [(["--studies", "0"], "--studies"), (["--seeds", "3,x"], "--seeds"), (["--seeds", "1,3"], "--seeds")],
     "tools/train_ab.py": [(["--before", "/nonexistent"], "--before"), (["--before", ROOT, "--batch", "2"], "--batch")],
+    "tools/pnp_calibration.py": [(["--episodes", "0"], "--episodes"), (["walk"], "command")],
 }
 
 

@@ -292,6 +292,10 @@ class Config:
                         episodes=world_lib.at_least(1), workers=world_lib.at_least(1))
 
 
+def parse_config(argv):
+    return world_lib.parse_flags(argv, Config)
+
+
 def main(cfg):
     if cfg.command == "cost":
         return cost()
@@ -304,4 +308,4 @@ def main(cfg):
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, lambda argv: world_lib.parse_flags(argv, Config)))
+    sys.exit(world_lib.run(main, parse_config))
