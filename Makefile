@@ -1,7 +1,7 @@
 # What a course needs: `make demo` (the whole loop) and `make test` (the test suite); the rest are studies.
 PY := .venv/bin/python
 
-.PHONY: demo test paper sort hook stats bench clean
+.PHONY: demo test paper sort hook sort-recipes hook-recipes stats bench clean
 
 .venv/.installed: requirements.txt
 	test -d .venv || python3 -m venv .venv
@@ -22,6 +22,13 @@ sort: .venv/.installed
 
 hook: .venv/.installed
 	$(PY) tools/hook_study.py --workers 2
+
+# each arm's recipe chosen on id from one grid (tools/recipes.py), then trained at fresh seeds; --dry-run lists it
+sort-recipes: .venv/.installed
+	$(PY) tools/sort_study.py --grid --workers 2
+
+hook-recipes: .venv/.installed
+	$(PY) tools/hook_study.py --grid --workers 2
 
 stats: .venv/.installed
 	nice -n 10 $(PY) tools/stats.py

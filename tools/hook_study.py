@@ -30,6 +30,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader, the failure table)
 import provenance as provenance_lib  # noqa: E402  (the records' commits, the study's wall time)
+import recipes  # noqa: E402  (--grid: each arm's own recipe, chosen on id)
 import stats  # noqa: E402  (the seed-level verdict)
 
 world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
@@ -57,23 +58,27 @@ LABELS = {"full": "VP-VLA (full), z_rise events", "full_gripper_events": "VP-VLA
           "no_prompt": "no prompt (baseline)"}
 
 
-def plan(rule=HOOK_RULE):
+def plan(rule=HOOK_RULE, root=ROOT, runs=RUNS, tag=""):
     """The jobs, in experiments.run_jobs' format, seed by seed (a run cut short has every arm at the first seeds):
-    both trainings of a seed, then each cell of each arm; the gripper-events arm needs full's training."""
+    both trainings of a seed, then each cell of each arm; the gripper-events arm needs full's training. root,
+    runs, tag: where the records and checkpoints go, and a name added to each of theirs (tools/recipes.py adds
+    the recipe's)."""
     jobs = []
     for seed in rule["training_seeds"]:
         for variant in TRAINED:
-            jobs.append(dict(kind="train", result=f"{RUNS}/{variant}_s{seed}/train_done.json",
-                             command=[PY, "04_train.py", "--variant", variant, "--out", f"{RUNS}/{variant}_s{seed}",
+            run = f"{runs}/{variant}{tag}_s{seed}"
+            jobs.append(dict(kind="train", result=f"{run}/train_done.json",
+                             command=[PY, "04_train.py", "--variant", variant, "--out", run,
                                       "--seed", str(seed), "--resume", *provenance_lib.train_flags(rule["budget"])]))
         for cell in CELLS:
             for arm, (variant, event) in ARMS.items():
-                gif = (["--gif", f"{ROOT}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
+                run = f"{runs}/{variant}{tag}_s{seed}"
+                gif = (["--gif", f"{root}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
                        if seed == rule["training_seeds"][0] and cell == rule["gif_cell"] else [])
-                jobs.append(dict(kind="eval", result=f"{RECORDS}/{arm}_s{seed}_{cell}.json",
-                                 needs=f"{RUNS}/{variant}_s{seed}/train_done.json",
+                jobs.append(dict(kind="eval", result=f"{root}/records/{arm}{tag}_s{seed}_{cell}.json",
+                                 needs=f"{run}/train_done.json",
                                  key=dict(arm=arm, train_seed=seed, cell=cell),
-                                 command=[PY, "05_rollout.py", "--policy", f"{RUNS}/{variant}_s{seed}/policy.pt",
+                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt",
                                           "--task", "hook", "--split", cell, "--episodes", str(rule["episodes"]),
                                           "--seed", str(rule["eval_seed"]), *(["--event", event] if event else []),
                                           *gif]))
@@ -229,6 +234,8 @@ def parse_config(argv):
 
 
 def main(args):
+    if args.grid:  # each arm's recipe chosen on id, then trained at fresh seeds: results/hook_recipes/
+        return recipes.main(args, HOOK_RULE, plan, TRAINED, CELLS)
     def report(wall, allow_mixed):
         records = experiments.load_records(RECORDS, key=("arm", "train_seed", "cell"))
         names = [f"{v}_s{s}" for v in TRAINED for s in HOOK_RULE["training_seeds"]]

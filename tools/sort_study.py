@@ -24,6 +24,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader, the failure table, the chart)
 import provenance as provenance_lib  # noqa: E402  (the records' commits, the study's wall time)
+import recipes  # noqa: E402  (--grid: each arm's own recipe, chosen on id)
 import stats  # noqa: E402  (the seed-level verdict)
 
 world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
@@ -55,23 +56,26 @@ PAPER_TOTALS = {"full": (87.5, 85.0), "no_prompt": (80.0, 63.3)}
 LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (baseline)"}
 
 
-def plan(rule=SORT_RULE):
+def plan(rule=SORT_RULE, root=ROOT, runs=RUNS, tag=""):
     """The jobs, in experiments.run_jobs' format, seed by seed (a run stopped early has whole seeds): both
-    trainings of a seed (they share the demos), then each of their cells."""
+    trainings of a seed (they share the demos), then each of their cells. root, runs, tag: where the records
+    and checkpoints go, and a name added to each of theirs (tools/recipes.py adds the recipe's)."""
     jobs = []
     for seed in rule["training_seeds"]:
         for arm in ARMS:
-            jobs.append(dict(kind="train", result=f"{RUNS}/{arm}_s{seed}/train_done.json",
-                             command=[PY, "04_train.py", "--variant", arm, "--out", f"{RUNS}/{arm}_s{seed}", "--resume",
+            run = f"{runs}/{arm}{tag}_s{seed}"
+            jobs.append(dict(kind="train", result=f"{run}/train_done.json",
+                             command=[PY, "04_train.py", "--variant", arm, "--out", run, "--resume",
                                       *provenance_lib.train_flags(rule["budget"]), "--seed", str(seed)]))
         for cell in CELLS:
             for arm in ARMS:
-                gif = (["--gif", f"{ROOT}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
+                run = f"{runs}/{arm}{tag}_s{seed}"
+                gif = (["--gif", f"{root}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
                        if cell == "ood_object" and seed == rule["training_seeds"][0] else [])
-                jobs.append(dict(kind="eval", result=f"{RECORDS}/{arm}_s{seed}_{cell}.json",
-                                 needs=f"{RUNS}/{arm}_s{seed}/train_done.json",
+                jobs.append(dict(kind="eval", result=f"{root}/records/{arm}{tag}_s{seed}_{cell}.json",
+                                 needs=f"{run}/train_done.json",
                                  key=dict(variant=arm, train_seed=seed, cell=cell),
-                                 command=[PY, "05_rollout.py", "--policy", f"{RUNS}/{arm}_s{seed}/policy.pt", "--task",
+                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt", "--task",
                                           "sort", "--split", cell, "--episodes", str(rule["episodes"][cell]),
                                           "--seed", str(rule["eval_seed"]), *gif]))
     return jobs
@@ -194,6 +198,8 @@ def parse_config(argv):
 
 
 def main(args):
+    if args.grid:  # each arm's recipe chosen on id, then trained at fresh seeds: results/sort_recipes/
+        return recipes.main(args, SORT_RULE, plan, ARMS, CELLS)
     def report(wall, allow_mixed):
         records = experiments.load_records(RECORDS)
         if records:
