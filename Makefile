@@ -23,7 +23,7 @@ sort: .venv/.installed
 hook: .venv/.installed
 	$(PY) tools/hook_study.py --workers 2
 
-# each arm's recipe chosen on id from one grid (tools/recipes.py), then trained at fresh seeds; --dry-run lists it
+# each arm's recipe chosen on id from one grid (tools/recipes.py), then trained at fresh seeds
 sort-recipes: .venv/.installed
 	$(PY) tools/sort_study.py --grid --workers 2
 

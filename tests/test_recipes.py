@@ -1,7 +1,7 @@
-"""Tests of each arm's recipe rule (tools/recipes.py, `make sort-recipes` and `make hook-recipes`): the choice reads
-training seed 0's id cell alone, a near tie goes to the smaller budget, one grid for both arms and both tasks,
-the final phase at fresh seeds, the estimate's arithmetic, the dry run, and the report on fake records (nothing is
-trained)."""
+"""Tests of each arm's recipe rule (tools/recipes.py, `make sort-recipes` and `make hook-recipes`): the
+choice reads training seed 0's id cell alone, a near tie goes to the smaller budget, one grid for both arms
+and both tasks, the final phase at fresh seeds, the estimate's arithmetic, the dry run, and the report on fake
+records (nothing is trained)."""
 import json
 import os
 import subprocess
@@ -22,12 +22,13 @@ def fake_record(successes, episodes=60, budget=None, seed=0, failures=None):
     outcomes = [1] * successes + [0] * (episodes - successes)
     return dict(successes=successes, episodes=episodes, success_rate=successes / episodes, ci95=[0.0, 1.0],
                 outcomes=outcomes, failures=failures or {"timeout": episodes - successes},
-                provenance=dict(commit=None, eval_seed=0, checkpoint=dict(train_config=dict(budget or {}, seed=seed))))
+                provenance=dict(commit=None, eval_seed=0,
+                                checkpoint=dict(train_config=dict(budget or {}, seed=seed))))
 
 
 def grid_records(successes, cells=("id", "ood_object"), seeds=(0, 1)):
-    """{(arm, recipe, seed, cell): record}: successes = {recipe name: count}, the same for both arms, every cell
-    and seed."""
+    """{(arm, recipe, seed, cell): record}: successes = {recipe name: count}, the same for both arms, every
+    cell and seed."""
     names = [c["name"] for c in recipes.recipes(sort_study.SORT_RULE)]
     return {(arm, name, seed, cell): fake_record(successes[name])
             for arm in sort_study.ARMS for name in names for seed in seeds for cell in cells}
@@ -49,12 +50,14 @@ def test_the_choice_reads_training_seed_0s_id_cell_alone():
     moved = {**records, ("no_prompt", NAMES[2], 0, "id"): fake_record(40)}  # seed 0's id cell: it moves
     assert chosen(moved) == NAMES[2] and chosen(moved, "full") == "1200demos_24000steps"
     del records[("no_prompt", NAMES[1], 0, "id")]
-    assert recipes.choose(records, "no_prompt", recipes.recipes(sort_study.SORT_RULE)) is None  # a point missing
+    candidates = recipes.recipes(sort_study.SORT_RULE)
+    assert recipes.choose(records, "no_prompt", candidates) is None  # a point without its record: no choice
 
 
 def test_a_tie_within_three_successes_goes_to_the_smaller_budget():
+    # smallest first: fewer steps, then fewer demos, then no dropout
     assert NAMES == ["300demos_6000steps", "1200demos_6000steps", "600demos_12000steps",
-                     "600demos_12000steps_dropout0.3", "1200demos_24000steps"]  # fewer steps, demos, no dropout
+                     "600demos_12000steps_dropout0.3", "1200demos_24000steps"]
     near = grid_records(dict(zip(NAMES, (10, 12, 27, 27, 30))))
     assert recipes.RECIPE_RULE["tie_successes"] == 3
     assert chosen(near) == "600demos_12000steps"  # 27 is within 3 of 30; without dropout comes first
@@ -67,8 +70,8 @@ def test_a_tie_within_three_successes_goes_to_the_smaller_budget():
 def multiples(flags, study_rule):
     """A grid training's (demos x, steps x, word dropout) of its study's budget."""
     (_, demos), = recipes.provenance_lib.demo_mix(study_rule["budget"]).items()
-    return (int(flags["--demos"].split("=")[1]) // demos, int(flags["--steps"]) // study_rule["budget"]["steps"],
-            float(flags["--word-dropout"]))
+    return (int(flags["--demos"].split("=")[1]) // demos,
+            int(flags["--steps"]) // study_rule["budget"]["steps"], float(flags["--word-dropout"]))
 
 
 def test_one_grid_for_both_arms_and_both_tasks_evaluated_on_id_at_seed_0():
@@ -86,7 +89,8 @@ def test_one_grid_for_both_arms_and_both_tasks_evaluated_on_id_at_seed_0():
                     own, **{k: flags[k] for k in ("--demos", "--steps", "--word-dropout")})
             else:
                 assert (flags["--split"], job["key"]["train_seed"], flags.get("--event")) == ("id", 0, None)
-                assert job["result"].startswith(f"results/{task}_recipes/grid/records/") and "--gif" not in flags
+                assert job["result"].startswith(f"results/{task}_recipes/grid/records/")
+                assert "--gif" not in flags
         assert len(jobs) == 2 * len(arms) * len(recipes.RECIPE_RULE["grid"])
     assert set(points) == {(t, a) for t in STUDIES for a in ("full", "no_prompt")}
     assert all(p == set(recipes.RECIPE_RULE["grid"]) for p in points.values())
@@ -106,10 +110,11 @@ def test_the_final_phase_trains_each_arms_choice_at_fresh_seeds_on_every_cell(ta
     for f in trainings:
         assert multiples(f, rule) == pick[f["--variant"]]["point"]
     evaluated = {a: v for a, (v, _) in hook_study.ARMS.items()} if task == "hook" else {a: a for a in arms}
-    assert sorted((next(iter(j["key"].values())), j["key"]["train_seed"], j["key"]["cell"]) for j in jobs
-                  if j["kind"] == "eval") == sorted((a, s, c) for a in evaluated for s in (1, 2, 3) for c in cells)
-    assert all(pick[evaluated[next(iter(j["key"].values()))]]["name"] in j["needs"] for j in jobs if "needs" in j)
-    seeds = [int(flags_of(j["command"])["--seed"]) if j["kind"] == "train" else j["key"]["train_seed"] for j in jobs]
+    evals = [j for j in jobs if j["kind"] == "eval"]
+    assert sorted((recipes.arm_of(j), j["key"]["train_seed"], j["key"]["cell"]) for j in evals) == sorted(
+        (a, s, c) for a in evaluated for s in (1, 2, 3) for c in cells)
+    assert all(pick[evaluated[recipes.arm_of(j)]]["name"] in j["needs"] for j in evals)
+    seeds = [j["key"]["train_seed"] if "key" in j else int(flags_of(j["command"])["--seed"]) for j in jobs]
     assert seeds == sorted(seeds)  # seed by seed: a run cut short has both arms at the first seeds
 
 
@@ -125,16 +130,19 @@ def test_the_estimate_is_the_arithmetic_of_the_measured_costs_and_the_rule_state
     for task, (rule, plan, arms, _) in STUDIES.items():
         grid = recipes.estimate_hours(recipes.grid_plan(rule, plan, arms))
         largest = recipes.recipes(rule)[-1]
-        final = recipes.estimate_hours(recipes.final_plan(rule, plan, {a: largest for a in arms}), record_demos=False)
+        final_jobs = recipes.final_plan(rule, plan, {a: largest for a in arms})
+        final = recipes.estimate_hours(final_jobs, record_demos=False)  # the grid recorded the demos
         assert grid == pytest.approx(by_hand[task]) and final == pytest.approx(final_by_hand[task])
-        assert recipes.RECIPE_RULE["estimate_hours"][task] == dict(grid=round(grid, 1), final_at_most=round(final, 1))
+        written = recipes.RECIPE_RULE["estimate_hours"][task]
+        assert written == dict(grid=round(grid, 1), final_at_most=round(final, 1))
     assert by_hand["sort"] + by_hand["hook"] < 8  # the grid is small enough to run
 
 
 @pytest.mark.parametrize("task, final_jobs", [("sort", 24), ("hook", 33)])
 def test_the_dry_run_lists_the_grid_and_counts_the_final_phase_and_runs_nothing(tmp_path, task, final_jobs):
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "tools", f"{task}_study.py"), "--grid", "--dry-run"],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    script = os.path.join(ROOT, "tools", f"{task}_study.py")
+    out = subprocess.run([sys.executable, script, "--grid", "--dry-run"], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     listed = [line for line in out.stdout.splitlines() if line.startswith("[")]
     assert len(listed) == 20 and all(f"{task}_recipes" in line for line in listed)
@@ -148,8 +156,9 @@ def write(path, record):
 
 
 def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(tmp_path, monkeypatch):
-    """no_prompt's id success = 20 + 10 per doubling of demos + 5 per doubling of steps (of 60 episodes), so the
-    trend puts 80% at two more doublings of both: x16. full solves 50 everywhere: its smallest budget wins."""
+    """no_prompt's id success = 20 + 10 per doubling of demos + 5 per doubling of steps (%, of 60 episodes),
+    so the trend puts 80% at two more doublings of both: x16. full solves 50 everywhere: its smallest budget
+    wins."""
     monkeypatch.chdir(tmp_path)
     rule, plan, arms, cells = STUDIES["sort"]
     candidates = {c["name"]: c for c in recipes.recipes(rule)}
@@ -157,7 +166,8 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
         if job["kind"] == "eval":
             arm, recipe = job["key"]["variant"], candidates[job["key"]["recipe"]]
             d, s, dropout = recipe["point"]
-            rate = 50 / 60 if arm == "full" else (20 + 10 * (d.bit_length() - 1) + 5 * (s.bit_length() - 1)) / 100
+            doublings_of_demos, doublings_of_steps = d.bit_length() - 1, s.bit_length() - 1
+            rate = 50 / 60 if arm == "full" else (20 + 10 * doublings_of_demos + 5 * doublings_of_steps) / 100
             write(job["result"], dict(fake_record(round(60 * rate), budget=recipe["budget"]), **job["key"]))
     pick = {"full": candidates["300demos_6000steps"], "no_prompt": candidates["1200demos_24000steps"]}
     for job in recipes.final_plan(rule, plan, pick):
@@ -168,12 +178,22 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
     assert sort_study.main(sort_study.parse_config(["--grid", "--report"])) == 0
     text = open("results/sort_recipes/RESULTS.md").read()
     assert os.path.getsize("results/sort_recipes/curve.png") > 0
-    assert "| 1200demos_24000steps | 4 | 4 | 0.0 | 50/60 (83%) | timeout 10 | 30/60 (50%) | timeout 30 |" in text
+    row = "| 1200demos_24000steps | 4 | 4 | 0.0 | 50/60 (83%) | timeout 10 | 30/60 (50%) | timeout 30 |"
+    assert row in text
     assert "- full: **300demos_6000steps** (best 50 successes;" in text
     assert "- no_prompt: **1200demos_24000steps**" in text
     assert "at about x16 the study's demos and steps together" in text and "an extrapolation" in text
     assert "+10.0 per doubling of demos +5.0 per doubling of steps" in text
-    assert "- Target no_prompt >= 80% on id: 36.7%, not met." in text  # (21 + 22 + 23) / 3 of 60 at seeds 1, 2, 3
+    assert "- Target no_prompt >= 80% on id: 36.7%, not met." in text  # 22 of 60 on average at seeds 1-3
     assert "- Target full >= 85% on ood_object: 96.7%, met." in text
     assert "| no_prompt | ood_object | " in text and "full better |" in text
-    assert "Records that break the rule" not in text and "10 of 10 grid cells and 18 final cells measured" in text
+    assert "Records that break the rule" not in text
+    assert "10 of 10 grid cells and 18 final cells measured" in text
+    # a grid checkpoint trained otherwise than its recipe says is named
+    path = next(j["result"] for j in recipes.grid_plan(rule, plan, arms) if j["kind"] == "eval")
+    record = json.load(open(path))
+    record["provenance"]["checkpoint"]["train_config"]["steps"] = 100
+    write(path, record)
+    assert sort_study.main(sort_study.parse_config(["--grid", "--report"])) == 0
+    assert "**Records that break the rule:** full/300demos_6000steps/0/id: steps 100" in open(
+        "results/sort_recipes/RESULTS.md").read()

@@ -498,7 +498,7 @@ class StudyConfig:
     report: bool = False  # run nothing; write RESULTS.md from the records so far
     workers: int = 2  # jobs at a time, one thread each if > 1
     mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
-    grid: bool = False  # each arm's recipe chosen on id from tools/recipes.py's grid, then trained at fresh seeds
+    grid: bool = False  # each arm's recipe chosen on id (tools/recipes.py), then trained at fresh seeds
 
     def __post_init__(self):
         world_lib.check(self, workers=world_lib.at_least(1))

@@ -3,12 +3,12 @@ rule fixed here before the run (`make sort-recipes`, `make hook-recipes`).
 
 One budget fixed for both arms compares them at that budget, which may suit one arm and starve the other. So:
 
-    grid phase   every point of RECIPE_RULE's grid (demos, steps and word dropout, as multiples of the study's
-                 budget) is trained at the selection seed and evaluated on the `id` cell alone: a learning curve;
-    the choice   per arm, the point with the most `id` successes, a near tie going to the smaller budget; the
-                 out-of-distribution cells never enter it;
-    final phase  each arm's chosen recipe trained at fresh training seeds, evaluated on every cell of the study,
-                 the arms compared by stats.compare (the seed-level verdict).
+    grid phase   every point of RECIPE_RULE's grid (demos, steps and word dropout, as multiples of the
+                 study's budget) trained at the selection seed, evaluated on `id` alone: a learning curve;
+    the choice   per arm, the point with the most `id` successes, a near tie going to the smaller budget;
+                 the out-of-distribution cells never enter it;
+    final phase  each arm's chosen recipe trained at fresh training seeds, evaluated on every cell of the
+                 study; the arms compared by stats.compare (the seed-level verdict).
 
     python tools/sort_study.py --grid --workers 2    # both phases (resumable), then the report
     python tools/sort_study.py --grid --dry-run      # the grid's jobs, and the final phase's once chosen
@@ -30,7 +30,7 @@ import experiments  # noqa: E402  (the job runner, the record loader, rates, fai
 import provenance as provenance_lib  # noqa: E402  (train flags and demo mixes, rule checks, wall time)
 import stats  # noqa: E402  (the seed-level verdict)
 
-# --- The rule, fixed in code before the run ---------------------------------------------------------------
+# --- The rule, fixed in code before the run -------------------------------------------------------------
 # What a job costs on the 2-core AMD EPYC (AVX2) the studies run on: a default `full` training step of 32
 # samples with two one-thread jobs side by side, 284-293 ms (no_prompt ~60% of it); recording one demo, 0.8 s
 # (sort) and 2.8 s (hook); an `id` episode, 0.55 s (sort) and 4.4 s (hook), the wall_s of the committed id
@@ -38,17 +38,18 @@ import stats  # noqa: E402  (the seed-level verdict)
 COSTS = dict(step_s=dict(full=0.29, no_prompt=0.174), demo_s=dict(sort=0.8, hook=2.8),
              episode_s=dict(sort=0.55, hook=4.4), workers=2)
 # The grid, as (demos x, steps x, word dropout) of each study's budget (make sort: 300 demos, 6000 steps; make
-# hook: 120 demos, 4000 steps), the same for both arms and both tasks. The full factorial (demos and steps x1,
-# x2, x4, dropout off and on: 42 base trainings per arm) would take ~27 h for both tasks, so it is a staircase:
-# demos and steps doubled together (x1, x2, x4), x4 demos at x1 steps (so that the trend can tell demos from
-# steps), and word dropout (0.3, make fair's) only at x2, beside its twin without: at x4 it would cost as much
-# as the x4 point again, and make fair chose no dropout for both arms in distribution (04_train.py's note).
-# The choice: per arm, training seed 0's `id` successes; every point within `tie_successes` of the best (about
-# one binomial sd at 50-60 episodes) ties, and a tie goes to the smaller budget: fewer steps, then fewer demos,
-# then no dropout. The final phase trains the chosen recipe at seeds 1, 2, 3: seed 0 took part in the choice,
-# so its checkpoint is the one most likely to have been lucky. Three, not five: with both arms at the largest
-# point five seeds would take ~14 h after the grid. estimate_hours: estimate_hours() of each phase's jobs
-# (final_at_most: both arms at the largest point), two jobs at a time; ~16 h for everything at most.
+# hook: 120 demos, 4000 steps), the same for both arms and both tasks. The full factorial (demos and steps
+# x1, x2, x4, dropout off and on: 42 base trainings per arm) would take ~29 h for both tasks, so it is a
+# staircase: demos and steps doubled together (x1, x2, x4), x4 demos at x1 steps (so that the trend can tell
+# demos from steps), and word dropout (0.3) only at x2, beside its twin without: at x4 it would cost as much
+# as the x4 point again, and when both arms last chose between dropout 0 and 0.3 on id, neither took it
+# (04_train.py's note on the recipe).
+# The choice: per arm, training seed 0's `id` successes; every point within `tie_successes` of the best
+# (about one binomial sd at 50-60 episodes) ties, and a tie goes to the smaller budget: fewer steps, then
+# fewer demos, then no dropout. The final phase trains the chosen recipe at seeds 1, 2, 3: seed 0 took part
+# in the choice, so its checkpoint is the one most likely to have been lucky. Three, not five: with both arms
+# at the largest point five seeds would take ~14 h after the grid. estimate_hours: estimate_hours() of each
+# phase's jobs (final_at_most: both arms at the largest point); ~16 h for everything at most.
 RECIPE_RULE = dict(grid=((1, 1, 0.0), (4, 1, 0.0), (2, 2, 0.0), (2, 2, 0.3), (4, 4, 0.0)),
                    selection=dict(training_seed=0, cell="id"), tie_successes=3, final_seeds=(1, 2, 3),
                    estimate_hours=dict(sort=dict(grid=4.2, final_at_most=4.7),
@@ -59,12 +60,13 @@ RECIPE_RULE = dict(grid=((1, 1, 0.0), (4, 1, 0.0), (2, 2, 0.0), (2, 2, 0.3), (4,
 
 
 def task_of(study_rule):
+    """A study's (task, demos) from its budget: ("sort", 300), ("hook", 120)."""
     (task, demos), = provenance_lib.demo_mix(study_rule["budget"]).items()
     return task, demos
 
 
 def recipes(study_rule, rule=RECIPE_RULE):
-    """[{name, point, budget}] of the grid for one study, smallest budget first: the order the tie-break reads."""
+    """[{name, point, budget}] of the grid for one study, smallest budget first (the tie-break's order)."""
     base, (task, demos) = study_rule["budget"], task_of(study_rule)
     plain = {k: v for k, v in base.items() if k != "demos" and k not in provenance_lib.FAMILY_FIELDS}
     found = []
@@ -79,15 +81,20 @@ def with_recipe(job, name):
     return dict(job, key=dict(job["key"], recipe=name)) if "key" in job else job
 
 
+def arm_of(job):
+    return next(iter(job["key"].values()))  # the key's first field: `variant` (sort) or `arm` (hook)
+
+
 def grid_plan(study_rule, plan, arms, rule=RECIPE_RULE):
-    """Every grid point trained at the selection seed and evaluated on the selection cell, by the study's own plan
-    (its commands, another budget); the trained arms only (make hook's gripper-events arm chooses nothing)."""
-    seed, cell, folder = rule["selection"]["training_seed"], rule["selection"]["cell"], task_of(study_rule)[0]
+    """Every grid point trained at the selection seed and evaluated on the selection cell by the study's
+    own plan (its commands, another budget); trained arms only (make hook's gripper-events arm chooses
+    nothing)."""
+    seed, cell, task = rule["selection"]["training_seed"], rule["selection"]["cell"], task_of(study_rule)[0]
     jobs = []
     for recipe in recipes(study_rule, rule):
         point = dict(study_rule, budget=recipe["budget"], training_seeds=(seed,), gif_cell=None)
-        for job in plan(point, f"results/{folder}_recipes/grid", f"runs/{folder}_recipes", f"_{recipe['name']}"):
-            if job["kind"] == "train" or (job["key"]["cell"] == cell and next(iter(job["key"].values())) in arms):
+        for job in plan(point, f"results/{task}_recipes/grid", f"runs/{task}_recipes", f"_{recipe['name']}"):
+            if job["kind"] == "train" or (job["key"]["cell"] == cell and arm_of(job) in arms):
                 jobs.append(with_recipe(job, recipe["name"]))
     return jobs
 
@@ -95,38 +102,38 @@ def grid_plan(study_rule, plan, arms, rule=RECIPE_RULE):
 def final_plan(study_rule, plan, chosen, rule=RECIPE_RULE):
     """Each arm's chosen recipe ({arm: recipe}) at the final seeds on every cell, seed by seed; an arm that
     evaluates another's checkpoints (make hook's gripper events) comes with that arm's trainings."""
-    folder, jobs = task_of(study_rule)[0], []
+    task, jobs = task_of(study_rule)[0], []
     for arm, recipe in chosen.items():
         mine = dict(study_rule, budget=recipe["budget"], training_seeds=rule["final_seeds"])
-        planned = plan(mine, f"results/{folder}_recipes", f"runs/{folder}_recipes", f"_{recipe['name']}")
+        planned = plan(mine, f"results/{task}_recipes", f"runs/{task}_recipes", f"_{recipe['name']}")
         runs = {j["result"] for j in planned if experiments.flag_value(j["command"], "--variant") == arm}
-        jobs += [with_recipe(j, recipe["name"]) for j in planned if j["result"] in runs or j.get("needs") in runs]
-    seed = lambda j: j["key"]["train_seed"] if "key" in j else int(experiments.flag_value(j["command"], "--seed"))
+        jobs += [with_recipe(j, recipe["name"]) for j in planned if runs & {j["result"], j.get("needs")}]
+    seed = lambda job: job["key"]["train_seed"] if "key" in job else int(
+        experiments.flag_value(job["command"], "--seed"))
     return sorted(jobs, key=seed)  # stable: within a seed, each arm's training before its evaluations
 
 
 def estimate_hours(jobs, record_demos=True, costs=COSTS):
-    """The wall time of jobs by the measured costs, `workers` at a time: trainings by their steps and variant,
-    evaluations by their episodes, and (record_demos) the largest demo set recorded once (smaller sets are its
-    first files)."""
+    """The wall time of jobs by COSTS, `workers` at a time: trainings by their steps and variant, evaluations
+    by their episodes, and (record_demos) the largest demo set recorded once (a smaller set is its first
+    files)."""
     job_s, demos, task = 0.0, 0, None
     for job in jobs:
-        command = job["command"]
+        flag = lambda name: experiments.flag_value(job["command"], name)
         if job["kind"] == "train":
-            task, count = experiments.flag_value(command, "--demos").split("=")
-            job_s += int(experiments.flag_value(command, "--steps")) * costs["step_s"][
-                experiments.flag_value(command, "--variant")]
+            task, count = flag("--demos").split("=")
+            job_s += int(flag("--steps")) * costs["step_s"][flag("--variant")]
             demos = max(demos, int(count))
         else:
-            job_s += int(experiments.flag_value(command, "--episodes")) * costs["episode_s"][
-                experiments.flag_value(command, "--task")]
-    return (job_s / costs["workers"] + (demos * costs["demo_s"][task] if record_demos and task else 0)) / 3600
+            job_s += int(flag("--episodes")) * costs["episode_s"][flag("--task")]
+    recording_s = demos * costs["demo_s"][task] if record_demos and task else 0
+    return (job_s / costs["workers"] + recording_s) / 3600
 
 
 def choose(records, arm, candidates, rule=RECIPE_RULE):
-    """records: {(arm, recipe, training seed, cell): record}; candidates: recipes() -> (the chosen recipe, the
-    tie-break as text), or None while a grid point lacks its record. Only the selection seed's selection cell
-    is read."""
+    """records: {(arm, recipe, training seed, cell): record}; candidates: recipes() -> (the chosen recipe,
+    the tie-break as text), or None while a grid point lacks its record. Reads the selection seed's
+    selection cell and nothing else."""
     seed, cell, near = rule["selection"]["training_seed"], rule["selection"]["cell"], rule["tie_successes"]
     found = {c["name"]: records.get((arm, c["name"], seed, cell)) for c in candidates}
     if None in found.values():
@@ -139,52 +146,56 @@ def choose(records, arm, candidates, rule=RECIPE_RULE):
     return tied[0], why
 
 
-# --- The report --------------------------------------------------------------------------------------------
+# --- The report ------------------------------------------------------------------------------------------
 def trend_line(records, arm, candidates, target, rule=RECIPE_RULE):
-    """What reaching `target`% on the selection cell would take, from a least-squares fit of success (%) on log2
-    of the demo and step multiples over the points without dropout: an extrapolation, and said to be one."""
-    seed, cell = rule["selection"]["training_seed"], rule["selection"]["cell"]
-    rows = [(c, records[(arm, c["name"], seed, cell)]) for c in candidates if (arm, c["name"], seed, cell) in records]
-    best = max(rows, key=lambda row: row[1]["success_rate"], default=None)
-    if best and 100 * best[1]["success_rate"] >= target:
-        return f"{arm} reaches {target}% on {cell} in the grid ({best[0]['name']})."
-    plain = [(c["point"], 100 * r["success_rate"]) for c, r in rows if not c["point"][2]]
+    """What reaching `target`% on the selection cell would take, from a least-squares fit of success (%) on
+    log2 of the demo and step multiples over the points without dropout: an extrapolation, and said so."""
+    key = lambda c: (arm, c["name"], rule["selection"]["training_seed"], rule["selection"]["cell"])
+    rows = [(c["point"], 100 * records[key(c)]["success_rate"]) for c in candidates if key(c) in records]
+    where = f"{target}% on {rule['selection']['cell']}"
+    if rows and max(y for _, y in rows) >= target:
+        return f"{arm} reaches {where} in the grid."
+    plain = [(d, s, y) for (d, s, dropout), y in rows if not dropout]
     if len(plain) < 3:
-        return f"{arm}: {target}% on {cell} not reached; too few grid points for a trend yet."
-    design = np.array([[1, math.log2(d), math.log2(s)] for (d, s, _), _ in plain])
-    (a, per_demos, per_steps), *_ = np.linalg.lstsq(design, np.array([y for _, y in plain]), rcond=None)
-    top = max(c["point"][1] for c in candidates)  # the largest multiple, of demos and steps alike
-    fitted = f"success = {a:.1f} {per_demos:+.1f} per doubling of demos {per_steps:+.1f} per doubling of steps"
+        return f"{arm}: {where} not reached; too few grid points for a trend yet."
+    design = np.array([[1, math.log2(d), math.log2(s)] for d, s, _ in plain])
+    (a, per_demos, per_steps), *_ = np.linalg.lstsq(design, np.array([y for *_, y in plain]), rcond=None)
+    fitted = (f"success = {a:.1f} {per_demos:+.1f} per doubling of demos {per_steps:+.1f} per doubling "
+              "of steps")
     if per_demos + per_steps <= 0:
-        return f"{arm}: {target}% on {cell} not reached, and the log-linear trend ({fitted}) does not rise."
+        return f"{arm}: {where} not reached, and the log-linear trend ({fitted}) does not rise."
+    top = max(c["point"][1] for c in candidates)  # the largest multiple, of demos and steps alike
     doublings = (target - (a + (per_demos + per_steps) * math.log2(top))) / (per_demos + per_steps)
-    return (f"{arm}: {target}% on {cell} not reached. A log-linear trend over the points without dropout "
-            f"({fitted}) puts it at about x{top * 2 ** doublings:.0f} the study's demos and steps together. "
-            "This is an extrapolation beyond the grid, not a measurement.")
+    return (f"{arm}: {where} not reached. A log-linear trend over the points without dropout ({fitted}) "
+            f"puts it at about x{top * 2 ** doublings:.0f} the study's demos and steps together. This is an "
+            "extrapolation beyond the grid, not a measurement.")
 
 
 def rule_problems(records, study_rule, candidates, seeds):
-    """Records whose checkpoint or scenes differ from their recipe's budget (the record's `recipe`) at `seeds`."""
+    """Records whose checkpoint or scenes differ from their recipe's (the record's `recipe`) at seeds."""
     return [p for c in candidates for p in provenance_lib.rule_problems(
         {k: r for k, r in records.items() if r.get("recipe") == c["name"]},
         dict(study_rule, budget=c["budget"], training_seeds=tuple(seeds)))]
 
 
-def report_markdown(grid, final, study_rule, arms, cells, wall_minutes=None, allow_mixed=False, rule=RECIPE_RULE):
+def report_markdown(grid, final, study_rule, arms, cells, wall_minutes=None, allow_mixed=False,
+                    rule=RECIPE_RULE):
     """grid: {(arm, recipe, seed, cell): record}; final: {(arm, seed, cell): record} of the chosen recipes."""
     task, candidates = task_of(study_rule)[0], recipes(study_rule, rule)
-    seed, cell, seeds = rule["selection"]["training_seed"], rule["selection"]["cell"], list(rule["final_seeds"])
+    seed, cell = rule["selection"]["training_seed"], rule["selection"]["cell"]
+    seeds = list(rule["final_seeds"])
     estimate, targets = rule["estimate_hours"][task], rule["targets"][task]
     problems = (rule_problems(grid, study_rule, candidates, [seed])
                 + rule_problems(final, study_rule, candidates, seeds))
     lines = [f"# make {task}-recipes: each arm's recipe chosen on {cell}, then trained at fresh seeds", "",
-             f"The rule, fixed in `tools/recipes.py` (`RECIPE_RULE`) before the run: one grid of demos, steps and "
-             f"word dropout around `make {task}`'s budget, the same for both arms, trained at training seed {seed} "
-             f"and evaluated on `{cell}` alone; per arm the most `{cell}` successes, where a point within "
-             f"{rule['tie_successes']} successes of the best ties and a tie goes to the smaller budget (fewer "
-             f"steps, then fewer demos, then no dropout); then the chosen recipe at training seeds "
-             f"{', '.join(map(str, seeds))} on every cell. Estimated before the run: {estimate['grid']} h for the "
-             f"grid, at most {estimate['final_at_most']} h for the final phase.", "",
+             f"The rule, fixed in `tools/recipes.py` (`RECIPE_RULE`) before the run: one grid of demos, "
+             f"steps and word dropout around `make {task}`'s budget, the same for both arms, trained at "
+             f"training seed {seed} and evaluated on `{cell}` alone; per arm the most `{cell}` successes, "
+             f"where a point within {rule['tie_successes']} successes of the best ties and a tie goes to the "
+             f"smaller budget (fewer steps, then fewer demos, then no dropout); then the chosen recipe at "
+             f"training seeds {', '.join(map(str, seeds))} on every cell. Estimated before the run: "
+             f"{estimate['grid']} h for the grid, at most {estimate['final_at_most']} h for the final phase.",
+             "",
              *provenance_lib.header([*grid.values(), *final.values()], "tools/recipes.py", allow_mixed), "",
              f"{len(grid)} of {len(candidates) * len(arms)} grid cells and {len(final)} final cells measured"
              + (f"; wall time {wall_minutes:.0f} min." if wall_minutes else "."),
@@ -195,61 +206,78 @@ def report_markdown(grid, final, study_rule, arms, cells, wall_minutes=None, all
              "|---|---|---|---|" + "---|---|" * len(arms)]
     for c in candidates:
         found = [grid.get((a, c["name"], seed, cell)) for a in arms]
-        lines.append(f"| {c['name']} | " + " | ".join(map(str, c["point"])) + " | " + " | ".join(
-            f"{r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f}%) | {experiments.failures_text(r)}"
-            if r else "- | -" for r in found) + " |")
+        measured = [f"{r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f}%) | "
+                    f"{experiments.failures_text(r)}" if r else "- | -" for r in found]
+        lines.append(f"| {c['name']} | " + " | ".join(map(str, [*c["point"], *measured])) + " |")
     chosen = {a: choose(grid, a, candidates, rule) for a in arms}
     lines += ["", f"![{cell} success over the grid, each arm](curve.png)"] if grid else []
-    lines += ["", "## The choice", "", *[f"- {a}: " + (f"**{got[0]['name']}** ({got[1]})" if got else
-                                                       "waits for the grid") for a, got in chosen.items()], ""]
-    lines += [trend_line(grid, a, candidates, t, rule) for (a, c), t in targets.items() if c == cell]
+    lines += ["", "## The choice", ""]
+    lines += [f"- {a}: " + (f"**{got[0]['name']}** ({got[1]})" if got else "waits for the grid")
+              for a, got in chosen.items()]
+    lines += ["", *[trend_line(grid, a, candidates, t, rule) for (a, c), t in targets.items() if c == cell]]
     if not final:
         return "\n".join(lines) + "\n"
     shown = list(dict.fromkeys(k[0] for k in sorted(final)))
     lines += ["", "## The chosen recipes on every cell: success in %, the mean over seeds (each seed's)", "",
-              "| arm | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells),
-              *[f"| {a} | " + " | ".join(experiments.rates_text(final, a, c, seeds) for c in cells) + " |"
-                for a in shown], ""]
+              "| arm | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells)]
+    lines += [f"| {a} | " + " | ".join(experiments.rates_text(final, a, c, seeds) for c in cells) + " |"
+              for a in shown]
+    lines.append("")
     for (a, c), t in targets.items():
         values = [100 * final[(a, s, c)]["success_rate"] for s in seeds if (a, s, c) in final]
         if values:
             mean = stats.mean_sd(values)[0]
             lines.append(f"- Target {a} >= {t}% on {c}: {mean:.1f}%, {'met' if mean >= t else 'not met'}.")
     lines += ["", "| full against | cell | " + stats.VERDICT_COLUMNS + " |", "|---|---|---|---|---|---|"]
-    lines += [f"| {a} | {c} | " + " | ".join(stats.verdict_cells(stats.compare(final, "full", a, [c], seeds), {}))
-              + " |" for a in shown if a != "full" for c in cells]
+    for a, c in [(a, c) for a in shown if a != "full" for c in cells]:
+        result = stats.compare(final, "full", a, [c], seeds)
+        lines.append(f"| {a} | {c} | " + " | ".join(stats.verdict_cells(result, {})) + " |")
     lines += ["", "Why they fail (failed episodes summed over seeds):", ""]
     lines += experiments.failure_table(experiments.summed_failures(final, shown, cells), list(cells))
     return "\n".join(lines) + "\n"
 
 
 def records_of(jobs, by_recipe):
-    """The records the evaluation jobs have written: {(arm, recipe, seed, cell)} or {(arm, seed, cell)}: record."""
+    """What the evaluation jobs have written: {(arm, recipe, seed, cell) or (arm, seed, cell): record}."""
     found = {}
     for job in jobs:
         if job["kind"] == "eval" and os.path.exists(job["result"]):
             key = job["key"]
             with open(job["result"]) as f:
-                found[(next(iter(key.values())), *([key["recipe"]] if by_recipe else []), key["train_seed"],
-                       key["cell"])] = json.load(f)
+                recipe = [key["recipe"]] if by_recipe else []
+                found[(arm_of(job), *recipe, key["train_seed"], key["cell"])] = json.load(f)
     return found
 
 
+def write_curve(grid, candidates, arms, task, path, rule=RECIPE_RULE):
+    """The grid's id success per arm as grouped bars (experiments.write_chart), targets as dashed lines."""
+    labels = {c["name"]: "demos x{}\nsteps x{}".format(*c["point"]) + ("\ndropout" if c["point"][2] else "")
+              for c in candidates}
+    targets = {a: (f"target: {t}%", t) for (a, c), t in rule["targets"][task].items() if c == "id"}
+    experiments.write_chart({(a, 0, labels[name]): r for (a, name, _, _), r in grid.items()},
+                            list(labels.values()), path, arms, {a: a for a in arms}, targets,
+                            f"make {task}-recipes: id success at training seed 0, per grid point")
+
+
 def main(args, study_rule, plan, arms, cells, rule=RECIPE_RULE):
-    """A study's --grid: run (or resume) the grid, choose, run the final phase, write the report -> exit code."""
+    """A study's --grid: run (or resume) the grid, choose, run the final phase, write the report -> exit
+    code."""
     task, candidates, start = task_of(study_rule)[0], recipes(study_rule, rule), time.time()
-    root, again, grid_jobs = f"results/{task}_recipes", f"make {task}-recipes", grid_plan(study_rule, plan, arms, rule)
+    root, again = f"results/{task}_recipes", f"make {task}-recipes"
+    grid_jobs = grid_plan(study_rule, plan, arms, rule)
     if not args.report:
-        failed = experiments.run_study(grid_jobs, args.dry_run, args.workers, f"runs/{task}_recipes/logs", again)
+        failed = experiments.run_study(grid_jobs, args.dry_run, args.workers, f"runs/{task}_recipes/logs",
+                                       again)
         if failed is not None:
             return failed
-        if not args.dry_run:
+        if not args.dry_run:  # the grid's minutes; run_and_report adds the final phase's
             os.makedirs(root, exist_ok=True)
             provenance_lib.run_minutes((time.time() - start) / 60, f"{root}/run.json")
     chosen = {a: choose(records_of(grid_jobs, True), a, candidates, rule) for a in arms}
-    final_jobs = final_plan(study_rule, plan, {a: got[0] for a, got in chosen.items()}, rule) if all(
-        chosen.values()) else []
-    if args.dry_run and not final_jobs:
+    final_jobs = []
+    if all(chosen.values()):
+        final_jobs = final_plan(study_rule, plan, {a: got[0] for a, got in chosen.items()}, rule)
+    elif args.dry_run:  # as many jobs whatever the choice
         waiting = final_plan(study_rule, plan, {a: candidates[-1] for a in arms}, rule)
         print(f"final phase: {len(waiting)} jobs (each arm's chosen recipe at training seeds "
               f"{', '.join(map(str, rule['final_seeds']))} on every cell), listed once the grid has run")
@@ -257,11 +285,7 @@ def main(args, study_rule, plan, arms, cells, rule=RECIPE_RULE):
     def report(wall, allow_mixed):
         grid = records_of(grid_jobs, True)
         if grid:
-            labels = {c["name"]: "demos x{}\nsteps x{}".format(*c["point"]) + ("\ndropout" if c["point"][2] else "")
-                      for c in candidates}
-            targets = {a: (f"target: {t}%", t) for (a, c), t in rule["targets"][task].items() if c == "id"}
-            experiments.write_chart({(a, 0, labels[name]): r for (a, name, _, _), r in grid.items()},
-                                    list(labels.values()), f"{root}/curve.png", arms, {a: a for a in arms}, targets,
-                                    f"make {task}-recipes: id success at training seed 0, per grid point")
-        return report_markdown(grid, records_of(final_jobs, False), study_rule, arms, cells, wall, allow_mixed, rule)
+            write_curve(grid, candidates, arms, task, f"{root}/curve.png", rule)
+        final = records_of(final_jobs, False)
+        return report_markdown(grid, final, study_rule, arms, cells, wall, allow_mixed, rule)
     return experiments.run_and_report(args, final_jobs, root, again, report)
