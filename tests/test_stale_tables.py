@@ -45,6 +45,8 @@ def test_no_study_table_is_stale(study):
     commits = [provenance.commit_of(r) for r in records]
     assert None not in commits, "every record names its commit"
     statement = provenance.same_episodes(os.path.join(ROOT, "results", study))
+    if statement:  # a statement holds only where a committed dump, or unchanged code, vouches for each link
+        assert not provenance.unvouched_links(statement), provenance.unvouched_links(statement)
     changed = provenance.stale(commits, statement)
     assert not changed, (f"results/{study}: the chapters or tasks/ changed since the records' commit: {changed}; "
                          "rerun the study, or show with tools/dump.py that the episodes are the same and name that "
@@ -87,3 +89,32 @@ def test_a_chapter_changed_after_the_records_makes_the_table_stale(tmp_path):
     assert provenance.stale([recorded], statement, root=str(tmp_path)) == {recorded: ["tasks/pick.py"]}
     with pytest.raises(provenance.MixedCommits, match="f" * 10):
         provenance.stale(["f" * 40], root=str(tmp_path))
+
+
+def test_a_statement_holds_only_where_a_dump_or_unchanged_code_vouches_for_each_link(tmp_path):
+    """A same_episodes.json statement is not taken on its word: each link of its chain needs a committed dump
+    saying "identical", or chapters and tasks/ unchanged between the link's two commits."""
+    git(tmp_path, "init", "-q")
+    git(tmp_path, "config", "user.email", "t@t")
+    git(tmp_path, "config", "user.name", "t")
+    (tmp_path / "05_rollout.py").write_text("STEPS = 120\n")
+    git(tmp_path, "add", ".")
+    git(tmp_path, "commit", "-qm", "records made here")
+    recorded = git(tmp_path, "rev-parse", "HEAD")
+    (tmp_path / "README.md").write_text("words\n")  # not on a study's path: this link needs no dump
+    git(tmp_path, "add", ".")
+    git(tmp_path, "commit", "-qm", "a readme")
+    middle = git(tmp_path, "rev-parse", "HEAD")
+    (tmp_path / "05_rollout.py").write_text("STEPS = 120  # the same episodes, a comment more\n")
+    git(tmp_path, "commit", "-qam", "a chapter edited")
+    later = git(tmp_path, "rev-parse", "HEAD")
+    statement = dict(records=recorded, same_as=later, chain=[recorded, middle, later], why="a dump shows it")
+    problems = provenance.unvouched_links(statement, root=str(tmp_path))
+    assert len(problems) == 1 and problems[0].startswith(f"{middle[:10]} -> {later[:10]}")
+    dump = tmp_path / "results" / "dump" / "x"
+    dump.mkdir(parents=True)
+    (dump / "RESULTS.md").write_text(f"`{middle[:10]}` against `{later[:10]}`: identical.\n")
+    assert provenance.unvouched_links(statement, root=str(tmp_path)) == []
+    (dump / "RESULTS.md").write_text(f"`{middle[:10]}` against `{later[:10]}`: 3 of 90 items differ: `/x`.\n")
+    assert provenance.unvouched_links(statement, root=str(tmp_path)) != []
+    assert provenance.unvouched_links(dict(statement, chain=[middle, later]), root=str(tmp_path))

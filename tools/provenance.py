@@ -235,6 +235,27 @@ def same_episodes(folder):
         return json.load(f)
 
 
+def unvouched_links(statement, root=ROOT):
+    """The links of a statement's chain (records' commit -> ... -> same_as) that nothing vouches for -> [text].
+    A link is vouched for by a committed dump comparison (tools/dump.py's RESULTS.md under results/dump/ saying
+    the two commits give identical episodes) or by chapters and tasks/ that do not differ between its commits."""
+    chain = statement.get("chain") or [statement["records"], statement["same_as"]]
+    if not (statement["records"].startswith(chain[0][:10]) and statement["same_as"].startswith(chain[-1][:10])):
+        return [f"the chain {chain} does not run from the records' commit to same_as"]
+    said = ""
+    for path in glob.glob(os.path.join(root, "results", "dump", "**", "RESULTS.md"), recursive=True):
+        with open(path) as f:
+            said += f.read()
+    problems = []
+    for a, b in zip(chain, chain[1:]):
+        if f"`{a[:10]}` against `{b[:10]}`: identical." in said:
+            continue
+        same = subprocess.run(["git", "-C", root, "diff", "--quiet", a, b, "--", *CODE], capture_output=True)
+        if same.returncode:
+            problems.append(f"{a[:10]} -> {b[:10]}: no dump says their episodes are identical, and the code differs")
+    return problems
+
+
 def statement_line(statement):
     """The report's line for a same_episodes.json statement."""
     return (f"The code at `{statement['same_as'][:10]}` gives the same episodes as at `{statement['records'][:10]}`: "
