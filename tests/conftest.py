@@ -1,7 +1,10 @@
-"""Shared test set-up: the numbered scripts are imported by file name from the project root."""
+"""Shared test set-up: the numbered scripts are imported by file name from the project root; the two tiers of the
+suite; the expert demos every training test shares, recorded once per session."""
 import importlib
 import os
+import shutil
 import sys
+import time
 
 import pytest
 
@@ -32,3 +35,131 @@ def flags_of(command):
 @pytest.fixture(scope="session")
 def root():
     return ROOT
+
+
+# --- Two tiers: `make test-fast` (pytest -m "not slow") and `make test` (everything) -------------------------
+# A test is in the fast tier unless it is marked slow: the modules below as a whole, or one test with
+# @pytest.mark.slow. Fast is the default so that a new test of the maths lands in the tier a student runs after
+# each edit; the guard below makes a wrong default loud instead of slow. In every run, a test that is not marked
+# slow fails if it connects pybullet (a simulator episode) or takes more than FAST_TEST_LIMIT_S to set up and
+# run (a training, a notebook, a script started as a subprocess); `make test-fast` as a whole fails past
+# FAST_TIER_BUDGET_S.
+SLOW_MODULES = {  # every test of these runs episodes, trains, or executes notebooks
+    "test_closed_loop", "test_experiments", "test_gym", "test_hook", "test_hook_study", "test_notebooks",
+    "test_pnp", "test_provenance", "test_sort", "test_sort_study", "test_train", "test_world",
+}
+FAST_TEST_LIMIT_S = 5.0  # the slowest fast test takes ~0.5 s on an idle 2-core machine: 10x room for a busy one
+FAST_TIER_BUDGET_S = 60.0  # the whole fast tier, collection included
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: runs a simulator episode, a training, a notebook or a script; "
+                                       "left out by make test-fast (-m 'not slow')")
+    config._fast_tier_start = time.time()
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if item.module.__name__ in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
+
+
+def is_fast(item):
+    return item.get_closest_marker("slow") is None
+
+
+class SimulatorRefused(RuntimeError):
+    pass
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item):
+    with fast_tier_guard(item):
+        yield
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+    with fast_tier_guard(item):
+        yield
+
+
+class fast_tier_guard:
+    """While a fast test sets up and runs, pybullet.connect raises and is noted on the item (a test that
+    catches the error still fails in its report)."""
+
+    def __init__(self, item):
+        self.item = item
+
+    def __enter__(self):
+        if not is_fast(self.item):
+            return
+        import pybullet
+        self.pybullet, self.connect = pybullet, pybullet.connect
+
+        def refuse(*args, **kwargs):
+            self.item._connected_pybullet = True
+            raise SimulatorRefused("a fast-tier test connected pybullet: mark it @pytest.mark.slow")
+        pybullet.connect = refuse
+
+    def __exit__(self, *exc):
+        if is_fast(self.item):
+            self.pybullet.connect = self.connect
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if not is_fast(item) or call.when == "teardown":
+        return
+    item._fast_seconds = getattr(item, "_fast_seconds", 0.0) + report.duration
+    problem = None
+    if getattr(item, "_connected_pybullet", False):
+        problem = "connected pybullet (a simulator episode)"
+    elif call.when == "call" and item._fast_seconds > FAST_TEST_LIMIT_S:
+        problem = f"took {item._fast_seconds:.1f} s to set up and run (a fast test's limit: {FAST_TEST_LIMIT_S} s)"
+    if problem and report.outcome != "skipped":
+        report.outcome = "failed"
+        report.longrepr = f"fast tier: {item.nodeid} {problem}; mark it @pytest.mark.slow"
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """The fast tier's budget: `make test-fast` fails, saying so, when the whole run took longer."""
+    seconds = time.time() - session.config._fast_tier_start
+    if session.config.getoption("markexpr") == "not slow" and seconds > FAST_TIER_BUDGET_S and exitstatus == 0:
+        session.config._fast_tier_over = seconds
+        session.exitstatus = 1
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    if config.getoption("markexpr") == "not slow":
+        seconds = time.time() - config._fast_tier_start
+        verdict = "OVER BUDGET" if getattr(config, "_fast_tier_over", None) else "within budget"
+        terminalreporter.write_line(f"fast tier: {seconds:.0f} s of a {FAST_TIER_BUDGET_S:.0f} s budget ({verdict})")
+
+
+# --- The expert demos of the training tests, recorded once per session ------------------------------------
+# 2 one-step demos (scene seeds from 1000) and 2 pick demos (from 1003), exactly as `04_train.py --demos
+# one_step=2,pick=2` records them (04_train.ensure_demos, with its 10% deliberate misses), into the folders it
+# reads: <base>/demos and <base>/demos_pick. Every test that trains on them passes `--demos-dir` = `dir`.
+SESSION_DEMOS = "one_step=2,pick=2"
+
+
+@pytest.fixture(scope="session")
+def session_demos(tmp_path_factory):
+    """{"dir": the one-step folder (the pick folder is beside it, as 04_train names it), "files": the 4 demo
+    files, "demos": the --demos value}. Read-only: a test that adds or damages files uses demos_copy."""
+    base = tmp_path_factory.mktemp("session_demos")
+    train = load("04_train")
+    files = train.ensure_demos(train.Config(demos_dir=str(base / "demos"), demos=SESSION_DEMOS))
+    return dict(dir=base / "demos", files=files, demos=SESSION_DEMOS)
+
+
+@pytest.fixture()
+def demos_copy(session_demos, tmp_path):
+    """A copy of the session's demo folders in the test's own tmp_path -> the copied one-step folder."""
+    source = session_demos["dir"]
+    for folder in source.parent.iterdir():
+        shutil.copytree(folder, tmp_path / folder.name)
+    return tmp_path / source.name

@@ -3,9 +3,11 @@ a random policy that cannot succeed, the planner called only at t = 0 and on gri
 failures that end an episode with a reason, checkpoint errors, --user-box (parsing, the box that
 replaces the planner's, scoring inside the user's region), and the GIF layout; a grasp on
 air keeps the pick prompt, a drop goes back to the pick, --grounder color, counted planner fallbacks,
-every flag validated, and no evaluation on the checkpoint's own demo seeds.
+every flag validated, no evaluation on the checkpoint's own demo seeds, and the same checkpoint run twice
+giving the same episodes.
 
-The checkpoint comes from `04_train.py --demos one_step=2,pick=2 --steps 6` run once per module; it does not
+The checkpoint comes from `04_train.py --demos one_step=2,pick=2 --steps 6` run once per module on the session's
+demos (tests/conftest.py); it does not
 pick anything up, which is fine: these tests check the loop, not the learning (make demo's success table does)."""
 import json
 import os
@@ -55,15 +57,15 @@ def run_rollout(*args, timeout=300):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A tiny `full` checkpoint and the 2 demos it was trained on."""
+def trained(session_demos, tmp_path_factory):
+    """A tiny `full` checkpoint and the session's demos it was trained on (tests/conftest.py)."""
     base = tmp_path_factory.mktemp("closed_loop")
-    done = subprocess.run([sys.executable, "04_train.py", "--variant", "full", "--demos", "one_step=2,pick=2",
-                           "--steps", "6", "--log-every", "3", "--demos-dir", str(base / "demos"),
+    done = subprocess.run([sys.executable, "04_train.py", "--variant", "full", "--demos", session_demos["demos"],
+                           "--steps", "6", "--log-every", "3", "--demos-dir", str(session_demos["dir"]),
                            "--out", str(base / "run")],
                           cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
-    return dict(base=base, ckpt=str(base / "run" / "policy.pt"), demos=sorted((base / "demos").glob("*.npz")))
+    return dict(base=base, ckpt=str(base / "run" / "policy.pt"), demos=sorted(session_demos["dir"].glob("*.npz")))
 
 
 @pytest.fixture(scope="module")
@@ -247,6 +249,50 @@ def test_random_weights_succeed_on_at_most_one_of_five_episodes(trained, world, 
     assert result["successes"] <= 1, result
     assert sum(result["failures"].values()) == 5 - result["successes"]
     assert set(result["failures"]) <= FAILURE_REASONS, result["failures"]  # each one a reason 00_world names
+
+
+# --- The same checkpoint, run twice, gives the same episodes ------------------------------------------
+class ExpertNudgedByCheckpoint:
+    """System 1 whose actions depend on a checkpoint's numbers and still succeed sometimes: the expert's next
+    action plus GAINS[episode] times the motion of the checkpoint's chunk (its first action, from the real
+    prompt image). A tiny checkpoint alone fails every episode, so its runs would agree even if they did not
+    repeat; small gains succeed, large ones push the arm off its path, and between them the outcome turns on
+    the checkpoint's numbers (measured on three tiny checkpoints: 3 to 5 of the 6 succeed). Every action is kept."""
+    GAINS = (0.5, 1.0, 2.0, 3.0, 4.5, 6.0)
+
+    def __init__(self, world, policy):
+        self.world, self.policy, self.episode, self.actions = world, policy, -1, []
+        self.cfg, self.variant, self.resolution = policy.cfg, policy.variant, policy.resolution
+
+    def reset(self):
+        self.expert, self.episode = C.expert(self.world), self.episode + 1
+
+    def predict_chunk(self, obs, instruction, prompt_image=None):
+        learned = self.policy.predict_chunk(obs, instruction, prompt_image)[:1]  # (1, 4)
+        action = self.expert.act(obs)[None].copy()  # (1, 4): one action per chunk
+        action[:, :3] += self.GAINS[self.episode] * learned[:, :3]
+        self.actions.append(action)
+        return action
+
+
+def test_the_same_checkpoint_run_twice_gives_the_same_episodes(trained):
+    """Two whole runs (each its own World, as each `05_rollout.py` has; pybullet's state carries over from
+    one episode to the next, so runs are compared whole and in order): the same outcomes, failure reasons
+    and every action alike, with outcomes that are mixed, so a run that repeated nothing could not agree."""
+    runs = []
+    for _ in range(2):
+        cfg = rollout.parse_config(["--policy", trained["ckpt"], "--episodes", str(len(ExpertNudgedByCheckpoint.GAINS)),
+                                    "--seed", "0", "--max-steps", "50"])
+        agent, world = rollout.make_agent(cfg), W.World()
+        agent.policy = ExpertNudgedByCheckpoint(world, agent.policy)
+        result = rollout.evaluate(cfg, agent, world)
+        runs.append((result, np.concatenate(agent.policy.actions)))
+        pb.disconnect(physicsClientId=world.client)
+    (first, first_actions), (second, second_actions) = runs
+    assert 0 < first["successes"] < first["episodes"], first["outcomes"]  # mixed: some succeed, some fail
+    assert second["outcomes"] == first["outcomes"] and second["failures"] == first["failures"]
+    assert second["per_object"] == first["per_object"]
+    np.testing.assert_array_equal(second_actions, first_actions)
 
 
 # --- Eq. (2)-(3): the planner runs at t = 0 and on gripper events only ---------------------------------

@@ -1,9 +1,10 @@
 """Tests of 04_train.py: the script as a subprocess with tiny flags (full, no_prompt, --resume, a bad
-flag, two-process DDP), chunk targets against a hand-computed example, Eq. (6)'s gradient isolation on
-real annotated demos, and the learning-rate schedule against its formula.
+flag, torchrun), one step of two DDP processes against one process with both their batches, chunk targets
+against a hand-computed example, Eq. (6)'s gradient isolation on real annotated demos, the images each
+variant trains on, and the learning-rate schedule against its formula.
 
-One module fixture records 2 expert demos (by running the `full` training, which records what it is
-missing) and every other test reuses them, so the file runs in well under a minute."""
+The demos are the session's (tests/conftest.py: 2 one-step and 2 pick demos, recorded once for every test
+file); one module fixture runs the `full` training on a copy that misses one demo, which it records again."""
 import csv
 import importlib.util
 import math
@@ -41,10 +42,14 @@ def read_csv(path):
 
 
 @pytest.fixture(scope="module")
-def full_run(tmp_path_factory):
-    """`04_train.py --variant full` with an empty demos folder: it records 2 demos, then trains 6 steps."""
+def full_run(session_demos, tmp_path_factory):
+    """`04_train.py --variant full` on a copy of the session's demos (tests/conftest.py) from which the last
+    one-step demo is gone: it records that one again, then trains 6 steps."""
     base = tmp_path_factory.mktemp("train")
-    demos, out = base / "demos", base / "full"
+    for folder in session_demos["dir"].parent.iterdir():
+        shutil.copytree(folder, base / folder.name)
+    demos, out = base / session_demos["dir"].name, base / "full"
+    sorted(demos.glob("episode_*.npz"))[-1].unlink()
     done = run_train("--variant", "full", *TINY, "--demos-dir", str(demos), "--out", str(out))
     assert done.returncode == 0, done.stderr[-3000:]
     return dict(demos=demos, out=out, stdout=done.stdout)
@@ -60,8 +65,9 @@ def dataset(full_run):
 
 # --- the script as a user runs it -----------------------------------------------------------------
 def test_full_records_demos_trains_and_writes_the_run_folder(full_run):
-    assert len(list(full_run["demos"].glob("episode_*.npz"))) == 2  # recorded what was missing
-    assert "recording 2 expert demos" in full_run["stdout"]
+    assert len(list(full_run["demos"].glob("episode_*.npz"))) == 2  # recorded what was missing ...
+    assert "recording 1 expert demos (one_step)" in full_run["stdout"]
+    assert "(pick)" not in full_run["stdout"]  # ... and only that
     out = full_run["out"]
     header, rows = read_csv(out / "loss.csv")
     assert header == ["step", "action_l1", "ground_ce", "samples_per_s"]
@@ -269,24 +275,85 @@ STARTUP_RACE = ("Address already in use", "Connection refused", "Connection rese
                 "Gloo connectFullMesh failed")
 
 
-@pytest.mark.parametrize("variant", ["full", "no_prompt"])  # no_prompt: lambda = 0, the LM head gets no grad
-def test_two_process_ddp_on_gloo_trains_a_few_steps(full_run, tmp_path, variant):
+def torchrun(args, tmp_path):
+    """`python -m torch.distributed.run --standalone --nproc_per_node=2 ARGS` -> the finished process; a start-up
+    race is tried again (STARTUP_RACE). Skips where this torch has no gloo or no torchrun."""
     import torch.distributed as dist
     if not dist.is_available() or not dist.is_gloo_available():
         pytest.skip("this torch build has no gloo backend")
     if importlib.util.find_spec("torch.distributed.run") is None:
         pytest.skip("torch.distributed.run (torchrun) is not available")
     for attempt in range(3):
-        out = tmp_path / f"ddp{attempt}"
-        command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-                   "04_train.py", "--variant", variant, "--demos", "one_step=2,pick=2", "--steps", "4",
-                   "--log-every", "2",
-                   "--demos-dir", str(full_run["demos"]), "--out", str(out)]
+        command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", *args]
         done = subprocess.run(command, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
-        output = done.stdout + done.stderr
-        if done.returncode == 0 or not any(race in output for race in STARTUP_RACE):
+        if done.returncode == 0 or not any(race in done.stdout + done.stderr for race in STARTUP_RACE):
             break
-    assert done.returncode == 0, output[-4000:]
+    assert done.returncode == 0, (done.stdout + done.stderr)[-4000:]
+    return done
+
+
+# One step of 04_train.train_loop, in one process or as one rank of two, on fixed frames: the loop's two draws
+# (the action batch, then the key frames' places in the key pool) are replaced by the rows below. Rank r of 2
+# takes the rows r::2 of the 16 action frames; one process takes all 16 ("all") or rank 0's 8 ("half"). Every
+# process takes the same 4 key frames (one process: those 4 twice), so the grounding term's mean is the same in
+# each: the two-process step must then be the one-process step with twice the batch, grounding gradients
+# (through the bare policy, beside DDP) included.
+ONE_STEP = """
+import importlib, sys
+import torch
+sys.path.insert(0, {root!r})
+train, policy_lib = importlib.import_module("04_train"), importlib.import_module("03_policy")
+rows, out, world_size, share = {rows!r}, sys.argv[1], int(sys.argv[2]), sys.argv[3]
+rank, _ = train.setup_distributed()
+actions = rows["action"] if share == "all" else rows["action"][rank::2]
+keys = rows["key"] * (2 if world_size == 1 else 1)
+cfg = train.Config(demos_dir={demos!r}, demos={mix!r}, steps=1, warmup=1, log_every=1, precision="fp32",
+                   batch=len(actions), key_batch=len(keys), out=out)
+data = train.build_dataset(cfg, train.ensure_demos(cfg), policy_lib.VARIANTS["full"])
+torch.manual_seed(0)
+policy, optimizer = train.make_policy(cfg, data)
+ddp_policy = train.ddp_wrapper(policy, 0.1, world_size)
+draws = iter([torch.tensor(actions), torch.tensor(keys)])
+torch.randint = lambda high, size, generator=None: next(draws)
+run = dict(rank=rank, world_size=world_size, start_step=0, history=[], segments={{}}, lambda_ground=0.1,
+           generator=None, words=lambda ids: ids, pixels=lambda images: images, data_stats={{}})
+assert train.train_loop(cfg, ddp_policy, policy, optimizer, data, run, []) == 1
+if rank == 0:
+    torch.save(policy.state_dict(), out + "/params.pt")
+"""
+
+
+def test_two_ddp_processes_take_the_step_of_one_process_with_twice_the_batch(session_demos, tmp_path):
+    """torchrun with 2 processes, one step: the parameters equal those of one process with the two batches
+    together, within float tolerance (DDP averages the gradients of both terms of Eq. 6). One process with
+    half the batch moves them differently: the comparison can tell the two apart."""
+    rows = dict(action=list(range(0, 96, 6)), key=[0, 1, 2, 3])  # frames of the 4 demos; key-pool places
+    script = tmp_path / "one_step.py"
+    script.write_text(ONE_STEP.format(root=ROOT, rows=rows, demos=str(session_demos["dir"]),
+                                      mix=session_demos["demos"]))
+    outs = {name: tmp_path / name for name in ("two", "all", "half")}
+    for out in outs.values():
+        out.mkdir()
+    torchrun([str(script), str(outs["two"]), "2", "split"], tmp_path)
+    for share in ("all", "half"):
+        done = subprocess.run([sys.executable, str(script), str(outs[share]), "1", share], cwd=ROOT, env=env(),
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+    two, one, half = (torch.load(outs[name] / "params.pt") for name in ("two", "all", "half"))
+    assert two.keys() == one.keys()
+    tolerance = 0.01 * train.Config.lr_omega  # 1% of one step's size (Adam's first step is ~lr per parameter)
+    for name in one:  # measured: at most 8e-7 apart, float rounding of the averaged gradients
+        torch.testing.assert_close(two[name], one[name], rtol=0, atol=tolerance, msg=name)
+    moved = max((half[name] - one[name]).abs().max().item() for name in one if one[name].is_floating_point())
+    assert moved > 10 * tolerance  # half the batch is another step (measured: 2e-3 apart): the check can tell
+
+
+def test_torchrun_trains_the_baseline_and_only_rank_0_saves(full_run, tmp_path):
+    """The script under torchrun, no_prompt: lambda = 0 never uses the LM head, so DDP must be told
+    (find_unused_parameters) or the second step waits for its gradients forever."""
+    out = tmp_path / "ddp"
+    done = torchrun(["04_train.py", "--variant", "no_prompt", "--demos", "one_step=2,pick=2", "--steps", "4",
+                     "--log-every", "2", "--demos-dir", str(full_run["demos"]), "--out", str(out)], tmp_path)
     assert done.stdout.count("saved ") == 1  # only rank 0 logs and saves
     _, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
     assert extra["step"] == 4 and [row[0] for row in extra["history"]] == [2, 4]
@@ -325,37 +392,79 @@ def ensure_demos_side_by_side(tmp_path, config, printed):
     return outs
 
 
-def test_two_trainings_started_together_record_the_demos_once(tmp_path):
-    """make paper --workers 2 starts two trainings at once on an empty demo folder: a lock lets one
-    record while the other waits, then both read the same files (without it, both wrote episode 0)."""
-    outs = ensure_demos_side_by_side(tmp_path, dict(demos="one_step=2"), "len(files)")
-    assert [out.strip().splitlines()[-1] for out, _ in outs] == ["2", "2"]
-    assert sum("recording" in out for out, _ in outs) == 1  # one recorded, the other found them on disk
-    assert sorted(p.name for p in (tmp_path / "demos").glob("episode_*")) == ["episode_00000.npz", "episode_00001.npz"]
-
-
-def test_two_trainings_record_each_family_once_and_list_the_same_files(tmp_path):
-    """Side by side, a family another process is recording is skipped for now and waited for at the end:
-    both families get recorded once (in parallel when the two processes overlap), and both list the same files."""
+def test_two_trainings_started_together_record_each_family_once_and_list_the_same_files(tmp_path):
+    """make paper --workers 2 starts two trainings at once on empty demo folders: a lock lets one record a
+    family while the other records another or waits (without it, both wrote episode 0). Each family is recorded
+    once, and both processes list the same files."""
     outs = ensure_demos_side_by_side(tmp_path, dict(demos="one_step=2,pick=2"), "files")
     assert outs[0][0].strip().splitlines()[-1] == outs[1][0].strip().splitlines()[-1]
     printed = "".join(out for out, _ in outs)
     assert printed.count("demos (one_step)") == 1 and printed.count("demos (pick)") == 1
-    assert len(list((tmp_path / "demos").glob("episode_*"))) == 2 == len(list((tmp_path / "demos_pick").glob("episode_*")))
+    for folder in ("demos", "demos_pick"):
+        assert sorted(p.name for p in (tmp_path / folder).glob("episode_*")) == ["episode_00000.npz",
+                                                                                 "episode_00001.npz"], folder
 
 
-def test_the_baseline_batch_holds_no_prompt_image(full_run):
-    """no_prompt trains on the raw third-person and wrist views only: on real demos, its two images per
-    sample are exactly those camera frames, so no crosshair or box can reach it."""
-    cfg = train.Config(demos_dir=str(full_run["demos"]), demos="one_step=2,pick=2")
-    files = sorted(str(p) for p in full_run["demos"].glob("episode_*.npz"))[:1]
-    data = train.build_dataset(cfg, files, policy_lib.VARIANTS["no_prompt"])
-    episode = load("00_world").load_episode(files[0])
-    raw = torch.stack([policy_lib.images_to_tensor([episode["third"][t], episode["wrist"][t]], cfg.resolution)
-                       for t in range(len(episode["actions"]))])
-    assert data["images"].shape[1] == 2 and torch.equal(data["images"], raw)
-    full = train.build_dataset(cfg, files, policy_lib.VARIANTS["full"])
-    assert not torch.equal(full["images"][:, 1], raw[:, 0])  # the prompt view differs from the raw view
+# The views each variant trains on (03_policy.VARIANTS), written out by hand: "raw" is the camera frame as it is,
+# "drawn" the third-person frame with the variant's prompts on it, "both" crosshair and box on every frame.
+VIEWS = {"full": ("raw third", "crosshair", "raw wrist"), "no_prompt": ("raw third", "raw wrist"),
+         "no_grounding": ("raw third", "crosshair", "raw wrist"),
+         "all_frame_grounding": ("raw third", "crosshair", "raw wrist"),
+         "point": ("raw third", "point", "raw wrist"), "direct_overlay": ("crosshair", "raw wrist"),
+         "no_decomposition": ("raw third", "both", "raw wrist")}
+
+
+def painted(view, raw):
+    """(R, R) bool: the pixels a prompt changed, each of which must be white or black."""
+    changed = (view != raw).any(0)
+    colour = view.permute(1, 2, 0)[changed]  # (n, 3)
+    assert bool(((colour == 0) | (colour == 255)).all()), "a prompt pixel that is neither white nor black"
+    return changed
+
+
+def near(changed, xy, radius):
+    """Whether every changed pixel lies within `radius` px (Chebyshev) of xy, and some does."""
+    ys, xs = torch.nonzero(changed, as_tuple=True)
+    return len(xs) > 0 and bool(((xs - xy[0]).abs().maximum((ys - xy[1]).abs()) <= radius).all())
+
+
+@pytest.mark.parametrize("variant", sorted(VIEWS))
+def test_each_variant_trains_on_its_own_views_with_its_own_prompts(session_demos, variant):
+    """On a recorded demo, a raw view is exactly the camera frame; a drawn view differs from the third-person
+    frame only by white and black pixels, and where: while picking, only around the crosshair (the crosshair
+    leaves its centre free, the point fills it); while placing, only on the box's outline; without
+    decomposition both on every frame. Oracle: the geometry the annotation stores, scaled to R px."""
+    assert set(VIEWS) == set(policy_lib.VARIANTS)
+    cfg = train.Config(demos_dir=str(session_demos["dir"]), demos=session_demos["demos"])
+    path = session_demos["files"][0]
+    data = train.build_dataset(cfg, [path], policy_lib.VARIANTS[variant])
+    episode, frames = train.annotations(path)
+    R = cfg.resolution
+    to_px = lambda v: round((v + 0.5) * R / 224 - 0.5)  # a 224-px coordinate on the R-px image
+    assert data["images"].shape[1] == len(VIEWS[variant])
+    phases = set()
+    for t, frame in enumerate(frames):
+        third, wrist = (policy_lib.images_to_tensor([episode[name][t]], R)[0] for name in ("third", "wrist"))
+        for view, kind in zip(data["images"][t], VIEWS[variant]):
+            if kind.startswith("raw"):
+                assert torch.equal(view, third if kind == "raw third" else wrist), (t, kind)
+                continue
+            changed, phase = painted(view, third), frame["phase"]
+            x, y = (to_px(v) for v in frame["crosshair"])
+            x1, y1, x2, y2 = (to_px(v) for v in frame["box"])
+            on_box = torch.zeros_like(changed)
+            on_box[max(y1 - 2, 0):y2 + 3, max(x1 - 2, 0):x2 + 3] = True
+            on_box[y1 + 3:y2 - 2, x1 + 3:x2 - 2] = False  # the outline's band, 2 px either side
+            if kind == "both":
+                assert near(changed & ~on_box, (x, y), 7) and (changed & on_box).any(), t
+            elif phase == "pick":
+                assert near(changed, (x, y), 7), (t, kind)  # arms end 6 px out, outline included
+                centre = view[:, y, x] if 0 <= x < R and 0 <= y < R else None
+                assert centre is None or bool((centre == 255).all()) == (kind == "point"), (t, kind)
+            else:
+                assert changed.any() and not (changed & ~on_box).any(), (t, kind)  # the box alone
+            phases.add(phase)
+    assert "prompt" not in policy_lib.VARIANTS[variant]["images"] or phases == {"pick", "place"}
 
 
 def test_hook_demos_are_a_family_of_their_own_annotated_with_the_tasks_event(tmp_path, monkeypatch):
