@@ -1,7 +1,8 @@
-# What a course needs: `make demo` (the whole loop) and `make test` (the test suite); the rest are studies.
+# What a course needs: `make demo` (the whole loop), `make test-fast` (after each edit: the maths, the planner, the
+# prompts and the shapes, under a minute) and `make test` (the whole suite); the rest are studies.
 PY := .venv/bin/python
 
-.PHONY: demo test paper sort hook stats bench clean
+.PHONY: demo test test-fast paper sort hook stats bench clean
 
 .venv/.installed: requirements.txt
 	test -d .venv || python3 -m venv .venv
@@ -13,6 +14,9 @@ demo: .venv/.installed
 
 test: .venv/.installed
 	$(PY) -m pytest -q tests
+
+test-fast: .venv/.installed
+	$(PY) -m pytest -q -m "not slow" tests
 
 paper: .venv/.installed
 	$(PY) tools/experiments.py paper --seeds 0,1,2 --workers 2

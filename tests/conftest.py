@@ -46,7 +46,7 @@ def root():
 # FAST_TIER_BUDGET_S.
 SLOW_MODULES = {  # every test of these runs episodes, trains, or executes notebooks
     "test_closed_loop", "test_experiments", "test_gym", "test_hook", "test_hook_study", "test_notebooks",
-    "test_pnp", "test_provenance", "test_sort", "test_sort_study", "test_train", "test_world",
+    "test_pnp", "test_provenance", "test_results_files", "test_sort", "test_sort_study", "test_train", "test_world",
 }
 FAST_TEST_LIMIT_S = 5.0  # the slowest fast test takes ~0.5 s on an idle 2-core machine: 10x room for a busy one
 FAST_TIER_BUDGET_S = 60.0  # the whole fast tier, collection included
@@ -128,14 +128,13 @@ def pytest_sessionfinish(session, exitstatus):
     """The fast tier's budget: `make test-fast` fails, saying so, when the whole run took longer."""
     seconds = time.time() - session.config._fast_tier_start
     if session.config.getoption("markexpr") == "not slow" and seconds > FAST_TIER_BUDGET_S and exitstatus == 0:
-        session.config._fast_tier_over = seconds
         session.exitstatus = 1
 
 
 def pytest_terminal_summary(terminalreporter, config):
     if config.getoption("markexpr") == "not slow":
         seconds = time.time() - config._fast_tier_start
-        verdict = "OVER BUDGET" if getattr(config, "_fast_tier_over", None) else "within budget"
+        verdict = "OVER BUDGET: a slow test is in the fast tier" if seconds > FAST_TIER_BUDGET_S else "within budget"
         terminalreporter.write_line(f"fast tier: {seconds:.0f} s of a {FAST_TIER_BUDGET_S:.0f} s budget ({verdict})")
 
 

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 import torch
 
 from conftest import ROOT
@@ -38,6 +39,7 @@ def test_the_cpu_kind_follows_the_kernels_not_the_chip(monkeypatch):
         assert bench.cpu_kind() == (want, kernels_bf16 and (amx or avx512_bf16)), (aten, onednn, amx, avx512_bf16)
 
 
+@pytest.mark.slow
 def test_forced_avx2_kernels_are_an_avx2_cpu_without_native_bf16():
     env = dict(os.environ, ATEN_CPU_CAPABILITY="avx2", ONEDNN_MAX_CPU_ISA="AVX2", OMP_NUM_THREADS="1")
     done = subprocess.run([sys.executable, "-c", "import bench; print(*bench.cpu_kind())"],

@@ -1,6 +1,7 @@
 """The command line every chapter and tool shares (00_world.parse_flags and run): `--help` shows each
-Config field as a flag, one line with its comment and its default; a bad flag or value of any kind exits
-with code 2 and one line that names the flag, never a traceback."""
+Config field as a flag, one line with the comment 00_world.field_help reads and its default (the valid choices
+of enumerated flags are not listed yet: an expected failure); a bad flag or value of any kind exits with code 2
+and one line that names the flag, never a traceback."""
 import dataclasses
 import glob
 import importlib
@@ -76,13 +77,6 @@ def flag_of(cls, name):
     return name if name in getattr(cls, "POSITIONAL", ()) else "--" + name.replace("_", "-")
 
 
-def trailing_comment(script, cls, name):
-    """The comment ending a field's line in the script's source: the oracle for its --help text."""
-    source = open(os.path.join(ROOT, script)).read()
-    body = source[source.index(f"class {cls.__name__}"):]
-    return re.search(rf"^    {name}: [^\n]*?  # ([^\n]*)$", body, re.M)[1]
-
-
 def exit_and_stderr(script, argv, capsys):
     """00_world.run on a script's parse_config, in this process, with a main that must never be reached."""
     reached = lambda *configs: pytest.fail(f"{script} {argv}: the bad value was accepted")
@@ -97,19 +91,68 @@ def test_every_script_with_a_command_line_is_listed():
     assert sorted(with_main) == sorted(SCRIPTS)
 
 
+def help_lines(script, capsys):
+    """The lines `python SCRIPT --help` prints, from the script's own parse_config, in this process."""
+    with pytest.raises(SystemExit) as exited:
+        module_of(script).parse_config(["--help"])
+    out = capsys.readouterr()
+    assert exited.value.code == 0 and out.err == "", out.err
+    return out.out.splitlines()
+
+
+def help_line(lines, flag):
+    return next((" ".join(line.split()) for line in lines if line.split() and line.split()[0].rstrip(",") == flag),
+                None)
+
+
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_help_shows_every_field_as_a_flag_with_its_comment_and_default(script):
-    done = subprocess.run([*command_of(script), "--help"], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)
-    assert done.returncode == 0 and done.stderr == "", done.stderr
-    lines = done.stdout.splitlines()
+def test_help_is_one_line_per_field_its_comment_then_its_default(script, capsys):
+    """Each field's --help line is the rule's product: the flag, then exactly the comment 00_world.field_help
+    reads for the field (never empty), then "(default: ...)"."""
+    lines = help_lines(script, capsys)
     for cls in configs_of(script):
+        helps = W.field_help(cls)
         for field in dataclasses.fields(cls):
-            flag = flag_of(cls, field.name)
-            line = next((line for line in lines if line.split() and line.split()[0].rstrip(",") == flag), None)
+            flag, comment = flag_of(cls, field.name), helps.get(field.name, "")
+            line = help_line(lines, flag)
             assert line is not None, f"{script}: no --help line for {flag}"
-            assert " ".join(trailing_comment(script, cls, field.name).split()) in " ".join(line.split()), line
-            assert line.endswith(f"(default: {field.default!r})"), line
+            assert comment, f"{script}: {cls.__name__}.{field.name} has no comment to be its help"
+            assert line.endswith(" " + " ".join(f"{comment} (default: {field.default!r})".split())), line
+
+
+def enumerated_flags():
+    """(script, flag, valid choices from the registry that defines them) of every enumerated flag."""
+    tasks, policy = load("tasks"), load("03_policy")
+    splits = sorted({split for name in tasks.TASKS for split in tasks.get(name).TASK.splits})
+    registries = {"task": list(tasks.TASKS), "split": splits, "variant": list(policy.VARIANTS),
+                  "grounder": ["sim", "color"], "event": ["gripper", "z_rise"]}  # the last two: tuples in Config
+    return [(script, flag_of(cls, name), registries[name]) for script in SCRIPTS for cls in configs_of(script)
+            for name in registries if name in {f.name for f in dataclasses.fields(cls)}]
+
+
+@pytest.mark.xfail(strict=True, reason="the hand-built command line of 00_world.parse_flags shows a field's comment "
+                                       "and default, not the choices its rule accepts (a library built from the "
+                                       "Config, such as tyro, lists them)")
+def test_help_lists_the_valid_choices_of_each_enumerated_flag(capsys):
+    """--task, --split, --variant, --grounder and --event: each help line names every valid choice, taken
+    from the registry that defines them (tasks.TASKS, the tasks' splits, 03_policy.VARIANTS), so it cannot
+    go stale when a task, split or variant is added."""
+    flags = enumerated_flags()
+    assert {flag for _, flag, _ in flags} == {"--task", "--split", "--variant", "--grounder", "--event"}
+    missing = []
+    for script, flag, choices in flags:
+        line = help_line(help_lines(script, capsys), flag)
+        missing += [(script, flag, choice) for choice in choices if not re.search(rf"\b{choice}\b", line)]
+    assert not missing, missing
+
+
+@pytest.mark.slow
+def test_the_help_of_a_script_run_as_a_program_is_what_its_parse_config_prints(capsys):
+    """The in-process help above is what `python 05_rollout.py --help` prints (one subprocess, not one per script)."""
+    done = subprocess.run([sys.executable, "05_rollout.py", "--help"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0 and done.stderr == ""
+    assert done.stdout.splitlines()[1:] == help_lines("05_rollout.py", capsys)[1:]  # after "usage: PROG ..."
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -133,12 +176,16 @@ def test_a_number_flag_given_text_an_unknown_flag_and_a_missing_value_are_one_li
     assert code == 2 and err.count("\n") == 1 and err.startswith("error: unrecognized arguments: --no-such-flag")
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_the_script_itself_exits_2_with_one_line_and_no_traceback(script):
-    argv, flag = BAD_VALUES[script][0]
-    done = subprocess.run([*command_of(script), *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 2 and done.stdout == "" and "Traceback" not in done.stderr
-    assert done.stderr.count("\n") == 1 and done.stderr.startswith("error: ") and flag in done.stderr, done.stderr
+@pytest.mark.slow
+def test_every_script_itself_exits_2_with_one_line_and_no_traceback():
+    """Each script as a program, on its first bad value: all started at once, since each mostly imports torch."""
+    procs = {script: subprocess.Popen([*command_of(script), *BAD_VALUES[script][0][0]], cwd=ROOT, text=True,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE) for script in SCRIPTS}
+    for script, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=300)
+        flag = BAD_VALUES[script][0][1]
+        assert proc.returncode == 2 and stdout == "" and "Traceback" not in stderr, (script, stderr)
+        assert stderr.count("\n") == 1 and stderr.startswith("error: ") and flag in stderr, (script, stderr)
 
 
 @dataclasses.dataclass

@@ -243,6 +243,7 @@ def test_precision_auto_is_bf16_only_where_the_kernels_use_amx(monkeypatch):
     assert actions.dtype == torch.float32 and (actions - want).abs().max() < 0.05 * want.abs().max()
 
 
+@pytest.mark.slow
 def test_forced_avx2_kernels_train_in_fp32(root):
     """ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 give any x86 CPU a laptop's kernels (.ci/run runs the
     model tests a second time so): ATen reports AVX2, oneDNN refuses bf16, and "auto" trains in fp32, also
@@ -323,6 +324,7 @@ def test_grounding_loss_reaches_omega_only(precision):
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.psi_parameters())
 
 
+@pytest.mark.slow
 def test_overfits_a_tiny_batch():
     """Actions depend on where the crosshair is: L1 must fall 10x and every answer decode exactly."""
     policy = make_policy()
@@ -403,6 +405,7 @@ def test_a_checkpoint_from_before_film_loads_as_the_old_encoder(tmp_path):
                                   policy.predict_chunk(obs, INSTRUCTION, prompt))
 
 
+@pytest.mark.slow
 def test_script_runs_and_rejects_a_bad_variant(root):
     script = os.path.join(root, "03_policy.py")
     done = subprocess.run([sys.executable, script, "--latency-calls", "3"], cwd=root,
@@ -424,6 +427,7 @@ def test_the_optimizer_is_fused_and_gives_psi_its_rate():
     assert len(omega["params"]) + len(psi["params"]) == len(list(policy.parameters()))
 
 
+@pytest.mark.slow
 def test_train_ab_finds_the_slower_checkout_and_refuses_a_folder_that_is_not_one(root, tmp_path):
     """The "before" arm is this checkout whose timed step reports exactly 2 s: train_ab must load each arm's
     own chapters and report the ratio before / after. No timing is asserted: the machine's load moves the

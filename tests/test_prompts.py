@@ -339,6 +339,7 @@ def test_annotate_warns_once_for_a_name_it_cannot_ground():
 
 
 # --- in the simulator: centroids against pybullet's projection ------------------------------------
+@pytest.mark.slow
 def test_grounders_land_on_the_projected_object_centre():
     rollout = importlib.import_module("00_world")
     world = rollout.World()
@@ -361,6 +362,7 @@ def run(root, *args):
                           timeout=300)
 
 
+@pytest.mark.slow
 def test_cli_figure_bench_and_bad_flags(root, tmp_path):
     out = tmp_path / "prompts.png"
     r = run(root, "--seed", "1", "--out", str(out), "--style", "point", "--grounder", "color")
@@ -374,6 +376,7 @@ def test_cli_figure_bench_and_bad_flags(root, tmp_path):
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (bad, r.stderr)
 
 
+@pytest.mark.slow
 def test_annotate_a_miss_and_retry_expert_episode():
     """The real thing: 00_world's expert misses its first grasp on purpose (miss=True), and the demo's
     annotation keeps the pick subtask, and the crosshair, until the grasp that holds the cube."""
@@ -395,6 +398,7 @@ def test_annotate_a_miss_and_retry_expert_episode():
     assert sum(f["key_frame"] for f in frames[:grasp]) == 3  # t = 0, the miss, the reopening
 
 
+@pytest.mark.slow
 def test_annotate_a_recorded_expert_episode():
     world_lib, common_lib = importlib.import_module("00_world"), importlib.import_module("tasks.common")
     world = world_lib.World()

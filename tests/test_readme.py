@@ -89,6 +89,7 @@ def test_no_wording_about_the_projects_past(path):
     assert not hits, hits
 
 
+@pytest.mark.slow
 def test_every_readme_and_docs_command_runs(tmp_path):
     lines = commands(README)
     assert len(lines) >= 6
@@ -96,6 +97,11 @@ def test_every_readme_and_docs_command_runs(tmp_path):
     # the parameter count is quoted once, from what the chapter itself prints
     printed = re.search(r"parameters: ([\d,]+)", outputs["03_policy.py"]).group(1)
     assert f"{printed} parameters" in read(README)
+
+
+def names(text):
+    """'no prompt and w/o decomposition' or 'a, b and c' -> the set of names."""
+    return {n.strip() for n in re.split(r",| and ", text) if n.strip()}
 
 
 def percentages(cells):
@@ -129,24 +135,29 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
     # the sentence that reads the verdict column out loud names each variant under its verdict
     section = " ".join(readme.split("### `make paper`", 1)[1].split("###", 1)[0].split())
     said = re.search(r'the verdict is "full better" against: (.*?)\. Not resolved: (.*?) \(', section)
-    assert said, "the sentence that reads the verdicts out loud"
-    if said:
-        names = lambda text: {n.strip() for n in re.split(r",| and ", text) if n.strip()}
-        short = lambda label: label.split(" (")[0]
-        assert names(said[1]) == {short(l) for l, c in verdicts.items() if c[-2] == "full better"}
-        assert names(said[2]) == {short(l) for l, c in verdicts.items() if c[-2].startswith("not resolved")}
+    assert said, "the sentence that reads the verdicts out loud was reworded: say here what it now says"
+    short = lambda label: label.split(" (")[0]
+    assert names(said[1]) == {short(l) for l, c in verdicts.items() if c[-2] == "full better"}
+    assert names(said[2]) == {short(l) for l, c in verdicts.items() if c[-2].startswith("not resolved")}
     measured = re.search(r"(\d+) of (\d+) cells measured", paper).groups()
     in_progress = re.search(r"in progress \((\d+) of (\d+) cells\)", readme.split("### `make paper`", 1)[1])
     assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured
-    if "### `make sort`" in readme:  # one row per cell: both arms' rates and the paired verdict, as RESULTS.md has them
-        sort = read(os.path.join(ROOT, "results", "sort", "RESULTS.md"))
-        rates, paired = table_rows(sort, "## Success rate in %"), table_rows(sort, "## Paired on the same scenes")
-        readme_sort = table_rows(readme, "### `make sort`")
-        for i, cell in enumerate(("id", "ood_object", "ood_position")):
-            assert readme_sort[cell] == [rates["VP-VLA (full)"][i], rates["no prompt (baseline)"][i], *paired[cell]], cell
-        measured = re.search(r"(\d+) of (\d+) cells measured", sort).groups()
-        said = " ".join(readme.split("### `make sort`", 1)[1].split())  # a sentence may wrap anywhere
-        assert re.search(r"\((\d+) of (\d+) cells\)", said).groups() == measured
+    # make sort: one row per cell, both arms' rates and the paired verdict, as RESULTS.md has them
+    assert "### `make sort`" in readme, "the README's make sort section was renamed or removed"
+    sort = read(os.path.join(ROOT, "results", "sort", "RESULTS.md"))
+    rates, paired = table_rows(sort, "## Success rate in %"), table_rows(sort, "## Paired on the same scenes")
+    readme_sort = table_rows(readme, "### `make sort`")
+    cells = ("id", "ood_object", "ood_position")
+    for i, cell in enumerate(cells):
+        assert readme_sort[cell] == [rates["VP-VLA (full)"][i], rates["no prompt (baseline)"][i], *paired[cell]], cell
+    measured = re.search(r"(\d+) of (\d+) cells measured", sort).groups()
+    said = " ".join(readme.split("### `make sort`", 1)[1].split("###", 1)[0].split())  # a sentence may wrap anywhere
+    assert re.search(r"\((\d+) of (\d+) cells\)", said).groups() == measured
+    # the sentence that reads the sort verdicts out loud: "on every cell", or the cells by name
+    verdict = re.search(r'the verdict is "full better" on (.*?)\.', said)
+    assert verdict, "the sentence that reads the sort verdicts out loud was reworded: say here what it now says"
+    better = {cell for cell in cells if paired[cell][-1] == "full better"}
+    assert (set(cells) if verdict[1] == "every cell" else names(verdict[1])) == better, verdict[0]
 
 
 def test_the_demo_table_is_copied_from_results_demo_and_names_its_commit_and_cpu():
