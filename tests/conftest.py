@@ -1,5 +1,5 @@
-"""Shared test set-up: the numbered scripts are imported by file name from the project root; the two tiers of the
-suite; the expert demos every training test shares, recorded once per session."""
+"""Shared test set-up: the numbered scripts are imported by file name from the project root; the two tiers
+of the suite; the expert demos every training test shares, recorded once per session."""
 import importlib
 import os
 import shutil
@@ -37,18 +37,19 @@ def root():
     return ROOT
 
 
-# --- Two tiers: `make test-fast` (pytest -m "not slow") and `make test` (everything) -------------------------
+# --- Two tiers: `make test-fast` (pytest -m "not slow") and `make test` (everything) ----------------------
 # A test is in the fast tier unless it is marked slow: the modules below as a whole, or one test with
-# @pytest.mark.slow. Fast is the default so that a new test of the maths lands in the tier a student runs after
-# each edit; the guard below makes a wrong default loud instead of slow. In every run, a test that is not marked
-# slow fails if it connects pybullet (a simulator episode) or takes more than FAST_TEST_LIMIT_S to set up and
-# run (a training, a notebook, a script started as a subprocess); `make test-fast` as a whole fails past
-# FAST_TIER_BUDGET_S.
+# @pytest.mark.slow. Fast is the default so that a new test of the maths lands in the tier a student runs
+# after each edit; the guard below makes a wrong default loud instead of slow. In every run, a test that is
+# not marked slow fails if it connects pybullet (a simulator episode) or takes more than FAST_TEST_LIMIT_S
+# to set up and run (a training, a notebook, a script started as a subprocess); `make test-fast` as a whole
+# fails past FAST_TIER_BUDGET_S.
 SLOW_MODULES = {  # every test of these runs episodes, trains, or executes notebooks
     "test_closed_loop", "test_experiments", "test_gym", "test_hook", "test_hook_study", "test_notebooks",
-    "test_pnp", "test_provenance", "test_results_files", "test_sort", "test_sort_study", "test_train", "test_world",
+    "test_pnp", "test_provenance", "test_results_files", "test_sort", "test_sort_study", "test_train",
+    "test_world",
 }
-FAST_TEST_LIMIT_S = 5.0  # the slowest fast test takes ~0.5 s on an idle 2-core machine: 10x room for a busy one
+FAST_TEST_LIMIT_S = 5.0  # the slowest fast test takes ~1.4 s on a busy 2-core machine: room for a busier one
 FAST_TIER_BUDGET_S = 60.0  # the whole fast tier, collection included
 
 
@@ -118,7 +119,8 @@ def pytest_runtest_makereport(item, call):
     if getattr(item, "_connected_pybullet", False):
         problem = "connected pybullet (a simulator episode)"
     elif call.when == "call" and item._fast_seconds > FAST_TEST_LIMIT_S:
-        problem = f"took {item._fast_seconds:.1f} s to set up and run (a fast test's limit: {FAST_TEST_LIMIT_S} s)"
+        problem = (f"took {item._fast_seconds:.1f} s to set up and run "
+                   f"(a fast test's limit: {FAST_TEST_LIMIT_S} s)")
     if problem and report.outcome != "skipped":
         report.outcome = "failed"
         report.longrepr = f"fast tier: {item.nodeid} {problem}; mark it @pytest.mark.slow"
@@ -127,15 +129,18 @@ def pytest_runtest_makereport(item, call):
 def pytest_sessionfinish(session, exitstatus):
     """The fast tier's budget: `make test-fast` fails, saying so, when the whole run took longer."""
     seconds = time.time() - session.config._fast_tier_start
-    if session.config.getoption("markexpr") == "not slow" and seconds > FAST_TIER_BUDGET_S and exitstatus == 0:
+    fast_tier = session.config.getoption("markexpr") == "not slow"
+    if fast_tier and seconds > FAST_TIER_BUDGET_S and exitstatus == 0:
         session.exitstatus = 1
 
 
 def pytest_terminal_summary(terminalreporter, config):
     if config.getoption("markexpr") == "not slow":
         seconds = time.time() - config._fast_tier_start
-        verdict = "OVER BUDGET: a slow test is in the fast tier" if seconds > FAST_TIER_BUDGET_S else "within budget"
-        terminalreporter.write_line(f"fast tier: {seconds:.0f} s of a {FAST_TIER_BUDGET_S:.0f} s budget ({verdict})")
+        over = seconds > FAST_TIER_BUDGET_S
+        verdict = "OVER BUDGET: a slow test is in the fast tier" if over else "within budget"
+        terminalreporter.write_line(f"fast tier: {seconds:.0f} s of a {FAST_TIER_BUDGET_S:.0f} s budget "
+                                    f"({verdict})")
 
 
 # --- The expert demos of the training tests, recorded once per session ------------------------------------

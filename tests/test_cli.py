@@ -1,7 +1,7 @@
 """The command line every chapter and tool shares (00_world.parse_flags and run): `--help` shows each
-Config field as a flag, one line with the comment 00_world.field_help reads and its default (the valid choices
-of enumerated flags are not listed yet: an expected failure); a bad flag or value of any kind exits with code 2
-and one line that names the flag, never a traceback."""
+Config field as a flag, one line with the comment 00_world.field_help reads and its default (the valid
+choices of enumerated flags are not listed yet: an expected failure); a bad flag or value of any kind exits
+with code 2 and one line that names the flag, never a traceback."""
 import dataclasses
 import glob
 import importlib
@@ -101,8 +101,9 @@ def help_lines(script, capsys):
 
 
 def help_line(lines, flag):
-    return next((" ".join(line.split()) for line in lines if line.split() and line.split()[0].rstrip(",") == flag),
-                None)
+    """The help line of `flag`, whitespace collapsed, or None."""
+    words = [line.split() for line in lines]
+    return next((" ".join(w) for w in words if w and w[0].rstrip(",") == flag), None)
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -125,14 +126,14 @@ def enumerated_flags():
     tasks, policy = load("tasks"), load("03_policy")
     splits = sorted({split for name in tasks.TASKS for split in tasks.get(name).TASK.splits})
     registries = {"task": list(tasks.TASKS), "split": splits, "variant": list(policy.VARIANTS),
-                  "grounder": ["sim", "color"], "event": ["gripper", "z_rise"]}  # the last two: tuples in Config
+                  "grounder": ["sim", "color"], "event": ["gripper", "z_rise"]}  # these two: tuples in Config
     return [(script, flag_of(cls, name), registries[name]) for script in SCRIPTS for cls in configs_of(script)
             for name in registries if name in {f.name for f in dataclasses.fields(cls)}]
 
 
-@pytest.mark.xfail(strict=True, reason="the hand-built command line of 00_world.parse_flags shows a field's comment "
-                                       "and default, not the choices its rule accepts (a library built from the "
-                                       "Config, such as tyro, lists them)")
+@pytest.mark.xfail(strict=True, reason="the hand-built command line of 00_world.parse_flags shows a field's "
+                   "comment and default, not the choices its rule accepts (a library built from the Config, "
+                   "such as tyro, lists them)")
 def test_help_lists_the_valid_choices_of_each_enumerated_flag(capsys):
     """--task, --split, --variant, --grounder and --event: each help line names every valid choice, taken
     from the registry that defines them (tasks.TASKS, the tasks' splits, 03_policy.VARIANTS), so it cannot
@@ -148,9 +149,10 @@ def test_help_lists_the_valid_choices_of_each_enumerated_flag(capsys):
 
 @pytest.mark.slow
 def test_the_help_of_a_script_run_as_a_program_is_what_its_parse_config_prints(capsys):
-    """The in-process help above is what `python 05_rollout.py --help` prints (one subprocess, not one per script)."""
-    done = subprocess.run([sys.executable, "05_rollout.py", "--help"], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)
+    """The in-process help above is what `python 05_rollout.py --help` prints (one subprocess, not one a
+    script)."""
+    done = subprocess.run([sys.executable, "05_rollout.py", "--help"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
     assert done.returncode == 0 and done.stderr == ""
     assert done.stdout.splitlines()[1:] == help_lines("05_rollout.py", capsys)[1:]  # after "usage: PROG ..."
 
@@ -178,7 +180,7 @@ def test_a_number_flag_given_text_an_unknown_flag_and_a_missing_value_are_one_li
 
 @pytest.mark.slow
 def test_every_script_itself_exits_2_with_one_line_and_no_traceback():
-    """Each script as a program, on its first bad value: all started at once, since each mostly imports torch."""
+    """Each script as a program, on its first bad value; all started at once, as each mostly imports torch."""
     procs = {script: subprocess.Popen([*command_of(script), *BAD_VALUES[script][0][0]], cwd=ROOT, text=True,
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE) for script in SCRIPTS}
     for script, proc in procs.items():

@@ -6,8 +6,8 @@ air keeps the pick prompt, a drop goes back to the pick, --grounder color, count
 every flag validated, no evaluation on the checkpoint's own demo seeds, and the same checkpoint run twice
 giving the same episodes.
 
-The checkpoint comes from `04_train.py --demos one_step=2,pick=2 --steps 6` run once per module on the session's
-demos (tests/conftest.py); it does not
+The checkpoint comes from `04_train.py --demos one_step=2,pick=2 --steps 6` run once per module on the
+session's demos (tests/conftest.py); it does not
 pick anything up, which is fine: these tests check the loop, not the learning (make demo's success table does)."""
 import json
 import os
@@ -60,12 +60,13 @@ def run_rollout(*args, timeout=300):
 def trained(session_demos, tmp_path_factory):
     """A tiny `full` checkpoint and the session's demos it was trained on (tests/conftest.py)."""
     base = tmp_path_factory.mktemp("closed_loop")
-    done = subprocess.run([sys.executable, "04_train.py", "--variant", "full", "--demos", session_demos["demos"],
-                           "--steps", "6", "--log-every", "3", "--demos-dir", str(session_demos["dir"]),
-                           "--out", str(base / "run")],
+    done = subprocess.run([sys.executable, "04_train.py", "--variant", "full", "--demos",
+                           session_demos["demos"], "--steps", "6", "--log-every", "3",
+                           "--demos-dir", str(session_demos["dir"]), "--out", str(base / "run")],
                           cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
-    return dict(base=base, ckpt=str(base / "run" / "policy.pt"), demos=sorted(session_demos["dir"].glob("*.npz")))
+    one_step = sorted(session_demos["dir"].glob("*.npz"))
+    return dict(base=base, ckpt=str(base / "run" / "policy.pt"), demos=one_step)
 
 
 @pytest.fixture(scope="module")
@@ -257,7 +258,8 @@ class ExpertNudgedByCheckpoint:
     action plus GAINS[episode] times the motion of the checkpoint's chunk (its first action, from the real
     prompt image). A tiny checkpoint alone fails every episode, so its runs would agree even if they did not
     repeat; small gains succeed, large ones push the arm off its path, and between them the outcome turns on
-    the checkpoint's numbers (measured on three tiny checkpoints: 3 to 5 of the 6 succeed). Every action is kept."""
+    the checkpoint's numbers (measured on three tiny checkpoints: 3 to 5 of the 6 succeed). Every action is
+    kept."""
     GAINS = (0.5, 1.0, 2.0, 3.0, 4.5, 6.0)
 
     def __init__(self, world, policy):
@@ -281,8 +283,9 @@ def test_the_same_checkpoint_run_twice_gives_the_same_episodes(trained):
     and every action alike, with outcomes that are mixed, so a run that repeated nothing could not agree."""
     runs = []
     for _ in range(2):
-        cfg = rollout.parse_config(["--policy", trained["ckpt"], "--episodes", str(len(ExpertNudgedByCheckpoint.GAINS)),
-                                    "--seed", "0", "--max-steps", "50"])
+        episodes = str(len(ExpertNudgedByCheckpoint.GAINS))
+        cfg = rollout.parse_config(["--policy", trained["ckpt"], "--episodes", episodes, "--seed", "0",
+                                    "--max-steps", "50"])
         agent, world = rollout.make_agent(cfg), W.World()
         agent.policy = ExpertNudgedByCheckpoint(world, agent.policy)
         result = rollout.evaluate(cfg, agent, world)

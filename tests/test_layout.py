@@ -1,6 +1,6 @@
-"""The house rules a reader relies on, checked from the source: every import points to a lower chapter number,
-the top level holds only the chapters, and a new task family is its file plus one line in the registry. A chapter's
-length is what its method needs: no test caps it."""
+"""The house rules a reader relies on, checked from the source: every import points to a lower chapter
+number, the top level holds only the chapters, and a new task family is its file plus one line in the
+registry. A chapter's length is what its method needs: no test caps it."""
 import ast
 import glob
 import json

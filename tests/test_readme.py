@@ -136,9 +136,9 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
     section = " ".join(readme.split("### `make paper`", 1)[1].split("###", 1)[0].split())
     said = re.search(r'the verdict is "full better" against: (.*?)\. Not resolved: (.*?) \(', section)
     assert said, "the sentence that reads the verdicts out loud was reworded: say here what it now says"
-    short = lambda label: label.split(" (")[0]
-    assert names(said[1]) == {short(l) for l, c in verdicts.items() if c[-2] == "full better"}
-    assert names(said[2]) == {short(l) for l, c in verdicts.items() if c[-2].startswith("not resolved")}
+    short = {label: label.split(" (")[0] for label in verdicts}  # "no prompt (QwenOFT-style baseline)"
+    assert names(said[1]) == {short[label] for label, c in verdicts.items() if c[-2] == "full better"}
+    assert names(said[2]) == {short[label] for label, c in verdicts.items() if c[-2].startswith("not resolved")}
     measured = re.search(r"(\d+) of (\d+) cells measured", paper).groups()
     in_progress = re.search(r"in progress \((\d+) of (\d+) cells\)", readme.split("### `make paper`", 1)[1])
     assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured
@@ -149,13 +149,15 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
     readme_sort = table_rows(readme, "### `make sort`")
     cells = ("id", "ood_object", "ood_position")
     for i, cell in enumerate(cells):
-        assert readme_sort[cell] == [rates["VP-VLA (full)"][i], rates["no prompt (baseline)"][i], *paired[cell]], cell
+        both = [rates["VP-VLA (full)"][i], rates["no prompt (baseline)"][i]]
+        assert readme_sort[cell] == [*both, *paired[cell]], cell
     measured = re.search(r"(\d+) of (\d+) cells measured", sort).groups()
-    said = " ".join(readme.split("### `make sort`", 1)[1].split("###", 1)[0].split())  # a sentence may wrap anywhere
+    section = readme.split("### `make sort`", 1)[1].split("###", 1)[0]
+    said = " ".join(section.split())  # a sentence may wrap anywhere
     assert re.search(r"\((\d+) of (\d+) cells\)", said).groups() == measured
     # the sentence that reads the sort verdicts out loud: "on every cell", or the cells by name
     verdict = re.search(r'the verdict is "full better" on (.*?)\.', said)
-    assert verdict, "the sentence that reads the sort verdicts out loud was reworded: say here what it now says"
+    assert verdict, "the sentence reading the sort verdicts out loud was reworded: say here what it now says"
     better = {cell for cell in cells if paired[cell][-1] == "full better"}
     assert (set(cells) if verdict[1] == "every cell" else names(verdict[1])) == better, verdict[0]
 

@@ -276,8 +276,8 @@ STARTUP_RACE = ("Address already in use", "Connection refused", "Connection rese
 
 
 def torchrun(args, tmp_path):
-    """`python -m torch.distributed.run --standalone --nproc_per_node=2 ARGS` -> the finished process; a start-up
-    race is tried again (STARTUP_RACE). Skips where this torch has no gloo or no torchrun."""
+    """`python -m torch.distributed.run --standalone --nproc_per_node=2 ARGS` -> the finished process; a
+    start-up race is tried again (STARTUP_RACE). Skips where this torch has no gloo or no torchrun."""
     import torch.distributed as dist
     if not dist.is_available() or not dist.is_gloo_available():
         pytest.skip("this torch build has no gloo backend")
@@ -294,10 +294,10 @@ def torchrun(args, tmp_path):
 
 # One step of 04_train.train_loop, in one process or as one rank of two, on fixed frames: the loop's two draws
 # (the action batch, then the key frames' places in the key pool) are replaced by the rows below. Rank r of 2
-# takes the rows r::2 of the 16 action frames; one process takes all 16 ("all") or rank 0's 8 ("half"). Every
-# process takes the same 4 key frames (one process: those 4 twice), so the grounding term's mean is the same in
-# each: the two-process step must then be the one-process step with twice the batch, grounding gradients
-# (through the bare policy, beside DDP) included.
+# takes the rows r::2 of the 16 action frames; one process takes all 16 ("all") or rank 0's 8 ("half").
+# Every process takes the same 4 key frames (one process: those 4 twice), so the grounding term's mean is
+# the same in each: the two-process step must then be the one-process step with twice the batch, grounding
+# gradients (through the bare policy, beside DDP) included.
 ONE_STEP = """
 import importlib, sys
 import torch
@@ -336,8 +336,8 @@ def test_two_ddp_processes_take_the_step_of_one_process_with_twice_the_batch(ses
         out.mkdir()
     torchrun([str(script), str(outs["two"]), "2", "split"], tmp_path)
     for share in ("all", "half"):
-        done = subprocess.run([sys.executable, str(script), str(outs[share]), "1", share], cwd=ROOT, env=env(),
-                              capture_output=True, text=True, timeout=300)
+        done = subprocess.run([sys.executable, str(script), str(outs[share]), "1", share], cwd=ROOT,
+                              env=env(), capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-3000:]
     two, one, half = (torch.load(outs[name] / "params.pt") for name in ("two", "all", "half"))
     assert two.keys() == one.keys()
@@ -394,8 +394,8 @@ def ensure_demos_side_by_side(tmp_path, config, printed):
 
 def test_two_trainings_started_together_record_each_family_once_and_list_the_same_files(tmp_path):
     """make paper --workers 2 starts two trainings at once on empty demo folders: a lock lets one record a
-    family while the other records another or waits (without it, both wrote episode 0). Each family is recorded
-    once, and both processes list the same files."""
+    family while the other records another or waits (without it, both wrote episode 0). Each family is
+    recorded once, and both processes list the same files."""
     outs = ensure_demos_side_by_side(tmp_path, dict(demos="one_step=2,pick=2"), "files")
     assert outs[0][0].strip().splitlines()[-1] == outs[1][0].strip().splitlines()[-1]
     printed = "".join(out for out, _ in outs)
@@ -405,8 +405,9 @@ def test_two_trainings_started_together_record_each_family_once_and_list_the_sam
                                                                                  "episode_00001.npz"], folder
 
 
-# The views each variant trains on (03_policy.VARIANTS), written out by hand: "raw" is the camera frame as it is,
-# "drawn" the third-person frame with the variant's prompts on it, "both" crosshair and box on every frame.
+# The views each variant trains on (03_policy.VARIANTS), written out by hand: "raw" is the camera frame as it
+# is; "crosshair" and "point" the third-person frame with that prompt while picking and the box while placing;
+# "both" the crosshair and the box on every frame (no decomposition).
 VIEWS = {"full": ("raw third", "crosshair", "raw wrist"), "no_prompt": ("raw third", "raw wrist"),
          "no_grounding": ("raw third", "crosshair", "raw wrist"),
          "all_frame_grounding": ("raw third", "crosshair", "raw wrist"),
@@ -440,7 +441,9 @@ def test_each_variant_trains_on_its_own_views_with_its_own_prompts(session_demos
     data = train.build_dataset(cfg, [path], policy_lib.VARIANTS[variant])
     episode, frames = train.annotations(path)
     R = cfg.resolution
-    to_px = lambda v: round((v + 0.5) * R / 224 - 0.5)  # a 224-px coordinate on the R-px image
+
+    def to_px(v):  # a 224-px coordinate on the R-px image (pixel centres onto pixel centres)
+        return round((v + 0.5) * R / 224 - 0.5)
     assert data["images"].shape[1] == len(VIEWS[variant])
     phases = set()
     for t, frame in enumerate(frames):
