@@ -13,7 +13,7 @@ demo: .venv/.installed
 	$(PY) tools/experiments.py demo --workers 2
 
 test: .venv/.installed
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n 2 --dist loadfile tests
 
 test-fast: .venv/.installed
 	$(PY) -m pytest -q -m "not slow" tests

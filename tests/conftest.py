@@ -2,7 +2,6 @@
 of the suite; the expert demos every training test shares, recorded once per session."""
 import importlib
 import os
-import shutil
 import sys
 import time
 
@@ -143,27 +142,25 @@ def pytest_terminal_summary(terminalreporter, config):
                                     f"({verdict})")
 
 
-# --- The expert demos of the training tests, recorded once per session ------------------------------------
+# --- The expert demos of the training tests, recorded once per session ----------------------------------
 # 2 one-step demos (scene seeds from 1000) and 2 pick demos (from 1003), exactly as `04_train.py --demos
-# one_step=2,pick=2` records them (04_train.ensure_demos, with its 10% deliberate misses), into the folders it
-# reads: <base>/demos and <base>/demos_pick. Every test that trains on them passes `--demos-dir` = `dir`.
+# one_step=2,pick=2` records them (04_train.ensure_demos, with its 10% deliberate misses), into the folders
+# it reads: <base>/demos and <base>/demos_pick. Every test that trains on them passes `--demos-dir` = `dir`.
+# `make test` runs two pytest workers (pytest-xdist): they share one folder in the run's temporary folder,
+# and ensure_demos's per-family lock lets one record while the other waits, as two trainings do.
 SESSION_DEMOS = "one_step=2,pick=2"
 
 
 @pytest.fixture(scope="session")
 def session_demos(tmp_path_factory):
     """{"dir": the one-step folder (the pick folder is beside it, as 04_train names it), "files": the 4 demo
-    files, "demos": the --demos value}. Read-only: a test that adds or damages files uses demos_copy."""
-    base = tmp_path_factory.mktemp("session_demos")
+    files, "demos": the --demos value}. Read-only: a test that adds or damages files copies the folders first
+    (test_train.py's full_run)."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # basetemp is <run>/popen-gwN: <run> is this run's, shared
+        base = tmp_path_factory.getbasetemp().parent / "session_demos"
+    else:
+        base = tmp_path_factory.mktemp("session_demos")
     train = load("04_train")
     files = train.ensure_demos(train.Config(demos_dir=str(base / "demos"), demos=SESSION_DEMOS))
     return dict(dir=base / "demos", files=files, demos=SESSION_DEMOS)
 
-
-@pytest.fixture()
-def demos_copy(session_demos, tmp_path):
-    """A copy of the session's demo folders in the test's own tmp_path -> the copied one-step folder."""
-    source = session_demos["dir"]
-    for folder in source.parent.iterdir():
-        shutil.copytree(folder, tmp_path / folder.name)
-    return tmp_path / source.name
