@@ -10,6 +10,12 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 os.environ.setdefault("TQDM_DISABLE", "1")  # progress bars off in tests (tqdm reads this)
+# One torch thread per test process, and for the scripts and notebook kernels it starts, unless the caller
+# says otherwise: the tests' tensors are tiny, and `make test` runs two workers on the two cores. Two threads
+# per process on a busy 2-core machine spin against each other: a 9 s training test took 188 s, a 0.1 s
+# checkpoint round trip 14 s. Set here, before any test module imports torch.
+for threads in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(threads, "1")
 
 
 def load(name):
@@ -40,9 +46,10 @@ def root():
 # A test is in the fast tier unless it is marked slow: the modules below as a whole, or one test with
 # @pytest.mark.slow. Fast is the default so that a new test of the maths lands in the tier a student runs
 # after each edit; the guard below makes a wrong default loud instead of slow. In every run, a test that is
-# not marked slow fails if it connects pybullet (a simulator episode) or takes more than FAST_TEST_LIMIT_S
-# to set up and run (a training, a notebook, a script started as a subprocess); `make test-fast` as a whole
-# fails past FAST_TIER_BUDGET_S.
+# not marked slow fails if it connects pybullet (a simulator episode). In `make test-fast`, one also fails if
+# it takes more than FAST_TEST_LIMIT_S to set up and run (a training, a notebook, a script started as a
+# subprocess), and the tier as a whole fails past FAST_TIER_BUDGET_S. (`make test` runs the fast tests beside
+# slow ones, two files at a time: their times there say little about a test.)
 SLOW_MODULES = {  # every test of these runs episodes, trains, or executes notebooks
     "test_closed_loop", "test_experiments", "test_gym", "test_hook", "test_hook_study", "test_notebooks",
     "test_pnp", "test_provenance", "test_results_files", "test_sort", "test_sort_study", "test_train",
@@ -66,6 +73,11 @@ def pytest_collection_modifyitems(items):
 
 def is_fast(item):
     return item.get_closest_marker("slow") is None
+
+
+def in_fast_tier(config):
+    """Whether this run is `make test-fast`."""
+    return config.getoption("markexpr") == "not slow"
 
 
 class SimulatorRefused(RuntimeError):
@@ -117,7 +129,7 @@ def pytest_runtest_makereport(item, call):
     problem = None
     if getattr(item, "_connected_pybullet", False):
         problem = "connected pybullet (a simulator episode)"
-    elif call.when == "call" and item._fast_seconds > FAST_TEST_LIMIT_S:
+    elif call.when == "call" and item._fast_seconds > FAST_TEST_LIMIT_S and in_fast_tier(item.config):
         problem = (f"took {item._fast_seconds:.1f} s to set up and run "
                    f"(a fast test's limit: {FAST_TEST_LIMIT_S} s)")
     if problem and report.outcome != "skipped":
@@ -128,13 +140,12 @@ def pytest_runtest_makereport(item, call):
 def pytest_sessionfinish(session, exitstatus):
     """The fast tier's budget: `make test-fast` fails, saying so, when the whole run took longer."""
     seconds = time.time() - session.config._fast_tier_start
-    fast_tier = session.config.getoption("markexpr") == "not slow"
-    if fast_tier and seconds > FAST_TIER_BUDGET_S and exitstatus == 0:
+    if in_fast_tier(session.config) and seconds > FAST_TIER_BUDGET_S and exitstatus == 0:
         session.exitstatus = 1
 
 
 def pytest_terminal_summary(terminalreporter, config):
-    if config.getoption("markexpr") == "not slow":
+    if in_fast_tier(config):
         seconds = time.time() - config._fast_tier_start
         over = seconds > FAST_TIER_BUDGET_S
         verdict = "OVER BUDGET: a slow test is in the fast tier" if over else "within budget"
