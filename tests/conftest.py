@@ -1,13 +1,21 @@
-"""Shared test set-up: the numbered scripts are imported by file name from the project root."""
+"""Shared test set-up: the numbered scripts are imported by file name from the project root; the two tiers
+of the suite; the expert demos every training test shares, recorded once per session."""
 import importlib
 import os
 import sys
+import time
 
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 os.environ.setdefault("TQDM_DISABLE", "1")  # progress bars off in tests (tqdm reads this)
+# One torch thread per test process, and for the scripts and notebook kernels it starts, unless the caller
+# says otherwise: the tests' tensors are tiny, and `make test` runs two workers on the two cores. Two threads
+# per process on a busy 2-core machine spin against each other: a 9 s training test took 188 s, a 0.1 s
+# checkpoint round trip 14 s. Set here, before any test module imports torch.
+for threads in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(threads, "1")
 
 
 def load(name):
@@ -32,3 +40,138 @@ def flags_of(command):
 @pytest.fixture(scope="session")
 def root():
     return ROOT
+
+
+# --- Two tiers: `make test-fast` (pytest -m "not slow") and `make test` (everything) ----------------------
+# A test is in the fast tier unless it is marked slow: the modules below as a whole, or one test with
+# @pytest.mark.slow. Fast is the default so that a new test of the maths lands in the tier a student runs
+# after each edit; the guard below makes a wrong default loud instead of slow. In every run, a test that is
+# not marked slow fails if it connects pybullet (a simulator episode). In `make test-fast`, one also fails if
+# it takes more than FAST_TEST_LIMIT_S to set up and run (a training, a notebook, a script started as a
+# subprocess), and the tier as a whole fails past FAST_TIER_BUDGET_S. (`make test` runs the fast tests beside
+# slow ones, two files at a time: their times there say little about a test.)
+SLOW_MODULES = {  # every test of these runs episodes, trains, or executes notebooks
+    "test_closed_loop", "test_experiments", "test_gym", "test_hook", "test_hook_study", "test_notebooks",
+    "test_pnp", "test_provenance", "test_results_files", "test_sort", "test_sort_study", "test_train",
+    "test_world",
+}
+FAST_TEST_LIMIT_S = 5.0  # the slowest fast test takes ~1.4 s on a busy 2-core machine: room for a busier one
+FAST_TIER_BUDGET_S = 60.0  # the whole fast tier, collection included
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: runs a simulator episode, a training, a notebook or a script; "
+                                       "left out by make test-fast (-m 'not slow')")
+    config._fast_tier_start = time.time()
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if item.module.__name__ in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
+
+
+def is_fast(item):
+    return item.get_closest_marker("slow") is None
+
+
+def in_fast_tier(config):
+    """Whether this run is `make test-fast`."""
+    return config.getoption("markexpr") == "not slow"
+
+
+class SimulatorRefused(RuntimeError):
+    pass
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item):
+    with fast_tier_guard(item):
+        yield
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+    with fast_tier_guard(item):
+        yield
+
+
+class fast_tier_guard:
+    """While a fast test sets up and runs, pybullet.connect raises and is noted on the item (a test that
+    catches the error still fails in its report)."""
+
+    def __init__(self, item):
+        self.item = item
+
+    def __enter__(self):
+        if not is_fast(self.item):
+            return
+        import pybullet
+        self.pybullet, self.connect = pybullet, pybullet.connect
+
+        def refuse(*args, **kwargs):
+            self.item._connected_pybullet = True
+            raise SimulatorRefused("a fast-tier test connected pybullet: mark it @pytest.mark.slow")
+        pybullet.connect = refuse
+
+    def __exit__(self, *exc):
+        if is_fast(self.item):
+            self.pybullet.connect = self.connect
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if not is_fast(item) or call.when == "teardown":
+        return
+    item._fast_seconds = getattr(item, "_fast_seconds", 0.0) + report.duration
+    problem = None
+    if getattr(item, "_connected_pybullet", False):
+        problem = "connected pybullet (a simulator episode)"
+    elif call.when == "call" and item._fast_seconds > FAST_TEST_LIMIT_S and in_fast_tier(item.config):
+        problem = (f"took {item._fast_seconds:.1f} s to set up and run "
+                   f"(a fast test's limit: {FAST_TEST_LIMIT_S} s)")
+    if problem and report.outcome != "skipped":
+        report.outcome = "failed"
+        report.longrepr = f"fast tier: {item.nodeid} {problem}; mark it @pytest.mark.slow"
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """The fast tier's budget: `make test-fast` fails, saying so, when the whole run took longer."""
+    seconds = time.time() - session.config._fast_tier_start
+    if in_fast_tier(session.config) and seconds > FAST_TIER_BUDGET_S and exitstatus == 0:
+        session.exitstatus = 1
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    if in_fast_tier(config):
+        seconds = time.time() - config._fast_tier_start
+        over = seconds > FAST_TIER_BUDGET_S
+        verdict = "OVER BUDGET: a slow test is in the fast tier" if over else "within budget"
+        terminalreporter.write_line(f"fast tier: {seconds:.0f} s of a {FAST_TIER_BUDGET_S:.0f} s budget "
+                                    f"({verdict})")
+
+
+# --- The expert demos of the training tests, recorded once per session ----------------------------------
+# 2 one-step demos (scene seeds from 1000) and 2 pick demos (from 1003), exactly as `04_train.py --demos
+# one_step=2,pick=2` records them (04_train.ensure_demos, with its 10% deliberate misses), into the folders
+# it reads: <base>/demos and <base>/demos_pick. Every test that trains on them passes `--demos-dir` = `dir`.
+# `make test` runs two pytest workers (pytest-xdist): they share one folder in the run's temporary folder,
+# and ensure_demos's per-family lock lets one record while the other waits, as two trainings do.
+SESSION_DEMOS = "one_step=2,pick=2"
+
+
+@pytest.fixture(scope="session")
+def session_demos(tmp_path_factory):
+    """{"dir": the one-step folder (the pick folder is beside it, as 04_train names it), "files": the 4 demo
+    files, "demos": the --demos value}. Read-only: a test that adds or damages files copies the folders first
+    (test_train.py's full_run)."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # basetemp is <run>/popen-gwN: <run> is this run's, shared
+        base = tmp_path_factory.getbasetemp().parent / "session_demos"
+    else:
+        base = tmp_path_factory.mktemp("session_demos")
+    train = load("04_train")
+    files = train.ensure_demos(train.Config(demos_dir=str(base / "demos"), demos=SESSION_DEMOS))
+    return dict(dir=base / "demos", files=files, demos=SESSION_DEMOS)
+
