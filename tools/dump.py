@@ -55,6 +55,19 @@ def array_sha(value):
     value = np.asarray(value)
     return sha(str((value.dtype.str, value.shape)).encode() + np.ascontiguousarray(value).tobytes())
 rollout = importlib.import_module("05_rollout")
+def canonical(scene):
+    """A scene as the dump compares it. Since the task contract, a sort object names its colour (None) and its
+    shape (its own name), keys no chapter reads for a sort episode: compared without them, so that a dump of an
+    older commit can match (its actions, prompts, outcomes and weights are hashed as they are)."""
+    if scene.get("task") != "sort":
+        return scene
+    objects = [{k: v for k, v in o.items() if k not in ("color", "shape")} for o in scene["objects"]]
+    return dict(scene, objects=objects)
+def demo_array_sha(npz, key):
+    if key != "info":
+        return array_sha(npz[key])
+    info = json.loads(str(npz[key]))
+    return sha(json.dumps(dict(info, scene=canonical(info["scene"])), sort_keys=True).encode())
 # the demo mix in this commit's spelling: one --demos TASK=COUNT flag, or (before it) a flag per family
 if "pick_demos" in importlib.import_module("04_train").Config.__dataclass_fields__:
     mix = dict(args["mix"])
@@ -82,7 +95,8 @@ def recording_episode(world, scene, agent, max_steps, keep_frames=False):
         result = run_episode(world, scene, agent, max_steps, keep_frames)
     finally:
         del agent.act, agent.reset
-    scene_text = json.dumps(scene, sort_keys=True, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    scene_text = json.dumps(canonical(scene), sort_keys=True,
+                            default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
     episodes.append(dict(scene=sha(scene_text.encode()), actions=array_sha(np.array(actions)), steps=len(actions),
                          prompts=sha("\n".join(prompts).encode()), success=bool(result["success"]),
                          reason=result["reason"]))
@@ -104,7 +118,7 @@ subprocess.run([sys.executable, "04_train.py", *args["train"], "--demos-dir", de
 dump["demos"] = {}
 for path in sorted(glob.glob(demos + "*/episode_*.npz")):
     with np.load(path) as npz:
-        dump["demos"][os.path.relpath(path, os.path.dirname(demos))] = {k: array_sha(npz[k]) for k in sorted(npz.files)}
+        dump["demos"][os.path.relpath(path, os.path.dirname(demos))] = {k: demo_array_sha(npz, k) for k in sorted(npz.files)}
 state = torch.load(os.path.join(run, "policy.pt"), map_location="cpu", weights_only=True)["state_dict"]
 dump["weights"] = {name: array_sha(t.detach().view(torch.int16).numpy() if t.dtype == torch.bfloat16 else t.numpy())
                    for name, t in sorted(state.items())}
