@@ -252,7 +252,9 @@ def test_the_calibration_refuses_evaluation_and_demo_seeds():
         calibration.jobs(rule, 2, "full", ["id"])
     commands = [job["command"] for job in calibration.jobs(calibration.CALIBRATION, 2, "full", P.EVAL_SPLITS)]
     assert all(c[c.index("--seed") + 1] == str(calibration.CALIBRATION_SEED) for c in commands[1:])
-    assert commands[0][commands[0].index("--demos") + 1] == f"pnp={calibration.CALIBRATION['demos']}"
+    assert commands[0][commands[0].index("--demos") + 1] == f"pnp={calibration.CALIBRATION['demos'][2]}"
+    fewer = calibration.jobs(calibration.CALIBRATION, 6, "full", ["id"])[0]["command"]  # the data axis
+    assert fewer[fewer.index("--demos") + 1] == "pnp=100" and len(calibration.DEMOS) == len(calibration.LADDER)
 
 
 def test_the_ladder_is_valid_and_runs_easy_to_hard(monkeypatch):
@@ -284,3 +286,22 @@ def test_the_planner_reads_a_source_after_from():
     for template in P.TASK.templates:
         text = template.format(obj="red mug", src="cutting board", loc="teal bowl")
         assert planner.decompose(text) == ["pick up the red mug", "place the red mug in the teal bowl"], text
+
+
+def test_a_calibration_record_of_other_knobs_or_demos_is_refused(tmp_path, monkeypatch):
+    """A ladder edited after a point ran must not borrow that point's records."""
+    monkeypatch.chdir(tmp_path)
+    records = tmp_path / calibration.OUT / "records"
+    records.mkdir(parents=True)
+    rule = calibration.CALIBRATION
+    record = dict(point="K5", variant="full", train_seed=0, cell="id", knobs=rule["ladder"][5],
+                  provenance=dict(checkpoint=dict(train_config=dict(demos=f"pnp={rule['demos'][5]}"))))
+    (records / "K5_full_s0_id.json").write_text(json.dumps(record))
+    assert list(calibration.records_of(5)) == [("full", 0, "id")]
+    (records / "K5_full_s0_id.json").write_text(json.dumps(dict(record, knobs=rule["ladder"][2])))
+    with pytest.raises(W.UserError):
+        calibration.records_of(5)
+    other_demos = dict(record, provenance=dict(checkpoint=dict(train_config=dict(demos="pnp=400"))))
+    (records / "K5_full_s0_id.json").write_text(json.dumps(other_demos))
+    with pytest.raises(W.UserError):
+        calibration.records_of(5)

@@ -6,7 +6,7 @@ apart, and one where they all score 10% cannot either. So the suite's difficulty
 below, and only `full` at training seed 0 is ever trained to set them, on calibration scene seeds that no
 evaluation uses:
 
-    ladder of knob points, easy -> hard:   K0   K1   K2   K3   K4
+    ladder of knob points, easy -> hard:   K0   K1   K2   K3   K4 (clutter), K5   K6   K7 (fewer demos)
     start at `start`, train full (seed 0), evaluate every cell on the calibration seed;
     full's mean above the band -> one step harder; below it -> one step easier;
     the first point in the band whose failures are at most a third grasp failures (missed_grasp, dropped) is
@@ -57,13 +57,18 @@ LADDER = (  # knob points, easy -> hard: more objects, more look-alikes, more an
     # ^ the default (tasks/clutter.py's DIFFICULTY)
     dict(objects=(6, 8), lookalike_share=0.75, goal_distractors=2, container_gap_m=0.02, other_sources=2),
     dict(objects=(7, 8), lookalike_share=1.0, goal_distractors=3, container_gap_m=0.01, other_sources=2),
+    # K5-K7: K4's scene with fewer demos to learn from. Added after K2 and K3 both put full at 95.6%, before any
+    # record of another variant: with the target marked by the prompt, clutter alone does not make it hard to
+    # find; with less data, learning to find and follow the prompt among look-alikes is what gets harder.
+    *[dict(objects=(7, 8), lookalike_share=1.0, goal_distractors=3, container_gap_m=0.01, other_sources=2)] * 3,
 )
+DEMOS = (400, 400, 400, 400, 400, 200, 100, 50)  # per knob point: ~67 demos per task variant, then fewer
 CALIBRATION = dict(
     ladder=LADDER,
     start=2,  # tasks/clutter.py's DIFFICULTY is the ladder's middle point
     variant="full",
     train_seed=0,  # the only arm and seed whose results set the knobs
-    demos=400,  # ~67 demos per task variant
+    demos=DEMOS,
     steps=4000,  # make paper's training budget
     miss_fraction=0.1,
     seed=CALIBRATION_SEED,
@@ -96,21 +101,31 @@ def jobs(rule, index, variant, cells):
     train = dict(kind="train", result=f"{run}/train_done.json", command=[
         PY, "04_train.py", "--variant", variant, "--seed", str(seed), "--out", run, "--resume",
         "--steps", str(rule["steps"]), "--miss-fraction", str(rule["miss_fraction"]),
-        "--demos-dir", f"{DATA}/{point}/demos", "--demos", f"pnp={rule['demos']}"])
+        "--demos-dir", f"{DATA}/{point}/demos", "--demos", f"pnp={rule['demos'][index]}"])
     evals = [dict(kind="eval", result=f"{OUT}/records/{point}_{variant}_s{seed}_{cell}.json",
                   needs=train["result"], command=[
                       PY, "05_rollout.py", "--policy", f"{run}/policy.pt", "--task", "pnp", "--split", cell,
                       "--episodes", str(rule["episodes"]),
                       "--seed", str(check_calibration_seed(rule["seed"]))],
                   key=dict(variant=variant, train_seed=seed, cell=cell, point=point,
-                           knobs=rule["ladder"][index], calibration=True)) for cell in cells]
+                           knobs=rule["ladder"][index], demos=rule["demos"][index], calibration=True))
+             for cell in cells]
     return [train] + evals
 
 
-def records_of(index):
-    """{(variant, training seed, cell): record} of one knob point."""
+def records_of(index, rule=CALIBRATION):
+    """{(variant, training seed, cell): record} of one knob point; a record made with other knobs or demos than
+    the rule's point is refused (a ladder edited after a run never borrows the old point's records)."""
     found = experiments.load_records(f"{OUT}/records", key=("point", "variant", "train_seed", "cell"))
-    return {key[1:]: r for key, r in found.items() if key[0] == f"K{index}"}
+    kept = {key[1:]: r for key, r in found.items() if key[0] == f"K{index}"}
+    for r in kept.values():
+        config = ((r.get("provenance") or {}).get("checkpoint") or {}).get("train_config") or {}
+        made = (json.loads(json.dumps(r["knobs"])), config.get("demos"))
+        wanted = (json.loads(json.dumps(rule["ladder"][index])), f"pnp={rule['demos'][index]}")
+        if made != wanted:
+            raise world_lib.UserError(f"K{index}'s record {r['cell']} was made with {made}, the rule says {wanted}:"
+                                      f" move {OUT}/records/K{index}_* aside and run again")
+    return kept
 
 
 # --- The rule's verdict on one knob point, and the walk ----------------------------------------------------
@@ -154,7 +169,7 @@ def report(rule=CALIBRATION, write=True):
     variant, seed, cells = rule["variant"], rule["train_seed"], list(rule["cells"])
     lines = ["# The pnp suite's calibration", "",
              f"Rule (`tools/pnp_calibration.py`, `CALIBRATION`): `{variant}` at training seed {seed} only, "
-             f"{rule['demos']} demos, {rule['steps']} steps; {rule['episodes']} episodes per cell on "
+             f"the demos of each point, {rule['steps']} steps; {rule['episodes']} episodes per cell on "
              f"calibration seed {rule['seed']} (evaluation never uses it); target band {rule['band'][0]:.0%}-"
              f"{rule['band'][1]:.0%} for the mean over {len(cells)} cells; at most "
              f"{rule['max_grasp_failure_share']:.0%} of the failures missed_grasp or dropped.", "",
@@ -167,7 +182,7 @@ def report(rule=CALIBRATION, write=True):
             continue
         found = [records[(variant, seed, c)] for c in cells]
         summaries[index] = s = point_summary(found, rule)
-        knobs = ", ".join(f"{k} {v}" for k, v in point.items())
+        knobs = ", ".join(f"{k} {v}" for k, v in point.items()) + f"; {rule['demos'][index]} demos"
         rates = " | ".join(f"{100 * r['success_rate']:.0f}" for r in found)
         lines.append(f"| K{index} | {knobs} | {rates} | {100 * s['mean']:.1f} [{100 * s['ci95'][0]:.0f}, "
                      f"{100 * s['ci95'][1]:.0f}] | {100 * s['grasp_share']:.0f}% | {s['where']} the band |")
