@@ -67,6 +67,9 @@ def test_the_simulation_and_the_dump_reports_are_written_from_their_json():
         assert committed("results/stats/RESULTS.md") == stats.simulation_markdown(json.load(f))
     dumps = [json.load(open(f"results/dump/{c}.json")) for c in ("b3038b1b44", "543d67d4ed")]
     assert committed("results/dump/RESULTS.md") == dump.dump_markdown(dumps, "b3038b1,543d67d")
+    dumps = [json.load(open(f"results/dump/all/{c}.json")) for c in ("543d67d4ed", "825bba5f62")]
+    expected = dump.dump_markdown(dumps, "543d67d,825bba5f62", "paper,sort,hook")
+    assert committed("results/dump/all/RESULTS.md") == expected
 
 
 @pytest.mark.parametrize("study", ["demo", "paper", "sort", "hook"])

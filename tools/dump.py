@@ -230,9 +230,12 @@ def dump_markdown(dumps, commits, studies="paper"):
         lines.append(f"`{first['commit'][:10]}` against `{other['commit'][:10]}`: {verdict}")
     machine = provenance.machine_text(first["machine"]) if "machine" in first else "not recorded"
     flag = "" if studies == "paper" else f" --studies {studies}"
+    which = " and ".join(f"make {s}" for s in studies.split(","))
+    covered = ("every make paper cell, make paper's demo mix" if studies == "paper" else
+               f"every cell of {which}, their demo mix")
     return ("# The same episodes at two commits\n\n" + f"`python tools/dump.py --commits {commits}{flag}` ("
             + ", ".join(f"`{d['commit'][:10]}` {d['wall_s'] / 60:.1f} min" for d in dumps) + f"; one thread, {machine}): "
-            f"the scenes and expert actions of every {studies} cell, their demo mix, a 20-step training "
+            f"the scenes and expert actions of {covered}, a 20-step training "
             "(fp32, and bf16), its closed-loop episodes, and the same episodes guided by the expert, as sha256 hashes "
             "(`<commit>.json`).\n\n" + "\n".join(lines) + "\n")
 

@@ -123,7 +123,8 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
              f"The rule, fixed in `tools/hook_study.py` (`HOOK_RULE`) before the run: both trained arms get the same "
              f"budget ({budget}) at training seeds {', '.join(map(str, seeds))}, and every arm meets the same "
              f"{rule['episodes']} seeded scenes per cell (evaluation seed {rule['eval_seed']}).", ""]
-    lines += provenance_lib.header(list(records.values()), "tools/hook_study.py", allow_mixed)
+    lines += provenance_lib.header(list(records.values()), "tools/hook_study.py", allow_mixed,
+                                   statement=provenance_lib.same_episodes(ROOT))
     problems = rule_problems(records, rule)
     lines += ["", "Every record was made under this rule (checked from each record's checkpoint, scenes and command)."
               if not problems else "**Records that break the rule:** " + "; ".join(problems)]

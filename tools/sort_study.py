@@ -118,7 +118,8 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
              f"({budget}), training seeds {', '.join(map(str, rule['training_seeds']))}, and meet the same seeded "
              f"scenes (evaluation seed {rule['eval_seed']}): "
              + ", ".join(f"{n} episodes on {cell}" for cell, n in rule["episodes"].items()) + " per checkpoint.", ""]
-    lines += provenance_lib.header(list(records.values()), "tools/sort_study.py", allow_mixed)
+    lines += provenance_lib.header(list(records.values()), "tools/sort_study.py", allow_mixed,
+                                   statement=provenance_lib.same_episodes(ROOT))
     problems = rule_problems(records, rule)
     lines += ["", "Every record was made under this rule (checked from each record's checkpoint and scenes)."
               if not problems else "**Records that break the rule:** " + "; ".join(problems)]
