@@ -504,9 +504,10 @@ def test_the_demos_flag_names_registered_tasks_with_counts(demos, message):
 
 
 def test_the_demos_flag_takes_each_familys_seed_and_folder_from_its_task():
-    """The seeds are each task's TASK.demo_seed (one_step 1000 ... sort 1005, fixed: a demo folder on disk stays
+    """The seeds are each task's TASK.demo_seed (one_step 1000 ... pnp 1006, fixed: a demo folder on disk stays
     valid), the folders demos_dir and demos_dir_<task>, in the registry's order whatever the flag's."""
     cfg = train.Config(demos_dir="d", demos=",".join(f"{name}=1" for name in reversed(load("tasks").TASKS)))
     assert train.demo_families(cfg) == [("one_step", 1, "d", 1000), ("two_step", 1, "d_two_step", 1001),
                                         ("grid", 1, "d_grid", 1002), ("pick", 1, "d_pick", 1003),
-                                        ("hook", 1, "d_hook", 1004), ("sort", 1, "d_sort", 1005)]
+                                        ("hook", 1, "d_hook", 1004), ("sort", 1, "d_sort", 1005),
+                                        ("pnp", 1, "d_pnp", 1006)]
