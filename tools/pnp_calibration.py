@@ -156,7 +156,7 @@ def next_step(summaries, rule):
         step = 1 if summary["where"] == "above" else -1
         if direction and step != direction:
             return "none", (f"no knob point puts full in {rule['band']}: the band lies between "
-                            f"K{index - step} and K{index}")
+                            f"K{index - direction} and K{index}")
         direction, index = step, index + step
         if not 0 <= index < len(rule["ladder"]):
             return "none", f"no knob point puts full in {rule['band']}: the band lies beyond the ladder"
