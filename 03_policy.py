@@ -42,6 +42,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from support import checkpoints as checkpoints_lib  # loading checkpoints an older 03_policy.py wrote
+from support import precision as precision_lib  # does this CPU train faster in bf16 ("auto")
+
 world_lib = importlib.import_module("00_world")  # only for the command line every script shares (parse_flags)
 prompts = importlib.import_module("02_prompts")  # GroundingTokenizer, grounding_json
 
@@ -155,6 +158,23 @@ def prepare_inputs(obs, instruction, prompt_image, image_names, vocab, size, max
 
 
 # --- f_omega, part 1: the image encoder, conditioned on the instruction (FiLM) -------------------
+def film_group_norm(h, norm, film=None):
+    """FiLM (Perez et al. 2018) after a GroupNorm: (1 + dg) * GroupNorm(h) + db, per sample and channel.
+    h (N, C, h, w); norm: the nn.GroupNorm, with its affine w, b; film (N, 2, C) = (dg, db), or None.
+
+    GroupNorm(h) = w * n + b (n: h normalised in its group), so FiLM folds into one affine per sample:
+        (1 + dg) (w n + b) + db  =  [w (1 + dg)] n + [b (1 + dg) + db]  =  gain * n + shift
+    F.group_norm takes one affine for all samples; seen as one sample of N*C channels in N*groups groups,
+    the N samples get one each, in one fused kernel (1.6x faster than normalising, then scaling)."""
+    N, C, hh, ww = h.shape
+    gain, shift = norm.weight.expand(N, C), norm.bias.expand(N, C)  # (N, C): GroupNorm's own affine
+    if film is not None:
+        gain, shift = gain * (1 + film[:, 0]), shift * (1 + film[:, 0]) + film[:, 1]  # (N, C)
+    one_sample = h.reshape(1, N * C, hh, ww)  # (1, N*C, h, w): a group never spans two samples
+    out = F.group_norm(one_sample, N * norm.num_groups, gain.flatten(), shift.flatten(), norm.eps)
+    return out.view(N, C, hh, ww)
+
+
 class ImageEncoder(nn.Module):
     """Shared across views. GroupNorm, not BatchNorm: batch statistics of 32 nearly identical frames
     are noisy and differ between training and rollout (Diffusion Policy warns about the same)."""
@@ -177,16 +197,10 @@ class ImageEncoder(nn.Module):
         self.grid, self.layout_proj = cfg.grid, nn.Linear(c * cfg.grid ** 2, cfg.d_model)
 
     def forward(self, x, film=None, dtype=torch.float32):  # x (N, 3, R, R) normalised; film (N, 4, 2, C)
-        h = x.to(dtype)  # bf16 while training on AMX: these 16-channel convs run ~1.9x faster
+        N, h = len(x), x.to(dtype)  # bf16 while training on AMX: these 16-channel convs run ~1.9x faster
         for i, (conv, norm) in enumerate(zip(self.convs[0::3], self.convs[1::3])):  # (conv, norm, ReLU) x 4
             h = F.conv2d(h, conv.weight.to(dtype), conv.bias.to(dtype), conv.stride, conv.padding)
-            N, C, hh, ww = h.shape  # (N, C, h, w)
-            gain, shift = norm.weight.expand(N, C), norm.bias.expand(N, C)  # (N, C): GroupNorm's own affine
-            if film is not None:  # FiLM after the norm, folded into that affine: (1 + dg) (w n + b) + db
-                gain, shift = gain * (1 + film[:, i, 0]), shift * (1 + film[:, i, 0]) + film[:, i, 1]
-            # N samples as 1 of N*C channels: the fused kernel applies a per-sample affine (1.6x faster)
-            h = F.relu(F.group_norm(h.reshape(1, N * C, hh, ww), N * norm.num_groups, gain.flatten(),
-                                    shift.flatten(), norm.eps).view(N, C, hh, ww))  # (N, C, h, w)
+            h = F.relu(film_group_norm(h, norm, None if film is None else film[:, i]))  # (N, C, h, w)
         feat = h.float()  # (N, C, h, w): keypoints in fp32, where sub-pixel positions are decided
         # Spatial softmax (Levine et al. 2016): each map -> the expected (x, y) of its activation,
         # a differentiable argmax that locates a crosshair to a fraction of a pixel.
@@ -226,8 +240,7 @@ class VPPolicy(nn.Module):
     def __init__(self, cfg, vocab):
         super().__init__()
         self.cfg, self.vocab, self.variant = cfg, vocab, VARIANTS[cfg.variant]  # Config checked both
-        self.bf16 = cfg.precision == "bf16" or cfg.precision == "auto" and (torch.cpu._is_amx_tile_supported()
-            and torch.backends.cpu.get_cpu_capability() == "AVX512" and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        self.bf16 = precision_lib.train_in_bf16(cfg.precision)  # chosen on the machine that builds the model
         self.image_names, self.tokenizer = self.variant["images"], prompts.GroundingTokenizer()
         d, n_img = cfg.d_model, len(self.image_names)
         # omega: everything a pretrained VLM would bring (vision, text, transformer, LM head)
@@ -409,9 +422,7 @@ def load_checkpoint(path):
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint; {HOW_TO_TRAIN}")
     try:
-        config = {"film": False, **ckpt["config"]}  # written before FiLM existed: the encoder it had
-        for switch in ("train_bench", "latency_calls"):  # the demo's switches, which some checkpoints carry
-            config.pop(switch, None)
+        config = checkpoints_lib.upgrade_config(ckpt["config"])  # an older checkpoint's config, as today's
         policy = VPPolicy(Config(**config), Vocab(ckpt["vocab"]))
         policy.load_state_dict(ckpt["state_dict"])
     except (TypeError, ValueError, RuntimeError) as err:  # an old config, another tokenizer, ...

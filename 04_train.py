@@ -19,18 +19,12 @@ Run:
     python 04_train.py --demos sort=300 --out runs/sort     # any registered task's demos (tasks/__init__.py)
     torchrun --nproc_per_node=2 04_train.py --variant full --out runs/full_ddp
 """
-import contextlib
-import csv
 import dataclasses
-import fcntl
 import glob
-import hashlib
 import importlib
 import json
 import math
 import os
-import resource
-import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -39,6 +33,9 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
+
+from support import files as files_lib  # folder locks and the annotation cache, shared by parallel trainings
+from support import runs  # torchrun's waiting, Ctrl-C after a step, the loss curve, peak memory
 
 prompts = importlib.import_module("02_prompts")
 policy_lib = importlib.import_module("03_policy")
@@ -119,26 +116,16 @@ def demo_families(cfg):
 def ensure_demos(cfg):
     """The demo files of every family, recorded (tasks/common.record) where a folder holds too few. The first
     `count` files by name: a smaller run's demos are always among a larger run's (nested subsets)."""
-    pending = demo_families(cfg)
-    while pending:
-        for family in list(pending):
-            task, count, folder, seed = family
-            os.makedirs(folder, exist_ok=True)
-            with open(os.path.join(folder, ".lock"), "w") as lock:
-                # two trainings started side by side (make demo --workers 2) record two families at once: a
-                # family another process is recording is skipped for now, and waited for when it is the last
-                try:
-                    fcntl.flock(lock, fcntl.LOCK_EX | (fcntl.LOCK_NB if len(pending) > 1 else 0))
-                except BlockingIOError:
-                    continue
-                have = len(glob.glob(os.path.join(folder, "episode_*.npz")))
-                if have < count:
-                    print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
-                    common_lib.record(folder, count, seed=seed, split="id", task=task,
-                                      miss_fraction=cfg.miss_fraction)
-            pending.remove(family)  # the lock is released when the file closes, or when its process dies
-        if pending:
-            time.sleep(0.2)  # the families left are another process's: look again shortly
+    def top_up(family):
+        task, count, folder, seed = family
+        have = len(glob.glob(os.path.join(folder, "episode_*.npz")))
+        if have < count:
+            print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
+            common_lib.record(folder, count, seed=seed, split="id", task=task,
+                              miss_fraction=cfg.miss_fraction)
+    # Two trainings started side by side (make demo --workers 2) record two families at once: each family's
+    # folder is locked while it is topped up, and one another process holds is done last.
+    files_lib.each_under_its_lock(demo_families(cfg), lambda family: family[2], top_up)
     files = []
     for _, count, folder, _ in demo_families(cfg):
         files += sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]
@@ -161,18 +148,9 @@ def annotations(path):
     episode = world_lib.load_episode(path)
     event = common_lib.planner_event(episode["scene"]["task"])  # what 05_rollout's planner runs with
     sources = [os.path.join(HERE, f"{name}.py") for name in ("01_planner", "02_prompts")]
-    key = hashlib.sha1(b"".join(open(source, "rb").read() for source in sources) + event.encode()).hexdigest()[:12]
+    key = files_lib.sources_key(sources, salt=event)
     cache = os.path.join(os.path.dirname(path), ".annotations", key, os.path.basename(path) + ".json")
-    if os.path.exists(cache):
-        with open(cache) as f:
-            return episode, json.load(f)
-    frames = prompts.annotate(episode, event=event)  # the paper's data preparation (02_prompts.py)
-    os.makedirs(os.path.dirname(cache), exist_ok=True)
-    tmp = f"{cache}.{os.getpid()}.tmp"  # two trainings may annotate the same demo at once: one file each
-    with open(tmp, "w") as f:
-        json.dump(frames, f, default=lambda v: v.tolist() if hasattr(v, "tolist") else float(v))
-    os.replace(tmp, cache)
-    return episode, json.loads(open(cache).read())
+    return episode, files_lib.json_cache(cache, lambda: prompts.annotate(episode, event=event))
 
 
 def build_dataset(cfg, files, variant, vocab=None):
@@ -252,15 +230,19 @@ def augmentations(cfg, vocab, word_dropout, generator):
 # --- Eq. (6): one optimisation step ----------------------------------------------------------------
 def training_step(ddp_policy, policy, data, action_idx, key_idx, lambda_ground, words=lambda ids: ids,
                   pixels=lambda images: images):
-    """L = L1(action chunk) + lambda * CE(grounding JSON on key frames); returns the two terms.
-    `policy` is the bare VPPolicy; `ddp_policy` is what the action batch runs through: under torchrun the
-    DistributedDataParallel wrapper of `policy` (its backward averages gradients across processes), in
-    one process `policy` itself. `words` maps a batch's text ids to what the model reads (word dropout,
-    or unchanged); `pixels` does the same for the action batch's images (random shifts). The key frames
-    are never shifted: their JSON answers are pixel coordinates of the unshifted image.
+    """The two terms of L = L1(action chunk) + lambda * CE(grounding JSON on key frames), on one batch.
 
-    The grounding batch runs through the bare `policy` and its answer tokens never reach the action
-    queries, so the CE term has no path to psi: Eq. 6's "only through omega" (tested)."""
+    One network, two handles on it:
+        action batch    -> ddp_policy -> K actions      -> L1
+        key-frame batch -> policy     -> answer logits  -> CE   (only when lambda > 0)
+    `policy` is the bare VPPolicy. `ddp_policy` is, under torchrun, its DistributedDataParallel wrapper,
+    whose backward averages the gradients across processes (both terms': they land in the same parameters),
+    and in one process `policy` itself. The answer tokens never reach the action queries, so the CE term has
+    no path to psi: Eq. 6's "only through omega" (tested).
+
+    `words` maps a batch's text ids to what the model reads (word dropout, or unchanged); `pixels` does the
+    same for the action batch's images (random shifts). The key frames are never shifted: their JSON
+    answers are pixel coordinates of the unshifted image."""
     actions, _ = ddp_policy(pixels(data["images"][action_idx]), words(data["text"][action_idx]),
                             data["proprio"][action_idx])
     target = policy.normalize_actions(data["chunks"][action_idx])  # (B, K, 4)
@@ -297,11 +279,7 @@ def setup_distributed():
 
 def record_demos(cfg, rank, world_size):
     """The demo files: rank 0 records what is missing, the other ranks wait, then list the same files."""
-    files = ensure_demos(cfg) if rank == 0 else None
-    if world_size > 1:
-        dist.barrier()
-        files = files or ensure_demos(cfg)  # the folders are full now: this only lists them
-    return files
+    return runs.rank_zero_first(lambda: ensure_demos(cfg), rank, world_size)
 
 
 def make_policy(cfg, data):
@@ -337,18 +315,6 @@ def ddp_wrapper(policy, lambda_ground, world_size):
     if world_size == 1:
         return policy
     return torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=lambda_ground == 0)
-
-
-@contextlib.contextmanager
-def ctrl_c_stops_after_the_step():
-    """Inside: Ctrl-C (SIGINT) appends to the yielded list instead of raising; the loop finishes its step,
-    saves the checkpoint and stops, and the run exits with 130."""
-    interrupted = []
-    previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
-    try:
-        yield interrupted
-    finally:
-        signal.signal(signal.SIGINT, previous_handler)
 
 
 # --- The training loop of Eq. 6 ------------------------------------------------------------------
@@ -402,30 +368,6 @@ def save(cfg, policy, optimizer, step, history, data_stats):
     policy_lib.save_checkpoint(os.path.join(cfg.out, "policy.pt"), policy, extra)
 
 
-def write_loss_curve(cfg, history):
-    with open(os.path.join(cfg.out, "loss.csv"), "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["step", "action_l1", "ground_ce", "samples_per_s"])
-        writer.writerows(history)
-    if len(history) < 2:
-        return
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    h = np.array(history, dtype=float)
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    ax.plot(h[:, 0], h[:, 1], label="action L1 (normalised)")
-    if np.any(h[:, 2] > 0):
-        ax.plot(h[:, 0], h[:, 2], label="grounding CE (key frames)")
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_title(f"04_train.py --variant {cfg.variant}")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(os.path.join(cfg.out, "loss.png"), dpi=100)
-    plt.close(fig)
-
-
 def write_stats(cfg, data_stats, segments):
     with open(os.path.join(cfg.out, "train_stats.json"), "w") as f:  # read by tools/experiments.py's tables
         json.dump(dict(data_stats, **segments, variant=cfg.variant), f)
@@ -439,10 +381,9 @@ def finish(cfg, policy, optimizer, run, steps_done, minutes, interrupted):
                     samples=segments.get("samples", 0) + steps_done * cfg.batch * world_size,
                     steps=run["start_step"] + steps_done)
     segments["samples_per_s"] = round(segments["samples"] / max(1e-9, segments["train_minutes"] * 60), 1)
-    peak_mb = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # ru_maxrss is in KiB
-    data_stats = dict(run["data_stats"], peak_memory_mb=peak_mb)
+    data_stats = dict(run["data_stats"], peak_memory_mb=runs.peak_memory_mb())
     save(cfg, policy, optimizer, run["start_step"] + steps_done, run["history"], dict(data_stats, segments=segments))
-    write_loss_curve(cfg, run["history"])
+    runs.write_loss_curve(cfg.out, run["history"], title=f"04_train.py --variant {cfg.variant}")
     write_stats(cfg, data_stats, segments)
     print(f"saved {os.path.join(cfg.out, 'policy.pt')} after {run['start_step'] + steps_done} steps ({minutes:.1f} min "
           f"training, {segments['samples_per_s']} samples/s, peak memory {data_stats['peak_memory_mb']} MB"
@@ -477,7 +418,7 @@ def main(cfg):
     run = dict(rank=rank, world_size=world_size, start_step=start_step, history=history, segments=segments,
                lambda_ground=lambda_ground, generator=generator, words=words, pixels=pixels, data_stats=data_stats)
     train_start = time.time()
-    with ctrl_c_stops_after_the_step() as interrupted:
+    with runs.ctrl_c_stops_after_the_step() as interrupted:
         steps_done = train_loop(cfg, ddp_policy, policy, optimizer, data, run, interrupted)
         if rank == 0:
             finish(cfg, policy, optimizer, run, steps_done, (time.time() - train_start) / 60, interrupted)

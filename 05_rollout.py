@@ -21,9 +21,6 @@ Run it (inside the venv):
 import importlib
 import json
 import math
-import os
-import platform
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -32,6 +29,8 @@ import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
+
+from support.provenance import provenance  # the code, command, seeds and checkpoint a record names
 
 world_lib = importlib.import_module("00_world")  # the robot, the scenes, scoring, the expert (tasks/)
 common_lib = importlib.import_module("tasks.common")  # the failures every task shares, the expert episode
@@ -287,36 +286,6 @@ def evaluate(cfg, agent, world=None):
                       policy_ms_per_chunk=round(1e3 * float(np.median(agent.chunk_seconds or [0])), 2))
     result["provenance"] = provenance(cfg, agent.checkpoint_extra if learned else None)
     return result
-
-
-# --- Provenance: every record names the code, command, seeds and checkpoint that made it ----------------
-def code_version(root=os.path.dirname(os.path.abspath(__file__))):
-    """-> (commit, dirty): the git commit of this checkout, and whether any .py file differs from it.
-    Outside a git checkout both are None: a record says it does not know rather than guess."""
-    try:
-        git = lambda *args: subprocess.run(["git", "-C", root, *args], capture_output=True, text=True,
-                                           check=True).stdout.strip()
-        return git("rev-parse", "HEAD"), bool(git("status", "--porcelain", "--", "*.py"))
-    except (OSError, subprocess.CalledProcessError):
-        return None, None
-
-
-def provenance(cfg, checkpoint_extra=None):
-    """What a reader needs to reproduce a record: the commit (and a dirty flag), the full command, the
-    evaluation seed and episode count, the machine's torch and threads, and the checkpoint's training
-    seed, steps, recipe and demo families (04_train stores them in the checkpoint)."""
-    commit, dirty = code_version()
-    record = dict(commit=commit, dirty=dirty, command=[os.path.basename(sys.argv[0]), *sys.argv[1:]],
-                  eval_seed=cfg.seed, episodes=cfg.episodes, task=cfg.task, split=cfg.split,
-                  torch=torch.__version__, threads=torch.get_num_threads(),
-                  cpu_capability=torch.backends.cpu.get_cpu_capability(), python=platform.python_version())
-    if checkpoint_extra is not None:
-        train = checkpoint_extra.get("train_config", {})
-        record["checkpoint"] = dict(
-            train_seed=train.get("seed"), steps=checkpoint_extra.get("step"), variant=train.get("variant"),
-            precision=train.get("precision"), train_config=train,
-            demo_families=checkpoint_extra.get("demo_families"), demo_seeds=checkpoint_extra.get("demo_seeds"))
-    return record
 
 
 # --- Command line ------------------------------------------------------------------------------

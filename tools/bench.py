@@ -41,7 +41,7 @@ class Config:
 def cpu_kind():
     """-> (AMX / AVX-512 / AVX2 / ATen's name for others, native bf16?) as the kernels of this process see it.
     The chip flags (torch.cpu._is_*_supported) ignore ATEN_CPU_CAPABILITY and ONEDNN_MAX_CPU_ISA; ATen's
-    capability and oneDNN's bf16 probe obey them, so they go first (as in 03_policy's precision "auto")."""
+    capability and oneDNN's bf16 probe obey them, so they go first (support/precision.py asks the same three)."""
     aten = torch.backends.cpu.get_cpu_capability()  # "AVX512" on an AMX CPU too
     onednn_bf16 = aten == "AVX512" and torch.ops.mkldnn._is_mkldnn_bf16_supported()
     amx = onednn_bf16 and torch.cpu._is_amx_tile_supported()

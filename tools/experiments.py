@@ -22,10 +22,10 @@ from tqdm import tqdm
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the chapters
 world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
-rollout_lib = importlib.import_module("05_rollout")  # code_version: the commit a record names
 TRAIN_STEPS = importlib.import_module("04_train").Config.steps  # a training's length when its command sets none
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
 import provenance as provenance_lib  # noqa: E402  (which commits a report's records come from)
+from support.provenance import code_version  # noqa: E402  (the commit a training record names)
 import stats  # noqa: E402  (the seed-level verdict)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -246,7 +246,7 @@ def finish(job, out_path, start, threads):
     result = job["result"]
     os.makedirs(os.path.dirname(result) or ".", exist_ok=True)
     if job["kind"] == "train":
-        commit, dirty = rollout_lib.code_version()
+        commit, dirty = code_version()
         record = dict(command=job["command"][1:], wall_s=round(time.time() - start, 1), commit=commit, dirty=dirty)
         checkpoint = os.path.join(os.path.dirname(result), "policy.pt")
         if os.path.exists(checkpoint):
