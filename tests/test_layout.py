@@ -1,6 +1,7 @@
 """The house rules a reader relies on, checked from the source: every import points to a lower chapter
-number, the top level holds only the chapters, and a new task family is its file plus one line in the
-registry. A chapter's length is what its method needs: no test caps it."""
+number, support/ (the plumbing a reader of the method can skip) imports no chapter and no tool, the top level
+holds only the chapters, and a new task family is its file plus one line in the registry. A chapter's length
+is what its method needs: no test caps it."""
 import ast
 import glob
 import json
@@ -16,6 +17,8 @@ from conftest import ROOT, dsr, load
 
 CHAPTERS = sorted(os.path.basename(p) for p in glob.glob(os.path.join(ROOT, "[0-9][0-9]_*.py")))
 TASK_FILES = sorted(p for p in glob.glob(os.path.join(ROOT, "tasks", "*.py")) if not p.endswith("__init__.py"))
+SUPPORT_FILES = sorted(glob.glob(os.path.join(ROOT, "support", "*.py")))
+TOOLS = sorted(os.path.basename(p)[:-3] for p in glob.glob(os.path.join(ROOT, "tools", "*.py")))
 
 
 def imported_chapters(path):
@@ -28,6 +31,29 @@ def imported_chapters(path):
     return found
 
 
+def imported_modules(path):
+    """Every module a file names in `import x`, `from x import y` or importlib.import_module("x"), dotted."""
+    found = []
+    for node in ast.walk(ast.parse(open(path).read())):
+        if isinstance(node, ast.Import):
+            found += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            found.append(node.module)
+        elif isinstance(node, ast.ImportFrom):
+            found.append("." * node.level + (node.module or ""))  # relative: inside its own package
+        elif isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant):
+            if getattr(node.func, "attr", getattr(node.func, "id", "")) == "import_module":
+                found.append(str(node.args[0].value))
+    return found
+
+
+def outside_support(path):
+    """The modules a support/ file imports that support/ must not: a chapter, a task (each uses chapter zero),
+    or a tool (tools/ puts its folder on sys.path: a tool is imported by its bare name)."""
+    return [name for name in imported_modules(path)
+            if re.match(r"\d\d_", name) or name.split(".")[0] in ("tasks", "tools", *TOOLS)]
+
+
 def test_the_six_chapters_are_there():
     assert [c[:2] for c in CHAPTERS] == ["00", "01", "02", "03", "04", "05"]
 
@@ -37,6 +63,41 @@ def test_every_import_points_to_a_lower_chapter():
         number = int(chapter[:2])
         for imported in imported_chapters(os.path.join(ROOT, chapter)):
             assert imported < number, f"{chapter} imports chapter {imported:02d}"
+
+
+def test_chapters_import_support_but_no_tool():
+    """A chapter may take its plumbing from support/ (and does); it never imports tools/, the studies'."""
+    used = set()
+    for chapter in CHAPTERS:
+        modules = imported_modules(os.path.join(ROOT, chapter))
+        assert not [m for m in modules if m.split(".")[0] in ("tools", *TOOLS)], chapter
+        used |= {m for m in modules if m.split(".")[0] == "support"}
+    assert used, "no chapter imports support/"
+
+
+def test_support_imports_no_chapter_task_or_tool():
+    assert len(SUPPORT_FILES) > 1, "support/ holds no module"
+    for path in SUPPORT_FILES:
+        assert not outside_support(path), f"{os.path.relpath(path, ROOT)} imports {outside_support(path)}"
+
+
+def test_the_support_checker_sees_a_chapter_task_or_tool(tmp_path):
+    path = tmp_path / "files.py"
+    path.write_text('import importlib\nimport stats\nfrom tasks import common\nimport torch\n'
+                    'policy = importlib.import_module("03_policy")\nfrom . import runs\n')
+    assert outside_support(str(path)) == ["stats", "tasks", "03_policy"]
+
+
+@pytest.mark.slow  # a subprocess that imports torch: seconds
+def test_support_loads_with_no_chapter_task_or_tool_imported():
+    """Every support/ module imported leaves the chapters, tasks/ and tools/ unimported (nothing indirect)."""
+    names = [f"support.{os.path.basename(p)[:-3]}" for p in SUPPORT_FILES]
+    code = (f"import importlib, re, sys; [importlib.import_module(n) for n in {names!r}]; "
+            f"print(sorted(m for m in sys.modules if re.match(r'\\d\\d_', m) or m.split('.')[0] in "
+            f"('tasks', 'tools', *{TOOLS!r})))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]", done.stdout
 
 
 def test_task_files_belong_to_chapter_zero():

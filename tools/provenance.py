@@ -25,7 +25,9 @@ import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CODE = ("[0-9][0-9]_*.py", "tasks")  # what a record's numbers depend on, with the tool that ran it (not tests, docs)
+# What a record's numbers depend on, with the tool that ran it (not tests, docs): the chapters, tasks/ and
+# support/, whose plumbing the chapters run (the bf16 choice, the demo locks, the annotation cache).
+CODE = ("[0-9][0-9]_*.py", "tasks", "support")
 
 
 class MixedCommits(Exception):

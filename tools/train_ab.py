@@ -37,11 +37,12 @@ class Config:
 
 
 def load_policy_module(checkout, name):
-    """Import `checkout`/03_policy.py as module `name`, with the lower chapters of the same checkout."""
+    """Import `checkout`/03_policy.py as module `name`, with the lower chapters (and support/) of the same
+    checkout."""
     path = os.path.join(checkout, "03_policy.py")
     sys.path.insert(0, checkout)
-    tasks = [m for m in sys.modules if m == "tasks" or m.startswith("tasks.")]  # 00_world's task files
-    for chapter in ("00_world", "01_planner", "02_prompts", *tasks):  # not the other checkout's, cached by name
+    packages = [m for m in sys.modules if m.split(".")[0] in ("tasks", "support")]  # task files, plumbing
+    for chapter in ("00_world", "01_planner", "02_prompts", *packages):  # not the other checkout's, cached by name
         sys.modules.pop(chapter, None)
     try:
         spec = importlib.util.spec_from_file_location(name, path)
