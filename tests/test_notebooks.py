@@ -38,6 +38,7 @@ GUARD = r"""
 import os as _os, sys as _sys
 
 _REPO, _NOTEBOOKS, _TASKS = {root!r}, {notebooks!r}, {tasks!r}
+_SUPPORT = _os.path.join(_REPO, "support")
 _repo_touches = []
 
 def _repo_guard(event, args):
@@ -52,8 +53,8 @@ def _repo_guard(event, args):
     parts = path[len(_REPO):].split(_os.sep)
     if path.endswith((".py", ".pyc")) or "__pycache__" in parts or parts[1:2] == [".venv"]:
         return  # importing the chapters (and writing their bytecode) is what a notebook is for
-    if event in ("os.listdir", "os.scandir") and path in (_REPO, _NOTEBOOKS, _TASKS):
-        return  # the import system lists the folders on sys.path and tasks/; listing names reads nothing
+    if event in ("os.listdir", "os.scandir") and path in (_REPO, _NOTEBOOKS, _TASKS, _SUPPORT):
+        return  # the import system lists the folders on sys.path and the packages; listing names reads nothing
     _repo_touches.append([event, path])
     raise PermissionError(f"notebooks must not touch the repository beyond its chapters: {{event}} {{path}}")
 
