@@ -3,32 +3,28 @@
 VP-VLA's real-robot experiments (Sec. 4.4 of the paper) use a table-mounted Franka arm with two 224x224 RGB
 cameras, a fixed third-person view and a wrist view. This file builds that world in pybullet, small enough for a
 laptop CPU; every later chapter that needs a robot imports it (02's demo, 04's recording, 05's closed loop).
-  * here: what every task shares (robot, cameras, World, Observation), the recorded episode format and the
-    command line of every chapter. It imports no task: World.reset is handed the task's `load`;
+  * here: what every task shares (robot, cameras, World, Observation), and the recorded episode format.
+    It imports no task: World.reset is handed the task's `load`;
   * tasks/: one file per task family (one_step "put the red cube in the blue tray", two_step, grid, pick,
     sort, hook), each with its scenes per split (id, ood_color, ...), instruction, scripted expert and success
     rule. Each imports this file; `python -m tasks` plays their experts and records their demos.
 
 Run it (inside the venv):
-    python 00_world.py --out runs/world.png                        # the empty world through both cameras
+    python 00_world.py --out runs                                  # the empty world: runs/world.png
     python -m tasks --task one_step --gif runs/expert.gif          # a task's expert, as a GIF (~10 s)
     python -m tasks record --episodes 200 --out data/demos         # demonstrations (seed 1000)
 """
-import argparse
 import dataclasses
 import functools
-import inspect
-import io
 import json
 import os
-import re
 import sys
-import textwrap
-import tokenize
 import zipfile
 
 import cv2
 import numpy as np
+
+from support import cli  # the command line every script shares (support/ is not part of the reading)
 
 stderr_fd, devnull_fd = os.dup(2), os.open(os.devnull, os.O_WRONLY)  # pybullet prints a build-time banner on
 os.dup2(devnull_fd, 2)  # stderr when it loads: muted, so that a script's one-line error is all a user sees
@@ -43,16 +39,20 @@ DEMO_SEED = 1000  # recordings use scene seeds from here on; evaluation uses see
 
 @dataclasses.dataclass
 class Config:
-    out: str = "runs/world.png"  # the demo's picture: both cameras, side by side, after the hand's tour
-    steps: int = 20  # control steps of the hand's tour (down toward the table's centre, then right)
-    gui: bool = False  # open a pybullet window instead of rendering off-screen
+    out: str = "runs"
+    """folder of the demo's picture, world.png: both cameras, side by side, after the hand's tour"""
+    steps: int = 20
+    """control steps of the hand's tour (down toward the table's centre, then right)"""
+    gui: bool = False
+    """open a pybullet window instead of rendering off-screen"""
 
     def __post_init__(self):  # each value against what it means (check: a UserError naming the flag)
         check(self, steps=at_least(1))
 
 
-class UserError(ValueError):
-    """A mistake in what the user asked for (a bad value, a missing or damaged file): one line, exit code 2."""
+# The command line every script shares (support/cli.py); the tools and tasks/ reach it here too.
+UserError, check, at_least, between, one_of = cli.UserError, cli.check, cli.at_least, cli.between, cli.one_of
+parse_flags, run = cli.parse_flags, cli.run
 
 
 # --- The colour table -----------------------------------------------------------------------------
@@ -310,90 +310,16 @@ def main(cfg):
     for t in range(cfg.steps):
         obs = world.step([0.0, MAX_STEP_M * (t >= cfg.steps // 2), -MAX_STEP_M * (t < cfg.steps // 2), 0.0])
     from PIL import Image  # pillow writes the PNG (RGB in, as the cameras give it)
-    os.makedirs(os.path.dirname(os.path.abspath(cfg.out)), exist_ok=True)
-    Image.fromarray(np.concatenate([obs["third"], obs["wrist"]], axis=1)).save(cfg.out)  # (224, 448, 3)
-    print(json.dumps(dict(png=cfg.out, steps=cfg.steps, ee_pos=[round(float(v), 3) for v in obs["ee_pos"]])))
+    os.makedirs(cfg.out, exist_ok=True)
+    png = os.path.join(cfg.out, "world.png")
+    Image.fromarray(np.concatenate([obs["third"], obs["wrist"]], axis=1)).save(png)  # (224, 448, 3)
+    print(json.dumps(dict(png=png, steps=cfg.steps, ee_pos=[round(float(v), 3) for v in obs["ee_pos"]])))
     return 0
 
 
-# --- The command line of every chapter and tool ------------------------------------------------
-# CleanRL's way: a script's flags are its Config's fields (max_steps -> --max-steps 40); the comment after a
-# field, with the comment lines right under it, is that flag's --help line. A bad value is a UserError
-# naming the flag; run() prints it as one line and exits with code 2, never with a traceback.
-def field_help(cls):
-    """{field name: its comment}, read from the class's source (tokenize: a '#' inside a string is no comment)."""
-    try:
-        source = textwrap.dedent(inspect.getsource(cls))
-    except (OSError, TypeError):  # no source file (a class typed into a REPL): flags without help
-        return {}
-    comments = {t.start[0]: t.string.lstrip("#").strip() for t in
-                tokenize.generate_tokens(io.StringIO(source).readline) if t.type == tokenize.COMMENT}
-    helps, name = {}, None
-    for number, line in enumerate(source.splitlines(), 1):
-        if field := re.match(r"    (\w+): ", line):
-            name, helps[field[1]] = field[1], comments.get(number, "")
-        elif name and line.lstrip().startswith("#"):
-            helps[name] += " " + comments[number]
-        else:
-            name = None
-    return helps
-
-class FlagParser(argparse.ArgumentParser):
-    def error(self, message):  # argparse's own error() prints its usage block and exits by itself
-        raise UserError(message)
-
-def parse_flags(argv, *configs):
-    """argv -> an instance of each Config class (just the one if one is given): a --flag per field, a bool
-    field a switch (--x / --no-x if its default is True), the fields a class lists in POSITIONAL positional."""
-    doc = " ".join((sys.modules[configs[0].__module__].__doc__ or "").strip().split("\n\n")[0].split())
-    parser = FlagParser(description=doc, formatter_class=lambda prog: argparse.HelpFormatter(
-        prog, max_help_position=40, width=1000))  # one line per flag, however long its help
-    for cls in configs:
-        helps = field_help(cls)
-        for f in dataclasses.fields(cls):
-            kind = type(f.default) if f.default is not None else next(t for t in f.type.__args__ if t is not type(None))
-            text = f"{helps.get(f.name, '')} (default: {f.default!r})".lstrip().replace("%", "%%")
-            options = dict(action=argparse.BooleanOptionalAction if f.default else "store_true") if kind is bool \
-                else dict(type=kind, metavar={int: "INT", float: "FLOAT"}.get(kind, "TEXT"))
-            if f.name in getattr(cls, "POSITIONAL", ()):
-                parser.add_argument(f.name, nargs="?", default=f.default, help=text, type=kind)
-            else:
-                parser.add_argument("--" + f.name.replace("_", "-"), default=f.default, help=text, **options)
-    values = vars(parser.parse_args(argv))
-    made = [cls(**{f.name: values[f.name] for f in dataclasses.fields(cls)}) for cls in configs]
-    return made[0] if len(made) == 1 else tuple(made)
-
-def check(cfg, **rules):
-    """Each named field of cfg against its rule (at_least, between, one_of); None ("not set") passes.
-    A value that breaks its rule: UserError("--lambda-ground must be >= 0, got -1")."""
-    for name, (ok, expected) in rules.items():
-        if (value := getattr(cfg, name)) is not None and not ok(value):
-            flag = name if name in getattr(cfg, "POSITIONAL", ()) else "--" + name.replace("_", "-")
-            shown = f"{value:g}" if isinstance(value, float) else repr(value)  # -1.0 reads -1, as typed
-            raise UserError(f"{flag} must be {expected}, got {shown}")
-
-def at_least(low):
-    return (lambda value: value >= low), f">= {low}"
-
-def between(low, high):
-    return (lambda value: low <= value <= high), f"in [{low}, {high}]"
-
-def one_of(choices):
-    return (lambda value: value in choices), "one of " + ", ".join(map(str, choices))
-
-def run(main, parse_config, argv=None):
-    """`python NN_x.py ...`: argv -> parse_config -> main(config(s)) -> exit code. A UserError from either (a
-    bad value, a missing or damaged file) is one line on stderr and exit code 2."""
-    try:
-        configs = parse_config(sys.argv[1:] if argv is None else argv)
-        return main(*configs if isinstance(configs, tuple) else (configs,)) or 0
-    except UserError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-
 def parse_config(argv):
-    return parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 
 if __name__ == "__main__":
-    sys.exit(run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

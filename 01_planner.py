@@ -13,7 +13,6 @@ Run:  python 01_planner.py "put the red cube in the blue tray, then put the yell
       python 01_planner.py --vlm openai --base-url http://127.0.0.1:8000/v1 --model Qwen/Qwen3-VL-4B-Instruct
 """
 import base64
-import importlib
 import contextlib
 import http.client
 import json
@@ -30,24 +29,34 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-world_lib = importlib.import_module("00_world")  # only for the command line every script shares (parse_flags)
+from support import cli  # the command line every script shares (support/ is not part of the reading)
+
+UserError = cli.UserError  # an instruction the planner cannot parse: one line, exit code 2
+EVENTS = ("gripper", "z_rise")  # phi of Eq. 2, the event detector's modes (EventDetector below)
+VLMS = ("stub", "openai")  # StubVLM (rules, offline) | OpenAIVLM (any /v1/chat/completions server), below
 
 
 @dataclass
 class Config:
-    instruction: str = "pick up the red cube and place it in the blue tray"  # the task to plan and trace
-    vlm: str = "stub"  # stub: offline | openai: any /v1/chat/completions server
-    base_url: str = "http://127.0.0.1:8000/v1"  # --vlm openai: e.g. vLLM or Ollama serving Qwen3-VL
-    model: str = "Qwen/Qwen3-VL-4B-Instruct"  # --vlm openai: the paper's System 2 VLM (Sec. 4.1)
-    event: str = "gripper"  # phi of Eq. 2: gripper (open / closed / empty) | z_rise (the tool-use rise)
-    debounce: int = 2  # steps a new state must hold: 2 = 0.1 s late at 10 Hz, and one-step flicker is ignored
-    retries: int = 2  # extra attempts after an invalid answer / failed request, then the rule-based answer
-    timeout_s: float = 30.0  # per HTTP request; the paper measured 0.78 s per VLM call
-    POSITIONAL = ("instruction",)  # `python 01_planner.py "put the red cube in the blue tray"`
+    instruction: cli.Positional[str] = "pick up the red cube and place it in the blue tray"
+    """the task to plan and trace"""
+    vlm: cli.choices(VLMS) = "stub"
+    """stub: offline | openai: any /v1/chat/completions server"""
+    base_url: str = "http://127.0.0.1:8000/v1"
+    """--vlm openai: e.g. vLLM or Ollama serving Qwen3-VL"""
+    model: str = "Qwen/Qwen3-VL-4B-Instruct"
+    """--vlm openai: the paper's System 2 VLM (Sec. 4.1)"""
+    event: cli.choices(EVENTS) = "gripper"
+    """phi of Eq. 2: gripper (open / closed / empty) | z_rise (the tool-use rise)"""
+    debounce: int = 2
+    """steps a new state must hold: 2 = 0.1 s late at 10 Hz, and one-step flicker is ignored"""
+    retries: int = 2
+    """extra attempts after an invalid answer / failed request, then the rule-based answer"""
+    timeout_s: float = 30.0
+    """--vlm openai: seconds per HTTP request; the paper measured 0.78 s per VLM call"""
 
-    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
-        world_lib.check(self, vlm=world_lib.one_of(("stub", "openai")), event=world_lib.one_of(("gripper", "z_rise")),
-                        debounce=world_lib.at_least(1), retries=world_lib.at_least(0), timeout_s=world_lib.at_least(0.1))
+    def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
+        cli.check(self, debounce=cli.at_least(1), retries=cli.at_least(0), timeout_s=cli.at_least(0.1))
 
 
 # --- Data preparation: rule-based decomposition ----------------------------------------------
@@ -94,7 +103,7 @@ def decompose(instruction: str, knowledge=None) -> list[str]:
     for clause in [c for c in SPLIT_RE.split(_clean(instruction)) if c]:
         if (m := SORT_RE.match(clause)) and (obj := _noun(m["obj"] or m["held"])) not in table:
             known = ", ".join(table) or "no object (the task being planned gives no categories)"
-            raise world_lib.UserError(f"cannot sort '{obj}': the stub VLM's category table has {known}")
+            raise UserError(f"cannot sort '{obj}': the stub VLM's category table has {known}")
         if m:  # "sort the X" is "put the X in the bin of its category"
             clause = f"put the {obj} in the {knowledge['bins'][table[obj]]}"
         if m := PLACE_RE.match(clause):
@@ -102,7 +111,7 @@ def decompose(instruction: str, knowledge=None) -> list[str]:
             if obj in PRONOUNS:
                 obj = held or last_object
             if obj is None:
-                raise world_lib.UserError(f"'{clause}' says 'it' before naming an object; understood forms: {FORMS}")
+                raise UserError(f"'{clause}' says 'it' before naming an object; understood forms: {FORMS}")
             loc = _noun(m["loc"])
             if held != obj:  # "put the X in the Y" implies picking X up first
                 subtasks.append(f"pick up the {obj}")
@@ -114,9 +123,9 @@ def decompose(instruction: str, knowledge=None) -> list[str]:
         elif OTHER_RE.match(clause):
             subtasks.append(clause)  # manipulation verbs stay as written ("close the drawer")
         else:
-            raise world_lib.UserError(f"cannot parse '{clause}' in {instruction!r}; understood forms: {FORMS}")
+            raise UserError(f"cannot parse '{clause}' in {instruction!r}; understood forms: {FORMS}")
     if not subtasks:
-        raise world_lib.UserError(f"empty instruction; understood forms: {FORMS}")
+        raise UserError(f"empty instruction; understood forms: {FORMS}")
     return subtasks
 
 def subtask_targets(subtask: str) -> tuple[str, str | None, str | None]:
@@ -141,7 +150,7 @@ class EventDetector:
              for `debounce` steps; then follows the peak, re-arming when z falls eps below it."""
 
     def __init__(self, mode="gripper", eps=None, debounce=2):
-        if mode not in ("gripper", "z_rise"):
+        if mode not in EVENTS:
             raise ValueError(f"event mode must be 'gripper' or 'z_rise', got {mode!r}")
         self.mode, self.debounce = mode, max(1, int(debounce))
         self.eps = eps if eps is not None else (0.5 if mode == "gripper" else 0.04)  # 4 cm: a lift, not noise
@@ -497,7 +506,7 @@ def main(cfg: Config) -> int:
     return 0
 
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

@@ -14,7 +14,7 @@ grounding targets and data preparation of Sec. 3.3:
 Pixel convention everywhere: x is the column, y the row, pixel centres at integers (OpenCV's);
 geometry is stored in 224-pixel third-person coordinates.
 
-Run:  python 02_prompts.py --seed 0 --out runs/prompts.png      (figure of both phases)
+Run:  python 02_prompts.py --seed 0 --out runs                 (figure of both phases: runs/prompts.png)
       python 02_prompts.py --bench 100                            (grounding error and time)
 """
 import importlib
@@ -25,30 +25,38 @@ import sys
 import time
 import warnings
 from dataclasses import dataclass
+from typing import Literal
 
 import cv2
 import numpy as np
 
-world_lib = importlib.import_module("00_world")  # the demo's scenes, and the command line (parse_flags)
+from support import cli  # the command line every script shares (support/ is not part of the reading)
+
+world_lib = importlib.import_module("00_world")  # the demo's scenes
 common_lib = importlib.import_module("tasks.common")  # the event a task needs (annotate), the demo's expert episode
 tasks = importlib.import_module("tasks")  # the registry: the demo's one_step scenes
 planner_lib = importlib.import_module("01_planner")  # annotate() runs the System 2 planner
 
+GROUNDERS = ("sim", "color")  # G of Eq. 4, below: ground_sim (segmentation buffer) | ground_color (pixels)
+
 
 @dataclass
 class Config:
-    seed: int = 0  # scene seed of the demo figure (00_world.World)
-    out: str = "runs/prompts.png"  # where the figure goes
-    style: str = "crosshair"  # "crosshair" | "point": the paper's "w/ point" ablation draws a dot
-    overlay: str = "separate"  # "separate": prompts on a copy | "direct": on the observation itself
-    grounder: str = "sim"  # "sim": segmentation buffer (exact) | "color": OpenCV from RGB pixels only
-    bench: int = 0  # > 0: measure grounding error over this many seeded scenes instead of the figure
+    seed: int = 0
+    """scene seed of the demo figure (00_world.episode_rng)"""
+    out: str = "runs"
+    """folder of the figure, prompts.png"""
+    style: Literal["crosshair", "point"] = "crosshair"
+    """crosshair (the method) | point: the paper's "w/ point" ablation draws a dot"""
+    overlay: Literal["separate", "direct"] = "separate"
+    """separate: prompts on a copy | direct: on the observation itself"""
+    grounder: cli.choices(GROUNDERS) = "sim"
+    """sim: segmentation buffer (exact) | color: OpenCV from RGB pixels only"""
+    bench: int = 0
+    """> 0: measure grounding error over this many seeded scenes instead of the figure"""
 
-    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
-        one_of = world_lib.one_of
-        world_lib.check(self, seed=world_lib.at_least(0), style=one_of(("crosshair", "point")),
-                        overlay=one_of(("separate", "direct")), grounder=one_of(("sim", "color")),
-                        bench=world_lib.at_least(0))
+    def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
+        cli.check(self, seed=cli.at_least(0), bench=cli.at_least(0))
 
 
 N_BINS = 1000  # Qwen3-VL's grid: coordinates are predicted as integers 0..999
@@ -380,7 +388,7 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None, event=N
     knowledge = common_lib.planner_knowledge(episode["scene"]["task"]) if "scene" in episode else {}
     make_planner = planner_factory or planner_lib.Planner
     planner = make_planner(episode["instruction"], event=event, knowledge=knowledge)
-    if grounder not in ("sim", "color") or (grounder == "color" and colors is None):
+    if grounder not in GROUNDERS or (grounder == "color" and colors is None):
         raise ValueError('grounder must be "sim", or "color" with the colour table passed as colors=')
     frames, warned, plan, last_seen = [], set(), None, {}
     widths = episode.get("finger_width_m")  # None (a hand-made episode): a closed gripper counts as holding
@@ -406,7 +414,7 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None, event=N
 
 # --- Demo and benchmark (they borrow 00_world's simulator; the functions above don't) -----------
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 
 def bench(cfg, world_lib):
@@ -469,11 +477,12 @@ def main(cfg):
     lines = [(title, 4 + IMAGE_SIZE * i, 14) for i, (_, title) in enumerate(panels)]
     for line, x, y in lines + [(line, 4, IMAGE_SIZE + 36 + 18 * i) for i, line in enumerate(text)]:
         cv2.putText(canvas, line, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    os.makedirs(os.path.dirname(os.path.abspath(cfg.out)), exist_ok=True)
-    cv2.imwrite(cfg.out, cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
+    os.makedirs(cfg.out, exist_ok=True)
+    cv2.imwrite(figure := os.path.join(cfg.out, "prompts.png"), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
     print("\n".join(text[1:]))
-    print(f"key frames {[t for t, f in enumerate(frames) if f['key_frame']]} of {len(frames)}; figure: {cfg.out}")
+    keys = [t for t, f in enumerate(frames) if f["key_frame"]]
+    print(f"key frames {keys} of {len(frames)}; figure: {figure}")
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

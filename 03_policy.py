@@ -42,42 +42,55 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-world_lib = importlib.import_module("00_world")  # only for the command line every script shares (parse_flags)
+from support import cli  # the command line every script shares (support/ is not part of the reading)
+
 prompts = importlib.import_module("02_prompts")  # GroundingTokenizer, grounding_json
+PRECISIONS = ("auto", "fp32", "bf16")  # training arithmetic (Config.precision)
 
 
 @dataclass
 class Config:  # the model's shape: saved in every checkpoint, so the demo's switches live in DemoFlags
-    variant: str = "full"  # which ablation of the paper (a key of VARIANTS); decides the images and the loss weights
-    resolution: int = 64  # R: images are resized to R x R inside the policy; 64 keeps a crosshair ~1 px wide at 1 cm/px
-    conv_channels: int = 16  # width of the shared conv encoder; 32 locates the crosshair only ~10% better (3.2 vs
-    #   3.5 px after 38k samples) but makes the encoder 3.5x slower (85 vs 24 ms per fwd+bwd of 120 images)
-    n_keypoints: int = 16  # spatial-softmax keypoints per image; each is one token carrying a precise (x, y)
-    grid: int = 4  # a grid x grid average-pooled map per image, flattened into one coarse colour-layout token
-    d_model: int = 128  # transformer width
-    n_layers: int = 2  # transformer depth; the transformer is half of a training step, a third layer costs +30%
-    n_heads: int = 4  # attention heads (32 dims each at d_model 128)
-    chunk: int = 8  # K actions per chunk: 0.8 s at 10 Hz, long enough to hide latency, short enough to react to a
-    #   new prompt at the next event (the paper uses 16 on a real robot at a higher rate)
-    max_text_len: int = 32  # instruction words kept; the longest two-step template has 19
-    film: bool = True  # the words condition the conv encoder, so the no-prompt policy can bind "red cube" to a
-    #   thing, and keypoints carry the feature they found; --no-film: the plain encoder (as in checkpoints without it)
-    film_prompt: bool = True  # FiLM the prompt view too; --no-film-prompt leaves it unconditioned, to measure
-    #   whether the words matter there
-    precision: str = "auto"  # training arithmetic: bf16 (convs, transformer matmuls), fp32, or auto = bf16 only with
-    #   AMX tiles that ATen's and oneDNN's kernels may use (a step ~1.3x faster; AVX-512-BF16 alone: 0.8x, AVX2: 0.1x);
-    #   rollouts: fp32
+    variant: "cli.choices(VARIANTS)" = "full"  # a string: VARIANTS (below) is read when flags are parsed
+    """which ablation of the paper (a key of VARIANTS); decides the images and the loss weights"""
+    resolution: int = 64
+    """R: images are resized to R x R inside the policy; 64 keeps a crosshair ~1 px wide at 1 cm/px"""
+    conv_channels: int = 16
+    """width of the shared conv encoder; 32 locates the crosshair only ~10% better (3.2 vs 3.5 px after 38k
+    samples) but makes the encoder 3.5x slower (85 vs 24 ms per fwd+bwd of 120 images)"""
+    n_keypoints: int = 16
+    """spatial-softmax keypoints per image; each is one token carrying a precise (x, y)"""
+    grid: int = 4
+    """a grid x grid average-pooled map per image, flattened into one coarse colour-layout token"""
+    d_model: int = 128
+    """transformer width"""
+    n_layers: int = 2
+    """transformer depth; the transformer is half of a training step, a third layer costs +30%"""
+    n_heads: int = 4
+    """attention heads (32 dims each at d_model 128)"""
+    chunk: int = 8
+    """K actions per chunk: 0.8 s at 10 Hz, long enough to hide latency, short enough to react to a new prompt
+    at the next event (the paper uses 16 on a real robot at a higher rate)"""
+    max_text_len: int = 32
+    """instruction words kept; the longest two-step template has 19"""
+    film: bool = True
+    """the words condition the conv encoder, so the no-prompt policy can bind "red cube" to a thing, and
+    keypoints carry the feature they found; --no-film: the plain encoder (as in checkpoints without it)"""
+    film_prompt: bool = True
+    """FiLM the prompt view too; --no-film-prompt leaves it unconditioned, to measure whether the words matter
+    there"""
+    precision: cli.choices(PRECISIONS) = "auto"
+    """training arithmetic: bf16 (convs, transformer matmuls), fp32, or auto = bf16 only with AMX tiles that
+    ATen's and oneDNN's kernels may use (a step ~1.3x faster; AVX-512-BF16 alone: 0.8x, AVX2: 0.1x);
+    rollouts: fp32"""
 
-    def __post_init__(self):  # one-line errors naming the flag (00_world.check), before any model is built
-        at_least = world_lib.at_least
-        one_of = world_lib.one_of
-        world_lib.check(self, variant=one_of(list(VARIANTS)), precision=one_of(("auto", "fp32", "bf16")),
-                        resolution=at_least(16), conv_channels=at_least(8), n_keypoints=at_least(1), grid=at_least(1),
-                        d_model=at_least(1), n_layers=at_least(1), n_heads=at_least(1), chunk=at_least(1),
-                        max_text_len=at_least(1))
+    def __post_init__(self):  # one-line errors naming the flag (cli.check), before any model is built
+        at_least = cli.at_least
+        cli.check(self, resolution=at_least(16), conv_channels=at_least(8), n_keypoints=at_least(1),
+                  grid=at_least(1), d_model=at_least(1), n_layers=at_least(1), n_heads=at_least(1),
+                  chunk=at_least(1), max_text_len=at_least(1))
         if self.conv_channels % 8 or self.d_model % self.n_heads:  # GroupNorm(8, C); heads split d_model evenly
-            raise world_lib.UserError(f"--conv-channels must be a multiple of 8 and --d-model of --n-heads; got "
-                                      f"{self.conv_channels}, {self.d_model}, {self.n_heads}")
+            raise cli.UserError(f"--conv-channels must be a multiple of 8 and --d-model of --n-heads; got "
+                                f"{self.conv_channels}, {self.d_model}, {self.n_heads}")
 
 
 # --- The variants of the ablation study (Sec. 4.5 and its table) ----------------------------------
@@ -381,7 +394,7 @@ def make_optimizer(policy, lr_omega, lr_psi, weight_decay=0.01):
 
 
 # --- Checkpoints: weights + config + vocabulary + normalisation + variant -------------------------
-class CheckpointError(world_lib.UserError):
+class CheckpointError(cli.UserError):
     """A checkpoint that is missing, unreadable or of another 03_policy.py: one line, exit code 2."""
 
 
@@ -452,11 +465,13 @@ def train_step_time(policy, steps=10, batch=32, key_batch=8):
 
 @dataclass
 class DemoFlags:  # switches of this demo only, kept out of the Config that every checkpoint saves
-    train_bench: bool = False  # also time a training step (forward + backward + AdamW, batch 32 + 8 key frames)
-    latency_calls: int = 200  # repeated predict_chunk calls for the median latency
+    train_bench: bool = False
+    """also time a training step (forward + backward + AdamW, batch 32 + 8 key frames)"""
+    latency_calls: int = 200
+    """repeated predict_chunk calls for the median latency"""
 
     def __post_init__(self):
-        world_lib.check(self, latency_calls=world_lib.at_least(1))
+        cli.check(self, latency_calls=cli.at_least(1))
 
 
 def main(cfg, demo=DemoFlags()):
@@ -486,8 +501,8 @@ def main(cfg, demo=DemoFlags()):
 
 
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config, DemoFlags)
+    return cli.parse(argv, Config, DemoFlags)
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

@@ -40,6 +40,8 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from support import cli  # the command line every script shares (support/ is not part of the reading)
+
 prompts = importlib.import_module("02_prompts")
 policy_lib = importlib.import_module("03_policy")
 world_lib = importlib.import_module("00_world")  # demos are recorded in chapter zero's simulator
@@ -50,52 +52,75 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 @dataclass
 class Config:
-    variant: str = "full"  # a key of 03_policy.VARIANTS: which images, prompt style, grounding weight
-    out: str = "runs/full"  # run folder: policy.pt, loss.csv, loss.png, log.txt
-    demos_dir: str = "data/demos"  # recorded expert episodes (00_world.py record); shared by all variants
-    demos: str = "one_step=200,pick=200"  # TASK=COUNT,...: demos per family, recorded first where a folder
-    #   holds fewer; any task of tasks/__init__.py (make sort: sort=300; make scoop: hook=120); the scene
-    #   seeds are each task's TASK.demo_seed
-    miss_fraction: float = 0.1  # share of demos whose first grasp misses on purpose and is retried (recoveries)
-    word_dropout: float = 0.0  # share of samples whose colour and cell words become <unk> (0: both arms' headline)
-    shift_px: int = 0  # random-shift augmentation of the action batch: each sample's views move by up to this many px
-    lambda_ground: float | None = None  # grounding weight of Eq. 6; unset: the variant's (0.1 for full, 0 without prompts)
-    film_skip_prompt: bool = False  # the instruction conditions the raw views only, not the prompt view
-    precision: str = "auto"  # 03_policy.Config.precision: bf16 where the CPU has AMX, else fp32
-    steps: int = 4000  # optimiser steps (~7 min on 2 CPU cores for the full variant)
-    batch: int = 32  # action samples per step (the released code: 32)
-    key_batch: int = 8  # key-frame samples per step for the grounding loss (the released code: 8)
-    lr_omega: float = 5e-4  # learning rate of the VLM (omega); the paper: 1e-5 for a pretrained one, ours is new
-    lr_psi: float = 1e-3  # learning rate of the action head (psi); the paper: 1e-4, ten times omega's; ours is larger
-    warmup: int = 200  # linear warm-up steps, then cosine decay to 10%
-    weight_decay: float = 0.01  # AdamW's, on both parameter groups
-    grad_clip: float = 1.0  # gradient-norm clip, as in the paper's recipe
-    resolution: int = 64  # R: the policy's image size (cameras stay 224)
-    chunk: int = 8  # K: actions per chunk
-    seed: int = 0  # model initialisation and batch sampling
-    log_every: int = 100  # one log line every N steps
-    save_every_s: float = 120.0  # checkpoint at least this often, so an interruption loses little
-    resume: bool = False  # continue from out/policy.pt (weights, optimiser, step)
+    variant: cli.choices(policy_lib.VARIANTS) = "full"
+    """a key of 03_policy.VARIANTS: which images, prompt style, grounding weight"""
+    out: str = "runs/full"
+    """run folder: policy.pt, loss.csv, loss.png, log.txt"""
+    demos_dir: str = "data/demos"
+    """recorded expert episodes (python -m tasks record); shared by all variants"""
+    demos: str = "one_step=200,pick=200"
+    """TASK=COUNT,...: demos per family, recorded first where a folder holds fewer; any task of
+    tasks/__init__.py (make sort: sort=300; make scoop: hook=120); the scene seeds are each task's
+    TASK.demo_seed"""
+    miss_fraction: float = 0.1
+    """share of demos whose first grasp misses on purpose and is retried (recoveries)"""
+    word_dropout: float = 0.0
+    """share of samples whose colour and cell words become <unk> (0: both arms' headline)"""
+    shift_px: int = 0
+    """random-shift augmentation of the action batch: each sample's views move by up to this many px"""
+    lambda_ground: float | None = None
+    """grounding weight of Eq. 6; unset: the variant's (0.1 for full, 0 without prompts)"""
+    film_skip_prompt: bool = False
+    """the instruction conditions the raw views only, not the prompt view"""
+    precision: cli.choices(policy_lib.PRECISIONS) = "auto"
+    """03_policy.Config.precision: bf16 where the CPU has AMX, else fp32"""
+    steps: int = 4000
+    """optimiser steps (~7 min on 2 CPU cores for the full variant)"""
+    batch: int = 32
+    """action samples per step (the released code: 32)"""
+    key_batch: int = 8
+    """key-frame samples per step for the grounding loss (the released code: 8)"""
+    lr_omega: float = 5e-4
+    """learning rate of the VLM (omega); the paper: 1e-5 for a pretrained one, ours is new"""
+    lr_psi: float = 1e-3
+    """learning rate of the action head (psi); the paper: 1e-4, ten times omega's; ours is larger"""
+    warmup: int = 200
+    """linear warm-up steps, then cosine decay to 10%"""
+    weight_decay: float = 0.01
+    """AdamW's, on both parameter groups"""
+    grad_clip: float = 1.0
+    """gradient-norm clip, as in the paper's recipe"""
+    resolution: int = 64
+    """R: the policy's image size (cameras stay 224)"""
+    chunk: int = 8
+    """K: actions per chunk"""
+    seed: int = 0
+    """where this run's random draws start: model initialisation and batch sampling (the demos' scenes are
+    each task's TASK.demo_seed)"""
+    log_every: int = 100
+    """one log line every N steps"""
+    save_every_s: float = 120.0
+    """checkpoint at least this often, so an interruption loses little"""
+    resume: bool = False
+    """continue from out/policy.pt (weights, optimiser, step)"""
 
-    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
-        at_least, between = world_lib.at_least, world_lib.between
-        world_lib.check(self, variant=world_lib.one_of(list(policy_lib.VARIANTS)),
-                        miss_fraction=between(0, 1),
-                        word_dropout=between(0, 1), shift_px=between(0, self.resolution // 2 - 1),
-                        lambda_ground=at_least(0), precision=world_lib.one_of(("auto", "fp32", "bf16")),
-                        steps=at_least(1), batch=at_least(1), key_batch=at_least(1), lr_omega=at_least(0),
-                        lr_psi=at_least(0), warmup=at_least(0), weight_decay=at_least(0), grad_clip=at_least(0),
-                        resolution=at_least(16), chunk=at_least(1), seed=at_least(0), log_every=at_least(1),
-                        save_every_s=at_least(0))
+    def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
+        at_least, between = cli.at_least, cli.between
+        cli.check(self, miss_fraction=between(0, 1), word_dropout=between(0, 1),
+                  shift_px=between(0, self.resolution // 2 - 1), lambda_ground=at_least(0), steps=at_least(1),
+                  batch=at_least(1), key_batch=at_least(1), lr_omega=at_least(0), lr_psi=at_least(0),
+                  warmup=at_least(0), weight_decay=at_least(0), grad_clip=at_least(0),
+                  resolution=at_least(16), chunk=at_least(1), seed=at_least(0), log_every=at_least(1),
+                  save_every_s=at_least(0))
         if not demo_families(self):
-            raise world_lib.UserError(f"--demos must name at least one family with demos, got {self.demos!r}")
+            raise cli.UserError(f"--demos must name at least one family with demos, got {self.demos!r}")
 
 
 # --- Data: demos -> annotated, drawn, tensorised samples ------------------------------------------
 def demo_counts(text):
     """--demos "one_step=200,pick=200" -> {"one_step": 200, "pick": 200}; a UserError names what is wrong."""
     counts = {}
-    for item in text.split(","):
+    for item in cli.split_list(text):  # the list convention of every flag (support/cli.py)
         name, _, count = item.strip().partition("=")
         if not count.strip().isdigit():
             raise world_lib.UserError(f"--demos must be TASK=COUNT,... (e.g. one_step=200,pick=200), "
@@ -487,8 +512,8 @@ def main(cfg):
 
 
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

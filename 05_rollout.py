@@ -27,11 +27,14 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
+
+from support import cli  # the command line every script shares (support/ is not part of the reading)
 
 world_lib = importlib.import_module("00_world")  # the robot, the scenes, scoring, the expert (tasks/)
 common_lib = importlib.import_module("tasks.common")  # the failures every task shares, the expert episode
@@ -44,35 +47,53 @@ UserError, IMAGE_SIZE = world_lib.UserError, world_lib.IMAGE_SIZE
 
 @dataclass
 class Config:
-    policy: str = "expert"  # "expert" or the path of a checkpoint written by 04_train.py
-    split: str = "id"  # id | ood_color | ood_position | ood_cell (its TASK.splits); sort: ood_object too
-    task: str = "one_step"  # one_step ("put the red cube in the blue tray") | two_step (", then put ...")
-    #   | grid ("put the red cube in the cell at row 2, column 3": the egg-carton test, partial credit) | pick
-    #   | sort ("sort the banana": into the bin of its category, tasks/sort.py) | hook (tool use, tasks/hook.py)
-    episodes: int = 50  # episodes to evaluate
-    seed: int = 0  # episode i of seed s always builds the same scene; demos use seeds >= 00_world.DEMO_SEED
-    gif: str = ""  # write the first episodes as an animated GIF here ("" = no GIF)
-    gif_episodes: int = 2  # how many episodes go into the GIF (each frame costs memory)
-    colors: str = ""  # comma-separated colour names for the objects (target first), overriding the split's
-    shapes: str = ""  # comma-separated shapes for the objects (cube, cylinder), default all cubes
-    max_steps: int = 120  # control steps per (object, tray) pair before a timeout (the expert needs ~35)
-    gui: bool = False  # open a pybullet window instead of rendering off-screen
-    vlm: str = "stub"  # System 2's VLM: "stub" (offline, default) or "openai" (any /v1/chat/completions server)
-    base_url: str = "http://127.0.0.1:8000/v1"  # --vlm openai: the server
-    model: str = "Qwen/Qwen3-VL-4B-Instruct"  # --vlm openai: the model it serves
-    grounder: str = "sim"  # names -> masks: "sim" (the segmentation buffer, exact) | "color" (camera pixels only)
-    user_box: str = ""  # "x1,y1,x2,y2" third-person pixels: a user-drawn placement box replaces the planner's
-    completion: str = "finger"  # the stub judges a grasp by "finger" opening | "gripper" state only (blind to
-    #   a grasp on air: it measures what the finger opening buys)
-    event: str = ""  # System 2's event (Eq. 2): gripper | z_rise (the hand rising); "" = the task's own (its EVENT)
+    policy: str = "expert"
+    """expert, or the path of a checkpoint written by 04_train.py"""
+    split: cli.helped(str, "the scenes: a split of --task (" + tasks.splits_help() + ")") = "id"
+    task: cli.choices(tasks.TASKS) = "one_step"
+    """a task of tasks/__init__.py: one_step "put the red cube in the blue tray", grid (the egg-carton test,
+    partial credit), sort (into the bin of its category), hook (tool use), ..."""
+    episodes: int = 50
+    """episodes to evaluate"""
+    seed: int = 0
+    """scene seed: episode i of seed s always builds the same scene; demos use seeds >= 00_world.DEMO_SEED"""
+    gif: str = ""
+    """write the first episodes as an animated GIF here ("" = no GIF)"""
+    gif_episodes: int = 2
+    """how many episodes go into the GIF (each frame costs memory)"""
+    colors: cli.helped(str, "comma-separated colours of the objects, target first, overriding the split's "
+                       "(of " + ", ".join(world_lib.COLORS) + ")") = ""
+    shapes: cli.helped(str, "comma-separated shapes of the objects (of " + ", ".join(world_lib.SHAPES)
+                       + "); unset: all cubes") = ""
+    max_steps: int = 120
+    """control steps per (object, tray) pair before a timeout (the expert needs ~35)"""
+    gui: bool = False
+    """open a pybullet window instead of rendering off-screen"""
+    vlm: cli.choices(planner_lib.VLMS) = "stub"
+    """System 2's VLM: stub (offline, default) | openai (any /v1/chat/completions server)"""
+    base_url: str = "http://127.0.0.1:8000/v1"
+    """--vlm openai: the server"""
+    model: str = "Qwen/Qwen3-VL-4B-Instruct"
+    """--vlm openai: the model it serves"""
+    retries: int = 2
+    """--vlm openai: extra attempts after a failed request, then the rule-based answer"""
+    timeout_s: float = 30.0
+    """--vlm openai: seconds per HTTP request; the paper measured 0.78 s per VLM call"""
+    grounder: cli.choices(prompts_lib.GROUNDERS) = "sim"
+    """names -> masks: sim (the segmentation buffer, exact) | color (camera pixels only)"""
+    user_box: str = ""
+    """x1,y1,x2,y2 third-person pixels: a user-drawn placement box replaces the planner's"""
+    completion: Literal["finger", "gripper"] = "finger"
+    """the stub judges a grasp by finger opening | gripper state only (blind to a grasp on air: it measures
+    what the finger opening buys)"""
+    event: cli.choices(planner_lib.EVENTS) | None = None
+    """System 2's event (Eq. 2): gripper | z_rise (the hand rising); unset: the task's own (its EVENT)"""
 
-    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
-        one_of, at_least = world_lib.one_of, world_lib.at_least
-        world_lib.check(self, task=one_of(list(tasks.TASKS)), episodes=at_least(1), seed=at_least(0),
-                        gif_episodes=at_least(0), max_steps=at_least(1), vlm=one_of(("stub", "openai")),
-                        grounder=one_of(("sim", "color")), completion=one_of(("finger", "gripper")),
-                        event=one_of(("", "gripper", "z_rise")))
-        world_lib.check(self, split=one_of(list(tasks.get(self.task).TASK.splits)))  # this --task's splits
+    def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
+        at_least = cli.at_least
+        cli.check(self, episodes=at_least(1), seed=at_least(0), gif_episodes=at_least(0),
+                  max_steps=at_least(1), retries=at_least(0), timeout_s=at_least(0.1))
+        cli.check(self, split=cli.one_of(list(tasks.get(self.task).TASK.splits)))  # this --task's splits
 
 
 # --- The closed loop of VP-VLA (Sec. 3.2-3.3) -----------------------------------------------
@@ -217,7 +238,7 @@ def wilson_interval(successes, n, z=1.96):
 
 def parse_names(text, known, what):
     """'red,blue' -> ['red', 'blue']; an unknown or repeated name is a user error (exit 2)."""
-    names = [n.strip() for n in text.split(",") if n.strip()]
+    names = cli.split_list(text)
     unknown = [n for n in names if n not in known]
     if unknown:
         raise UserError(f"unknown {what} {', '.join(unknown)}; known {what}s: {', '.join(known)}")
@@ -321,8 +342,8 @@ def provenance(cfg, checkpoint_extra=None):
 
 # --- Command line ------------------------------------------------------------------------------
 def parse_config(argv):
-    """Flags from the Config fields (00_world.parse_flags), then the rules between flags."""
-    cfg = world_lib.parse_flags(argv, Config)
+    """Flags from the Config fields (support/cli.py), then the rules between flags."""
+    cfg = cli.parse(argv, Config)
     scene_names(cfg)
     user_box(cfg)
     defaults = Config()
@@ -336,8 +357,10 @@ def parse_config(argv):
     refused = tasks.get(cfg.task).TASK.no_color_grounder  # sort: "banana" has no colour word; pnp: twins
     if cfg.grounder == "color" and refused:
         raise UserError(f"--grounder color finds an object by the colour word in its name; {refused}")
-    if cfg.vlm != "openai" and (cfg.base_url != defaults.base_url or cfg.model != defaults.model):
-        raise UserError("--base-url and --model choose the server of --vlm openai; add --vlm openai or drop them")
+    server = [f"--{name.replace('_', '-')}" for name in ("base_url", "model", "retries", "timeout_s")
+              if getattr(cfg, name) != getattr(defaults, name)]
+    if cfg.vlm != "openai" and server:
+        raise UserError(f"{', '.join(server)}: flags of --vlm openai's server; add --vlm openai or drop them")
     if not cfg.gif and cfg.gif_episodes != defaults.gif_episodes:
         print("note: --gif-episodes is ignored without --gif", file=sys.stderr)
     return cfg
@@ -348,7 +371,7 @@ def user_box(cfg):
     if not cfg.user_box:
         return None
     try:
-        return prompts_lib.user_box(*[int(v) for v in cfg.user_box.split(",")])
+        return prompts_lib.user_box(*[int(v) for v in cli.split_list(cfg.user_box)])
     except (TypeError, ValueError) as error:
         raise UserError(f"--user-box wants four integers x1,y1,x2,y2 in pixels of the 224x224 image ({error})") from None
 
@@ -387,7 +410,8 @@ def make_agent(cfg):
     except policy_lib.CheckpointError as error:
         raise UserError(str(error)) from None
     refuse_training_scenes(cfg.seed, extra)
-    vlm = planner_lib.OpenAIVLM(base_url=cfg.base_url, model=cfg.model) if cfg.vlm == "openai" else None
+    vlm = (planner_lib.OpenAIVLM(base_url=cfg.base_url, model=cfg.model, timeout_s=cfg.timeout_s,
+                                 retries=cfg.retries) if cfg.vlm == "openai" else None)
     agent = VPVLAAgent(policy, vlm=vlm, user_box=user_box(cfg), name=cfg.policy, grounder=cfg.grounder,
                        completion=cfg.completion, event=cfg.event)
     agent.checkpoint_extra = {k: v for k, v in extra.items() if k not in ("optimizer", "history")}  # provenance
@@ -404,4 +428,4 @@ def main(cfg):
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

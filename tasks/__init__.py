@@ -33,3 +33,10 @@ def get(name):
 def load(world, scene):
     """World.reset's `load` for a scene of any registered task: its task's load."""
     get(scene["task"]).load(world, scene)
+
+def splits_help():
+    """Each task's splits in one line, for the help of --split (read from the tasks: it cannot go stale)."""
+    by_splits = {}
+    for name in TASKS:
+        by_splits.setdefault(tuple(get(name).TASK.splits), []).append(name)
+    return "; ".join(f"{', '.join(names)}: {' | '.join(splits)}" for splits, names in by_splits.items())

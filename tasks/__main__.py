@@ -10,34 +10,44 @@ import dataclasses
 import importlib
 import json
 import sys
+from typing import Literal
 
 import numpy as np
+
+from support import cli  # the command line every script shares (support/ is not part of the reading)
 
 world_lib = importlib.import_module("00_world")
 tasks = importlib.import_module("tasks")
 common = importlib.import_module("tasks.common")
-at_least, between, one_of = world_lib.at_least, world_lib.between, world_lib.one_of
+at_least, between, one_of = cli.at_least, cli.between, cli.one_of
 
 
 @dataclasses.dataclass
 class Config:
-    command: str = "demo"  # demo: a GIF of the expert | record: demonstrations into --out
-    task: str = "one_step"  # a key of tasks/__init__.py's TASKS
-    split: str = "id"  # a split of the task's TASK.splits (one_step: id, ood_color, ood_position, ood_cell)
-    episodes: int = 2  # `record`: demos to record; otherwise episodes in the GIF
-    seed: int | None = None  # scene seed; unset: the task's TASK.demo_seed (demos apart from evaluation)
-    out: str = "data/demos"  # `record`: where the episode files go
-    gif: str = "runs/expert.gif"  # the demo's GIF of the expert
-    max_steps: int = 120  # control steps per (object, place) pair before a timeout (the expert needs ~35)
-    miss_fraction: float = 0.0  # share of episodes where the expert misses its first grasp on purpose
-    gui: bool = False  # open a pybullet window instead of rendering off-screen
-    POSITIONAL = ("command",)  # not a field (no annotation): `python -m tasks record --episodes 5`
+    command: cli.Positional[Literal["demo", "record"]] = "demo"
+    """demo: a GIF of the expert | record: demonstrations into --out"""
+    task: cli.choices(tasks.TASKS) = "one_step"
+    """a task of tasks/__init__.py's TASKS"""
+    split: cli.helped(str, "the scenes: a split of --task (" + tasks.splits_help() + ")") = "id"
+    episodes: int = 2
+    """record: demos to record; demo: episodes in the GIF"""
+    seed: int | None = None
+    """scene seed; unset: the task's TASK.demo_seed (demos apart from evaluation)"""
+    out: str = "data/demos"
+    """record: the folder the episode files go into"""
+    gif: str = "runs/expert.gif"
+    """demo: the GIF of the expert"""
+    max_steps: int = 120
+    """control steps per (object, place) pair before a timeout (the expert needs ~35)"""
+    miss_fraction: float = 0.0
+    """share of episodes where the expert misses its first grasp on purpose"""
+    gui: bool = False
+    """open a pybullet window instead of rendering off-screen"""
 
-    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
-        world_lib.check(self, command=one_of(("demo", "record")), task=one_of(list(tasks.TASKS)),
-                        seed=at_least(0), episodes=at_least(1), max_steps=at_least(1),
-                        miss_fraction=between(0, 1))
-        world_lib.check(self, split=one_of(list(tasks.get(self.task).TASK.splits)))  # this --task's splits
+    def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
+        cli.check(self, seed=at_least(0), episodes=at_least(1), max_steps=at_least(1),
+                  miss_fraction=between(0, 1))
+        cli.check(self, split=one_of(list(tasks.get(self.task).TASK.splits)))  # this --task's splits
 
 
 def main(cfg):
@@ -57,8 +67,8 @@ def main(cfg):
     return 0
 
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

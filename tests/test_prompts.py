@@ -364,8 +364,8 @@ def run(root, *args):
 
 @pytest.mark.slow
 def test_cli_figure_bench_and_bad_flags(root, tmp_path):
-    out = tmp_path / "prompts.png"
-    r = run(root, "--seed", "1", "--out", str(out), "--style", "point", "--grounder", "color")
+    out = tmp_path / "prompts.png"  # --out is a folder: the figure is prompts.png in it
+    r = run(root, "--seed", "1", "--out", str(tmp_path), "--style", "point", "--grounder", "color")
     assert r.returncode == 0, r.stderr
     figure = cv2.imread(str(out))
     assert figure is not None and figure.shape[1] == 5 * 224 and '"point_2d"' in r.stdout
