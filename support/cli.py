@@ -57,17 +57,25 @@ def split_list(text):
     return [item.strip() for item in text.split(",") if item.strip()]
 
 
+def type_hints(cls, extras=False):
+    """typing.get_type_hints of a Config, also when its module was loaded from a path, not into sys.modules
+    (tools/train_ab.py loads another checkout's 03_policy so): its methods' globals resolve a string
+    annotation."""
+    namespace = getattr(getattr(cls, "__post_init__", None), "__globals__", None)
+    return typing.get_type_hints(cls, globalns=namespace, include_extras=extras)
+
+
 # --- Rules between values: each a (test, what it expects) pair ------------------------------------------
 def flag_name(cfg, name):
     positional = name in getattr(cfg, "POSITIONAL", ()) or Positional in typing.get_args(
-        typing.get_type_hints(type(cfg), include_extras=True).get(name, object))[1:]
+        type_hints(type(cfg), extras=True).get(name, object))[1:]
     return name if positional else "--" + name.replace("_", "-")
 
 def check(cfg, **rules):
     """Each named field of cfg against its rule (at_least, between, one_of), and every field typed choices()
     against its choices (a Config built in a notebook skips the command line); None ("not set") passes.
     A value that breaks its rule: UserError("--lambda-ground must be >= 0, got -1")."""
-    hints = typing.get_type_hints(type(cfg))
+    hints = type_hints(type(cfg))
     for field in dataclasses.fields(cfg):
         listed = [a for a in typing.get_args(hints[field.name]) if typing.get_origin(a) is Literal]
         listed += [hints[field.name]] if typing.get_origin(hints[field.name]) is Literal else []
@@ -184,7 +192,7 @@ def default_of(field):
 def flag_type(cls, name, comments):
     """A field's type as tyro reads it: with its help (the docstring under the field, whitespace collapsed;
     or its comment), and Positional if the class lists it in POSITIONAL (tools/)."""
-    kind = typing.get_type_hints(cls, include_extras=True)[name]
+    kind = type_hints(cls, extras=True)[name]
     if not any(getattr(extra, "help", None) for extra in getattr(kind, "__metadata__", ())):
         markers = () if comments else (tyro.conf.HelptextFromCommentsOff,)
         text = tyro_docstrings.get_field_docstring(cls, name, markers) or ""
