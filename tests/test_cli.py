@@ -127,9 +127,9 @@ def help_entries(text):
     it, up to the next entry, a blank line or a group's title, continue it."""
     entries, current = {}, None
     for line in text.splitlines():
-        inner = line.strip().strip("│╭╰").rstrip() if line.lstrip().startswith("│") else line.rstrip()
+        inner = line.strip().strip("│").rstrip() if line.lstrip().startswith("│") else line.rstrip()
         starts = re.match(r" {1,2}(-[-\w]+|\[\w+\])", inner)
-        if not inner.strip() or set(inner.strip()) <= set("-─") or re.match(r" ?\w", inner):
+        if not inner.strip() or set(inner.strip()) <= set("-─") or re.match(r" ?[\w╭╰]", inner):
             current = None  # a blank line, a group's title or rule: the entry has ended
         elif starts:
             current = starts[1].strip("[]")
