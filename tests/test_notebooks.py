@@ -37,7 +37,7 @@ KERNEL_ENV = {"MPLBACKEND": "Agg", "TQDM_DISABLE": "1"}  # no GUI windows, no pr
 GUARD = r"""
 import os as _os, sys as _sys
 
-_REPO, _NOTEBOOKS, _TASKS = {root!r}, {notebooks!r}, {tasks!r}
+_REPO, _NOTEBOOKS, _PACKAGES = {root!r}, {notebooks!r}, {packages!r}
 _repo_touches = []
 
 def _repo_guard(event, args):
@@ -52,8 +52,8 @@ def _repo_guard(event, args):
     parts = path[len(_REPO):].split(_os.sep)
     if path.endswith((".py", ".pyc")) or "__pycache__" in parts or parts[1:2] == [".venv"]:
         return  # importing the chapters (and writing their bytecode) is what a notebook is for
-    if event in ("os.listdir", "os.scandir") and path in (_REPO, _NOTEBOOKS, _TASKS):
-        return  # the import system lists the folders on sys.path and tasks/; listing names reads nothing
+    if event in ("os.listdir", "os.scandir") and path in (_REPO, _NOTEBOOKS, *_PACKAGES):
+        return  # the import system lists sys.path's folders and the packages; listing names reads nothing
     _repo_touches.append([event, path])
     raise PermissionError(f"notebooks must not touch the repository beyond its chapters: {{event}} {{path}}")
 
@@ -83,7 +83,9 @@ def execute(nb, tmp_dir):
 
 def execute_guarded(nb, tmp_dir):
     """Run nb with the guard before its first cell -> what it touched in the repository ([event, path])."""
-    nb.cells.insert(0, nbformat.v4.new_code_cell(GUARD.format(root=ROOT, notebooks=NOTEBOOK_DIR, tasks=os.path.join(ROOT, "tasks"))))
+    packages = [os.path.join(ROOT, name) for name in ("tasks", "support")]  # imported as packages
+    guard = GUARD.format(root=ROOT, notebooks=NOTEBOOK_DIR, packages=packages)
+    nb.cells.insert(0, nbformat.v4.new_code_cell(guard))
     nb.cells.append(nbformat.v4.new_code_cell(REPORT))
     execute(nb, tmp_dir)
     return json.loads(nb.cells[-1].outputs[0]["text"])
