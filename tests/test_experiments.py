@@ -221,7 +221,7 @@ def test_an_interrupted_training_is_not_skipped_on_resume(tmp_path, monkeypatch)
 
 def test_chart_is_written_from_the_records(tmp_path):
     path = tmp_path / "results.png"
-    experiments.write_chart(FAKE, SPLITS, str(path))
+    load("report").write_chart(FAKE, SPLITS, str(path), experiments.PAPER_VARIANTS, experiments.LABELS)
     assert path.stat().st_size > 5_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -26,6 +26,7 @@ rollout_lib = importlib.import_module("05_rollout")  # code_version: the commit 
 TRAIN_STEPS = importlib.import_module("04_train").Config.steps  # a training's length when its command sets none
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
 import provenance as provenance_lib  # noqa: E402  (which commits a report's records come from)
+import report as report_lib  # noqa: E402  (the tables, the chart)
 import stats  # noqa: E402  (the seed-level verdict)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -289,39 +290,31 @@ def demo_markdown(records, train_stats=None, wall_minutes=None, planned=None):
     the trainings and rollouts cost. records: {(variant, training seed, cell): record}."""
     variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
     lines = ["# make demo: VP-VLA and the no-prompt baseline", "",
-             *provenance_lib.header(list(records.values()), "tools/experiments.py", True), "",
-             f"{len(records)} of {planned or len(records)} cells measured"
-             + (f"; wall time {wall_minutes:.0f} min." if wall_minutes else "."), "",
+             *report_lib.opening(records, "tools/experiments.py", True, planned or len(records), wall_minutes), "",
              "Success rate over 50 seeded episodes per cell (evaluation seed 0), with its 95% Wilson interval. One "
              "training seed per arm: these are two checkpoints, not yet a claim about the methods (`make paper` "
              "trains every variant with three seeds and decides over them).", "",
-             "| method | train seed | " + " | ".join(DEMO_CELLS) + " |", "|---|---|" + "---|" * len(DEMO_CELLS)]
+             *report_lib.head("method", "train seed", *DEMO_CELLS)]
     for variant in variants:
         for seed in sorted({k[1] for k in records if k[0] == variant}):
-            row = [cell(records[(variant, seed, c)]) if (variant, seed, c) in records else "-" for c in DEMO_CELLS]
-            lines.append(f"| {LABELS[variant]} | {seed} | " + " | ".join(row) + " |")
+            found = [cell(records[(variant, seed, c)]) if (variant, seed, c) in records else "-" for c in DEMO_CELLS]
+            lines.append(report_lib.row(LABELS[variant], seed, *found))
     lines += ["", "For reference, the paper's real-robot egg task (in-domain / novel colour / novel position; our "
               "pick cells): " + "; ".join(f"{LABELS[v]} {a} / {b} / {c}" for v, (a, b, c) in PAPER_EGG.items()) + "."]
     first = min(k[1] for k in records) if records else 0
     lines += ["", f"Why they fail (training seed {first}; every failed episode has a reason):", ""]
-    lines += failure_table([(LABELS[v], {c: records[(v, first, c)] for c in DEMO_CELLS if (v, first, c) in records})
-                            for v in variants], list(DEMO_CELLS))
+    lines += report_lib.failure_table([(LABELS[v], {c: records[(v, first, c)] for c in DEMO_CELLS
+                                                    if (v, first, c) in records}) for v in variants], list(DEMO_CELLS))
     fallbacks = sum(r.get("planner_fallbacks", 0) for r in records.values())
     lines += ["", f"Planner fallbacks (VLM answers replaced by the rule-based ones) over all cells: {fallbacks}."]
-    timing = [(v, r) for (v, seed, c), r in records.items() if c == "id" and seed == first]
+    timing = sorted([(v, r) for (v, seed, c), r in records.items() if c == "id" and seed == first],
+                    key=lambda x: PAPER_VARIANTS.index(x[0]))
     if timing:
-        train_stats = train_stats or {}
-        lines += ["", "| method | training minutes | training samples per s | policy ms per chunk | "
-                  "control steps per s | planner calls per episode |", "|---|---|---|---|---|---|"]
-        for v, r in sorted(timing, key=lambda x: PAPER_VARIANTS.index(x[0])):
-            kept = train_stats.get(f"{v}_s{first}", {})
-            lines.append(f"| {LABELS[v]} | {kept.get('train_minutes', '-')} | {kept.get('samples_per_s', '-')} | "
-                         f"{r.get('policy_ms_per_chunk', '-')} | {r.get('control_steps_per_s', '-')} | "
-                         f"{r.get('planner_calls_per_episode', '-')} |")
-    gifs = [(v, f"gifs/{v}_ood_color.gif") for v in variants if os.path.exists(f"results/demo/gifs/{v}_ood_color.gif")]
-    if gifs:
-        lines += ["", "The first ood_color episode (a colour no demo showed), each arm:", ""]
-        lines += [f"{LABELS[v]}: ![{v} on ood_color]({path})" for v, path in gifs]
+        lines += ["", *report_lib.cost_table("method", [(LABELS[v], (train_stats or {}).get(f"{v}_s{first}", {}), r)
+                                                        for v, r in timing])]
+    lines += report_lib.gif_lines("results/demo", variants, LABELS, "ood_color",
+                                  "The first ood_color episode (a colour no demo showed), each arm:",
+                                  "{arm} on ood_color")
     return "\n".join(lines) + "\n"
 
 
@@ -360,23 +353,19 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
     each variant against full, Table 3 beside ours, and why episodes failed."""
     seeds = sorted({k[1] for k in records})
     variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
-    budget = ", ".join(f"{k} {v}" for k, v in PAPER_RULE["budget"].items())
     lines = ["# make paper: every ablation with three training seeds", "",
              f"The rule, fixed in `tools/experiments.py` (`PAPER_RULE`) before the run: every variant gets the same "
-             f"budget ({budget}), training seeds {', '.join(map(str, PAPER_RULE['training_seeds']))}, and the same "
-             f"{PAPER_RULE['episodes']} seeded scenes per cell (evaluation seed {PAPER_RULE['eval_seed']}).", ""]
-    lines += provenance_lib.header(list(records.values()), "tools/experiments.py", allow_mixed,
-                                   statement=provenance_lib.same_episodes("results/paper"))
-    problems = rule_problems(records)
-    lines += ["", "Every record was made under this rule (checked from each record's checkpoint, scenes and commit)."
-              if not problems else "**Records that break the rule:** " + "; ".join(problems)]
+             f"budget ({report_lib.budget_text(PAPER_RULE['budget'])}), training seeds "
+             f"{', '.join(map(str, PAPER_RULE['training_seeds']))}, and the same {PAPER_RULE['episodes']} seeded "
+             f"scenes per cell (evaluation seed {PAPER_RULE['eval_seed']}).", ""]
     total = len(PAPER_VARIANTS) * len(PAPER_RULE["training_seeds"]) * len(PAPER_CELLS)
-    lines += ["", f"{len(records)} of {total} cells measured" + (f"; wall time {wall_minutes:.0f} min." if wall_minutes
-                                                                  else ".")]
+    lines += report_lib.opening(records, "tools/experiments.py", allow_mixed, total, wall_minutes,
+                                provenance_lib.same_episodes("results/paper"), rule_problems(records),
+                                "checkpoint, scenes and commit")
     lines += ["", "## Success rate per cell, in %: mean over seeds (seed 0 / 1 / 2)", "",
-              "| variant | " + " | ".join(PAPER_CELLS) + " |", "|---|" + "---|" * len(PAPER_CELLS)]
+              *report_lib.head("variant", *PAPER_CELLS)]
     for v in variants:
-        lines.append(f"| {LABELS[v]} | " + " | ".join(rates_text(records, v, c, seeds) for c in PAPER_CELLS) + " |")
+        lines.append(report_lib.row(LABELS[v], *(report_lib.rates_text(records, v, c, seeds) for c in PAPER_CELLS)))
     if records:
         lines += ["", "![make paper: every cell, bars the mean over seeds, dots each seed](results.png)"]
     # the cells every variant has at every seed it has so far (a run in progress has more seeds of some)
@@ -391,104 +380,31 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
                   "other): the chance that a random training seed of full scores above one of the variant (rliable's "
                   "probability of improvement). Seeds for 80% power: how many training seeds a study of this structure "
                   "needs to resolve a gap of the observed size, from the simulation in "
-                  f"[results/stats/RESULTS.md](../stats/RESULTS.md) (a 5-point gap: {stats.seeds_needed(5)}).",
-                  "", "| variant | mean % (sd) | " + stats.VERDICT_COLUMNS + " | seeds for 80% power at this gap |",
-                  "|---|---|---|---|---|---|---|"]
+                  f"[results/stats/RESULTS.md](../stats/RESULTS.md) (a 5-point gap: {stats.seeds_needed(5)}).", "",
+                  *report_lib.head("variant", "mean % (sd)", *stats.VERDICT_COLUMNS, "seeds for 80% power at this gap")]
         for v in variants:
             per_seed = average(v)
             mean, sd = stats.mean_sd(per_seed)
             spread = f"{mean:.1f} ({sd:.1f}, {len(per_seed)} seeds)" if len(per_seed) > 1 else f"{mean:.1f} (one seed)"
             if v == "full":
-                lines.append(f"| {LABELS[v]} | {spread} | - | - | - | - | - |")
+                lines.append(report_lib.row(LABELS[v], spread, *["-"] * 5))
                 continue
             result = stats.compare(records, "full", v, common, seeds)
             unresolved = result["verdict"].startswith("not resolved") and result["seeds"]
             needed = (stats.seeds_needed(result["difference"]) or "-") if unresolved else "-"
-            lines.append(f"| {LABELS[v]} | {spread} | " + " | ".join(stats.verdict_cells(result, {})) + f" | {needed} |")
+            lines.append(report_lib.row(LABELS[v], spread, *stats.verdict_cells(result, {}), needed))
         ablations = [v for v in ABLATION_ORDER if v in variants]
         lines += ["", "## Beside the paper's Table 3 (RoboCasa averages; ours: the mean over seeds of the average "
-                  "above)", "", "| | " + " | ".join(LABELS[v] for v in ablations) + " |", "|---|" + "---|" * len(ablations)]
+                  "above)", "", *report_lib.head("", *(LABELS[v] for v in ablations))]
         ours = {v: stats.mean_sd(average(v))[0] for v in ablations}
-        lines.append("| ours | " + " | ".join(f"{ours[v]:.1f}" for v in ablations) + " |")
-        lines.append("| paper, Table 3 | " + " | ".join(str(PAPER_ABLATION.get(v, "-")) for v in ablations) + " |")
+        lines.append(report_lib.row("ours", *(f"{ours[v]:.1f}" for v in ablations)))
+        lines.append(report_lib.row("paper, Table 3", *(PAPER_ABLATION.get(v, "-") for v in ablations)))
     lines += ["", "## Why they fail (failed episodes summed over seeds, by reason)", ""]
-    lines += failure_table([(LABELS[v], by_cell) for v, by_cell in summed_failures(records, variants, PAPER_CELLS)],
-                           list(PAPER_CELLS))
+    lines += report_lib.failure_table([(LABELS[v], by_cell) for v, by_cell
+                                       in report_lib.summed_failures(records, variants, PAPER_CELLS)], list(PAPER_CELLS))
     fallbacks = sum(r.get("planner_fallbacks", 0) for r in records.values())
     lines += ["", f"Planner fallbacks (VLM answers replaced by the rule-based ones) over all cells: {fallbacks}."]
     return "\n".join(lines) + "\n"
-
-
-REASONS = ("wrong_object", "wrong_container", "wrong_cell", "misplaced", "missed_grasp", "dropped",
-           "dropped_off_table", "timeout", "arm_stuck", "grounding_failed")
-
-
-def failures_text(record):
-    """'wrong_object 12, missed_grasp 3': the failure reasons of one cell, most frequent first."""
-    failures = sorted(record.get("failures", {}).items(), key=lambda kv: (-kv[1], kv[0]))
-    return ", ".join(f"{reason} {count}" for reason, count in failures) or "none"
-
-
-def rates_text(records, arm, cell, seeds):
-    """'93.3 (95 / 92 / 93)': the mean over seeds of one arm's success rate on one cell, in %, and each seed's."""
-    values = [100 * records[(arm, s, cell)]["success_rate"] for s in seeds if (arm, s, cell) in records]
-    return f"{stats.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
-
-
-def summed_failures(records, arms, cells):
-    """[(arm, {cell: {"failures": {reason: count summed over seeds}}})] for failure_table, with every measured cell."""
-    summed = {arm: {} for arm in arms}
-    for (arm, _, cell), record in sorted(records.items()):
-        into = summed[arm].setdefault(cell, {"failures": {}})["failures"] if arm in summed else {}
-        for reason, count in record.get("failures", {}).items():
-            into[reason] = into.get(reason, 0) + count
-    return [(arm, {c: summed[arm][c] for c in cells if c in summed[arm]}) for arm in arms]
-
-
-def failure_table(rows, cells):
-    """rows: [(label, {cell: record})] -> a markdown table of failure reasons per cell."""
-    lines = ["| method | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells)]
-    for label, by_cell in rows:
-        lines.append(f"| {label} | " + " | ".join(failures_text(by_cell[c]) if c in by_cell else "-" for c in cells) + " |")
-    return lines
-
-
-def write_chart(records, splits, path, arms=PAPER_VARIANTS, labels=LABELS, reference=None, title=None):
-    """Grouped bars: one group per cell, one bar per arm. One training seed: its rate with the 95% interval;
-    several: the mean over seeds, with a dot for each seed (the spread a claim has to beat). reference: {arm:
-    (label, %)}, drawn as a dashed line across the plot in the arm's colour (the paper's number)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    seeds = sorted({k[1] for k in records})
-    arms = [a for a in arms if any(k[0] == a for k in records) or a in (reference or {})]
-    width = 0.8 / max(1, len(arms))
-    fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(splits), 3.4))
-    labelled = set()  # each arm named once in the legend
-    for i, v in enumerate(arms):
-        for j, s in enumerate(splits):
-            found = [records[(v, seed, s)] for seed in seeds if (v, seed, s) in records]  # no bar: not run
-            if not found:
-                continue
-            rates, x = [100 * r["success_rate"] for r in found], j + i * width
-            err = None if len(found) > 1 else [[rates[0] - 100 * found[0]["ci95"][0]], [100 * found[0]["ci95"][1] - rates[0]]]
-            ax.bar(x, sum(rates) / len(rates), width, yerr=err, capsize=2, color=f"C{i}",
-                   label=None if v in labelled else labels[v])
-            labelled.add(v)
-            if len(found) > 1:
-                ax.plot([x] * len(rates), rates, "k.", markersize=3)
-    for arm, (label, value) in (reference or {}).items():
-        ax.axhline(value, color=f"C{arms.index(arm)}", linestyle="--", linewidth=0.8, label=label)
-    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(splits))], splits)
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
-    if title or len(seeds) > 1:
-        ax.set_title(title or f"bars: the mean over training seeds {', '.join(map(str, seeds))}; dots: each seed",
-                     fontsize=8)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 @dataclass
@@ -562,7 +478,8 @@ def main(args):
             train_stats = provenance_lib.keep_train_stats(f"runs/{args.plan}", names, f"{root}/train_stats.json")
             text = demo_markdown(records, train_stats, wall, planned=sum(job["kind"] == "eval" for job in jobs))
         if records:
-            write_chart(records, PAPER_CELLS if args.plan == "paper" else DEMO_CELLS, os.path.join(root, "results.png"))
+            report_lib.write_chart(records, PAPER_CELLS if args.plan == "paper" else DEMO_CELLS,
+                                   os.path.join(root, "results.png"), PAPER_VARIANTS, LABELS)
         return text
     return run_and_report(args, jobs, root, f"python tools/experiments.py {args.plan}", report)
 

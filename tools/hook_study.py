@@ -31,6 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader, the failure table)
 import provenance as provenance_lib  # noqa: E402  (the records' commits, the study's wall time)
 import recipes  # noqa: E402  (--grid: each arm's own recipe, chosen on id)
+import report as report_lib  # noqa: E402  (the tables, the chart)
 import stats  # noqa: E402  (the seed-level verdict)
 
 world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
@@ -113,7 +114,6 @@ def pooled(records, arm, cells, seeds):
 def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, key_frames=None, rule=HOOK_RULE):
     """records: {(arm, training seed, cell): record} -> RESULTS.md. key_frames: the rows write_key_frames returned."""
     seeds = list(rule["training_seeds"])
-    budget = ", ".join(f"{k} {v}" for k, v in rule["budget"].items())
     lines = ["# make hook: tool use, with the planner's events at the hand's rises", "",
              "\"Pick up the hook, then put the yellow basket in the red bin\" (`tasks/hook.py`): the gripper closes "
              "once, on the hook, and stays closed while the hook lifts a basket of beans into one of two bins. The "
@@ -121,65 +121,51 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
              "boundaries by the end effector rising (`01_planner.py`'s `z_rise`). `full_gripper_events` runs full's "
              "checkpoints with `--event gripper`: its prompts never move past the basket.", "",
              f"The rule, fixed in `tools/hook_study.py` (`HOOK_RULE`) before the run: both trained arms get the same "
-             f"budget ({budget}) at training seeds {', '.join(map(str, seeds))}, and every arm meets the same "
-             f"{rule['episodes']} seeded scenes per cell (evaluation seed {rule['eval_seed']}).", ""]
-    lines += provenance_lib.header(list(records.values()), "tools/hook_study.py", allow_mixed,
-                                   statement=provenance_lib.same_episodes(ROOT))
-    problems = rule_problems(records, rule)
-    lines += ["", "Every record was made under this rule (checked from each record's checkpoint, scenes and command)."
-              if not problems else "**Records that break the rule:** " + "; ".join(problems)]
-    total = len(ARMS) * len(seeds) * len(CELLS)
-    lines += ["", f"{len(records)} of {total} cells measured" + (f"; wall time {wall_minutes:.0f} min."
-                                                                 if wall_minutes else ".")]
+             f"budget ({report_lib.budget_text(rule['budget'])}) at training seeds {', '.join(map(str, seeds))}, and "
+             f"every arm meets the same {rule['episodes']} seeded scenes per cell (evaluation seed {rule['eval_seed']}).",
+             ""]
+    lines += report_lib.opening(records, "tools/hook_study.py", allow_mixed, len(ARMS) * len(seeds) * len(CELLS),
+                                wall_minutes, provenance_lib.same_episodes(ROOT), rule_problems(records, rule),
+                                "checkpoint, scenes and command")
     if key_frames:
         lines += ["", "## The key frames of one demo (the annotation the policies train on)", "",
                   "At t = 0 and at each rise the stub VLM names the next subtask; the crosshair marks the object to "
                   "act on, the box the place to put it (`02_prompts.annotate`; the JSON is the grounding loss's "
-                  "target):",
-                  "", "![key frames of a hook demo](key_frames.png)", "", "| t | hand z (m) | subtask | target JSON |",
-                  "|---|---|---|---|"]
-        lines += [f"| {row['t']} | {row['z_m']:.3f} | {row['subtask']} | `{row['json']}` |" for row in key_frames]
+                  "target):", "", "![key frames of a hook demo](key_frames.png)", "",
+                  *report_lib.head("t", "hand z (m)", "subtask", "target JSON")]
+        lines += [report_lib.row(r["t"], f"{r['z_m']:.3f}", r["subtask"], f"`{r['json']}`") for r in key_frames]
     lines += ["", "## Success rate, in %: the mean over seeds (seed 0 / 1 / 2), beside the paper's", "",
-              "| arm | " + " | ".join(CELLS) + " | all cells | paper (real robot) |",
-              "|---|" + "---|" * (len(CELLS) + 2)]
+              *report_lib.head("arm", *CELLS, "all cells", "paper (real robot)")]
     for arm in ARMS:
         every = pooled(records, arm, CELLS, seeds)
-        lines.append(f"| {LABELS[arm]} | " + " | ".join(experiments.rates_text(records, arm, c, seeds) for c in CELLS)
-                     + f" | {'-' if every is None else f'{every:.1f}'} | {PAPER.get(arm, '-')} |")
+        lines.append(report_lib.row(LABELS[arm], *(report_lib.rates_text(records, arm, c, seeds) for c in CELLS),
+                                    "-" if every is None else f"{every:.1f}", PAPER.get(arm, "-")))
     lines += ["", "Why they fail (failed episodes summed over seeds): tool_dropped, the hook left the hand; spilled, "
               "beans outside the basket and the bin; wrong_container, the basket in the other bin; missed_grasp, the "
               "hand closed on nothing; timeout, none of these.", ""]
-    lines += experiments.failure_table([(LABELS[a], by_cell) for a, by_cell in experiments.summed_failures(
+    lines += report_lib.failure_table([(LABELS[a], by_cell) for a, by_cell in report_lib.summed_failures(
         records, ARMS, CELLS)], list(CELLS))
     lines += ["", "## Paired on the same scenes: full against each other arm", "", stats.reanalysis(rule), "",
               "Per seed: full's success minus the other arm's, in points. P(full > other): the chance that a random "
               "training seed of full scores above one of the other arm (rliable's probability of improvement).", "",
-              "| full against | cells | " + stats.VERDICT_COLUMNS + " |", "|---|---|---|---|---|---|"]
+              *report_lib.head("full against", "cells", *stats.VERDICT_COLUMNS)]
     for arm in ("full_gripper_events", "no_prompt"):
         for cells in [[c] for c in CELLS] + [list(CELLS)]:
             result = stats.compare(records, "full", arm, cells, seeds)
-            lines.append(f"| {LABELS[arm]} | {', '.join(cells) if len(cells) == 1 else 'all cells'} | "
-                         + " | ".join(stats.verdict_cells(result, {arm: SHORT[arm]})) + " |")
+            lines.append(report_lib.row(LABELS[arm], ", ".join(cells) if len(cells) == 1 else "all cells",
+                                        *stats.verdict_cells(result, {arm: SHORT[arm]})))
     if records:
         lines += ["", "![make hook](hook.png)"]
-    gifs = [(a, f"gifs/{a}_{rule['gif_cell']}.gif") for a in ARMS]
-    gifs = [(a, path) for a, path in gifs if os.path.exists(f"{ROOT}/{path}")]
-    if gifs:
-        lines += ["", f"The first {rule['gif_cell']} episode of training seed {seeds[0]}, each arm. The phase line "
-                  "under the images turns red at a planner event: with z_rise events at each rise, the prompt moving "
-                  "from the hook to the basket to the bin; with gripper events once, at the grasp, and the crosshair "
-                  "stays on the basket while it is carried. The baseline has no prompt panel.", ""]
-        lines += [f"{LABELS[a]}: ![{a}]({path})" for a, path in gifs]
+    lines += report_lib.gif_lines(
+        ROOT, ARMS, LABELS, rule["gif_cell"], f"The first {rule['gif_cell']} episode of training seed {seeds[0]}, "
+        "each arm. The phase line under the images turns red at a planner event: with z_rise events at each rise, "
+        "the prompt moving from the hook to the basket to the bin; with gripper events once, at the grasp, and the "
+        "crosshair stays on the basket while it is carried. The baseline has no prompt panel.")
     kept = train_stats or {}
     if kept or records:
-        lines += ["", f"Costs (training seed {seeds[0]}, the id cell):", "",
-                  "| arm | training minutes | training samples per s | policy ms per chunk | control steps per s | "
-                  "planner calls per episode |", "|---|---|---|---|---|---|"]
-        for arm, (variant, _) in ARMS.items():
-            r, s = records.get((arm, seeds[0], "id")) or {}, kept.get(f"{variant}_s{seeds[0]}", {})
-            lines.append(f"| {LABELS[arm]} | {s.get('train_minutes', '-')} | {s.get('samples_per_s', '-')} | "
-                         f"{r.get('policy_ms_per_chunk', '-')} | {r.get('control_steps_per_s', '-')} | "
-                         f"{r.get('planner_calls_per_episode', '-')} |")
+        lines += ["", f"Costs (training seed {seeds[0]}, the id cell):", "", *report_lib.cost_table("arm", [
+            (LABELS[arm], kept.get(f"{variant}_s{seeds[0]}", {}), records.get((arm, seeds[0], "id")) or {})
+            for arm, (variant, _) in ARMS.items()])]
     return "\n".join(lines) + "\n"
 
 
@@ -188,7 +174,7 @@ def write_figure(records, path):
     real-robot numbers as dashed lines."""
     reference = {arm: (f"paper, {'VP-VLA' if arm == 'full' else 'QwenOFT'}: {value}%", value)
                  for arm, value in PAPER.items()}
-    experiments.write_chart(records, list(CELLS), path, list(ARMS), LABELS, reference,
+    report_lib.write_chart(records, list(CELLS), path, list(ARMS), LABELS, reference,
                             "make hook (tasks/hook.py): bars the mean over training seeds, dots each seed")
 
 

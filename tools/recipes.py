@@ -28,6 +28,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader, rates, failure table and chart)
 import provenance as provenance_lib  # noqa: E402  (train flags and demo mixes, rule checks, wall time)
+import report as report_lib  # noqa: E402  (the tables, the chart)
 import stats  # noqa: E402  (the seed-level verdict)
 
 # --- The rule, fixed in code before the run -------------------------------------------------------------
@@ -198,17 +199,16 @@ def report_markdown(grid, final, study_rule, arms, cells, wall_minutes=None, all
              "",
              *provenance_lib.header([*grid.values(), *final.values()], "tools/recipes.py", allow_mixed), "",
              f"{len(grid)} of {len(candidates) * len(arms)} grid cells and {len(final)} final cells measured"
-             + (f"; wall time {wall_minutes:.0f} min." if wall_minutes else "."),
+             + report_lib.wall_text(wall_minutes),
              *([f"**Records that break the rule:** {'; '.join(problems)}"] if problems else []), "",
              f"## The grid: `{cell}` successes at training seed {seed} (a learning curve)", "",
-             "| recipe | demos x | steps x | word dropout | "
-             + " | ".join(f"{a}: {cell} | {a}: why it failed" for a in arms) + " |",
-             "|---|---|---|---|" + "---|---|" * len(arms)]
+             *report_lib.head("recipe", "demos x", "steps x", "word dropout",
+                              *[f"{a}: {what}" for a in arms for what in (cell, "why it failed")])]
     for c in candidates:
         found = [grid.get((a, c["name"], seed, cell)) for a in arms]
-        measured = [f"{r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f}%) | "
-                    f"{experiments.failures_text(r)}" if r else "- | -" for r in found]
-        lines.append(f"| {c['name']} | " + " | ".join(map(str, [*c["point"], *measured])) + " |")
+        measured = [(f"{r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f}%)",
+                     report_lib.failures_text(r)) if r else ("-", "-") for r in found]
+        lines.append(report_lib.row(c["name"], *c["point"], *[text for pair in measured for text in pair]))
     chosen = {a: choose(grid, a, candidates, rule) for a in arms}
     lines += ["", f"![{cell} success over the grid, each arm](curve.png)"] if grid else []
     lines += ["", "## The choice", ""]
@@ -219,21 +219,20 @@ def report_markdown(grid, final, study_rule, arms, cells, wall_minutes=None, all
         return "\n".join(lines) + "\n"
     shown = list(dict.fromkeys(k[0] for k in sorted(final)))
     lines += ["", "## The chosen recipes on every cell: success in %, the mean over seeds (each seed's)", "",
-              "| arm | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells)]
-    lines += [f"| {a} | " + " | ".join(experiments.rates_text(final, a, c, seeds) for c in cells) + " |"
-              for a in shown]
+              *report_lib.head("arm", *cells)]
+    lines += [report_lib.row(a, *(report_lib.rates_text(final, a, c, seeds) for c in cells)) for a in shown]
     lines.append("")
     for (a, c), t in targets.items():
         values = [100 * final[(a, s, c)]["success_rate"] for s in seeds if (a, s, c) in final]
         if values:
             mean = stats.mean_sd(values)[0]
             lines.append(f"- Target {a} >= {t}% on {c}: {mean:.1f}%, {'met' if mean >= t else 'not met'}.")
-    lines += ["", "| full against | cell | " + stats.VERDICT_COLUMNS + " |", "|---|---|---|---|---|---|"]
+    lines += ["", *report_lib.head("full against", "cell", *stats.VERDICT_COLUMNS)]
     for a, c in [(a, c) for a in shown if a != "full" for c in cells]:
         result = stats.compare(final, "full", a, [c], seeds)
-        lines.append(f"| {a} | {c} | " + " | ".join(stats.verdict_cells(result, {})) + " |")
+        lines.append(report_lib.row(a, c, *stats.verdict_cells(result, {})))
     lines += ["", "Why they fail (failed episodes summed over seeds):", ""]
-    lines += experiments.failure_table(experiments.summed_failures(final, shown, cells), list(cells))
+    lines += report_lib.failure_table(report_lib.summed_failures(final, shown, cells), list(cells))
     return "\n".join(lines) + "\n"
 
 
@@ -250,11 +249,11 @@ def records_of(jobs, by_recipe):
 
 
 def write_curve(grid, candidates, arms, task, path, rule=RECIPE_RULE):
-    """The grid's id success per arm as grouped bars (experiments.write_chart), targets as dashed lines."""
+    """The grid's id success per arm as grouped bars (report.write_chart), targets as dashed lines."""
     labels = {c["name"]: "demos x{}\nsteps x{}".format(*c["point"]) + ("\ndropout" if c["point"][2] else "")
               for c in candidates}
     targets = {a: (f"target: {t}%", t) for (a, c), t in rule["targets"][task].items() if c == "id"}
-    experiments.write_chart({(a, 0, labels[name]): r for (a, name, _, _), r in grid.items()},
+    report_lib.write_chart({(a, 0, labels[name]): r for (a, name, _, _), r in grid.items()},
                             list(labels.values()), path, arms, {a: a for a in arms}, targets,
                             f"make {task}-recipes: id success at training seed 0, per grid point")
 

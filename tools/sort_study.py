@@ -25,6 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader, the failure table, the chart)
 import provenance as provenance_lib  # noqa: E402  (the records' commits, the study's wall time)
 import recipes  # noqa: E402  (--grid: each arm's own recipe, chosen on id)
+import report as report_lib  # noqa: E402  (the tables, the chart)
 import stats  # noqa: E402  (the seed-level verdict)
 
 world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
@@ -108,71 +109,55 @@ def tally(summed, name):
 def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, rule=SORT_RULE):
     """records: {(arm, training seed, cell): record} -> RESULTS.md."""
     seeds = sorted({k[1] for k in records})
-    budget = ", ".join(f"{k} {v}" for k, v in rule["budget"].items())
     lines = ["# make sort: the paper's waste-sorting task, VP-VLA against the baseline", "",
              "The instruction names an object (\"sort the pear\"), never its bin. System 2 knows the object's category "
              "(the stub VLM's table in `01_planner.py`) and names the bin; System 1 sees the words, the images and, for "
              "VP-VLA, the crosshair on the object and the box on its bin. A novel object's distinguishing word is "
              "unknown to System 1 (`<unk>`).", "",
              f"The rule, fixed in `tools/sort_study.py` (`SORT_RULE`) before the run: both arms get the same budget "
-             f"({budget}), training seeds {', '.join(map(str, rule['training_seeds']))}, and meet the same seeded "
-             f"scenes (evaluation seed {rule['eval_seed']}): "
+             f"({report_lib.budget_text(rule['budget'])}), training seeds {', '.join(map(str, rule['training_seeds']))}"
+             f", and meet the same seeded scenes (evaluation seed {rule['eval_seed']}): "
              + ", ".join(f"{n} episodes on {cell}" for cell, n in rule["episodes"].items()) + " per checkpoint.", ""]
-    lines += provenance_lib.header(list(records.values()), "tools/sort_study.py", allow_mixed,
-                                   statement=provenance_lib.same_episodes(ROOT))
-    problems = rule_problems(records, rule)
-    lines += ["", "Every record was made under this rule (checked from each record's checkpoint and scenes)."
-              if not problems else "**Records that break the rule:** " + "; ".join(problems)]
-    total = len(ARMS) * len(CELLS) * len(rule["training_seeds"])
-    lines += ["", f"{len(records)} of {total} cells measured"
-              + (f"; wall time {wall_minutes:.0f} min." if wall_minutes else "."), "",
-              "## Success rate in %: the mean over training seeds (each seed's), beside the paper's real-robot numbers",
-              "", "| method | " + " | ".join(CELLS) + " | paper: ID / OOD |", "|---|" + "---|" * (len(CELLS) + 1)]
+    lines += report_lib.opening(records, "tools/sort_study.py", allow_mixed, len(ARMS) * len(CELLS) * len(
+        rule["training_seeds"]), wall_minutes, provenance_lib.same_episodes(ROOT), rule_problems(records, rule),
+        "checkpoint and scenes")
+    lines += ["", "## Success rate in %: the mean over training seeds (each seed's), beside the paper's real-robot numbers",
+              "", *report_lib.head("method", *CELLS, "paper: ID / OOD")]
     for arm in ARMS:
-        lines.append(f"| {LABELS[arm]} | " + " | ".join(experiments.rates_text(records, arm, c, seeds) for c in CELLS)
-                     + " | {} / {} |".format(*PAPER_TOTALS[arm]))
+        lines.append(report_lib.row(LABELS[arm], *(report_lib.rates_text(records, arm, c, seeds) for c in CELLS),
+                                    "{} / {}".format(*PAPER_TOTALS[arm])))
     lines += ["", "## Paired on the same scenes, over training seeds", "", stats.reanalysis(rule), "",
               "Per seed: full's success minus the baseline's, in points. P(full > other): the chance that a random "
               "training seed of full scores above one of the baseline (rliable's probability of improvement).", "",
-              "| cell | " + stats.VERDICT_COLUMNS + " |", "|---|---|---|---|---|"]
+              *report_lib.head("cell", *stats.VERDICT_COLUMNS)]
     for c in CELLS:
         result = stats.compare(records, "full", "no_prompt", [c], seeds)
-        lines.append(f"| {c} | " + " | ".join(stats.verdict_cells(result, {"no_prompt": "baseline"})) + " |")
+        lines.append(report_lib.row(c, *stats.verdict_cells(result, {"no_prompt": "baseline"})))
     summed = {(arm, c): pooled(records, arm, c) for arm in ARMS for c in CELLS}
     lines += ["", "## Per object: successes / trials over all seeds (the paper's: out of 10)", "",
               "Training objects from the id cell, novel ones from ood_object; the scenes draw each target at random, "
               "so trials differ between objects.", "",
-              "| bin | object | | VP-VLA (full) | baseline | paper VP-VLA | paper QwenOFT |",
-              "|---|---|---|---|---|---|---|"]
+              *report_lib.head("bin", "object", "", "VP-VLA (full)", "baseline", "paper VP-VLA", "paper QwenOFT")]
     for category, color in sort_task.BIN_COLORS.items():
         for kind, names in (("ID", sort_task.TRAIN_OBJECTS[category]), ("novel", sort_task.NOVEL_OBJECTS[category])):
             cell = "id" if kind == "ID" else "ood_object"
             for name in names:
-                ours, paper = [tally(summed[(arm, cell)], name) for arm in ARMS], PAPER_OBJECTS[name]
-                lines.append(f"| {color} ({category}) | {name} | {kind} | " + " | ".join([*ours, *map(str, paper)]) + " |")
+                ours = [tally(summed[(arm, cell)], name) for arm in ARMS]
+                lines.append(report_lib.row(f"{color} ({category})", name, kind, *ours, *PAPER_OBJECTS[name]))
     lines += ["", "## Why they fail (failed episodes summed over seeds, by reason)", "",
               "wrong_container: the right object in another bin; wrong_object: another object lifted; missed_grasp: "
               "the gripper closed on nothing; dropped: lifted, then lost; timeout: none of these.", ""]
-    lines += experiments.failure_table([(LABELS[a], {c: summed[(a, c)] for c in CELLS if summed[(a, c)]}) for a in ARMS],
-                                       list(CELLS))
+    lines += report_lib.failure_table([(LABELS[a], {c: summed[(a, c)] for c in CELLS if summed[(a, c)]})
+                                       for a in ARMS], list(CELLS))
     if records:
         lines += ["", "![make sort: bars the mean over training seeds, dots each seed](sort.png)"]
-    gifs = [(a, f"gifs/{a}_ood_object.gif") for a in ARMS if os.path.exists(f"{ROOT}/gifs/{a}_ood_object.gif")]
-    if gifs:
-        lines += ["", f"The first ood_object episode (a novel object), each arm's seed-{rule['training_seeds'][0]} "
-                  "checkpoint:", ""]
-        lines += [f"{LABELS[a]}: ![{a} on a novel object]({path})" for a, path in gifs]
+    lines += report_lib.gif_lines(ROOT, ARMS, LABELS, "ood_object", "The first ood_object episode (a novel object), "
+                                  f"each arm's seed-{rule['training_seeds'][0]} checkpoint:", "{arm} on a novel object")
     kept = train_stats or {}
     if kept or records:
-        lines += ["", "| checkpoint | training minutes | training samples per s | policy ms per chunk | "
-                  "control steps per s |", "|---|---|---|---|---|"]
-        for arm in ARMS:
-            for seed in rule["training_seeds"]:
-                r, st = records.get((arm, seed, "id")) or {}, kept.get((arm, seed), {})
-                if r or st:
-                    lines.append(f"| {LABELS[arm]}, seed {seed} | {st.get('train_minutes', '-')} | "
-                                 f"{st.get('samples_per_s', '-')} | {r.get('policy_ms_per_chunk', '-')} | "
-                                 f"{r.get('control_steps_per_s', '-')} |")
+        rows = [(f"{LABELS[arm]}, seed {seed}", kept.get((arm, seed), {}), records.get((arm, seed, "id")) or {})
+                for arm in ARMS for seed in rule["training_seeds"]]
+        lines += ["", *report_lib.cost_table("checkpoint", [r for r in rows if r[1] or r[2]], planner_calls=False)]
     return "\n".join(lines) + "\n"
 
 
@@ -204,7 +189,7 @@ def main(args):
     def report(wall, allow_mixed):
         records = experiments.load_records(RECORDS)
         if records:
-            experiments.write_chart(records, list(CELLS), os.path.join(ROOT, "sort.png"))
+            report_lib.write_chart(records, list(CELLS), os.path.join(ROOT, "sort.png"), ARMS, experiments.LABELS)
         return report_markdown(records, collect_train_stats(), wall, allow_mixed)
     return experiments.run_and_report(args, plan(), ROOT, "make sort", report)
 

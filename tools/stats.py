@@ -136,7 +136,7 @@ def interval_text(result):
 RULE = ("a difference counts when its 95% interval excludes 0; the interval is over training seeds and scenes (a "
         "two-level bootstrap: the seeds, then the paired scenes within each seed; `tools/stats.py`, checked on "
         "simulated studies in results/stats/)")
-VERDICT_COLUMNS = "full minus the other, per seed | difference [95% interval], points | P(full > other) | verdict"
+VERDICT_COLUMNS = ("full minus the other, per seed", "difference [95% interval], points", "P(full > other)", "verdict")
 
 
 def reanalysis(rule):
