@@ -14,6 +14,7 @@ from conftest import ROOT, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))  # the experiment driver is plumbing, not a chapter
 experiments = load("experiments")
+runner = load("runner")
 
 LINE = re.compile(r"^\[(\d+)/(\d+)\] (done )?(\S+)(.*)$")
 
@@ -72,8 +73,9 @@ def test_demo_dry_run_lists_train_then_eval_and_runs_nothing(tmp_path):
     assert os.listdir(tmp_path) == []  # no run folder, no RESULTS.md: nothing ran
 
 
-@pytest.mark.parametrize("script, trained_arms, evaluated_arms", [("sort_study", 2, 2), ("hook_study", 2, 3)])
-def test_a_studys_dry_run_lists_every_training_and_cell_and_runs_nothing(tmp_path, script, trained_arms,
+@pytest.mark.parametrize("script, name, trained_arms, evaluated_arms", [("sort_study", "SORT", 2, 2),
+                                                                     ("hook_study", "HOOK", 2, 3)])
+def test_a_studys_dry_run_lists_every_training_and_cell_and_runs_nothing(tmp_path, script, name, trained_arms,
                                                                          evaluated_arms):
     """make sort and make hook: three training seeds, each with its trainings and every arm on every cell."""
     study = load(script)
@@ -81,7 +83,8 @@ def test_a_studys_dry_run_lists_every_training_and_cell_and_runs_nothing(tmp_pat
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     listed = [line for line in out.stdout.splitlines() if line.startswith("[")]
-    assert len(listed) == len(study.plan()) == 3 * (trained_arms + evaluated_arms * len(study.CELLS))
+    planned = runner.plan(getattr(study, name))
+    assert len(listed) == len(planned) == 3 * (trained_arms + evaluated_arms * len(study.CELLS))
     assert not os.listdir(tmp_path)
 
 
@@ -105,14 +108,14 @@ def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_p
 
 
 def test_paper_plan_trains_every_variant_on_one_demo_mix_and_evaluates_after_training():
-    _, jobs = experiments.plan("paper", 50, [0, 1])
+    jobs = experiments.plan("paper", 50, [0, 1])
     trains = [job["command"] for job in jobs if job["kind"] == "train"]
     mixes = {tuple(command[command.index("--demos"):]) for command in trains}
     assert mixes == {("--demos", "one_step=200,pick=200,two_step=100,grid=100")}  # the same demos for all
     trained = {job["result"] for job in jobs if job["kind"] == "train"}
     assert all(job["needs"] in trained and job["needs"].startswith(job["command"][3].rsplit("/", 1)[0])
                for job in jobs if job["kind"] == "eval")
-    _, demo = experiments.plan("demo", 50, [0])
+    demo = experiments.plan("demo", 50, [0])
     assert not any("--demos" in job["command"] for job in demo)  # make demo: the default demos
 
 
@@ -174,9 +177,9 @@ def test_run_jobs_skips_finished_jobs_and_writes_results_atomically(tmp_path, ca
         fake_eval(finished, "full", 0.5, marker=ran_eval),
         fake_eval(tmp_path / "eval" / "new.json", "no_prompt", 0.25),
     ]
-    experiments.run_jobs(jobs, dry_run=True)  # a dry run writes nothing
+    runner.run_jobs(jobs, dry_run=True)  # a dry run writes nothing
     assert not (tmp_path / "eval" / "new.json").exists()
-    experiments.run_jobs(jobs, dry_run=False)
+    runner.run_jobs(jobs, dry_run=False)
     out = capsys.readouterr().out
     assert not ran_train.exists() and not ran_eval.exists()  # the two finished jobs did not run again
     assert finished.read_text() == '{"kept": true}'
@@ -186,11 +189,11 @@ def test_run_jobs_skips_finished_jobs_and_writes_results_atomically(tmp_path, ca
     assert new["train_seed"] == 0 and new["cell"] == "id" and "wall_s" in new  # + the job's key
     # a second pass finds everything done; a failing job leaves no result file behind
     jobs[2]["command"] = fake_command("raise SystemExit(3)")
-    experiments.run_jobs(jobs, dry_run=False)
+    runner.run_jobs(jobs, dry_run=False)
     broken = dict(fake_eval(tmp_path / "eval" / "broken.json", "point", 0.5),
                   command=fake_command("raise SystemExit(3)"))
     with pytest.raises(subprocess.CalledProcessError):
-        experiments.run_jobs([broken], dry_run=False)
+        runner.run_jobs([broken], dry_run=False)
     assert sorted(os.listdir(tmp_path / "eval")) == ["done.json", "new.json"]
 
 
@@ -198,7 +201,7 @@ def test_main_writes_results_md_from_the_records_of_its_jobs(tmp_path, monkeypat
     monkeypatch.chdir(tmp_path)
     jobs = [fake_eval("results/demo/records/full_s0_id.json", "full", 0.75),
             fake_eval("results/demo/records/no_prompt_s0_id.json", "no_prompt", 0.25)]
-    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("results/demo", jobs))
+    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: jobs)
     assert experiments.main(experiments.parse_config(["demo"])) == 0
     md = (tmp_path / "results" / "demo" / "RESULTS.md").read_text()
     _, rows = table(md, "| method | train seed |")
@@ -208,14 +211,14 @@ def test_main_writes_results_md_from_the_records_of_its_jobs(tmp_path, monkeypat
 
 def test_an_interrupted_training_is_not_skipped_on_resume(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    _, jobs = experiments.plan("demo", 50, [0])
+    jobs = experiments.plan("demo", 50, [0])
     train = jobs[0]
     assert train["kind"] == "train"
     os.makedirs("runs/demo/full_s0")
     with open("runs/demo/full_s0/policy.pt", "wb") as f:  # what an interrupted 04_train.py leaves
         f.write(b"checkpoint of step 1200 of 4000")
     marker = tmp_path / "trained"
-    experiments.run_jobs([dict(train, command=fake_command(f"open({str(marker)!r}, 'w')"))], dry_run=False)
+    runner.run_jobs([dict(train, command=fake_command(f"open({str(marker)!r}, 'w')"))], dry_run=False)
     assert marker.exists()
 
 
@@ -230,8 +233,8 @@ def test_report_runs_nothing_and_marks_a_partial_run(tmp_path, monkeypatch):
     marker = tmp_path / "ran"
     jobs = [fake_eval("results/demo/records/full_s0_id.json", "full", 0.75, marker=marker),
             fake_eval("results/demo/records/no_prompt_s0_id.json", "no_prompt", 0.25)]
-    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("results/demo", jobs))
-    experiments.run_jobs(jobs[:1], dry_run=False)  # one of two cells finished
+    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: jobs)
+    runner.run_jobs(jobs[:1], dry_run=False)  # one of two cells finished
     marker.unlink()
     assert experiments.main(experiments.parse_config(["demo", "--report"])) == 0
     assert not marker.exists() and not os.path.exists("results/demo/records/no_prompt_s0_id.json")
@@ -250,7 +253,7 @@ def test_two_workers_run_side_by_side_and_an_evaluation_waits_for_its_training(t
     evaluation = fake_eval(tmp_path / "eval" / "full.json", "full", 0.5)
     evaluation["command"] = fake_command(f"{note('eval')} print({evaluation['command'][-1].split('print(')[-1]}")
     evaluation["needs"] = str(trained)
-    experiments.run_jobs([train, evaluation, other], dry_run=False, workers=2, log_dir=str(tmp_path / "logs"))
+    runner.run_jobs([train, evaluation, other], dry_run=False, workers=2, log_dir=str(tmp_path / "logs"))
     order = log.read_text().split()
     assert order.index("other") < order.index("train-end")  # the second worker did not wait for the first
     assert order.index("eval") > order.index("train-end")  # the evaluation waited for its training
@@ -262,7 +265,7 @@ def test_two_workers_run_side_by_side_and_an_evaluation_waits_for_its_training(t
 def test_main_reports_a_failed_job_in_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     broken = dict(fake_eval("results/demo/records/full_s0_id.json", "full", 0.5), command=fake_command("raise SystemExit(3)"))
-    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: ("results/demo", [broken]))
+    monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: [broken])
     assert experiments.main(experiments.parse_config(["demo"])) == 1
     err = capsys.readouterr().err
     assert "error: a job failed (exit 3)" in err and "Traceback" not in err
@@ -381,20 +384,20 @@ def test_two_workers_show_each_jobs_progress_in_place(tmp_path, capsys):
                  key=dict(variant="full", train_seed=0, cell="id"),
                  command=[sys.executable, str(script), "eval", "6", "--episodes", "6"])]
     screen = io.StringIO()
-    experiments.run_jobs(jobs, dry_run=False, workers=2, log_dir=str(tmp_path / "logs"), screen=screen)
+    runner.run_jobs(jobs, dry_run=False, workers=2, log_dir=str(tmp_path / "logs"), screen=screen)
     drawn = screen.getvalue()
     assert re.search(r"run\.train: +\d+%.*\| ?[1-7]0/100 \[.*<.*steps/s, 30\d samples/s\]", drawn), drawn[-2000:]
     assert re.search(r"full_s0_id\.eval: +\d+%.*\| ?[1-5]/6 \[.*<.*episodes/s, success \d/[1-5]\]", drawn)
     assert re.search(r"jobs: +50%.*1/2", drawn) and "success 2/4" in drawn
     assert json.loads((tmp_path / "records" / "full_s0_id.json").read_text())["success_rate"] == 0.5
     capsys.readouterr()
-    experiments.run_jobs([dict(jobs[1], result=str(tmp_path / "again.json"))], dry_run=False, workers=2,
+    runner.run_jobs([dict(jobs[1], result=str(tmp_path / "again.json"))], dry_run=False, workers=2,
                          log_dir=str(tmp_path / "logs"), screen=io.StringIO())
     off = io.StringIO()  # not a terminal, and no screen asked for: no bars, only the start and finish lines
     off.isatty = lambda: False
     sys_err, sys.stderr = sys.stderr, off
     try:
-        experiments.run_jobs([dict(jobs[1], result=str(tmp_path / "third.json"))], dry_run=False, workers=2,
+        runner.run_jobs([dict(jobs[1], result=str(tmp_path / "third.json"))], dry_run=False, workers=2,
                              log_dir=str(tmp_path / "logs"))
     finally:
         sys.stderr = sys_err
@@ -404,9 +407,9 @@ def test_two_workers_show_each_jobs_progress_in_place(tmp_path, capsys):
 def test_job_progress_reads_the_chapters_lines():
     train = dict(kind="train", command=[sys.executable, "04_train.py", "--variant", "full"])
     text = "variant full: 400 demos\nstep 100 | action_l1 0.2 | ground_ce 1.3 | 412 samples/s\nstep 200 | a | 398 samples/s\n"
-    assert experiments.job_progress(train, text) == (200, experiments.TRAIN_STEPS, "398 samples/s")
-    assert experiments.job_progress(train, "recording 200 expert demos (one_step)\n") == (
-        0, experiments.TRAIN_STEPS, "recording 200 expert demos (one_step)")
+    assert runner.job_progress(train, text) == (200, runner.TRAIN_STEPS, "398 samples/s")
+    assert runner.job_progress(train, "recording 200 expert demos (one_step)\n") == (
+        0, runner.TRAIN_STEPS, "recording 200 expert demos (one_step)")
     evaluation = dict(kind="eval", command=[sys.executable, "05_rollout.py", "--episodes", "50"])
-    assert experiments.job_progress(evaluation, "episode 1: 1 successes\nepisode 2: 1 successes\n") == (
+    assert runner.job_progress(evaluation, "episode 1: 1 successes\nepisode 2: 1 successes\n") == (
         2, 50, "success 1/2")

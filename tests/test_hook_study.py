@@ -11,13 +11,14 @@ from conftest import flags_of, ROOT, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 study = load("hook_study")
+runner = load("runner")
 experiments = load("experiments")
 rollout = load("05_rollout")
 SEEDS = (0, 1, 2)
 
 
 def test_both_trained_arms_share_one_budget_at_three_seeds():
-    trainings = [flags_of(j["command"]) for j in study.plan() if j["kind"] == "train"]
+    trainings = [flags_of(j["command"]) for j in runner.plan(study.HOOK) if j["kind"] == "train"]
     assert sorted((f["--variant"], f["--seed"]) for f in trainings) == sorted(
         (v, str(s)) for v in ("full", "no_prompt") for s in SEEDS)
     shared = [{k: v for k, v in f.items() if k not in ("--variant", "--out", "--seed")} for f in trainings]
@@ -27,7 +28,7 @@ def test_both_trained_arms_share_one_budget_at_three_seeds():
 
 
 def test_every_arm_meets_the_same_scenes_and_the_gripper_arm_runs_fulls_checkpoints_with_gripper_events():
-    jobs = study.plan()
+    jobs = runner.plan(study.HOOK)
     evals = {(j["key"]["arm"], j["key"]["train_seed"], j["key"]["cell"]): (j, flags_of(j["command"]))
              for j in jobs if j["kind"] == "eval"}
     assert set(evals) == {(a, s, c) for a in study.ARMS for s in SEEDS for c in study.CELLS}

@@ -12,7 +12,7 @@ import pytest
 from conftest import ROOT
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
-import experiments  # noqa: E402
+import runner  # noqa: E402
 
 
 def run(args, threads, timeout=300):
@@ -79,7 +79,7 @@ def test_a_study_record_is_complete(tmp_path, monkeypatch):
                       key=dict(variant="full", train_seed=5, cell="id"),
                       command=[sys.executable, os.path.join(ROOT, "05_rollout.py"), "--policy", str(run / "policy.pt"),
                                "--episodes", "2", "--seed", "7", "--max-steps", "20"])
-    experiments.run_jobs([train, evaluation], dry_run=False, workers=2, log_dir=str(tmp_path / "logs"))
+    runner.run_jobs([train, evaluation], dry_run=False, workers=2, log_dir=str(tmp_path / "logs"))
     record = json.load(open(evaluation["result"]))
     source = record["provenance"]
     head = subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()

@@ -12,10 +12,9 @@ import pytest
 from conftest import flags_of, ROOT, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
-recipes = load("recipes")
+recipes, runner = load("recipes"), load("runner")
 sort_study, hook_study = load("sort_study"), load("hook_study")
-STUDIES = {"sort": (sort_study.SORT_RULE, sort_study.plan, sort_study.ARMS, sort_study.CELLS),
-           "hook": (hook_study.HOOK_RULE, hook_study.plan, hook_study.TRAINED, hook_study.CELLS)}
+STUDIES = {"sort": sort_study.SORT, "hook": hook_study.HOOK}
 
 
 def fake_record(successes, episodes=60, budget=None, seed=0, failures=None):
@@ -76,9 +75,9 @@ def multiples(flags, study_rule):
 
 def test_one_grid_for_both_arms_and_both_tasks_evaluated_on_id_at_seed_0():
     points = {}
-    for task, (rule, plan, arms, cells) in STUDIES.items():
-        jobs = recipes.grid_plan(rule, plan, arms)
-        own = {k: v for k, v in flags_of(plan()[0]["command"]).items() if k not in ("--out", "--variant")}
+    for task, study in STUDIES.items():
+        rule, arms, jobs = study.rule, study.trained, recipes.grid_plan(study)
+        own = {k: v for k, v in flags_of(runner.plan(study)[0]["command"]).items() if k not in ("--out", "--variant")}
         for job in jobs:
             flags = flags_of(job["command"])
             if job["kind"] == "train":
@@ -95,16 +94,17 @@ def test_one_grid_for_both_arms_and_both_tasks_evaluated_on_id_at_seed_0():
     assert set(points) == {(t, a) for t in STUDIES for a in ("full", "no_prompt")}
     assert all(p == set(recipes.RECIPE_RULE["grid"]) for p in points.values())
     # the studies' own plans are untouched by the new parameters
-    assert sort_study.plan()[0]["result"] == "runs/sort/full_s0/train_done.json"
-    assert hook_study.plan()[2]["result"] == "results/hook/records/full_s0_id.json"
+    assert runner.plan(sort_study.SORT)[0]["result"] == "runs/sort/full_s0/train_done.json"
+    assert runner.plan(hook_study.HOOK)[2]["result"] == "results/hook/records/full_s0_id.json"
 
 
 @pytest.mark.parametrize("task", STUDIES)
 def test_the_final_phase_trains_each_arms_choice_at_fresh_seeds_on_every_cell(task):
-    rule, plan, arms, cells = STUDIES[task]
+    study = STUDIES[task]
+    rule, arms, cells = study.rule, study.trained, tuple(study.cells)
     candidates = recipes.recipes(rule)
     pick = {"full": candidates[0], "no_prompt": candidates[3]}
-    jobs = recipes.final_plan(rule, plan, pick)
+    jobs = recipes.final_plan(study, pick)
     trainings = [flags_of(j["command"]) for j in jobs if j["kind"] == "train"]
     assert sorted((f["--variant"], f["--seed"]) for f in trainings) == [(a, s) for a in arms for s in "123"]
     for f in trainings:
@@ -127,10 +127,11 @@ def test_the_estimate_is_the_arithmetic_of_the_measured_costs_and_the_rule_state
                "hook": ((10 * 4000 * step + 10 * 50 * 4.4) / 2 + 480 * 2.8) / 3600}
     final_by_hand = {"sort": (3 * 24000 * step + 3 * 2 * 3 * 60 * 0.55) / 2 / 3600,  # both arms at x4 / x4
                      "hook": (3 * 16000 * step + 3 * 3 * 3 * 50 * 4.4) / 2 / 3600}
-    for task, (rule, plan, arms, _) in STUDIES.items():
-        grid = recipes.estimate_hours(recipes.grid_plan(rule, plan, arms))
+    for task, study in STUDIES.items():
+        rule, arms = study.rule, study.trained
+        grid = recipes.estimate_hours(recipes.grid_plan(study))
         largest = recipes.recipes(rule)[-1]
-        final_jobs = recipes.final_plan(rule, plan, {a: largest for a in arms})
+        final_jobs = recipes.final_plan(study, {a: largest for a in arms})
         final = recipes.estimate_hours(final_jobs, record_demos=False)  # the grid recorded the demos
         assert grid == pytest.approx(by_hand[task]) and final == pytest.approx(final_by_hand[task])
         written = recipes.RECIPE_RULE["estimate_hours"][task]
@@ -160,9 +161,10 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
     so the trend puts 80% at two more doublings of both: x16. full solves 50 everywhere: its smallest budget
     wins."""
     monkeypatch.chdir(tmp_path)
-    rule, plan, arms, cells = STUDIES["sort"]
+    study = STUDIES["sort"]
+    rule = study.rule
     candidates = {c["name"]: c for c in recipes.recipes(rule)}
-    for job in recipes.grid_plan(rule, plan, arms):
+    for job in recipes.grid_plan(study):
         if job["kind"] == "eval":
             arm, recipe = job["key"]["variant"], candidates[job["key"]["recipe"]]
             d, s, dropout = recipe["point"]
@@ -170,7 +172,7 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
             rate = 50 / 60 if arm == "full" else (20 + 10 * doublings_of_demos + 5 * doublings_of_steps) / 100
             write(job["result"], dict(fake_record(round(60 * rate), budget=recipe["budget"]), **job["key"]))
     pick = {"full": candidates["300demos_6000steps"], "no_prompt": candidates["1200demos_24000steps"]}
-    for job in recipes.final_plan(rule, plan, pick):
+    for job in recipes.final_plan(study, pick):
         if job["kind"] == "eval":
             successes = 58 if job["key"]["variant"] == "full" else 20 + job["key"]["train_seed"]
             write(job["result"], dict(fake_record(successes, budget=pick[job["key"]["variant"]]["budget"],
@@ -190,7 +192,7 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
     assert "Records that break the rule" not in text
     assert "10 of 10 grid cells and 18 final cells measured" in text
     # a grid checkpoint trained otherwise than its recipe says is named
-    path = next(j["result"] for j in recipes.grid_plan(rule, plan, arms) if j["kind"] == "eval")
+    path = next(j["result"] for j in recipes.grid_plan(study) if j["kind"] == "eval")
     record = json.load(open(path))
     record["provenance"]["checkpoint"]["train_config"]["steps"] = 100
     write(path, record)

@@ -36,7 +36,7 @@ def test_make_demo_results_file_is_written_from_its_records():
     if not records:
         pytest.skip("results/demo/ has no records yet: `make demo` writes them (the README's demo table is then "
                     "checked against them by test_readme.py)")
-    planned = sum(job["kind"] == "eval" for job in experiments.plan("demo", 50, [0])[1])
+    planned = sum(job["kind"] == "eval" for job in experiments.plan("demo", 50, [0]))
     expected = experiments.demo_markdown(records, provenance.kept_train_stats("results/demo/train_stats.json"),
                                          wall("results/demo/run.json"), planned=planned)
     assert committed("results/demo/RESULTS.md") == expected
@@ -49,7 +49,8 @@ def test_make_paper_results_file_is_written_from_its_records():
 
 
 def test_make_sort_results_file_is_written_from_its_records():
-    expected = sort_study.report_markdown(experiments.load_records(sort_study.RECORDS), sort_study.load_train_stats(),
+    expected = sort_study.report_markdown(experiments.load_records(sort_study.RECORDS),
+                                          provenance.kept_train_stats("results/sort/train_stats.json"),
                                           wall("results/sort/run.json"))
     assert committed("results/sort/RESULTS.md") == expected
 

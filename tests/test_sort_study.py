@@ -8,11 +8,12 @@ from conftest import flags_of, ROOT, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 study = load("sort_study")
+runner = load("runner")
 rollout = load("05_rollout")
 
 
 def test_both_arms_share_one_budget_and_three_seeds_and_meet_the_same_scenes():
-    jobs = study.plan()
+    jobs = runner.plan(study.SORT)
     trainings = [flags_of(j["command"]) for j in jobs if j["kind"] == "train"]
     assert sorted((f["--variant"], f["--seed"]) for f in trainings) == [
         (arm, seed) for arm in ("full", "no_prompt") for seed in ("0", "1", "2")]
@@ -120,12 +121,14 @@ def test_training_stats_are_kept_in_results_once_runs_is_gone(tmp_path, monkeypa
     (tmp_path / "runs" / "sort" / "full_s1").mkdir(parents=True)
     (tmp_path / "runs" / "sort" / "full_s1" / "train_stats.json").write_text(
         json.dumps(dict(train_minutes=21.5, samples_per_s=190.0, peak_memory_mb=900)))
-    assert study.collect_train_stats() == {("full", 1): dict(train_minutes=21.5, samples_per_s=190.0)}
+    assert runner.train_stats(study.SORT) == {"full_s1": dict(train_minutes=21.5, samples_per_s=190.0)}
     (tmp_path / "runs" / "sort" / "full_s1" / "train_stats.json").unlink()  # runs/ cleaned; another training ends
     (tmp_path / "runs" / "sort" / "no_prompt_s0").mkdir()
     (tmp_path / "runs" / "sort" / "no_prompt_s0" / "train_stats.json").write_text(
         json.dumps(dict(train_minutes=9.0, samples_per_s=400.0)))
-    both = {("full", 1): dict(train_minutes=21.5, samples_per_s=190.0),
-            ("no_prompt", 0): dict(train_minutes=9.0, samples_per_s=400.0)}
-    assert study.collect_train_stats() == study.load_train_stats() == both
-    assert "| VP-VLA (full), seed 1 | 21.5 | 190.0 |" in study.report_markdown({}, study.load_train_stats())
+    both = {"full_s1": dict(train_minutes=21.5, samples_per_s=190.0),
+            "no_prompt_s0": dict(train_minutes=9.0, samples_per_s=400.0)}
+    assert runner.train_stats(study.SORT) == both
+    kept = runner.provenance_lib.kept_train_stats("results/sort/train_stats.json")
+    assert kept == both
+    assert "| VP-VLA (full), seed 1 | 21.5 | 190.0 |" in study.report_markdown({}, kept)

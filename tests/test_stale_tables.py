@@ -20,10 +20,11 @@ sys.path.insert(0, os.path.join(ROOT, "tools"))
 import experiments  # noqa: E402
 import hook_study  # noqa: E402
 import provenance  # noqa: E402
+import runner  # noqa: E402
 import sort_study  # noqa: E402
 
-STUDIES = {"demo": lambda: experiments.plan("demo", 50, [0])[1], "paper": lambda: experiments.plan("paper", 50, [0, 1, 2])[1],
-           "sort": sort_study.plan, "hook": hook_study.plan}
+STUDIES = {"demo": lambda: experiments.plan("demo", 50, [0]), "paper": lambda: experiments.plan("paper", 50, [0, 1, 2]),
+           "sort": lambda: runner.plan(sort_study.SORT), "hook": lambda: runner.plan(hook_study.HOOK)}
 OUTPUTS = ("--policy", "--gif", "--gif-episodes")  # where a job reads or writes, not what its episodes are
 
 

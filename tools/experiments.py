@@ -1,7 +1,6 @@
-"""tools/experiments.py: the driver behind `make demo` and `make paper`. It runs the numbered scripts as a
-user would (one subprocess per training or evaluation), keeps every result as a JSON file, skips what
-is already done (so an interrupted run resumes), and writes a RESULTS.md table from the JSON files.
-The job runner (run_jobs) and the record loader serve the other studies too.
+"""tools/experiments.py: make demo and make paper, declared (DEMO, PAPER: their arms, cells, rule), and their
+reports. tools/runner.py runs the numbered scripts as a user would, keeps every result as a JSON file and skips
+what is already done (so an interrupted run resumes); the report is written from the JSON files.
 
     python tools/experiments.py demo            # full + no_prompt, 6 cells, 50 episodes: results/demo/RESULTS.md
     python tools/experiments.py paper           # every ablation, 3 training seeds: results/paper/RESULTS.md
@@ -9,29 +8,23 @@ The job runner (run_jobs) and the record loader serve the other studies too.
     python tools/experiments.py paper --report  # run nothing; RESULTS.md from the runs finished so far
 """
 import ast
-import importlib
-import json
 import os
 import re
 import subprocess
 import sys
-import time
 from dataclasses import dataclass
 
-from tqdm import tqdm
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the chapters
-world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
-rollout_lib = importlib.import_module("05_rollout")  # code_version: the commit a record names
-TRAIN_STEPS = importlib.import_module("04_train").Config.steps  # a training's length when its command sets none
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import provenance as provenance_lib  # noqa: E402  (which commits a report's records come from)
 import report as report_lib  # noqa: E402  (the tables, the chart)
+import runner  # noqa: E402  (the plan, the job runner, the record loader)
 import stats  # noqa: E402  (the seed-level verdict)
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+world_lib = runner.world_lib  # the command line every script shares (parse_flags, run)
+# tools/pnp_calibration.py reaches the record loader, the runner and the failure table through this module
+load_records, run_study, failure_table = runner.load_records, runner.run_study, report_lib.failure_table
 
-PY = sys.executable
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SPLITS = ("id", "ood_color", "ood_position")
 # Every evaluation cell as 05_rollout.py flags. egg_*: the egg-carton test in small (the grid task,
 # tasks/grid.py): "put the red cube in the cell at row 2, column 3"; VP-VLA sees the cell's box, the baseline only
@@ -69,209 +62,15 @@ ABLATION_ORDER = ("no_grounding", "all_frame_grounding", "point", "direct_overla
 LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (QwenOFT-style baseline)",
           "no_grounding": "w/o grounding", "all_frame_grounding": "w/ all-frame grounding",
           "point": "w/ point", "direct_overlay": "w/ direct overlay", "no_decomposition": "w/o decomposition"}
-
-
-def plan(name, episodes, seeds):
-    """The jobs of a plan: dicts of kind, result path, command (and for an evaluation: the training
-    result it needs). Training comes before the evaluations that need it. Both plans keep their records in
-    results/<plan>/records, committed: they are the report's source and the run's resume state."""
-    root = f"results/{name}"
-    variants = ("full", "no_prompt") if name == "demo" else PAPER_VARIANTS
-    jobs = []
-    # seed by seed: a run cut short has every variant at the first seeds rather than some variants at all three
-    for seed in seeds:
-        for variant in variants:
-            run = f"runs/{name}/{variant}_s{seed}"
-            # policy.pt appears every few minutes and on Ctrl-C: only train_done.json says training finished
-            jobs.append(dict(kind="train", result=f"{run}/train_done.json",
-                             command=[PY, "04_train.py", "--variant", variant, "--out", run, "--seed", str(seed),
-                                      "--resume", *(PAPER_DEMO_MIX if name == "paper" else [])]))
-            cells = PAPER_CELLS if name == "paper" else DEMO_CELLS  # every variant, every seed, every cell
-            for split in cells:
-                gif = [] if seed != seeds[0] else ["--gif", f"{root}/gifs/{variant}_{split}.gif", "--gif-episodes", "1"]
-                jobs.append(dict(kind="eval", result=f"{root}/records/{variant}_s{seed}_{split}.json",
-                                 needs=f"{run}/train_done.json", key=dict(variant=variant, train_seed=seed, cell=split),
-                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt", *CELL_FLAGS[split],
-                                          "--episodes", str(episodes), "--seed", "0", *gif]))
-    return root, jobs
-
-
-# --- The job runner --------------------------------------------------------------------------------
-# An evaluation runs 05_rollout.py as itself (its __main__ block, its argv: the record names the same command), with
-# one line on stderr per finished episode, so that the runner can show the success so far: the chapter stays as a
-# student reads it, and nothing it computes changes.
-EVAL_PROGRESS = r'''
-import ast, importlib, os, sys
-sys.argv = sys.argv[1:]
-sys.path.insert(0, os.path.dirname(os.path.abspath(sys.argv[0])))
-rollout = importlib.import_module("05_rollout")
-run_episode, outcomes = rollout.run_episode, []
-def counted_episode(*args, **kwargs):
-    result = run_episode(*args, **kwargs)
-    outcomes.append(int(result["success"]))
-    print(f"episode {len(outcomes)}: {sum(outcomes)} successes", file=sys.stderr, flush=True)
-    return result
-rollout.run_episode = counted_episode
-with open(rollout.__file__) as f:
-    block = [node for node in ast.parse(f.read()).body if isinstance(node, ast.If)][-1]  # if __name__ == "__main__"
-exec(compile(ast.Module(block.body, []), rollout.__file__, "exec"), vars(rollout))
-'''
-TRAIN_LINE = re.compile(r"^step (\d+) \|.*\| (\d+) samples/s", re.M)  # 04_train.py's log line
-EPISODE_LINE = re.compile(r"^episode (\d+): (\d+) successes", re.M)  # EVAL_PROGRESS's line
-
-
-def flag_value(command, name, default=None):
-    return command[command.index(name) + 1] if name in command[:-1] else default
-
-
-def job_progress(job, text):
-    """(done, total, what to show beside the bar) of a running job, from what its output holds so far: a training's
-    step and samples/s (04_train.py's log line every log_every steps), an evaluation's episodes and successes."""
-    command, last = job["command"], (text.strip().splitlines() or [""])[-1][:40]
-    if job["kind"] == "train":
-        found = TRAIN_LINE.findall(text)
-        total = int(flag_value(command, "--steps", TRAIN_STEPS))
-        return (int(found[-1][0]), total, f"{found[-1][1]} samples/s") if found else (0, total, last)
-    found = EPISODE_LINE.findall(text)
-    total = int(flag_value(command, "--episodes", 0)) or None
-    return (int(found[-1][0]), total, f"success {found[-1][1]}/{found[-1][0]}") if found else (0, total, last)
-
-
-def read_text(*paths):
-    text = ""
-    for path in paths:
-        if path and os.path.exists(path):
-            with open(path, errors="replace") as f:
-                text += f.read()
-    return text
-
-
-def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
-    """Run the jobs not done yet, `workers` at a time; an evaluation waits for the training it needs.
-
-    With one worker the jobs' own progress bars come to the terminal. With two, each job gets one thread (two
-    torch processes that each take both cores slow each other down many times over) and writes its output to
-    log_dir/<job>.out and .log; the runner then draws a bar per running job in place (tqdm, on stderr or `screen`,
-    off when it is not a terminal): a training's step and samples/s, an evaluation's episodes and success so far,
-    each with its ETA, under one bar of the jobs done. Each start and finish is printed. Evaluation is mostly
-    rendering, one core, so an evaluation beside a training costs the training little."""
-    todo = []
-    for i, job in enumerate(jobs, 1):
-        done = os.path.exists(job["result"])
-        print(f"[{i}/{len(jobs)}] {'done ' if done else ''}{' '.join(job['command'][1:])}", flush=True)
-        if not done:
-            todo.append(i)
-    if dry_run or not todo:
-        return
-    env = dict(os.environ, **({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"} if workers > 1 else {}))
-    os.makedirs(log_dir, exist_ok=True)
-    bars = dict(file=screen or sys.stderr, disable=None if screen is None or workers == 1 else False,
-                dynamic_ncols=True)
-    overall = tqdm(total=len(todo), desc="jobs", unit=" jobs", position=0, **bars)
-    say = lambda line: tqdm.write(line, file=sys.stdout)  # above the bars
-    running, finished, t0 = {}, 0, time.time()  # running: job number -> (process, output files, start, bar)
-    try:
-        while todo or running:
-            ready = [i for i in todo if not jobs[i - 1].get("needs") or os.path.exists(jobs[i - 1]["needs"])]
-            for i in ready[:workers - len(running)]:
-                todo.remove(i)
-                job = jobs[i - 1]
-                # runs/paper/eval/full_s0_id.json -> full_s0_id.eval; runs/paper/full_s0/train_done.json -> full_s0.train
-                name = (os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval"
-                        else os.path.basename(os.path.dirname(job["result"]))) + "." + job["kind"]
-                out_path = os.path.join(log_dir, name + ".out")  # an evaluation's JSON line is its last line
-                log_path = os.path.join(log_dir, name + ".log") if workers > 1 else None  # progress and warnings
-                stdout = open(out_path, "w") if job["kind"] == "eval" or workers > 1 else None  # else the terminal
-                stderr = open(log_path, "w") if log_path else None
-                command = job["command"]
-                if log_path and job["kind"] == "eval" and os.path.basename(command[1]) == "05_rollout.py":
-                    command = [command[0], "-c", EVAL_PROGRESS, *command[1:]]
-                if workers > 1:
-                    say(f"[{i}/{len(jobs)}] started (log: {log_path})")
-                slot = min(set(range(1, workers + 1)) - {r[4] for r in running.values()})  # a free line
-                unit = " steps" if job["kind"] == "train" else " episodes"
-                bar = tqdm(desc=name, unit=unit, position=slot, leave=False, **bars) if workers > 1 else None
-                process = subprocess.Popen(command, stdout=stdout, stderr=stderr, env=env)
-                running[i] = (process, (out_path, log_path), time.time(), bar, slot)
-            if not running:  # what is left waits for a training that is not in this list of jobs
-                missing = sorted({jobs[i - 1]["needs"] for i in todo})
-                raise RuntimeError(f"jobs wait for {', '.join(missing)}, which no job produces")
-            time.sleep(0.5)
-            for i, (process, paths, start, bar, _) in list(running.items()):
-                if bar is not None and not bar.disable:
-                    done, total, note = job_progress(jobs[i - 1], read_text(*paths))
-                    bar.total = total
-                    bar.set_postfix_str(note, refresh=False)
-                    bar.update(done - bar.n)
-                    bar.refresh()  # the elapsed time runs on between a job's log lines
-                if process.poll() is None:
-                    continue
-                del running[i]
-                if bar is not None:
-                    bar.close()
-                if process.returncode != 0:  # 04_train.py exits 130 when interrupted: no marker then
-                    for other, *_ in running.values():
-                        other.terminate()
-                    raise subprocess.CalledProcessError(process.returncode, jobs[i - 1]["command"])
-                finish(jobs[i - 1], paths[0], start, int(env.get("OMP_NUM_THREADS") or os.cpu_count()))
-                finished += 1
-                overall.update(1)
-                left = len(todo) + len(running)
-                say(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to go, "
-                    f"{(time.time() - t0) / 60:.1f} min)")
-    finally:
-        for _, _, _, bar, _ in running.values():
-            if bar is not None:
-                bar.close()
-        overall.close()
-
-
-def run_study(jobs, dry_run, workers, log_dir, again):
-    """run_jobs for a study's main -> None when every job ran, else its exit code: 130 on Ctrl-C (the jobs save what
-    they have: 04_train.py checkpoints), 1 when a job failed. `again`: the command that resumes."""
-    try:
-        run_jobs(jobs, dry_run, workers, log_dir)
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: `{again}` again resumes, skipping finished jobs", file=sys.stderr)
-        return 130
-    except subprocess.CalledProcessError as error:
-        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in {log_dir}/",
-              file=sys.stderr)
-        return 1
-    return None
-
-
-def finish(job, out_path, start, threads):
-    """A finished job's result file, with its provenance completed (provenance.complete_training /
-    complete_evaluation): written last and atomically, so it exists only for a finished run."""
-    result = job["result"]
-    os.makedirs(os.path.dirname(result) or ".", exist_ok=True)
-    if job["kind"] == "train":
-        commit, dirty = rollout_lib.code_version()
-        record = dict(command=job["command"][1:], wall_s=round(time.time() - start, 1), commit=commit, dirty=dirty)
-        checkpoint = os.path.join(os.path.dirname(result), "policy.pt")
-        if os.path.exists(checkpoint):
-            record = provenance_lib.complete_training(record, checkpoint, threads)
-    else:
-        with open(out_path) as f:
-            record = json.loads(f.read().strip().splitlines()[-1])
-        record.update(job["key"], wall_s=round(time.time() - start, 1))
-        record = provenance_lib.complete_evaluation(record, job.get("needs"))
-    with open(result + ".tmp", "w") as f:
-        json.dump(record, f)
-    os.replace(result + ".tmp", result)
-
-
-# --- Results ---------------------------------------------------------------------------------------
-def load_records(folder, key=("variant", "train_seed", "cell")):
-    """eval/*.json -> {(variant, train seed, cell): record}, or keyed by other fields of the record."""
-    records = {}
-    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
-        if name.endswith(".json"):
-            with open(os.path.join(folder, name)) as f:
-                record = json.load(f)
-            records[tuple(record[k] for k in key)] = record
-    return records
+# Each variant trained seed by seed, each training's evaluations right after it, a GIF of every cell at the first
+# seed. make demo: full and the baseline on the one-step and pick cells; make paper: every variant on every cell,
+# on PAPER_DEMO_MIX. The command line sets the training seeds and the episodes of both (make paper: 0,1,2 and 50).
+DEMO = runner.Study("demo", {v: (v, "") for v in ("full", "no_prompt")}, {c: CELL_FLAGS[c] for c in DEMO_CELLS},
+                    dict(training_seeds=(0,), eval_seed=0, episodes=50), ("--seed", "{seed}", "--resume"),
+                    gif_cells=DEMO_CELLS, by_cell=False)
+PAPER = runner.Study("paper", {v: (v, "") for v in PAPER_VARIANTS}, {c: CELL_FLAGS[c] for c in PAPER_CELLS},
+                     PAPER_RULE, ("--seed", "{seed}", "--resume", *PAPER_DEMO_MIX), gif_cells=PAPER_CELLS,
+                     by_cell=False)
 
 
 def cell(record):
@@ -408,42 +207,6 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
 
 
 @dataclass
-class StudyConfig:
-    """The flags of a study that is declared in one file (make sort, make hook)."""
-    dry_run: bool = False  # list the commands, run nothing
-    report: bool = False  # run nothing; write RESULTS.md from the records so far
-    workers: int = 2  # jobs at a time, one thread each if > 1
-    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
-    grid: bool = False  # each arm's recipe chosen on id (tools/recipes.py), then trained at fresh seeds
-
-    def __post_init__(self):
-        world_lib.check(self, workers=world_lib.at_least(1))
-
-
-def run_and_report(args, jobs, root, again, report):
-    """A study's main: run (or resume) its jobs unless --report, then write root/RESULTS.md from
-    report(wall_minutes, allow_mixed) -> the report's text (it draws its figure too) -> exit code."""
-    start = time.time()
-    failed = None if args.report else run_study(jobs, args.dry_run, args.workers, f"runs/{os.path.basename(root)}/logs",
-                                                 again)
-    if failed is not None:  # a dry run lists the plan; a report only reads the records
-        return failed
-    if args.dry_run:
-        return 0
-    os.makedirs(root, exist_ok=True)
-    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{root}/run.json")
-    try:
-        text = report(wall, args.mix_commits)
-    except provenance_lib.MixedCommits as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    with open(os.path.join(root, "RESULTS.md"), "w") as f:
-        f.write(text)
-    print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
-    return 0
-
-
-@dataclass
 class Config:
     plan: str = ""  # demo (full + no_prompt, the headline cells) | paper (every ablation, three training seeds)
     dry_run: bool = False  # list the commands, run nothing
@@ -465,23 +228,29 @@ def parse_config(argv):
     return world_lib.parse_flags(argv, Config)
 
 
+def plan(name, episodes, seeds):
+    """make demo's or make paper's jobs (runner.plan) at these training seeds, with `episodes` per cell."""
+    study = DEMO if name == "demo" else PAPER
+    return runner.plan(study, dict(study.rule, training_seeds=tuple(seeds), episodes=episodes))
+
+
 def main(args):
     seeds = [int(s) for s in args.seeds.split(",")]
-    root, jobs = plan(args.plan, args.episodes, seeds)
+    jobs, root = plan(args.plan, args.episodes, seeds), f"results/{args.plan}"
 
     def report(wall, allow_mixed):
-        records = load_records(f"{root}/records")
+        records = runner.load_records(f"{root}/records")
         if args.plan == "paper":
             text = paper_markdown(records, allow_mixed, wall)
         else:  # runs/ is not committed: each checkpoint's training time and speed are kept beside the records
-            names = [f"{v}_s{s}" for v in ("full", "no_prompt") for s in seeds]
+            names = [f"{v}_s{s}" for v in DEMO.trained for s in seeds]
             train_stats = provenance_lib.keep_train_stats(f"runs/{args.plan}", names, f"{root}/train_stats.json")
             text = demo_markdown(records, train_stats, wall, planned=sum(job["kind"] == "eval" for job in jobs))
         if records:
             report_lib.write_chart(records, PAPER_CELLS if args.plan == "paper" else DEMO_CELLS,
                                    os.path.join(root, "results.png"), PAPER_VARIANTS, LABELS)
         return text
-    return run_and_report(args, jobs, root, f"python tools/experiments.py {args.plan}", report)
+    return runner.run_and_report(args, jobs, root, f"python tools/experiments.py {args.plan}", report)
 
 
 if __name__ == "__main__":

@@ -28,19 +28,16 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import experiments  # noqa: E402  (the job runner, the record loader, the failure table)
-import provenance as provenance_lib  # noqa: E402  (the records' commits, the study's wall time)
-import recipes  # noqa: E402  (--grid: each arm's own recipe, chosen on id)
+import provenance as provenance_lib  # noqa: E402  (the records' commits, the rule check)
 import report as report_lib  # noqa: E402  (the tables, the chart)
+import runner  # noqa: E402  (the plan, the job runner, the record loader)
 import stats  # noqa: E402  (the seed-level verdict)
 
-world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
+world_lib = runner.world_lib  # the command line every script shares (parse_flags, run)
 
-PY = sys.executable
 CELLS = ("id", "ood_color", "ood_position")  # tasks/hook.py's SPLITS
 # arm -> (its checkpoint's variant, 05_rollout's --event: "" = the task's own, z_rise): the gripper arm runs full's
 ARMS = {"full": ("full", ""), "full_gripper_events": ("full", "gripper"), "no_prompt": ("no_prompt", "")}
-TRAINED = ("full", "no_prompt")
 SHORT = {"full_gripper_events": "gripper events", "no_prompt": "baseline"}  # how a verdict names the other arm
 # The rule of this study, fixed in code before its run; the report prints it and checks each record against it.
 # 120 demos: a little over the paper's 106 episodes; recording one costs ~2.8 s (~80 control steps), so all of them
@@ -49,41 +46,18 @@ SHORT = {"full_gripper_events": "gripper events", "no_prompt": "baseline"}  # ho
 # `claim` is the decision rule the run was fixed with; the report re-analyses by stats.compare and says so.
 HOOK_RULE = dict(budget=dict(demos=0, hook_demos=120, steps=4000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
                              word_dropout=0.0, miss_fraction=0.1),
-                 training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05, gif_cell="id",
+                 training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05,
                  claim="full is called better or worse than another arm (on a cell, or over all three) only when "
                        "every training seed shows it in the same direction and the exact McNemar test stratified by "
                        "seed (pooled discordant episodes) gives p < 0.05: make paper's rule")
-ROOT, RECORDS, RUNS, DEMO = "results/hook", "results/hook/records", "runs/hook", "data/demos_hook/episode_00000.npz"
+# Seed by seed, both trainings, then each cell of every arm (the gripper-events arm evaluates full's checkpoints);
+# a GIF of each arm on id at the first seed.
+HOOK = runner.Study("hook", ARMS, {cell: ["--task", "hook", "--split", cell] for cell in CELLS}, HOOK_RULE,
+                    ("--seed", "{seed}", "--resume", "{budget}"), gif_cells=("id",), key="arm")
+ROOT, RECORDS, DEMO = "results/hook", "results/hook/records", "data/demos_hook/episode_00000.npz"
 PAPER = {"full": 50, "no_prompt": 30}  # the paper's scoop-beans table: VP-VLA 50%, QwenOFT 30% (real robot)
 LABELS = {"full": "VP-VLA (full), z_rise events", "full_gripper_events": "VP-VLA (full), gripper events only",
           "no_prompt": "no prompt (baseline)"}
-
-
-def plan(rule=HOOK_RULE, root=ROOT, runs=RUNS, tag=""):
-    """The jobs, in experiments.run_jobs' format, seed by seed (a run cut short has every arm at the first seeds):
-    both trainings of a seed, then each cell of each arm; the gripper-events arm needs full's training. root,
-    runs, tag: where the records and checkpoints go, and a name added to each of theirs (tools/recipes.py adds
-    the recipe's)."""
-    jobs = []
-    for seed in rule["training_seeds"]:
-        for variant in TRAINED:
-            run = f"{runs}/{variant}{tag}_s{seed}"
-            jobs.append(dict(kind="train", result=f"{run}/train_done.json",
-                             command=[PY, "04_train.py", "--variant", variant, "--out", run,
-                                      "--seed", str(seed), "--resume", *provenance_lib.train_flags(rule["budget"])]))
-        for cell in CELLS:
-            for arm, (variant, event) in ARMS.items():
-                run = f"{runs}/{variant}{tag}_s{seed}"
-                gif = (["--gif", f"{root}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
-                       if seed == rule["training_seeds"][0] and cell == rule["gif_cell"] else [])
-                jobs.append(dict(kind="eval", result=f"{root}/records/{arm}{tag}_s{seed}_{cell}.json",
-                                 needs=f"{run}/train_done.json",
-                                 key=dict(arm=arm, train_seed=seed, cell=cell),
-                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt",
-                                          "--task", "hook", "--split", cell, "--episodes", str(rule["episodes"]),
-                                          "--seed", str(rule["eval_seed"]), *(["--event", event] if event else []),
-                                          *gif]))
-    return jobs
 
 
 # --- The report ----------------------------------------------------------------------------------------
@@ -97,8 +71,7 @@ def rule_problems(records, rule=HOOK_RULE):
         changed = [] if config.get("variant") == ARMS[arm][0] else [f"checkpoint {config.get('variant')}"]
         if (source.get("task"), source.get("split")) != ("hook", cell):
             changed.append(f"task {source.get('task')} {source.get('split')}")
-        command = source.get("command") or []
-        event = command[command.index("--event") + 1] if "--event" in command[:-1] else ""
+        event = runner.flag_value(source.get("command") or [], "--event", "")
         return changed + ([f"--event {event or 'not given'}"] if event != ARMS[arm][1] else [])
     return provenance_lib.rule_problems(records, rule, arm_and_task)
 
@@ -157,7 +130,7 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     if records:
         lines += ["", "![make hook](hook.png)"]
     lines += report_lib.gif_lines(
-        ROOT, ARMS, LABELS, rule["gif_cell"], f"The first {rule['gif_cell']} episode of training seed {seeds[0]}, "
+        ROOT, ARMS, LABELS, HOOK.gif_cells[0], f"The first {HOOK.gif_cells[0]} episode of training seed {seeds[0]}, "
         "each arm. The phase line under the images turns red at a planner event: with z_rise events at each rise, "
         "the prompt moving from the hook to the basket to the bin; with gripper events once, at the grasp, and the "
         "crosshair stays on the basket while it is carried. The baseline has no prompt panel.")
@@ -213,7 +186,14 @@ def kept_key_frames(path=f"{ROOT}/key_frames.json"):
         return json.load(f)
 
 
-Config = experiments.StudyConfig
+def report(wall, allow_mixed):
+    records = runner.load_records(RECORDS, key=("arm", "train_seed", "cell"))
+    if records:
+        write_figure(records, os.path.join(ROOT, "hook.png"))
+    return report_markdown(records, runner.train_stats(HOOK), wall, allow_mixed, kept_key_frames())
+
+
+Config = runner.StudyConfig
 
 
 def parse_config(argv):
@@ -221,16 +201,7 @@ def parse_config(argv):
 
 
 def main(args):
-    if args.grid:  # each arm's recipe chosen on id, then trained at fresh seeds: results/hook_recipes/
-        return recipes.main(args, HOOK_RULE, plan, TRAINED, CELLS)
-    def report(wall, allow_mixed):
-        records = experiments.load_records(RECORDS, key=("arm", "train_seed", "cell"))
-        names = [f"{v}_s{s}" for v in TRAINED for s in HOOK_RULE["training_seeds"]]
-        train_stats = provenance_lib.keep_train_stats(RUNS, names, f"{ROOT}/train_stats.json")
-        if records:
-            write_figure(records, os.path.join(ROOT, "hook.png"))
-        return report_markdown(records, train_stats, wall, allow_mixed, kept_key_frames())
-    return experiments.run_and_report(args, plan(), ROOT, "make hook", report)
+    return runner.study_main(HOOK, args, report, "make hook")
 
 
 if __name__ == "__main__":

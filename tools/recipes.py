@@ -26,9 +26,9 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import experiments  # noqa: E402  (the job runner, the record loader, rates, failure table and chart)
 import provenance as provenance_lib  # noqa: E402  (train flags and demo mixes, rule checks, wall time)
 import report as report_lib  # noqa: E402  (the tables, the chart)
+import runner  # noqa: E402  (the study's plan, the job runner)
 import stats  # noqa: E402  (the seed-level verdict)
 
 # --- The rule, fixed in code before the run -------------------------------------------------------------
@@ -86,31 +86,32 @@ def arm_of(job):
     return next(iter(job["key"].values()))  # the key's first field: `variant` (sort) or `arm` (hook)
 
 
-def grid_plan(study_rule, plan, arms, rule=RECIPE_RULE):
+def grid_plan(study, rule=RECIPE_RULE):
     """Every grid point trained at the selection seed and evaluated on the selection cell by the study's
-    own plan (its commands, another budget); trained arms only (make hook's gripper-events arm chooses
-    nothing)."""
-    seed, cell, task = rule["selection"]["training_seed"], rule["selection"]["cell"], task_of(study_rule)[0]
+    own plan (its commands, another budget, no GIFs); trained arms only (make hook's gripper-events arm
+    chooses nothing)."""
+    seed, cell, task = rule["selection"]["training_seed"], rule["selection"]["cell"], task_of(study.rule)[0]
     jobs = []
-    for recipe in recipes(study_rule, rule):
-        point = dict(study_rule, budget=recipe["budget"], training_seeds=(seed,), gif_cell=None)
-        for job in plan(point, f"results/{task}_recipes/grid", f"runs/{task}_recipes", f"_{recipe['name']}"):
-            if job["kind"] == "train" or (job["key"]["cell"] == cell and arm_of(job) in arms):
+    for recipe in recipes(study.rule, rule):
+        point = dict(study.rule, budget=recipe["budget"], training_seeds=(seed,))
+        for job in runner.plan(study, point, f"results/{task}_recipes/grid", f"runs/{task}_recipes",
+                               f"_{recipe['name']}", gifs=False):
+            if job["kind"] == "train" or (job["key"]["cell"] == cell and arm_of(job) in study.trained):
                 jobs.append(with_recipe(job, recipe["name"]))
     return jobs
 
 
-def final_plan(study_rule, plan, chosen, rule=RECIPE_RULE):
+def final_plan(study, chosen, rule=RECIPE_RULE):
     """Each arm's chosen recipe ({arm: recipe}) at the final seeds on every cell, seed by seed; an arm that
     evaluates another's checkpoints (make hook's gripper events) comes with that arm's trainings."""
-    task, jobs = task_of(study_rule)[0], []
+    task, jobs = task_of(study.rule)[0], []
     for arm, recipe in chosen.items():
-        mine = dict(study_rule, budget=recipe["budget"], training_seeds=rule["final_seeds"])
-        planned = plan(mine, f"results/{task}_recipes", f"runs/{task}_recipes", f"_{recipe['name']}")
-        runs = {j["result"] for j in planned if experiments.flag_value(j["command"], "--variant") == arm}
+        mine = dict(study.rule, budget=recipe["budget"], training_seeds=rule["final_seeds"])
+        planned = runner.plan(study, mine, f"results/{task}_recipes", f"runs/{task}_recipes", f"_{recipe['name']}")
+        runs = {j["result"] for j in planned if runner.flag_value(j["command"], "--variant") == arm}
         jobs += [with_recipe(j, recipe["name"]) for j in planned if runs & {j["result"], j.get("needs")}]
     seed = lambda job: job["key"]["train_seed"] if "key" in job else int(
-        experiments.flag_value(job["command"], "--seed"))
+        runner.flag_value(job["command"], "--seed"))
     return sorted(jobs, key=seed)  # stable: within a seed, each arm's training before its evaluations
 
 
@@ -120,7 +121,7 @@ def estimate_hours(jobs, record_demos=True, costs=COSTS):
     files)."""
     job_s, demos, task = 0.0, 0, None
     for job in jobs:
-        flag = lambda name: experiments.flag_value(job["command"], name)
+        flag = lambda name: runner.flag_value(job["command"], name)
         if job["kind"] == "train":
             task, count = flag("--demos").split("=")
             job_s += int(flag("--steps")) * costs["step_s"][flag("--variant")]
@@ -179,9 +180,9 @@ def rule_problems(records, study_rule, candidates, seeds):
         dict(study_rule, budget=c["budget"], training_seeds=tuple(seeds)))]
 
 
-def report_markdown(grid, final, study_rule, arms, cells, wall_minutes=None, allow_mixed=False,
-                    rule=RECIPE_RULE):
+def report_markdown(grid, final, study, wall_minutes=None, allow_mixed=False, rule=RECIPE_RULE):
     """grid: {(arm, recipe, seed, cell): record}; final: {(arm, seed, cell): record} of the chosen recipes."""
+    study_rule, arms, cells = study.rule, study.trained, tuple(study.cells)
     task, candidates = task_of(study_rule)[0], recipes(study_rule, rule)
     seed, cell = rule["selection"]["training_seed"], rule["selection"]["cell"]
     seeds = list(rule["final_seeds"])
@@ -258,15 +259,14 @@ def write_curve(grid, candidates, arms, task, path, rule=RECIPE_RULE):
                             f"make {task}-recipes: id success at training seed 0, per grid point")
 
 
-def main(args, study_rule, plan, arms, cells, rule=RECIPE_RULE):
+def main(args, study, rule=RECIPE_RULE):
     """A study's --grid: run (or resume) the grid, choose, run the final phase, write the report -> exit
     code."""
-    task, candidates, start = task_of(study_rule)[0], recipes(study_rule, rule), time.time()
-    root, again = f"results/{task}_recipes", f"make {task}-recipes"
-    grid_jobs = grid_plan(study_rule, plan, arms, rule)
+    task, candidates, start = task_of(study.rule)[0], recipes(study.rule, rule), time.time()
+    root, again, arms = f"results/{task}_recipes", f"make {task}-recipes", study.trained
+    grid_jobs = grid_plan(study, rule)
     if not args.report:
-        failed = experiments.run_study(grid_jobs, args.dry_run, args.workers, f"runs/{task}_recipes/logs",
-                                       again)
+        failed = runner.run_study(grid_jobs, args.dry_run, args.workers, f"runs/{task}_recipes/logs", again)
         if failed is not None:
             return failed
         if not args.dry_run:  # the grid's minutes; run_and_report adds the final phase's
@@ -275,9 +275,9 @@ def main(args, study_rule, plan, arms, cells, rule=RECIPE_RULE):
     chosen = {a: choose(records_of(grid_jobs, True), a, candidates, rule) for a in arms}
     final_jobs = []
     if all(chosen.values()):
-        final_jobs = final_plan(study_rule, plan, {a: got[0] for a, got in chosen.items()}, rule)
+        final_jobs = final_plan(study, {a: got[0] for a, got in chosen.items()}, rule)
     elif args.dry_run:  # as many jobs whatever the choice
-        waiting = final_plan(study_rule, plan, {a: candidates[-1] for a in arms}, rule)
+        waiting = final_plan(study, {a: candidates[-1] for a in arms}, rule)
         print(f"final phase: {len(waiting)} jobs (each arm's chosen recipe at training seeds "
               f"{', '.join(map(str, rule['final_seeds']))} on every cell), listed once the grid has run")
 
@@ -285,6 +285,5 @@ def main(args, study_rule, plan, arms, cells, rule=RECIPE_RULE):
         grid = records_of(grid_jobs, True)
         if grid:
             write_curve(grid, candidates, arms, task, f"{root}/curve.png", rule)
-        final = records_of(final_jobs, False)
-        return report_markdown(grid, final, study_rule, arms, cells, wall, allow_mixed, rule)
-    return experiments.run_and_report(args, final_jobs, root, again, report)
+        return report_markdown(grid, records_of(final_jobs, False), study, wall, allow_mixed, rule)
+    return runner.run_and_report(args, final_jobs, root, again, report)

@@ -22,18 +22,17 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import experiments  # noqa: E402  (the job runner, the record loader, the failure table, the chart)
-import provenance as provenance_lib  # noqa: E402  (the records' commits, the study's wall time)
-import recipes  # noqa: E402  (--grid: each arm's own recipe, chosen on id)
+import experiments  # noqa: E402  (the chart names the variants as make paper's does)
+import provenance as provenance_lib  # noqa: E402  (the records' commits, the rule check)
 import report as report_lib  # noqa: E402  (the tables, the chart)
+import runner  # noqa: E402  (the plan, the job runner, the record loader)
 import stats  # noqa: E402  (the seed-level verdict)
 
-world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
+world_lib = runner.world_lib  # the command line every script shares (parse_flags, run)
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tasks/ (no simulator is started)
 sort_task = importlib.import_module("tasks.sort")
 
-PY = sys.executable
 ARMS, CELLS = ("full", "no_prompt"), ("id", "ood_object", "ood_position")
 # The rule of this study, fixed in code before its run; the report prints it and checks each record's checkpoint
 # against it. 300 demos are ~25 per training object (the paper recorded 50 per object); 6000 steps of 32 samples,
@@ -46,7 +45,12 @@ SORT_RULE = dict(budget=dict(demos=0, sort_demos=300, steps=6000, batch=32, key_
                  training_seeds=(0, 1, 2), eval_seed=0, episodes=dict(id=60, ood_object=60, ood_position=60), alpha=0.05,
                  claim="an arm is called better on a cell only when every training seed shows it in the same direction "
                        "and the exact McNemar test stratified by seed (pooled discordant episodes) gives p < 0.05")
-ROOT, RECORDS, RUNS = "results/sort", "results/sort/records", "runs/sort"
+# Seed by seed, both trainings (they share the demos), then each cell of both arms; a GIF of each arm on a novel
+# object at the first seed.
+SORT = runner.Study("sort", {arm: (arm, "") for arm in ARMS},
+                    {cell: ["--task", "sort", "--split", cell] for cell in CELLS}, SORT_RULE,
+                    ("--resume", "{budget}", "--seed", "{seed}"), gif_cells=("ood_object",))
+ROOT, RECORDS = "results/sort", "results/sort/records"
 # The paper's appendix table (10k steps, successes out of 10 trials): (VP-VLA, QwenOFT) per object, by our names
 # (its Rubik's cube is our puzzle cube), and its totals in % (ID, OOD).
 PAPER_OBJECTS = {"bottle": (7, 7), "beige cup": (9, 8), "black shoe": (10, 9), "toy chicken": (8, 7), "blue cup": (8, 8),
@@ -57,37 +61,7 @@ PAPER_TOTALS = {"full": (87.5, 85.0), "no_prompt": (80.0, 63.3)}
 LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (baseline)"}
 
 
-def plan(rule=SORT_RULE, root=ROOT, runs=RUNS, tag=""):
-    """The jobs, in experiments.run_jobs' format, seed by seed (a run stopped early has whole seeds): both
-    trainings of a seed (they share the demos), then each of their cells. root, runs, tag: where the records
-    and checkpoints go, and a name added to each of theirs (tools/recipes.py adds the recipe's)."""
-    jobs = []
-    for seed in rule["training_seeds"]:
-        for arm in ARMS:
-            run = f"{runs}/{arm}{tag}_s{seed}"
-            jobs.append(dict(kind="train", result=f"{run}/train_done.json",
-                             command=[PY, "04_train.py", "--variant", arm, "--out", run, "--resume",
-                                      *provenance_lib.train_flags(rule["budget"]), "--seed", str(seed)]))
-        for cell in CELLS:
-            for arm in ARMS:
-                run = f"{runs}/{arm}{tag}_s{seed}"
-                gif = (["--gif", f"{root}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
-                       if cell == "ood_object" and seed == rule["training_seeds"][0] else [])
-                jobs.append(dict(kind="eval", result=f"{root}/records/{arm}{tag}_s{seed}_{cell}.json",
-                                 needs=f"{run}/train_done.json",
-                                 key=dict(variant=arm, train_seed=seed, cell=cell),
-                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt", "--task",
-                                          "sort", "--split", cell, "--episodes", str(rule["episodes"][cell]),
-                                          "--seed", str(rule["eval_seed"]), *gif]))
-    return jobs
-
-
 # --- The report ----------------------------------------------------------------------------------------
-def rule_problems(records, rule=SORT_RULE):
-    """Records whose checkpoint was trained, or whose scenes were drawn, otherwise than the rule says."""
-    return provenance_lib.rule_problems(records, rule)
-
-
 def pooled(records, arm, cell):
     """One arm's records of one cell, summed over training seeds: per-object tallies and failure counts."""
     found = [r for (a, _, c), r in sorted(records.items()) if (a, c) == (arm, cell)]
@@ -119,7 +93,7 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
              f", and meet the same seeded scenes (evaluation seed {rule['eval_seed']}): "
              + ", ".join(f"{n} episodes on {cell}" for cell, n in rule["episodes"].items()) + " per checkpoint.", ""]
     lines += report_lib.opening(records, "tools/sort_study.py", allow_mixed, len(ARMS) * len(CELLS) * len(
-        rule["training_seeds"]), wall_minutes, provenance_lib.same_episodes(ROOT), rule_problems(records, rule),
+        rule["training_seeds"]), wall_minutes, provenance_lib.same_episodes(ROOT), provenance_lib.rule_problems(records, rule),
         "checkpoint and scenes")
     lines += ["", "## Success rate in %: the mean over training seeds (each seed's), beside the paper's real-robot numbers",
               "", *report_lib.head("method", *CELLS, "paper: ID / OOD")]
@@ -155,28 +129,20 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
                                   f"each arm's seed-{rule['training_seeds'][0]} checkpoint:", "{arm} on a novel object")
     kept = train_stats or {}
     if kept or records:
-        rows = [(f"{LABELS[arm]}, seed {seed}", kept.get((arm, seed), {}), records.get((arm, seed, "id")) or {})
+        rows = [(f"{LABELS[arm]}, seed {seed}", kept.get(f"{arm}_s{seed}", {}), records.get((arm, seed, "id")) or {})
                 for arm in ARMS for seed in rule["training_seeds"]]
         lines += ["", *report_lib.cost_table("checkpoint", [r for r in rows if r[1] or r[2]], planner_calls=False)]
     return "\n".join(lines) + "\n"
 
 
-STATS = f"{ROOT}/train_stats.json"  # each checkpoint's training time and speed, committed beside the records
+def report(wall, allow_mixed):
+    records = runner.load_records(RECORDS)
+    if records:
+        report_lib.write_chart(records, list(CELLS), os.path.join(ROOT, "sort.png"), ARMS, experiments.LABELS)
+    return report_markdown(records, runner.train_stats(SORT), wall, allow_mixed)
 
 
-def load_train_stats(path=STATS):
-    """{(arm, seed): {"train_minutes", "samples_per_s"}} as kept in results/sort/train_stats.json."""
-    return {(name.rsplit("_s", 1)[0], int(name.rsplit("_s", 1)[1])): stats
-            for name, stats in provenance_lib.kept_train_stats(path).items()}
-
-
-def collect_train_stats(path=STATS):
-    """load_train_stats, with the trainings finished in runs/sort/ added (provenance.keep_train_stats)."""
-    provenance_lib.keep_train_stats(RUNS, [f"{a}_s{s}" for a in ARMS for s in SORT_RULE["training_seeds"]], path)
-    return load_train_stats(path)
-
-
-Config = experiments.StudyConfig
+Config = runner.StudyConfig
 
 
 def parse_config(argv):
@@ -184,14 +150,7 @@ def parse_config(argv):
 
 
 def main(args):
-    if args.grid:  # each arm's recipe chosen on id, then trained at fresh seeds: results/sort_recipes/
-        return recipes.main(args, SORT_RULE, plan, ARMS, CELLS)
-    def report(wall, allow_mixed):
-        records = experiments.load_records(RECORDS)
-        if records:
-            report_lib.write_chart(records, list(CELLS), os.path.join(ROOT, "sort.png"), ARMS, experiments.LABELS)
-        return report_markdown(records, collect_train_stats(), wall, allow_mixed)
-    return experiments.run_and_report(args, plan(), ROOT, "make sort", report)
+    return runner.study_main(SORT, args, report, "make sort")
 
 
 if __name__ == "__main__":
