@@ -77,7 +77,8 @@ def test_one_grid_for_both_arms_and_both_tasks_evaluated_on_id_at_seed_0():
     points = {}
     for task, study in STUDIES.items():
         rule, arms, jobs = study.rule, study.trained, recipes.grid_plan(study)
-        own = {k: v for k, v in flags_of(runner.plan(study)[0]["command"]).items() if k not in ("--out", "--variant")}
+        own = {k: v for k, v in flags_of(runner.plan(study)[0]["command"]).items()
+               if k not in ("--out", "--variant")}
         for job in jobs:
             flags = flags_of(job["command"])
             if job["kind"] == "train":

@@ -23,7 +23,8 @@ import provenance  # noqa: E402
 import runner  # noqa: E402
 import sort_study  # noqa: E402
 
-STUDIES = {"demo": lambda: experiments.plan("demo", 50, [0]), "paper": lambda: experiments.plan("paper", 50, [0, 1, 2]),
+STUDIES = {"demo": lambda: experiments.plan("demo", 50, [0]),
+           "paper": lambda: experiments.plan("paper", 50, [0, 1, 2]),
            "sort": lambda: runner.plan(sort_study.SORT), "hook": lambda: runner.plan(hook_study.HOOK)}
 OUTPUTS = ("--policy", "--gif", "--gif-episodes")  # where a job reads or writes, not what its episodes are
 

@@ -107,7 +107,8 @@ def final_plan(study, chosen, rule=RECIPE_RULE):
     task, jobs = task_of(study.rule)[0], []
     for arm, recipe in chosen.items():
         mine = dict(study.rule, budget=recipe["budget"], training_seeds=rule["final_seeds"])
-        planned = runner.plan(study, mine, f"results/{task}_recipes", f"runs/{task}_recipes", f"_{recipe['name']}")
+        planned = runner.plan(study, mine, f"results/{task}_recipes", f"runs/{task}_recipes",
+                              f"_{recipe['name']}")
         runs = {j["result"] for j in planned if runner.flag_value(j["command"], "--variant") == arm}
         jobs += [with_recipe(j, recipe["name"]) for j in planned if runs & {j["result"], j.get("needs")}]
     seed = lambda job: job["key"]["train_seed"] if "key" in job else int(
@@ -233,7 +234,7 @@ def report_markdown(grid, final, study, wall_minutes=None, allow_mixed=False, ru
         result = stats.compare(final, "full", a, [c], seeds)
         lines.append(report_lib.row(a, c, *stats.verdict_cells(result, {})))
     lines += ["", "Why they fail (failed episodes summed over seeds):", ""]
-    lines += report_lib.failure_table(report_lib.summed_failures(final, shown, cells), list(cells))
+    lines += report_lib.failures_over_seeds(final, shown, cells)
     return "\n".join(lines) + "\n"
 
 

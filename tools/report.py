@@ -1,8 +1,8 @@
-"""tools/report.py: the pieces every study's RESULTS.md is made of. A study's own file writes its title, its rule
-and its prose around them:
+"""tools/report.py: the pieces every study's RESULTS.md is made of. A study's own file writes its title, its
+rule and its prose around them:
 
     opening       the records' commits and machine (provenance.header), the rule check, the cells measured
-    tables        markdown tables; success over seeds; failure reasons summed over seeds; each checkpoint's cost
+    tables        markdown tables; success over seeds; failure reasons summed over seeds; what each cost
     write_chart   grouped bars of success per cell, one bar per arm, a dot per training seed
     gif_lines     each arm's GIF of one cell, for the arms that have one
 """
@@ -33,8 +33,8 @@ def wall_text(minutes):
 
 
 def opening(records, tool, allow_mixed, planned, wall_minutes, statement=None, problems=(), checked=None):
-    """The lines after a report's rule: provenance.header, the rule check (when `checked` says what each record
-    was checked from) and how many of the planned cells are measured."""
+    """The lines after a report's rule: provenance.header, the rule check (when `checked` says what each
+    record was checked from) and how many of the planned cells are measured."""
     lines = provenance_lib.header(list(records.values()), tool, allow_mixed, statement=statement)
     if checked:
         lines += ["", f"Every record was made under this rule (checked from each record's {checked})."
@@ -43,9 +43,17 @@ def opening(records, tool, allow_mixed, planned, wall_minutes, statement=None, p
 
 
 def rates_text(records, arm, cell, seeds):
-    """'93.3 (95 / 92 / 93)': the mean over seeds of one arm's success rate on one cell, in %, and each seed's."""
+    """'93.3 (95 / 92 / 93)': the mean over seeds of one arm's success on one cell, in %, and each seed's."""
     values = [100 * records[(arm, s, cell)]["success_rate"] for s in seeds if (arm, s, cell) in records]
     return f"{stats.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
+
+
+def success(records, arm, cells, seeds):
+    """Success over every episode of these cells and seeds, in % (None while one of them is not measured)."""
+    found = [records.get((arm, s, c)) for s in seeds for c in cells]
+    if not all(found):
+        return None
+    return 100 * sum(r["successes"] for r in found) / sum(r["episodes"] for r in found)
 
 
 def failures_text(record):
@@ -55,7 +63,8 @@ def failures_text(record):
 
 
 def summed_failures(records, arms, cells):
-    """[(arm, {cell: {"failures": {reason: count summed over seeds}}})] for failure_table, with every measured cell."""
+    """[(arm, {cell: {"failures": {reason: count summed over seeds}}})] for failure_table, every measured
+    cell."""
     summed = {arm: {} for arm in arms}
     for (arm, _, cell), record in sorted(records.items()):
         into = summed[arm].setdefault(cell, {"failures": {}})["failures"] if arm in summed else {}
@@ -72,16 +81,24 @@ def failure_table(rows, cells):
     return lines
 
 
+def failures_over_seeds(records, arms, cells, labels=None):
+    """failure_table of each arm's failed episodes, summed over training seeds."""
+    rows = summed_failures(records, arms, cells)
+    return failure_table([(labels[arm] if labels else arm, by_cell) for arm, by_cell in rows], list(cells))
+
+
 COSTS = ("training minutes", "training samples per s", "policy ms per chunk", "control steps per s")
 
 
 def cost_table(first, rows, planner_calls=True):
-    """rows: [(label, the checkpoint's kept training stats, a record of its evaluation)] -> what each one cost."""
+    """rows: [(label, the checkpoint's kept training stats, a record of its evaluation)] -> what each cost."""
     lines = head(first, *COSTS, *(["planner calls per episode"] if planner_calls else []))
     for label, kept, record in rows:
         values = [kept.get("train_minutes", "-"), kept.get("samples_per_s", "-"),
                   record.get("policy_ms_per_chunk", "-"), record.get("control_steps_per_s", "-")]
-        lines.append(row(label, *values, *([record.get("planner_calls_per_episode", "-")] if planner_calls else [])))
+        if planner_calls:
+            values.append(record.get("planner_calls_per_episode", "-"))
+        lines.append(row(label, *values))
     return lines
 
 
@@ -125,8 +142,8 @@ def write_chart(records, splits, path, arms, labels, reference=None, title=None)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
     if title or len(seeds) > 1:
-        ax.set_title(title or f"bars: the mean over training seeds {', '.join(map(str, seeds))}; dots: each seed",
-                     fontsize=8)
+        seeds_text = ", ".join(map(str, seeds))
+        ax.set_title(title or f"bars: the mean over training seeds {seeds_text}; dots: each seed", fontsize=8)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)

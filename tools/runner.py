@@ -1,10 +1,11 @@
-"""tools/runner.py: every study's jobs, run as a user would run them (one subprocess per training or evaluation).
+"""tools/runner.py: every study's jobs, run as a user would run them (one subprocess per training or
+evaluation).
 
-A study is declared as data (a Study: its arms, cells, rule and how its trainings are spelled) in its own file:
-tools/experiments.py (make demo, make paper), tools/sort_study.py, tools/hook_study.py. `plan` turns it into jobs;
-`run_jobs` runs those not done yet, a few at a time, with a live progress bar per job; `finish` keeps each result
-as a JSON file with its provenance, so an interrupted study resumes; `run_and_report` is a study's main: run, then
-write RESULTS.md from the records (tools/report.py holds the pieces of a report).
+A study is declared as data (a Study: its arms, cells, rule and how its trainings are spelled) in its own
+file: tools/experiments.py (make demo, make paper), tools/sort_study.py, tools/hook_study.py. `plan` turns
+it into jobs; `run_jobs` runs those not done yet, a few at a time, with a live progress bar per job; `finish`
+keeps each result as a JSON file with its provenance, so an interrupted study resumes; `run_and_report` is a
+study's main: run, then write RESULTS.md from the records (tools/report.py holds the pieces of a report).
 """
 import importlib
 import json
@@ -20,7 +21,7 @@ from tqdm import tqdm
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the chapters
 world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
 rollout_lib = importlib.import_module("05_rollout")  # code_version: the commit a record names
-TRAIN_STEPS = importlib.import_module("04_train").Config.steps  # a training's length when its command sets none
+TRAIN_STEPS = importlib.import_module("04_train").Config.steps  # a training's length when no --steps says
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
 import provenance as provenance_lib  # noqa: E402  (train flags, a finished job's provenance, wall time)
 
@@ -31,13 +32,13 @@ PY = sys.executable
 @dataclass
 class Study:
     name: str  # results/<name>/ holds its records and report, runs/<name>/ its checkpoints
-    arms: dict  # arm -> (the variant whose checkpoints it evaluates, 05_rollout.py's --event: "" = the task's own)
+    arms: dict  # arm -> (the variant whose checkpoints it evaluates, 05_rollout.py's --event; "": the task's)
     cells: dict  # cell -> the 05_rollout.py flags of its scenes
     rule: dict  # budget, training_seeds, eval_seed, episodes (a count, or one per cell), claim
-    train: tuple  # 04_train.py's flags after --variant and --out; "{seed}": the training seed, "{budget}": the rule's
+    train: tuple  # 04_train.py's flags after --variant and --out; "{seed}", "{budget}": the seed, the rule's
     gif_cells: tuple = ()  # cells whose first episode each arm keeps as a GIF, at the first training seed
     key: str = "variant"  # the record field that names the arm
-    by_cell: bool = True  # a seed's trainings, then its evaluations cell by cell; else each training's after it
+    by_cell: bool = True  # a seed's trainings, then its evaluations cell by cell; else each training's next
 
     @property
     def trained(self):
@@ -46,7 +47,7 @@ class Study:
 
 
 def train_words(template, seed, budget):
-    """Study.train with the seed and the budget (provenance.train_flags: every value spelled out) filled in."""
+    """Study.train with the seed and the budget (provenance.train_flags: every value spelled out)."""
     words = []
     for word in template:
         words += provenance_lib.train_flags(budget) if word == "{budget}" else [word.format(seed=seed)]
@@ -54,10 +55,10 @@ def train_words(template, seed, budget):
 
 
 def plan(study, rule=None, root=None, runs=None, tag="", gifs=True):
-    """The jobs of a study, in run_jobs' format: dicts of kind, result path and command; an evaluation also names
-    the training result it needs and the key its record gets. Seed by seed: a run cut short has every arm at the
-    first seeds. rule, root, runs, tag: another budget or other seeds, where the records and checkpoints go, and a
-    name added to each of theirs (tools/recipes.py's grid); gifs=False keeps none."""
+    """The jobs of a study, in run_jobs' format: dicts of kind, result path and command; an evaluation also
+    names the training result it needs and the key its record gets. Seed by seed: a run cut short has every
+    arm at the first seeds. rule, root, runs, tag: another budget or other seeds, where the records and
+    checkpoints go, and a name added to each of theirs (tools/recipes.py's grid); gifs=False keeps none."""
     rule, root, runs = rule or study.rule, root or f"results/{study.name}", runs or f"runs/{study.name}"
     jobs = []
     for seed in rule["training_seeds"]:
@@ -65,30 +66,33 @@ def plan(study, rule=None, root=None, runs=None, tag="", gifs=True):
         # policy.pt appears every few minutes and on Ctrl-C: only train_done.json says training finished
         trainings = [dict(kind="train", result=f"{run[v]}/train_done.json",
                           command=[PY, "04_train.py", "--variant", v, "--out", run[v],
-                                   *train_words(study.train, seed, rule.get("budget"))]) for v in study.trained]
+                                   *train_words(study.train, seed, rule.get("budget"))])
+                     for v in study.trained]
         evaluations = []
         for cell, flags in study.cells.items():
             episodes = rule["episodes"] if isinstance(rule["episodes"], int) else rule["episodes"][cell]
             for arm, (variant, event) in study.arms.items():
                 gif = (["--gif", f"{root}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
                        if gifs and cell in study.gif_cells and seed == rule["training_seeds"][0] else [])
+                command = [PY, "05_rollout.py", "--policy", f"{run[variant]}/policy.pt", *flags,
+                           "--episodes", str(episodes), "--seed", str(rule["eval_seed"]),
+                           *(["--event", event] if event else []), *gif]
                 evaluations.append(dict(kind="eval", result=f"{root}/records/{arm}{tag}_s{seed}_{cell}.json",
                                         needs=f"{run[variant]}/train_done.json",
                                         key={study.key: arm, "train_seed": seed, "cell": cell},
-                                        command=[PY, "05_rollout.py", "--policy", f"{run[variant]}/policy.pt", *flags,
-                                                 "--episodes", str(episodes), "--seed", str(rule["eval_seed"]),
-                                                 *(["--event", event] if event else []), *gif]))
+                                        command=command))
         if study.by_cell:
             jobs += trainings + evaluations
         else:
-            jobs += [job for t in trainings for job in [t] + [e for e in evaluations if e["needs"] == t["result"]]]
+            for training in trainings:
+                jobs += [training] + [e for e in evaluations if e["needs"] == training["result"]]
     return jobs
 
 
 # --- The job runner --------------------------------------------------------------------------------
-# An evaluation runs 05_rollout.py as itself (its __main__ block, its argv: the record names the same command), with
-# one line on stderr per finished episode, so that the runner can show the success so far: the chapter stays as a
-# student reads it, and nothing it computes changes.
+# An evaluation runs 05_rollout.py as itself (its __main__ block, its argv: the record names the same
+# command), with one line on stderr per finished episode, so that the runner can show the success so far: the
+# chapter stays as a student reads it, and nothing it computes changes.
 EVAL_PROGRESS = r'''
 import ast, importlib, os, sys
 sys.argv = sys.argv[1:]
@@ -102,7 +106,8 @@ def counted_episode(*args, **kwargs):
     return result
 rollout.run_episode = counted_episode
 with open(rollout.__file__) as f:
-    block = [node for node in ast.parse(f.read()).body if isinstance(node, ast.If)][-1]  # if __name__ == "__main__"
+    # the last if block: if __name__ == "__main__"
+    block = [node for node in ast.parse(f.read()).body if isinstance(node, ast.If)][-1]
 exec(compile(ast.Module(block.body, []), rollout.__file__, "exec"), vars(rollout))
 '''
 TRAIN_LINE = re.compile(r"^step (\d+) \|.*\| (\d+) samples/s", re.M)  # 04_train.py's log line
@@ -114,8 +119,9 @@ def flag_value(command, name, default=None):
 
 
 def job_progress(job, text):
-    """(done, total, what to show beside the bar) of a running job, from what its output holds so far: a training's
-    step and samples/s (04_train.py's log line every log_every steps), an evaluation's episodes and successes."""
+    """(done, total, what to show beside the bar) of a running job, from what its output holds so far: a
+    training's step and samples/s (04_train.py's log line every log_every steps), an evaluation's episodes and
+    successes."""
     command, last = job["command"], (text.strip().splitlines() or [""])[-1][:40]
     if job["kind"] == "train":
         found = TRAIN_LINE.findall(text)
@@ -140,10 +146,10 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
 
     With one worker the jobs' own progress bars come to the terminal. With two, each job gets one thread (two
     torch processes that each take both cores slow each other down many times over) and writes its output to
-    log_dir/<job>.out and .log; the runner then draws a bar per running job in place (tqdm, on stderr or `screen`,
-    off when it is not a terminal): a training's step and samples/s, an evaluation's episodes and success so far,
-    each with its ETA, under one bar of the jobs done. Each start and finish is printed. Evaluation is mostly
-    rendering, one core, so an evaluation beside a training costs the training little."""
+    log_dir/<job>.out and .log; the runner then draws a bar per running job in place (tqdm, on stderr or
+    `screen`, off when it is not a terminal): a training's step and samples/s, an evaluation's episodes and
+    success so far, each with its ETA, under one bar of the jobs done. Each start and finish is printed.
+    Evaluation is mostly rendering, one core, so an evaluation beside a training costs the training little."""
     todo = []
     for i, job in enumerate(jobs, 1):
         done = os.path.exists(job["result"])
@@ -165,12 +171,14 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
             for i in ready[:workers - len(running)]:
                 todo.remove(i)
                 job = jobs[i - 1]
-                # runs/paper/eval/full_s0_id.json -> full_s0_id.eval; runs/paper/full_s0/train_done.json -> full_s0.train
+                # results/paper/records/full_s0_id.json -> full_s0_id.eval;
+                # runs/paper/full_s0/train_done.json -> full_s0.train
                 name = (os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval"
                         else os.path.basename(os.path.dirname(job["result"]))) + "." + job["kind"]
                 out_path = os.path.join(log_dir, name + ".out")  # an evaluation's JSON line is its last line
-                log_path = os.path.join(log_dir, name + ".log") if workers > 1 else None  # progress and warnings
-                stdout = open(out_path, "w") if job["kind"] == "eval" or workers > 1 else None  # else the terminal
+                # progress and warnings in a log; with one worker, on the terminal
+                log_path = os.path.join(log_dir, name + ".log") if workers > 1 else None
+                stdout = open(out_path, "w") if job["kind"] == "eval" or workers > 1 else None
                 stderr = open(log_path, "w") if log_path else None
                 command = job["command"]
                 if log_path and job["kind"] == "eval" and os.path.basename(command[1]) == "05_rollout.py":
@@ -206,8 +214,9 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
                 finished += 1
                 overall.update(1)
                 left = len(todo) + len(running)
-                say(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to go, "
-                    f"{(time.time() - t0) / 60:.1f} min)")
+                minutes = (time.time() - t0) / 60
+                say(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to "
+                    f"go, {minutes:.1f} min)")
     finally:
         for _, _, _, bar, _ in running.values():
             if bar is not None:
@@ -216,16 +225,16 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
 
 
 def run_study(jobs, dry_run, workers, log_dir, again):
-    """run_jobs for a study's main -> None when every job ran, else its exit code: 130 on Ctrl-C (the jobs save what
-    they have: 04_train.py checkpoints), 1 when a job failed. `again`: the command that resumes."""
+    """run_jobs for a study's main -> None when every job ran, else its exit code: 130 on Ctrl-C (the jobs
+    save what they have: 04_train.py checkpoints), 1 when a job failed. `again`: the command that resumes."""
     try:
         run_jobs(jobs, dry_run, workers, log_dir)
     except KeyboardInterrupt:
         print(f"\ninterrupted: `{again}` again resumes, skipping finished jobs", file=sys.stderr)
         return 130
     except subprocess.CalledProcessError as error:
-        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in {log_dir}/",
-              file=sys.stderr)
+        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in "
+              f"{log_dir}/", file=sys.stderr)
         return 1
     return None
 
@@ -237,7 +246,8 @@ def finish(job, out_path, start, threads):
     os.makedirs(os.path.dirname(result) or ".", exist_ok=True)
     if job["kind"] == "train":
         commit, dirty = rollout_lib.code_version()
-        record = dict(command=job["command"][1:], wall_s=round(time.time() - start, 1), commit=commit, dirty=dirty)
+        record = dict(command=job["command"][1:], wall_s=round(time.time() - start, 1), commit=commit,
+                      dirty=dirty)
         checkpoint = os.path.join(os.path.dirname(result), "policy.pt")
         if os.path.exists(checkpoint):
             record = provenance_lib.complete_training(record, checkpoint, threads)
@@ -253,10 +263,11 @@ def finish(job, out_path, start, threads):
 
 def train_stats(study, seeds=None):
     """Each checkpoint's training time and speed, from runs/<name>/ where its training has finished, kept in
-    results/<name>/train_stats.json (provenance.keep_train_stats: runs/ is not committed) -> {"<variant>_s<seed>":
-    {"train_minutes", "samples_per_s"}}."""
+    results/<name>/train_stats.json (provenance.keep_train_stats: runs/ is not committed) ->
+    {"<variant>_s<seed>": {"train_minutes", "samples_per_s"}}."""
     names = [f"{v}_s{s}" for v in study.trained for s in seeds or study.rule["training_seeds"]]
-    return provenance_lib.keep_train_stats(f"runs/{study.name}", names, f"results/{study.name}/train_stats.json")
+    kept = f"results/{study.name}/train_stats.json"
+    return provenance_lib.keep_train_stats(f"runs/{study.name}", names, kept)
 
 
 def load_records(folder, key=("variant", "train_seed", "cell")):
@@ -276,7 +287,8 @@ class StudyConfig:
     dry_run: bool = False  # list the commands, run nothing
     report: bool = False  # run nothing; write RESULTS.md from the records so far
     workers: int = 2  # jobs at a time, one thread each if > 1
-    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
+    mix_commits: bool = False  # put records of commits whose code differs in one table (marked)
+    # instead of refusing
     grid: bool = False  # each arm's recipe chosen on id (tools/recipes.py), then trained at fresh seeds
 
     def __post_init__(self):
@@ -287,8 +299,8 @@ def run_and_report(args, jobs, root, again, report):
     """A study's main: run (or resume) its jobs unless --report, then write root/RESULTS.md from
     report(wall_minutes, allow_mixed) -> the report's text (it draws its figure too) -> exit code."""
     start = time.time()
-    failed = None if args.report else run_study(jobs, args.dry_run, args.workers, f"runs/{os.path.basename(root)}/logs",
-                                                 again)
+    log_dir = f"runs/{os.path.basename(root)}/logs"
+    failed = None if args.report else run_study(jobs, args.dry_run, args.workers, log_dir, again)
     if failed is not None:  # a dry run lists the plan; a report only reads the records
         return failed
     if args.dry_run:
@@ -305,8 +317,14 @@ def run_and_report(args, jobs, root, again, report):
     print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
     return 0
 
+
+def parse_study_config(argv):
+    return world_lib.parse_flags(argv, StudyConfig)
+
+
 def study_main(study, args, report, again):
-    """A declared study's main (make sort, make hook): --grid hands it to tools/recipes.py, else run_and_report."""
+    """A declared study's main (make sort, make hook): --grid hands it to tools/recipes.py, else
+    run_and_report."""
     if args.grid:
         import recipes  # tools/recipes.py plans with this module
         return recipes.main(args, study)
