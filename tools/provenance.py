@@ -2,7 +2,7 @@
 them still describes the current code.
 
 Every record that 05_rollout.py writes names its commit (`provenance.commit`, with a `dirty` flag when a .py
-file differed from it), its command, seeds and checkpoint. The job runner (experiments.finish) adds what only
+file differed from it), its command, seeds and checkpoint. The job runner (runner.finish) adds what only
 the study knows: the machine (CPU model, torch's capability, AMX), a timestamp, and the training run's commit,
 wall time, threads, precision actually used and the sha256 of its checkpoint and demo set (complete_training,
 complete_evaluation).
@@ -119,9 +119,9 @@ def training_text(records):
     return "training precision " + "; ".join(f"{p}, {t} thread{'s' * (str(t) != '1')}" for p, t in kinds)
 
 
-# The rules of the studies name a training's demos as its budget did when they were fixed: one field per family
-# (demos = one-step, pick_demos -1 = as many as demos). 04_train.py now takes one --demos TASK=COUNT,... flag;
-# both spellings mean one mix of demos, so a rule and a record are compared, and a command is built, by the mix.
+# A study's rule names its demos one field per family (demos = one-step, pick_demos -1 = as many as demos), as
+# do the train_config of older checkpoints; 04_train.py takes one --demos TASK=COUNT,... flag. Both spellings
+# mean one mix of demos, so a rule and a record are compared, and a command is built, by the mix.
 FAMILY_FIELDS = {"pick_demos": "pick", "two_step_demos": "two_step", "grid_demos": "grid", "sort_demos": "sort",
                  "hook_demos": "hook"}
 
