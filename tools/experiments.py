@@ -1,45 +1,42 @@
-"""tools/experiments.py: the driver behind `make demo` and `make paper`. It runs the numbered scripts as a
-user would (one subprocess per training or evaluation), keeps every result as a JSON file, skips what
-is already done (so an interrupted run resumes), and writes a RESULTS.md table from the JSON files.
-The job runner (run_jobs) and the record loader serve the other studies too.
+"""tools/experiments.py: make demo and make paper, declared (DEMO, PAPER: their arms, cells and rule), and
+their reports. tools/runner.py runs the numbered scripts as a user would, keeps every result as a JSON file
+and skips what is already done (so an interrupted run resumes); the report is written from the JSON files.
 
-    python tools/experiments.py demo            # full + no_prompt, 6 cells, 50 episodes: results/demo/RESULTS.md
+    python tools/experiments.py demo            # full + no_prompt, 6 cells, 50 episodes: results/demo/
     python tools/experiments.py paper           # every ablation, 3 training seeds: results/paper/RESULTS.md
     python tools/experiments.py paper --dry-run # list the commands without running them
     python tools/experiments.py paper --report  # run nothing; RESULTS.md from the runs finished so far
 """
 import ast
-import importlib
-import json
 import os
 import re
 import subprocess
 import sys
-import time
 from dataclasses import dataclass
 
-from tqdm import tqdm
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the chapters
-world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
-TRAIN_STEPS = importlib.import_module("04_train").Config.steps  # a training's length when its command sets none
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import provenance as provenance_lib  # noqa: E402  (which commits a report's records come from)
-from support.provenance import code_version  # noqa: E402  (the commit a training record names)
+import report as report_lib  # noqa: E402  (the tables, the chart)
+import runner  # noqa: E402  (the plan, the job runner, the record loader)
 import stats  # noqa: E402  (the seed-level verdict)
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+world_lib = runner.world_lib  # the command line every script shares (parse_flags, run)
+# tools/pnp_calibration.py reaches the record loader, the runner and the failure table through this module
+load_records, run_study, failure_table = runner.load_records, runner.run_study, report_lib.failure_table
 
-PY = sys.executable
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SPLITS = ("id", "ood_color", "ood_position")
 # Every evaluation cell as 05_rollout.py flags. egg_*: the egg-carton test in small (the grid task,
-# tasks/grid.py): "put the red cube in the cell at row 2, column 3"; VP-VLA sees the cell's box, the baseline only
-# the words. egg_id asks for cells demos placed into, egg_ood for the held-out checkerboard half.
-CELL_FLAGS = {"id": ["--split", "id"], "ood_color": ["--split", "ood_color"], "ood_position": ["--split", "ood_position"],
-              "two_step": ["--task", "two_step", "--split", "id"], "egg_id": ["--task", "grid", "--split", "id"],
+# tasks/grid.py): "put the red cube in the cell at row 2, column 3"; VP-VLA sees the cell's box, the baseline
+# only the words. egg_id asks for cells demos placed into, egg_ood for the held-out checkerboard half.
+CELL_FLAGS = {"id": ["--split", "id"], "ood_color": ["--split", "ood_color"],
+              "ood_position": ["--split", "ood_position"],
+              "two_step": ["--task", "two_step", "--split", "id"],
+              "egg_id": ["--task", "grid", "--split", "id"],
               "egg_ood": ["--task", "grid", "--split", "ood_cell"],
               # pick_*: the paper's coloured-egg protocol ("pick up the red cube"; tasks/pick.py)
-              "pick_id": ["--task", "pick", "--split", "id"], "pick_ood_color": ["--task", "pick", "--split", "ood_color"],
+              "pick_id": ["--task", "pick", "--split", "id"],
+              "pick_ood_color": ["--task", "pick", "--split", "ood_color"],
               "pick_ood_position": ["--task", "pick", "--split", "ood_position"]}
 PICK_CELLS = ("pick_id", "pick_ood_color", "pick_ood_position")
 DEMO_CELLS = SPLITS + PICK_CELLS
@@ -52,11 +49,12 @@ PAPER_DEMO_MIX = ["--demos", "one_step=200,pick=200,two_step=100,grid=100"]
 # The rule that decides make paper's claims, fixed in code before its run (the report prints it and checks
 # every record against it): the budget every variant gets, the scenes, and when a difference counts.
 PAPER_RULE = dict(
-    budget=dict(steps=4000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3, word_dropout=0.0, miss_fraction=0.1,
-                demos=200, pick_demos=-1, two_step_demos=100, grid_demos=100),
+    budget=dict(steps=4000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3, word_dropout=0.0,
+                miss_fraction=0.1, demos=200, pick_demos=-1, two_step_demos=100, grid_demos=100),
     training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05,
     claim="a difference between two variants is called only when every training seed shows it in the same "
-          "direction and the exact McNemar test stratified by seed (pooled discordant episodes) gives p < 0.05")
+          "direction and the exact McNemar test stratified by seed (pooled discordant episodes) gives "
+          "p < 0.05")
 PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "point", "direct_overlay",
                   "no_decomposition")
 # The paper's numbers, for reference beside ours: real-robot egg task (ID / novel colour / novel
@@ -64,213 +62,22 @@ PAPER_VARIANTS = ("full", "no_prompt", "no_grounding", "all_frame_grounding", "p
 PAPER_EGG = {"full": (77.1, 75.0, 75.0), "no_prompt": (58.3, 29.2, 54.2)}
 PAPER_ABLATION = {"no_grounding": 49.4, "all_frame_grounding": 49.5, "point": 47.3, "direct_overlay": 50.8,
                   "full": 53.8}
-ABLATION_ORDER = ("no_grounding", "all_frame_grounding", "point", "direct_overlay", "full", "no_decomposition")
+ABLATION_ORDER = ("no_grounding", "all_frame_grounding", "point", "direct_overlay", "full",
+                  "no_decomposition")
 LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (QwenOFT-style baseline)",
           "no_grounding": "w/o grounding", "all_frame_grounding": "w/ all-frame grounding",
           "point": "w/ point", "direct_overlay": "w/ direct overlay", "no_decomposition": "w/o decomposition"}
-
-
-def plan(name, episodes, seeds):
-    """The jobs of a plan: dicts of kind, result path, command (and for an evaluation: the training
-    result it needs). Training comes before the evaluations that need it. Both plans keep their records in
-    results/<plan>/records, committed: they are the report's source and the run's resume state."""
-    root = f"results/{name}"
-    variants = ("full", "no_prompt") if name == "demo" else PAPER_VARIANTS
-    jobs = []
-    # seed by seed: a run cut short has every variant at the first seeds rather than some variants at all three
-    for seed in seeds:
-        for variant in variants:
-            run = f"runs/{name}/{variant}_s{seed}"
-            # policy.pt appears every few minutes and on Ctrl-C: only train_done.json says training finished
-            jobs.append(dict(kind="train", result=f"{run}/train_done.json",
-                             command=[PY, "04_train.py", "--variant", variant, "--out", run, "--seed", str(seed),
-                                      "--resume", *(PAPER_DEMO_MIX if name == "paper" else [])]))
-            cells = PAPER_CELLS if name == "paper" else DEMO_CELLS  # every variant, every seed, every cell
-            for split in cells:
-                gif = [] if seed != seeds[0] else ["--gif", f"{root}/gifs/{variant}_{split}.gif", "--gif-episodes", "1"]
-                jobs.append(dict(kind="eval", result=f"{root}/records/{variant}_s{seed}_{split}.json",
-                                 needs=f"{run}/train_done.json", key=dict(variant=variant, train_seed=seed, cell=split),
-                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt", *CELL_FLAGS[split],
-                                          "--episodes", str(episodes), "--seed", "0", *gif]))
-    return root, jobs
-
-
-# --- The job runner --------------------------------------------------------------------------------
-# An evaluation runs 05_rollout.py as itself (its __main__ block, its argv: the record names the same command), with
-# one line on stderr per finished episode, so that the runner can show the success so far: the chapter stays as a
-# student reads it, and nothing it computes changes.
-EVAL_PROGRESS = r'''
-import ast, importlib, os, sys
-sys.argv = sys.argv[1:]
-sys.path.insert(0, os.path.dirname(os.path.abspath(sys.argv[0])))
-rollout = importlib.import_module("05_rollout")
-run_episode, outcomes = rollout.run_episode, []
-def counted_episode(*args, **kwargs):
-    result = run_episode(*args, **kwargs)
-    outcomes.append(int(result["success"]))
-    print(f"episode {len(outcomes)}: {sum(outcomes)} successes", file=sys.stderr, flush=True)
-    return result
-rollout.run_episode = counted_episode
-with open(rollout.__file__) as f:
-    block = [node for node in ast.parse(f.read()).body if isinstance(node, ast.If)][-1]  # if __name__ == "__main__"
-exec(compile(ast.Module(block.body, []), rollout.__file__, "exec"), vars(rollout))
-'''
-TRAIN_LINE = re.compile(r"^step (\d+) \|.*\| (\d+) samples/s", re.M)  # 04_train.py's log line
-EPISODE_LINE = re.compile(r"^episode (\d+): (\d+) successes", re.M)  # EVAL_PROGRESS's line
-
-
-def flag_value(command, name, default=None):
-    return command[command.index(name) + 1] if name in command[:-1] else default
-
-
-def job_progress(job, text):
-    """(done, total, what to show beside the bar) of a running job, from what its output holds so far: a training's
-    step and samples/s (04_train.py's log line every log_every steps), an evaluation's episodes and successes."""
-    command, last = job["command"], (text.strip().splitlines() or [""])[-1][:40]
-    if job["kind"] == "train":
-        found = TRAIN_LINE.findall(text)
-        total = int(flag_value(command, "--steps", TRAIN_STEPS))
-        return (int(found[-1][0]), total, f"{found[-1][1]} samples/s") if found else (0, total, last)
-    found = EPISODE_LINE.findall(text)
-    total = int(flag_value(command, "--episodes", 0)) or None
-    return (int(found[-1][0]), total, f"success {found[-1][1]}/{found[-1][0]}") if found else (0, total, last)
-
-
-def read_text(*paths):
-    text = ""
-    for path in paths:
-        if path and os.path.exists(path):
-            with open(path, errors="replace") as f:
-                text += f.read()
-    return text
-
-
-def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
-    """Run the jobs not done yet, `workers` at a time; an evaluation waits for the training it needs.
-
-    With one worker the jobs' own progress bars come to the terminal. With two, each job gets one thread (two
-    torch processes that each take both cores slow each other down many times over) and writes its output to
-    log_dir/<job>.out and .log; the runner then draws a bar per running job in place (tqdm, on stderr or `screen`,
-    off when it is not a terminal): a training's step and samples/s, an evaluation's episodes and success so far,
-    each with its ETA, under one bar of the jobs done. Each start and finish is printed. Evaluation is mostly
-    rendering, one core, so an evaluation beside a training costs the training little."""
-    todo = []
-    for i, job in enumerate(jobs, 1):
-        done = os.path.exists(job["result"])
-        print(f"[{i}/{len(jobs)}] {'done ' if done else ''}{' '.join(job['command'][1:])}", flush=True)
-        if not done:
-            todo.append(i)
-    if dry_run or not todo:
-        return
-    env = dict(os.environ, **({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"} if workers > 1 else {}))
-    os.makedirs(log_dir, exist_ok=True)
-    bars = dict(file=screen or sys.stderr, disable=None if screen is None or workers == 1 else False,
-                dynamic_ncols=True)
-    overall = tqdm(total=len(todo), desc="jobs", unit=" jobs", position=0, **bars)
-    say = lambda line: tqdm.write(line, file=sys.stdout)  # above the bars
-    running, finished, t0 = {}, 0, time.time()  # running: job number -> (process, output files, start, bar)
-    try:
-        while todo or running:
-            ready = [i for i in todo if not jobs[i - 1].get("needs") or os.path.exists(jobs[i - 1]["needs"])]
-            for i in ready[:workers - len(running)]:
-                todo.remove(i)
-                job = jobs[i - 1]
-                # runs/paper/eval/full_s0_id.json -> full_s0_id.eval; runs/paper/full_s0/train_done.json -> full_s0.train
-                name = (os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval"
-                        else os.path.basename(os.path.dirname(job["result"]))) + "." + job["kind"]
-                out_path = os.path.join(log_dir, name + ".out")  # an evaluation's JSON line is its last line
-                log_path = os.path.join(log_dir, name + ".log") if workers > 1 else None  # progress and warnings
-                stdout = open(out_path, "w") if job["kind"] == "eval" or workers > 1 else None  # else the terminal
-                stderr = open(log_path, "w") if log_path else None
-                command = job["command"]
-                if log_path and job["kind"] == "eval" and os.path.basename(command[1]) == "05_rollout.py":
-                    command = [command[0], "-c", EVAL_PROGRESS, *command[1:]]
-                if workers > 1:
-                    say(f"[{i}/{len(jobs)}] started (log: {log_path})")
-                slot = min(set(range(1, workers + 1)) - {r[4] for r in running.values()})  # a free line
-                unit = " steps" if job["kind"] == "train" else " episodes"
-                bar = tqdm(desc=name, unit=unit, position=slot, leave=False, **bars) if workers > 1 else None
-                process = subprocess.Popen(command, stdout=stdout, stderr=stderr, env=env)
-                running[i] = (process, (out_path, log_path), time.time(), bar, slot)
-            if not running:  # what is left waits for a training that is not in this list of jobs
-                missing = sorted({jobs[i - 1]["needs"] for i in todo})
-                raise RuntimeError(f"jobs wait for {', '.join(missing)}, which no job produces")
-            time.sleep(0.5)
-            for i, (process, paths, start, bar, _) in list(running.items()):
-                if bar is not None and not bar.disable:
-                    done, total, note = job_progress(jobs[i - 1], read_text(*paths))
-                    bar.total = total
-                    bar.set_postfix_str(note, refresh=False)
-                    bar.update(done - bar.n)
-                    bar.refresh()  # the elapsed time runs on between a job's log lines
-                if process.poll() is None:
-                    continue
-                del running[i]
-                if bar is not None:
-                    bar.close()
-                if process.returncode != 0:  # 04_train.py exits 130 when interrupted: no marker then
-                    for other, *_ in running.values():
-                        other.terminate()
-                    raise subprocess.CalledProcessError(process.returncode, jobs[i - 1]["command"])
-                finish(jobs[i - 1], paths[0], start, int(env.get("OMP_NUM_THREADS") or os.cpu_count()))
-                finished += 1
-                overall.update(1)
-                left = len(todo) + len(running)
-                say(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to go, "
-                    f"{(time.time() - t0) / 60:.1f} min)")
-    finally:
-        for _, _, _, bar, _ in running.values():
-            if bar is not None:
-                bar.close()
-        overall.close()
-
-
-def run_study(jobs, dry_run, workers, log_dir, again):
-    """run_jobs for a study's main -> None when every job ran, else its exit code: 130 on Ctrl-C (the jobs save what
-    they have: 04_train.py checkpoints), 1 when a job failed. `again`: the command that resumes."""
-    try:
-        run_jobs(jobs, dry_run, workers, log_dir)
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: `{again}` again resumes, skipping finished jobs", file=sys.stderr)
-        return 130
-    except subprocess.CalledProcessError as error:
-        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in {log_dir}/",
-              file=sys.stderr)
-        return 1
-    return None
-
-
-def finish(job, out_path, start, threads):
-    """A finished job's result file, with its provenance completed (provenance.complete_training /
-    complete_evaluation): written last and atomically, so it exists only for a finished run."""
-    result = job["result"]
-    os.makedirs(os.path.dirname(result) or ".", exist_ok=True)
-    if job["kind"] == "train":
-        commit, dirty = code_version()
-        record = dict(command=job["command"][1:], wall_s=round(time.time() - start, 1), commit=commit, dirty=dirty)
-        checkpoint = os.path.join(os.path.dirname(result), "policy.pt")
-        if os.path.exists(checkpoint):
-            record = provenance_lib.complete_training(record, checkpoint, threads)
-    else:
-        with open(out_path) as f:
-            record = json.loads(f.read().strip().splitlines()[-1])
-        record.update(job["key"], wall_s=round(time.time() - start, 1))
-        record = provenance_lib.complete_evaluation(record, job.get("needs"))
-    with open(result + ".tmp", "w") as f:
-        json.dump(record, f)
-    os.replace(result + ".tmp", result)
-
-
-# --- Results ---------------------------------------------------------------------------------------
-def load_records(folder, key=("variant", "train_seed", "cell")):
-    """eval/*.json -> {(variant, train seed, cell): record}, or keyed by other fields of the record."""
-    records = {}
-    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
-        if name.endswith(".json"):
-            with open(os.path.join(folder, name)) as f:
-                record = json.load(f)
-            records[tuple(record[k] for k in key)] = record
-    return records
+# Each variant trained seed by seed, each training's evaluations right after it, a GIF of every cell at the
+# first seed. make demo: full and the baseline on the one-step and pick cells; make paper: every variant on
+# every cell, on PAPER_DEMO_MIX. The command line sets the training seeds and the episodes of both.
+DEMO = runner.Study("demo", arms={v: (v, "") for v in ("full", "no_prompt")},
+                    cells={c: CELL_FLAGS[c] for c in DEMO_CELLS},
+                    rule=dict(training_seeds=(0,), eval_seed=0, episodes=50),
+                    train=("--seed", "{seed}", "--resume"), gif_cells=DEMO_CELLS, by_cell=False)
+PAPER = runner.Study("paper", arms={v: (v, "") for v in PAPER_VARIANTS},
+                     cells={c: CELL_FLAGS[c] for c in PAPER_CELLS}, rule=PAPER_RULE,
+                     train=("--seed", "{seed}", "--resume", *PAPER_DEMO_MIX), gif_cells=PAPER_CELLS,
+                     by_cell=False)
 
 
 def cell(record):
@@ -284,62 +91,65 @@ def cell(record):
     return text
 
 
+def fallbacks_line(records):
+    fallbacks = sum(r.get("planner_fallbacks", 0) for r in records.values())
+    return f"Planner fallbacks (VLM answers replaced by the rule-based ones) over all cells: {fallbacks}."
+
+
 def demo_markdown(records, train_stats=None, wall_minutes=None, planned=None):
-    """make demo's RESULTS.md: each arm's success per cell with its Wilson interval, why episodes failed, and what
-    the trainings and rollouts cost. records: {(variant, training seed, cell): record}."""
+    """make demo's RESULTS.md: each arm's success per cell with its Wilson interval, why episodes failed, and
+    what the trainings and rollouts cost. records: {(variant, training seed, cell): record}."""
     variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
+    planned = planned or len(records)
     lines = ["# make demo: VP-VLA and the no-prompt baseline", "",
-             *provenance_lib.header(list(records.values()), "tools/experiments.py", True), "",
-             f"{len(records)} of {planned or len(records)} cells measured"
-             + (f"; wall time {wall_minutes:.0f} min." if wall_minutes else "."), "",
-             "Success rate over 50 seeded episodes per cell (evaluation seed 0), with its 95% Wilson interval. One "
-             "training seed per arm: these are two checkpoints, not yet a claim about the methods (`make paper` "
-             "trains every variant with three seeds and decides over them).", "",
-             "| method | train seed | " + " | ".join(DEMO_CELLS) + " |", "|---|---|" + "---|" * len(DEMO_CELLS)]
+             *report_lib.opening(records, "tools/experiments.py", True, planned, wall_minutes),
+             "", "Success rate over 50 seeded episodes per cell (evaluation seed 0), with its 95% Wilson "
+             "interval. One training seed per arm: these are two checkpoints, not yet a claim about the "
+             "methods (`make paper` trains every variant with three seeds and decides over them).", "",
+             *report_lib.head("method", "train seed", *DEMO_CELLS)]
     for variant in variants:
         for seed in sorted({k[1] for k in records if k[0] == variant}):
-            row = [cell(records[(variant, seed, c)]) if (variant, seed, c) in records else "-" for c in DEMO_CELLS]
-            lines.append(f"| {LABELS[variant]} | {seed} | " + " | ".join(row) + " |")
-    lines += ["", "For reference, the paper's real-robot egg task (in-domain / novel colour / novel position; our "
-              "pick cells): " + "; ".join(f"{LABELS[v]} {a} / {b} / {c}" for v, (a, b, c) in PAPER_EGG.items()) + "."]
+            found = [cell(records[(variant, seed, c)]) if (variant, seed, c) in records else "-"
+                     for c in DEMO_CELLS]
+            lines.append(report_lib.row(LABELS[variant], seed, *found))
+    egg = "; ".join(f"{LABELS[v]} {a} / {b} / {c}" for v, (a, b, c) in PAPER_EGG.items())
+    lines += ["", "For reference, the paper's real-robot egg task (in-domain / novel colour / novel "
+              f"position; our pick cells): {egg}."]
     first = min(k[1] for k in records) if records else 0
     lines += ["", f"Why they fail (training seed {first}; every failed episode has a reason):", ""]
-    lines += failure_table([(LABELS[v], {c: records[(v, first, c)] for c in DEMO_CELLS if (v, first, c) in records})
-                            for v in variants], list(DEMO_CELLS))
-    fallbacks = sum(r.get("planner_fallbacks", 0) for r in records.values())
-    lines += ["", f"Planner fallbacks (VLM answers replaced by the rule-based ones) over all cells: {fallbacks}."]
-    timing = [(v, r) for (v, seed, c), r in records.items() if c == "id" and seed == first]
+    rows = [(LABELS[v], {c: records[(v, first, c)] for c in DEMO_CELLS if (v, first, c) in records})
+            for v in variants]
+    lines += report_lib.failure_table(rows, list(DEMO_CELLS)) + ["", fallbacks_line(records)]
+    timing = sorted([(v, r) for (v, seed, c), r in records.items() if c == "id" and seed == first],
+                    key=lambda x: PAPER_VARIANTS.index(x[0]))
     if timing:
-        train_stats = train_stats or {}
-        lines += ["", "| method | training minutes | training samples per s | policy ms per chunk | "
-                  "control steps per s | planner calls per episode |", "|---|---|---|---|---|---|"]
-        for v, r in sorted(timing, key=lambda x: PAPER_VARIANTS.index(x[0])):
-            kept = train_stats.get(f"{v}_s{first}", {})
-            lines.append(f"| {LABELS[v]} | {kept.get('train_minutes', '-')} | {kept.get('samples_per_s', '-')} | "
-                         f"{r.get('policy_ms_per_chunk', '-')} | {r.get('control_steps_per_s', '-')} | "
-                         f"{r.get('planner_calls_per_episode', '-')} |")
-    gifs = [(v, f"gifs/{v}_ood_color.gif") for v in variants if os.path.exists(f"results/demo/gifs/{v}_ood_color.gif")]
-    if gifs:
-        lines += ["", "The first ood_color episode (a colour no demo showed), each arm:", ""]
-        lines += [f"{LABELS[v]}: ![{v} on ood_color]({path})" for v, path in gifs]
+        rows = [(LABELS[v], (train_stats or {}).get(f"{v}_s{first}", {}), r) for v, r in timing]
+        lines += ["", *report_lib.cost_table("method", rows)]
+    lines += report_lib.gif_lines("results/demo", variants, LABELS, "ood_color",
+                                  "The first ood_color episode (a colour no demo showed), each arm:",
+                                  "{arm} on ood_color")
     return "\n".join(lines) + "\n"
 
 
 def rule_source(commit=None, root=ROOT):
-    """The text of the PAPER_RULE assignment in tools/experiments.py, now or at a commit: "" where the file has
-    none, None for a commit this clone does not have (nothing to compare with)."""
+    """The PAPER_RULE assignment in tools/experiments.py, now or at a commit, as its syntax tree (so that
+    its layout and comments do not count): "" where the file has none, None for a commit this clone does not
+    have (nothing to compare with)."""
     if commit is None:
         with open(os.path.abspath(__file__)) as f:
             source = f.read()
     else:
-        done = subprocess.run(["git", "-C", root, "show", f"{commit}:tools/experiments.py"], capture_output=True, text=True)
-        if done.returncode:  # no such file at a known commit: no rule there; an unknown commit: nothing to compare
-            known = subprocess.run(["git", "-C", root, "cat-file", "-e", f"{commit}^{{commit}}"], capture_output=True)
+        done = subprocess.run(["git", "-C", root, "show", f"{commit}:tools/experiments.py"],
+                              capture_output=True, text=True)
+        # no such file at a known commit: no rule there; an unknown commit: nothing to compare
+        if done.returncode:
+            known = subprocess.run(["git", "-C", root, "cat-file", "-e", f"{commit}^{{commit}}"],
+                                   capture_output=True)
             return "" if known.returncode == 0 else None
         source = done.stdout
     for node in ast.parse(source).body:
         if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", None) == "PAPER_RULE":
-            return ast.get_source_segment(source, node)
+            return ast.dump(node.value)
     return ""
 
 
@@ -356,215 +166,111 @@ def rule_problems(records):
 
 
 def paper_markdown(records, allow_mixed=False, wall_minutes=None):
-    """make paper's RESULTS.md: the rule, the records' commits, per-seed values beside the mean, the verdict of
-    each variant against full, Table 3 beside ours, and why episodes failed."""
+    """make paper's RESULTS.md: the rule, the records' commits, per-seed values beside the mean, the verdict
+    of each variant against full, Table 3 beside ours, and why episodes failed."""
     seeds = sorted({k[1] for k in records})
     variants = [v for v in PAPER_VARIANTS if any(k[0] == v for k in records)]
-    budget = ", ".join(f"{k} {v}" for k, v in PAPER_RULE["budget"].items())
     lines = ["# make paper: every ablation with three training seeds", "",
-             f"The rule, fixed in `tools/experiments.py` (`PAPER_RULE`) before the run: every variant gets the same "
-             f"budget ({budget}), training seeds {', '.join(map(str, PAPER_RULE['training_seeds']))}, and the same "
-             f"{PAPER_RULE['episodes']} seeded scenes per cell (evaluation seed {PAPER_RULE['eval_seed']}).", ""]
-    lines += provenance_lib.header(list(records.values()), "tools/experiments.py", allow_mixed,
-                                   statement=provenance_lib.same_episodes("results/paper"))
-    problems = rule_problems(records)
-    lines += ["", "Every record was made under this rule (checked from each record's checkpoint, scenes and commit)."
-              if not problems else "**Records that break the rule:** " + "; ".join(problems)]
+             f"The rule, fixed in `tools/experiments.py` (`PAPER_RULE`) before the run: every variant gets "
+             f"the same budget ({report_lib.budget_text(PAPER_RULE['budget'])}), training seeds "
+             f"{', '.join(map(str, PAPER_RULE['training_seeds']))}, and the same {PAPER_RULE['episodes']} "
+             f"seeded scenes per cell (evaluation seed {PAPER_RULE['eval_seed']}).", ""]
     total = len(PAPER_VARIANTS) * len(PAPER_RULE["training_seeds"]) * len(PAPER_CELLS)
-    lines += ["", f"{len(records)} of {total} cells measured" + (f"; wall time {wall_minutes:.0f} min." if wall_minutes
-                                                                  else ".")]
+    lines += report_lib.opening(records, "tools/experiments.py", allow_mixed, total, wall_minutes,
+                                provenance_lib.same_episodes("results/paper"), rule_problems(records),
+                                "checkpoint, scenes and commit")
     lines += ["", "## Success rate per cell, in %: mean over seeds (seed 0 / 1 / 2)", "",
-              "| variant | " + " | ".join(PAPER_CELLS) + " |", "|---|" + "---|" * len(PAPER_CELLS)]
+              *report_lib.head("variant", *PAPER_CELLS)]
     for v in variants:
-        lines.append(f"| {LABELS[v]} | " + " | ".join(rates_text(records, v, c, seeds) for c in PAPER_CELLS) + " |")
+        rates = [report_lib.rates_text(records, v, c, seeds) for c in PAPER_CELLS]
+        lines.append(report_lib.row(LABELS[v], *rates))
     if records:
         lines += ["", "![make paper: every cell, bars the mean over seeds, dots each seed](results.png)"]
     # the cells every variant has at every seed it has so far (a run in progress has more seeds of some)
     seeds_of = {v: [s for s in seeds if any(k[:2] == (v, s) for k in records)] for v in variants}
     common = [c for c in PAPER_CELLS if all((v, s, c) in records for v in variants for s in seeds_of[v])]
-    average = lambda v: [100 * sum(records[(v, s, c)]["successes"] for c in common) / sum(
-        records[(v, s, c)]["episodes"] for c in common) for s in seeds_of[v]]  # one value per seed
+    average = lambda v: [report_lib.success(records, v, common, [s]) for s in seeds_of[v]]  # one per seed
     if "full" in variants and common:
-        lines += ["", f"## Each variant against full, over the cells every variant has ({', '.join(common)})", "",
-                  stats.reanalysis(PAPER_RULE), "",
-                  "Per seed: full's success minus the variant's, in points, over all episodes of these cells. P(full > "
-                  "other): the chance that a random training seed of full scores above one of the variant (rliable's "
-                  "probability of improvement). Seeds for 80% power: how many training seeds a study of this structure "
-                  "needs to resolve a gap of the observed size, from the simulation in "
-                  f"[results/stats/RESULTS.md](../stats/RESULTS.md) (a 5-point gap: {stats.seeds_needed(5)}).",
-                  "", "| variant | mean % (sd) | " + stats.VERDICT_COLUMNS + " | seeds for 80% power at this gap |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["", f"## Each variant against full, over the cells every variant has ({', '.join(common)})",
+                  "", stats.reanalysis(PAPER_RULE), "",
+                  "Per seed: full's success minus the variant's, in points, over all episodes of these "
+                  "cells. P(full > other): the chance that a random training seed of full scores above one "
+                  "of the variant (rliable's probability of improvement). Seeds for 80% power: how many "
+                  "training seeds a study of this structure needs to resolve a gap of the observed size, "
+                  "from the simulation in [results/stats/RESULTS.md](../stats/RESULTS.md) (a 5-point gap: "
+                  f"{stats.seeds_needed(5)}).",
+                  "", *report_lib.head("variant", "mean % (sd)", *stats.VERDICT_COLUMNS,
+                                       "seeds for 80% power at this gap")]
         for v in variants:
             per_seed = average(v)
             mean, sd = stats.mean_sd(per_seed)
-            spread = f"{mean:.1f} ({sd:.1f}, {len(per_seed)} seeds)" if len(per_seed) > 1 else f"{mean:.1f} (one seed)"
+            spread = f"{mean:.1f} ({sd:.1f}, {len(per_seed)} seeds)"
+            if len(per_seed) == 1:
+                spread = f"{mean:.1f} (one seed)"
             if v == "full":
-                lines.append(f"| {LABELS[v]} | {spread} | - | - | - | - | - |")
+                lines.append(report_lib.row(LABELS[v], spread, *["-"] * 5))
                 continue
             result = stats.compare(records, "full", v, common, seeds)
             unresolved = result["verdict"].startswith("not resolved") and result["seeds"]
             needed = (stats.seeds_needed(result["difference"]) or "-") if unresolved else "-"
-            lines.append(f"| {LABELS[v]} | {spread} | " + " | ".join(stats.verdict_cells(result, {})) + f" | {needed} |")
+            lines.append(report_lib.row(LABELS[v], spread, *stats.verdict_cells(result, {}), needed))
         ablations = [v for v in ABLATION_ORDER if v in variants]
-        lines += ["", "## Beside the paper's Table 3 (RoboCasa averages; ours: the mean over seeds of the average "
-                  "above)", "", "| | " + " | ".join(LABELS[v] for v in ablations) + " |", "|---|" + "---|" * len(ablations)]
+        lines += ["", "## Beside the paper's Table 3 (RoboCasa averages; ours: the mean over seeds of the "
+                  "average above)", "", *report_lib.head("", *(LABELS[v] for v in ablations))]
         ours = {v: stats.mean_sd(average(v))[0] for v in ablations}
-        lines.append("| ours | " + " | ".join(f"{ours[v]:.1f}" for v in ablations) + " |")
-        lines.append("| paper, Table 3 | " + " | ".join(str(PAPER_ABLATION.get(v, "-")) for v in ablations) + " |")
+        lines.append(report_lib.row("ours", *(f"{ours[v]:.1f}" for v in ablations)))
+        lines.append(report_lib.row("paper, Table 3", *(PAPER_ABLATION.get(v, "-") for v in ablations)))
     lines += ["", "## Why they fail (failed episodes summed over seeds, by reason)", ""]
-    lines += failure_table([(LABELS[v], by_cell) for v, by_cell in summed_failures(records, variants, PAPER_CELLS)],
-                           list(PAPER_CELLS))
-    fallbacks = sum(r.get("planner_fallbacks", 0) for r in records.values())
-    lines += ["", f"Planner fallbacks (VLM answers replaced by the rule-based ones) over all cells: {fallbacks}."]
-    return "\n".join(lines) + "\n"
-
-
-REASONS = ("wrong_object", "wrong_container", "wrong_cell", "misplaced", "missed_grasp", "dropped",
-           "dropped_off_table", "timeout", "arm_stuck", "grounding_failed")
-
-
-def failures_text(record):
-    """'wrong_object 12, missed_grasp 3': the failure reasons of one cell, most frequent first."""
-    failures = sorted(record.get("failures", {}).items(), key=lambda kv: (-kv[1], kv[0]))
-    return ", ".join(f"{reason} {count}" for reason, count in failures) or "none"
-
-
-def rates_text(records, arm, cell, seeds):
-    """'93.3 (95 / 92 / 93)': the mean over seeds of one arm's success rate on one cell, in %, and each seed's."""
-    values = [100 * records[(arm, s, cell)]["success_rate"] for s in seeds if (arm, s, cell) in records]
-    return f"{stats.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
-
-
-def summed_failures(records, arms, cells):
-    """[(arm, {cell: {"failures": {reason: count summed over seeds}}})] for failure_table, with every measured cell."""
-    summed = {arm: {} for arm in arms}
-    for (arm, _, cell), record in sorted(records.items()):
-        into = summed[arm].setdefault(cell, {"failures": {}})["failures"] if arm in summed else {}
-        for reason, count in record.get("failures", {}).items():
-            into[reason] = into.get(reason, 0) + count
-    return [(arm, {c: summed[arm][c] for c in cells if c in summed[arm]}) for arm in arms]
-
-
-def failure_table(rows, cells):
-    """rows: [(label, {cell: record})] -> a markdown table of failure reasons per cell."""
-    lines = ["| method | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells)]
-    for label, by_cell in rows:
-        lines.append(f"| {label} | " + " | ".join(failures_text(by_cell[c]) if c in by_cell else "-" for c in cells) + " |")
-    return lines
-
-
-def write_chart(records, splits, path, arms=PAPER_VARIANTS, labels=LABELS, reference=None, title=None):
-    """Grouped bars: one group per cell, one bar per arm. One training seed: its rate with the 95% interval;
-    several: the mean over seeds, with a dot for each seed (the spread a claim has to beat). reference: {arm:
-    (label, %)}, drawn as a dashed line across the plot in the arm's colour (the paper's number)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    seeds = sorted({k[1] for k in records})
-    arms = [a for a in arms if any(k[0] == a for k in records) or a in (reference or {})]
-    width = 0.8 / max(1, len(arms))
-    fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(splits), 3.4))
-    labelled = set()  # each arm named once in the legend
-    for i, v in enumerate(arms):
-        for j, s in enumerate(splits):
-            found = [records[(v, seed, s)] for seed in seeds if (v, seed, s) in records]  # no bar: not run
-            if not found:
-                continue
-            rates, x = [100 * r["success_rate"] for r in found], j + i * width
-            err = None if len(found) > 1 else [[rates[0] - 100 * found[0]["ci95"][0]], [100 * found[0]["ci95"][1] - rates[0]]]
-            ax.bar(x, sum(rates) / len(rates), width, yerr=err, capsize=2, color=f"C{i}",
-                   label=None if v in labelled else labels[v])
-            labelled.add(v)
-            if len(found) > 1:
-                ax.plot([x] * len(rates), rates, "k.", markersize=3)
-    for arm, (label, value) in (reference or {}).items():
-        ax.axhline(value, color=f"C{arms.index(arm)}", linestyle="--", linewidth=0.8, label=label)
-    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(splits))], splits)
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
-    if title or len(seeds) > 1:
-        ax.set_title(title or f"bars: the mean over training seeds {', '.join(map(str, seeds))}; dots: each seed",
-                     fontsize=8)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-@dataclass
-class StudyConfig:
-    """The flags of a study that is declared in one file (make sort, make hook)."""
-    dry_run: bool = False  # list the commands, run nothing
-    report: bool = False  # run nothing; write RESULTS.md from the records so far
-    workers: int = 2  # jobs at a time, one thread each if > 1
-    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
-    grid: bool = False  # each arm's recipe chosen on id (tools/recipes.py), then trained at fresh seeds
-
-    def __post_init__(self):
-        world_lib.check(self, workers=world_lib.at_least(1))
-
-
-def run_and_report(args, jobs, root, again, report):
-    """A study's main: run (or resume) its jobs unless --report, then write root/RESULTS.md from
-    report(wall_minutes, allow_mixed) -> the report's text (it draws its figure too) -> exit code."""
-    start = time.time()
-    failed = None if args.report else run_study(jobs, args.dry_run, args.workers, f"runs/{os.path.basename(root)}/logs",
-                                                 again)
-    if failed is not None:  # a dry run lists the plan; a report only reads the records
-        return failed
-    if args.dry_run:
-        return 0
-    os.makedirs(root, exist_ok=True)
-    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{root}/run.json")
-    try:
-        text = report(wall, args.mix_commits)
-    except provenance_lib.MixedCommits as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    with open(os.path.join(root, "RESULTS.md"), "w") as f:
-        f.write(text)
-    print(f"wrote {root}/RESULTS.md ({(time.time() - start) / 60:.1f} min)")
-    return 0
+    lines += report_lib.failures_over_seeds(records, variants, PAPER_CELLS, LABELS)
+    return "\n".join(lines + ["", fallbacks_line(records)]) + "\n"
 
 
 @dataclass
 class Config:
-    plan: str = ""  # demo (full + no_prompt, the headline cells) | paper (every ablation, three training seeds)
+    plan: str = ""  # demo (full + no_prompt, the headline cells) | paper (every ablation, three seeds)
     dry_run: bool = False  # list the commands, run nothing
     report: bool = False  # run nothing; write RESULTS.md from finished runs
     episodes: int = 50  # evaluation episodes per cell
     seeds: str = "0"  # training seeds, comma-separated (paper: 0,1,2)
     workers: int = 1  # jobs at a time, one thread each if > 1 (paper: 2)
-    mix_commits: bool = False  # put records of commits whose code differs in one table (marked) instead of refusing
+    mix_commits: bool = False  # put records of commits whose code differs in one table (marked)
+    # instead of refusing
     POSITIONAL = ("plan",)  # `python tools/experiments.py demo`
 
     def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
         world_lib.check(self, plan=world_lib.one_of(("demo", "paper")), episodes=world_lib.at_least(1),
                         workers=world_lib.at_least(1))
         if not re.fullmatch(r"\d+(,\d+)*", self.seeds):
-            raise world_lib.UserError(f"--seeds must be comma-separated integers such as 0,1,2, got {self.seeds!r}")
+            raise world_lib.UserError(f"--seeds must be comma-separated integers such as 0,1,2, got "
+                                      f"{self.seeds!r}")
 
 
 def parse_config(argv):
     return world_lib.parse_flags(argv, Config)
 
 
+def plan(name, episodes, seeds):
+    """make demo's or make paper's jobs (runner.plan) at these training seeds, with `episodes` per cell."""
+    study = DEMO if name == "demo" else PAPER
+    return runner.plan(study, dict(study.rule, training_seeds=tuple(seeds), episodes=episodes))
+
+
 def main(args):
     seeds = [int(s) for s in args.seeds.split(",")]
-    root, jobs = plan(args.plan, args.episodes, seeds)
+    jobs, root = plan(args.plan, args.episodes, seeds), f"results/{args.plan}"
 
     def report(wall, allow_mixed):
-        records = load_records(f"{root}/records")
+        records = runner.load_records(f"{root}/records")
         if args.plan == "paper":
             text = paper_markdown(records, allow_mixed, wall)
-        else:  # runs/ is not committed: each checkpoint's training time and speed are kept beside the records
-            names = [f"{v}_s{s}" for v in ("full", "no_prompt") for s in seeds]
-            train_stats = provenance_lib.keep_train_stats(f"runs/{args.plan}", names, f"{root}/train_stats.json")
-            text = demo_markdown(records, train_stats, wall, planned=sum(job["kind"] == "eval" for job in jobs))
+        else:
+            planned = sum(job["kind"] == "eval" for job in jobs)
+            text = demo_markdown(records, runner.train_stats(DEMO, seeds), wall, planned=planned)
         if records:
-            write_chart(records, PAPER_CELLS if args.plan == "paper" else DEMO_CELLS, os.path.join(root, "results.png"))
+            report_lib.write_chart(records, PAPER_CELLS if args.plan == "paper" else DEMO_CELLS,
+                                   os.path.join(root, "results.png"), PAPER_VARIANTS, LABELS)
         return text
-    return run_and_report(args, jobs, root, f"python tools/experiments.py {args.plan}", report)
+    return runner.run_and_report(args, jobs, root, f"python tools/experiments.py {args.plan}", report)
 
 
 if __name__ == "__main__":

@@ -1,14 +1,14 @@
-"""tools/hook_study.py: the tool-use study behind `make hook` (the paper's appendix "Additional Demonstration to
-Tool-Use Manipulation Tasks": pick up a spoon, scoop beans from one bowl, pour them into another).
+"""tools/hook_study.py: the tool-use study behind `make hook` (the paper's appendix "Additional Demonstration
+to Tool-Use Manipulation Tasks": pick up a spoon, scoop beans from one bowl, pour them into another).
 
-Here the task is tasks/hook.py (its docstring says why a hook and not a spoon): the hand grasps a hook once and
-keeps it closed while the hook lifts a basket of beans into one of two bins. The gripper's event of Eq. 2 fires
-once, at the grasp; the paper marks the later subtask boundaries by the hand rising (01_planner's z_rise). The arms,
-evaluated on the same seeded scenes of id, ood_color and ood_position:
+Here the task is tasks/hook.py (its docstring says why a hook and not a spoon): the hand grasps a hook once
+and keeps it closed while the hook lifts a basket of beans into one of two bins. The gripper's event of Eq. 2
+fires once, at the grasp; the paper marks the later subtask boundaries by the hand rising (01_planner's
+z_rise). The arms, evaluated on the same seeded scenes of id, ood_color and ood_position:
 
-    full                 VP-VLA, its planner on the task's z_rise events: the prompts move hook -> basket -> bin
-    full_gripper_events  the same checkpoints with --event gripper: one event, at the grasp, so the prompts never
-                         move past the basket (the crosshair stays on it while it is carried to a bin)
+    full                 VP-VLA, its planner on the task's z_rise events: the prompts move hook, basket, bin
+    full_gripper_events  the same checkpoints with --event gripper: one event, at the grasp, so the prompts
+                         never move past the basket (the crosshair stays on it while it is carried to a bin)
     no_prompt            the QwenOFT-style baseline, trained on the same demos with the same budget
 
 Each trained arm gets the budget fixed below in HOOK_RULE before any run, at training seeds 0, 1 and 2; a
@@ -18,9 +18,10 @@ difference is decided over training seeds (stats.compare: its 95% interval over 
     python tools/hook_study.py --dry-run        # the plan: every training and evaluation, in order
     python tools/hook_study.py --report         # run nothing; the report from the records so far
 
-Records (one JSON per cell, per-episode outcomes) go to results/hook/records/, the report to results/hook/RESULTS.md,
-the figure to results/hook/hook.png, the key frames of one demo to results/hook/key_frames.png, a GIF of each arm
-to results/hook/gifs/; checkpoints stay in runs/hook/ and the demos in data/demos_hook/ (neither committed).
+Records (one JSON per cell, per-episode outcomes) go to results/hook/records/, the report to
+results/hook/RESULTS.md, the figure to results/hook/hook.png, the key frames of one demo to
+results/hook/key_frames.png, a GIF of each arm to results/hook/gifs/; checkpoints stay in runs/hook/ and the
+demos in data/demos_hook/ (neither committed).
 """
 import importlib
 import json
@@ -28,67 +29,45 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import experiments  # noqa: E402  (the job runner, the record loader, the failure table)
-import provenance as provenance_lib  # noqa: E402  (the records' commits, the study's wall time)
-import recipes  # noqa: E402  (--grid: each arm's own recipe, chosen on id)
+import provenance as provenance_lib  # noqa: E402  (the records' commits, the rule check)
+import report as report_lib  # noqa: E402  (the tables, the chart)
+import runner  # noqa: E402  (the plan, the job runner, the record loader)
 import stats  # noqa: E402  (the seed-level verdict)
 
-world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
+world_lib = runner.world_lib  # the command line every script shares (parse_flags, run)
 
-PY = sys.executable
 CELLS = ("id", "ood_color", "ood_position")  # tasks/hook.py's SPLITS
-# arm -> (its checkpoint's variant, 05_rollout's --event: "" = the task's own, z_rise): the gripper arm runs full's
+# arm -> (its checkpoint's variant, 05_rollout's --event: "" = the task's own, z_rise): the gripper arm runs
+# full's checkpoints
 ARMS = {"full": ("full", ""), "full_gripper_events": ("full", "gripper"), "no_prompt": ("no_prompt", "")}
-TRAINED = ("full", "no_prompt")
-SHORT = {"full_gripper_events": "gripper events", "no_prompt": "baseline"}  # how a verdict names the other arm
-# The rule of this study, fixed in code before its run; the report prints it and checks each record against it.
-# 120 demos: a little over the paper's 106 episodes; recording one costs ~2.8 s (~80 control steps), so all of them
-# ~6 min. 4000 steps of 32 samples: make paper's budget (~13 passes over ~9,600 frames), ~10 min for full and ~5 for
-# no_prompt with one thread; the paper trained 50k steps of 32 on its 106 episodes. Training seeds as make paper's.
-# `claim` is the decision rule the run was fixed with; the report re-analyses by stats.compare and says so.
-HOOK_RULE = dict(budget=dict(demos=0, hook_demos=120, steps=4000, batch=32, key_batch=8, lr_omega=5e-4, lr_psi=1e-3,
-                             word_dropout=0.0, miss_fraction=0.1),
-                 training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05, gif_cell="id",
-                 claim="full is called better or worse than another arm (on a cell, or over all three) only when "
-                       "every training seed shows it in the same direction and the exact McNemar test stratified by "
-                       "seed (pooled discordant episodes) gives p < 0.05: make paper's rule")
-ROOT, RECORDS, RUNS, DEMO = "results/hook", "results/hook/records", "runs/hook", "data/demos_hook/episode_00000.npz"
+SHORT = {"full_gripper_events": "gripper events", "no_prompt": "baseline"}  # a verdict's name for the arm
+# The rule of this study, fixed in code before its run; the report prints it and checks each record against
+# it. 120 demos: a little over the paper's 106 episodes; recording one costs ~2.8 s (~80 control steps), so
+# all of them ~6 min. 4000 steps of 32 samples: make paper's budget (~13 passes over ~9,600 frames), ~10 min
+# for full and ~5 for no_prompt with one thread; the paper trained 50k steps of 32 on its 106 episodes.
+# Training seeds as make paper's. `claim` is the decision rule the run was fixed with; the report re-analyses
+# by stats.compare and says so.
+HOOK_RULE = dict(budget=dict(demos=0, hook_demos=120, steps=4000, batch=32, key_batch=8, lr_omega=5e-4,
+                             lr_psi=1e-3, word_dropout=0.0, miss_fraction=0.1),
+                 training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05,
+                 claim="full is called better or worse than another arm (on a cell, or over all three) only "
+                       "when every training seed shows it in the same direction and the exact McNemar test "
+                       "stratified by seed (pooled discordant episodes) gives p < 0.05: make paper's rule")
+# Seed by seed, both trainings, then each cell of every arm (the gripper-events arm evaluates full's
+# checkpoints); a GIF of each arm on id at the first seed.
+HOOK = runner.Study("hook", arms=ARMS, cells={cell: ["--task", "hook", "--split", cell] for cell in CELLS},
+                    rule=HOOK_RULE, train=("--seed", "{seed}", "--resume", "{budget}"), gif_cells=("id",),
+                    key="arm")
+ROOT, RECORDS, DEMO = "results/hook", "results/hook/records", "data/demos_hook/episode_00000.npz"
 PAPER = {"full": 50, "no_prompt": 30}  # the paper's scoop-beans table: VP-VLA 50%, QwenOFT 30% (real robot)
 LABELS = {"full": "VP-VLA (full), z_rise events", "full_gripper_events": "VP-VLA (full), gripper events only",
           "no_prompt": "no prompt (baseline)"}
 
 
-def plan(rule=HOOK_RULE, root=ROOT, runs=RUNS, tag=""):
-    """The jobs, in experiments.run_jobs' format, seed by seed (a run cut short has every arm at the first seeds):
-    both trainings of a seed, then each cell of each arm; the gripper-events arm needs full's training. root,
-    runs, tag: where the records and checkpoints go, and a name added to each of theirs (tools/recipes.py adds
-    the recipe's)."""
-    jobs = []
-    for seed in rule["training_seeds"]:
-        for variant in TRAINED:
-            run = f"{runs}/{variant}{tag}_s{seed}"
-            jobs.append(dict(kind="train", result=f"{run}/train_done.json",
-                             command=[PY, "04_train.py", "--variant", variant, "--out", run,
-                                      "--seed", str(seed), "--resume", *provenance_lib.train_flags(rule["budget"])]))
-        for cell in CELLS:
-            for arm, (variant, event) in ARMS.items():
-                run = f"{runs}/{variant}{tag}_s{seed}"
-                gif = (["--gif", f"{root}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
-                       if seed == rule["training_seeds"][0] and cell == rule["gif_cell"] else [])
-                jobs.append(dict(kind="eval", result=f"{root}/records/{arm}{tag}_s{seed}_{cell}.json",
-                                 needs=f"{run}/train_done.json",
-                                 key=dict(arm=arm, train_seed=seed, cell=cell),
-                                 command=[PY, "05_rollout.py", "--policy", f"{run}/policy.pt",
-                                          "--task", "hook", "--split", cell, "--episodes", str(rule["episodes"]),
-                                          "--seed", str(rule["eval_seed"]), *(["--event", event] if event else []),
-                                          *gif]))
-    return jobs
-
-
 # --- The report ----------------------------------------------------------------------------------------
 def rule_problems(records, rule=HOOK_RULE):
-    """Records whose checkpoint was trained, whose scenes were drawn, or whose planner event was chosen otherwise
-    than the rule and the arm say."""
+    """Records whose checkpoint was trained, whose scenes were drawn, or whose planner event was chosen
+    otherwise than the rule and the arm say."""
     def arm_and_task(key, record):
         arm, seed, cell = key
         source = record.get("provenance") or {}
@@ -96,90 +75,72 @@ def rule_problems(records, rule=HOOK_RULE):
         changed = [] if config.get("variant") == ARMS[arm][0] else [f"checkpoint {config.get('variant')}"]
         if (source.get("task"), source.get("split")) != ("hook", cell):
             changed.append(f"task {source.get('task')} {source.get('split')}")
-        command = source.get("command") or []
-        event = command[command.index("--event") + 1] if "--event" in command[:-1] else ""
+        event = runner.flag_value(source.get("command") or [], "--event", "")
         return changed + ([f"--event {event or 'not given'}"] if event != ARMS[arm][1] else [])
     return provenance_lib.rule_problems(records, rule, arm_and_task)
 
 
-def pooled(records, arm, cells, seeds):
-    """Success over every episode of these cells and seeds, in % (or None when one is missing)."""
-    got = [records.get((arm, s, c)) for s in seeds for c in cells]
-    if not all(got):
-        return None
-    return 100 * sum(r["successes"] for r in got) / sum(r["episodes"] for r in got)
-
-
-def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, key_frames=None, rule=HOOK_RULE):
-    """records: {(arm, training seed, cell): record} -> RESULTS.md. key_frames: the rows write_key_frames returned."""
+def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, key_frames=None,
+                    rule=HOOK_RULE):
+    """records: {(arm, training seed, cell): record} -> RESULTS.md. key_frames: write_key_frames' rows."""
     seeds = list(rule["training_seeds"])
-    budget = ", ".join(f"{k} {v}" for k, v in rule["budget"].items())
     lines = ["# make hook: tool use, with the planner's events at the hand's rises", "",
-             "\"Pick up the hook, then put the yellow basket in the red bin\" (`tasks/hook.py`): the gripper closes "
-             "once, on the hook, and stays closed while the hook lifts a basket of beans into one of two bins. The "
-             "planner's gripper event fires once, at that grasp; the paper's tool-use appendix marks the later subtask "
-             "boundaries by the end effector rising (`01_planner.py`'s `z_rise`). `full_gripper_events` runs full's "
-             "checkpoints with `--event gripper`: its prompts never move past the basket.", "",
-             f"The rule, fixed in `tools/hook_study.py` (`HOOK_RULE`) before the run: both trained arms get the same "
-             f"budget ({budget}) at training seeds {', '.join(map(str, seeds))}, and every arm meets the same "
-             f"{rule['episodes']} seeded scenes per cell (evaluation seed {rule['eval_seed']}).", ""]
-    lines += provenance_lib.header(list(records.values()), "tools/hook_study.py", allow_mixed,
-                                   statement=provenance_lib.same_episodes(ROOT))
-    problems = rule_problems(records, rule)
-    lines += ["", "Every record was made under this rule (checked from each record's checkpoint, scenes and command)."
-              if not problems else "**Records that break the rule:** " + "; ".join(problems)]
-    total = len(ARMS) * len(seeds) * len(CELLS)
-    lines += ["", f"{len(records)} of {total} cells measured" + (f"; wall time {wall_minutes:.0f} min."
-                                                                 if wall_minutes else ".")]
+             "\"Pick up the hook, then put the yellow basket in the red bin\" (`tasks/hook.py`): the "
+             "gripper closes once, on the hook, and stays closed while the hook lifts a basket of beans into "
+             "one of two bins. The planner's gripper event fires once, at that grasp; the paper's tool-use "
+             "appendix marks the later subtask boundaries by the end effector rising (`01_planner.py`'s "
+             "`z_rise`). `full_gripper_events` runs full's checkpoints with `--event gripper`: its prompts "
+             "never move past the basket.", "",
+             f"The rule, fixed in `tools/hook_study.py` (`HOOK_RULE`) before the run: both trained arms get "
+             f"the same budget ({report_lib.budget_text(rule['budget'])}) at training seeds "
+             f"{', '.join(map(str, seeds))}, and every arm meets the same {rule['episodes']} seeded scenes "
+             f"per cell (evaluation seed {rule['eval_seed']}).", ""]
+    planned = len(ARMS) * len(seeds) * len(CELLS)
+    lines += report_lib.opening(records, "tools/hook_study.py", allow_mixed, planned, wall_minutes,
+                                provenance_lib.same_episodes(ROOT), rule_problems(records, rule),
+                                "checkpoint, scenes and command")
     if key_frames:
         lines += ["", "## The key frames of one demo (the annotation the policies train on)", "",
-                  "At t = 0 and at each rise the stub VLM names the next subtask; the crosshair marks the object to "
-                  "act on, the box the place to put it (`02_prompts.annotate`; the JSON is the grounding loss's "
-                  "target):",
-                  "", "![key frames of a hook demo](key_frames.png)", "", "| t | hand z (m) | subtask | target JSON |",
-                  "|---|---|---|---|"]
-        lines += [f"| {row['t']} | {row['z_m']:.3f} | {row['subtask']} | `{row['json']}` |" for row in key_frames]
+                  "At t = 0 and at each rise the stub VLM names the next subtask; the crosshair marks the "
+                  "object to act on, the box the place to put it (`02_prompts.annotate`; the JSON is the "
+                  "grounding loss's target):", "", "![key frames of a hook demo](key_frames.png)", "",
+                  *report_lib.head("t", "hand z (m)", "subtask", "target JSON")]
+        lines += [report_lib.row(r["t"], f"{r['z_m']:.3f}", r["subtask"], f"`{r['json']}`")
+                  for r in key_frames]
     lines += ["", "## Success rate, in %: the mean over seeds (seed 0 / 1 / 2), beside the paper's", "",
-              "| arm | " + " | ".join(CELLS) + " | all cells | paper (real robot) |",
-              "|---|" + "---|" * (len(CELLS) + 2)]
+              *report_lib.head("arm", *CELLS, "all cells", "paper (real robot)")]
     for arm in ARMS:
-        every = pooled(records, arm, CELLS, seeds)
-        lines.append(f"| {LABELS[arm]} | " + " | ".join(experiments.rates_text(records, arm, c, seeds) for c in CELLS)
-                     + f" | {'-' if every is None else f'{every:.1f}'} | {PAPER.get(arm, '-')} |")
-    lines += ["", "Why they fail (failed episodes summed over seeds): tool_dropped, the hook left the hand; spilled, "
-              "beans outside the basket and the bin; wrong_container, the basket in the other bin; missed_grasp, the "
-              "hand closed on nothing; timeout, none of these.", ""]
-    lines += experiments.failure_table([(LABELS[a], by_cell) for a, by_cell in experiments.summed_failures(
-        records, ARMS, CELLS)], list(CELLS))
+        every = report_lib.success(records, arm, CELLS, seeds)
+        rates = [report_lib.rates_text(records, arm, c, seeds) for c in CELLS]
+        lines.append(report_lib.row(LABELS[arm], *rates, "-" if every is None else f"{every:.1f}",
+                                    PAPER.get(arm, "-")))
+    lines += ["", "Why they fail (failed episodes summed over seeds): tool_dropped, the hook left the hand; "
+              "spilled, beans outside the basket and the bin; wrong_container, the basket in the other bin; "
+              "missed_grasp, the hand closed on nothing; timeout, none of these.", ""]
+    lines += report_lib.failures_over_seeds(records, ARMS, CELLS, LABELS)
     lines += ["", "## Paired on the same scenes: full against each other arm", "", stats.reanalysis(rule), "",
-              "Per seed: full's success minus the other arm's, in points. P(full > other): the chance that a random "
-              "training seed of full scores above one of the other arm (rliable's probability of improvement).", "",
-              "| full against | cells | " + stats.VERDICT_COLUMNS + " |", "|---|---|---|---|---|---|"]
+              "Per seed: full's success minus the other arm's, in points. P(full > other): the chance that a "
+              "random training seed of full scores above one of the other arm (rliable's probability of "
+              "improvement).", "", *report_lib.head("full against", "cells", *stats.VERDICT_COLUMNS)]
     for arm in ("full_gripper_events", "no_prompt"):
         for cells in [[c] for c in CELLS] + [list(CELLS)]:
             result = stats.compare(records, "full", arm, cells, seeds)
-            lines.append(f"| {LABELS[arm]} | {', '.join(cells) if len(cells) == 1 else 'all cells'} | "
-                         + " | ".join(stats.verdict_cells(result, {arm: SHORT[arm]})) + " |")
+            lines.append(report_lib.row(LABELS[arm], ", ".join(cells) if len(cells) == 1 else "all cells",
+                                        *stats.verdict_cells(result, {arm: SHORT[arm]})))
     if records:
         lines += ["", "![make hook](hook.png)"]
-    gifs = [(a, f"gifs/{a}_{rule['gif_cell']}.gif") for a in ARMS]
-    gifs = [(a, path) for a, path in gifs if os.path.exists(f"{ROOT}/{path}")]
-    if gifs:
-        lines += ["", f"The first {rule['gif_cell']} episode of training seed {seeds[0]}, each arm. The phase line "
-                  "under the images turns red at a planner event: with z_rise events at each rise, the prompt moving "
-                  "from the hook to the basket to the bin; with gripper events once, at the grasp, and the crosshair "
-                  "stays on the basket while it is carried. The baseline has no prompt panel.", ""]
-        lines += [f"{LABELS[a]}: ![{a}]({path})" for a, path in gifs]
+    gif_cell = HOOK.gif_cells[0]
+    lines += report_lib.gif_lines(
+        ROOT, ARMS, LABELS, gif_cell, f"The first {gif_cell} episode of training seed {seeds[0]}, each arm. "
+        "The phase line under the images turns red at a planner event: with z_rise events at each rise, the "
+        "prompt moving from the hook to the basket to the bin; with gripper events once, at the grasp, and "
+        "the crosshair stays on the basket while it is carried. The baseline has no prompt panel.")
     kept = train_stats or {}
     if kept or records:
+        rows = [(LABELS[arm], kept.get(f"{variant}_s{seeds[0]}", {}),
+                 records.get((arm, seeds[0], "id")) or {}) for arm, (variant, _) in ARMS.items()]
         lines += ["", f"Costs (training seed {seeds[0]}, the id cell):", "",
-                  "| arm | training minutes | training samples per s | policy ms per chunk | control steps per s | "
-                  "planner calls per episode |", "|---|---|---|---|---|---|"]
-        for arm, (variant, _) in ARMS.items():
-            r, s = records.get((arm, seeds[0], "id")) or {}, kept.get(f"{variant}_s{seeds[0]}", {})
-            lines.append(f"| {LABELS[arm]} | {s.get('train_minutes', '-')} | {s.get('samples_per_s', '-')} | "
-                         f"{r.get('policy_ms_per_chunk', '-')} | {r.get('control_steps_per_s', '-')} | "
-                         f"{r.get('planner_calls_per_episode', '-')} |")
+                  *report_lib.cost_table("arm", rows)]
     return "\n".join(lines) + "\n"
 
 
@@ -188,13 +149,14 @@ def write_figure(records, path):
     real-robot numbers as dashed lines."""
     reference = {arm: (f"paper, {'VP-VLA' if arm == 'full' else 'QwenOFT'}: {value}%", value)
                  for arm, value in PAPER.items()}
-    experiments.write_chart(records, list(CELLS), path, list(ARMS), LABELS, reference,
+    report_lib.write_chart(records, list(CELLS), path, list(ARMS), LABELS, reference,
                             "make hook (tasks/hook.py): bars the mean over training seeds, dots each seed")
 
 
 def write_key_frames(demo_path, png_path):
-    """The key frames of one recorded hook demo, each with the prompt the policy sees drawn on it, as one PNG strip.
-    -> [{"t", "z_m", "subtask", "json"}] of each key frame (02_prompts.annotate picks the task's z_rise events)."""
+    """The key frames of one recorded hook demo, each with the prompt the policy sees drawn on it, as one PNG
+    strip -> [{"t", "z_m", "subtask", "json"}] of each key frame (02_prompts.annotate picks the task's z_rise
+    events)."""
     import cv2
     prompts = importlib.import_module("02_prompts")
     episode = world_lib.load_episode(demo_path)
@@ -202,7 +164,8 @@ def write_key_frames(demo_path, png_path):
     rows, panels = [], []
     for t, frame in enumerate(frames):
         if frame["key_frame"]:
-            rows.append(dict(t=t, z_m=float(episode["ee_pos"][t][2]), subtask=frame["subtask"], json=frame["json"]))
+            rows.append(dict(t=t, z_m=float(episode["ee_pos"][t][2]), subtask=frame["subtask"],
+                             json=frame["json"]))
             panel = prompts.prompt_image(episode["third"][t], frame)  # (224, 224, 3), the prompt at full size
             caption = [f"t={t}, hand z {rows[-1]['z_m']:.2f} m", frame["subtask"]]
             panels.append(cv2.copyMakeBorder(panel, 36, 0, 0, 4, cv2.BORDER_CONSTANT, value=(255, 255, 255)))
@@ -215,8 +178,9 @@ def write_key_frames(demo_path, png_path):
 
 
 def kept_key_frames(path=f"{ROOT}/key_frames.json"):
-    """write_key_frames of the first hook demo where data/ has it (the rows kept in results/ beside the PNG), else
-    the rows kept by an earlier run: data/ is not committed, and the report must be regenerated from what is."""
+    """write_key_frames of the first hook demo where data/ has it (the rows kept in results/ beside the PNG),
+    else the rows kept by an earlier run: data/ is not committed, and the report must be regenerated from what
+    is."""
     if os.path.exists(DEMO):
         rows = write_key_frames(DEMO, f"{ROOT}/key_frames.png")
         with open(path, "w") as f:
@@ -227,24 +191,18 @@ def kept_key_frames(path=f"{ROOT}/key_frames.json"):
         return json.load(f)
 
 
-Config = experiments.StudyConfig
+def report(wall, allow_mixed):
+    records = runner.load_records(RECORDS, key=("arm", "train_seed", "cell"))
+    if records:
+        write_figure(records, os.path.join(ROOT, "hook.png"))
+    return report_markdown(records, runner.train_stats(HOOK), wall, allow_mixed, kept_key_frames())
 
 
-def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+Config, parse_config = runner.StudyConfig, runner.parse_study_config  # the flags every declared study shares
 
 
 def main(args):
-    if args.grid:  # each arm's recipe chosen on id, then trained at fresh seeds: results/hook_recipes/
-        return recipes.main(args, HOOK_RULE, plan, TRAINED, CELLS)
-    def report(wall, allow_mixed):
-        records = experiments.load_records(RECORDS, key=("arm", "train_seed", "cell"))
-        names = [f"{v}_s{s}" for v in TRAINED for s in HOOK_RULE["training_seeds"]]
-        train_stats = provenance_lib.keep_train_stats(RUNS, names, f"{ROOT}/train_stats.json")
-        if records:
-            write_figure(records, os.path.join(ROOT, "hook.png"))
-        return report_markdown(records, train_stats, wall, allow_mixed, kept_key_frames())
-    return experiments.run_and_report(args, plan(), ROOT, "make hook", report)
+    return runner.study_main(HOOK, args, report, "make hook")
 
 
 if __name__ == "__main__":
