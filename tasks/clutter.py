@@ -15,7 +15,8 @@ INNER_HALF_M, WALL_T_M = kitchen.INNER_HALF_M, kitchen.WALL_T_M
 
 
 # --- Difficulty: the knobs a rule in code sets (tools/pnp_calibration.py) -----------------------------
-# Every knob changes what must be found, never how hard a grasp is (sizes and spacing of the objects stay).
+# Every knob but object_scale changes what must be found, never how hard a grasp is (the objects' sizes and
+# spacing stay).
 DIFFICULTY = dict(
     objects=(5, 8),  # objects per scene, drawn uniformly in [low, high] (the lattice holds at most 8)
     lookalike_share=0.5,  # share of distractors that share the target's colour or its shape (at least one
@@ -24,9 +25,14 @@ DIFFICULTY = dict(
     #   then any other
     container_gap_m=0.03,  # free space between neighbouring containers of the goal row
     other_sources=1,  # sources besides the target's (with objects of their own)
+    object_scale=1.0,  # every object's size, all three axes (the same shape, smaller). Measured, not used by
+    #   the calibration: a smaller object forgives no larger error across the fingers (they push an object
+    #   into their gap either way) and a smaller one along them and above its centre (results/pnp/
+    #   GRASP_TOLERANCE.md)
 )
 KNOB_RANGES = dict(objects=(2, 8), lookalike_share=(0.0, 1.0), goal_distractors=(0, 3),
-                   container_gap_m=(0.01, 0.06), other_sources=(0, 2))  # more would not fit the camera's view
+                   container_gap_m=(0.01, 0.06), other_sources=(0, 2),  # more would not fit the camera's view
+                   object_scale=(0.5, 1.0))  # larger would not fit the fingers; 0.5: the smallest measured
 DIFFICULTY_ENV = "PNP_DIFFICULTY"
 GOAL_ROW_HALF_MAX_M = 0.28  # the goal row's outer walls this far from the centre line: inside the camera's
 #   view
@@ -51,6 +57,10 @@ def difficulty():
             raise world_lib.UserError(f"{DIFFICULTY_ENV}: unknown knob {name!r}; "
                                       f"knobs: {', '.join(KNOB_RANGES)}")
         low, high = KNOB_RANGES[name]
+        if isinstance(DIFFICULTY[name], tuple) != isinstance(value, list):  # (low, high) knobs take a pair
+            raise world_lib.UserError(f"{DIFFICULTY_ENV}: {name} must be "
+                                      f"{'a pair' if isinstance(DIFFICULTY[name], tuple) else 'a number'} in "
+                                      f"[{low}, {high}], got {value!r}")
         if not all(low <= v <= high for v in (value if isinstance(value, (list, tuple)) else [value])):
             raise world_lib.UserError(f"{DIFFICULTY_ENV}: {name} must be in [{low}, {high}], got {value!r}")
         knobs[name] = tuple(value) if isinstance(value, list) else value
@@ -59,6 +69,12 @@ def difficulty():
                                   f"{knobs['container_gap_m']} m apart make a goal row wider than the camera "
                                   "sees")
     return knobs
+
+
+def recorded(knobs):
+    """The knobs a scene records: object_scale only when it changes the objects, so that a scene at the
+    default knobs (and a demo that stores it) is the same bytes whichever knobs this file offers besides."""
+    return {k: v for k, v in knobs.items() if k != "object_scale" or v != DIFFICULTY["object_scale"]}
 
 
 # --- The draws: look-alike objects and containers, sources on the lattice -------------------------

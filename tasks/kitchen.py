@@ -141,14 +141,20 @@ def source_parts(kind, slots):
     return [((0, 0, top / 2), (0.055, half_y, top / 2), rgb, 0.0)]  # placemat, cutting board
 
 
-def object_parts(name):
+def object_parts(name, scale=1.0):
+    """The parts of "red mug", every size and offset times `scale` (tasks/clutter.py's object_scale)."""
     color, shape = name.split(" ", 1)
-    return SHAPE_PARTS[shape](COLORS[color])
+    parts = SHAPE_PARTS[shape](COLORS[color])
+    if scale == 1.0:
+        return parts
+    times = lambda v: tuple(scale * np.asarray(v, float)) if isinstance(v, (tuple, list)) else scale * v
+    return [(shape, times(size), times(offset), *rest) for shape, size, offset, *rest in parts]
 
 
 def load(world, scene):
     """The containers (static), then the objects (50 g) on them or on the table, each named in the
-    registry."""
+    registry; the objects at the scene's object_scale (a scene records it only when it is not 1)."""
+    scale = scene.get("knobs", {}).get("object_scale", 1.0)
     for box in scene["containers"]:
         if box["role"] == "source":
             parts = source_parts(box["kind"], SOURCES[box["kind"]]["slots"])
@@ -158,4 +164,4 @@ def load(world, scene):
     for obj in scene["objects"]:
         base_z = SOURCES[obj["on"]]["top_m"] if obj["on"] else 0.0
         world.registry[obj["name"]] = sort.build_object(world, obj["name"], obj["xy"], obj["yaw"],
-                                                        object_parts(obj["name"]), base_z)
+                                                        object_parts(obj["name"], scale), base_z)

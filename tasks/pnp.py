@@ -122,7 +122,7 @@ def sample_variant(variant, split, rng, knobs=None):
     return dict(split=split, task="pnp", variant=variant,
                 objects=[objects[i] for i in rng.permutation(count)], containers=containers,
                 pairs=[[target, goal]], target_object=target, target_location=goal,
-                source=kitchen.spoken(source_kind), place_cell=None, knobs=knobs,
+                source=kitchen.spoken(source_kind), place_cell=None, knobs=clutter.recorded(knobs),
                 instruction=template.format(obj=target, src=kitchen.spoken(source_kind), loc=goal))
 
 
@@ -134,13 +134,21 @@ class Expert(tabletop.PickAndPlaceExpert):
     """Reach, descend to the object's centre height, close, lift, carry over the goal's centre, lower until
     the object clears the walls, open, retreat. miss=True: the first grasp closes on air MISS_OFFSET_M in
     front of or behind the object (whichever side is farther from every other body), lifts, opens and tries
-    again."""
+    again. offset_m=(dx, dy, dz): the grasp's descent and close that far off the object's centre, as a
+    policy's position error would put them (tools/pnp_calibration.py's grasp-tolerance measures what error a
+    grasp survives)."""
 
     MISS_OFFSET_M = 0.07
+
+    def __init__(self, world, miss=False, offset_m=(0.0, 0.0, 0.0)):
+        super().__init__(world, miss=miss)
+        self.offset_m = offset_m
 
     def grasp(self, obj_name):
         (x, y, z), settle = self.world.body_pos(obj_name), self.SETTLE_STEPS
         grasp_z = max(z, 0.02)  # the fingertips' centre at the object's: never on the table
+        dx, dy, dz = self.offset_m  # exact: adding 0.0 leaves every waypoint as it was
+        x, y, grasp_z = x + dx, y + dy, grasp_z + dz
         steps = [("reach", [x, y, self.HOVER_Z_M], 0.0, 0), ("descend", [x, y, grasp_z], 0.0, 0),
                  ("grasp", [x, y, grasp_z], 1.0, settle), ("lift", [x, y, self.CARRY_Z_M], 1.0, 0)]
         if self.miss and self.pair == 0:

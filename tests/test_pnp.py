@@ -2,6 +2,8 @@
 single out their target, the expert on every variant and split, the camera's view, and the calibration rule's
 seeds (tools/pnp_calibration.py)."""
 
+import hashlib
+import itertools
 import json
 import os
 import subprocess
@@ -169,6 +171,69 @@ def test_difficulty_knobs_come_from_the_environment(monkeypatch):
             P.sample("id", W.episode_rng(0, 0))
 
 
+# --- object_scale: the default changes nothing; smaller objects still fit ----------------------------------
+DEFAULT_SCENES_SHA256 = "d951143ba8fddb57949f63a0011dfa9f0c0fe6a35133379eb6bafb4ac4bc722a"  # before the knob
+
+
+def test_the_default_object_scale_leaves_every_scene_as_it_was(monkeypatch):
+    monkeypatch.delenv(D.DIFFICULTY_ENV, raising=False)
+    digest = hashlib.sha256()
+    for split in SPLITS:
+        for variant in P.VARIANTS:
+            for i in range(3):
+                drawn = P.sample_variant(variant, split, W.episode_rng(0, i))
+                digest.update(json.dumps(drawn, sort_keys=True).encode())
+    assert digest.hexdigest() == DEFAULT_SCENES_SHA256
+    unset = P.sample("id", W.episode_rng(0, 1))
+    monkeypatch.setenv(D.DIFFICULTY_ENV, json.dumps(dict(object_scale=1.0)))  # said out loud: the same scene
+    assert P.sample("id", W.episode_rng(0, 1)) == unset and "object_scale" not in unset["knobs"]
+    monkeypatch.setenv(D.DIFFICULTY_ENV, json.dumps(dict(object_scale=0.7)))
+    assert P.sample("id", W.episode_rng(0, 1))["knobs"]["object_scale"] == 0.7  # a scene says what it holds
+
+
+def test_object_scale_scales_every_shape(world):
+    """The bounding box at scale 0.7 is 0.7 times the box at 1 (the collision box is the parts' box)."""
+    for shape in K.SHAPE_PARTS:
+        sizes = []
+        for scale in (1.0, 0.7):
+            parts = K.object_parts(f"red {shape}", scale)
+            body = L.build_object(world, f"red {shape}", (0.45, 0.0), 0.0, parts)
+            sizes.append(np.subtract(*world.pb.getAABB(body)[::-1]))
+            world.pb.removeBody(body)
+        assert np.allclose(sizes[1], 0.7 * sizes[0], atol=2e-4), (shape, sizes)
+
+
+def test_object_scale_out_of_range_is_one_line(monkeypatch):
+    for bad in (0.3, 1.2, [0.7, 0.8]):
+        monkeypatch.setenv(D.DIFFICULTY_ENV, json.dumps(dict(object_scale=bad)))
+        with pytest.raises(W.UserError, match="object_scale must be"):
+            P.sample("id", W.episode_rng(0, 0))
+    command = [sys.executable, "tools/pnp_calibration.py", "grasp-tolerance", "--scales", "0.7,2"]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "--scales" in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize("scale", [0.7, D.KNOB_RANGES["object_scale"][0]])
+def test_smaller_objects_fit_apart_and_on_their_sources(world, scale):
+    """At the most cluttered point: no two objects' collision boxes come within 5 mm, no object touches a
+    destination, and an object on a tray stands inside its walls. (At scale 1, a pot's handle touches an
+    ood_position object in about one scene in 60.)"""
+    knobs = {**D.DIFFICULTY, **calibration.LADDER[-1], "object_scale": scale}
+    near = lambda a, b, mm: world.pb.getClosestPoints(world.registry[a], world.registry[b], mm / 1000)
+    for episode in range(24):
+        s = scene(list(P.VARIANTS)[episode % 6], SPLITS[episode % 3], episode, knobs)
+        world.reset(s, T.load)
+        for a, b in itertools.combinations([o["name"] for o in s["objects"]], 2):
+            assert not near(a, b, 5), (scale, episode, a, b)
+        for c, o in itertools.product(s["containers"], s["objects"]):
+            if c["role"] != "source":
+                assert not near(o["name"], c["name"], 0), (scale, episode, o["name"], c["name"])
+            elif c["kind"] == "tray" and o["on"] == "tray":
+                lo, hi = np.array(world.pb.getAABB(world.registry[o["name"]]))[:, :2]
+                inside = 0.063 - 0.002  # the walls' inner faces (tasks/kitchen.py's source_parts)
+                assert np.all(np.abs([lo, hi] - world.body_pos(c["name"])[:2]) < inside), (scale, episode)
+
+
 # --- The camera sees everything, and the destination's box lies inside the image ----------------------------
 def corners_px(world, name):
     lo, hi = world.pb.getAABB(world.registry[name])
@@ -255,15 +320,28 @@ def test_the_calibration_refuses_evaluation_and_demo_seeds():
     assert commands[0][commands[0].index("--demos") + 1] == f"pnp={calibration.CALIBRATION['demos'][2]}"
     fewer = calibration.jobs(calibration.CALIBRATION, 6, "full", ["id"])[0]["command"]  # the data axis
     assert fewer[fewer.index("--demos") + 1] == "pnp=100" and len(calibration.DEMOS) == len(calibration.LADDER)
+    for index in range(len(calibration.LADDER)):  # every point, the second walk's too
+        with pytest.raises(W.UserError):
+            calibration.jobs(rule, index, "full", ["id"])
+        evals = calibration.jobs(calibration.CALIBRATION, index, "full", P.EVAL_SPLITS)[1:]
+        assert all(e["command"][e["command"].index("--seed") + 1] == str(calibration.CALIBRATION_SEED)
+                   for e in evals)
 
 
-def test_the_ladder_is_valid_and_runs_easy_to_hard(monkeypatch):
-    for point in calibration.LADDER:
+def test_the_ladder_is_valid_and_each_walk_runs_easy_to_hard(monkeypatch):
+    ladder, demos, walks = calibration.LADDER, calibration.DEMOS, calibration.CALIBRATION["walks"]
+    for point in ladder:
         monkeypatch.setenv(D.DIFFICULTY_ENV, json.dumps(point))
         assert D.difficulty() == {**D.DIFFICULTY, **point}
-    assert calibration.LADDER[calibration.CALIBRATION["start"]] == D.DIFFICULTY
-    gaps = [p["container_gap_m"] for p in calibration.LADDER]
-    assert gaps == sorted(gaps, reverse=True)
+    assert {**D.DIFFICULTY, **ladder[walks[0][1]]} == D.DIFFICULTY  # the first walk starts at the default
+    every = sorted(i for points, _ in walks for i in points)
+    assert every == list(range(len(ladder))) == list(range(len(demos)))  # each point in one walk
+    for points, start in walks:
+        assert start in points
+        for easy, hard in zip(points, points[1:]):
+            a, b = {**D.DIFFICULTY, **ladder[easy]}, {**D.DIFFICULTY, **ladder[hard]}
+            assert demos[hard] <= demos[easy] and b["container_gap_m"] <= a["container_gap_m"], (easy, hard)
+            assert b["objects"][0] >= a["objects"][0] and b["lookalike_share"] >= a["lookalike_share"]
 
 
 def test_the_calibration_walk():
@@ -273,10 +351,20 @@ def test_the_calibration_walk():
     assert calibration.next_step({2: s("above")}, rule) == ("train", 3)  # too easy: one step harder
     assert calibration.next_step({2: s("below")}, rule) == ("train", 1)
     assert calibration.next_step({2: s("above"), 3: s("in")}, rule) == ("chosen", 3)
-    assert (
-        calibration.next_step({2: s("above"), 3: s("below")}, rule)[0] == "none"
-    )  # the band between two points
-    assert calibration.next_step({2: s("in", grasp_ok=False)}, rule)[0] == "none"  # hard by grasp physics
+    # the first walk ends with no point (the band between two points, or hard by grasp physics): the second
+    # walk begins at its start, and walks as the first did
+    first = {2: s("above"), 3: s("below")}
+    assert calibration.next_step(first, rule) == ("train", 8)
+    assert calibration.next_step({2: s("in", grasp_ok=False)}, rule) == ("train", 8)
+    assert calibration.next_step({**first, 8: s("in")}, rule) == ("chosen", 8)
+    verdict, why = calibration.next_step({**first, 8: s("above")}, rule)
+    assert verdict == "none" and "K2 and K3" in why and "beyond the walk" in why  # every walk ended
+    # a longer second walk steps as the first does
+    longer = dict(rule, walks=(rule["walks"][0], (range(8, 12), 9)))
+    assert calibration.next_step({**first, 9: s("above")}, longer) == ("train", 10)
+    assert calibration.next_step({**first, 9: s("below")}, longer) == ("train", 8)
+    verdict, why = calibration.next_step({**first, 9: s("above"), 10: s("below")}, longer)
+    assert verdict == "none" and "K9 and K10" in why
     records = [dict(episodes=20, successes=10, failures={"missed_grasp": 4, "wrong_object": 6})]
     summary = calibration.point_summary(records, rule)
     assert summary["where"] == "in" and summary["grasp_share"] == 0.4 and not summary["grasp_ok"]

@@ -7,10 +7,13 @@ below, and only `full` at training seed 0 is ever trained to set them, on calibr
 evaluation uses:
 
     ladder of knob points, easy -> hard:   K0   K1   K2   K3   K4 (clutter), K5   K6   K7 (fewer demos)
-    start at `start`, train full (seed 0), evaluate every cell on the calibration seed;
+                                           K8 (K4's clutter, between K6's and K7's demos)
+    walks, in turn: K0-K7 from K2, then K8 (the first walk ended with no point: see LADDER);
+    a walk starts at its start, trains full (seed 0), evaluates every cell on the calibration seed;
     full's mean above the band -> one step harder; below it -> one step easier;
     the first point in the band whose failures are at most a third grasp failures (missed_grasp, dropped) is
-    chosen; a step back to a point already tried (the band lies between two points) ends the walk: none fits.
+    chosen; a step back to a point already tried (the band lies between two points) ends the walk: none fits,
+    and the next walk begins.
     Then the baseline check, once, at the chosen point: no_prompt (seed 0) above 20% in id, so that the
     baseline is not a straw man. It is a check, not a target: a failed check is reported, never tuned on.
 
@@ -19,6 +22,8 @@ evaluation uses:
     python tools/pnp_calibration.py report   # results/pnp_calibration/RESULTS.md from the records so far
     python tools/pnp_calibration.py cost     # time the world's closed loop; one checkpoint's evaluation cost
     python tools/pnp_calibration.py expert   # the expert on every variant x split: results/pnp/EXPERT.md
+    python tools/pnp_calibration.py grasp-tolerance --scales 1,0.7   # what position error a grasp survives
+    python tools/pnp_calibration.py picture --scales 1,0.7   # one scene at each scale, as the camera sees it
 
 The chapters run as subprocesses (tools/experiments.py's run_jobs); a knob point reaches them through
 tasks/clutter.py's PNP_DIFFICULTY variable. Records (05_rollout's JSON line, with the knob point and the wall
@@ -61,11 +66,22 @@ LADDER = (  # knob points, easy -> hard: more objects, more look-alikes, more an
     # record of another variant: with the target marked by the prompt, clutter alone does not make it hard to
     # find; with less data, learning to find and follow the prompt among look-alikes is what gets harder.
     *[dict(objects=(7, 8), lookalike_share=1.0, goal_distractors=3, container_gap_m=0.01, other_sources=2)] * 3,
+    # K8: K4's scene with 75 demos. Added after the first walk (K0-K7) ended with no point, the band between
+    # K6 (100 demos, 76.9%) and K7 (50 demos, 28.7%), before any record of another variant. 81% and 53% of
+    # their failures were missed grasps or drops; smaller objects were measured first and do not help: the
+    # expert's grasp survives a 2 cm error in every direction at today's size, and object_scale 0.7 forgives
+    # less, not more (results/pnp/GRASP_TOLERANCE.md). So the objects stay, and K8 halves the data step.
+    dict(objects=(7, 8), lookalike_share=1.0, goal_distractors=3, container_gap_m=0.01, other_sources=2),
 )
-DEMOS = (400, 400, 400, 400, 400, 200, 100, 50)  # per knob point: ~67 demos per task variant, then fewer
+DEMOS = (400, 400, 400, 400, 400, 200, 100, 50,  # per knob point: ~67 demos per task variant, then fewer
+         75)
+WALKS = (  # (points easy -> hard, start); a walk that ends with no point hands over to the next
+    (range(0, 8), 2),  # tasks/clutter.py's DIFFICULTY is the first walk's middle point
+    (range(8, 9), 8),
+)
 CALIBRATION = dict(
     ladder=LADDER,
-    start=2,  # tasks/clutter.py's DIFFICULTY is the ladder's middle point
+    walks=WALKS,
     variant="full",
     train_seed=0,  # the only arm and seed whose results set the knobs
     demos=DEMOS,
@@ -77,6 +93,7 @@ CALIBRATION = dict(
     band=(0.45, 0.75),  # full's mean success over the cells
     max_grasp_failure_share=1 / 3,
     grasp_failures=("missed_grasp", "dropped"),  # difficulty is not grasp physics
+    finding_failures=("wrong_object", "wrong_container", "misplaced"),  # but finding and following (reported)
     baseline=dict(variant="no_prompt", cell="id", above=0.20),  # checked once, at the chosen point
 )
 OUT, RUNS, DATA = "results/pnp_calibration", "runs/pnp_calibration", "data/pnp_calibration"
@@ -130,22 +147,36 @@ def records_of(index, rule=CALIBRATION):
 
 # --- The rule's verdict on one knob point, and the walk ----------------------------------------------------
 def point_summary(records, rule):
-    """records of full's cells at one point -> mean success, grasp-failure share, and where it lies."""
+    """records of full's cells at one point -> mean success, the shares of grasp failures and of finding
+    failures (the wrong object or container, the target let go elsewhere), and where it lies."""
     episodes, successes = sum(r["episodes"] for r in records), sum(r["successes"] for r in records)
     failures = {}
     for r in records:
         for reason, n in r["failures"].items():
             failures[reason] = failures.get(reason, 0) + n
-    grasp = sum(failures.get(k, 0) for k in rule["grasp_failures"]) / max(sum(failures.values()), 1)
-    mean, (low, high) = successes / episodes, rule["band"]
-    return dict(mean=mean, ci95=stats.wilson(successes, episodes), grasp_share=grasp, failures=failures,
+    share = lambda kinds: sum(failures.get(k, 0) for k in kinds) / max(sum(failures.values()), 1)
+    grasp, mean, (low, high) = share(rule["grasp_failures"]), successes / episodes, rule["band"]
+    return dict(mean=mean, ci95=stats.wilson(successes, episodes), grasp_share=grasp,
+                finding_share=share(rule["finding_failures"]), failures=failures,
                 where="below" if mean < low else "above" if mean > high else "in",
                 grasp_ok=grasp <= rule["max_grasp_failure_share"])
 
 
 def next_step(summaries, rule):
-    """The walk: {point index: summary} -> ("train", index) | ("chosen", index) | ("none", reason)."""
-    index, direction = rule["start"], 0
+    """The walks in turn: {point index: summary} -> ("train", index) | ("chosen", index) | ("none", reason);
+    a walk that ends with no point hands over to the next."""
+    ended = []
+    for points, start in rule["walks"]:
+        verdict, value = walk(summaries, rule, points, start)
+        if verdict != "none":
+            return verdict, value
+        ended.append(f"K{points[0]}-K{points[-1]}: {value}")
+    return "none", "; ".join(ended)
+
+
+def walk(summaries, rule, points, start):
+    """One walk over `points` (easy -> hard) from `start` -> ("train" | "chosen", index) | ("none", why)."""
+    index, direction = start, 0
     while index in summaries:
         summary = summaries[index]
         if summary["where"] == "in" and summary["grasp_ok"]:
@@ -158,8 +189,8 @@ def next_step(summaries, rule):
             return "none", (f"no knob point puts full in {rule['band']}: the band lies between "
                             f"K{index - direction} and K{index}")
         direction, index = step, index + step
-        if not 0 <= index < len(rule["ladder"]):
-            return "none", f"no knob point puts full in {rule['band']}: the band lies beyond the ladder"
+        if index not in points:
+            return "none", f"no knob point puts full in {rule['band']}: the band lies beyond the walk"
     return "train", index
 
 
@@ -172,9 +203,10 @@ def report(rule=CALIBRATION, write=True):
              f"the demos of each point, {rule['steps']} steps; {rule['episodes']} episodes per cell on "
              f"calibration seed {rule['seed']} (evaluation never uses it); target band {rule['band'][0]:.0%}-"
              f"{rule['band'][1]:.0%} for the mean over {len(cells)} cells; at most "
-             f"{rule['max_grasp_failure_share']:.0%} of the failures missed_grasp or dropped.", "",
-             "| point | knobs | " + " | ".join(cells) + " | mean [95% CI] | grasp failures | verdict |",
-             "|---|---|" + "---|" * (len(cells) + 3)]
+             f"{rule['max_grasp_failure_share']:.0%} of the failures missed_grasp or dropped. Finding "
+             f"failures: {', '.join(rule['finding_failures'])} (the rest of the failures are timeouts).", "",
+             "| point | knobs | " + " | ".join(cells) + " | mean [95% CI] | grasp failures | "
+             "finding failures | verdict |", "|---|---|" + "---|" * (len(cells) + 4)]
     summaries, failure_rows = {}, []
     for index, point in enumerate(rule["ladder"]):
         records = records_of(index)
@@ -185,13 +217,18 @@ def report(rule=CALIBRATION, write=True):
         knobs = ", ".join(f"{k} {v}" for k, v in point.items()) + f"; {rule['demos'][index]} demos"
         rates = " | ".join(f"{100 * r['success_rate']:.0f}" for r in found)
         lines.append(f"| K{index} | {knobs} | {rates} | {100 * s['mean']:.1f} [{100 * s['ci95'][0]:.0f}, "
-                     f"{100 * s['ci95'][1]:.0f}] | {100 * s['grasp_share']:.0f}% | {s['where']} the band |")
+                     f"{100 * s['ci95'][1]:.0f}] | {100 * s['grasp_share']:.0f}% | "
+                     f"{100 * s['finding_share']:.0f}% | {s['where']} the band |")
         failure_rows.append((f"K{index}", {c: records[(variant, seed, c)] for c in cells}))
     verdict, value = next_step(summaries, rule)
     if failure_rows:
         lines += ["", f"Why `{variant}` fails, per point and cell:", ""]
         lines += experiments.failure_table(failure_rows, cells)
-    lines += ["", {"chosen": f"Chosen: K{value} ({rule['ladder'][value] if verdict == 'chosen' else ''}).",
+    lines.append("")
+    for points, start in rule["walks"]:  # the walks that ended with no point, and why
+        if (ended := walk(summaries, rule, points, start))[0] == "none":
+            lines.append(f"Walk K{points[0]}-K{points[-1]} (from K{start}) ended with no point: {ended[1]}.")
+    lines += [{"chosen": f"Chosen: K{value} ({rule['ladder'][value] if verdict == 'chosen' else ''}).",
                    "train": f"Not finished: K{value} is the next point to train.",
                    "none": f"No point fits: {value}."}[verdict]]
     if verdict == "chosen":
@@ -259,17 +296,18 @@ def cost(episodes=20, max_steps=80, policy_ms=6.0, chunk=8):
     return 0
 
 
-def expert(episodes):
+def expert(episodes, out="results/pnp/EXPERT"):
     """The expert (tasks/common.run_expert, no rendering) on every task variant x split, `episodes` each, at
-    the default DIFFICULTY, evaluation seed 0 -> results/pnp/EXPERT.md and expert.json (per-episode
-    reasons); a quarter of the scenes again with a missed first grasp (the demos' retries)."""
+    the knobs of PNP_DIFFICULTY (unset: the default DIFFICULTY), evaluation seed 0 -> `out`.md and .json
+    (per-episode reasons); a quarter of the scenes again with a missed first grasp (the demos' retries)."""
     common, world, rows, cells = importlib.import_module("tasks.common"), world_lib.World(), [], {}
+    knobs, env = clutter.difficulty(), os.environ.get(clutter.DIFFICULTY_ENV)
     for split in ("id", "ood_object", "ood_position"):
         for variant in pnp.VARIANTS:
             reasons, steps, misses = [], 0, []
             for i in range(episodes):
-                scene = dict(pnp.sample_variant(variant, split, world_lib.episode_rng(0, i),
-                                                dict(clutter.DIFFICULTY)), split=split)
+                scene = dict(pnp.sample_variant(variant, split, world_lib.episode_rng(0, i), dict(knobs)),
+                             split=split)
                 result = common.run_expert(world, scene, 120, keep_data=False)
                 reasons.append(result["reason"])
                 steps += result["steps"]
@@ -281,30 +319,178 @@ def expert(episodes):
             print(rows[-1], flush=True)
     total = sum(c["reasons"].count("success") for c in cells.values())
     lines = ["# The pnp suite's expert", "",
-             f"`python tools/pnp_calibration.py expert --episodes {episodes}`: the scripted expert "
-             f"(tasks/pnp.py) at the default DIFFICULTY, episodes 0-{episodes - 1} of seed 0 per cell; the "
-             "miss column replays the first quarter with a missed first grasp and its retry.", "",
+             f"`{f'{clutter.DIFFICULTY_ENV}={env!r} ' if env else ''}python tools/pnp_calibration.py expert "
+             f"--episodes {episodes}{'' if out == 'results/pnp/EXPERT' else f' --out {out}'}`: the scripted "
+             "expert (tasks/pnp.py) at "
+             + ("the default DIFFICULTY" if knobs == clutter.DIFFICULTY else
+                "knobs " + ", ".join(f"{k} {v}" for k, v in knobs.items()))
+             + f", episodes 0-{episodes - 1} of seed 0 per cell; the miss column replays the first quarter "
+             "with a missed first grasp and its retry.", "",
              "| variant | split | success | with a miss | steps / episode |", "|---|---|---|---|---|",
              *rows, "",
              f"All cells: {total}/{episodes * len(cells)}."]
-    os.makedirs("results/pnp", exist_ok=True)
-    with open("results/pnp/EXPERT.md", "w") as f:
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    with open(f"{out}.md", "w") as f:
         f.write("\n".join(lines) + "\n")
-    with open("results/pnp/expert.json", "w") as f:
-        json.dump(dict(episodes=episodes, seed=0, knobs=clutter.DIFFICULTY, cells=cells), f, indent=1)
+    json_path = os.path.join(os.path.dirname(out), os.path.basename(out).lower() + ".json")  # expert.json
+    with open(json_path, "w") as f:
+        json.dump(dict(episodes=episodes, seed=0, knobs=knobs, cells=cells), f, indent=1)
     return 0
+
+
+# --- Grasp tolerance: what position error a grasp survives, by object size ----------------------------------
+# y: across the fingers (they close along y); up, down: closing above or below the object's centre (the hand
+# stops at 00_world's WORKSPACE_LO, 1.5 cm above the table)
+DIRECTIONS = dict(x=((1, 0, 0), (-1, 0, 0)), y=((0, 1, 0), (0, -1, 0)), up=((0, 0, 1),), down=((0, 0, -1),))
+
+
+def tolerance_scenes(count, knobs):
+    """`count` fixed scenes: episode i of seed 0, variant i mod 6, split i // 6 mod 3 (every target shape)."""
+    splits, variants = ("id", "ood_object", "ood_position"), list(pnp.VARIANTS)
+    return [dict(pnp.sample_variant(variants[i % 6], splits[i // 6 % 3], world_lib.episode_rng(0, i), knobs),
+                 split=splits[i // 6 % 3]) for i in range(count)]
+
+
+def offset_episode(world, scene, offset_m, max_steps=120):
+    """The expert's episode with its grasp `offset_m` off the object's centre -> its reason."""
+    common = importlib.import_module("tasks.common")
+    obs, scripted = world.reset(scene, tasks.load), pnp.Expert(world, offset_m=offset_m)
+    for _ in range(max_steps):
+        obs = world.step(scripted.act(obs))
+        if (verdict := common.episode_status(world))["done"]:
+            return verdict["reason"]
+    return common.timeout_reason(world)
+
+
+def grasp_tolerance(scales, offsets_cm, axes, count, out="results/pnp"):
+    """The expert on `count` fixed scenes per object scale, its grasp offset by d cm along each of `axes`
+    (DIRECTIONS; d = 0: once) -> results/pnp/grasp_tolerance.json and GRASP_TOLERANCE.md. Physics only:
+    nothing is trained. A run adds its cells (scale, d, axis) to those of earlier runs on the same scenes and
+    clutter, so that scales and axes can run apart (one per core)."""
+    world, cells, start, episodes = world_lib.World(), [], time.perf_counter(), 0
+    for scale in scales:
+        scenes = tolerance_scenes(count, {**clutter.difficulty(), "object_scale": scale})
+        for d in offsets_cm:
+            found = {}
+            for axis in axes[:1] if d == 0 else axes:
+                found[axis] = [offset_episode(world, s, tuple(v * d / 100 for v in sign))
+                               for sign in DIRECTIONS[axis] for s in scenes]
+                episodes += len(found[axis])
+            if d == 0:
+                found = dict.fromkeys(DIRECTIONS, found[axes[0]])  # no offset: one run stands for every axis
+            cells.append(dict(scale=scale, offset_cm=d, **found))
+            print(tolerance_row(cells[-1]), flush=True)
+    listed = lambda values: ",".join(f"{v:g}" for v in values)
+    env = os.environ.get(clutter.DIFFICULTY_ENV)
+    command = (f"{f'{clutter.DIFFICULTY_ENV}={env!r} ' if env else ''}python tools/pnp_calibration.py "
+               f"grasp-tolerance --scales {listed(scales)} --offsets-cm {listed(offsets_cm)} "
+               f"--axes {','.join(axes)} --scenes {count}")
+    run = dict(command=command, seconds=time.perf_counter() - start, episodes=episodes,
+               machine=experiments.provenance_lib.machine())
+    knobs = {k: v for k, v in clutter.difficulty().items() if k != "object_scale"}
+    path, earlier = f"{out}/grasp_tolerance.json", dict(cells=[], runs=[])
+    if os.path.exists(path):
+        with open(path) as f:
+            earlier = json.load(f)
+        if (earlier["scenes"], earlier["knobs"]) != (count, json.loads(json.dumps(knobs))):
+            earlier = dict(cells=[], runs=[])  # other scenes: their cells would not compare with these
+    merged = {(c["scale"], c["offset_cm"]): c for c in earlier["cells"]}
+    for c in cells:
+        merged[(c["scale"], c["offset_cm"])] = {**merged.get((c["scale"], c["offset_cm"]), {}), **c}
+    order = sorted(merged, key=lambda k: (-k[0], k[1]))  # scales large to small, offsets small to large
+    found = dict(scenes=count, knobs=knobs, cells=[merged[k] for k in order], runs=earlier["runs"] + [run])
+    os.makedirs(out, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(found, f, indent=1)
+    with open(f"{out}/GRASP_TOLERANCE.md", "w") as f:
+        f.write("\n".join(tolerance_report(found)) + "\n")
+    return 0
+
+
+def tolerance_row(cell):
+    """One table row: success per axis (blank where no run measured it), the failures over all axes."""
+    rate = lambda rs: f"{rs.count('success')}/{len(rs)} ({100 * rs.count('success') / len(rs):.0f}%)"
+    measured = [a for a in DIRECTIONS if a in cell]
+    reasons = [r for a in (measured[:1] if cell["offset_cm"] == 0 else measured) for r in cell[a]]
+    counts = ", ".join(f"{r} {reasons.count(r)}" for r in sorted(set(reasons)) if r != "success")
+    rates = " | ".join(rate(cell[a]) if a in cell else "" for a in DIRECTIONS)
+    return f"| {cell['scale']:g} | {cell['offset_cm']:g} | {rates} | {counts or 'none'} |"
+
+
+def tolerance_report(found):
+    """GRASP_TOLERANCE.md's lines from grasp_tolerance.json."""
+    count, knobs = found["scenes"], found["knobs"]
+    return ["# Grasp tolerance of the pnp suite's objects", "",
+            f"The scripted expert (tasks/pnp.py, offset_m) on {count} fixed scenes (episode i of seed 0, "
+            "every variant in every split, so every target shape), its grasp waypoints d cm off the target's "
+            "centre: along +x and -x (along the fingers' width, toward and away from the robot), along +y "
+            f"and -y (across the fingers, which close along y), each 2 x {count} episodes; up and down "
+            f"(closing above or below the centre; the hand stops 1.5 cm above the table), {count} each; "
+            f"{count} in all at d = 0. Success is the whole episode's (grasped, carried and placed); the "
+            "failures name what went wrong. Clutter knobs: "
+            f"{', '.join(f'{k} {v}' for k, v in knobs.items())}.", "",
+            "| object_scale | d (cm) | success, offset along x | along y | up | down | failures |",
+            "|---|---|---|---|---|---|---|", *map(tolerance_row, found["cells"]), "", "Runs:", "",
+            *[f"- `{r['command']}`: {r['seconds'] / 60:.1f} min for {r['episodes']} episodes on "
+              f"{experiments.provenance_lib.machine_text(r['machine'])}, {r['machine']['cores']} cores "
+              "(shared with training runs; nice -n 10)" for r in found["runs"]]]
+
+
+def picture(scales, episode=0):
+    """One scene (episode `episode` of seed 0, id) at each object scale, third-person view, as the camera
+    gives it (224 px) above what the policy reads (64 px, shown 3.5x) -> results/pnp/objects_at_scales.png."""
+    import cv2
+    world, policy_px, panels = world_lib.World(), 64, []
+    for scale in scales:
+        knobs = {**clutter.difficulty(), "object_scale": scale}
+        scene = dict(pnp.sample_variant("plate_to_bowl", "id", world_lib.episode_rng(0, episode), knobs),
+                     split="id")
+        third = world.reset(scene, tasks.load)["third"]
+        small = cv2.resize(cv2.resize(third, (policy_px, policy_px), interpolation=cv2.INTER_AREA),
+                           third.shape[:2][::-1], interpolation=cv2.INTER_NEAREST)
+        panel = np.concatenate([third, small], axis=0)
+        cv2.putText(panel, f"object_scale {scale:g}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255))
+        panels.append(panel)
+        print(f"object_scale {scale:g}: {scene['instruction']}")
+    os.makedirs("results/pnp", exist_ok=True)
+    cv2.imwrite("results/pnp/objects_at_scales.png", cv2.cvtColor(np.concatenate(panels, axis=1),
+                                                                  cv2.COLOR_RGB2BGR))
+    return 0
+
+
+def numbers(text, flag):
+    """"1,0.8" -> (1.0, 0.8); anything else is a UserError naming the flag."""
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise world_lib.UserError(f"{flag} must be comma-separated numbers, got {text!r}") from None
 
 
 @dataclasses.dataclass
 class Config:
-    command: str = "run"  # run: walk the ladder (resumable) | plan: its next jobs | report | cost | expert
+    command: str = "run"  # run: walk the ladder (resumable) | plan: its next jobs | report | cost | expert |
+    #   grasp-tolerance | picture
     episodes: int = 40  # `expert`: episodes per variant x split
+    out: str = "results/pnp/EXPERT"  # `expert`: its report, out.md (and its episodes' reasons as json)
     workers: int = 1  # `run`: jobs at a time, one thread each if > 1 (tools/experiments.py's run_jobs)
+    scales: str = "1"  # `grasp-tolerance`, `picture`: object scales, comma-separated (clutter's object_scale)
+    offsets_cm: str = "0,1,2,3"  # `grasp-tolerance`: grasp offsets d, comma-separated
+    axes: str = "x,y,up,down"  # `grasp-tolerance`: the directions of the offsets, comma-separated
+    scenes: int = 18  # `grasp-tolerance`: fixed scenes per scale (18: every variant in every split once)
     POSITIONAL = ("command",)
 
     def __post_init__(self):
-        world_lib.check(self, command=world_lib.one_of(("run", "plan", "report", "cost", "expert")),
-                        episodes=world_lib.at_least(1), workers=world_lib.at_least(1))
+        world_lib.check(self, command=world_lib.one_of(("run", "plan", "report", "cost", "expert",
+                                                         "grasp-tolerance", "picture")),
+                        episodes=world_lib.at_least(1), workers=world_lib.at_least(1),
+                        scenes=world_lib.at_least(1))
+        low, high = clutter.KNOB_RANGES["object_scale"]
+        if not all(low <= v <= high for v in numbers(self.scales, "--scales")):
+            raise world_lib.UserError(f"--scales must lie in [{low}, {high}], got {self.scales}")
+        if not set(self.axes.split(",")) <= set(DIRECTIONS):
+            raise world_lib.UserError(f"--axes must be some of {','.join(DIRECTIONS)}, got {self.axes}")
+        if not all(0 <= v <= 10 for v in numbers(self.offsets_cm, "--offsets-cm")):
+            raise world_lib.UserError(f"--offsets-cm must lie in [0, 10], got {self.offsets_cm}")
 
 
 def parse_config(argv):
@@ -315,7 +501,12 @@ def main(cfg):
     if cfg.command == "cost":
         return cost()
     if cfg.command == "expert":
-        return expert(cfg.episodes)
+        return expert(cfg.episodes, cfg.out)
+    if cfg.command == "picture":
+        return picture(numbers(cfg.scales, "--scales"))
+    if cfg.command == "grasp-tolerance":
+        offsets, axes = numbers(cfg.offsets_cm, "--offsets-cm"), tuple(cfg.axes.split(","))
+        return grasp_tolerance(numbers(cfg.scales, "--scales"), offsets, axes, cfg.scenes)
     if cfg.command == "report":
         report()
         return 0
