@@ -1,9 +1,9 @@
 """tasks/clutter.py: how cluttered a pnp scene is (tasks/pnp.py), and the draws that make it so. Not a task.
 
 DIFFICULTY holds the knobs (distractor count, look-alike share, goal distractors, container gap, other
-sources); tools/pnp_calibration.py sets them through the environment variable PNP_DIFFICULTY (a JSON object
-of knob values) for the chapters it runs as subprocesses. The draws pick the look-alikes: objects that share
-the target's colour or its shape, containers that share the goal's kind or its colour.
+sources, object size); tools/pnp_calibration.py sets them through the environment variable PNP_DIFFICULTY (a
+JSON object of knob values) for the chapters it runs as subprocesses. The draws pick the look-alikes: objects
+that share the target's colour or its shape, containers that share the goal's kind or its colour.
 """
 import importlib
 import json

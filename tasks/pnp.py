@@ -12,7 +12,8 @@ a row of containers. The scene is built so that only the right target can be fol
   * other sources with objects of their own.
 The grasp stays easy on purpose: every object's collision shape is its bounding box (tasks/kitchen.py, built
 with tasks/sort.py's builder), at most 7 cm across the fingers, standing where the open fingers touch nothing
-else. What is hard is choosing the object and the container, which is what the paper's prompts are for.
+else: the expert's grasp survives a 2 cm error in any direction (94-100%, results/pnp/GRASP_TOLERANCE.md).
+What is hard is choosing the object and the container, which is what the paper's prompts are for.
 
     layout (camera's view: the robot at the top, the camera below the table's far edge)
 
@@ -29,8 +30,8 @@ Task variants (RoboCasa's task names) and splits:
     ood_position: the objects and sources stand on a lattice shifted by half a slot, where no demo put one
 
 Difficulty is data: tasks/clutter.py's DIFFICULTY holds the knobs (distractor count, look-alike share, goal
-distractors, container gap, other sources); every split reads them, and tools/pnp_calibration.py sets them
-through the environment variable PNP_DIFFICULTY for the chapters it runs as subprocesses. The expert
+distractors, container gap, other sources, object size); every split reads them, and tools/pnp_calibration.py
+sets them through the environment variable PNP_DIFFICULTY for the chapters it runs as subprocesses. The expert
 scores 720 of 720 episodes (40 per variant x split) and 180 of 180 with a missed first grasp and a retry
 (results/pnp/EXPERT.md); docs/world.md gives the closed loop's speed and one checkpoint's evaluation cost.
 """

@@ -213,6 +213,13 @@ def test_object_scale_out_of_range_is_one_line(monkeypatch):
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "--scales" in done.stderr, done.stderr
 
 
+def test_the_grasp_tolerance_report_is_written_from_its_records():
+    with open(os.path.join(ROOT, "results/pnp/grasp_tolerance.json")) as f:
+        found = json.load(f)
+    with open(os.path.join(ROOT, "results/pnp/GRASP_TOLERANCE.md")) as f:
+        assert f.read() == "\n".join(calibration.tolerance_report(found)) + "\n"
+
+
 @pytest.mark.parametrize("scale", [0.7, D.KNOB_RANGES["object_scale"][0]])
 def test_smaller_objects_fit_apart_and_on_their_sources(world, scale):
     """At the most cluttered point: no two objects' collision boxes come within 5 mm, no object touches a
