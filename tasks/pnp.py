@@ -12,7 +12,8 @@ a row of containers. The scene is built so that only the right target can be fol
   * other sources with objects of their own.
 The grasp stays easy on purpose: every object's collision shape is its bounding box (tasks/kitchen.py, built
 with tasks/sort.py's builder), at most 7 cm across the fingers, standing where the open fingers touch nothing
-else. What is hard is choosing the object and the container, which is what the paper's prompts are for.
+else: the expert's grasp survives a 2 cm error in any direction (94-100%, results/pnp/GRASP_TOLERANCE.md).
+What is hard is choosing the object and the container, which is what the paper's prompts are for.
 
     layout (camera's view: the robot at the top, the camera below the table's far edge)
 
@@ -29,8 +30,8 @@ Task variants (RoboCasa's task names) and splits:
     ood_position: the objects and sources stand on a lattice shifted by half a slot, where no demo put one
 
 Difficulty is data: tasks/clutter.py's DIFFICULTY holds the knobs (distractor count, look-alike share, goal
-distractors, container gap, other sources); every split reads them, and tools/pnp_calibration.py sets them
-through the environment variable PNP_DIFFICULTY for the chapters it runs as subprocesses. The expert
+distractors, container gap, other sources, object size); every split reads them, and tools/pnp_calibration.py
+sets them through the environment variable PNP_DIFFICULTY for the chapters it runs as subprocesses. The expert
 scores 720 of 720 episodes (40 per variant x split) and 180 of 180 with a missed first grasp and a retry
 (results/pnp/EXPERT.md); docs/world.md gives the closed loop's speed and one checkpoint's evaluation cost.
 """
@@ -122,7 +123,7 @@ def sample_variant(variant, split, rng, knobs=None):
     return dict(split=split, task="pnp", variant=variant,
                 objects=[objects[i] for i in rng.permutation(count)], containers=containers,
                 pairs=[[target, goal]], target_object=target, target_location=goal,
-                source=kitchen.spoken(source_kind), place_cell=None, knobs=knobs,
+                source=kitchen.spoken(source_kind), place_cell=None, knobs=clutter.recorded(knobs),
                 instruction=template.format(obj=target, src=kitchen.spoken(source_kind), loc=goal))
 
 
@@ -134,13 +135,21 @@ class Expert(tabletop.PickAndPlaceExpert):
     """Reach, descend to the object's centre height, close, lift, carry over the goal's centre, lower until
     the object clears the walls, open, retreat. miss=True: the first grasp closes on air MISS_OFFSET_M in
     front of or behind the object (whichever side is farther from every other body), lifts, opens and tries
-    again."""
+    again. offset_m=(dx, dy, dz): the grasp's descent and close that far off the object's centre, as a
+    policy's position error would put them (tools/pnp_calibration.py's grasp-tolerance measures what error a
+    grasp survives)."""
 
     MISS_OFFSET_M = 0.07
+
+    def __init__(self, world, miss=False, offset_m=(0.0, 0.0, 0.0)):
+        super().__init__(world, miss=miss)
+        self.offset_m = offset_m
 
     def grasp(self, obj_name):
         (x, y, z), settle = self.world.body_pos(obj_name), self.SETTLE_STEPS
         grasp_z = max(z, 0.02)  # the fingertips' centre at the object's: never on the table
+        dx, dy, dz = self.offset_m  # exact: adding 0.0 leaves every waypoint as it was
+        x, y, grasp_z = x + dx, y + dy, grasp_z + dz
         steps = [("reach", [x, y, self.HOVER_Z_M], 0.0, 0), ("descend", [x, y, grasp_z], 0.0, 0),
                  ("grasp", [x, y, grasp_z], 1.0, settle), ("lift", [x, y, self.CARRY_Z_M], 1.0, 0)]
         if self.miss and self.pair == 0:
