@@ -46,6 +46,14 @@ BEAN_RADIUS_M = 0.008  # four beans per basket, 8 spheres in all: the scene cost
 DELIVERED_FRACTION = 0.75  # success: 3 of the 4 beans in the bin (the expert delivers all 4; a tipped basket spills 2+)
 RAISED_Z_M = 0.19  # the task ends with the hook carried back up (its grip this high), as the other experts retreat
 RISES = ("lift", "hook lift", "retreat")  # the expert phases whose rise ends a subtask (the z_rise events)
+# Where the bins' centres stand: x metres from the robot, |y| either side of the centre line. Three limits
+# leave this small box. The third-person camera (00_world.THIRD_EYE) sees less table sideways the nearer the
+# table is to it: at x 0.49, |y| 0.26 the bin's outer corner projects 3 px inside the image's edge
+# (tests/test_hook.py projects every corner). The hand withdraws 20 cm behind the bin's centre (the notch
+# 5.5 cm, the grip 14.6 cm behind the notch), and 00_world's WORKSPACE_LO stops the commanded hand at x 0.25.
+# The bin's inner wall stays 1.5 cm clear of an ood_position basket (|y| up to 0.135 + 0.03). The carry from
+# basket to bin stays 27 cm on average (at x 0.48-0.56, |y| 0.25-0.29 the outer walls fell out of the image).
+BIN_X_M, BIN_Y_M = (0.46, 0.49), (0.25, 0.26)
 
 
 def sample(split, rng, colors=None, shapes=None):
@@ -60,7 +68,8 @@ def sample(split, rng, colors=None, shapes=None):
                     xy=(float(rng.uniform(0.53, 0.59)), float(s * rng.uniform(*spec["basket_y_m"]))))
                for c, s in zip((named[0], rest[0]), (side, -side))]
     bin_side = rng.choice([-1.0, 1.0])  # which side the destination bin stands on
-    bins = [dict(name=f"{c} bin", color=c, xy=(float(rng.uniform(0.48, 0.56)), float(s * rng.uniform(0.25, 0.29))))
+    bins = [dict(name=f"{c} bin", color=c,
+                 xy=(float(rng.uniform(*BIN_X_M)), float(s * rng.uniform(*BIN_Y_M))))
             for c, s in zip((named[1], rest[1]), (bin_side, -bin_side))]
     hook = dict(name="hook", color="olive", shape="hook", cell=None, yaw=0.0,
                 xy=(float(rng.uniform(0.29, 0.31)), float(rng.uniform(-0.12, 0.12))))

@@ -1,4 +1,5 @@
-"""The tool-use task of tasks/hook.py: its expert, its rise-marked subtasks, and its success rule."""
+"""The tool-use task of tasks/hook.py: its expert, its rise-marked subtasks, its success rule, the destination
+bin in the camera's view, and the re-plan after a dropped hook."""
 import numpy as np
 import pytest
 
@@ -245,3 +246,39 @@ def test_the_loop_with_gripper_events_keeps_the_prompt_on_the_basket(world):
     assert all(f["phase"] == "pick" for f in frames)
     carried = [f for f, p in zip(frames, phases) if p in ("carry", "above bin", "lower in")]
     assert carried and all(inside(f["crosshair"], f["boxes"][basket]) for f in carried)
+
+
+
+# --- The destination bin in the third-person camera's view --------------------------------------------------
+EDGE_PX = 2  # the bin's projected corners this far inside the image: its box prompt is not cut by the edge
+
+def bin_corners_px(world, box):
+    """The eight corners of a bin (its floor and its rim) -> their (u, v) pixels in the third-person image."""
+    (x, y), half, rim = box["xy"], hook.BIN_HALF_M, hook.BIN_WALL_M
+    corners = [(x + sx * half, y + sy * half, z) for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, rim)]
+    return np.array([W.project(c, world.third_view, world.third_proj) for c in corners])  # (8, 2)
+
+def destination_bin(scene):
+    return next(c for c in scene["containers"] if c["name"] == scene["pairs"][1][1])
+
+
+@pytest.mark.parametrize("split", list(hook.SPLITS))
+def test_the_destination_bin_lies_inside_the_image_in_every_scene(world, split):
+    """The scene sampler alone (no physics): 1,000 scenes per split, 500 of the evaluation seeds and 500 of
+    the demos' seed, and every corner of the destination bin projects at least EDGE_PX inside the image.
+    Then the scene whose bin comes nearest the edge is built: the box around the bin's pixels (what the box
+    prompt is drawn from) lies inside the image and inside the box of its projected corners."""
+    size, nearest = W.IMAGE_SIZE, (np.inf, None)
+    for seed, episode in [(s, 0) for s in range(500)] + [(hook.TASK.demo_seed, e) for e in range(500)]:
+        scene = hook.sample(split, W.episode_rng(seed, episode))
+        uv = bin_corners_px(world, destination_bin(scene))
+        margin = min(uv.min(), size - uv.max())  # px from the nearest edge
+        assert margin >= EDGE_PX, (split, seed, episode, destination_bin(scene)["xy"], uv.round(1).tolist())
+        nearest = min(nearest, (margin, scene), key=lambda pair: pair[0])
+    scene = nearest[1]
+    obs = world.reset(scene, tasks_lib.load)
+    x1, y1, x2, y2 = prompts.mask_box(obs["seg"] == world.registry[destination_bin(scene)["name"]])
+    uv = bin_corners_px(world, destination_bin(scene))
+    assert 0 < x1 and 0 < y1 and x2 < size - 1 and y2 < size - 1, (split, (x1, y1, x2, y2))
+    assert np.all(uv.min(0) - 1 <= [x1, y1]) and np.all([x2, y2] <= uv.max(0) + 1), ((x1, y1, x2, y2), uv)
+
