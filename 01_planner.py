@@ -287,7 +287,8 @@ class StubVLM:
         field_of = lambda label: re.search(rf"^{label}: (.*)$", prompt, re.M)[1]
         nxt = field_of("Next subtask")
         change = re.search(r"^LEFT_GRIPPER: (\w+) -> (\w+)$", prompt, re.M)
-        opening = re.search(r"^LEFT_FINGER_OPENING = ([0-9.]+) m$", prompt, re.M)
+        # fingers shut on nothing can measure a hair under zero (-2e-8 m), which the prompt writes -0.000
+        opening = re.search(r"^LEFT_FINGER_OPENING = (-?[0-9.]+) m$", prompt, re.M)
         return json.dumps(rule_based_answer(field_of("Current subtask"), None if nxt.startswith("None (") else nxt,
                                             change.groups() if change else None, "END EFFECTOR RISE DETECTED" in prompt,
                                             float(opening[1]) if opening else None))
@@ -385,6 +386,18 @@ class PlannerOutput:
     advanced: bool  # this invocation moved on to the next subtask (or finished the task)
     done: bool  # the last subtask is complete
 
+def pick_to_redo(subtasks, index, phi) -> int:
+    """The subtask to go back to when the closed hand lost its hold during subtasks[index] (phi: now OPEN or
+    EMPTY). A tool is the object of a pick followed by another pick, made with it (tool use: "pick up the
+    hook", then "pick up the basket"), and the hand holds it from then on: losing it, open or empty, goes back
+    to its pick. Else an object that left the closed hand while placing goes back to its pick, right before;
+    an opening hand finishes a place, and the index stays."""
+    kinds = [subtask_targets(s)[0] for s in subtasks]
+    tool = next((i for i in range(index) if kinds[i] == kinds[i + 1] == "pick"), None)
+    if tool is not None:
+        return tool
+    return index - 1 if phi == EMPTY and kinds[max(index - 1, 0):index + 1] == ["pick", "place"] else index
+
 class Planner:
     """Call .step() once per control step; the VLM runs only at t = 0 and on events (after the last subtask
     only when the hand loses what it held: a finished pick may be undone). .calls counts invocations, .log
@@ -435,9 +448,8 @@ class Planner:
         if (self.t > 1 and not event) or (self.current is not None and self.current.done and not lost_hold):
             return None  # the cheap path: no event, keep the previous output
         frame = frame() if callable(frame) else frame
-        here = [subtask_targets(s)[0] for s in self.subtasks[max(self.index - 1, 0):self.index + 1]]
-        if lost_hold and phi == EMPTY and here == ["pick", "place"]:
-            self.index -= 1  # the object left the closed hand while placing: ask again if its pick is done
+        if lost_hold:
+            self.index = pick_to_redo(self.subtasks, self.index, phi)  # ask again if that pick is done
         self.image_a = np.array(frame, copy=True) if self.image_a is None else self.image_a  # t = 0: Image A
         word = lambda value: "open" if value == OPEN else "closed"
         change = None if self.last_phi in (None, phi) else (word(self.last_phi), word(phi))

@@ -1,5 +1,7 @@
 """The tool-use task of tasks/hook.py: its expert, its rise-marked subtasks, its success rule, the destination
 bin in the camera's view, and the re-plan after a dropped hook."""
+import json
+
 import numpy as np
 import pytest
 
@@ -282,3 +284,63 @@ def test_the_destination_bin_lies_inside_the_image_in_every_scene(world, split):
     assert 0 < x1 and 0 < y1 and x2 < size - 1 and y2 < size - 1, (split, (x1, y1, x2, y2))
     assert np.all(uv.min(0) - 1 <= [x1, y1]) and np.all([x2, y2] <= uv.max(0) + 1), ((x1, y1, x2, y2), uv)
 
+
+# --- A dropped hook sends the planner back to the hook ------------------------------------------------------
+class DroppingChunks(ExpertChunks):
+    """The expert until it lowers the basket into the bin; then the hand opens where it is and the hook falls
+    (reclose: the fingers then close again on nothing, as a hook slipping out of the closed hand reads), and
+    the hand rises 18 cm."""
+
+    def __init__(self, world, reclose):
+        super().__init__(world)
+        self.script, self.reclose = None, reclose
+
+    def predict_chunk(self, obs, instruction, prompt_image=None):
+        if self.script is None and self.expert.phase_name == "lower in":
+            shut = 1.0 if self.reclose else 0.0
+            self.script = [[0, 0, 0, 0.0]] * 8 + [[0, 0, 0, shut]] * 4 + [[0, 0, 0.03, shut]] * 6
+        if self.script is None:
+            return super().predict_chunk(obs, instruction, prompt_image)
+        self.phases.append("drop")
+        return np.array([self.script.pop(0)], np.float32)
+
+
+@pytest.mark.parametrize("event, reclose", [("", False), ("", True), ("gripper", False)])
+def test_a_hook_dropped_while_placing_sends_the_planner_back_to_the_hook(world, event, reclose):
+    """A scripted episode in 05_rollout's agent: the planner is on the basket's place (the task's z_rise
+    events; with gripper events it never left the basket's pick) when the hand lets the hook fall. Its next
+    call (at the rise; with gripper events at the opening) puts it back on "pick up the hook", with the
+    crosshair on the hook, whether the hand stayed open or closed again on nothing."""
+    rollout = load("05_rollout")
+    scene = tasks_lib.get("hook").sample("id", W.episode_rng(0, 3))
+    system1 = DroppingChunks(world, reclose)
+    agent = rollout.VPVLAAgent(system1, event=event)
+    obs = world.reset(scene, tasks_lib.load)
+    agent.reset(world)
+    indices, calls = [], []  # the planner's subtask at each step; the steps of the drop it was called at
+    while system1.script != [] and world.t < 200:
+        action, info = agent.act(obs)
+        indices.append(agent.planner.index)
+        if system1.phases[-1] == "drop" and info["event"]:
+            calls.append(world.t)
+        obs = world.step(action)
+    dropped_at = system1.phases.index("drop")
+    assert indices[dropped_at - 1] == (1 if event == "gripper" else 2)  # the subtask the basket goes in under
+    assert C.episode_status(world)["reason"] == "tool_dropped"  # the hook really left the hand
+    assert len(calls) == 1, calls  # one event: the rise (z_rise) or the opening (gripper)
+    plan = agent.planner.current
+    assert (plan.subtask_index, plan.subtask, plan.target_object) == (0, "pick up the hook", "hook")
+    assert not plan.done, agent.planner.log
+    prompt, hook_box = agent.ground(plan, obs), prompts.mask_box(obs["seg"] == world.registry["hook"])
+    assert prompt["phase"] == "pick" and inside(prompt["crosshair"], hook_box)
+
+
+@pytest.mark.parametrize("width_m", [0.0, -2e-8])
+def test_a_hand_shut_on_nothing_at_a_rise_reads_empty_even_a_hair_under_zero(width_m):
+    """Shut on nothing, the fingers measure 0 or a hair under it (the prompt writes -0.000): either way the stub
+    VLM sees an empty hand at the rise and keeps the hook's pick, as after the drop above."""
+    prompt = planner.completion_prompt("pick up the hook, then put the red basket in the blue bin",
+                                       "pick up the hook", "pick up the red basket", True, ("closed", "closed"),
+                                       rise_m=0.06, finger_width_m=width_m)
+    answer = json.loads(planner.StubVLM()(prompt, []))
+    assert (answer["decision"], answer["target_object"]) == ("continue", "hook"), prompt
