@@ -50,9 +50,9 @@ RISES = ("lift", "hook lift", "retreat")  # the expert phases whose rise ends a 
 # leave this small box. The third-person camera (00_world.THIRD_EYE) sees less table sideways the nearer the
 # table is to it: at x 0.49, |y| 0.26 the bin's outer corner projects 3 px inside the image's edge
 # (tests/test_hook.py projects every corner). The hand withdraws 20 cm behind the bin's centre (the notch
-# 5.5 cm, the grip 14.6 cm behind the notch), and 00_world's WORKSPACE_LO stops the commanded hand at x 0.25.
-# The bin's inner wall stays 1.5 cm clear of an ood_position basket (|y| up to 0.135 + 0.03). The carry from
-# basket to bin stays 27 cm on average (at x 0.48-0.56, |y| 0.25-0.29 the outer walls fell out of the image).
+# 5.5 cm, the grip 14.6 cm behind the notch), and 00_world's WORKSPACE_LO stops the commanded hand at x 0.25:
+# hence x from 0.46. The bin's inner wall stays 1.5 cm clear of an ood_position basket (|y| up to
+# 0.135 + 0.03). The basket's carry to its bin averages 27 cm; the expert's episodes take ~82 control steps.
 BIN_X_M, BIN_Y_M = (0.46, 0.49), (0.25, 0.26)
 
 
