@@ -12,6 +12,7 @@ closed on nothing is not holding) changes, so it costs almost nothing inside a 1
 Run:  python 01_planner.py "put the red cube in the blue tray, then put the yellow cube in the green tray"
       python 01_planner.py --vlm openai --base-url http://127.0.0.1:8000/v1 --model Qwen/Qwen3-VL-4B-Instruct
 """
+
 import base64
 import contextlib
 import http.client
@@ -65,23 +66,47 @@ PICK_VERBS = r"pick up|pick|grab|grasp|lift up|lift|take|get"
 PLACE_VERBS = r"put|place|set|drop|move|bring|transfer|carry|stack|take"
 OTHER_VERBS = r"open|close|shut|push|pull|turn on|turn off|turn|press|slide|rotate|flip|wipe|pour|scoop|stir"
 ALL_VERBS = "|".join(sorted({*PICK_VERBS.split("|"), *PLACE_VERBS.split("|"), *OTHER_VERBS.split("|")}))
-SPLIT_RE = re.compile(rf"(?:\s*[,;]\s*(?:and\s+)?|\.\s+|\s+and\s+)(?:then\s+)?(?=(?:{ALL_VERBS})\b)"
-                      r"|\s*[,;]?\s+(?:and\s+)?then\s+")  # "..., then ..." splits whatever follows
+SPLIT_RE = re.compile(
+    rf"(?:\s*[,;]\s*(?:and\s+)?|\.\s+|\s+and\s+)(?:then\s+)?(?=(?:{ALL_VERBS})\b)"
+    r"|\s*[,;]?\s+(?:and\s+)?then\s+"
+)  # "..., then ..." splits whatever follows
 PREPS = r"into|in to|inside|in|onto|on top of|on|to|next to|near|at"
 PLACE_RE = re.compile(rf"^(?:{PLACE_VERBS})\s+(?:(?P<obj>.+?)\s+)?(?P<prep>{PREPS})\s+(?P<loc>.+)$")
 PICK_RE = re.compile(rf"^(?:{PICK_VERBS})\s+(?P<obj>.+?)(?:\s+up)?$")
 OTHER_RE = re.compile(rf"^(?P<verb>{OTHER_VERBS})\s+(?P<rest>.+)$")
 PRONOUNS = {"it", "them", "that", "this", "this one", "that one"}
-CONTAINERS = {"tray", "bowl", "basket", "box", "bin", "drawer", "pot", "pan", "sink", "jar", "cup", "mug", "bag",
-              "cabinet", "container", "microwave", "oven", "bucket"}
-FORMS = ('"pick up the X and place it in the Y", "put the X in the Y", "move the X to the Y", "sort the X", '
-         '"open/close the X", chained with ", then" or " and "')
+CONTAINERS = {
+    "tray",
+    "bowl",
+    "basket",
+    "box",
+    "bin",
+    "drawer",
+    "pot",
+    "pan",
+    "sink",
+    "jar",
+    "cup",
+    "mug",
+    "bag",
+    "cabinet",
+    "container",
+    "microwave",
+    "oven",
+    "bucket",
+}
+FORMS = (
+    '"pick up the X and place it in the Y", "put the X in the Y", "move the X to the Y", "sort the X", '
+    '"open/close the X", chained with ", then" or " and "'
+)
 SORT_RE = re.compile(r"^(?:sort (?P<obj>.+)|(?:throw|put) (?P<held>.+?) in its bin)$")  # knowledge
+
 
 def _clean(text):
     """Lower case, single spaces, no trailing full stop, no leading "please"/"first"."""
     text = " ".join(text.lower().replace("\u2019", "'").split()).rstrip(".!")
     return re.sub(r"^(?:please|first|now)\s+", "", text)
+
 
 def _noun(phrase):
     """'the red cube' -> 'red cube': the grounder looks names up without articles. A source after "from"
@@ -90,11 +115,13 @@ def _noun(phrase):
         return None
     return re.sub(r"^(?:the|a|an)\s+", "", re.sub(r"\s+from\s+.*$", "", phrase.strip())).strip()
 
+
 def _preposition(prep, location):
     """'into'/'to' become 'in' for containers, 'onto'/'to' become 'on' for surfaces: subtasks read alike."""
     if prep == "to":
         return "in" if location.split()[-1] in CONTAINERS else "on"
     return {"into": "in", "in to": "in", "inside": "in", "onto": "on", "on top of": "on"}.get(prep, prep)
+
 
 def decompose(instruction: str, knowledge=None) -> list[str]:
     """Split an instruction into atomic subtasks; a place subtask names its object, never "it"."""
@@ -127,6 +154,7 @@ def decompose(instruction: str, knowledge=None) -> list[str]:
     if not subtasks:
         raise UserError(f"empty instruction; understood forms: {FORMS}")
     return subtasks
+
 
 def subtask_targets(subtask: str) -> tuple[str, str | None, str | None]:
     """(kind, target_object, target_location) by the paper's rules: PICK and OTHER name the object only."""
@@ -183,8 +211,10 @@ class EventDetector:
             self.peak_z, self.rising_steps = z, 0
         return fired
 
+
 EMPTY_BELOW_M = 0.01  # closed fingers nearer than 1 cm hold nothing (a 4.5 cm cube: ~0.045 m, air: ~0.000 m)
 OPEN, HOLDING, EMPTY = 0.0, 1.0, 2.0  # the values of phi: any two differ by more than eps = 0.5
+
 
 def gripper_phi(gripper_closed, finger_width_m=None) -> float:
     """phi of Eq. 2 in gripper mode. Without a finger width, the paper's open / closed; with one, an object
@@ -246,22 +276,36 @@ Answer rules:
 Output format (one JSON object, nothing else):
 {{"reasoning": "...", "decision": "continue" or "proceed", "target_object": "...", "target_location": "..." or null}}"""
 
-def completion_prompt(task, current, next_subtask, gripper_closed, change=None, rise_m=None, finger_width_m=None) -> str:
+
+def completion_prompt(
+    task, current, next_subtask, gripper_closed, change=None, rise_m=None, finger_width_m=None
+) -> str:
     """change = (previous, current) gripper words if the state changed since the last call ("closed -> closed": the
     closed hand lost what it held, or gained it); rise_m = the end effector's rise (the tool-use appendix's z_rise)."""
     notices = ""
     if change is not None:
-        notices += (f"\nGRIPPER STATE CHANGE DETECTED:\nLEFT_GRIPPER: {change[0]} -> {change[1]}\n"
-                    "A change like this often means the current subtask has just been finished;\n"
-                    "weigh it together with the images before you decide.\n")
+        notices += (
+            f"\nGRIPPER STATE CHANGE DETECTED:\nLEFT_GRIPPER: {change[0]} -> {change[1]}\n"
+            "A change like this often means the current subtask has just been finished;\n"
+            "weigh it together with the images before you decide.\n"
+        )
     if rise_m is not None:  # tool use: a gripper closed on a tool cannot show a stage ending, a rise can
-        notices += (f"\nEND EFFECTOR RISE DETECTED: the gripper rose {rise_m:.3f} m since the last check.\n"
-                    "The gripper stays closed on a held tool from its grasp on, so once the tool is held,\n"
-                    "judge progress from the images and this rise, not from the gripper state.\n")
+        notices += (
+            f"\nEND EFFECTOR RISE DETECTED: the gripper rose {rise_m:.3f} m since the last check.\n"
+            "The gripper stays closed on a held tool from its grasp on, so once the tool is held,\n"
+            "judge progress from the images and this rise, not from the gripper state.\n"
+        )
     opening = "" if finger_width_m is None else f"\nLEFT_FINGER_OPENING = {finger_width_m:.3f} m"
-    return COMPLETION_PROMPT.format(task=" ".join(task.split()), current=current, notices=notices, opening=opening,
-                                    next_subtask=next_subtask or "None (this is the last subtask)",
-                                    state="closed" if gripper_closed else "open", empty_m=EMPTY_BELOW_M)
+    return COMPLETION_PROMPT.format(
+        task=" ".join(task.split()),
+        current=current,
+        notices=notices,
+        opening=opening,
+        next_subtask=next_subtask or "None (this is the last subtask)",
+        state="closed" if gripper_closed else "open",
+        empty_m=EMPTY_BELOW_M,
+    )
+
 
 def rule_based_answer(current, next_subtask, change=None, rose=False, finger_width_m=None) -> dict:
     """What a good VLM concludes from the gripper alone: a pick ends when the gripper comes to hold something (under
@@ -270,13 +314,19 @@ def rule_based_answer(current, next_subtask, change=None, rose=False, finger_wid
     if change is not None:
         empty = change[1] == "closed" and gripper_phi(1, finger_width_m) == EMPTY
         finished = (change[1] == "closed" if kind == "pick" else change == ("closed", "open")) and not empty
-        why = f"gripper {change[0]} -> {change[1]}" + (f" on nothing ({finger_width_m:.3f} m)" if empty else "")
+        why = f"gripper {change[0]} -> {change[1]}" + (
+            f" on nothing ({finger_width_m:.3f} m)" if empty else ""
+        )
         why += f" {'ends' if finished else 'does not end'} '{current}'"
     else:
         finished, why = rose, ("the arm rose after" if rose else "no state change yet in") + f" '{current}'"
     _, obj, loc = subtask_targets(next_subtask if finished and next_subtask else current)
-    return {"reasoning": why, "decision": "proceed" if finished else "continue", "target_object": obj,
-            "target_location": loc}
+    return {
+        "reasoning": why,
+        "decision": "proceed" if finished else "continue",
+        "target_object": obj,
+        "target_location": loc,
+    }
 
 
 # --- Eq. 3: the VLM, as vlm(prompt, images) -> str ------------------------------------------
@@ -298,22 +348,45 @@ class StubVLM:
         change = re.search(r"^LEFT_GRIPPER: (\w+) -> (\w+)$", prompt, re.M)
         # fingers shut on nothing can measure a hair under zero (-2e-8 m), which the prompt writes -0.000
         opening = re.search(r"^LEFT_FINGER_OPENING = (-?[0-9.]+) m$", prompt, re.M)
-        return json.dumps(rule_based_answer(field_of("Current subtask"), None if nxt.startswith("None (") else nxt,
-                                            change.groups() if change else None, "END EFFECTOR RISE DETECTED" in prompt,
-                                            float(opening[1]) if opening else None))
+        return json.dumps(
+            rule_based_answer(
+                field_of("Current subtask"),
+                None if nxt.startswith("None (") else nxt,
+                change.groups() if change else None,
+                "END EFFECTOR RISE DETECTED" in prompt,
+                float(opening[1]) if opening else None,
+            )
+        )
+
 
 class VLMError(RuntimeError):
     """A VLM call that failed: the server is down, timed out, or answered something unusable."""
 
+
 # What a VLM call can really raise: the planner falls back on these, a bug of ours (TypeError...) surfaces.
-VLM_CALL_ERRORS = (VLMError, urllib.error.URLError, TimeoutError, ConnectionError, http.client.HTTPException, ValueError)
+VLM_CALL_ERRORS = (
+    VLMError,
+    urllib.error.URLError,
+    TimeoutError,
+    ConnectionError,
+    http.client.HTTPException,
+    ValueError,
+)
+
 
 class OpenAIVLM:
     """Any OpenAI-compatible /v1/chat/completions server, standard library only; images go as base64 PNG
     image_url parts; 5xx, 429 and network errors are retried."""
 
-    def __init__(self, base_url="http://127.0.0.1:8000/v1", model="Qwen/Qwen3-VL-4B-Instruct",
-                 timeout_s=30.0, retries=2, backoff_s=0.5, api_key_env=("VP_VLA_API_KEY", "OPENAI_API_KEY")):
+    def __init__(
+        self,
+        base_url="http://127.0.0.1:8000/v1",
+        model="Qwen/Qwen3-VL-4B-Instruct",
+        timeout_s=30.0,
+        retries=2,
+        backoff_s=0.5,
+        api_key_env=("VP_VLA_API_KEY", "OPENAI_API_KEY"),
+    ):
         base = base_url.rstrip("/")
         self.url = (base if base.endswith("/v1") else base + "/v1") + "/chat/completions"
         self.model, self.timeout_s, self.retries, self.backoff_s = model, timeout_s, retries, backoff_s
@@ -321,18 +394,30 @@ class OpenAIVLM:
 
     @staticmethod
     def png_data_url(rgb: np.ndarray) -> str:
-        ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))  # cv2 wants BGR
+        ok, png = cv2.imencode(
+            ".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
+        )  # cv2 wants BGR
         if not ok:  # our image, not the server: a bug to see, never an empty picture sent to the VLM
-            raise RuntimeError(f"cv2.imencode could not encode a {np.shape(rgb)} {np.asarray(rgb).dtype} image as PNG")
+            raise RuntimeError(
+                f"cv2.imencode could not encode a {np.shape(rgb)} {np.asarray(rgb).dtype} image as PNG"
+            )
         return "data:image/png;base64," + base64.b64encode(png.tobytes()).decode("ascii")
 
     def __call__(self, prompt: str, images: list) -> str:
         content = [{"type": "text", "text": prompt}] + [
-            {"type": "image_url", "image_url": {"url": self.png_data_url(im)}} for im in images]
-        body = json.dumps({"model": self.model, "messages": [{"role": "user", "content": content}],
-                           "temperature": 0.0, "max_tokens": 512}).encode()
+            {"type": "image_url", "image_url": {"url": self.png_data_url(im)}} for im in images
+        ]
+        body = json.dumps(
+            {
+                "model": self.model,
+                "messages": [{"role": "user", "content": content}],
+                "temperature": 0.0,
+                "max_tokens": 512,
+            }
+        ).encode()
         headers = {"Content-Type": "application/json"} | (
-            {"Authorization": f"Bearer {self.api_key}"} if self.api_key else {})  # local servers need no key
+            {"Authorization": f"Bearer {self.api_key}"} if self.api_key else {}
+        )  # local servers need no key
         error = None
         for attempt in range(self.retries + 1):
             time.sleep(self.backoff_s * attempt)  # 0 s before the first attempt
@@ -363,10 +448,12 @@ def first_json_object(text: str) -> dict | None:
                 return value
     return None
 
+
 def parse_subtasks(text):
     subtasks = (first_json_object(text) or {}).get("subtasks")
     ok = isinstance(subtasks, list) and subtasks and all(isinstance(s, str) and s.strip() for s in subtasks)
     return [" ".join(s.split()) for s in subtasks] if ok else None
+
 
 def parse_completion(text, kinds):
     """Validated completion answer, or None. kinds maps each decision to the kind ("pick", "place",
@@ -381,8 +468,12 @@ def parse_completion(text, kinds):
     if not (loc is None or isinstance(loc, str)) or (kinds[decision] == "place" and loc is None):
         return None
     name = lambda phrase: _noun(" ".join(phrase.lower().split()))  # registry names are lower case
-    return {"reasoning": str(answer.get("reasoning", "")), "decision": decision, "target_object": name(obj),
-            "target_location": name(loc) if kinds[decision] == "place" else None}
+    return {
+        "reasoning": str(answer.get("reasoning", "")),
+        "decision": decision,
+        "target_object": name(obj),
+        "target_location": name(loc) if kinds[decision] == "place" else None,
+    }
 
 
 # --- The planner: Eq. 2 decides when, Eq. 3 decides what ---------------------------------------
@@ -395,6 +486,7 @@ class PlannerOutput:
     advanced: bool  # this invocation moved on to the next subtask (or finished the task)
     done: bool  # the last subtask is complete
 
+
 def pick_to_redo(subtasks, index, phi) -> int:
     """The subtask to go back to when the closed hand lost its hold during subtasks[index] (phi: now OPEN or
     EMPTY). A tool is the object of a pick followed by another pick, made with it (tool use: "pick up the
@@ -405,7 +497,8 @@ def pick_to_redo(subtasks, index, phi) -> int:
     tool = next((i for i in range(index) if kinds[i] == kinds[i + 1] == "pick"), None)
     if tool is not None:
         return tool
-    return index - 1 if phi == EMPTY and kinds[max(index - 1, 0):index + 1] == ["pick", "place"] else index
+    return index - 1 if phi == EMPTY and kinds[max(index - 1, 0) : index + 1] == ["pick", "place"] else index
+
 
 class Planner:
     """Call .step() once per control step; the VLM runs only at t = 0 and on events (after the last subtask
@@ -446,8 +539,13 @@ class Planner:
             problem = f"{self.retries + 1} invalid answers, the last {str(text)[:60]!r}"
         return None, problem
 
-    def step(self, frame: "np.ndarray | Callable[[], np.ndarray]", gripper_closed: float, ee_z: float,
-             finger_width_m: float | None = None) -> PlannerOutput | None:
+    def step(
+        self,
+        frame: "np.ndarray | Callable[[], np.ndarray]",
+        gripper_closed: float,
+        ee_z: float,
+        finger_width_m: float | None = None,
+    ) -> PlannerOutput | None:
         """frame: the overhead image, or a function that renders it (System 2 looks only on a call);
         finger_width_m: the measured finger opening (None: unknown, a closed gripper holds)."""
         phi = gripper_phi(gripper_closed, finger_width_m)
@@ -465,7 +563,9 @@ class Planner:
         rise_m = float(ee_z) - self.z_low if event and self.detector.mode == "z_rise" else None
         current = self.subtasks[self.index]
         nxt = self.subtasks[self.index + 1] if self.index + 1 < len(self.subtasks) else None
-        prompt = completion_prompt(self.instruction, current, nxt, phi != OPEN, change, rise_m, finger_width_m)
+        prompt = completion_prompt(
+            self.instruction, current, nxt, phi != OPEN, change, rise_m, finger_width_m
+        )
         kinds = {"continue": subtask_targets(current)[0], "proceed": subtask_targets(nxt or current)[0]}
         answer, problem = self._ask(prompt, [self.image_a, frame], lambda text: parse_completion(text, kinds))
         source = "vlm" if answer else "rule"
@@ -478,8 +578,14 @@ class Planner:
             self.index, self.image_a = self.index + 1, np.array(frame, copy=True)  # new Image A
         self.calls, self.last_phi, self.z_low = self.calls + 1, phi, float(ee_z)
         self.log.append({"t": self.t - 1, "source": source, **answer})
-        self.current = PlannerOutput(self.index, self.subtasks[self.index], answer["target_object"],
-                                     answer["target_location"], advanced, done)
+        self.current = PlannerOutput(
+            self.index,
+            self.subtasks[self.index],
+            answer["target_object"],
+            answer["target_location"],
+            advanced,
+            done,
+        )
         return self.current
 
 
@@ -500,25 +606,37 @@ def simulated_trace(subtasks):
         rows += [(grip, 0.12, ""), (grip, 0.20, "")]
     return rows
 
+
 def main(cfg: Config) -> int:
     vlm = OpenAIVLM(cfg.base_url, cfg.model, cfg.timeout_s, cfg.retries) if cfg.vlm == "openai" else StubVLM()
-    planner = Planner(cfg.instruction, vlm, cfg.event, cfg.debounce, cfg.retries)  # UserError: an unparsable instruction
+    planner = Planner(
+        cfg.instruction, vlm, cfg.event, cfg.debounce, cfg.retries
+    )  # UserError: an unparsable instruction
     print(json.dumps({"subtasks": planner.subtasks}, indent=2))
     frame = np.full((224, 224, 3), 128, np.uint8)  # no simulator here: a grey stand-in frame
     print(f"trace (event={cfg.event}, debounce={cfg.debounce} steps at 10 Hz, vlm={cfg.vlm}):")
     print("   t  gripper  z_m   E  planner")
     for t, (grip, z, note) in enumerate(simulated_trace(planner.subtasks)):
         out = planner.step(frame, grip, z)
-        what = "-" if out is None else (f"{planner.log[-1]['decision']:8s} -> " + ("DONE" if out.done else
-                                        f"[{out.subtask_index}] {out.subtask}") + f"  (object={out.target_object}, "
-                                        f"location={out.target_location})")
+        what = (
+            "-"
+            if out is None
+            else (
+                f"{planner.log[-1]['decision']:8s} -> "
+                + ("DONE" if out.done else f"[{out.subtask_index}] {out.subtask}")
+                + f"  (object={out.target_object}, "
+                f"location={out.target_location})"
+            )
+        )
         event, note = "-" if t == 0 else "1" if planner.last_event else ".", f"  <- {note}" if note else ""
         print(f"  {t:2d}  {'closed' if grip else 'open':7s}  {z:.2f}  {event}  {what}{note}")
     print(f"planner invoked {planner.calls} times in {t + 1} steps; done={planner.current.done}")
     return 0
 
+
 def parse_config(argv):
     return cli.parse(argv, Config)
+
 
 if __name__ == "__main__":
     sys.exit(cli.run(main, parse_config))

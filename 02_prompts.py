@@ -17,6 +17,7 @@ geometry is stored in 224-pixel third-person coordinates.
 Run:  python 02_prompts.py --seed 0 --out runs                 (figure of both phases: runs/prompts.png)
       python 02_prompts.py --bench 100                            (grounding error and time)
 """
+
 import importlib
 import json
 import os
@@ -33,7 +34,9 @@ import numpy as np
 from support import cli  # the command line every script shares (support/ is not part of the reading)
 
 world_lib = importlib.import_module("00_world")  # the demo's scenes
-common_lib = importlib.import_module("tasks.common")  # the event a task needs (annotate), the demo's expert episode
+common_lib = importlib.import_module(
+    "tasks.common"
+)  # the event a task needs (annotate), the demo's expert episode
 tasks = importlib.import_module("tasks")  # the registry: the demo's one_step scenes
 planner_lib = importlib.import_module("01_planner")  # annotate() runs the System 2 planner
 
@@ -74,7 +77,7 @@ def ground_sim(name, seg, registry):
     if isinstance(registry[name], (list, tuple)):
         mask = np.zeros(np.shape(seg), bool)
         x1, y1, x2, y2 = registry[name]
-        mask[max(y1, 0):y2 + 1, max(x1, 0):x2 + 1] = True
+        mask[max(y1, 0) : y2 + 1, max(x1, 0) : x2 + 1] = True
         return mask, 1.0
     mask = np.asarray(seg) == registry[name]  # (H, W)
     return (mask, 1.0) if mask.any() else (None, 0.0)
@@ -96,7 +99,7 @@ def _hsv_distance(h, s, v, ref_h, ref_s, ref_v):
     dh = np.minimum(dh, 1.0 - dh) * np.minimum(s, ref_s)  # fraction of the hue circle, 0 .. 0.5
     log_ratio = np.log((v + 1e-3) / (ref_v + 1e-3))
     dv = np.maximum(0.0, np.maximum(log_ratio - np.log(1.1), np.log(0.45) - log_ratio))
-    return np.sqrt((8.0 * dh) ** 2 + (s - ref_s) ** 2 + dv ** 2)  # 8: 8 degrees of hue ~ 0.15
+    return np.sqrt((8.0 * dh) ** 2 + (s - ref_s) ** 2 + dv**2)  # 8: 8 degrees of hue ~ 0.15
 
 
 def ground_color(name, rgb, colors, max_dist=0.3, min_area_px=4):
@@ -171,9 +174,10 @@ def user_box(x1, y1, x2, y2, size=IMAGE_SIZE):
 # would blur to a few tinted pixels at 64 px and could pass for a red or green object.
 WHITE, BLACK = 255, 0
 
+
 def _rect(mask, x1, y1, x2, y2):
     """Set the inclusive pixel rectangle, clipped to the mask."""
-    mask[max(y1, 0):max(y2 + 1, 0), max(x1, 0):max(x2 + 1, 0)] = True
+    mask[max(y1, 0) : max(y2 + 1, 0), max(x1, 0) : max(x2 + 1, 0)] = True
 
 
 def draw_prompts(rgb, crosshair_xy=None, box=None, style="crosshair", scale=None):
@@ -191,8 +195,12 @@ def draw_prompts(rgb, crosshair_xy=None, box=None, style="crosshair", scale=None
     white = np.zeros((h + 2 * u, w + 2 * u), bool)
     if box is not None:
         x1, y1, x2, y2 = (to_px(v) for v in box)
-        for rect in ((x1 + lo, y1 + lo, x2 + hi, y1 + hi), (x1 + lo, y2 + lo, x2 + hi, y2 + hi),
-                     (x1 + lo, y1 + lo, x1 + hi, y2 + hi), (x2 + lo, y1 + lo, x2 + hi, y2 + hi)):
+        for rect in (
+            (x1 + lo, y1 + lo, x2 + hi, y1 + hi),
+            (x1 + lo, y2 + lo, x2 + hi, y2 + hi),
+            (x1 + lo, y1 + lo, x1 + hi, y2 + hi),
+            (x2 + lo, y1 + lo, x2 + hi, y2 + hi),
+        ):
             _rect(white, *rect)  # the four edges, centred on the box's extent
     if crosshair_xy is not None:
         cx, cy = to_px(crosshair_xy[0]), to_px(crosshair_xy[1])
@@ -203,7 +211,7 @@ def draw_prompts(rgb, crosshair_xy=None, box=None, style="crosshair", scale=None
                 _rect(white, cx + a, cy + lo, cx + b, cy + hi)  # horizontal arm
                 _rect(white, cx + lo, cy + a, cx + hi, cy + b)  # vertical arm
         else:
-            yy, xx = np.mgrid[:h + 2 * u, :w + 2 * u]
+            yy, xx = np.mgrid[: h + 2 * u, : w + 2 * u]
             white |= (xx - cx) ** 2 + (yy - cy) ** 2 <= round(2 * w / 64) ** 2  # a disc of radius ~W/32
     # The outline is the white grown by u in every direction: all outlines go down before any white
     # line, so where prompts cross, white stays on top.
@@ -218,8 +226,10 @@ def shown_prompts(frame_prompts, decomposition=True):
     only the current phase's (crosshair while picking, box while placing); without it both (the
     ablation). The drawing and the JSON target both ask here, so they always agree."""
     phase = frame_prompts.get("phase")
-    return (frame_prompts.get("crosshair") if not decomposition or phase == "pick" else None,
-            frame_prompts.get("box") if not decomposition or phase == "place" else None)
+    return (
+        frame_prompts.get("crosshair") if not decomposition or phase == "pick" else None,
+        frame_prompts.get("box") if not decomposition or phase == "place" else None,
+    )
 
 
 def prompt_image(rgb, frame_prompts, variant_style="crosshair", decomposition=True, size=None):
@@ -268,8 +278,10 @@ def _json_from_bins(point_bins=None, box_bins=None):
 
 def grounding_json(crosshair_xy=None, box=None, size=IMAGE_SIZE):
     """Prompt geometry in pixels -> the paper's JSON grounding target with binned integers."""
-    return _json_from_bins(None if crosshair_xy is None else to_bin(crosshair_xy, size),
-                           None if box is None else to_bin(box, size))
+    return _json_from_bins(
+        None if crosshair_xy is None else to_bin(crosshair_xy, size),
+        None if box is None else to_bin(box, size),
+    )
 
 
 def parse_grounding_json(json_str, size=IMAGE_SIZE):
@@ -295,9 +307,17 @@ class GroundingTokenizer:
       <bos> [ {"point_2d": [ x , y ], "label": "target_object"} , {"bbox_2d": [ x1 , y1 , x2 , y2 ], "label": "target_location"} ] <eos>
     ids: 0 <pad>, 1 <bos>, 2 <eos>, then the structural tokens, then one token per bin 0..999.
     """
+
     SPECIAL = ["<pad>", "<bos>", "<eos>"]
-    STRUCTURE = {"[": "[", "]": "]", ", ": ",", '{"point_2d": [': "P", '{"bbox_2d": [': "B",
-                 '], "label": "target_object"}': "O", '], "label": "target_location"}': "L"}  # -> grammar letter
+    STRUCTURE = {
+        "[": "[",
+        "]": "]",
+        ", ": ",",
+        '{"point_2d": [': "P",
+        '{"bbox_2d": [': "B",
+        '], "label": "target_object"}': "O",
+        '], "label": "target_location"}': "L",
+    }  # -> grammar letter
     # Every string grounding_json can write, with n for a bin token: nothing, a point, a box, or both.
     GRAMMAR = re.compile(r"\[(Pn,nO(,Bn,n,n,nL)?|Bn,n,n,nL)?\]")
 
@@ -327,7 +347,7 @@ class GroundingTokenizer:
         if ids and ids[0] == self.bos_id:
             ids = ids[1:]
         if self.eos_id in ids:
-            ids = ids[:ids.index(self.eos_id)]
+            ids = ids[: ids.index(self.eos_id)]
         if any(not len(self.SPECIAL) <= i < self.vocab_size for i in ids):
             return None
         letters = "".join("n" if i >= self.first_bin_id else self.STRUCTURE[self.tokens[i]] for i in ids)
@@ -347,7 +367,10 @@ def ground_plan(plan, subtasks, ground, last_seen=None):
         next_kind, _, next_location = planner_lib.subtask_targets(subtasks[plan.subtask_index + 1])
         location = next_location if next_kind == "place" else None
     geometry = {}
-    for kind, name, measure in (("crosshair", plan.target_object, mask_centroid), ("box", location, mask_box)):
+    for kind, name, measure in (
+        ("crosshair", plan.target_object, mask_centroid),
+        ("box", location, mask_box),
+    ):
         mask = ground(name)[0] if name else None
         if mask is not None:
             last_seen[name] = measure(mask)
@@ -393,20 +416,36 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None, event=N
     frames, warned, plan, last_seen = [], set(), None, {}
     widths = episode.get("finger_width_m")  # None (a hand-made episode): a closed gripper counts as holding
     for t in range(len(episode["third"])):
+
         def ground(name):
-            mask, score = (ground_sim(name, episode["seg"][t], episode["registry"]) if grounder == "sim"
-                           else ground_color(name, episode["third"][t], colors))
+            mask, score = (
+                ground_sim(name, episode["seg"][t], episode["registry"])
+                if grounder == "sim"
+                else ground_color(name, episode["third"][t], colors)
+            )
             if mask is None and name not in warned:  # once per name: a carried object may hide for long
                 warned.add(name)
-                warnings.warn(f"annotate: could not ground {name!r} (frame {t}); keeping where it was last seen")
+                warnings.warn(
+                    f"annotate: could not ground {name!r} (frame {t}); keeping where it was last seen"
+                )
             return mask, score
+
         # once per control step, as in a rollout; None means "not invoked, keep the last output"
-        out = planner.step(episode["third"][t], float(episode["gripper_closed"][t]), float(episode["ee_pos"][t][2]),
-                           None if widths is None else float(widths[t]))
+        out = planner.step(
+            episode["third"][t],
+            float(episode["gripper_closed"][t]),
+            float(episode["ee_pos"][t][2]),
+            None if widths is None else float(widths[t]),
+        )
         plan = out or plan
-        frame = dict(ground_plan(plan, planner.subtasks, ground, last_seen), key_frame=out is not None,
-                     subtask_index=plan.subtask_index, subtask=plan.subtask,
-                     target_object=plan.target_object, target_location=plan.target_location)
+        frame = dict(
+            ground_plan(plan, planner.subtasks, ground, last_seen),
+            key_frame=out is not None,
+            subtask_index=plan.subtask_index,
+            subtask=plan.subtask,
+            target_object=plan.target_object,
+            target_location=plan.target_location,
+        )
         frame["json"] = frame_json(frame)
         frames.append(frame)
     return frames
@@ -431,22 +470,32 @@ def bench(cfg, world_lib):
             masks = {}
             for kind in errors:
                 start = time.perf_counter()
-                masks[kind] = (ground_sim(name, obs["seg"], world.registry) if kind == "sim"
-                               else ground_color(name, images[kind], world_lib.COLORS))[0]
+                masks[kind] = (
+                    ground_sim(name, obs["seg"], world.registry)
+                    if kind == "sim"
+                    else ground_color(name, images[kind], world_lib.COLORS)
+                )[0]
                 seconds.get(kind, []).append(time.perf_counter() - start)
             if name.endswith("tray"):  # a tray's 3D centre is its floor; compare boxes instead
                 found = masks["color"] is not None
-                box_px.append(np.abs(np.subtract(mask_box(masks["color"]), mask_box(masks["sim"]))).max()
-                              if found else np.inf)
+                box_px.append(
+                    np.abs(np.subtract(mask_box(masks["color"]), mask_box(masks["sim"]))).max()
+                    if found
+                    else np.inf
+                )
                 continue
             # project() gives continuous coordinates (pixel j spans [j, j+1)); ours put centres on j
             uv = world_lib.project(world.body_pos(name), world.third_view, world.third_proj) - 0.5
             for kind, mask in masks.items():
-                errors[kind].append(np.inf if mask is None else np.linalg.norm(np.subtract(mask_centroid(mask), uv)))
+                errors[kind].append(
+                    np.inf if mask is None else np.linalg.norm(np.subtract(mask_centroid(mask), uv))
+                )
     for kind, e in errors.items():
         timing = f"; {1000 * np.mean(seconds[kind]):.2f} ms per call" if kind in seconds else ""
-        print(f"{kind:16s} centroid error mean {np.mean(e):.2f} px, max {np.max(e):.2f} px over "
-              f"{len(e)} objects in {cfg.bench} scenes{timing}")
+        print(
+            f"{kind:16s} centroid error mean {np.mean(e):.2f} px, max {np.max(e):.2f} px over "
+            f"{len(e)} objects in {cfg.bench} scenes{timing}"
+        )
     print(f"color tray boxes: corners within {np.max(box_px)} px of the exact box ({len(box_px)} trays)")
 
 
@@ -456,24 +505,32 @@ def main(cfg):
     world = world_lib.World()
     scene = tasks.get("one_step").sample("id", world_lib.episode_rng(cfg.seed, 0))
     result = common_lib.run_expert(world, scene, max_steps=120)
-    episode = dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry), scene=scene)
+    episode = dict(
+        result["data"], instruction=scene["instruction"], registry=dict(world.registry), scene=scene
+    )
     frames = annotate(episode, grounder=cfg.grounder, colors=world_lib.COLORS)
     place_ts = [t for t, f in enumerate(frames) if f["phase"] == "place"]
     if not place_ts:
         raise world_lib.UserError(f"the expert never grasped in scene {cfg.seed}; try another --seed")
     pick_t, place_t = 0, place_ts[len(place_ts) // 2]  # the start, and mid-carry
-    draw = lambda t, size=None: prompt_views(episode["third"][t], frames[t], cfg.overlay,
-                                             variant_style=cfg.style, size=size)[-1]
+    draw = lambda t, size=None: prompt_views(
+        episode["third"][t], frames[t], cfg.overlay, variant_style=cfg.style, size=size
+    )[-1]
     small = cv2.resize(draw(pick_t, size=64), (IMAGE_SIZE, IMAGE_SIZE), interpolation=cv2.INTER_NEAREST)
-    panels = [(episode["third"][pick_t], f"third-person, t={pick_t}"), (draw(pick_t), f"pick prompt, t={pick_t}"),
-              (draw(place_t), f"place prompt, t={place_t}"), (small, "pick prompt at 64 px"),
-              (episode["wrist"][place_t], f"wrist, t={place_t}")]
+    panels = [
+        (episode["third"][pick_t], f"third-person, t={pick_t}"),
+        (draw(pick_t), f"pick prompt, t={pick_t}"),
+        (draw(place_t), f"place prompt, t={place_t}"),
+        (small, "pick prompt at 64 px"),
+        (episode["wrist"][place_t], f"wrist, t={place_t}"),
+    ]
     if cfg.overlay == "direct":  # the policy never sees the clean observation
         panels = panels[1:]
-    text = [f"{scene['instruction']}   (grounder {cfg.grounder}, style {cfg.style}, overlay {cfg.overlay})"] + [
-        f"t={t} {frames[t]['subtask']}: {frames[t]['json']}" for t in (pick_t, place_t)]
+    text = [
+        f"{scene['instruction']}   (grounder {cfg.grounder}, style {cfg.style}, overlay {cfg.overlay})"
+    ] + [f"t={t} {frames[t]['subtask']}: {frames[t]['json']}" for t in (pick_t, place_t)]
     canvas = np.full((IMAGE_SIZE + 26 + 18 * len(text), IMAGE_SIZE * len(panels), 3), 255, np.uint8)
-    canvas[20:20 + IMAGE_SIZE] = np.concatenate([p for p, _ in panels], axis=1)  # (224, 224 * n, 3)
+    canvas[20 : 20 + IMAGE_SIZE] = np.concatenate([p for p, _ in panels], axis=1)  # (224, 224 * n, 3)
     lines = [(title, 4 + IMAGE_SIZE * i, 14) for i, (_, title) in enumerate(panels)]
     for line, x, y in lines + [(line, 4, IMAGE_SIZE + 36 + 18 * i) for i, line in enumerate(text)]:
         cv2.putText(canvas, line, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)

@@ -27,6 +27,7 @@ grounding loss gives exactly zero gradient to psi (Eq. 6's "backpropagated only 
 Run: python 03_policy.py                 (architecture, parameter counts, chunk latency)
      python 03_policy.py --train-bench   (also: training samples/s, batch 32 + 8 key frames)
 """
+
 import dataclasses
 import importlib
 import json
@@ -43,8 +44,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from support import checkpoints as checkpoints_lib  # loading checkpoints an older 03_policy.py wrote
-from support import precision as precision_lib  # does this CPU train faster in bf16 ("auto")
 from support import cli  # the command line every script shares (support/ is not part of the reading)
+from support import precision as precision_lib  # does this CPU train faster in bf16 ("auto")
 
 prompts = importlib.import_module("02_prompts")  # GroundingTokenizer, grounding_json
 PRECISIONS = ("auto", "fp32", "bf16")  # training arithmetic (Config.precision)
@@ -87,20 +88,39 @@ class Config:  # the model's shape: saved in every checkpoint, so the demo's swi
 
     def __post_init__(self):  # one-line errors naming the flag (cli.check), before any model is built
         at_least = cli.at_least
-        cli.check(self, resolution=at_least(16), conv_channels=at_least(8), n_keypoints=at_least(1),
-                  grid=at_least(1), d_model=at_least(1), n_layers=at_least(1), n_heads=at_least(1),
-                  chunk=at_least(1), max_text_len=at_least(1))
-        if self.conv_channels % 8 or self.d_model % self.n_heads:  # GroupNorm(8, C); heads split d_model evenly
-            raise cli.UserError(f"--conv-channels must be a multiple of 8 and --d-model of --n-heads; got "
-                                f"{self.conv_channels}, {self.d_model}, {self.n_heads}")
+        cli.check(
+            self,
+            resolution=at_least(16),
+            conv_channels=at_least(8),
+            n_keypoints=at_least(1),
+            grid=at_least(1),
+            d_model=at_least(1),
+            n_layers=at_least(1),
+            n_heads=at_least(1),
+            chunk=at_least(1),
+            max_text_len=at_least(1),
+        )
+        if (
+            self.conv_channels % 8 or self.d_model % self.n_heads
+        ):  # GroupNorm(8, C); heads split d_model evenly
+            raise cli.UserError(
+                f"--conv-channels must be a multiple of 8 and --d-model of --n-heads; got "
+                f"{self.conv_channels}, {self.d_model}, {self.n_heads}"
+            )
 
 
 # --- The variants of the ablation study (Sec. 4.5 and its table) ----------------------------------
 # images: which views enter the policy, in this order; "prompt" is 02_prompts.prompt_image, i.e. the
 # third-person view with the crosshair and box drawn on it. overlay "separate" keeps the raw view
 # beside it (the method), "direct" replaces the raw view by it (50.8 vs 53.8 in the paper).
-_FULL = dict(images=("third", "prompt", "wrist"), style="crosshair", overlay="separate",
-             lambda_ground=0.1, key_frames_only=True, decomposition=True)
+_FULL = dict(
+    images=("third", "prompt", "wrist"),
+    style="crosshair",
+    overlay="separate",
+    lambda_ground=0.1,
+    key_frames_only=True,
+    decomposition=True,
+)
 VARIANTS = {
     "full": _FULL,
     "no_prompt": dict(_FULL, images=("third", "wrist"), style=None, overlay=None, lambda_ground=0.0),
@@ -153,8 +173,10 @@ class Vocab:
 def images_to_tensor(images, size):
     """list of uint8 (H, W, 3) RGB -> uint8 tensor (n_img, 3, size, size). INTER_AREA averages the
     224 px camera down without aliasing thin prompt lines away; uint8 keeps a training set small."""
-    resized = [img if img.shape[:2] == (size, size)
-               else cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA) for img in images]
+    resized = [
+        img if img.shape[:2] == (size, size) else cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+        for img in images
+    ]
     return torch.from_numpy(np.stack(resized)).permute(0, 3, 1, 2).contiguous()  # (n_img, 3, R, R)
 
 
@@ -164,8 +186,9 @@ def prepare_inputs(obs, instruction, prompt_image, image_names, vocab, size, max
     views = {"third": obs["third"], "wrist": obs["wrist"], "prompt": prompt_image}
     images = images_to_tensor([views[name] for name in image_names], size)
     text_ids = torch.tensor(vocab.encode(instruction, max_text_len), dtype=torch.long)  # (L,)
-    proprio = torch.tensor([*np.asarray(obs["ee_pos"], np.float32), float(obs["gripper_closed"])],
-                           dtype=torch.float32)  # (4,)
+    proprio = torch.tensor(
+        [*np.asarray(obs["ee_pos"], np.float32), float(obs["gripper_closed"])], dtype=torch.float32
+    )  # (4,)
     return images, text_ids, proprio
 
 
@@ -202,11 +225,12 @@ class ImageEncoder(nn.Module):
         self.keypoint_maps = nn.Conv2d(c, cfg.n_keypoints, 1)
         self.log_temperature = nn.Parameter(torch.zeros(cfg.n_keypoints))  # learned softmax sharpness
         # a keypoint token says where (x, y), how strongly (max logit) and, with FiLM, what (its feature)
-        self.keypoint_proj = nn.Sequential(nn.Linear(3 + c * cfg.film, cfg.d_model), nn.GELU(),
-                                           nn.Linear(cfg.d_model, cfg.d_model))
+        self.keypoint_proj = nn.Sequential(
+            nn.Linear(3 + c * cfg.film, cfg.d_model), nn.GELU(), nn.Linear(cfg.d_model, cfg.d_model)
+        )
         # The whole grid x grid pooled map becomes ONE layout token: which colour is roughly where,
         # for the instruction words to match against, without paying attention cost for g*g tokens.
-        self.grid, self.layout_proj = cfg.grid, nn.Linear(c * cfg.grid ** 2, cfg.d_model)
+        self.grid, self.layout_proj = cfg.grid, nn.Linear(c * cfg.grid**2, cfg.d_model)
 
     def forward(self, x, film=None, dtype=torch.float32):  # x (N, 3, R, R) normalised; film (N, 4, 2, C)
         N, h = len(x), x.to(dtype)  # bf16 while training on AMX: these 16-channel convs run ~1.9x faster
@@ -224,7 +248,9 @@ class ImageEncoder(nn.Module):
             values.append(feat.flatten(2).transpose(1, 2))  # (N, h*w, C): what each cell holds
         mean = attn @ torch.cat(values, -1)  # (N, n_kp, 2 [+ C]): expected position [and feature]
         strength = maps.amax(-1, keepdim=True)  # (N, n_kp, 1): is the thing there at all (a box?)
-        keypoints = self.keypoint_proj(torch.cat([mean[..., :2], strength, mean[..., 2:]], -1))  # (N, n_kp, d)
+        keypoints = self.keypoint_proj(
+            torch.cat([mean[..., :2], strength, mean[..., 2:]], -1)
+        )  # (N, n_kp, d)
         layout = self.layout_proj(F.adaptive_avg_pool2d(feat, self.grid).flatten(1))  # (N, d)
         return torch.cat([keypoints, layout[:, None]], 1)  # (N, n_kp + 1, d)
 
@@ -266,7 +292,7 @@ class VPPolicy(nn.Module):
             self.film_queries = nn.Parameter(0.02 * torch.randn(2, d))
             self.film_out = nn.Linear(2 * d + 4, 4 * 2 * cfg.conv_channels)  # -> (dg, db) x 4 layers
             nn.init.zeros_(self.film_out.weight)  # identity FiLM at init: training starts from the
-            nn.init.zeros_(self.film_out.bias)    # unconditioned encoder and learns what words change
+            nn.init.zeros_(self.film_out.bias)  # unconditioned encoder and learns what words change
             self.film_on = [float(cfg.film_prompt or name != "prompt") for name in self.image_names]
         self.answer_embed = nn.Embedding(self.tokenizer.vocab_size, d)
         self.answer_pos = nn.Parameter(0.02 * torch.randn(1, self.tokenizer.max_len, d))  # 19 ids at most
@@ -276,9 +302,13 @@ class VPPolicy(nn.Module):
         # psi too: a pretrained VLM does not have them, they exist only to carry actions, and they
         # get the action head's larger learning rate. Eq. (6) holds because no answer attends to them.
         self.action_queries = nn.Parameter(0.02 * torch.randn(1, cfg.chunk, d))
-        self.action_head = nn.ModuleDict(dict(
-            ln=nn.LayerNorm(d), mlp=nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d)),
-            out=nn.Linear(d, 4)))
+        self.action_head = nn.ModuleDict(
+            dict(
+                ln=nn.LayerNorm(d),
+                mlp=nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d)),
+                out=nn.Linear(d, 4),
+            )
+        )
         # Normalisation statistics travel with the weights (set by 04_train.py, saved in checkpoints).
         for name, value in (("action_mean", 0), ("action_std", 1), ("proprio_mean", 0), ("proprio_std", 1)):
             self.register_buffer(name, torch.full((4,), float(value)))
@@ -295,8 +325,10 @@ class VPPolicy(nn.Module):
         return [p for p in self.parameters() if id(p) not in psi]
 
     def set_normalization(self, action_mean, action_std, proprio_mean, proprio_std):
-        for name, value in zip(("action_mean", "action_std", "proprio_mean", "proprio_std"),
-                               (action_mean, action_std, proprio_mean, proprio_std)):
+        for name, value in zip(
+            ("action_mean", "action_std", "proprio_mean", "proprio_std"),
+            (action_mean, action_std, proprio_mean, proprio_std),
+        ):
             # a floor on std: the gripper or z can be constant in a tiny data set
             value = torch.as_tensor(np.asarray(value, np.float32))
             getattr(self, name).copy_(value.clamp_min(1e-3) if name.endswith("std") else value)
@@ -320,9 +352,11 @@ class VPPolicy(nn.Module):
         film = None
         if self.cfg.film:  # FiLM (Perez et al. 2018): the words set each conv channel's gain and bias
             scores = (text @ self.film_queries.T).masked_fill(~text_valid[..., None], -1e9)  # (B, L, 2)
-            pooled = torch.softmax(scores / self.cfg.d_model ** 0.5, 1).transpose(1, 2) @ text  # (B, 2, d)
+            pooled = torch.softmax(scores / self.cfg.d_model**0.5, 1).transpose(1, 2) @ text  # (B, 2, d)
             film = self.film_out(torch.cat([pooled.flatten(1), prop_in], -1)).view(B, 1, 4, 2, -1)  # per view
-            film = (film * torch.tensor(self.film_on)[:, None, None, None]).flatten(0, 1)  # (B*n_img, 4, 2, C)
+            film = (film * torch.tensor(self.film_on)[:, None, None, None]).flatten(
+                0, 1
+            )  # (B*n_img, 4, 2, C)
         low = self.bf16 and torch.is_grad_enabled()  # bf16 in training only (Config.precision)
         img = self.encoder(x, film, torch.bfloat16 if low else torch.float32)  # (B*n_img, n_tok, d)
         img = img.view(B, n_img, -1, self.cfg.d_model) + self.image_embed + self.slot_embed
@@ -338,9 +372,9 @@ class VPPolicy(nn.Module):
             for block in self.blocks:
                 x = block(x, allowed)  # (B, T, d)
         x = self.ln_final(x.float())
-        h = self.action_head.ln(x[:, P:P + K])  # (B, K, d): only the query outputs reach psi
+        h = self.action_head.ln(x[:, P : P + K])  # (B, K, d): only the query outputs reach psi
         actions = self.action_head.out(h + self.action_head.mlp(h))  # (B, K, 4)
-        logits = self.lm_head(x[:, P + K:]) if A else None  # (B, A, V)
+        logits = self.lm_head(x[:, P + K :]) if A else None  # (B, A, V)
         return actions, logits
 
     @staticmethod
@@ -352,7 +386,7 @@ class VPPolicy(nn.Module):
         causal_answers = is_answer[:, None] & is_answer[None, :] & (idx[None, :] <= idx[:, None])
         allowed = is_prefix[None, :] | causal_answers  # (T, T)
         key_valid = torch.ones(text_valid.shape[0], T, dtype=torch.bool)  # (B, T)
-        key_valid[:, n_img_tokens:n_img_tokens + text_valid.shape[1]] = text_valid
+        key_valid[:, n_img_tokens : n_img_tokens + text_valid.shape[1]] = text_valid
         return (allowed[None] & key_valid[:, None, :])[:, None]  # (B, 1, T, T)
 
     # --- the interface rollout uses (LeRobot-style: reset, predict) -----------------------------
@@ -362,8 +396,15 @@ class VPPolicy(nn.Module):
     def _batch(self, obs, instruction, prompt_image):
         if "prompt" in self.image_names and prompt_image is None:
             raise ValueError(f"variant {self.cfg.variant!r} needs a prompt image (02_prompts.prompt_image)")
-        images, text_ids, proprio = prepare_inputs(obs, instruction, prompt_image, self.image_names,
-                                                   self.vocab, self.resolution, self.cfg.max_text_len)
+        images, text_ids, proprio = prepare_inputs(
+            obs,
+            instruction,
+            prompt_image,
+            self.image_names,
+            self.vocab,
+            self.resolution,
+            self.cfg.max_text_len,
+        )
         return images[None], text_ids[None], proprio[None]  # batch of one
 
     @torch.inference_mode()
@@ -396,12 +437,17 @@ def action_l1(actions, target_actions):
 def grounding_ce(answer_logits, answer_ids, pad_id):
     """CE on the answer tokens only (the released code puts CE on every token; we do not): logit i
     predicts token i + 1, padding after <eos> is ignored."""
-    return F.cross_entropy(answer_logits[:, :-1].flatten(0, 1), answer_ids[:, 1:].flatten(), ignore_index=pad_id)
+    return F.cross_entropy(
+        answer_logits[:, :-1].flatten(0, 1), answer_ids[:, 1:].flatten(), ignore_index=pad_id
+    )
 
 
 def make_optimizer(policy, lr_omega, lr_psi, weight_decay=0.01):
     """AdamW at omega's and psi's rates, fused: one kernel for all 73 tensors (1.3 ms per step, not 4.2)."""
-    groups = [dict(params=policy.omega_parameters(), lr=lr_omega), dict(params=policy.psi_parameters(), lr=lr_psi)]
+    groups = [
+        dict(params=policy.omega_parameters(), lr=lr_omega),
+        dict(params=policy.psi_parameters(), lr=lr_psi),
+    ]
     return torch.optim.AdamW(groups, weight_decay=weight_decay, fused=True)  # any CPU: no special unit needed
 
 
@@ -417,8 +463,17 @@ HOW_TO_TRAIN = "train one with `python 04_train.py --variant full --out runs/ful
 def save_checkpoint(path, policy, extra=None):
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = path + ".tmp"  # write, then rename: an interrupted save never leaves a truncated checkpoint
-    torch.save(dict(format=CHECKPOINT_FORMAT, config=dataclasses.asdict(policy.cfg), variant=policy.cfg.variant,
-                    vocab=policy.vocab.words, state_dict=policy.state_dict(), extra=extra or {}), tmp)
+    torch.save(
+        dict(
+            format=CHECKPOINT_FORMAT,
+            config=dataclasses.asdict(policy.cfg),
+            variant=policy.cfg.variant,
+            vocab=policy.vocab.words,
+            state_dict=policy.state_dict(),
+            extra=extra or {},
+        ),
+        tmp,
+    )
     os.replace(tmp, path)
 
 
@@ -438,16 +493,22 @@ def load_checkpoint(path):
         policy = VPPolicy(Config(**config), Vocab(ckpt["vocab"]))
         policy.load_state_dict(ckpt["state_dict"])
     except (TypeError, ValueError, RuntimeError) as err:  # an old config, another tokenizer, ...
-        raise CheckpointError(f"{path} does not match this 03_policy.py ({' '.join(str(err).split())[:200]}); "
-                              f"{HOW_TO_TRAIN}") from None
+        raise CheckpointError(
+            f"{path} does not match this 03_policy.py ({' '.join(str(err).split())[:200]}); {HOW_TO_TRAIN}"
+        ) from None
     return policy.eval(), ckpt["extra"]
 
 
 # --- Demo: architecture, sizes, latency, training throughput -------------------------------------
 def demo_vocab():
     colours = ["red", "green", "blue", "yellow", "orange", "purple"]
-    return Vocab.build([f"pick up the {a} cube and place it in the {b} tray, then put the {a} "
-                        f"cylinder in the {b} tray" for a in colours for b in colours])
+    return Vocab.build(
+        [
+            f"pick up the {a} cube and place it in the {b} tray, then put the {a} cylinder in the {b} tray"
+            for a in colours
+            for b in colours
+        ]
+    )
 
 
 def train_step_time(policy, steps=10, batch=32, key_batch=8):
@@ -455,8 +516,14 @@ def train_step_time(policy, steps=10, batch=32, key_batch=8):
     `key_batch` key frames, one forward each (one shared forward was no faster), clipping, AdamW."""
     R, n_img, tok = policy.resolution, len(policy.image_names), policy.tokenizer
     answer = tok.encode(prompts.grounding_json((100.0, 120.0), (30, 40, 90, 100)))
-    act_in, key_in = ((torch.randint(0, 256, (n, n_img, 3, R, R), dtype=torch.uint8),  # random pixels and words
-                       torch.randint(2, len(policy.vocab), (n, 16)), torch.rand(n, 4)) for n in (batch, key_batch))
+    act_in, key_in = (
+        (
+            torch.randint(0, 256, (n, n_img, 3, R, R), dtype=torch.uint8),  # random pixels and words
+            torch.randint(2, len(policy.vocab), (n, 16)),
+            torch.rand(n, 4),
+        )
+        for n in (batch, key_batch)
+    )
     target, answer_ids = torch.randn(batch, policy.cfg.chunk, 4), torch.tensor([answer] * key_batch)
     opt, times = make_optimizer(policy, 5e-4, 1e-3), []
     policy.train()
@@ -488,26 +555,37 @@ def main(cfg, demo=DemoFlags()):
     torch.manual_seed(0)
     policy = VPPolicy(cfg, demo_vocab()).eval()
     print(policy)
-    n_omega, n_psi = (sum(map(torch.numel, ps)) for ps in (policy.omega_parameters(), policy.psi_parameters()))
-    print(f"variant {cfg.variant}: images {list(policy.image_names)} at {cfg.resolution} px, "
-          f"{len(policy.image_names) * (cfg.n_keypoints + 1)} image tokens, chunk K={cfg.chunk}")
+    n_omega, n_psi = (
+        sum(map(torch.numel, ps)) for ps in (policy.omega_parameters(), policy.psi_parameters())
+    )
+    print(
+        f"variant {cfg.variant}: images {list(policy.image_names)} at {cfg.resolution} px, "
+        f"{len(policy.image_names) * (cfg.n_keypoints + 1)} image tokens, chunk K={cfg.chunk}"
+    )
     print(f"parameters: {n_omega + n_psi:,} = omega (VLM) {n_omega:,} + psi (action head) {n_psi:,}")
     rng = np.random.default_rng(0)
-    obs = {"third": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
-           "wrist": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
-           "ee_pos": np.array([0.5, 0.0, 0.2], np.float32), "gripper_closed": 0.0}
+    obs = {
+        "third": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+        "wrist": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+        "ee_pos": np.array([0.5, 0.0, 0.2], np.float32),
+        "gripper_closed": 0.0,
+    }
     prompt = rng.integers(0, 256, (cfg.resolution, cfg.resolution, 3), dtype=np.uint8)
     times = []
     for _ in range(demo.latency_calls + 10):
         start = time.perf_counter()
         chunk = policy.predict_chunk(obs, "pick up the red cube and place it in the blue tray", prompt)
         times.append(time.perf_counter() - start)
-    print(f"predict_chunk -> {chunk.shape} {chunk.dtype}: median {1e3 * np.median(times[10:]):.2f} ms "
-          f"per chunk on CPU ({torch.get_num_threads()} threads; the paper's 4B model: 108 ms on a 4090)")
+    print(
+        f"predict_chunk -> {chunk.shape} {chunk.dtype}: median {1e3 * np.median(times[10:]):.2f} ms "
+        f"per chunk on CPU ({torch.get_num_threads()} threads; the paper's 4B model: 108 ms on a 4090)"
+    )
     if demo.train_bench:
         step_s, A = train_step_time(policy)
-        print(f"training ({'bf16' if policy.bf16 else 'fp32'}): {step_s * 1e3:.0f} ms per step of 32 action "
-              f"samples + 8 key frames ({A} answer tokens) -> {32 / step_s:.0f} action samples/s")
+        print(
+            f"training ({'bf16' if policy.bf16 else 'fp32'}): {step_s * 1e3:.0f} ms per step of 32 action "
+            f"samples + 8 key frames ({A} answer tokens) -> {32 / step_s:.0f} action samples/s"
+        )
 
 
 def parse_config(argv):

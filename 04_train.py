@@ -19,6 +19,7 @@ Run:
     python 04_train.py --demos sort=300 --out runs/sort     # any registered task's demos (tasks/__init__.py)
     torchrun --nproc_per_node=2 04_train.py --variant full --out runs/full_ddp
 """
+
 import dataclasses
 import glob
 import importlib
@@ -34,9 +35,11 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from support import cli  # the command line every script shares (support/ is not part of the reading)
+from support import (
+    cli,  # the command line every script shares (support/ is not part of the reading)
+    runs,  # torchrun's waiting, Ctrl-C after a step, the loss curve, peak memory
+)
 from support import files as files_lib  # folder locks and the annotation cache, shared by parallel trainings
-from support import runs  # torchrun's waiting, Ctrl-C after a step, the loss curve, peak memory
 
 prompts = importlib.import_module("02_prompts")
 policy_lib = importlib.import_module("03_policy")
@@ -102,12 +105,26 @@ class Config:
 
     def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
         at_least, between = cli.at_least, cli.between
-        cli.check(self, miss_fraction=between(0, 1), word_dropout=between(0, 1),
-                  shift_px=between(0, self.resolution // 2 - 1), lambda_ground=at_least(0), steps=at_least(1),
-                  batch=at_least(1), key_batch=at_least(1), lr_omega=at_least(0), lr_psi=at_least(0),
-                  warmup=at_least(0), weight_decay=at_least(0), grad_clip=at_least(0),
-                  resolution=at_least(16), chunk=at_least(1), seed=at_least(0), log_every=at_least(1),
-                  save_every_s=at_least(0))
+        cli.check(
+            self,
+            miss_fraction=between(0, 1),
+            word_dropout=between(0, 1),
+            shift_px=between(0, self.resolution // 2 - 1),
+            lambda_ground=at_least(0),
+            steps=at_least(1),
+            batch=at_least(1),
+            key_batch=at_least(1),
+            lr_omega=at_least(0),
+            lr_psi=at_least(0),
+            warmup=at_least(0),
+            weight_decay=at_least(0),
+            grad_clip=at_least(0),
+            resolution=at_least(16),
+            chunk=at_least(1),
+            seed=at_least(0),
+            log_every=at_least(1),
+            save_every_s=at_least(0),
+        )
         if not demo_families(self):
             raise cli.UserError(f"--demos must name at least one family with demos, got {self.demos!r}")
 
@@ -119,13 +136,16 @@ def demo_counts(text):
     for item in cli.split_list(text):  # the list convention of every flag (support/cli.py)
         name, _, count = item.strip().partition("=")
         if not count.strip().isdigit():
-            raise world_lib.UserError(f"--demos must be TASK=COUNT,... (e.g. one_step=200,pick=200), "
-                                      f"got {text!r}")
+            raise world_lib.UserError(
+                f"--demos must be TASK=COUNT,... (e.g. one_step=200,pick=200), got {text!r}"
+            )
         if name.strip() not in tasks.TASKS:
-            raise world_lib.UserError(f"--demos: unknown task {name.strip()!r}; "
-                                      f"one of {', '.join(tasks.TASKS)}")
+            raise world_lib.UserError(
+                f"--demos: unknown task {name.strip()!r}; one of {', '.join(tasks.TASKS)}"
+            )
         counts[name.strip()] = int(count)
     return counts
+
 
 def demo_families(cfg):
     """(task, count, folder, scene seed) of every family of demos this run trains on, in the registry's order
@@ -133,20 +153,31 @@ def demo_families(cfg):
     seed (its TASK.demo_seed), so adding one never changes another. The registry's first family (one_step)
     lives in demos_dir itself, where `python -m tasks record` puts demos by default; the others beside it."""
     counts, first = demo_counts(cfg.demos), next(iter(tasks.TASKS))
-    return [(task, counts[task], cfg.demos_dir if task == first else f"{cfg.demos_dir}_{task}",
-             tasks.get(task).TASK.demo_seed) for task in tasks.TASKS if counts.get(task, 0) > 0]
+    return [
+        (
+            task,
+            counts[task],
+            cfg.demos_dir if task == first else f"{cfg.demos_dir}_{task}",
+            tasks.get(task).TASK.demo_seed,
+        )
+        for task in tasks.TASKS
+        if counts.get(task, 0) > 0
+    ]
 
 
 def ensure_demos(cfg):
     """The demo files of every family, recorded (tasks/common.record) where a folder holds too few. The first
     `count` files by name: a smaller run's demos are always among a larger run's (nested subsets)."""
+
     def top_up(family):
         task, count, folder, seed = family
         have = len(glob.glob(os.path.join(folder, "episode_*.npz")))
         if have < count:
             print(f"recording {count - have} expert demos ({task}) into {folder}", flush=True)
-            common_lib.record(folder, count, seed=seed, split="id", task=task,
-                              miss_fraction=cfg.miss_fraction)
+            common_lib.record(
+                folder, count, seed=seed, split="id", task=task, miss_fraction=cfg.miss_fraction
+            )
+
     # Two trainings started side by side (make demo --workers 2) record two families at once: each family's
     # folder is locked while it is topped up, and one another process holds is done last.
     files_lib.each_under_its_lock(demo_families(cfg), lambda family: family[2], top_up)
@@ -161,7 +192,7 @@ def chunk_targets(actions, K):
     still with the last gripper command, which is what the episode's end looks like."""
     hold = np.concatenate([np.zeros(3, np.float32), actions[-1, 3:]])
     padded = np.concatenate([actions, np.tile(hold, (K - 1, 1))])  # (T + K - 1, 4)
-    return np.stack([padded[t:t + K] for t in range(len(actions))])  # (T, K, 4)
+    return np.stack([padded[t : t + K] for t in range(len(actions))])  # (T, K, 4)
 
 
 def annotations(path):
@@ -187,8 +218,13 @@ def build_dataset(cfg, files, variant, vocab=None):
         for t, frame in enumerate(frames):
             views = {"third": episode["third"][t], "wrist": episode["wrist"][t]}
             if variant["style"] is not None:
-                views["prompt"] = prompts.prompt_image(episode["third"][t], frame, variant["style"],
-                                                       variant["decomposition"], size=cfg.resolution)
+                views["prompt"] = prompts.prompt_image(
+                    episode["third"][t],
+                    frame,
+                    variant["style"],
+                    variant["decomposition"],
+                    size=cfg.resolution,
+                )
             images = policy_lib.images_to_tensor([views[n] for n in variant["images"]], cfg.resolution)
             columns["images"].append(images)  # (n_img, 3, R, R) uint8
             columns["proprio"].append([*episode["ee_pos"][t], episode["gripper_closed"][t]])
@@ -201,14 +237,19 @@ def build_dataset(cfg, files, variant, vocab=None):
     longest = max(len(a) for a in columns["answers"])
     answers = torch.full((len(columns["answers"]), longest), tokenizer.pad_id, dtype=torch.long)
     for i, ids in enumerate(columns["answers"]):
-        answers[i, :len(ids)] = torch.tensor(ids)
+        answers[i, : len(ids)] = torch.tensor(ids)
     max_len = policy_lib.Config.max_text_len
     text = torch.tensor([vocab.encode(instruction, max_len) for instruction in episodes])  # (E, L)
     episode_of = torch.tensor(columns["episode"])
-    return dict(images=torch.stack(columns["images"]), text=text[episode_of],
-                proprio=torch.tensor(np.asarray(columns["proprio"], np.float32)),
-                chunks=torch.from_numpy(np.concatenate(columns["chunks"])), answers=answers,
-                key=torch.tensor(columns["key"]), vocab=vocab)
+    return dict(
+        images=torch.stack(columns["images"]),
+        text=text[episode_of],
+        proprio=torch.tensor(np.asarray(columns["proprio"], np.float32)),
+        chunks=torch.from_numpy(np.concatenate(columns["chunks"])),
+        answers=answers,
+        key=torch.tensor(columns["key"]),
+        vocab=vocab,
+    )
 
 
 # --- The training recipe: what every arm of a comparison shares, and what it may choose ---------------
@@ -226,11 +267,17 @@ def shift_images(images, max_px, generator=None):
     in the third-person and prompt views, so what stays true is where they are relative to each other.
     images (B, n_img, 3, R, R) uint8 -> the same shape, a new tensor."""
     B, n_img, C, R, _ = images.shape
-    padded = torch.nn.functional.pad(images.flatten(1, 2).float(), (max_px,) * 4, mode="replicate")  # (B, n*3, R+2s, R+2s)
-    offset = torch.randint(0, 2 * max_px + 1, (B, 2), generator=generator)  # (B, 2): top-left corner of the crop
+    padded = torch.nn.functional.pad(
+        images.flatten(1, 2).float(), (max_px,) * 4, mode="replicate"
+    )  # (B, n*3, R+2s, R+2s)
+    offset = torch.randint(
+        0, 2 * max_px + 1, (B, 2), generator=generator
+    )  # (B, 2): top-left corner of the crop
     rows = (offset[:, 0, None] + torch.arange(R))[:, None, :, None]  # (B, 1, R, 1)
     cols = (offset[:, 1, None] + torch.arange(R))[:, None, None, :]  # (B, 1, 1, R)
-    crop = padded[torch.arange(B)[:, None, None, None], torch.arange(n_img * C)[None, :, None, None], rows, cols]
+    crop = padded[
+        torch.arange(B)[:, None, None, None], torch.arange(n_img * C)[None, :, None, None], rows, cols
+    ]
     return crop.to(torch.uint8).view(B, n_img, C, R, R)
 
 
@@ -244,16 +291,24 @@ def augmentations(cfg, vocab, word_dropout, generator):
     """(words, pixels): what a batch's text ids and action images go through (word dropout, random shifts;
     each the identity when it is off), drawing from the run's generator."""
     dropped_ids = vocab.ids_of(DROPPED_WORDS)
-    words = (lambda ids: vocab.drop_words(ids, dropped_ids, word_dropout, generator)) if word_dropout else None
+    words = (
+        (lambda ids: vocab.drop_words(ids, dropped_ids, word_dropout, generator)) if word_dropout else None
+    )
     pixels = (lambda images: shift_images(images, cfg.shift_px, generator)) if cfg.shift_px else None
     return words or (lambda ids: ids), pixels or (lambda images: images)
 
 
-
-
 # --- Eq. (6): one optimisation step ----------------------------------------------------------------
-def training_step(ddp_policy, policy, data, action_idx, key_idx, lambda_ground, words=lambda ids: ids,
-                  pixels=lambda images: images):
+def training_step(
+    ddp_policy,
+    policy,
+    data,
+    action_idx,
+    key_idx,
+    lambda_ground,
+    words=lambda ids: ids,
+    pixels=lambda images: images,
+):
     """The two terms of L = L1(action chunk) + lambda * CE(grounding JSON on key frames), on one batch.
 
     One network, two handles on it:
@@ -267,14 +322,17 @@ def training_step(ddp_policy, policy, data, action_idx, key_idx, lambda_ground, 
     `words` maps a batch's text ids to what the model reads (word dropout, or unchanged); `pixels` does the
     same for the action batch's images (random shifts). The key frames are never shifted: their JSON
     answers are pixel coordinates of the unshifted image."""
-    actions, _ = ddp_policy(pixels(data["images"][action_idx]), words(data["text"][action_idx]),
-                            data["proprio"][action_idx])
+    actions, _ = ddp_policy(
+        pixels(data["images"][action_idx]), words(data["text"][action_idx]), data["proprio"][action_idx]
+    )
     target = policy.normalize_actions(data["chunks"][action_idx])  # (B, K, 4)
     action_loss = policy_lib.action_l1(actions, target)
     ground_loss = torch.zeros(())
     if lambda_ground > 0:
         answers = data["answers"][key_idx]  # (B_key, A)
-        _, logits = policy(data["images"][key_idx], words(data["text"][key_idx]), data["proprio"][key_idx], answers)
+        _, logits = policy(
+            data["images"][key_idx], words(data["text"][key_idx]), data["proprio"][key_idx], answers
+        )
         ground_loss = policy_lib.grounding_ce(logits, answers, policy.tokenizer.pad_id)
     return action_loss, ground_loss
 
@@ -307,8 +365,13 @@ def record_demos(cfg, rank, world_size):
 
 
 def make_policy(cfg, data):
-    policy_cfg = policy_lib.Config(variant=cfg.variant, resolution=cfg.resolution, chunk=cfg.chunk,
-                                   film_prompt=not cfg.film_skip_prompt, precision=cfg.precision)
+    policy_cfg = policy_lib.Config(
+        variant=cfg.variant,
+        resolution=cfg.resolution,
+        chunk=cfg.chunk,
+        film_prompt=not cfg.film_skip_prompt,
+        precision=cfg.precision,
+    )
     policy = policy_lib.VPPolicy(policy_cfg, data["vocab"])
     flat = data["chunks"].reshape(-1, 4)
     policy.set_normalization(flat.mean(0), flat.std(0), data["proprio"].mean(0), data["proprio"].std(0))
@@ -326,7 +389,8 @@ def resume(cfg, policy, optimizer):
     if loaded.cfg.variant != cfg.variant or loaded.vocab.words != policy.vocab.words:
         raise policy_lib.CheckpointError(
             f"--resume: {path} is a {loaded.cfg.variant!r} run on other demos or words than this "
-            f"{cfg.variant!r} run; pick another --out or drop --resume")
+            f"{cfg.variant!r} run; pick another --out or drop --resume"
+        )
     policy.load_state_dict(loaded.state_dict())
     optimizer.load_state_dict(extra["optimizer"])
     print(f"resumed from step {extra['step']}", flush=True)
@@ -349,15 +413,20 @@ def train_loop(cfg, ddp_policy, policy, optimizer, data, run, interrupted):
     n_frames = len(data["key"])
     key_pool = torch.arange(n_frames) if not variant["key_frames_only"] else torch.nonzero(data["key"])[:, 0]
     last_save, window_start, window, steps_done = time.time(), time.time(), [], 0
-    bar = tqdm(range(run["start_step"], cfg.steps), desc=f"training {cfg.variant}", file=sys.stderr,
-               disable=None if is_main else True)  # None: off when stderr is not a terminal
+    bar = tqdm(
+        range(run["start_step"], cfg.steps),
+        desc=f"training {cfg.variant}",
+        file=sys.stderr,
+        disable=None if is_main else True,
+    )  # None: off when stderr is not a terminal
     policy.train()
     for step in bar:
         set_learning_rates(optimizer, step, cfg)
         action_idx = torch.randint(n_frames, (cfg.batch,), generator=run["generator"])
         key_idx = key_pool[torch.randint(len(key_pool), (cfg.key_batch,), generator=run["generator"])]
-        action_loss, ground_loss = training_step(ddp_policy, policy, data, action_idx, key_idx, lambda_ground,
-                                                 run["words"], run["pixels"])
+        action_loss, ground_loss = training_step(
+            ddp_policy, policy, data, action_idx, key_idx, lambda_ground, run["words"], run["pixels"]
+        )
         loss = action_loss + lambda_ground * ground_loss  # Eq. 6
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -370,7 +439,14 @@ def train_loop(cfg, ddp_policy, policy, optimizer, data, run, interrupted):
             run["history"].append(log_line(step, window, rate))
             window, window_start = [], time.time()
         if is_main and (time.time() - last_save > cfg.save_every_s or interrupted):
-            save(cfg, policy, optimizer, step + 1, run["history"], dict(run["data_stats"], segments=run["segments"]))
+            save(
+                cfg,
+                policy,
+                optimizer,
+                step + 1,
+                run["history"],
+                dict(run["data_stats"], segments=run["segments"]),
+            )
             last_save = time.time()
         if interrupted:
             break
@@ -387,8 +463,13 @@ def log_line(step, window, rate):
 
 # --- The run folder: checkpoint, loss curve, stats ---------------------------------------------
 def save(cfg, policy, optimizer, step, history, data_stats):
-    extra = dict(step=step, optimizer=optimizer.state_dict(), history=history, train_config=dataclasses.asdict(cfg),
-                 **data_stats)
+    extra = dict(
+        step=step,
+        optimizer=optimizer.state_dict(),
+        history=history,
+        train_config=dataclasses.asdict(cfg),
+        **data_stats,
+    )
     policy_lib.save_checkpoint(os.path.join(cfg.out, "policy.pt"), policy, extra)
 
 
@@ -401,17 +482,29 @@ def finish(cfg, policy, optimizer, run, steps_done, minutes, interrupted):
     """Rank 0: the final checkpoint, loss.csv / loss.png and train_stats.json, whose totals sum every
     segment of a resumed run."""
     segments, world_size = run["segments"], run["world_size"]
-    segments = dict(train_minutes=round(segments.get("train_minutes", 0) + minutes, 2),
-                    samples=segments.get("samples", 0) + steps_done * cfg.batch * world_size,
-                    steps=run["start_step"] + steps_done)
+    segments = dict(
+        train_minutes=round(segments.get("train_minutes", 0) + minutes, 2),
+        samples=segments.get("samples", 0) + steps_done * cfg.batch * world_size,
+        steps=run["start_step"] + steps_done,
+    )
     segments["samples_per_s"] = round(segments["samples"] / max(1e-9, segments["train_minutes"] * 60), 1)
     data_stats = dict(run["data_stats"], peak_memory_mb=runs.peak_memory_mb())
-    save(cfg, policy, optimizer, run["start_step"] + steps_done, run["history"], dict(data_stats, segments=segments))
+    save(
+        cfg,
+        policy,
+        optimizer,
+        run["start_step"] + steps_done,
+        run["history"],
+        dict(data_stats, segments=segments),
+    )
     runs.write_loss_curve(cfg.out, run["history"], title=f"04_train.py --variant {cfg.variant}")
     write_stats(cfg, data_stats, segments)
-    print(f"saved {os.path.join(cfg.out, 'policy.pt')} after {run['start_step'] + steps_done} steps ({minutes:.1f} min "
-          f"training, {segments['samples_per_s']} samples/s, peak memory {data_stats['peak_memory_mb']} MB"
-          f"{', interrupted' if interrupted else ''})", flush=True)
+    print(
+        f"saved {os.path.join(cfg.out, 'policy.pt')} after {run['start_step'] + steps_done} steps ({minutes:.1f} min "
+        f"training, {segments['samples_per_s']} samples/s, peak memory {data_stats['peak_memory_mb']} MB"
+        f"{', interrupted' if interrupted else ''})",
+        flush=True,
+    )
 
 
 def main(cfg):
@@ -432,15 +525,34 @@ def main(cfg):
     generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank + start_step)  # batches and augmentation
     words, pixels = augmentations(cfg, data["vocab"], word_dropout, generator)
     n_frames, n_key = len(data["key"]), int(data["key"].sum())
-    data_stats = dict(demos=len(files), frames=n_frames, key_frames=n_key, lambda_ground=lambda_ground,
-                      word_dropout=word_dropout, shift_px=cfg.shift_px, demo_seeds=sorted({s for *_, s in demo_families(cfg)}),
-                      demo_families=[dict(task=t, count=n, seed=s) for t, n, _, s in demo_families(cfg)])
+    data_stats = dict(
+        demos=len(files),
+        frames=n_frames,
+        key_frames=n_key,
+        lambda_ground=lambda_ground,
+        word_dropout=word_dropout,
+        shift_px=cfg.shift_px,
+        demo_seeds=sorted({s for *_, s in demo_families(cfg)}),
+        demo_families=[dict(task=t, count=n, seed=s) for t, n, _, s in demo_families(cfg)],
+    )
     if rank == 0:
-        print(f"variant {cfg.variant}: {len(files)} demos, {n_frames} frames ({n_key} key frames), images "
-              f"{list(variant['images'])} at {cfg.resolution} px, lambda {lambda_ground}, word dropout {word_dropout}",
-              flush=True)
-    run = dict(rank=rank, world_size=world_size, start_step=start_step, history=history, segments=segments,
-               lambda_ground=lambda_ground, generator=generator, words=words, pixels=pixels, data_stats=data_stats)
+        print(
+            f"variant {cfg.variant}: {len(files)} demos, {n_frames} frames ({n_key} key frames), images "
+            f"{list(variant['images'])} at {cfg.resolution} px, lambda {lambda_ground}, word dropout {word_dropout}",
+            flush=True,
+        )
+    run = dict(
+        rank=rank,
+        world_size=world_size,
+        start_step=start_step,
+        history=history,
+        segments=segments,
+        lambda_ground=lambda_ground,
+        generator=generator,
+        words=words,
+        pixels=pixels,
+        data_stats=data_stats,
+    )
     train_start = time.time()
     with runs.ctrl_c_stops_after_the_step() as interrupted:
         steps_done = train_loop(cfg, ddp_policy, policy, optimizer, data, run, interrupted)

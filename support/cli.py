@@ -19,6 +19,7 @@ A bad value is a UserError naming its flag; run() prints it as one line `error: 
 exit code 2, never a traceback. tyro's own rejections (a word for a number, an unknown flag, a choice not
 listed) are condensed to the same one line.
 """
+
 import contextlib
 import dataclasses
 import inspect
@@ -29,7 +30,6 @@ import typing
 from typing import Annotated, Literal
 
 import tyro
-
 from tyro import _docstrings as tyro_docstrings  # tyro's reader of field docstrings (tyro is pinned)
 
 try:  # tyro's hook for its parse errors: the failing flag as data. Private in tyro, hence the fallback
@@ -48,9 +48,11 @@ def choices(names):
     """The type of a flag whose values are the keys of a registry (or a tuple): Literal[...] of them."""
     return Literal[tuple(names)]
 
+
 def helped(kind, text):
     """`kind` with a help text computed from a registry (a docstring is fixed; this cannot go stale)."""
     return Annotated[kind, tyro.conf.arg(help=text)]
+
 
 def split_list(text):
     """'red, blue,' -> ['red', 'blue']: every list flag is one comma-separated value."""
@@ -67,9 +69,12 @@ def type_hints(cls, extras=False):
 
 # --- Rules between values: each a (test, what it expects) pair ------------------------------------------
 def flag_name(cfg, name):
-    positional = name in getattr(cfg, "POSITIONAL", ()) or Positional in typing.get_args(
-        type_hints(type(cfg), extras=True).get(name, object))[1:]
+    positional = (
+        name in getattr(cfg, "POSITIONAL", ())
+        or Positional in typing.get_args(type_hints(type(cfg), extras=True).get(name, object))[1:]
+    )
     return name if positional else "--" + name.replace("_", "-")
+
 
 def check(cfg, **rules):
     """Each named field of cfg against its rule (at_least, between, one_of), and every field typed choices()
@@ -86,11 +91,14 @@ def check(cfg, **rules):
             shown = f"{value:g}" if isinstance(value, float) else repr(value)  # -1.0 reads -1, as typed
             raise UserError(f"{flag_name(cfg, name)} must be {expected}, got {shown}")
 
+
 def at_least(low):
     return (lambda value: value >= low), f">= {low}"
 
+
 def between(low, high):
     return (lambda value: low <= value <= high), f"in [{low}, {high}]"
+
 
 def one_of(names):
     return (lambda value: value in names), "one of " + ", ".join(map(str, names))
@@ -100,14 +108,16 @@ def one_of(names):
 class Rejected(Exception):
     """tyro refused the command line; the message is its one line."""
 
+
 def value_after(argv, flag):
     """The word given to `flag` in argv (--x 3 or --x=3), or None."""
     for i, word in enumerate(argv):
         if word == flag and i + 1 < len(argv):
             return argv[i + 1]
         if word.startswith(flag + "="):
-            return word[len(flag) + 1:]
+            return word[len(flag) + 1 :]
     return None
+
 
 def one_line(event, argv):
     """A tyro parse-error event -> the one line that says what was wrong, or None (then tyro's text is
@@ -118,8 +128,9 @@ def one_line(event, argv):
     if isinstance(event, tyro_errors.InvalidChoice):
         return f"{flag} must be one of {', '.join(event.choices)}, got {event.value!r}"
     if isinstance(event, tyro_errors.BadValue):
-        return f"argument {flag}: expected {metavar}" + (f", got {event.offending_value!r}"
-                                                         if event.offending_value is not None else "")
+        return f"argument {flag}: expected {metavar}" + (
+            f", got {event.offending_value!r}" if event.offending_value is not None else ""
+        )
     if isinstance(event, tyro_errors.UnrecognizedArgs):
         return "unrecognized arguments: " + " ".join(event.tokens)
     if isinstance(event, tyro_errors.InstantiationFailure):
@@ -131,6 +142,7 @@ def one_line(event, argv):
         return "missing " + ", ".join(a.arg.display_name() for a in event.missing_arguments)
     return None
 
+
 def condensed(text):
     """tyro's boxed error message -> its first paragraph on one line (the lines above the box's rule)."""
     lines = []
@@ -140,10 +152,12 @@ def condensed(text):
         lines.append(line.strip("│ "))
     return " ".join(" ".join(lines).split()) or "bad command line"
 
+
 def raise_one_line(event, argv):
     message = one_line(event, argv)
     if message is not None:
         raise Rejected(message)
+
 
 def parse(argv, *configs, comments=False):
     """argv -> an instance of each Config class (just the one if one is given; several share one flag space,
@@ -154,19 +168,31 @@ def parse(argv, *configs, comments=False):
 
     def build(**values):  # tyro fills the flags in; the Configs' own rules (__post_init__) run here
         return tuple(cls(**{f.name: values[f.name] for f in dataclasses.fields(cls)}) for cls in configs)
+
     fields = [(cls, f) for cls in configs for f in dataclasses.fields(cls)]
     build.__annotations__ = {f.name: flag_type(cls, f.name, comments) for cls, f in fields}
-    build.__signature__ = inspect.Signature([inspect.Parameter(
-        f.name, inspect.Parameter.KEYWORD_ONLY, default=default_of(f), annotation=kind)
-        for (cls, f), kind in zip(fields, build.__annotations__.values())])
+    build.__signature__ = inspect.Signature(
+        [
+            inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=default_of(f), annotation=kind)
+            for (cls, f), kind in zip(fields, build.__annotations__.values())
+        ]
+    )
     argv = list(sys.argv[1:] if argv is None else argv)
     printed = io.StringIO()
-    hook = (tyro_errors.on_parse_error(lambda event: raise_one_line(event, argv)) if tyro_errors
-            else contextlib.nullcontext())
+    hook = (
+        tyro_errors.on_parse_error(lambda event: raise_one_line(event, argv))
+        if tyro_errors
+        else contextlib.nullcontext()
+    )
     try:
         with hook, contextlib.redirect_stderr(printed):
-            made = tyro.cli(build, args=argv, prog=program(), description=doc,
-                            config=[tyro.conf.PositionalMetavarFromFieldName])
+            made = tyro.cli(
+                build,
+                args=argv,
+                prog=program(),
+                description=doc,
+                config=[tyro.conf.PositionalMetavarFromFieldName],
+            )
     except Rejected as error:
         raise UserError(str(error)) from None
     except SystemExit as exit:
@@ -176,18 +202,22 @@ def parse(argv, *configs, comments=False):
     sys.stderr.write(printed.getvalue())  # tyro's warnings, if any, as they came
     return made[0] if len(made) == 1 else made
 
+
 def program():
     """The script's name as typed: 05_rollout.py, or `python -m tasks` for a package's __main__.py."""
     path = os.path.abspath(sys.argv[0]) if sys.argv and sys.argv[0] else "script"
     name = os.path.basename(path)
     return f"python -m {os.path.basename(os.path.dirname(path))}" if name == "__main__.py" else name
 
+
 def parse_flags(argv, *configs):
     """parse() for Configs that write their help as comments after the fields (tools/)."""
     return parse(argv, *configs, comments=True)
 
+
 def default_of(field):
     return field.default_factory() if field.default is dataclasses.MISSING else field.default
+
 
 def flag_type(cls, name, comments):
     """A field's type as tyro reads it: with its help (the docstring under the field, whitespace collapsed;

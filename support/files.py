@@ -4,6 +4,7 @@ Two trainings started side by side (`make demo --workers 2`) may record the same
 same demo at once. A folder's lock lets one process do its work while the other waits or does another folder;
 a cache file is written under a name of its own and renamed, so a reader never sees half of one.
 """
+
 import fcntl
 import hashlib
 import json

@@ -6,13 +6,17 @@ private APIs: the chip has AMX tiles, ATen's vector capability is AVX512 and one
 flag ignores ATEN_CPU_CAPABILITY and ONEDNN_MAX_CPU_ISA; the other two obey them, so a CPU forced to AVX2
 kernels trains in fp32 (docs/speed.md).
 """
+
 import torch
 
 
 def bf16_is_fast():
     """True where ATen's and oneDNN's kernels may use this CPU's AMX tiles (the probes above)."""
-    return (torch.cpu._is_amx_tile_supported() and torch.backends.cpu.get_cpu_capability() == "AVX512"
-            and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return (
+        torch.cpu._is_amx_tile_supported()
+        and torch.backends.cpu.get_cpu_capability() == "AVX512"
+        and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    )
 
 
 def train_in_bf16(precision):

@@ -1,6 +1,7 @@
 """support/runs.py: the bookkeeping of a training run that is not its method: processes under torchrun that
 wait for each other, Ctrl-C that stops after a step, the loss curve, peak memory.
 """
+
 import contextlib
 import csv
 import os
@@ -48,8 +49,10 @@ def write_loss_curve(folder, history, title):
     if len(history) < 2:
         return
     import matplotlib  # here, not at the top: a run of one logged row never pays for it
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     h = np.array(history, dtype=float)
     fig, ax = plt.subplots(figsize=(6, 3.2))
     ax.plot(h[:, 0], h[:, 1], label="action L1 (normalised)")

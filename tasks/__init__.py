@@ -13,6 +13,7 @@ expert episode, recording demos) and __main__.py (python -m tasks: the expert's 
 Imports point one way: a task file imports 00_world (the robot, cameras and World); 00_world imports no task,
 and is handed a task's `load` when it builds a scene (World.reset(scene, load)).
 """
+
 import importlib
 
 TASKS = {  # task name -> its module
@@ -30,9 +31,11 @@ def get(name):
     """The module of a registered task (sample, load, Expert, evaluate, TASK)."""
     return importlib.import_module(TASKS[name])
 
+
 def load(world, scene):
     """World.reset's `load` for a scene of any registered task: its task's load."""
     get(scene["task"]).load(world, scene)
+
 
 def splits_help():
     """Each task's splits in one line, for the help of --split (read from the tasks: it cannot go stale)."""

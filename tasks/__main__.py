@@ -6,6 +6,7 @@ This sits above the task files and chapter zero (it imports both; 00_world impor
     python -m tasks record --task sort --episodes 5 --out data/demos_sort
 Recording asks tasks/common.py's record; 04_train.py records the families it trains on the same way.
 """
+
 import dataclasses
 import importlib
 import json
@@ -45,8 +46,9 @@ class Config:
     """open a pybullet window instead of rendering off-screen"""
 
     def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
-        cli.check(self, seed=at_least(0), episodes=at_least(1), max_steps=at_least(1),
-                  miss_fraction=between(0, 1))
+        cli.check(
+            self, seed=at_least(0), episodes=at_least(1), max_steps=at_least(1), miss_fraction=between(0, 1)
+        )
         cli.check(self, split=one_of(list(tasks.get(self.task).TASK.splits)))  # this --task's splits
 
 
@@ -54,17 +56,34 @@ def main(cfg):
     world, frames, results = world_lib.World(gui=cfg.gui), [], []
     seed = tasks.get(cfg.task).TASK.demo_seed if cfg.seed is None else cfg.seed
     if cfg.command == "record":
-        print(json.dumps(common.record(cfg.out, cfg.episodes, seed, cfg.split, cfg.task, cfg.max_steps,
-                                       cfg.miss_fraction, world=world)))
+        print(
+            json.dumps(
+                common.record(
+                    cfg.out,
+                    cfg.episodes,
+                    seed,
+                    cfg.split,
+                    cfg.task,
+                    cfg.max_steps,
+                    cfg.miss_fraction,
+                    world=world,
+                )
+            )
+        )
         return 0
     for episode in range(cfg.episodes):
         scene = tasks.get(cfg.task).sample(cfg.split, world_lib.episode_rng(seed, episode))
         result = common.run_expert(world, scene, cfg.max_steps, miss=cfg.miss_fraction > 0)
-        frames += list(np.concatenate([result["data"]["third"], result["data"]["wrist"]], axis=2))  # side by side
-        results.append(dict(instruction=scene["instruction"], success=result["success"], reason=result["reason"]))
+        frames += list(
+            np.concatenate([result["data"]["third"], result["data"]["wrist"]], axis=2)
+        )  # side by side
+        results.append(
+            dict(instruction=scene["instruction"], success=result["success"], reason=result["reason"])
+        )
     world_lib.write_gif(cfg.gif, frames)
     print(json.dumps(dict(gif=cfg.gif, episodes=results)))
     return 0
+
 
 def parse_config(argv):
     return cli.parse(argv, Config)

@@ -31,6 +31,7 @@ shape, xy, yaw (a task may add its own, such as cell). What chapter zero asks of
 in world.registry and each movable one is listed in scene["objects"] (World.step records which were
 lifted; tasks/common.py's shared failures watch the pairs' objects).
 """
+
 import dataclasses
 import importlib
 
@@ -111,5 +112,10 @@ class WaypointExpert:
         if reached and self.phase < len(waypoints) - 1:
             self.phase, self.wait = self.phase + 1, 0
         elif reached and self.pair + 1 < self.plans():
-            self.pair, self.phase, self.wait, self.frozen = self.pair + 1, 0, 0, None  # two_step: the next pair
+            self.pair, self.phase, self.wait, self.frozen = (
+                self.pair + 1,
+                0,
+                0,
+                None,
+            )  # two_step: the next pair
         return np.array([*delta, grip], dtype=np.float32)

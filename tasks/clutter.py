@@ -5,6 +5,7 @@ sources, object size); tools/pnp_calibration.py sets them through the environmen
 JSON object of knob values) for the chapters it runs as subprocesses. The draws pick the look-alikes: objects
 that share the target's colour or its shape, containers that share the goal's kind or its colour.
 """
+
 import importlib
 import json
 import os
@@ -30,9 +31,14 @@ DIFFICULTY = dict(
     #   into their gap either way) and a smaller one along them and above its centre (results/pnp/
     #   GRASP_TOLERANCE.md)
 )
-KNOB_RANGES = dict(objects=(2, 8), lookalike_share=(0.0, 1.0), goal_distractors=(0, 3),
-                   container_gap_m=(0.01, 0.06), other_sources=(0, 2),  # more would not fit the camera's view
-                   object_scale=(0.5, 1.0))  # larger would not fit the fingers; 0.5: the smallest measured
+KNOB_RANGES = dict(
+    objects=(2, 8),
+    lookalike_share=(0.0, 1.0),
+    goal_distractors=(0, 3),
+    container_gap_m=(0.01, 0.06),
+    other_sources=(0, 2),  # more would not fit the camera's view
+    object_scale=(0.5, 1.0),
+)  # larger would not fit the fingers; 0.5: the smallest measured
 DIFFICULTY_ENV = "PNP_DIFFICULTY"
 GOAL_ROW_HALF_MAX_M = 0.28  # the goal row's outer walls this far from the centre line: inside the camera's
 #   view
@@ -54,20 +60,25 @@ def difficulty():
         raise world_lib.UserError(f"{DIFFICULTY_ENV} must be a JSON object of knobs, got {text!r}") from None
     for name, value in given.items():
         if name not in KNOB_RANGES:
-            raise world_lib.UserError(f"{DIFFICULTY_ENV}: unknown knob {name!r}; "
-                                      f"knobs: {', '.join(KNOB_RANGES)}")
+            raise world_lib.UserError(
+                f"{DIFFICULTY_ENV}: unknown knob {name!r}; knobs: {', '.join(KNOB_RANGES)}"
+            )
         low, high = KNOB_RANGES[name]
         if isinstance(DIFFICULTY[name], tuple) != isinstance(value, list):  # (low, high) knobs take a pair
-            raise world_lib.UserError(f"{DIFFICULTY_ENV}: {name} must be "
-                                      f"{'a pair' if isinstance(DIFFICULTY[name], tuple) else 'a number'} in "
-                                      f"[{low}, {high}], got {value!r}")
+            raise world_lib.UserError(
+                f"{DIFFICULTY_ENV}: {name} must be "
+                f"{'a pair' if isinstance(DIFFICULTY[name], tuple) else 'a number'} in "
+                f"[{low}, {high}], got {value!r}"
+            )
         if not all(low <= v <= high for v in (value if isinstance(value, (list, tuple)) else [value])):
             raise world_lib.UserError(f"{DIFFICULTY_ENV}: {name} must be in [{low}, {high}], got {value!r}")
         knobs[name] = tuple(value) if isinstance(value, list) else value
     if goal_row_half_m(knobs) > GOAL_ROW_HALF_MAX_M:
-        raise world_lib.UserError(f"{DIFFICULTY_ENV}: {knobs['goal_distractors']} goal distractors "
-                                  f"{knobs['container_gap_m']} m apart make a goal row wider than the camera "
-                                  "sees")
+        raise world_lib.UserError(
+            f"{DIFFICULTY_ENV}: {knobs['goal_distractors']} goal distractors "
+            f"{knobs['container_gap_m']} m apart make a goal row wider than the camera "
+            "sees"
+        )
     return knobs
 
 
@@ -120,8 +131,9 @@ def place_sources(rng, kinds, rows, cols):
     free, placed = {(r, c) for r in range(len(rows)) for c in range(len(cols))}, {}
     for kind in kinds:
         span = kitchen.SOURCES[kind]["slots"]
-        options = [[(r, c + k) for k in range(span)]
-                   for r in range(len(rows)) for c in range(len(cols) - span + 1)]
+        options = [
+            [(r, c + k) for k in range(span)] for r in range(len(rows)) for c in range(len(cols) - span + 1)
+        ]
         options = [o for o in options if all(s in free for s in o)]
         placed[kind] = options[int(rng.integers(len(options)))]
         free -= set(placed[kind])

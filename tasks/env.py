@@ -25,6 +25,7 @@ simulator's segmentation buffer (privileged: only the "sim" grounder reads it), 
 text and goes in info. Warning: each observation renders both cameras (~13 ms a frame), where 00_world renders
 a view only when it is read; an Env observation must carry its images.
 """
+
 import importlib
 
 import gymnasium
@@ -41,30 +42,37 @@ def task_names():
     """The registered tasks (tasks/__init__.py: TASKS), in the registry's order."""
     return list(tasks.TASKS)
 
+
 def gym_id(task):
     """The Gymnasium id a task declares (TASK.gym_id), e.g. "vp_vla/Sort-v0"."""
     return tasks.get(task).TASK.gym_id
+
 
 def task_splits(task):
     """The splits a task samples scenes for."""
     return list(tasks.get(task).TASK.splits)
 
+
 def sample_scene(task, split, seed, episode):
     """Episode `episode` of seed `seed`: the scene 05_rollout.py --seed builds for that episode index."""
     return tasks.get(task).sample(split, world_lib.episode_rng(seed, episode))
 
+
 def build_scene(world, scene):
     """The task loads the scene's bodies, the arm goes home: -> the first 00_world.Observation."""
     return world.reset(scene, tasks.load)
+
 
 def evaluate(world):
     """The facts after a control step, as the closed loop scores it (tasks/common.episode_status: a shared
     failure first, then the task's evaluate): done, success, reason, credit and the task's own facts."""
     return common.episode_status(world)
 
+
 def timeout_reason(world):
     """Why the step budget ran out (missed_grasp, dropped, timeout), as 05_rollout reports it."""
     return common.timeout_reason(world)
+
 
 def expert(world):
     """The task's scripted expert for the world's current scene (.act(obs) -> action)."""
@@ -79,27 +87,34 @@ EE_LOW_M, EE_HIGH_M = np.array([-1.0, -1.0, -0.1], np.float32), np.array([1.0, 1
 # and random episodes of every task measured -2e-8 m and 0.0801 m), so the bounds leave a centimetre's room.
 FINGER_WIDTH_LOW_M, FINGER_WIDTH_HIGH_M = -0.01, 0.09
 
+
 def observation_space():
     """A Dict of the two cameras' RGB frames, the measured end effector and the gripper, named as in
     00_world.Observation. The gripper's two values are 0-d, so float(obs["gripper_closed"]) works as it does
     on the world's observation (03_policy reads it so)."""
     size = world_lib.IMAGE_SIZE
-    return spaces.Dict({
-        "third": spaces.Box(0, 255, (size, size, 3), np.uint8),  # the fixed third-person camera
-        "wrist": spaces.Box(0, 255, (size, size, 3), np.uint8),  # the camera on the hand
-        "ee_pos": spaces.Box(EE_LOW_M, EE_HIGH_M, (3,), np.float32),  # metres, robot base frame
-        "gripper_closed": spaces.Box(0.0, 1.0, (), np.float32),  # 1: fingers under GRIPPER_CLOSED_BELOW_M
-        # float64: 00_world reports the finger opening as a Python float, and the planner compares it as one
-        "finger_width_m": spaces.Box(FINGER_WIDTH_LOW_M, FINGER_WIDTH_HIGH_M, (), np.float64),
-    })
+    return spaces.Dict(
+        {
+            "third": spaces.Box(0, 255, (size, size, 3), np.uint8),  # the fixed third-person camera
+            "wrist": spaces.Box(0, 255, (size, size, 3), np.uint8),  # the camera on the hand
+            "ee_pos": spaces.Box(EE_LOW_M, EE_HIGH_M, (3,), np.float32),  # metres, robot base frame
+            "gripper_closed": spaces.Box(0.0, 1.0, (), np.float32),  # 1: fingers under GRIPPER_CLOSED_BELOW_M
+            # float64: 00_world reports the finger opening as a Python float, and the planner compares it as one
+            "finger_width_m": spaces.Box(FINGER_WIDTH_LOW_M, FINGER_WIDTH_HIGH_M, (), np.float64),
+        }
+    )
+
 
 def action_space():
     """World.step's action: an end-effector move of at most MAX_STEP_M per axis (the world clips to it), and
     the grip command (above 0.5 closes). In metres, as the expert, the demos and our policy's chunks are,
     not rescaled to [-1, 1] (gymnasium.wrappers.RescaleAction does that for a learner that wants it)."""
     step_m = world_lib.MAX_STEP_M
-    return spaces.Box(np.array([-step_m] * 3 + [0.0], np.float32), np.array([step_m] * 3 + [1.0], np.float32),
-                      dtype=np.float32)
+    return spaces.Box(
+        np.array([-step_m] * 3 + [0.0], np.float32),
+        np.array([step_m] * 3 + [1.0], np.float32),
+        dtype=np.float32,
+    )
 
 
 # --- The environment --------------------------------------------------------------------------------------
@@ -115,8 +130,10 @@ class TaskEnv(gymnasium.Env):
         if task not in task_names():
             raise world_lib.UserError(f"task must be one of {', '.join(task_names())}, got {task!r}")
         if split not in task_splits(task):
-            raise world_lib.UserError(f"split must be one of {', '.join(task_splits(task))} "
-                                      f"(the splits of task {task}), got {split!r}")
+            raise world_lib.UserError(
+                f"split must be one of {', '.join(task_splits(task))} "
+                f"(the splits of task {task}), got {split!r}"
+            )
         if max_steps < 1:
             raise world_lib.UserError(f"max_steps must be >= 1, got {max_steps}")
         if render_mode not in (None, *self.metadata["render_modes"]):
@@ -128,10 +145,13 @@ class TaskEnv(gymnasium.Env):
 
     def _observation(self, world_obs):
         """00_world.Observation -> the Dict space's arrays: new arrays on every call (a caller keeps them)."""
-        return {"third": world_obs["third"].copy(), "wrist": world_obs["wrist"].copy(),
-                "ee_pos": np.array(world_obs["ee_pos"], np.float32),
-                "gripper_closed": np.array(world_obs["gripper_closed"], np.float32),
-                "finger_width_m": np.array(world_obs["finger_width_m"], np.float64)}
+        return {
+            "third": world_obs["third"].copy(),
+            "wrist": world_obs["wrist"].copy(),
+            "ee_pos": np.array(world_obs["ee_pos"], np.float32),
+            "gripper_closed": np.array(world_obs["gripper_closed"], np.float32),
+            "finger_width_m": np.array(world_obs["finger_width_m"], np.float64),
+        }
 
     def _info(self, facts):
         return {**facts, "instruction": self.scene["instruction"]}

@@ -3,6 +3,7 @@
 Four training colours (blue, pink, red, yellow; purple and green held out) on four of the 16 cells (the other 12
 held out). No trays: the task ends with the object held up.
 """
+
 import importlib
 
 world_lib = importlib.import_module("00_world")
@@ -19,18 +20,32 @@ SPLITS["ood_color"] = {**SPLITS["id"], "target_colors": ("purple", "green")}
 SPLITS["ood_position"] = {**SPLITS["id"], "cells": PICK_OOD_CELLS}
 SPLITS["ood_cell"] = SPLITS["id"]
 
-TASK = base.TaskSpec(name="pick", gym_id="vp_vla/Pick-v0", splits=SPLITS,
-                     templates=("pick up the {obj}", "lift the {obj}", "grab the {obj}"),
-                     demo_seed=world_lib.DEMO_SEED + 3)
-HELD_ABOVE_M = 0.10  # the success height of the object's centre: clearly lifted (a resting cube's is at 2.25 cm)
+TASK = base.TaskSpec(
+    name="pick",
+    gym_id="vp_vla/Pick-v0",
+    splits=SPLITS,
+    templates=("pick up the {obj}", "lift the {obj}", "grab the {obj}"),
+    demo_seed=world_lib.DEMO_SEED + 3,
+)
+HELD_ABOVE_M = (
+    0.10  # the success height of the object's centre: clearly lifted (a resting cube's is at 2.25 cm)
+)
 
 
 def sample(split, rng, colors=None, shapes=None):
     """The tabletop's layout without trays (the coin for the first tray is tossed and unused), on the egg
     protocol's colours and cells; the only pair is (target, None): nowhere to put it."""
     spec = TASK.splits[split]
-    layout = tabletop.sample_layout(rng, spec["target_colors"], PICK_COLORS, spec["cells"], 0, colors, shapes,
-                                    phrasings=len(TASK.templates))
+    layout = tabletop.sample_layout(
+        rng,
+        spec["target_colors"],
+        PICK_COLORS,
+        spec["cells"],
+        0,
+        colors,
+        shapes,
+        phrasings=len(TASK.templates),
+    )
     pairs = [[layout["objects"][0]["name"], None]]
     instruction = TASK.templates[layout["phrasing"]].format(obj=pairs[0][0])
     return tabletop.finish_scene(split, "pick", rng, layout, pairs, instruction)

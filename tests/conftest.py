@@ -1,5 +1,6 @@
 """Shared test set-up: the numbered scripts are imported by file name from the project root; the two tiers
 of the suite; the expert demos every training test shares, recorded once per session."""
+
 import importlib
 import os
 import sys
@@ -51,8 +52,18 @@ def root():
 # subprocess), and the tier as a whole fails past FAST_TIER_BUDGET_S. (`make test` runs the fast tests beside
 # slow ones, two files at a time: their times there say little about a test.)
 SLOW_MODULES = {  # every test of these runs episodes, trains, or executes notebooks
-    "test_closed_loop", "test_experiments", "test_gym", "test_hook", "test_hook_study", "test_notebooks",
-    "test_pnp", "test_provenance", "test_results_files", "test_sort", "test_sort_study", "test_train",
+    "test_closed_loop",
+    "test_experiments",
+    "test_gym",
+    "test_hook",
+    "test_hook_study",
+    "test_notebooks",
+    "test_pnp",
+    "test_provenance",
+    "test_results_files",
+    "test_sort",
+    "test_sort_study",
+    "test_train",
     "test_world",
 }
 FAST_TEST_LIMIT_S = 5.0  # the slowest fast test takes ~1.4 s on a busy 2-core machine: room for a busier one
@@ -60,8 +71,11 @@ FAST_TIER_BUDGET_S = 60.0  # the whole fast tier, collection included
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "slow: runs a simulator episode, a training, a notebook or a script; "
-                                       "left out by make test-fast (-m 'not slow')")
+    config.addinivalue_line(
+        "markers",
+        "slow: runs a simulator episode, a training, a notebook or a script; "
+        "left out by make test-fast (-m 'not slow')",
+    )
     config._fast_tier_start = time.time()
 
 
@@ -107,11 +121,13 @@ class fast_tier_guard:
         if not is_fast(self.item):
             return
         import pybullet
+
         self.pybullet, self.connect = pybullet, pybullet.connect
 
         def refuse(*args, **kwargs):
             self.item._connected_pybullet = True
             raise SimulatorRefused("a fast-tier test connected pybullet: mark it @pytest.mark.slow")
+
         pybullet.connect = refuse
 
     def __exit__(self, *exc):
@@ -130,8 +146,9 @@ def pytest_runtest_makereport(item, call):
     if getattr(item, "_connected_pybullet", False):
         problem = "connected pybullet (a simulator episode)"
     elif call.when == "call" and item._fast_seconds > FAST_TEST_LIMIT_S and in_fast_tier(item.config):
-        problem = (f"took {item._fast_seconds:.1f} s to set up and run "
-                   f"(a fast test's limit: {FAST_TEST_LIMIT_S} s)")
+        problem = (
+            f"took {item._fast_seconds:.1f} s to set up and run (a fast test's limit: {FAST_TEST_LIMIT_S} s)"
+        )
     if problem and report.outcome != "skipped":
         report.outcome = "failed"
         report.longrepr = f"fast tier: {item.nodeid} {problem}; mark it @pytest.mark.slow"
@@ -149,8 +166,9 @@ def pytest_terminal_summary(terminalreporter, config):
         seconds = time.time() - config._fast_tier_start
         over = seconds > FAST_TIER_BUDGET_S
         verdict = "OVER BUDGET: a slow test is in the fast tier" if over else "within budget"
-        terminalreporter.write_line(f"fast tier: {seconds:.0f} s of a {FAST_TIER_BUDGET_S:.0f} s budget "
-                                    f"({verdict})")
+        terminalreporter.write_line(
+            f"fast tier: {seconds:.0f} s of a {FAST_TIER_BUDGET_S:.0f} s budget ({verdict})"
+        )
 
 
 # --- The expert demos of the training tests, recorded once per session ----------------------------------
@@ -174,4 +192,3 @@ def session_demos(tmp_path_factory):
     train = load("04_train")
     files = train.ensure_demos(train.Config(demos_dir=str(base / "demos"), demos=SESSION_DEMOS))
     return dict(dir=base / "demos", files=files, demos=SESSION_DEMOS)
-

@@ -3,6 +3,7 @@ as a flag with the docstring under the field and its default, and the choices of
 read from the registries that define them (a task added to tasks.TASKS shows up); a bad flag or value of any
 kind exits with code 2 and one line that names the flag, never a traceback; a flag name means one thing in
 every script."""
+
 import ast
 import dataclasses
 import glob
@@ -18,59 +19,109 @@ import typing
 
 import pytest
 import torch
-
 from conftest import ROOT, load
 
 W = load("00_world")
 cli = importlib.import_module("support.cli")
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 
-CHAPTERS = {"00_world.py": ("Config",), "tasks/__main__.py": ("Config",), "01_planner.py": ("Config",),
-            "02_prompts.py": ("Config",), "03_policy.py": ("Config", "DemoFlags"), "04_train.py": ("Config",),
-            "05_rollout.py": ("Config",)}
-TOOLS = {f"tools/{name}.py": ("Config",) for name in ("bench", "dump", "experiments", "hook_study",
-                                                       "sort_study", "stats", "train_ab", "pnp_calibration")}
+CHAPTERS = {
+    "00_world.py": ("Config",),
+    "tasks/__main__.py": ("Config",),
+    "01_planner.py": ("Config",),
+    "02_prompts.py": ("Config",),
+    "03_policy.py": ("Config", "DemoFlags"),
+    "04_train.py": ("Config",),
+    "05_rollout.py": ("Config",),
+}
+TOOLS = {
+    f"tools/{name}.py": ("Config",)
+    for name in (
+        "bench",
+        "dump",
+        "experiments",
+        "hook_study",
+        "sort_study",
+        "stats",
+        "train_ab",
+        "pnp_calibration",
+    )
+}
 SCRIPTS = {**CHAPTERS, **TOOLS}  # every script with a command line, and the dataclasses its flags come from
 # One value per rule that each script checks, and the flag (or positional argument) the error must name.
 BAD_VALUES = {
     "00_world.py": [(["--steps", "0"], "--steps")],
-    "tasks/__main__.py": [(["--episodes", "0"], "--episodes"),
-                          (["--miss-fraction", "1.5"], "--miss-fraction"), (["--split", "mars"], "--split"),
-                          (["--task", "juggle"], "--task"), (["recrd"], "command")],
-    "01_planner.py": [(["--event", "force"], "--event"), (["--debounce", "0"], "--debounce"),
-                      (["--vlm", "gpt"], "--vlm"), (["--timeout-s", "0"], "--timeout-s")],
-    "02_prompts.py": [(["--style", "star"], "--style"), (["--overlay", "top"], "--overlay"),
-                      (["--grounder", "sam"], "--grounder"), (["--bench", "-1"], "--bench")],
-    "03_policy.py": [(["--variant", "nope"], "--variant"), (["--precision", "fp16"], "--precision"),
-                     (["--latency-calls", "0"], "--latency-calls"),
-                     (["--conv-channels", "12"], "--conv-channels"),
-                     (["--resolution", "8"], "--resolution")],
-    "04_train.py": [(["--lambda-ground", "-1"], "--lambda-ground"),
-                    (["--word-dropout", "2"], "--word-dropout"),
-                    (["--demos", "one_step=0"], "--demos"),  # and no other family: nothing to train on
-                    (["--demos", "one_step"], "--demos"), (["--demos", "juggle=3"], "--demos"),
-                    (["--shift-px", "40"], "--shift-px"), (["--variant", "nope"], "--variant"),
-                    (["--steps", "0"], "--steps"), (["--precision", "fp16"], "--precision")],
-    "05_rollout.py": [(["--episodes", "0"], "--episodes"), (["--split", "mars"], "--split"),
-                      (["--colors", "red,chartreuse"], "--colors"), (["--shapes", "sphere"], "--shapes"),
-                      (["--user-box", "1,2"], "--user-box"), (["--completion", "magic"], "--completion"),
-                      (["--task", "sort", "--split", "ood_color"], "--split"),
-                      (["--policy", "x.pt", "--task", "sort", "--grounder", "color"], "--grounder"),
-                      (["--vlm", "openai", "--retries", "-1"], "--retries"),
-                      (["--vlm", "openai", "--timeout-s", "0"], "--timeout-s"),
-                      (["--timeout-s", "5"], "--timeout-s"),  # a flag of --vlm openai's server, without it
-                      (["--policy", "x.pt", "--event", "lift"], "--event")],
+    "tasks/__main__.py": [
+        (["--episodes", "0"], "--episodes"),
+        (["--miss-fraction", "1.5"], "--miss-fraction"),
+        (["--split", "mars"], "--split"),
+        (["--task", "juggle"], "--task"),
+        (["recrd"], "command"),
+    ],
+    "01_planner.py": [
+        (["--event", "force"], "--event"),
+        (["--debounce", "0"], "--debounce"),
+        (["--vlm", "gpt"], "--vlm"),
+        (["--timeout-s", "0"], "--timeout-s"),
+    ],
+    "02_prompts.py": [
+        (["--style", "star"], "--style"),
+        (["--overlay", "top"], "--overlay"),
+        (["--grounder", "sam"], "--grounder"),
+        (["--bench", "-1"], "--bench"),
+    ],
+    "03_policy.py": [
+        (["--variant", "nope"], "--variant"),
+        (["--precision", "fp16"], "--precision"),
+        (["--latency-calls", "0"], "--latency-calls"),
+        (["--conv-channels", "12"], "--conv-channels"),
+        (["--resolution", "8"], "--resolution"),
+    ],
+    "04_train.py": [
+        (["--lambda-ground", "-1"], "--lambda-ground"),
+        (["--word-dropout", "2"], "--word-dropout"),
+        (["--demos", "one_step=0"], "--demos"),  # and no other family: nothing to train on
+        (["--demos", "one_step"], "--demos"),
+        (["--demos", "juggle=3"], "--demos"),
+        (["--shift-px", "40"], "--shift-px"),
+        (["--variant", "nope"], "--variant"),
+        (["--steps", "0"], "--steps"),
+        (["--precision", "fp16"], "--precision"),
+    ],
+    "05_rollout.py": [
+        (["--episodes", "0"], "--episodes"),
+        (["--split", "mars"], "--split"),
+        (["--colors", "red,chartreuse"], "--colors"),
+        (["--shapes", "sphere"], "--shapes"),
+        (["--user-box", "1,2"], "--user-box"),
+        (["--completion", "magic"], "--completion"),
+        (["--task", "sort", "--split", "ood_color"], "--split"),
+        (["--policy", "x.pt", "--task", "sort", "--grounder", "color"], "--grounder"),
+        (["--vlm", "openai", "--retries", "-1"], "--retries"),
+        (["--vlm", "openai", "--timeout-s", "0"], "--timeout-s"),
+        (["--timeout-s", "5"], "--timeout-s"),  # a flag of --vlm openai's server, without it
+        (["--policy", "x.pt", "--event", "lift"], "--event"),
+    ],
     "tools/bench.py": [(["--episodes", "3"], "--episodes")],  # no flags at all
     "tools/dump.py": [(["--commits", "HEAD"], "--commits")],
-    "tools/experiments.py": [(["demo", "--workers", "0"], "--workers"), (["nope"], "plan"), ([], "plan"),
-                             (["demo", "--seeds", "0,x"], "--seeds"),
-                             (["demo", "--episodes", "0"], "--episodes")],
+    "tools/experiments.py": [
+        (["demo", "--workers", "0"], "--workers"),
+        (["nope"], "plan"),
+        ([], "plan"),
+        (["demo", "--seeds", "0,x"], "--seeds"),
+        (["demo", "--episodes", "0"], "--episodes"),
+    ],
     "tools/hook_study.py": [(["--workers", "0"], "--workers")],
     "tools/sort_study.py": [(["--workers", "0"], "--workers")],
-    "tools/stats.py": [(["--studies", "0"], "--studies"), (["--seeds", "3,x"], "--seeds"),
-                       (["--seeds", "1,3"], "--seeds")],
-    "tools/train_ab.py": [(["--before", "/nonexistent"], "--before"),
-                          (["--before", ROOT, "--batch", "2"], "--batch")],
+    "tools/stats.py": [
+        (["--studies", "0"], "--studies"),
+        (["--seeds", "3,x"], "--seeds"),
+        (["--seeds", "1,3"], "--seeds"),
+    ],
+    "tools/train_ab.py": [
+        (["--before", "/nonexistent"], "--before"),
+        (["--before", ROOT, "--batch", "2"], "--batch"),
+    ],
     "tools/pnp_calibration.py": [(["--episodes", "0"], "--episodes"), (["walk"], "command")],
 }
 
@@ -90,8 +141,10 @@ def configs_of(script, module=None):
 
 
 def is_positional(cls, name):
-    return name in getattr(cls, "POSITIONAL", ()) or cli.Positional in typing.get_args(
-        typing.get_type_hints(cls, include_extras=True)[name])[1:]
+    return (
+        name in getattr(cls, "POSITIONAL", ())
+        or cli.Positional in typing.get_args(typing.get_type_hints(cls, include_extras=True)[name])[1:]
+    )
 
 
 def flag_of(cls, name):
@@ -151,16 +204,27 @@ def entries_of(script, capsys, module=None):
 def field_docstrings(cls):
     """{field: the docstring under it}, read from the class's source with ast (not with tyro's reader)."""
     body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
-    return {node.target.id: " ".join(after.value.value.split()) for node, after in zip(body, body[1:])
-            if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr)
-            and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)}
+    return {
+        node.target.id: " ".join(after.value.value.split())
+        for node, after in zip(body, body[1:])
+        if isinstance(node, ast.AnnAssign)
+        and isinstance(after, ast.Expr)
+        and isinstance(after.value, ast.Constant)
+        and isinstance(after.value.value, str)
+    }
 
 
 def computed_help(cls, name):
     """The help a field's type carries (cli.helped: text built from a registry), or None."""
     kind = typing.get_type_hints(cls, include_extras=True)[name]
-    return next((" ".join(extra.help.split()) for extra in getattr(kind, "__metadata__", ())
-                 if getattr(extra, "help", None)), None)
+    return next(
+        (
+            " ".join(extra.help.split())
+            for extra in getattr(kind, "__metadata__", ())
+            if getattr(extra, "help", None)
+        ),
+        None,
+    )
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -170,8 +234,11 @@ def test_help_exits_0_and_shows_every_field_with_its_default(script, capsys):
         for field in dataclasses.fields(cls):
             entry = entries.get(flag_of(cls, field.name))
             assert entry is not None, f"{script}: no --help entry for {flag_of(cls, field.name)}"
-            default = repr(field.default) if isinstance(field.default, str) and (
-                not field.default or " " in field.default) else str(field.default)
+            default = (
+                repr(field.default)
+                if isinstance(field.default, str) and (not field.default or " " in field.default)
+                else str(field.default)
+            )
             assert entry.replace(" ", "").endswith(f"(default:{default})".replace(" ", "")), entry  # wraps
 
 
@@ -209,10 +276,17 @@ def registries():
     """{flag: its valid choices, from the registry that defines them}."""
     tasks = load("tasks")
     splits = sorted({split for name in tasks.TASKS for split in tasks.get(name).TASK.splits})
-    return {"--task": list(tasks.TASKS), "--split": splits, "--variant": list(load("03_policy").VARIANTS),
-            "--grounder": list(load("02_prompts").GROUNDERS), "--event": list(load("01_planner").EVENTS),
-            "--vlm": list(load("01_planner").VLMS), "--precision": list(load("03_policy").PRECISIONS),
-            "--colors": list(W.COLORS), "--shapes": list(W.SHAPES)}
+    return {
+        "--task": list(tasks.TASKS),
+        "--split": splits,
+        "--variant": list(load("03_policy").VARIANTS),
+        "--grounder": list(load("02_prompts").GROUNDERS),
+        "--event": list(load("01_planner").EVENTS),
+        "--vlm": list(load("01_planner").VLMS),
+        "--precision": list(load("03_policy").PRECISIONS),
+        "--colors": list(W.COLORS),
+        "--shapes": list(W.SHAPES),
+    }
 
 
 def missing_choices(scripts, capsys, modules=None):
@@ -223,8 +297,11 @@ def missing_choices(scripts, capsys, modules=None):
         for flag, names in registries().items():
             if flag in entries:
                 seen.add(flag)
-                missing += [(script, flag, n) for n in names
-                            if not re.search(rf"(?<![\w-]){n}(?![\w-])", entries[flag])]
+                missing += [
+                    (script, flag, n)
+                    for n in names
+                    if not re.search(rf"(?<![\w-]){n}(?![\w-])", entries[flag])
+                ]
     assert seen == set(registries()), f"no script has {set(registries()) - seen}"
     return missing
 
@@ -251,8 +328,9 @@ def test_a_task_or_variant_added_to_its_registry_shows_in_the_help(capsys, monke
     monkeypatch.setitem(tasks.TASKS, "juggle", "tasks.pick")
     monkeypatch.setitem(policy.VARIANTS, "no_film_at_all", policy.VARIANTS["full"])
     scripts = ("tasks/__main__.py", "03_policy.py", "04_train.py", "05_rollout.py")
-    modules = {s: fresh_module(s, f"fresh_{i}", monkeypatch) for i, s in enumerate(scripts)
-               if s != "03_policy.py"}
+    modules = {
+        s: fresh_module(s, f"fresh_{i}", monkeypatch) for i, s in enumerate(scripts) if s != "03_policy.py"
+    }
     # 03_policy's own Config reads VARIANTS when the flags are parsed, so the loaded module is the one to ask
     assert not missing_choices(scripts, capsys, modules)
     entries = entries_of("05_rollout.py", capsys, modules["05_rollout.py"])
@@ -265,8 +343,9 @@ def test_a_task_or_variant_added_to_its_registry_shows_in_the_help(capsys, monke
 def test_the_help_of_a_script_run_as_a_program_is_what_its_parse_config_prints(capsys):
     """The in-process help above is what `python 05_rollout.py --help` prints (one subprocess, not one a
     script)."""
-    done = subprocess.run([sys.executable, "05_rollout.py", "--help"], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "05_rollout.py", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 0 and done.stderr == ""
     in_process = help_text(module_of("05_rollout.py").parse_config, capsys)
     assert help_entries(done.stdout) == help_entries(in_process)
@@ -310,8 +389,16 @@ def test_errors_stay_one_line_without_tyros_error_hook(script, capsys, monkeypat
 @pytest.mark.slow
 def test_every_script_itself_exits_2_with_one_line_and_no_traceback():
     """Each script as a program, on its first bad value; all started at once, as each mostly imports torch."""
-    procs = {script: subprocess.Popen([*command_of(script), *BAD_VALUES[script][0][0]], cwd=ROOT, text=True,
-                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE) for script in SCRIPTS}
+    procs = {
+        script: subprocess.Popen(
+            [*command_of(script), *BAD_VALUES[script][0][0]],
+            cwd=ROOT,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        for script in SCRIPTS
+    }
     for script, proc in procs.items():
         stdout, stderr = proc.communicate(timeout=300)
         flag = BAD_VALUES[script][0][1]
@@ -369,6 +456,7 @@ def test_every_list_flag_splits_the_same_way():
 @dataclasses.dataclass
 class Tiny:
     """Not the help: the module's docstring opens it."""
+
     command: cli.Positional[typing.Literal["go", "stop"]] = "go"
     """what to do"""
     url: str = "http://host/#anchor"
@@ -391,16 +479,19 @@ class Tiny:
 
 def test_flags_of_a_small_config_parse_types_switches_positionals_and_choices(capsys):
     assert cli.parse([], Tiny) == Tiny()
-    parsed = cli.parse(["stop", "--steps", "7", "--scale", "0.5", "--loud", "--no-quiet", "--url", "x",
-                        "--kind", "b"], Tiny)
+    parsed = cli.parse(
+        ["stop", "--steps", "7", "--scale", "0.5", "--loud", "--no-quiet", "--url", "x", "--kind", "b"], Tiny
+    )
     assert parsed == Tiny(command="stop", url="x", steps=7, scale=0.5, loud=True, quiet=False, kind="b")
     assert cli.parse(["--no-loud", "--quiet"], Tiny) == Tiny()  # each switch has both forms
-    for argv, message in ((["--scale", "2"], r"^--scale must be in \[0, 1\], got 2$"),
-                          (["--kind", "c"], r"^--kind must be one of a, b, got 'c'$"),
-                          (["halt"], r"^command must be one of go, stop, got 'halt'$"),
-                          (["--steps", "x"], r"^argument --steps: expected INT, got 'x'$"),
-                          (["--steps"], r"^argument --steps: expected INT$"),
-                          (["--nope", "1"], r"^unrecognized arguments: --nope 1$")):
+    for argv, message in (
+        (["--scale", "2"], r"^--scale must be in \[0, 1\], got 2$"),
+        (["--kind", "c"], r"^--kind must be one of a, b, got 'c'$"),
+        (["halt"], r"^command must be one of go, stop, got 'halt'$"),
+        (["--steps", "x"], r"^argument --steps: expected INT, got 'x'$"),
+        (["--steps"], r"^argument --steps: expected INT$"),
+        (["--nope", "1"], r"^unrecognized arguments: --nope 1$"),
+    ):
         with pytest.raises(cli.UserError, match=message):
             cli.parse(argv, Tiny)
     with pytest.raises(cli.UserError, match=r"^--steps must be >= 1, got 0$"):
@@ -408,8 +499,9 @@ def test_flags_of_a_small_config_parse_types_switches_positionals_and_choices(ca
     with pytest.raises(cli.UserError, match=r"^--kind must be one of a, b, got 'z'$"):
         Tiny(kind="z")  # choices too
     entries = help_entries(help_text(lambda argv: cli.parse(argv, Tiny), capsys))
-    assert entries["--steps"] == ("--steps INT how many steps; the docstring goes on on the next line, and "
-                                  "the next (default: 3)")
+    assert entries["--steps"] == (
+        "--steps INT how many steps; the docstring goes on on the next line, and the next (default: 3)"
+    )
     assert entries["--kind"] == "--kind {a,b} a key of a registry (default: a)"
     assert entries["COMMAND"] == "[COMMAND] what to do (default: go)"
 
@@ -431,6 +523,7 @@ def test_parse_flags_reads_positional_names_and_comments_for_tools(capsys):
 def test_run_prints_one_line_for_a_users_mistake_in_main_and_returns_0_for_help(capsys):
     def main(cfg):
         raise cli.UserError("no such file: x.pt")
+
     assert cli.run(main, Tiny, []) == 2 and capsys.readouterr().err == "error: no such file: x.pt\n"
     assert cli.run(main, Tiny, ["--help"]) == 0 and "what to do" in capsys.readouterr().out
     assert W.UserError is cli.UserError and W.run is cli.run  # tools/ and tasks/ reach them through 00_world

@@ -9,6 +9,7 @@ giving the same episodes.
 The checkpoint comes from `04_train.py --demos one_step=2,pick=2 --steps 6` run once per module on the
 session's demos (tests/conftest.py); it does not
 pick anything up, which is fine: these tests check the loop, not the learning (make demo's success table does)."""
+
 import json
 import os
 import subprocess
@@ -19,9 +20,8 @@ import numpy as np
 import pybullet as pb
 import pytest
 import torch
-from PIL import Image
-
 from conftest import ROOT, load
+from PIL import Image
 
 rollout = load("05_rollout")
 W = load("00_world")
@@ -37,14 +37,36 @@ def exit_code(argv):
     return W.run(rollout.main, rollout.parse_config, argv)
 
 
-RESULT_KEYS = {"policy", "variant", "split", "episodes", "successes", "success_rate", "ci95",
-               "planner_calls_per_episode", "policy_ms_per_chunk", "control_steps_per_s", "failures",
-               "grounder", "planner_fallbacks"}
+RESULT_KEYS = {
+    "policy",
+    "variant",
+    "split",
+    "episodes",
+    "successes",
+    "success_rate",
+    "ci95",
+    "planner_calls_per_episode",
+    "policy_ms_per_chunk",
+    "control_steps_per_s",
+    "failures",
+    "grounder",
+    "planner_fallbacks",
+}
 
 
 # the failure reasons of tasks/common.py (episode_status, timeout_reason) and the agent's own (run_episode)
-FAILURE_REASONS = {"wrong_object", "wrong_container", "wrong_cell", "misplaced", "dropped_off_table", "arm_stuck",
-                   "dropped", "missed_grasp", "timeout", "grounding_failed"}
+FAILURE_REASONS = {
+    "wrong_object",
+    "wrong_container",
+    "wrong_cell",
+    "misplaced",
+    "dropped_off_table",
+    "arm_stuck",
+    "dropped",
+    "missed_grasp",
+    "timeout",
+    "grounding_failed",
+}
 
 
 def env():
@@ -52,18 +74,43 @@ def env():
 
 
 def run_rollout(*args, timeout=300):
-    return subprocess.run([sys.executable, "05_rollout.py", *args], cwd=ROOT, env=env(), capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "05_rollout.py", *args],
+        cwd=ROOT,
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 @pytest.fixture(scope="module")
 def trained(session_demos, tmp_path_factory):
     """A tiny `full` checkpoint and the session's demos it was trained on (tests/conftest.py)."""
     base = tmp_path_factory.mktemp("closed_loop")
-    done = subprocess.run([sys.executable, "04_train.py", "--variant", "full", "--demos",
-                           session_demos["demos"], "--steps", "6", "--log-every", "3",
-                           "--demos-dir", str(session_demos["dir"]), "--out", str(base / "run")],
-                          cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "04_train.py",
+            "--variant",
+            "full",
+            "--demos",
+            session_demos["demos"],
+            "--steps",
+            "6",
+            "--log-every",
+            "3",
+            "--demos-dir",
+            str(session_demos["dir"]),
+            "--out",
+            str(base / "run"),
+        ],
+        cwd=ROOT,
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     one_step = sorted(session_demos["dir"].glob("*.npz"))
     return dict(base=base, ckpt=str(base / "run" / "policy.pt"), demos=one_step)
@@ -179,8 +226,20 @@ def test_evaluate_counts_the_episodes_the_world_scored_a_success():
 # --- the CLI end to end -----------------------------------------------------------------------------
 def test_cli_with_a_tiny_checkpoint_prints_the_json_line_and_writes_the_gif(trained, tmp_path):
     gif = tmp_path / "rollout.gif"
-    done = run_rollout("--policy", trained["ckpt"], "--episodes", "2", "--split", "id", "--max-steps", "30",
-                       "--gif", str(gif), "--gif-episodes", "1")
+    done = run_rollout(
+        "--policy",
+        trained["ckpt"],
+        "--episodes",
+        "2",
+        "--split",
+        "id",
+        "--max-steps",
+        "30",
+        "--gif",
+        str(gif),
+        "--gif-episodes",
+        "1",
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])  # the last stdout line is the JSON
     assert RESULT_KEYS <= set(result)
@@ -243,8 +302,9 @@ def test_random_weights_succeed_on_at_most_one_of_five_episodes(trained, world, 
     path = str(tmp_path / "random.pt")
     policy_lib.save_checkpoint(path, policy)
     # 60 steps: the expert needs ~35, so a policy that could succeed has the time to
-    cfg = rollout.parse_config(["--policy", path, "--episodes", "5", "--split", "id", "--seed", "0",
-                                   "--max-steps", "60"])
+    cfg = rollout.parse_config(
+        ["--policy", path, "--episodes", "5", "--split", "id", "--seed", "0", "--max-steps", "60"]
+    )
     result = rollout.evaluate(cfg, rollout.make_agent(cfg), world)
     assert result["episodes"] == 5 and result["variant"] == "full"
     assert result["successes"] <= 1, result
@@ -260,6 +320,7 @@ class ExpertNudgedByCheckpoint:
     repeat; small gains succeed, large ones push the arm off its path, and between them the outcome turns on
     the checkpoint's numbers (measured on three tiny checkpoints: 3 to 5 of the 6 succeed). Every action is
     kept."""
+
     GAINS = (0.5, 1.0, 2.0, 3.0, 4.5, 6.0)
 
     def __init__(self, world, policy):
@@ -284,8 +345,9 @@ def test_the_same_checkpoint_run_twice_gives_the_same_episodes(trained):
     runs = []
     for _ in range(2):
         episodes = str(len(ExpertNudgedByCheckpoint.GAINS))
-        cfg = rollout.parse_config(["--policy", trained["ckpt"], "--episodes", episodes, "--seed", "0",
-                                    "--max-steps", "50"])
+        cfg = rollout.parse_config(
+            ["--policy", trained["ckpt"], "--episodes", episodes, "--seed", "0", "--max-steps", "50"]
+        )
         agent, world = rollout.make_agent(cfg), W.World()
         agent.policy = ExpertNudgedByCheckpoint(world, agent.policy)
         result = rollout.evaluate(cfg, agent, world)
@@ -416,7 +478,9 @@ def test_user_box_placement_outside_the_users_region_says_wrong_region(world):
     other = next(c["name"] for c in scene["containers"] if c["name"] != scene["target_location"])
     scene["user_region"] = user_region_of(world, obs, other)
     result = rollout.run_episode(world, scene, rollout.ExpertAgent(), 45)
-    assert result["reason"] == "wrong_region", result["reason"]  # released outside the region, like wrong_cell
+    assert result["reason"] == "wrong_region", result[
+        "reason"
+    ]  # released outside the region, like wrong_cell
 
 
 # --- A grasp is judged by the finger opening in the closed loop ------------------------------
@@ -436,7 +500,9 @@ def test_a_grasp_on_air_keeps_the_pick_prompt_and_the_retry_succeeds(world):
     assert [e["decision"] for e in agent.planner.log] == ["continue", "continue", "continue", "proceed"]
     miss_t, reopen_t, grasp_t = call_steps[1:]
     assert states[miss_t] == "empty" and states[reopen_t] == "open" and states[grasp_t] == "holding"
-    assert [f["phase"] for f in phases] == ["pick"] * grasp_t + ["place"] * (len(phases) - grasp_t)  # one chunk a step
+    assert [f["phase"] for f in phases] == ["pick"] * grasp_t + ["place"] * (
+        len(phases) - grasp_t
+    )  # one chunk a step
     assert all(f["crosshair"] is not None for f in phases[:grasp_t])
 
 
@@ -455,8 +521,12 @@ def test_a_drop_while_carrying_sends_the_planner_back_to_the_pick(world):
         action, _ = agent.act(obs)
         obs = world.step(action)
         if dropped_at is None and agent.planner.index == 1 and obs["ee_pos"][2] > 0.12:
-            pb.resetBasePositionAndOrientation(world.registry[target], [spot[0], spot[1], W.CUBE_HALF_M + 0.001],
-                                               [0, 0, 0, 1], physicsClientId=world.client)
+            pb.resetBasePositionAndOrientation(
+                world.registry[target],
+                [spot[0], spot[1], W.CUBE_HALF_M + 0.001],
+                [0, 0, 0, 1],
+                physicsClientId=world.client,
+            )
             dropped_at = t
         if dropped_at is not None and agent.planner.index == 0:
             break
@@ -472,6 +542,7 @@ def test_a_drop_while_carrying_sends_the_planner_back_to_the_pick(world):
 def test_color_grounder_runs_the_loop_from_pixels_alone(world, monkeypatch):
     def no_oracle(name, seg, registry):
         raise AssertionError(f"the segmentation oracle was asked for {name!r}")
+
     system1 = ExpertSystem1(world)
     agent = rollout.VPVLAAgent(system1, grounder="color")
     scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, 1))
@@ -498,6 +569,7 @@ def test_color_grounding_miss_is_grounding_failed_and_the_json_says_color(traine
 def test_planner_fallbacks_are_counted_in_the_result(trained, world):
     def dead_server(prompt, images):
         raise urllib.error.URLError("connection refused")
+
     cfg = rollout.parse_config(["--policy", trained["ckpt"], "--episodes", "2", "--max-steps", "4"])
     agent = rollout.make_agent(cfg)
     agent.vlm = dead_server
@@ -508,10 +580,22 @@ def test_planner_fallbacks_are_counted_in_the_result(trained, world):
 
 
 # --- Every flag is validated, whatever the policy --------------------------------------------
-BAD_FLAGS = [["--episodes", "0"], ["--max-steps", "-1"], ["--gif-episodes", "-1"], ["--seed", "1.5"],
-             ["--vlm", "gpt"], ["--grounder", "sam"], ["--task", "fly"], ["--split", "mars"],
-             ["--user-box", "10,10,20.5,30"], ["--user-box", "0,0,224,100"], ["--colors", "red,blue,pink,cyan"],
-             ["--colors", "red,reed"], ["--shapes", "cone"], ["--bogus", "1"]]
+BAD_FLAGS = [
+    ["--episodes", "0"],
+    ["--max-steps", "-1"],
+    ["--gif-episodes", "-1"],
+    ["--seed", "1.5"],
+    ["--vlm", "gpt"],
+    ["--grounder", "sam"],
+    ["--task", "fly"],
+    ["--split", "mars"],
+    ["--user-box", "10,10,20.5,30"],
+    ["--user-box", "0,0,224,100"],
+    ["--colors", "red,blue,pink,cyan"],
+    ["--colors", "red,reed"],
+    ["--shapes", "cone"],
+    ["--bogus", "1"],
+]
 
 
 @pytest.mark.parametrize("policy", ["expert", "checkpoint"])
@@ -523,7 +607,9 @@ def test_bad_flags_exit_2_with_one_line(trained, policy, bad, capsys):
     assert len(err) == 1 and err[0].startswith("error: ") and "Traceback" not in err[0], err
 
 
-@pytest.mark.parametrize("flags", [["--user-box", "20,30,80,90"], ["--vlm", "openai"], ["--grounder", "color"]])
+@pytest.mark.parametrize(
+    "flags", [["--user-box", "20,30,80,90"], ["--vlm", "openai"], ["--grounder", "color"]]
+)
 def test_flags_of_the_learned_agent_are_an_error_with_the_expert(flags, capsys):
     assert exit_code(["--policy", "expert", "--episodes", "1", *flags]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -541,7 +627,9 @@ def test_gif_episodes_without_gif_is_said_to_be_ignored(capsys):
 
 
 def test_two_colours_fill_up_to_three_and_no_body_is_left_behind(world):
-    cfg = rollout.parse_config(["--policy", "expert", "--colors", "purple,red", "--episodes", "3", "--max-steps", "1"])
+    cfg = rollout.parse_config(
+        ["--policy", "expert", "--colors", "purple,red", "--episodes", "3", "--max-steps", "1"]
+    )
     rollout.evaluate(cfg, rollout.make_agent(cfg), world)
     for episode in range(3):  # the scenes evaluate built
         scene = tasks_lib.get("one_step").sample("id", W.episode_rng(0, episode), ["purple", "red"], None)

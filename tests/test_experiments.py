@@ -2,6 +2,7 @@
 list the right commands in the right order and run nothing, the reports put values in the right cells and
 decide over training seeds, and an interrupted run resumes without redoing finished jobs (fake commands, no
 training)."""
+
 import json
 import os
 import re
@@ -9,7 +10,6 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import ROOT, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))  # the experiment driver is plumbing, not a chapter
@@ -32,7 +32,9 @@ def parse_listing(stdout):
                 has_value = i + 1 < len(words) and not words[i + 1].startswith("--")
                 flags[word] = words[i + 1] if has_value else True
         jobs.append((match.group(4), flags, bool(match.group(3))))
-    assert jobs and all(int(LINE.match(l).group(2)) == len(jobs) for l in stdout.splitlines() if LINE.match(l))
+    assert jobs and all(
+        int(LINE.match(l).group(2)) == len(jobs) for l in stdout.splitlines() if LINE.match(l)
+    )
     return jobs
 
 
@@ -49,8 +51,11 @@ def check_plan(jobs, name, variants, seeds_of, cells, extra=()):
             assert flags["--policy"] in trained, f"{flags['--policy']} is evaluated before it is trained"
             assert flags["--episodes"] == "50" and flags["--seed"] == "0"  # fixed evaluation seeds
             variant, seed = re.match(rf"runs/{name}/(\w+)_s(\d+)/policy.pt", flags["--policy"]).groups()
-            cell = {("two_step", "id"): "two_step", ("grid", "id"): "egg_id", ("grid", "ood_cell"): "egg_ood"}.get(
-                (flags.get("--task"), flags["--split"]), flags["--split"])
+            cell = {
+                ("two_step", "id"): "two_step",
+                ("grid", "id"): "egg_id",
+                ("grid", "ood_cell"): "egg_ood",
+            }.get((flags.get("--task"), flags["--split"]), flags["--split"])
             cell = f"pick_{cell}" if flags.get("--task") == "pick" else cell
             evaluated.append((variant, int(seed), cell))
     assert len(evaluated) == len(set(evaluated))
@@ -60,27 +65,44 @@ def check_plan(jobs, name, variants, seeds_of, cells, extra=()):
 
 
 def test_demo_dry_run_lists_train_then_eval_and_runs_nothing(tmp_path):
-    done = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "experiments.py"), "demo", "--dry-run"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "tools", "experiments.py"), "demo", "--dry-run"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode == 0, done.stderr
     jobs = parse_listing(done.stdout)
     assert len(jobs) == 2 * (1 + 6)
-    check_plan(jobs, "demo", ("full", "no_prompt"), lambda v: [0], ("id", "ood_color", "ood_position", "pick_id",
-                                                                    "pick_ood_color", "pick_ood_position"))
+    check_plan(
+        jobs,
+        "demo",
+        ("full", "no_prompt"),
+        lambda v: [0],
+        ("id", "ood_color", "ood_position", "pick_id", "pick_ood_color", "pick_ood_position"),
+    )
     assert "two_step" not in done.stdout  # the two-step task belongs to `make paper`
     # both arms at 04_train's 4000 steps: at 1500 (tried, from a fresh clone) the baseline fell to 76% in distribution
     assert not any("--steps" in flags for script, flags, _ in jobs if script == "04_train.py")
     assert os.listdir(tmp_path) == []  # no run folder, no RESULTS.md: nothing ran
 
 
-@pytest.mark.parametrize("script, name, trained_arms, evaluated_arms", [("sort_study", "SORT", 2, 2),
-                                                                     ("hook_study", "HOOK", 2, 3)])
-def test_a_studys_dry_run_lists_every_training_and_cell_and_runs_nothing(tmp_path, script, name, trained_arms,
-                                                                         evaluated_arms):
+@pytest.mark.parametrize(
+    "script, name, trained_arms, evaluated_arms", [("sort_study", "SORT", 2, 2), ("hook_study", "HOOK", 2, 3)]
+)
+def test_a_studys_dry_run_lists_every_training_and_cell_and_runs_nothing(
+    tmp_path, script, name, trained_arms, evaluated_arms
+):
     """make sort and make hook: three training seeds, each with its trainings and every arm on every cell."""
     study = load(script)
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "tools", f"{script}.py"), "--dry-run"], cwd=tmp_path,
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "tools", f"{script}.py"), "--dry-run"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     listed = [line for line in out.stdout.splitlines() if line.startswith("[")]
     planned = runner.plan(getattr(study, name))
@@ -91,16 +113,38 @@ def test_a_studys_dry_run_lists_every_training_and_cell_and_runs_nothing(tmp_pat
 def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_path, monkeypatch, capsys):
     def no_subprocess(*args, **kwargs):
         raise AssertionError(f"a dry run started {args[0]}")
+
     monkeypatch.setattr(experiments.subprocess, "run", no_subprocess)
     monkeypatch.chdir(tmp_path)
     assert experiments.main(experiments.parse_config(["paper", "--dry-run", "--seeds", "0,1,2"])) == 0
     jobs = parse_listing(capsys.readouterr().out)
     # every variant with every training seed on every cell: a claim about a method needs all three seeds
-    check_plan(jobs, "paper", experiments.PAPER_VARIANTS, lambda v: [0, 1, 2],
-               ("id", "ood_color", "ood_position", "pick_id", "pick_ood_color", "pick_ood_position", "two_step",
-                "egg_id", "egg_ood"))
-    assert set(experiments.PAPER_VARIANTS) == {"full", "no_prompt", "no_grounding", "all_frame_grounding", "point",
-                                               "direct_overlay", "no_decomposition"}
+    check_plan(
+        jobs,
+        "paper",
+        experiments.PAPER_VARIANTS,
+        lambda v: [0, 1, 2],
+        (
+            "id",
+            "ood_color",
+            "ood_position",
+            "pick_id",
+            "pick_ood_color",
+            "pick_ood_position",
+            "two_step",
+            "egg_id",
+            "egg_ood",
+        ),
+    )
+    assert set(experiments.PAPER_VARIANTS) == {
+        "full",
+        "no_prompt",
+        "no_grounding",
+        "all_frame_grounding",
+        "point",
+        "direct_overlay",
+        "no_decomposition",
+    }
     # seed by seed: every variant's first seed is trained before any variant's second
     seeds = [int(flags["--seed"]) for script, flags, _ in jobs if script == "04_train.py"]
     assert seeds == sorted(seeds)
@@ -110,11 +154,14 @@ def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_p
 def test_paper_plan_trains_every_variant_on_one_demo_mix_and_evaluates_after_training():
     jobs = experiments.plan("paper", 50, [0, 1])
     trains = [job["command"] for job in jobs if job["kind"] == "train"]
-    mixes = {tuple(command[command.index("--demos"):]) for command in trains}
+    mixes = {tuple(command[command.index("--demos") :]) for command in trains}
     assert mixes == {("--demos", "one_step=200,pick=200,two_step=100,grid=100")}  # the same demos for all
     trained = {job["result"] for job in jobs if job["kind"] == "train"}
-    assert all(job["needs"] in trained and job["needs"].startswith(job["command"][3].rsplit("/", 1)[0])
-               for job in jobs if job["kind"] == "eval")
+    assert all(
+        job["needs"] in trained and job["needs"].startswith(job["command"][3].rsplit("/", 1)[0])
+        for job in jobs
+        if job["kind"] == "eval"
+    )
     demo = experiments.plan("demo", 50, [0])
     assert not any("--demos" in job["command"] for job in demo)  # make demo: the default demos
 
@@ -145,7 +192,7 @@ def table(markdown, header_start):
     lines = markdown.splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith(header_start))
     rows = []
-    for line in lines[start + 2:]:  # skip the |---| line
+    for line in lines[start + 2 :]:  # skip the |---| line
         if not line.startswith("|"):
             break
         rows.append([c.strip() for c in line.strip().strip("|").split("|")])
@@ -158,11 +205,24 @@ def fake_command(text):
 
 
 def fake_eval(result, variant, rate, marker=None):
-    printed = json.dumps(dict(policy="fake.pt", variant=variant, split="id", episodes=4, successes=int(4 * rate),
-                              success_rate=rate, ci95=[0.1, 0.9]))
+    printed = json.dumps(
+        dict(
+            policy="fake.pt",
+            variant=variant,
+            split="id",
+            episodes=4,
+            successes=int(4 * rate),
+            success_rate=rate,
+            ci95=[0.1, 0.9],
+        )
+    )
     touch = f"open({str(marker)!r}, 'w');" if marker else ""
-    return dict(kind="eval", result=str(result), key=dict(variant=variant, train_seed=0, cell="id"),
-                command=fake_command(f"{touch}print('progress noise'); print({printed!r})"))
+    return dict(
+        kind="eval",
+        result=str(result),
+        key=dict(variant=variant, train_seed=0, cell="id"),
+        command=fake_command(f"{touch}print('progress noise'); print({printed!r})"),
+    )
 
 
 def test_run_jobs_skips_finished_jobs_and_writes_results_atomically(tmp_path, capsys):
@@ -172,8 +232,11 @@ def test_run_jobs_skips_finished_jobs_and_writes_results_atomically(tmp_path, ca
     finished.write_text('{"kept": true}')
     (tmp_path / "trained.pt").write_text("weights")
     jobs = [
-        dict(kind="train", result=str(tmp_path / "trained.pt"),
-             command=fake_command(f"open({str(ran_train)!r}, 'w')")),
+        dict(
+            kind="train",
+            result=str(tmp_path / "trained.pt"),
+            command=fake_command(f"open({str(ran_train)!r}, 'w')"),
+        ),
         fake_eval(finished, "full", 0.5, marker=ran_eval),
         fake_eval(tmp_path / "eval" / "new.json", "no_prompt", 0.25),
     ]
@@ -190,8 +253,10 @@ def test_run_jobs_skips_finished_jobs_and_writes_results_atomically(tmp_path, ca
     # a second pass finds everything done; a failing job leaves no result file behind
     jobs[2]["command"] = fake_command("raise SystemExit(3)")
     runner.run_jobs(jobs, dry_run=False)
-    broken = dict(fake_eval(tmp_path / "eval" / "broken.json", "point", 0.5),
-                  command=fake_command("raise SystemExit(3)"))
+    broken = dict(
+        fake_eval(tmp_path / "eval" / "broken.json", "point", 0.5),
+        command=fake_command("raise SystemExit(3)"),
+    )
     with pytest.raises(subprocess.CalledProcessError):
         runner.run_jobs([broken], dry_run=False)
     assert sorted(os.listdir(tmp_path / "eval")) == ["done.json", "new.json"]
@@ -199,8 +264,10 @@ def test_run_jobs_skips_finished_jobs_and_writes_results_atomically(tmp_path, ca
 
 def test_main_writes_results_md_from_the_records_of_its_jobs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    jobs = [fake_eval("results/demo/records/full_s0_id.json", "full", 0.75),
-            fake_eval("results/demo/records/no_prompt_s0_id.json", "no_prompt", 0.25)]
+    jobs = [
+        fake_eval("results/demo/records/full_s0_id.json", "full", 0.75),
+        fake_eval("results/demo/records/no_prompt_s0_id.json", "no_prompt", 0.25),
+    ]
     monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: jobs)
     assert experiments.main(experiments.parse_config(["demo"])) == 0
     md = (tmp_path / "results" / "demo" / "RESULTS.md").read_text()
@@ -231,8 +298,10 @@ def test_chart_is_written_from_the_records(tmp_path):
 def test_report_runs_nothing_and_marks_a_partial_run(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     marker = tmp_path / "ran"
-    jobs = [fake_eval("results/demo/records/full_s0_id.json", "full", 0.75, marker=marker),
-            fake_eval("results/demo/records/no_prompt_s0_id.json", "no_prompt", 0.25)]
+    jobs = [
+        fake_eval("results/demo/records/full_s0_id.json", "full", 0.75, marker=marker),
+        fake_eval("results/demo/records/no_prompt_s0_id.json", "no_prompt", 0.25),
+    ]
     monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: jobs)
     runner.run_jobs(jobs[:1], dry_run=False)  # one of two cells finished
     marker.unlink()
@@ -246,12 +315,20 @@ def test_two_workers_run_side_by_side_and_an_evaluation_waits_for_its_training(t
     trained = tmp_path / "run" / "train_done.json"
     log = tmp_path / "order.txt"
     note = lambda word: f"open({str(log)!r}, 'a').write({word!r} + ' ');"
-    train = dict(kind="train", result=str(trained),
-                 command=fake_command(f"import time; {note('train-start')} time.sleep(1.0); {note('train-end')}"))
-    other = dict(kind="train", result=str(tmp_path / "other" / "train_done.json"),
-                 command=fake_command(f"import os; {note('other')} print(os.environ['OMP_NUM_THREADS'])"))
+    train = dict(
+        kind="train",
+        result=str(trained),
+        command=fake_command(f"import time; {note('train-start')} time.sleep(1.0); {note('train-end')}"),
+    )
+    other = dict(
+        kind="train",
+        result=str(tmp_path / "other" / "train_done.json"),
+        command=fake_command(f"import os; {note('other')} print(os.environ['OMP_NUM_THREADS'])"),
+    )
     evaluation = fake_eval(tmp_path / "eval" / "full.json", "full", 0.5)
-    evaluation["command"] = fake_command(f"{note('eval')} print({evaluation['command'][-1].split('print(')[-1]}")
+    evaluation["command"] = fake_command(
+        f"{note('eval')} print({evaluation['command'][-1].split('print(')[-1]}"
+    )
     evaluation["needs"] = str(trained)
     runner.run_jobs([train, evaluation, other], dry_run=False, workers=2, log_dir=str(tmp_path / "logs"))
     order = log.read_text().split()
@@ -264,7 +341,10 @@ def test_two_workers_run_side_by_side_and_an_evaluation_waits_for_its_training(t
 
 def test_main_reports_a_failed_job_in_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    broken = dict(fake_eval("results/demo/records/full_s0_id.json", "full", 0.5), command=fake_command("raise SystemExit(3)"))
+    broken = dict(
+        fake_eval("results/demo/records/full_s0_id.json", "full", 0.5),
+        command=fake_command("raise SystemExit(3)"),
+    )
     monkeypatch.setattr(experiments, "plan", lambda name, episodes, seeds: [broken])
     assert experiments.main(experiments.parse_config(["demo"])) == 1
     err = capsys.readouterr().err
@@ -281,15 +361,26 @@ def paper_records(commit, rate_of, episodes=50, budget=None, eval_seed=0):
             for c in experiments.PAPER_CELLS:
                 wins = rate_of(variant, seed, c)
                 records[(variant, seed, c)] = dict(
-                    successes=wins, episodes=episodes, success_rate=wins / episodes, ci95=[0, 1],
-                    outcomes=[1] * wins + [0] * (episodes - wins), failures={"timeout": episodes - wins} if wins < episodes else {},
-                    provenance=dict(commit=commit, dirty=False, eval_seed=eval_seed,
-                                    checkpoint=dict(train_config=dict(train_config, seed=seed))))
+                    successes=wins,
+                    episodes=episodes,
+                    success_rate=wins / episodes,
+                    ci95=[0, 1],
+                    outcomes=[1] * wins + [0] * (episodes - wins),
+                    failures={"timeout": episodes - wins} if wins < episodes else {},
+                    provenance=dict(
+                        commit=commit,
+                        dirty=False,
+                        eval_seed=eval_seed,
+                        checkpoint=dict(train_config=dict(train_config, seed=seed)),
+                    ),
+                )
     return records
 
 
 def head():
-    return subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    return subprocess.run(
+        ["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
 
 
 def test_paper_report_decides_over_training_seeds_and_keeps_the_runs_own_rule_in_view():
@@ -302,9 +393,17 @@ def test_paper_report_decides_over_training_seeds_and_keeps_the_runs_own_rule_in
     assert "PAPER_RULE" in md and "steps 4000" in md and f"`{head()[:10]}` (81 records)" in md
     assert "Every record was made under this rule" in md
     assert "Re-analysed with the seed-level procedure" in md and PAPER_RULE_CLAIM in md
-    baseline = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['no_prompt']} | 20.0 (0.0, 3 seeds) |"))
+    baseline = next(
+        line
+        for line in md.splitlines()
+        if line.startswith(f"| {experiments.LABELS['no_prompt']} | 20.0 (0.0, 3 seeds) |")
+    )
     assert "+76.0 / +76.0 / +76.0 | +76.0 [+" in baseline and "| full better |" in baseline
-    ours = next(line for line in md.splitlines() if line.startswith(f"| {experiments.LABELS['point']} | 86.7 (11.5, 3 seeds) |"))
+    ours = next(
+        line
+        for line in md.splitlines()
+        if line.startswith(f"| {experiments.LABELS['point']} | 86.7 (11.5, 3 seeds) |")
+    )
     low, high = map(float, re.search(r"\+9\.3 \[([-+][\d.]+), ([-+][\d.]+)\]", ours).groups())
     assert low < 0 < high and "-4.0 / +16.0 / +16.0" in ours and "| not resolved |" in ours
     # full's per-cell row: the mean over seeds beside each seed's value
@@ -323,8 +422,11 @@ def test_paper_report_flags_records_made_under_another_budget_or_scenes():
 
 def test_reports_refuse_records_of_different_code_unless_asked(tmp_path):
     # two commits of this repository whose chapters differ: the first commit that touched 05_rollout.py, and HEAD
-    history = subprocess.run(["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
-                             capture_output=True, text=True).stdout.split()
+    history = subprocess.run(
+        ["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
+        capture_output=True,
+        text=True,
+    ).stdout.split()
     if len(history) < 2:
         pytest.skip("a shallow clone: no second commit of 05_rollout.py to compare with")
     first = history[0]
@@ -338,13 +440,18 @@ def test_reports_refuse_records_of_different_code_unless_asked(tmp_path):
 
 
 def test_a_record_from_a_commit_without_the_rule_breaks_it():
-    history = subprocess.run(["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
-                             capture_output=True, text=True).stdout.split()
+    history = subprocess.run(
+        ["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
+        capture_output=True,
+        text=True,
+    ).stdout.split()
     if len(history) < 2:
         pytest.skip("a shallow clone: no commit from before PAPER_RULE")
     records = paper_records(head(), lambda v, s, c: 40)
     records[("point", 1, "id")]["provenance"]["commit"] = history[0]  # long before the rule was written
-    assert experiments.rule_problems(records) == [f"point/1/id: PAPER_RULE read differently at {history[0][:10]}"]
+    assert experiments.rule_problems(records) == [
+        f"point/1/id: PAPER_RULE read differently at {history[0][:10]}"
+    ]
     records[("point", 1, "id")]["provenance"]["commit"] = "f" * 40  # a commit this clone does not know
     assert experiments.rule_problems(records) == []
 
@@ -355,7 +462,10 @@ def test_paper_report_compares_a_run_in_progress_over_the_seeds_each_variant_has
         del records[key]
     md = experiments.paper_markdown(records)
     assert f"| {experiments.LABELS['full']} | 96.0 (0.0, 3 seeds) |" in md
-    assert f"| {experiments.LABELS['point']} | 90.0 (one seed) | +6.0 | +6.0 (one seed) | - | not resolved: one training seed" in md
+    assert (
+        f"| {experiments.LABELS['point']} | 90.0 (one seed) | +6.0 | +6.0 (one seed) | - | not resolved: one training seed"
+        in md
+    )
 
 
 # --- Live progress: a bar per running job, read from what the job writes ---------------------------------
@@ -376,29 +486,49 @@ def test_two_workers_show_each_jobs_progress_in_place(tmp_path, capsys):
     the training's step of its 100 and samples/s, the evaluation's episodes of its 6 and the success so far, and
     the bar of the jobs done. Off when the screen is not a terminal (tqdm's own rule)."""
     import io
+
     script = tmp_path / "fake_job.py"
     script.write_text(FAKE_JOB)
-    jobs = [dict(kind="train", result=str(tmp_path / "run" / "train_done.json"),
-                 command=[sys.executable, str(script), "train", "8", "--steps", "100"]),
-            dict(kind="eval", result=str(tmp_path / "records" / "full_s0_id.json"),
-                 key=dict(variant="full", train_seed=0, cell="id"),
-                 command=[sys.executable, str(script), "eval", "6", "--episodes", "6"])]
+    jobs = [
+        dict(
+            kind="train",
+            result=str(tmp_path / "run" / "train_done.json"),
+            command=[sys.executable, str(script), "train", "8", "--steps", "100"],
+        ),
+        dict(
+            kind="eval",
+            result=str(tmp_path / "records" / "full_s0_id.json"),
+            key=dict(variant="full", train_seed=0, cell="id"),
+            command=[sys.executable, str(script), "eval", "6", "--episodes", "6"],
+        ),
+    ]
     screen = io.StringIO()
     runner.run_jobs(jobs, dry_run=False, workers=2, log_dir=str(tmp_path / "logs"), screen=screen)
     drawn = screen.getvalue()
-    assert re.search(r"run\.train: +\d+%.*\| ?[1-7]0/100 \[.*<.*steps/s, 30\d samples/s\]", drawn), drawn[-2000:]
+    assert re.search(r"run\.train: +\d+%.*\| ?[1-7]0/100 \[.*<.*steps/s, 30\d samples/s\]", drawn), drawn[
+        -2000:
+    ]
     assert re.search(r"full_s0_id\.eval: +\d+%.*\| ?[1-5]/6 \[.*<.*episodes/s, success \d/[1-5]\]", drawn)
     assert re.search(r"jobs: +50%.*1/2", drawn) and "success 2/4" in drawn
     assert json.loads((tmp_path / "records" / "full_s0_id.json").read_text())["success_rate"] == 0.5
     capsys.readouterr()
-    runner.run_jobs([dict(jobs[1], result=str(tmp_path / "again.json"))], dry_run=False, workers=2,
-                         log_dir=str(tmp_path / "logs"), screen=io.StringIO())
+    runner.run_jobs(
+        [dict(jobs[1], result=str(tmp_path / "again.json"))],
+        dry_run=False,
+        workers=2,
+        log_dir=str(tmp_path / "logs"),
+        screen=io.StringIO(),
+    )
     off = io.StringIO()  # not a terminal, and no screen asked for: no bars, only the start and finish lines
     off.isatty = lambda: False
     sys_err, sys.stderr = sys.stderr, off
     try:
-        runner.run_jobs([dict(jobs[1], result=str(tmp_path / "third.json"))], dry_run=False, workers=2,
-                             log_dir=str(tmp_path / "logs"))
+        runner.run_jobs(
+            [dict(jobs[1], result=str(tmp_path / "third.json"))],
+            dry_run=False,
+            workers=2,
+            log_dir=str(tmp_path / "logs"),
+        )
     finally:
         sys.stderr = sys_err
     assert off.getvalue() == "" and "finished in" in capsys.readouterr().out
@@ -409,7 +539,13 @@ def test_job_progress_reads_the_chapters_lines():
     text = "variant full: 400 demos\nstep 100 | action_l1 0.2 | ground_ce 1.3 | 412 samples/s\nstep 200 | a | 398 samples/s\n"
     assert runner.job_progress(train, text) == (200, runner.TRAIN_STEPS, "398 samples/s")
     assert runner.job_progress(train, "recording 200 expert demos (one_step)\n") == (
-        0, runner.TRAIN_STEPS, "recording 200 expert demos (one_step)")
+        0,
+        runner.TRAIN_STEPS,
+        "recording 200 expert demos (one_step)",
+    )
     evaluation = dict(kind="eval", command=[sys.executable, "05_rollout.py", "--episodes", "50"])
     assert runner.job_progress(evaluation, "episode 1: 1 successes\nepisode 2: 1 successes\n") == (
-        2, 50, "success 1/2")
+        2,
+        50,
+        "success 1/2",
+    )

@@ -4,6 +4,7 @@ id; reset's seeding (reset(seed=s) is episode 0 of seed s, reset() the next, rep
 agent, step by step; a split the task does not have; reward, termination, truncation, render and close.
 
 Every step of an Env renders both cameras (~13 ms a frame): the episodes here are a few dozen steps."""
+
 import copy
 import warnings
 
@@ -11,9 +12,8 @@ import gymnasium
 import numpy as np
 import pybullet
 import pytest
-from gymnasium.utils.env_checker import check_env
-
 from conftest import load
+from gymnasium.utils.env_checker import check_env
 
 env_lib = load("tasks.env")
 rollout = load("05_rollout")
@@ -51,8 +51,11 @@ def test_every_task_is_registered_under_its_id():
 
 
 def test_a_split_the_task_does_not_have_is_a_clear_error():
-    with pytest.raises(W.UserError, match=r"^split must be one of id, ood_object, ood_position "
-                                          r"\(the splits of task sort\), got 'ood_cell'$"):
+    with pytest.raises(
+        W.UserError,
+        match=r"^split must be one of id, ood_object, ood_position "
+        r"\(the splits of task sort\), got 'ood_cell'$",
+    ):
         make("sort", split="ood_cell")
 
 
@@ -93,8 +96,11 @@ class SceneRecorder(W.World):
         return super().reset(scene, load)
 
 
-@pytest.mark.parametrize("task, split, seed", [(task, "id", 3) for task in TASKS]
-                         + [("sort", "ood_object", 5), ("grid", "ood_cell", 2), ("pick", "ood_color", 0)])
+@pytest.mark.parametrize(
+    "task, split, seed",
+    [(task, "id", 3) for task in TASKS]
+    + [("sort", "ood_object", 5), ("grid", "ood_cell", 2), ("pick", "ood_color", 0)],
+)
 def test_reset_builds_the_scenes_of_05_rollout(task, split, seed):
     world = SceneRecorder()
     cfg = rollout.Config(task=task, split=split, episodes=3, seed=seed, max_steps=1)  # 1 step: scenes only
@@ -158,8 +164,15 @@ def test_an_expert_episode_terminates_with_reward_one_and_the_facts_in_info():
     env = make("pick", render_mode="rgb_array")
     obs, info = env.reset(seed=0)
     # the facts of the task's evaluate (tasks/base.py), its own included (pick: the cube's height, touching)
-    assert info == {"done": False, "success": False, "reason": "", "credit": 0.0, "height_m": info["height_m"],
-                    "touching": False, "instruction": env.unwrapped.scene["instruction"]}
+    assert info == {
+        "done": False,
+        "success": False,
+        "reason": "",
+        "credit": 0.0,
+        "height_m": info["height_m"],
+        "touching": False,
+        "instruction": env.unwrapped.scene["instruction"],
+    }
     expert, rewards = env_lib.expert(env.unwrapped.world), []
     for _ in range(60):
         obs, reward, terminated, truncated, info = env.step(expert.act(obs))

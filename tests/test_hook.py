@@ -1,10 +1,10 @@
 """The tool-use task of tasks/hook.py: its expert, its rise-marked subtasks, its success rule, the destination
 bin in the camera's view, and the re-plan after a dropped hook."""
+
 import json
 
 import numpy as np
 import pytest
-
 from conftest import dsr, load
 
 W = load("00_world")
@@ -28,7 +28,9 @@ def test_expert_solves_every_split(world, split):
         scene = tasks_lib.get("hook").sample(split, W.episode_rng(5, i))
         result = C.run_expert(world, scene, 120, miss=i == 0, keep_data=False)
         assert result["reason"] == "success", (split, i, result)
-        assert world.closings == (2 if i == 0 else 1)  # the gripper closes once on the hook, and never opens again
+        assert world.closings == (
+            2 if i == 0 else 1
+        )  # the gripper closes once on the hook, and never opens again
 
 
 def test_the_instruction_splits_into_one_subtask_per_rise():
@@ -36,7 +38,10 @@ def test_the_instruction_splits_into_one_subtask_per_rise():
         scene = tasks_lib.get("hook").sample("id", W.episode_rng(0, i))
         basket, bin_name = scene["pairs"][1]
         assert planner.decompose(scene["instruction"]) == [
-            "pick up the hook", f"pick up the {basket}", f"place the {basket} in the {bin_name}"]
+            "pick up the hook",
+            f"pick up the {basket}",
+            f"place the {basket} in the {bin_name}",
+        ]
     assert len(hook.RISES) == 3
 
 
@@ -44,7 +49,9 @@ def expert_phases():
     """Within the context, every hook Expert.act appends its phase name to the list it yields."""
     phases, act = [], hook.Expert.act
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(hook.Expert, "act", lambda self, obs: (act(self, obs), phases.append(self.phase_name))[0])
+        patch.setattr(
+            hook.Expert, "act", lambda self, obs: (act(self, obs), phases.append(self.phase_name))[0]
+        )
         yield phases
 
 
@@ -66,7 +73,9 @@ def miss_demo(world):
     for phases in expert_phases():
         result = C.run_expert(world, scene, 120, miss=True)
     assert result["success"], result["reason"]
-    return dict(result["data"], instruction=scene["instruction"], registry=dict(world.registry), scene=scene), phases
+    return dict(
+        result["data"], instruction=scene["instruction"], registry=dict(world.registry), scene=scene
+    ), phases
 
 
 def test_z_rise_events_fire_at_the_plans_rises_and_the_gripper_only_at_the_grasp(demo):
@@ -76,16 +85,22 @@ def test_z_rise_events_fire_at_the_plans_rises_and_the_gripper_only_at_the_grasp
     assert len(phases) == len(episode["ee_pos"]) and episode["meta"]["seed"] == hook.TASK.demo_seed
     rise, grip = planner.EventDetector("z_rise"), planner.EventDetector("gripper")
     rises = [t for t, z in enumerate(episode["ee_pos"][:, 2]) if rise.update(0.0, z)]
-    grips = [t for t, (closed, width) in enumerate(zip(episode["gripper_closed"], episode["finger_width_m"]))
-             if grip.update(planner.gripper_phi(closed, width), 0.0)]
+    grips = [
+        t
+        for t, (closed, width) in enumerate(zip(episode["gripper_closed"], episode["finger_width_m"]))
+        if grip.update(planner.gripper_phi(closed, width), 0.0)
+    ]
     assert [phases[t] for t in rises] == list(hook.RISES)
     assert len(grips) == 1 and phases[grips[0]] in ("grasp", "lift") and grips[0] < rises[0]
-    assert planner.gripper_phi(1.0, episode["finger_width_m"][-1]) == planner.HOLDING  # the hook is still held
+    assert (
+        planner.gripper_phi(1.0, episode["finger_width_m"][-1]) == planner.HOLDING
+    )  # the hook is still held
 
 
 # --- The annotation of a demo (02_prompts.annotate, what 04_train trains on) ----------------------------------
 def key_frames(frames):
     return [t for t, f in enumerate(frames) if f["key_frame"]]
+
 
 def test_a_demos_key_frames_are_at_its_rises_and_its_targets_go_hook_basket_bin(demo):
     """annotate picks the z_rise event from the demo's stored scene: key frames at t = 0 and at the three rises, and
@@ -102,7 +117,9 @@ def test_a_demos_key_frames_are_at_its_rises_and_its_targets_go_hook_basket_bin(
         stage = sum(t >= k for k in keys[1:3])  # 0 before the first rise, 1 after it, 2 after the second
         assert f["subtask_index"] == stage and f["target_location"] == (bin_name if stage == 2 else None), t
         assert f["target_object"] == ("hook" if stage == 0 else basket)
-        if stage < 2:  # the crosshair on the object of the pick, inside its box where it is now (while in view)
+        if (
+            stage < 2
+        ):  # the crosshair on the object of the pick, inside its box where it is now (while in view)
             assert f["phase"] == "pick" and f["json"] == prompts.grounding_json(f["crosshair"], None)
             if mask(f["target_object"], t).any():
                 x1, y1, x2, y2 = prompts.mask_box(mask(f["target_object"], t))
@@ -122,7 +139,7 @@ def test_a_missed_grasp_rises_too_and_the_hooks_pick_waits_for_the_real_one(miss
     keys = key_frames(frames)
     assert [phases[t] for t in keys[1:]] == ["miss lift", *hook.RISES]
     assert [frames[t]["subtask_index"] for t in keys] == [0, 0, 1, 2, 2]
-    assert all(f["target_object"] == "hook" and f["phase"] == "pick" for f in frames[:keys[2]])
+    assert all(f["target_object"] == "hook" and f["phase"] == "pick" for f in frames[: keys[2]])
 
 
 def test_annotate_with_gripper_events_never_moves_past_the_basket(demo):
@@ -137,6 +154,7 @@ def test_annotate_with_gripper_events_never_moves_past_the_basket(demo):
 def put(world, name, xyz):
     world.pb.resetBasePositionAndOrientation(world.registry[name], list(xyz), [0, 0, 0, 1])
 
+
 def arrange(world, case):
     """Basket and beans set down by hand (no physics step); the hook up in the air unless dropped."""
     scene = world.scene
@@ -146,7 +164,11 @@ def arrange(world, case):
     put(world, basket, [x, y, 0.004])
     beans = [n for n in world.registry if n.startswith(basket + " bean")]
     for i, bean in enumerate(beans):
-        put(world, bean, [x - 0.012 + 0.024 * (i // 2), y - 0.012 + 0.024 * (i % 2), 0.012 + hook.BEAN_RADIUS_M])
+        put(
+            world,
+            bean,
+            [x - 0.012 + 0.024 * (i // 2), y - 0.012 + 0.024 * (i % 2), 0.012 + hook.BEAN_RADIUS_M],
+        )
     spilled = {"one_bean_out": 1, "spilled": 2}.get(case, 0)
     for i, bean in enumerate(beans[:spilled]):  # on the table in front of the bin
         put(world, bean, [x - hook.BIN_HALF_M - 0.03, y + 0.02 * i, hook.BEAN_RADIUS_M])
@@ -157,14 +179,18 @@ def arrange(world, case):
         put(world, "hook", [0.33, y, hook.RAISED_Z_M + (0.03 if case != "hook_still_low" else -0.05)])
     world.pb.performCollisionDetection()  # contacts for the new positions
 
-@pytest.mark.parametrize("case, expected", [
-    ("delivered", (True, True, "success")),
-    ("one_bean_out", (True, True, "success")),  # 3 of 4 beans: DELIVERED_FRACTION
-    ("spilled", (True, False, "spilled")),
-    ("wrong_bin", (True, False, "wrong_container")),
-    ("tool_dropped", (True, False, "tool_dropped")),
-    ("hook_still_low", (False, False, "")),  # set down, but the hook is not carried back up yet
-])
+
+@pytest.mark.parametrize(
+    "case, expected",
+    [
+        ("delivered", (True, True, "success")),
+        ("one_bean_out", (True, True, "success")),  # 3 of 4 beans: DELIVERED_FRACTION
+        ("spilled", (True, False, "spilled")),
+        ("wrong_bin", (True, False, "wrong_container")),
+        ("tool_dropped", (True, False, "tool_dropped")),
+        ("hook_still_low", (False, False, "")),  # set down, but the hook is not carried back up yet
+    ],
+)
 def test_success_rule_on_hand_made_cases(world, case, expected):
     world.reset(tasks_lib.get("hook").sample("id", W.episode_rng(2, 0)), tasks_lib.load)
     assert dsr(C.episode_status(world)) == (False, False, "")  # the start: nothing done, nothing failed
@@ -178,7 +204,11 @@ def test_the_closed_loop_takes_the_tasks_event_unless_told_otherwise():
     rollout, world_lib, policy_lib = load("05_rollout"), load("00_world"), load("03_policy")
     policy = policy_lib.VPPolicy(policy_lib.Config(), policy_lib.demo_vocab())
     world = world_lib.World()
-    for task, event, expected in (("hook", "", "z_rise"), ("hook", "gripper", "gripper"), ("one_step", "", "gripper")):
+    for task, event, expected in (
+        ("hook", "", "z_rise"),
+        ("hook", "gripper", "gripper"),
+        ("one_step", "", "gripper"),
+    ):
         agent = rollout.VPVLAAgent(policy, event=event)
         world.reset(tasks_lib.get(task).sample("id", world_lib.episode_rng(0, 0)), tasks_lib.load)
         agent.reset(world)
@@ -213,16 +243,22 @@ def run_loop(world, event):
     agent = rollout.VPVLAAgent(system1, event=event)
     ground, frames, indices = agent.ground, [], []
 
-    def grounding_seen(plan, obs):  # the agent's own grounding, and the boxes of the two bodies in the same image
+    def grounding_seen(
+        plan, obs
+    ):  # the agent's own grounding, and the boxes of the two bodies in the same image
         boxes = {name: prompts.mask_box(obs["seg"] == world.registry[name]) for name in scene["pairs"][1]}
         frames.append(dict(ground(plan, obs), boxes=boxes))
         return frames[-1]
+
     agent.ground, act = grounding_seen, agent.act
     agent.act = lambda obs: (act(obs), indices.append(agent.planner.index))[0]
     result = rollout.run_episode(world, scene, agent, 120)
-    assert result["success"], result["reason"]  # the expert ignores the prompts; what it was shown is the point
+    assert result["success"], result[
+        "reason"
+    ]  # the expert ignores the prompts; what it was shown is the point
     assert len(system1.phases) == len(frames) == len(indices) == result["steps"]
     return system1.phases, indices, frames, scene["pairs"][1]
+
 
 def inside(xy, box):
     return box[0] <= xy[0] <= box[2] and box[1] <= xy[1] <= box[3]
@@ -250,15 +286,16 @@ def test_the_loop_with_gripper_events_keeps_the_prompt_on_the_basket(world):
     assert carried and all(inside(f["crosshair"], f["boxes"][basket]) for f in carried)
 
 
-
 # --- The destination bin in the third-person camera's view --------------------------------------------------
 EDGE_PX = 2  # the bin's projected corners this far inside the image: its box prompt is not cut by the edge
+
 
 def bin_corners_px(world, box):
     """The eight corners of a bin (its floor and its rim) -> their (u, v) pixels in the third-person image."""
     (x, y), half, rim = box["xy"], hook.BIN_HALF_M, hook.BIN_WALL_M
     corners = [(x + sx * half, y + sy * half, z) for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, rim)]
     return np.array([W.project(c, world.third_view, world.third_proj) for c in corners])  # (8, 2)
+
 
 def destination_bin(scene):
     return next(c for c in scene["containers"] if c["name"] == scene["pairs"][1][1])
@@ -339,8 +376,14 @@ def test_a_hook_dropped_while_placing_sends_the_planner_back_to_the_hook(world, 
 def test_a_hand_shut_on_nothing_at_a_rise_reads_empty_even_a_hair_under_zero(width_m):
     """Shut on nothing, the fingers measure 0 or a hair under it (the prompt writes -0.000): either way the stub
     VLM sees an empty hand at the rise and keeps the hook's pick, as after the drop above."""
-    prompt = planner.completion_prompt("pick up the hook, then put the red basket in the blue bin",
-                                       "pick up the hook", "pick up the red basket", True, ("closed", "closed"),
-                                       rise_m=0.06, finger_width_m=width_m)
+    prompt = planner.completion_prompt(
+        "pick up the hook, then put the red basket in the blue bin",
+        "pick up the hook",
+        "pick up the red basket",
+        True,
+        ("closed", "closed"),
+        rise_m=0.06,
+        finger_width_m=width_m,
+    )
     answer = json.loads(planner.StubVLM()(prompt, []))
     assert (answer["decision"], answer["target_object"]) == ("continue", "hook"), prompt

@@ -1,13 +1,13 @@
 """Tests of the tool-use study (tools/hook_study.py, `make hook`): its plan in a dry run, one budget for both trained
 arms at seeds 0, 1, 2, the gripper-events arm on full's checkpoints, the report and figure on fake records (nothing is
 trained), and the key-frame strip of one recorded demo."""
+
 import json
 import os
 import sys
 
 import cv2
-
-from conftest import flags_of, ROOT, load
+from conftest import ROOT, flags_of, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 study = load("hook_study")
@@ -20,7 +20,8 @@ SEEDS = (0, 1, 2)
 def test_both_trained_arms_share_one_budget_at_three_seeds():
     trainings = [flags_of(j["command"]) for j in runner.plan(study.HOOK) if j["kind"] == "train"]
     assert sorted((f["--variant"], f["--seed"]) for f in trainings) == sorted(
-        (v, str(s)) for v in ("full", "no_prompt") for s in SEEDS)
+        (v, str(s)) for v in ("full", "no_prompt") for s in SEEDS
+    )
     shared = [{k: v for k, v in f.items() if k not in ("--variant", "--out", "--seed")} for f in trainings]
     assert all(s == shared[0] for s in shared)
     assert (shared[0]["--demos"], shared[0]["--steps"], shared[0]["--batch"]) == ("hook=120", "4000", "32")
@@ -29,15 +30,20 @@ def test_both_trained_arms_share_one_budget_at_three_seeds():
 
 def test_every_arm_meets_the_same_scenes_and_the_gripper_arm_runs_fulls_checkpoints_with_gripper_events():
     jobs = runner.plan(study.HOOK)
-    evals = {(j["key"]["arm"], j["key"]["train_seed"], j["key"]["cell"]): (j, flags_of(j["command"]))
-             for j in jobs if j["kind"] == "eval"}
+    evals = {
+        (j["key"]["arm"], j["key"]["train_seed"], j["key"]["cell"]): (j, flags_of(j["command"]))
+        for j in jobs
+        if j["kind"] == "eval"
+    }
     assert set(evals) == {(a, s, c) for a in study.ARMS for s in SEEDS for c in study.CELLS}
     for (arm, seed, cell), (job, f) in evals.items():
         assert (f["--task"], f["--split"], f["--seed"], f["--episodes"]) == ("hook", cell, "0", "50")
         variant = "no_prompt" if arm == "no_prompt" else "full"
         assert f["--policy"] == f"runs/hook/{variant}_s{seed}/policy.pt"
         assert job["needs"] == f"runs/hook/{variant}_s{seed}/train_done.json"
-        assert jobs.index(job) > next(i for i, j in enumerate(jobs) if j["result"] == job["needs"])  # trained first
+        assert jobs.index(job) > next(
+            i for i, j in enumerate(jobs) if j["result"] == job["needs"]
+        )  # trained first
         assert f.get("--event") == ("gripper" if arm == "full_gripper_events" else None)
     gifs = sorted(f["--gif"] for _, f in evals.values() if "--gif" in f)
     assert gifs == sorted(f"results/hook/gifs/{a}_id.gif" for a in study.ARMS)
@@ -59,16 +65,39 @@ def test_the_verdicts_are_over_training_seeds():
 def fake_record(arm, seed, cell, outcomes, failures, **overrides):
     """A record as 05_rollout.py writes it (with the job's key), made under HOOK_RULE."""
     variant = "no_prompt" if arm == "no_prompt" else "full"
-    command = ["05_rollout.py", "--policy", f"runs/hook/{variant}_s{seed}/policy.pt", "--task", "hook",
-               "--split", cell]
+    command = [
+        "05_rollout.py",
+        "--policy",
+        f"runs/hook/{variant}_s{seed}/policy.pt",
+        "--task",
+        "hook",
+        "--split",
+        cell,
+    ]
     command += ["--event", "gripper"] if arm == "full_gripper_events" else []
     train_config = dict(study.HOOK_RULE["budget"], variant=variant, seed=seed)
-    record = dict(arm=arm, variant=variant, train_seed=seed, cell=cell, episodes=len(outcomes),
-                  successes=sum(outcomes), success_rate=sum(outcomes) / len(outcomes),
-                  ci95=list(rollout.wilson_interval(sum(outcomes), len(outcomes))), outcomes=outcomes,
-                  failures=failures, control_steps_per_s=120.0, planner_calls_per_episode=4.0,
-                  provenance=dict(commit=None, eval_seed=0, task="hook", split=cell, command=command,
-                                  checkpoint=dict(train_config=train_config)))
+    record = dict(
+        arm=arm,
+        variant=variant,
+        train_seed=seed,
+        cell=cell,
+        episodes=len(outcomes),
+        successes=sum(outcomes),
+        success_rate=sum(outcomes) / len(outcomes),
+        ci95=list(rollout.wilson_interval(sum(outcomes), len(outcomes))),
+        outcomes=outcomes,
+        failures=failures,
+        control_steps_per_s=120.0,
+        planner_calls_per_episode=4.0,
+        provenance=dict(
+            commit=None,
+            eval_seed=0,
+            task="hook",
+            split=cell,
+            command=command,
+            checkpoint=dict(train_config=train_config),
+        ),
+    )
     return dict(record, **overrides)
 
 
@@ -79,10 +108,14 @@ def fake_records():
     for seed in SEEDS:
         for cell in study.CELLS:
             baseline = 32 if seed == 0 else 25
-            for arm, solved, failures in (("full", 30, {"timeout": 12, "spilled": 8}),
-                                          ("full_gripper_events", 10, {"wrong_container": 25, "timeout": 15}),
-                                          ("no_prompt", baseline, {"wrong_container": 50 - baseline})):
-                records[(arm, seed, cell)] = fake_record(arm, seed, cell, [1] * solved + [0] * (50 - solved), failures)
+            for arm, solved, failures in (
+                ("full", 30, {"timeout": 12, "spilled": 8}),
+                ("full_gripper_events", 10, {"wrong_container": 25, "timeout": 15}),
+                ("no_prompt", baseline, {"wrong_container": 50 - baseline}),
+            ):
+                records[(arm, seed, cell)] = fake_record(
+                    arm, seed, cell, [1] * solved + [0] * (50 - solved), failures
+                )
     return records
 
 
@@ -95,9 +128,14 @@ def test_report_pairs_full_with_each_arm_by_make_papers_rule_and_names_the_failu
     assert "| VP-VLA (full), gripper events only | wrong_container 75, timeout 45 |" in text
     assert "| VP-VLA (full), z_rise events | timeout 36, spilled 24 |" in text
     # gripper events: 20 scenes only full solved per seed and cell, every seed alike: the interval is the scenes'
-    assert ("| VP-VLA (full), gripper events only | id | +40.0 / +40.0 / +40.0 | +40.0 [+19.1, +60.9] | 1.00 | "
-            "full better |" in text)
-    assert "| VP-VLA (full), gripper events only | all cells | +40.0 / +40.0 / +40.0 | +40.0 [+27.8, +52.2] |" in text
+    assert (
+        "| VP-VLA (full), gripper events only | id | +40.0 / +40.0 / +40.0 | +40.0 [+19.1, +60.9] | 1.00 | "
+        "full better |" in text
+    )
+    assert (
+        "| VP-VLA (full), gripper events only | all cells | +40.0 / +40.0 / +40.0 | +40.0 [+27.8, +52.2] |"
+        in text
+    )
     # the baseline: seed 0 goes the other way (-4 points over the three cells): three seeds cannot resolve +5.3
     row = next(line for line in text.splitlines() if line.startswith("| no prompt (baseline) | all cells |"))
     assert "| -4.0 / +10.0 / +10.0 | +5.3 [-15.8, +26.5] | 0.67 | not resolved |" in row
@@ -112,8 +150,10 @@ def test_report_names_records_made_otherwise_than_the_rule_says():
     records[("no_prompt", 2, "id")]["provenance"]["checkpoint"]["train_config"]["steps"] = 2000
     records[("full", 0, "ood_position")]["provenance"]["checkpoint"]["train_config"]["seed"] = 1
     text = study.report_markdown(records)
-    assert ("**Records that break the rule:** full/0/ood_position: seed 1; full/1/ood_color: --event "
-            "gripper; full_gripper_events/0/id: --event not given; no_prompt/2/id: steps 2000") in text
+    assert (
+        "**Records that break the rule:** full/0/ood_position: seed 1; full/1/ood_color: --event "
+        "gripper; full_gripper_events/0/id: --event not given; no_prompt/2/id: steps 2000"
+    ) in text
 
 
 def test_figure_and_report_are_written_from_fake_records(tmp_path, monkeypatch):
@@ -139,7 +179,8 @@ def test_the_key_frame_strip_of_a_recorded_demo_shows_the_prompt_at_each_rise(tm
     scene = world_lib.load_episode(str(tmp_path / "demos_hook" / "episode_00000.npz"))["scene"]
     basket, bin_name = scene["pairs"][1]
     assert [r["subtask"] for r in rows] == ["pick up the hook", f"pick up the {basket}"] + [
-        f"place the {basket} in the {bin_name}"] * 2
+        f"place the {basket} in the {bin_name}"
+    ] * 2
     assert cv2.imread(png).shape == (224 + 36, len(rows) * (224 + 4), 3)
     text = study.report_markdown({}, key_frames=rows)
     assert "![key frames of a hook demo](key_frames.png)" in text

@@ -2,6 +2,7 @@
 number, support/ (the plumbing a reader of the method can skip) imports no chapter and no tool, the top level
 holds only the chapters, and a new task family is its file plus one line in the registry. A chapter's length
 is what its method needs: no test caps it."""
+
 import ast
 import glob
 import json
@@ -12,11 +13,12 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import ROOT, dsr, load
 
 CHAPTERS = sorted(os.path.basename(p) for p in glob.glob(os.path.join(ROOT, "[0-9][0-9]_*.py")))
-TASK_FILES = sorted(p for p in glob.glob(os.path.join(ROOT, "tasks", "*.py")) if not p.endswith("__init__.py"))
+TASK_FILES = sorted(
+    p for p in glob.glob(os.path.join(ROOT, "tasks", "*.py")) if not p.endswith("__init__.py")
+)
 SUPPORT_FILES = sorted(glob.glob(os.path.join(ROOT, "support", "*.py")))
 TOOLS = sorted(os.path.basename(p)[:-3] for p in glob.glob(os.path.join(ROOT, "tools", "*.py")))
 
@@ -25,8 +27,15 @@ def imported_chapters(path):
     """The chapter numbers a file loads with importlib.import_module("NN_name") or `import NN_name`."""
     found = []
     for node in ast.walk(ast.parse(open(path).read())):
-        if isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", "")) == "import_module":
-            if node.args and isinstance(node.args[0], ast.Constant) and re.match(r"\d\d_", str(node.args[0].value)):
+        if (
+            isinstance(node, ast.Call)
+            and getattr(node.func, "attr", getattr(node.func, "id", "")) == "import_module"
+        ):
+            if (
+                node.args
+                and isinstance(node.args[0], ast.Constant)
+                and re.match(r"\d\d_", str(node.args[0].value))
+            ):
                 found.append(int(node.args[0].value[:2]))
     return found
 
@@ -50,8 +59,11 @@ def imported_modules(path):
 def outside_support(path):
     """The modules a support/ file imports that support/ must not: a chapter, a task (each uses chapter zero),
     or a tool (tools/ puts its folder on sys.path: a tool is imported by its bare name)."""
-    return [name for name in imported_modules(path)
-            if re.match(r"\d\d_", name) or name.split(".")[0] in ("tasks", "tools", *TOOLS)]
+    return [
+        name
+        for name in imported_modules(path)
+        if re.match(r"\d\d_", name) or name.split(".")[0] in ("tasks", "tools", *TOOLS)
+    ]
 
 
 def test_the_six_chapters_are_there():
@@ -83,8 +95,10 @@ def test_support_imports_no_chapter_task_or_tool():
 
 def test_the_support_checker_sees_a_chapter_task_or_tool(tmp_path):
     path = tmp_path / "files.py"
-    path.write_text('import importlib\nimport stats\nfrom tasks import common\nimport torch\n'
-                    'policy = importlib.import_module("03_policy")\nfrom . import runs\n')
+    path.write_text(
+        "import importlib\nimport stats\nfrom tasks import common\nimport torch\n"
+        'policy = importlib.import_module("03_policy")\nfrom . import runs\n'
+    )
     assert outside_support(str(path)) == ["stats", "tasks", "03_policy"]
 
 
@@ -92,9 +106,11 @@ def test_the_support_checker_sees_a_chapter_task_or_tool(tmp_path):
 def test_support_loads_with_no_chapter_task_or_tool_imported():
     """Every support/ module imported leaves the chapters, tasks/ and tools/ unimported (nothing indirect)."""
     names = [f"support.{os.path.basename(p)[:-3]}" for p in SUPPORT_FILES]
-    code = (f"import importlib, re, sys; [importlib.import_module(n) for n in {names!r}]; "
-            f"print(sorted(m for m in sys.modules if re.match(r'\\d\\d_', m) or m.split('.')[0] in "
-            f"('tasks', 'tools', *{TOOLS!r})))")
+    code = (
+        f"import importlib, re, sys; [importlib.import_module(n) for n in {names!r}]; "
+        f"print(sorted(m for m in sys.modules if re.match(r'\\d\\d_', m) or m.split('.')[0] in "
+        f"('tasks', 'tools', *{TOOLS!r})))"
+    )
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]", done.stdout
@@ -120,7 +136,7 @@ def test_no_python_file_at_the_top_level_but_the_chapters():
 # --- A new task family: its file and one registry line ---------------------------------------------------------
 # Written only against the contract of tasks/base.py and 00_world's World: one cube, lift it. It builds its
 # own body, gives its own waypoints and scores with its own rule; nothing else in the project changes.
-LIFT_TASK = '''
+LIFT_TASK = """
 import importlib
 import numpy as np
 world_lib = importlib.import_module("00_world")
@@ -155,7 +171,7 @@ class Expert(base.WaypointExpert):
 def evaluate(world):
     height_m = float(world.body_pos("red cube")[2])
     return base.facts(success=height_m > 0.10 and common.touching(world, "red cube"), height_m=height_m)
-'''
+"""
 
 
 @pytest.fixture()
@@ -196,8 +212,16 @@ def test_every_registered_task_meets_the_contract():
         seeds.add(task.TASK.demo_seed)
         for split in task.TASK.splits:
             scene = task.sample(split, world_lib.episode_rng(0, 0))
-            assert {"task", "split", "objects", "containers", "pairs", "target_object", "target_location",
-                    "instruction"} <= set(scene), (name, split)
+            assert {
+                "task",
+                "split",
+                "objects",
+                "containers",
+                "pairs",
+                "target_object",
+                "target_location",
+                "instruction",
+            } <= set(scene), (name, split)
             for obj in scene["objects"]:
                 assert {"name", "color", "shape", "xy", "yaw"} <= set(obj), (name, obj)
     assert len(seeds) == len(tasks_lib.TASKS)  # every family its own demo scenes
@@ -206,8 +230,10 @@ def test_every_registered_task_meets_the_contract():
 # --- Imports point one way: chapter zero knows no task ---------------------------------------------------
 def test_chapter_zero_loads_with_no_task_module_imported():
     """00_world imported alone leaves `tasks` and every task file unimported; it needs no sys.modules trick."""
-    code = ("import importlib, sys; importlib.import_module('00_world'); "
-            "print(sorted(m for m in sys.modules if m == 'tasks' or m.startswith('tasks.')))")
+    code = (
+        "import importlib, sys; importlib.import_module('00_world'); "
+        "print(sorted(m for m in sys.modules if m == 'tasks' or m.startswith('tasks.')))"
+    )
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]", done.stdout
@@ -215,9 +241,13 @@ def test_chapter_zero_loads_with_no_task_module_imported():
 
 
 def test_no_task_is_imported_by_chapter_zero_in_its_source():
-    imported = [node for node in ast.walk(ast.parse(open(os.path.join(ROOT, "00_world.py")).read()))
-                if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "import_module"
-                and "tasks" in str(getattr(node.args[0], "value", ""))]
+    imported = [
+        node
+        for node in ast.walk(ast.parse(open(os.path.join(ROOT, "00_world.py")).read()))
+        if isinstance(node, ast.Call)
+        and getattr(node.func, "attr", "") == "import_module"
+        and "tasks" in str(getattr(node.args[0], "value", ""))
+    ]
     assert not imported
 
 
@@ -227,8 +257,9 @@ def test_a_new_task_records_trains_and_runs_in_the_closed_loop(tmp_path):
     """A copy of the repository with one new file, tasks/lift_lone_cube.py, and one registry line: recorded (3
     demos), trained on (5 steps) and evaluated in the closed loop (2 episodes) with no other edit."""
     copy = tmp_path / "repo"
-    skipped = shutil.ignore_patterns(".git", ".venv", "data", "runs", "results", "*.ipynb", "__pycache__",
-                                     ".pytest_cache")
+    skipped = shutil.ignore_patterns(
+        ".git", ".venv", "data", "runs", "results", "*.ipynb", "__pycache__", ".pytest_cache"
+    )
     shutil.copytree(ROOT, copy, ignore=skipped)
     (copy / "tasks" / "lift_lone_cube.py").write_text(LIFT_TASK)
     registry = (copy / "tasks" / "__init__.py").read_text()
@@ -237,26 +268,58 @@ def test_a_new_task_records_trains_and_runs_in_the_closed_loop(tmp_path):
     one_line = '\n    "lift_lone_cube": "tasks.lift_lone_cube",'
     (copy / "tasks" / "__init__.py").write_text(registry.replace(line, line + one_line))
     env = dict(os.environ, OMP_NUM_THREADS="1", TQDM_DISABLE="1", MPLBACKEND="Agg")
-    run = lambda *args: subprocess.run([sys.executable, *args], cwd=copy, env=env, capture_output=True,
-                                       text=True, timeout=900)
+    run = lambda *args: subprocess.run(
+        [sys.executable, *args], cwd=copy, env=env, capture_output=True, text=True, timeout=900
+    )
     demos = str(tmp_path / "demos")
-    done = run("-m", "tasks", "record", "--task", "lift_lone_cube", "--episodes", "3",
-               "--out", demos + "_lift_lone_cube")
+    done = run(
+        "-m",
+        "tasks",
+        "record",
+        "--task",
+        "lift_lone_cube",
+        "--episodes",
+        "3",
+        "--out",
+        demos + "_lift_lone_cube",
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads(done.stdout.strip().splitlines()[-1])["recorded"] == 3
-    done = run("04_train.py", "--demos", "lift_lone_cube=3", "--steps", "5", "--log-every", "5",
-               "--demos-dir", demos, "--out", str(tmp_path / "run"))
+    done = run(
+        "04_train.py",
+        "--demos",
+        "lift_lone_cube=3",
+        "--steps",
+        "5",
+        "--log-every",
+        "5",
+        "--demos-dir",
+        demos,
+        "--out",
+        str(tmp_path / "run"),
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert "recording" not in done.stdout  # the 3 demos recorded above, found by the task's own folder
-    done = run("05_rollout.py", "--policy", str(tmp_path / "run" / "policy.pt"), "--task", "lift_lone_cube",
-               "--episodes", "2", "--max-steps", "30")
+    done = run(
+        "05_rollout.py",
+        "--policy",
+        str(tmp_path / "run" / "policy.pt"),
+        "--task",
+        "lift_lone_cube",
+        "--episodes",
+        "2",
+        "--max-steps",
+        "30",
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result["episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0  # by the task's own evaluate
     # ... and it is a Gymnasium environment under the id it declares, which Gymnasium's checker accepts
-    probe = ("import gymnasium, tasks.env; from gymnasium.utils.env_checker import check_env; "
-             "env = gymnasium.make('vp_vla/LiftLoneCube-v0'); check_env(env.unwrapped, skip_render_check=True); "
-             "obs, info = env.reset(seed=0); print(info['instruction'])")
+    probe = (
+        "import gymnasium, tasks.env; from gymnasium.utils.env_checker import check_env; "
+        "env = gymnasium.make('vp_vla/LiftLoneCube-v0'); check_env(env.unwrapped, skip_render_check=True); "
+        "obs, info = env.reset(seed=0); print(info['instruction'])"
+    )
     done = run("-c", probe)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().splitlines()[-1].startswith("lift the")

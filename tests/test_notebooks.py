@@ -13,6 +13,7 @@ Python sources and bytecode (the chapters it imports) and the venv. The test fai
 recorded, even when the notebook caught the error the guard raises. TMPDIR points at the test's own
 temporary folder, so what a notebook writes with tempfile goes there and is cleaned up by pytest.
 """
+
 import glob
 import json
 import os
@@ -75,8 +76,14 @@ class ThisInterpreterKernel(KernelManager):
 def execute(nb, tmp_dir):
     """Run nb in a fresh kernel with notebooks/ as its working directory (as a student's Jupyter has)
     and TMPDIR = tmp_dir; raises on the first error."""
-    client = NotebookClient(nb, kernel_name="python3", kernel_manager_class=ThisInterpreterKernel,
-                            timeout=CELL_TIMEOUT_S, allow_errors=False, resources={"metadata": {"path": NOTEBOOK_DIR}})
+    client = NotebookClient(
+        nb,
+        kernel_name="python3",
+        kernel_manager_class=ThisInterpreterKernel,
+        timeout=CELL_TIMEOUT_S,
+        allow_errors=False,
+        resources={"metadata": {"path": NOTEBOOK_DIR}},
+    )
     client.execute(env=dict(os.environ, **KERNEL_ENV, TMPDIR=str(tmp_dir)))
     return nb
 
@@ -92,8 +99,13 @@ def execute_guarded(nb, tmp_dir):
 
 
 def test_kernel_runs_this_interpreter(tmp_path):
-    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(
-        "import os, sys, tempfile; print(sys.prefix, os.getcwd(), os.environ['MPLBACKEND'], tempfile.gettempdir())")])
+    nb = nbformat.v4.new_notebook(
+        cells=[
+            nbformat.v4.new_code_cell(
+                "import os, sys, tempfile; print(sys.prefix, os.getcwd(), os.environ['MPLBACKEND'], tempfile.gettempdir())"
+            )
+        ]
+    )
     prefix, cwd, backend, tmp = execute(nb, tmp_path).cells[0].outputs[0]["text"].split()
     assert (prefix, cwd, backend, tmp) == (sys.prefix, NOTEBOOK_DIR, "Agg", str(tmp_path))
 
@@ -101,16 +113,20 @@ def test_kernel_runs_this_interpreter(tmp_path):
 def test_guard_records_what_a_notebook_reads_from_runs_and_data(tmp_path):
     """The guard can fail a notebook: reading a checkpoint from runs/ (as notebook 05 used to) or
     listing data/ is recorded, even when the notebook catches the error; importing a chapter is not."""
-    cells = ["import importlib, os, sys\nsys.path.insert(0, os.path.dirname(os.getcwd()))\n"
-             "planner = importlib.import_module('01_planner')",
-             "checkpoint = os.path.join(os.path.dirname(os.getcwd()), 'runs', 'demo', 'full_s0', 'policy.pt')\n"
-             "try:\n    open(checkpoint, 'rb')\nexcept OSError:\n    pass  # 'no checkpoint: train a tiny one'",
-             "import glob\ntry:\n    glob.glob(os.path.join(os.path.dirname(os.getcwd()), 'data', 'demos', '*.npz'))\n"
-             "except OSError:\n    pass"]
+    cells = [
+        "import importlib, os, sys\nsys.path.insert(0, os.path.dirname(os.getcwd()))\n"
+        "planner = importlib.import_module('01_planner')",
+        "checkpoint = os.path.join(os.path.dirname(os.getcwd()), 'runs', 'demo', 'full_s0', 'policy.pt')\n"
+        "try:\n    open(checkpoint, 'rb')\nexcept OSError:\n    pass  # 'no checkpoint: train a tiny one'",
+        "import glob\ntry:\n    glob.glob(os.path.join(os.path.dirname(os.getcwd()), 'data', 'demos', '*.npz'))\n"
+        "except OSError:\n    pass",
+    ]
     nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(c) for c in cells])
     touched = execute_guarded(nb, tmp_path)
-    assert touched == [["open", os.path.join(ROOT, "runs", "demo", "full_s0", "policy.pt")],
-                       ["glob.glob", os.path.join(ROOT, "data", "demos", "*.npz")]]
+    assert touched == [
+        ["open", os.path.join(ROOT, "runs", "demo", "full_s0", "policy.pt")],
+        ["glob.glob", os.path.join(ROOT, "data", "demos", "*.npz")],
+    ]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=os.path.basename)
@@ -119,23 +135,34 @@ def test_notebook_runs_hermetically(path, tmp_path):
     start = time.perf_counter()
     touched = execute_guarded(nb, tmp_path)
     print(f"{os.path.basename(path)}: {time.perf_counter() - start:.1f} s")  # shown with pytest -s
-    assert not touched, (f"{os.path.basename(path)} touched the repository beyond its chapters: {touched}; "
-                         "write into tempfile.mkdtemp() instead, and read nothing from runs/ or data/")
+    assert not touched, (
+        f"{os.path.basename(path)} touched the repository beyond its chapters: {touched}; "
+        "write into tempfile.mkdtemp() instead, and read nothing from runs/ or data/"
+    )
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=os.path.basename)
 def test_notebook_committed_without_outputs(path):
     nb = nbformat.read(path, as_version=4)
-    with_outputs = [i for i, cell in enumerate(nb.cells)
-                    if cell.cell_type == "code" and (cell.outputs or cell.execution_count is not None)]
-    assert not with_outputs, (f"{os.path.basename(path)}: cells {with_outputs} carry outputs or execution "
-                              "counts; clear them (Edit -> Clear All Outputs) before committing")
+    with_outputs = [
+        i
+        for i, cell in enumerate(nb.cells)
+        if cell.cell_type == "code" and (cell.outputs or cell.execution_count is not None)
+    ]
+    assert not with_outputs, (
+        f"{os.path.basename(path)}: cells {with_outputs} carry outputs or execution "
+        "counts; clear them (Edit -> Clear All Outputs) before committing"
+    )
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=os.path.basename)
 def test_notebook_imports_its_chapter(path):
     """notebooks/03_policy.ipynb teaches 03_policy.py, so it imports it (rather than copying its code)."""
     chapter = os.path.splitext(os.path.basename(path))[0]
-    assert os.path.exists(os.path.join(ROOT, chapter + ".py")), f"{chapter}.ipynb: no chapter {chapter}.py to teach"
-    source = "\n".join(cell.source for cell in nbformat.read(path, as_version=4).cells if cell.cell_type == "code")
+    assert os.path.exists(os.path.join(ROOT, chapter + ".py")), (
+        f"{chapter}.ipynb: no chapter {chapter}.py to teach"
+    )
+    source = "\n".join(
+        cell.source for cell in nbformat.read(path, as_version=4).cells if cell.cell_type == "code"
+    )
     assert f'importlib.import_module("{chapter}")' in source, f"{chapter}.ipynb does not import {chapter}.py"

@@ -1,22 +1,22 @@
 """Tests for 01_planner.py: decomposition, the Eq. 2 event detector, answer parsing with retries and
 fallback, the OpenAI-compatible client against a real local HTTP server, and the CLI."""
+
 import base64
 import http.server
-import socket
-import urllib.error
 import importlib
 import json
 import os
+import socket
 import subprocess
 import sys
 import threading
 import time
+import urllib.error
 from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
-
 from conftest import ROOT, load
 
 P = importlib.import_module("01_planner")
@@ -30,32 +30,55 @@ DECOMPOSITIONS = [
     ("put the red cube in the blue tray", PICK_PLACE),
     ("move the red cube to the blue tray", PICK_PLACE),
     ("Pick up the red cube, and put it into the blue tray.", PICK_PLACE),
-    ("put the red cube in the blue tray, then put the yellow cube in the green tray",
-     PICK_PLACE + ["pick up the yellow cube", "place the yellow cube in the green tray"]),
-    ("move the red cube to the blue tray and then move the pink cylinder to the navy tray",
-     PICK_PLACE + ["pick up the pink cylinder", "place the pink cylinder in the navy tray"]),
-    ("put the red cube in the blue tray; put the lime cube in the cyan tray. put the brown cube in the gray tray",
-     PICK_PLACE + ["pick up the lime cube", "place the lime cube in the cyan tray",
-                   "pick up the brown cube", "place the brown cube in the gray tray"]),
+    (
+        "put the red cube in the blue tray, then put the yellow cube in the green tray",
+        PICK_PLACE + ["pick up the yellow cube", "place the yellow cube in the green tray"],
+    ),
+    (
+        "move the red cube to the blue tray and then move the pink cylinder to the navy tray",
+        PICK_PLACE + ["pick up the pink cylinder", "place the pink cylinder in the navy tray"],
+    ),
+    (
+        "put the red cube in the blue tray; put the lime cube in the cyan tray. put the brown cube in the gray tray",
+        PICK_PLACE
+        + [
+            "pick up the lime cube",
+            "place the lime cube in the cyan tray",
+            "pick up the brown cube",
+            "place the brown cube in the gray tray",
+        ],
+    ),
     # colours and objects the simulator never uses
-    ("pick up the teal dodecahedron and put it on the silver plate",
-     ["pick up the teal dodecahedron", "place the teal dodecahedron on the silver plate"]),
+    (
+        "pick up the teal dodecahedron and put it on the silver plate",
+        ["pick up the teal dodecahedron", "place the teal dodecahedron on the silver plate"],
+    ),
     ("please grab the mug", ["pick up the mug"]),
-    ("pick the orange cylinder up and drop it into the magenta tray",
-     ["pick up the orange cylinder", "place the orange cylinder in the magenta tray"]),
-    ("place the purple cylinder onto the lime tray",
-     ["pick up the purple cylinder", "place the purple cylinder on the lime tray"]),
+    (
+        "pick the orange cylinder up and drop it into the magenta tray",
+        ["pick up the orange cylinder", "place the orange cylinder in the magenta tray"],
+    ),
+    (
+        "place the purple cylinder onto the lime tray",
+        ["pick up the purple cylinder", "place the purple cylinder on the lime tray"],
+    ),
     ("stack the red cube on the blue cube", ["pick up the red cube", "place the red cube on the blue cube"]),
     ("move the cup to the table", ["pick up the cup", "place the cup on the table"]),
-    ("pick up the salt and pepper shaker and put it in the basket",
-     ["pick up the salt and pepper shaker", "place the salt and pepper shaker in the basket"]),
+    (
+        "pick up the salt and pepper shaker and put it in the basket",
+        ["pick up the salt and pepper shaker", "place the salt and pepper shaker in the basket"],
+    ),
     # manipulation verbs: the planner is general even though our world has no drawer
     ("close the drawer", ["close the drawer"]),
     ("open the microwave", ["open the microwave"]),
-    ("pick up the apple, open the drawer, and put the apple in the drawer",
-     ["pick up the apple", "open the drawer", "place the apple in the drawer"]),
-    ("pick up the spoon, scoop the beans from the left bowl, then pour them into the right bowl",
-     ["pick up the spoon", "scoop the beans from the left bowl", "pour them into the right bowl"]),
+    (
+        "pick up the apple, open the drawer, and put the apple in the drawer",
+        ["pick up the apple", "open the drawer", "place the apple in the drawer"],
+    ),
+    (
+        "pick up the spoon, scoop the beans from the left bowl, then pour them into the right bowl",
+        ["pick up the spoon", "scoop the beans from the left bowl", "pour them into the right bowl"],
+    ),
 ]
 
 
@@ -70,12 +93,15 @@ def test_decompose_rejects_with_the_understood_forms(bad):
         P.decompose(bad)
 
 
-@pytest.mark.parametrize("subtask,expected", [
-    ("pick up the red cube", ("pick", "red cube", None)),
-    ("place the red cube in the blue tray", ("place", "red cube", "blue tray")),
-    ("close the drawer", ("other", "drawer", None)),
-    ("pour them into the right bowl", ("other", "right bowl", None)),
-])
+@pytest.mark.parametrize(
+    "subtask,expected",
+    [
+        ("pick up the red cube", ("pick", "red cube", None)),
+        ("place the red cube in the blue tray", ("place", "red cube", "blue tray")),
+        ("close the drawer", ("other", "drawer", None)),
+        ("pour them into the right bowl", ("other", "right bowl", None)),
+    ],
+)
 def test_subtask_targets_follow_the_output_rules(subtask, expected):
     assert P.subtask_targets(subtask) == expected
 
@@ -120,7 +146,9 @@ def test_each_mode_keeps_its_own_named_state():
     assert (det.accepted_state, det.pending_steps) == (1.0, 1)  # closed accepted; open seen once
     det = P.EventDetector("z_rise", debounce=2)
     fires(det, z=[0.20, 0.05, 0.10, 0.12, 0.30])
-    assert det.lowest_z == pytest.approx(0.05) and det.peak_z == pytest.approx(0.30)  # fired at 0.12, then rose
+    assert det.lowest_z == pytest.approx(0.05) and det.peak_z == pytest.approx(
+        0.30
+    )  # fired at 0.12, then rose
     fires(det, z=[0.20])  # 0.10 below the peak: re-armed from here
     assert det.peak_z is None and det.lowest_z == pytest.approx(0.20)
 
@@ -128,7 +156,9 @@ def test_each_mode_keeps_its_own_named_state():
 def test_gripper_phi_tells_holding_from_closed_on_nothing():
     assert P.gripper_phi(0.0, 0.08) == P.OPEN and P.gripper_phi(1.0, 0.045) == P.HOLDING
     assert P.gripper_phi(1.0, 0.001) == P.EMPTY  # fingers closed on air
-    assert P.gripper_phi(1.0) == P.HOLDING and P.gripper_phi(0.0) == P.OPEN  # no width: the paper's two states
+    assert (
+        P.gripper_phi(1.0) == P.HOLDING and P.gripper_phi(0.0) == P.OPEN
+    )  # no width: the paper's two states
     # a held object slipping out of the closed hand is an Eq. 2 event like any gripper change
     states = [P.gripper_phi(1.0, w) for w in (0.045, 0.045, 0.045, 0.0, 0.0)]
     assert fires(P.EventDetector("gripper", debounce=2), grip=states) == [4]
@@ -138,32 +168,70 @@ def test_gripper_phi_tells_holding_from_closed_on_nothing():
 def test_prompts_carry_the_sections_of_the_paper_tables():
     d = P.decomposition_prompt("close the drawer")
     assert "close the drawer" in d and '"subtasks"' in d and "pick" in d and "manipulation" in d
-    c = P.completion_prompt("put the red cube in the blue tray", "place the red cube in the blue tray", None,
-                            False, ("closed", "open"))
-    for part in ("Image A", "Image B", "None (this is the last subtask)", "LEFT_GRIPPER = open",
-                 "RIGHT_GRIPPER", "GRIPPER STATE CHANGE DETECTED", "LEFT_GRIPPER: closed -> open", '"decision"'):
+    c = P.completion_prompt(
+        "put the red cube in the blue tray",
+        "place the red cube in the blue tray",
+        None,
+        False,
+        ("closed", "open"),
+    )
+    for part in (
+        "Image A",
+        "Image B",
+        "None (this is the last subtask)",
+        "LEFT_GRIPPER = open",
+        "RIGHT_GRIPPER",
+        "GRIPPER STATE CHANGE DETECTED",
+        "LEFT_GRIPPER: closed -> open",
+        '"decision"',
+    ):
         assert part in c
     assert "GRIPPER STATE CHANGE" not in P.completion_prompt("t", "pick up the red cube", None, False)
 
 
-@pytest.mark.parametrize("current,nxt,change,decision,obj,loc", [
-    ("pick up the red cube", "place the red cube in the blue tray", ("open", "closed"), "proceed", "red cube",
-     "blue tray"),
-    ("pick up the red cube", "place the red cube in the blue tray", ("closed", "open"), "continue", "red cube",
-     None),
-    ("pick up the red cube", "place the red cube in the blue tray", None, "continue", "red cube", None),
-    ("place the red cube in the blue tray", "pick up the yellow cube", ("closed", "open"), "proceed",
-     "yellow cube", None),
-    ("place the red cube in the blue tray", None, ("closed", "open"), "proceed", "red cube", "blue tray"),
-    ("close the drawer", None, ("closed", "open"), "proceed", "drawer", None),
-])
+@pytest.mark.parametrize(
+    "current,nxt,change,decision,obj,loc",
+    [
+        (
+            "pick up the red cube",
+            "place the red cube in the blue tray",
+            ("open", "closed"),
+            "proceed",
+            "red cube",
+            "blue tray",
+        ),
+        (
+            "pick up the red cube",
+            "place the red cube in the blue tray",
+            ("closed", "open"),
+            "continue",
+            "red cube",
+            None,
+        ),
+        ("pick up the red cube", "place the red cube in the blue tray", None, "continue", "red cube", None),
+        (
+            "place the red cube in the blue tray",
+            "pick up the yellow cube",
+            ("closed", "open"),
+            "proceed",
+            "yellow cube",
+            None,
+        ),
+        ("place the red cube in the blue tray", None, ("closed", "open"), "proceed", "red cube", "blue tray"),
+        ("close the drawer", None, ("closed", "open"), "proceed", "drawer", None),
+    ],
+)
 def test_stub_reads_the_prompt_and_answers_in_the_paper_format(current, nxt, change, decision, obj, loc):
-    prompt = P.completion_prompt("some task", current, nxt, change is not None and change[1] == "closed", change)
+    prompt = P.completion_prompt(
+        "some task", current, nxt, change is not None and change[1] == "closed", change
+    )
     answer = json.loads(P.StubVLM()(prompt, []))
     assert set(answer) == {"reasoning", "decision", "target_object", "target_location"}
     assert (answer["decision"], answer["target_object"], answer["target_location"]) == (decision, obj, loc)
     instruction = "put the red cube in the blue tray, then close the drawer"
-    assert json.loads(P.StubVLM()(P.decomposition_prompt(instruction), [])) == {"subtasks": P.decompose(instruction)}
+    assert json.loads(P.StubVLM()(P.decomposition_prompt(instruction), [])) == {
+        "subtasks": P.decompose(instruction)
+    }
 
 
 # --- The planner loop ---------------------------------------------------------------------------
@@ -176,31 +244,49 @@ def run(planner, grips, zs=None):
 
 
 def summary(out):
-    return None if out is None else (out.subtask_index, out.target_object, out.target_location, out.advanced,
-                                     out.done)
+    return (
+        None
+        if out is None
+        else (out.subtask_index, out.target_object, out.target_location, out.advanced, out.done)
+    )
 
 
 def test_single_step_task_invokes_the_planner_at_start_and_on_each_event():
     planner = P.Planner("pick up the red cube and place it in the blue tray")
     outs = run(planner, [0, 0, 1, 1, 1, 0, 1, 1, 0, 0, 0, 1, 1])
     assert [summary(o) for o in outs] == [
-        (0, "red cube", None, False, False), None, None,
-        (1, "red cube", "blue tray", True, False), None, None, None, None, None,
-        (1, "red cube", "blue tray", True, True), None, None, None]  # done: later events are ignored
+        (0, "red cube", None, False, False),
+        None,
+        None,
+        (1, "red cube", "blue tray", True, False),
+        None,
+        None,
+        None,
+        None,
+        None,
+        (1, "red cube", "blue tray", True, True),
+        None,
+        None,
+        None,
+    ]  # done: later events are ignored
     assert planner.calls == 3 and planner.current.done
     planner.reset()
     assert planner.calls == 0 and planner.current is None
-    assert [summary(o) for o in run(planner, [0, 0, 1, 1, 1, 0, 1, 1, 0, 0, 0])] == [summary(o) for o in outs[:11]]
+    assert [summary(o) for o in run(planner, [0, 0, 1, 1, 1, 0, 1, 1, 0, 0, 0])] == [
+        summary(o) for o in outs[:11]
+    ]
 
 
 def test_two_step_chain_walks_through_four_subtasks():
     planner = P.Planner("put the red cube in the blue tray, then put the yellow cube in the green tray")
     outs = [o for o in run(planner, [0, 1, 1, 0, 0, 1, 1, 0, 0]) if o is not None]
-    assert [summary(o) for o in outs] == [(0, "red cube", None, False, False),
-                                          (1, "red cube", "blue tray", True, False),
-                                          (2, "yellow cube", None, True, False),
-                                          (3, "yellow cube", "green tray", True, False),
-                                          (3, "yellow cube", "green tray", True, True)]
+    assert [summary(o) for o in outs] == [
+        (0, "red cube", None, False, False),
+        (1, "red cube", "blue tray", True, False),
+        (2, "yellow cube", None, True, False),
+        (3, "yellow cube", "green tray", True, False),
+        (3, "yellow cube", "green tray", True, True),
+    ]
     assert [o.subtask for o in outs[:4]] == planner.subtasks
 
 
@@ -238,28 +324,34 @@ def test_image_a_is_the_frame_where_the_subtask_started():
 GOOD = '{"reasoning": "r", "decision": "continue", "target_object": "red cube", "target_location": null}'
 
 
-@pytest.mark.parametrize("messy", [
-    "Sure! Here is my answer: " + GOOD + " Hope this helps.",
-    "```json\n" + GOOD + "\n```",
-    "<think>is {this} done?</think>" + GOOD,
-    GOOD.replace('"continue"', '"Continue"').replace('"red cube"', '"The Red Cube"'),
-    GOOD.replace('null', '"blue tray"'),  # a location on a pick subtask is dropped, not an error
-])
+@pytest.mark.parametrize(
+    "messy",
+    [
+        "Sure! Here is my answer: " + GOOD + " Hope this helps.",
+        "```json\n" + GOOD + "\n```",
+        "<think>is {this} done?</think>" + GOOD,
+        GOOD.replace('"continue"', '"Continue"').replace('"red cube"', '"The Red Cube"'),
+        GOOD.replace("null", '"blue tray"'),  # a location on a pick subtask is dropped, not an error
+    ],
+)
 def test_messy_but_valid_answers_are_accepted_first_time(messy):
     vlm = RecordingVLM([messy])
     out = P.Planner("put the red cube in the blue tray", vlm=vlm).step(FRAME, 0.0, 0.1)
     assert summary(out) == (0, "red cube", None, False, False) and len(vlm.prompts) == 1
 
 
-@pytest.mark.parametrize("invalid", [
-    '{"reasoning": "r", "target_object": "red cube", "target_location": null}',  # no decision
-    '{"decision": "continue", "target_location": null}',  # no target_object
-    '{"decision": "continue", "target_object": "red cube"}',  # no target_location
-    GOOD.replace('"continue"', '"maybe"'),  # wrong decision word
-    '{"decision": continue, "target_object": red cube}',  # invalid JSON
-    "I cannot tell from these images.",
-    '{"decision": "proceed", "target_object": "red cube", "target_location": null}',  # place without a location
-])
+@pytest.mark.parametrize(
+    "invalid",
+    [
+        '{"reasoning": "r", "target_object": "red cube", "target_location": null}',  # no decision
+        '{"decision": "continue", "target_location": null}',  # no target_object
+        '{"decision": "continue", "target_object": "red cube"}',  # no target_location
+        GOOD.replace('"continue"', '"maybe"'),  # wrong decision word
+        '{"decision": continue, "target_object": red cube}',  # invalid JSON
+        "I cannot tell from these images.",
+        '{"decision": "proceed", "target_object": "red cube", "target_location": null}',  # place without a location
+    ],
+)
 def test_invalid_answers_are_retried(invalid):
     vlm = RecordingVLM([invalid, GOOD])
     planner = P.Planner("put the red cube in the blue tray", vlm=vlm)
@@ -294,13 +386,17 @@ def test_a_grasp_that_closes_on_air_continues_and_keeps_the_pick():
     planner = P.Planner("put the red cube in the blue tray", vlm=vlm)
     rows = [(0, OPEN_M)] * 2 + [(1, AIR_M)] * 3 + [(0, OPEN_M)] * 3 + [(1, CUBE_M)] * 3 + [(0, OPEN_M)] * 2
     outs = [summary(o) for o in run_with_widths(planner, rows) if o is not None]
-    assert outs == [(0, "red cube", None, False, False),  # t = 0
-                    (0, "red cube", None, False, False),  # closed on air: the pick goes on (the crosshair stays)
-                    (0, "red cube", None, False, False),  # reopened: still picking
-                    (1, "red cube", "blue tray", True, False),  # closed on the cube: proceed
-                    (1, "red cube", "blue tray", True, True)]
+    assert outs == [
+        (0, "red cube", None, False, False),  # t = 0
+        (0, "red cube", None, False, False),  # closed on air: the pick goes on (the crosshair stays)
+        (0, "red cube", None, False, False),  # reopened: still picking
+        (1, "red cube", "blue tray", True, False),  # closed on the cube: proceed
+        (1, "red cube", "blue tray", True, True),
+    ]
     assert [e["decision"] for e in planner.log] == ["continue", "continue", "continue", "proceed", "proceed"]
-    assert "LEFT_FINGER_OPENING = 0.000 m" in vlm.prompts[1] and "LEFT_GRIPPER: open -> closed" in vlm.prompts[1]
+    assert (
+        "LEFT_FINGER_OPENING = 0.000 m" in vlm.prompts[1] and "LEFT_GRIPPER: open -> closed" in vlm.prompts[1]
+    )
     assert "LEFT_FINGER_OPENING = 0.045 m" in vlm.prompts[3]
     # the judgement from "closed" alone, for contrast: the same trace without widths proceeds on air
     blind = P.Planner("put the red cube in the blue tray")
@@ -309,13 +405,24 @@ def test_a_grasp_that_closes_on_air_continues_and_keeps_the_pick():
 
 def test_a_drop_while_placing_goes_back_to_the_pick():
     vlm = RecordingVLM()
-    planner = P.Planner("put the red cube in the blue tray, then put the yellow cube in the green tray", vlm=vlm)
+    planner = P.Planner(
+        "put the red cube in the blue tray, then put the yellow cube in the green tray", vlm=vlm
+    )
     rows = [(0, OPEN_M)] * 2 + [(1, CUBE_M)] * 3 + [(1, AIR_M)] * 3 + [(0, OPEN_M)] * 2 + [(1, CUBE_M)] * 2
     outs = run_with_widths(planner, rows)
     assert summary(outs[3]) == (1, "red cube", "blue tray", True, False)  # grasped: placing
-    assert summary(outs[6]) == (0, "red cube", None, False, False)  # it fell out of the closed hand: pick again
+    assert summary(outs[6]) == (
+        0,
+        "red cube",
+        None,
+        False,
+        False,
+    )  # it fell out of the closed hand: pick again
     # the VLM is asked again whether the pick is finished, and sees the hand close on nothing
-    assert "Current subtask: pick up the red cube" in vlm.prompts[2] and "LEFT_GRIPPER: closed -> closed" in vlm.prompts[2]
+    assert (
+        "Current subtask: pick up the red cube" in vlm.prompts[2]
+        and "LEFT_GRIPPER: closed -> closed" in vlm.prompts[2]
+    )
     assert vlm.images[2] == [3, 6]  # Image A: the frame where placing began (the cube still in the hand)
     assert summary(outs[9]) == (0, "red cube", None, False, False)  # reopening does not finish a pick
     assert summary(outs[11]) == (1, "red cube", "blue tray", True, False)  # grasped again
@@ -328,8 +435,13 @@ def test_after_done_a_dropped_pick_is_taken_up_again():
     outs = run_with_widths(planner, rows)
     assert summary(outs[3]) == (0, "red cube", None, True, True)  # the only subtask: done on the grasp
     assert summary(outs[6]) == (0, "red cube", None, False, False)  # dropped: not done any more
-    assert summary(outs[8]) == (0, "red cube", None, False, False) and summary(outs[10]) == (0, "red cube", None,
-                                                                                               True, True)
+    assert summary(outs[8]) == (0, "red cube", None, False, False) and summary(outs[10]) == (
+        0,
+        "red cube",
+        None,
+        True,
+        True,
+    )
     assert planner.current.done and planner.calls == 5
 
 
@@ -343,16 +455,30 @@ def test_after_done_a_place_ignores_later_events_that_lose_nothing():
 
 @pytest.mark.parametrize("width,decision", [(0.001, "continue"), (0.045, "proceed"), (None, "proceed")])
 def test_stub_judges_a_grasp_by_the_finger_opening(width, decision):
-    prompt = P.completion_prompt("put the red cube in the blue tray", "pick up the red cube",
-                                 "place the red cube in the blue tray", True, ("open", "closed"), finger_width_m=width)
+    prompt = P.completion_prompt(
+        "put the red cube in the blue tray",
+        "pick up the red cube",
+        "place the red cube in the blue tray",
+        True,
+        ("open", "closed"),
+        finger_width_m=width,
+    )
     assert ("LEFT_FINGER_OPENING = " in prompt) == (width is not None)
     assert json.loads(P.StubVLM()(prompt, []))["decision"] == decision
 
 
 # --- Fallbacks are counted; only what a VLM call can raise is caught --------------------
-@pytest.mark.parametrize("error", [urllib.error.URLError("refused"), TimeoutError("slow"), socket.timeout("slow"),
-                                   ConnectionResetError("reset"), json.JSONDecodeError("bad", "x", 0),
-                                   P.VLMError("server down")])
+@pytest.mark.parametrize(
+    "error",
+    [
+        urllib.error.URLError("refused"),
+        TimeoutError("slow"),
+        socket.timeout("slow"),
+        ConnectionResetError("reset"),
+        json.JSONDecodeError("bad", "x", 0),
+        P.VLMError("server down"),
+    ],
+)
 def test_a_failed_vlm_call_falls_back_and_is_counted(error):
     vlm = RecordingVLM([error, error])
     planner = P.Planner("put the red cube in the blue tray", vlm=vlm)
@@ -369,6 +495,7 @@ def test_a_failed_vlm_call_falls_back_and_is_counted(error):
 def test_a_failed_decomposition_counts_as_a_fallback():
     def dead(prompt, images):
         raise urllib.error.URLError("refused")
+
     with pytest.warns(UserWarning, match="rule-based"):
         planner = P.Planner("put the red cube in the blue tray", vlm=dead)
         planner.step(FRAME, 0.0, 0.1)
@@ -391,13 +518,15 @@ def test_a_failed_png_encoding_is_an_error_not_an_empty_image(monkeypatch):
 
 def test_first_json_object():
     assert P.first_json_object('a {"x": {"y": 1}} b {"z": 2}') == {"x": {"y": 1}}
-    assert P.first_json_object("{not json} [1, 2] {\"ok\": true}") == {"ok": True}
+    assert P.first_json_object('{not json} [1, 2] {"ok": true}') == {"ok": True}
     assert P.first_json_object("no json here") is None and P.first_json_object(None) is None
 
 
 def test_z_rise_planner_on_a_tool_use_trace():
-    planner = P.Planner("pick up the spoon, scoop the beans from the left bowl, then pour them into the right bowl",
-                        event="z_rise")
+    planner = P.Planner(
+        "pick up the spoon, scoop the beans from the left bowl, then pour them into the right bowl",
+        event="z_rise",
+    )
     rows = P.simulated_trace(planner.subtasks)
     outs = [o for o in run(planner, [r[0] for r in rows], [r[1] for r in rows]) if o is not None]
     assert [o.subtask_index for o in outs] == [0, 1, 2, 2] and outs[-1].done
@@ -406,27 +535,86 @@ def test_z_rise_planner_on_a_tool_use_trace():
 def test_a_rise_prompt_tells_the_vlm_that_a_held_tool_keeps_the_gripper_closed():
     """Tool use: with a rise as the notice, a real VLM is told to judge progress from the images and the rise, since
     the gripper stays closed on the tool; the paper's sections stay, and a gripper-event prompt says nothing of it."""
-    rise = P.completion_prompt("t", "pick up the yellow basket", "place the yellow basket in the red bin", True,
-                               None, rise_m=0.061, finger_width_m=0.022)
-    for part in ("Image A", "Image B", "LEFT_GRIPPER = closed", "LEFT_FINGER_OPENING = 0.022 m", '"decision"',
-                 "END EFFECTOR RISE DETECTED: the gripper rose 0.061 m", "stays closed on a held tool",
-                 "judge progress from the images and this rise, not from the gripper state"):
+    rise = P.completion_prompt(
+        "t",
+        "pick up the yellow basket",
+        "place the yellow basket in the red bin",
+        True,
+        None,
+        rise_m=0.061,
+        finger_width_m=0.022,
+    )
+    for part in (
+        "Image A",
+        "Image B",
+        "LEFT_GRIPPER = closed",
+        "LEFT_FINGER_OPENING = 0.022 m",
+        '"decision"',
+        "END EFFECTOR RISE DETECTED: the gripper rose 0.061 m",
+        "stays closed on a held tool",
+        "judge progress from the images and this rise, not from the gripper state",
+    ):
         assert part in rise
-    grip = P.completion_prompt("t", "pick up the red cube", "place the red cube in the blue tray", True,
-                               ("open", "closed"))
+    grip = P.completion_prompt(
+        "t", "pick up the red cube", "place the red cube in the blue tray", True, ("open", "closed")
+    )
     assert "RISE" not in grip and "held tool" not in grip
 
 
 HOOK_PICK, BASKET_PICK = "pick up the hook", "pick up the yellow basket"
 BASKET_PLACE = "place the yellow basket in the red bin"
 
-@pytest.mark.parametrize("current, nxt, change, width, decision, obj, loc", [
-    (HOOK_PICK, BASKET_PICK, ("open", "closed"), 0.022, "proceed", "yellow basket", None),  # the lift: the hook held
-    (HOOK_PICK, BASKET_PICK, ("open", "closed"), 0.0, "continue", "hook", None),  # a miss: closed on air, then rose
-    (HOOK_PICK, BASKET_PICK, ("closed", "closed"), 0.022, "proceed", "yellow basket", None),  # the retry after a miss
-    (BASKET_PICK, BASKET_PLACE, None, 0.022, "proceed", "yellow basket", "red bin"),  # the hook lifted the basket
-    (BASKET_PLACE, None, None, 0.022, "proceed", "yellow basket", "red bin"),  # set down, the hook drawn out, risen
-])
+
+@pytest.mark.parametrize(
+    "current, nxt, change, width, decision, obj, loc",
+    [
+        (
+            HOOK_PICK,
+            BASKET_PICK,
+            ("open", "closed"),
+            0.022,
+            "proceed",
+            "yellow basket",
+            None,
+        ),  # the lift: the hook held
+        (
+            HOOK_PICK,
+            BASKET_PICK,
+            ("open", "closed"),
+            0.0,
+            "continue",
+            "hook",
+            None,
+        ),  # a miss: closed on air, then rose
+        (
+            HOOK_PICK,
+            BASKET_PICK,
+            ("closed", "closed"),
+            0.022,
+            "proceed",
+            "yellow basket",
+            None,
+        ),  # the retry after a miss
+        (
+            BASKET_PICK,
+            BASKET_PLACE,
+            None,
+            0.022,
+            "proceed",
+            "yellow basket",
+            "red bin",
+        ),  # the hook lifted the basket
+        (
+            BASKET_PLACE,
+            None,
+            None,
+            0.022,
+            "proceed",
+            "yellow basket",
+            "red bin",
+        ),  # set down, the hook drawn out, risen
+    ],
+)
 def test_the_stub_judges_a_held_tools_rises(current, nxt, change, width, decision, obj, loc):
     """z_rise events on the hook task (tasks/hook.py): the first rise ends the hook's pick if the hand holds it
     (the gripper closed since the last call, on the hook, not on air); later rises, with the gripper closed on the
@@ -439,9 +627,13 @@ def test_the_stub_judges_a_held_tools_rises(current, nxt, change, width, decisio
 def test_a_step_without_an_event_never_asks_the_vlm_nor_renders_the_frame():
     asked, rendered = [], []
     stub = P.StubVLM()
-    planner = P.Planner("put the red cube in the blue tray", lambda prompt, images: asked.append(1) or stub(prompt, images))
+    planner = P.Planner(
+        "put the red cube in the blue tray", lambda prompt, images: asked.append(1) or stub(prompt, images)
+    )
     asked.clear()  # the decomposition at construction
-    frame = lambda: rendered.append(1) or FRAME  # a closed loop passes the frame as a function (00_world renders on read)
+    frame = lambda: (
+        rendered.append(1) or FRAME
+    )  # a closed loop passes the frame as a function (00_world renders on read)
     planner.step(frame, 0.0, 0.2)  # t = 0: always a call, on Image A
     for _ in range(50):
         planner.step(frame, 0.0, 0.2)  # the gripper stays open: no event
@@ -454,8 +646,12 @@ def test_the_bench_charges_the_vlm_to_each_call_and_nothing_to_a_quiet_step(root
     bench = importlib.import_module("bench")
     stub = P.StubVLM()
     slow_vlm = lambda prompt, images: time.sleep(0.02) or stub(prompt, images)
-    per_call_s, per_step_s = bench.time_planner(P.Planner("put the red cube in the blue tray", slow_vlm), FRAME, 5)
-    assert 0.02 <= per_call_s < 0.2  # one VLM answer per call (t = 0 after each reset), plus the planner's own work
+    per_call_s, per_step_s = bench.time_planner(
+        P.Planner("put the red cube in the blue tray", slow_vlm), FRAME, 5
+    )
+    assert (
+        0.02 <= per_call_s < 0.2
+    )  # one VLM answer per call (t = 0 after each reset), plus the planner's own work
     assert per_step_s < 0.005  # without an event the VLM is never asked
 
 
@@ -472,7 +668,9 @@ def server():
 
         def do_POST(self):
             body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-            state.requests.append({"path": self.path, "auth": self.headers.get("Authorization"), "body": body})
+            state.requests.append(
+                {"path": self.path, "auth": self.headers.get("Authorization"), "body": body}
+            )
             action = state.script.pop(0) if state.script else None
             if action == "sleep":
                 time.sleep(1.0)  # longer than the client's timeout
@@ -516,10 +714,17 @@ def test_openai_request_has_the_chat_completions_shape(server, monkeypatch):
     monkeypatch.setenv("VP_VLA_API_KEY", "sk-test")
     rng = np.random.default_rng(0)
     image_a, image_b = (rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for _ in range(2))
-    prompt = P.completion_prompt("put the red cube in the blue tray", "pick up the red cube",
-                                 "place the red cube in the blue tray", True, ("open", "closed"))
+    prompt = P.completion_prompt(
+        "put the red cube in the blue tray",
+        "pick up the red cube",
+        "place the red cube in the blue tray",
+        True,
+        ("open", "closed"),
+    )
     answer = P.OpenAIVLM(server.url, model="test-model", retries=0)(prompt, [image_a, image_b])
-    assert P.parse_completion(answer, {"continue": "pick", "proceed": "place"})["target_location"] == "blue tray"
+    assert (
+        P.parse_completion(answer, {"continue": "pick", "proceed": "place"})["target_location"] == "blue tray"
+    )
     (request,) = server.requests
     assert request["path"] == "/v1/chat/completions" and request["auth"] == "Bearer sk-test"
     assert request["body"]["model"] == "test-model"
@@ -574,7 +779,9 @@ def test_planner_closed_loop_over_http_matches_the_stub(server):
     instruction = "put the red cube in the blue tray, then put the yellow cube in the green tray"
     grips = [0, 1, 1, 0, 0, 1, 1, 0, 0]
     remote = P.Planner(instruction, vlm=P.OpenAIVLM(server.url, retries=0))
-    assert [summary(o) for o in run(remote, grips)] == [summary(o) for o in run(P.Planner(instruction), grips)]
+    assert [summary(o) for o in run(remote, grips)] == [
+        summary(o) for o in run(P.Planner(instruction), grips)
+    ]
     assert remote.decomposition_source == "vlm" and {e["source"] for e in remote.log} == {"vlm"}
 
 
@@ -584,7 +791,7 @@ def cli(root, *args):
 
 
 def subtasks_of(stdout):
-    return json.loads(stdout[:stdout.index("trace")])["subtasks"]
+    return json.loads(stdout[: stdout.index("trace")])["subtasks"]
 
 
 def test_cli_single_and_two_step(root):
@@ -604,8 +811,18 @@ def test_cli_bad_input_exits_2_with_one_line(root):
 
 
 def test_cli_with_the_openai_client(server, root):
-    out = cli(root, "move the red cube to the blue tray", "--vlm", "openai", "--base-url", server.url,
-              "--model", "served-model", "--event", "z_rise")
+    out = cli(
+        root,
+        "move the red cube to the blue tray",
+        "--vlm",
+        "openai",
+        "--base-url",
+        server.url,
+        "--model",
+        "served-model",
+        "--event",
+        "z_rise",
+    )
     assert out.returncode == 0 and "DONE" in out.stdout, out.stderr
     assert {r["body"]["model"] for r in server.requests} == {"served-model"}
 

@@ -1,6 +1,7 @@
 """Tests of 03_policy.py: shapes, FiLM and the keypoints against an oracle, word dropout, the precision
 rule, the prefix-LM mask, Eq. (6)'s gradient isolation (also in the one-forward training step),
 overfitting a tiny batch, checkpoints, and the script itself run as a subprocess."""
+
 import itertools
 import json
 import os
@@ -11,7 +12,6 @@ import sys
 import numpy as np
 import pytest
 import torch
-
 from conftest import load
 
 policy_mod = load("03_policy")
@@ -31,9 +31,13 @@ def make_obs(seed):
     rng = np.random.default_rng(seed)
     third = np.full((224, 224, 3), 120, np.uint8)
     x, y = rng.integers(20, 180, 2)
-    third[y:y + 24, x:x + 24] = rng.integers(0, 256, 3)  # one coloured object per scene
-    return {"third": third, "wrist": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
-            "ee_pos": rng.uniform(-0.3, 0.6, 3).astype(np.float32), "gripper_closed": float(seed % 2)}
+    third[y : y + 24, x : x + 24] = rng.integers(0, 256, 3)  # one coloured object per scene
+    return {
+        "third": third,
+        "wrist": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+        "ee_pos": rng.uniform(-0.3, 0.6, 3).astype(np.float32),
+        "gripper_closed": float(seed % 2),
+    }
 
 
 def sample(policy, seed):
@@ -51,9 +55,18 @@ def sample(policy, seed):
 
 def batch_of(policy, seeds):
     items = [sample(policy, s) for s in seeds]
-    inputs = [policy_mod.prepare_inputs(obs, INSTRUCTION, prompt, policy.image_names, policy.vocab,
-                                        policy.resolution, policy.cfg.max_text_len)
-              for obs, prompt, _ in items]
+    inputs = [
+        policy_mod.prepare_inputs(
+            obs,
+            INSTRUCTION,
+            prompt,
+            policy.image_names,
+            policy.vocab,
+            policy.resolution,
+            policy.cfg.max_text_len,
+        )
+        for obs, prompt, _ in items
+    ]
     images, text_ids, proprio = (torch.stack(t) for t in zip(*inputs))
     answer_ids = torch.tensor([policy.tokenizer.encode(j) for _, _, j in items])  # same length here
     return items, (images, text_ids, proprio), answer_ids
@@ -62,8 +75,13 @@ def batch_of(policy, seeds):
 def test_vocab_maps_unseen_words_to_unk_and_pads():
     vocab = policy_mod.Vocab.build(["put the red cube in the blue tray, then put it"])
     ids = vocab.encode("put the MAGENTA cube, then", 8)
-    assert ids[:5] == [vocab.index["put"], vocab.index["the"], vocab.unk_id, vocab.index["cube"],
-                       vocab.index[","]]
+    assert ids[:5] == [
+        vocab.index["put"],
+        vocab.index["the"],
+        vocab.unk_id,
+        vocab.index["cube"],
+        vocab.index[","],
+    ]
     assert ids[5:] == [vocab.index["then"], vocab.pad_id, vocab.pad_id]
 
 
@@ -97,12 +115,16 @@ def test_interface_predict_chunk_and_ground():
     assert np.abs(chunk[:, :3]).max() <= 0.03 and ((0 <= chunk[:, 3]) & (chunk[:, 3] <= 1)).all()
     # ground() is greedy decoding + parsing: script the logits so the oracle answer is known
     target = prompts.grounding_json((100.0, 120.0), (30, 40, 90, 100))
-    for script, want in ((policy.tokenizer.encode(target), json.loads(target)),  # spells the JSON
-                         ([policy.tokenizer.bos_id, policy.tokenizer.eos_id], None)):  # <eos> at once
+    for script, want in (
+        (policy.tokenizer.encode(target), json.loads(target)),  # spells the JSON
+        ([policy.tokenizer.bos_id, policy.tokenizer.eos_id], None),
+    ):  # <eos> at once
+
         def scripted(images, text_ids, proprio, answer_ids=None, script=script):
             logits = torch.zeros(1, answer_ids.shape[1], policy.tokenizer.vocab_size)
             logits[0, -1, script[answer_ids.shape[1]]] = 1.0  # the next id of the script
             return torch.zeros(1, 8, 4), logits
+
         policy.forward = scripted  # the instance attribute wins over VPPolicy.forward
         assert policy.ground(obs, INSTRUCTION, prompt) == want
     del policy.forward
@@ -183,7 +205,9 @@ def test_keypoints_carry_position_and_feature_under_their_softmax():
     _, (images, _, _), _ = batch_of(policy, [0])
     with torch.no_grad():
         encoder((images[0].float() / 255 - 0.5) / 0.25)
-    feat, maps, got = (seen[k].double() for k in ("feat", "maps", "keypoints"))  # (3,C,h,w) (3,n,h,w) (3,n,3+C)
+    feat, maps, got = (
+        seen[k].double() for k in ("feat", "maps", "keypoints")
+    )  # (3,C,h,w) (3,n,h,w) (3,n,3+C)
     n_img, C, h, w = feat.shape
     assert got.shape == (n_img, 16, 3 + C)
     weights = torch.softmax(maps.flatten(2) * np.exp(1.5), -1).view(n_img, 16, h, w)
@@ -218,10 +242,12 @@ def test_word_dropout_replaces_exactly_the_listed_words_in_about_p_of_samples():
 
 
 def test_precision_auto_is_bf16_only_where_the_kernels_use_amx(monkeypatch):
-    """"auto" asks the chip (AMX tiles), ATen (its vector capability) and oneDNN (bf16 allowed): all three."""
+    """ "auto" asks the chip (AMX tiles), ATen (its vector capability) and oneDNN (bf16 allowed): all three."""
     for amx, capability, onednn in itertools.product((False, True), ("AVX2", "AVX512"), (False, True)):
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda amx=amx: amx)
-        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda capability=capability: capability)
+        monkeypatch.setattr(
+            torch.backends.cpu, "get_cpu_capability", lambda capability=capability: capability
+        )
         monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda onednn=onednn: onednn)
         assert make_policy(precision="auto").bf16 is (amx and capability == "AVX512" and onednn)
         assert make_policy(precision="fp32").bf16 is False and make_policy(precision="bf16").bf16 is True
@@ -248,12 +274,15 @@ def test_forced_avx2_kernels_train_in_fp32(root):
     """ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 give any x86 CPU a laptop's kernels (.ci/run runs the
     model tests a second time so): ATen reports AVX2, oneDNN refuses bf16, and "auto" trains in fp32, also
     on a CPU whose chip flag still says it has AMX tiles."""
-    code = ("import importlib, torch; policy_lib = importlib.import_module('03_policy'); "
-            "print(torch.backends.cpu.get_cpu_capability(), torch.ops.mkldnn._is_mkldnn_bf16_supported(), "
-            "policy_lib.VPPolicy(policy_lib.Config(), policy_lib.demo_vocab()).bf16)")
+    code = (
+        "import importlib, torch; policy_lib = importlib.import_module('03_policy'); "
+        "print(torch.backends.cpu.get_cpu_capability(), torch.ops.mkldnn._is_mkldnn_bf16_supported(), "
+        "policy_lib.VPPolicy(policy_lib.Config(), policy_lib.demo_vocab()).bf16)"
+    )
     env = dict(os.environ, ATEN_CPU_CAPABILITY="avx2", ONEDNN_MAX_CPU_ISA="AVX2", OMP_NUM_THREADS="1")
-    done = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True,
-                          timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 0, done.stderr
     capability, onednn_bf16, bf16 = done.stdout.strip().splitlines()[-1].split()
     assert bf16 == "False"
@@ -265,12 +294,21 @@ def test_mask_matches_the_hand_drawn_one():
     # P = 2 image tokens + 2 words (the second is <pad>) + 1 proprio, K = 2 queries, A = 3 answers
     text_valid = torch.tensor([[True, False]])
     got = policy_mod.VPPolicy.attention_mask(5, 2, 3, text_valid, n_img_tokens=2)[0, 0].int()
-    want = torch.tensor([  # columns: img img word pad prop | q q | a a a
-        [1, 1, 1, 0, 1, 0, 0, 0, 0, 0]] * 5 + [  # prefix rows (and pad's own row) see the prefix only
-        [1, 1, 1, 0, 1, 0, 0, 0, 0, 0]] * 2 + [  # queries: the prefix only
-        [1, 1, 1, 0, 1, 0, 0, 1, 0, 0],          # answers: prefix + causal answers
-        [1, 1, 1, 0, 1, 0, 0, 1, 1, 0],
-        [1, 1, 1, 0, 1, 0, 0, 1, 1, 1]])
+    want = torch.tensor(
+        [  # columns: img img word pad prop | q q | a a a
+            [1, 1, 1, 0, 1, 0, 0, 0, 0, 0]
+        ]
+        * 5
+        + [  # prefix rows (and pad's own row) see the prefix only
+            [1, 1, 1, 0, 1, 0, 0, 0, 0, 0]
+        ]
+        * 2
+        + [  # queries: the prefix only
+            [1, 1, 1, 0, 1, 0, 0, 1, 0, 0],  # answers: prefix + causal answers
+            [1, 1, 1, 0, 1, 0, 0, 1, 1, 0],
+            [1, 1, 1, 0, 1, 0, 0, 1, 1, 1],
+        ]
+    )
     assert torch.equal(got, want)
 
 
@@ -291,8 +329,12 @@ def test_grounding_ce_matches_a_hand_computation():
     torch.manual_seed(0)
     logits = torch.randn(2, 4, 5)
     answer_ids = torch.tensor([[1, 3, 4, 2], [1, 4, 2, 0]])  # the second row is padded with 0
-    terms = [-torch.log_softmax(logits[b, i], -1)[answer_ids[b, i + 1]]
-             for b in range(2) for i in range(3) if answer_ids[b, i + 1] != 0]
+    terms = [
+        -torch.log_softmax(logits[b, i], -1)[answer_ids[b, i + 1]]
+        for b in range(2)
+        for i in range(3)
+        if answer_ids[b, i + 1] != 0
+    ]
     assert len(terms) == 5  # the <bos> is never predicted, the pad never scored
     want = torch.stack(terms).mean()
     assert torch.allclose(policy_mod.grounding_ce(logits, answer_ids, pad_id=0), want)
@@ -331,9 +373,14 @@ def test_overfits_a_tiny_batch():
     items, inputs, answer_ids = batch_of(policy, range(6))
     crosshairs = torch.tensor([json.loads(j)[0]["point_2d"] for _, _, j in items], dtype=torch.float32)
     steps = torch.linspace(0, 1, policy.cfg.chunk)[None, :, None]  # (1, K, 1)
-    targets = torch.cat([(crosshairs[:, None] / 500 - 1) * steps,  # dx, dy  (6, K, 2)
-                         torch.full((6, policy.cfg.chunk, 1), 0.5),  # dz
-                         (steps > 0.5).float().expand(6, -1, 1)], -1)  # grip closes half way
+    targets = torch.cat(
+        [
+            (crosshairs[:, None] / 500 - 1) * steps,  # dx, dy  (6, K, 2)
+            torch.full((6, policy.cfg.chunk, 1), 0.5),  # dz
+            (steps > 0.5).float().expand(6, -1, 1),
+        ],
+        -1,
+    )  # grip closes half way
     opt = torch.optim.AdamW(policy.parameters(), lr=2e-3)
     n_steps = 200  # ~8 s on an idle 2-core CPU; the answers decode after ~100
     schedule = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1 - i / n_steps)  # settles the L1
@@ -356,16 +403,18 @@ def test_overfits_a_tiny_batch():
 
 def test_checkpoint_round_trip_predicts_identically(tmp_path):
     policy = make_policy("point").eval()
-    policy.set_normalization([0.001, -0.002, 0.0, 0.4], [0.01, 0.01, 0.005, 0.5],
-                             [0.5, 0.0, 0.2, 0.3], [0.1, 0.1, 0.1, 0.5])
+    policy.set_normalization(
+        [0.001, -0.002, 0.0, 0.4], [0.01, 0.01, 0.005, 0.5], [0.5, 0.0, 0.2, 0.3], [0.1, 0.1, 0.1, 0.5]
+    )
     obs, prompt, _ = sample(policy, 3)
     path = tmp_path / "run" / "policy.pt"
     policy_mod.save_checkpoint(str(path), policy, extra={"step": 7})
     loaded, extra = policy_mod.load_checkpoint(str(path))
     assert extra == {"step": 7} and loaded.cfg == policy.cfg and loaded.vocab.words == policy.vocab.words
     # exact on any CPU: the same weights bit for bit, the same batch of one, shapes and thread count
-    np.testing.assert_array_equal(loaded.predict_chunk(obs, INSTRUCTION, prompt),
-                                  policy.predict_chunk(obs, INSTRUCTION, prompt))
+    np.testing.assert_array_equal(
+        loaded.predict_chunk(obs, INSTRUCTION, prompt), policy.predict_chunk(obs, INSTRUCTION, prompt)
+    )
     assert loaded.ground(obs, INSTRUCTION, prompt) == policy.ground(obs, INSTRUCTION, prompt)
 
 
@@ -401,20 +450,27 @@ def test_a_checkpoint_from_before_film_loads_as_the_old_encoder(tmp_path):
     loaded, _ = policy_mod.load_checkpoint(str(path))
     assert loaded.cfg.film is False
     obs, prompt, _ = sample(policy, 1)
-    np.testing.assert_array_equal(loaded.predict_chunk(obs, INSTRUCTION, prompt),
-                                  policy.predict_chunk(obs, INSTRUCTION, prompt))
+    np.testing.assert_array_equal(
+        loaded.predict_chunk(obs, INSTRUCTION, prompt), policy.predict_chunk(obs, INSTRUCTION, prompt)
+    )
 
 
 @pytest.mark.slow
 def test_script_runs_and_rejects_a_bad_variant(root):
     script = os.path.join(root, "03_policy.py")
-    done = subprocess.run([sys.executable, script, "--latency-calls", "3"], cwd=root,
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, script, "--latency-calls", "3"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     assert "omega (VLM)" in done.stdout and "ms per chunk" in done.stdout
     for flags in (["--variant", "nope"], ["--precision", "fp16"]):
-        bad = subprocess.run([sys.executable, script, *flags], cwd=root, capture_output=True, text=True,
-                             timeout=120)
+        bad = subprocess.run(
+            [sys.executable, script, *flags], cwd=root, capture_output=True, text=True, timeout=120
+        )
         assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, flags
 
 
@@ -437,21 +493,35 @@ def test_train_ab_finds_the_slower_checkout_and_refuses_a_folder_that_is_not_one
     for chapter in ("00_world.py", "01_planner.py", "02_prompts.py", "03_policy.py"):
         text = open(os.path.join(root, chapter)).read()
         if chapter == "03_policy.py":
-            timed = "        times.append(time.perf_counter() - start)\n    return float(np.median(times[2:]))"
+            timed = (
+                "        times.append(time.perf_counter() - start)\n    return float(np.median(times[2:]))"
+            )
             assert text.count(timed) == 1  # the step train_step_time times, and its return
             text = text.replace(timed, "        times.append(2.0)\n    return float(np.median(times[2:]))")
         (before / chapter).write_text(text)
     script = os.path.join(root, "tools", "train_ab.py")
-    done = subprocess.run([sys.executable, script, "--before", str(before), "--rounds", "1", "--steps", "1",
-                           "--batch", "4"], cwd=root, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [sys.executable, script, "--before", str(before), "--rounds", "1", "--steps", "1", "--batch", "4"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     before_line, after_line = done.stdout.strip().splitlines()[-2:]
     assert before_line.startswith("before (") and before_line.endswith("x1.00")  # the reference arm
     assert after_line.startswith("after (this checkout)") and "samples/s" in after_line
-    before_ms, after_ms = (float(line.split(" ms per step")[0].split()[-1]) for line in (before_line, after_line))
+    before_ms, after_ms = (
+        float(line.split(" ms per step")[0].split()[-1]) for line in (before_line, after_line)
+    )
     assert before_ms == 2000.0 and after_ms != 2000.0  # each arm timed its own training step
     ratio = float(after_line.rsplit("x", 1)[1])  # how many times faster than the before arm
     assert ratio == pytest.approx(before_ms / after_ms, rel=0.02)
-    bad = subprocess.run([sys.executable, script, "--before", str(tmp_path)], cwd=root,
-                         capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [sys.executable, script, "--before", str(tmp_path)],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "no 03_policy.py" in bad.stderr and "Traceback" not in bad.stderr

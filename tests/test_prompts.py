@@ -1,9 +1,8 @@
 """Tests of 02_prompts.py, each against an independent oracle (a numpy formula, a hand-drawn
 pixel pattern, a hand-made episode, pybullet's own projection)."""
+
 import importlib
 import inspect
-import json
-import os
 import subprocess
 import sys
 
@@ -39,9 +38,13 @@ def test_unbinning_is_bin_centre_and_round_trips():
 
 def test_grounding_json_is_the_papers_string():
     s = P.grounding_json((112.0, 0.0), (0, 10, 223, 300))
-    assert s == ('[{"point_2d": [500, 0], "label": "target_object"}, '
-                 '{"bbox_2d": [0, 44, 995, 999], "label": "target_location"}]')
-    assert P.grounding_json(None, (0, 0, 10, 10)) == '[{"bbox_2d": [0, 0, 44, 44], "label": "target_location"}]'
+    assert s == (
+        '[{"point_2d": [500, 0], "label": "target_object"}, '
+        '{"bbox_2d": [0, 44, 995, 999], "label": "target_location"}]'
+    )
+    assert (
+        P.grounding_json(None, (0, 0, 10, 10)) == '[{"bbox_2d": [0, 0, 44, 44], "label": "target_location"}]'
+    )
     assert P.grounding_json((1, 1), None) == '[{"point_2d": [4, 4], "label": "target_object"}]'
     assert P.grounding_json() == "[]"
     point, box = P.parse_grounding_json(s)
@@ -53,8 +56,11 @@ def random_targets(n, seed=0):
     rng = np.random.default_rng(seed)
     for _ in range(n):
         point = tuple(rng.uniform(-10, 234, 2)) if rng.random() < 0.7 else None
-        box = tuple(np.sort(rng.uniform(-10, 234, (2, 2)), axis=0).T.reshape(-1)[[0, 2, 1, 3]]) \
-            if rng.random() < 0.7 else None
+        box = (
+            tuple(np.sort(rng.uniform(-10, 234, (2, 2)), axis=0).T.reshape(-1)[[0, 2, 1, 3]])
+            if rng.random() < 0.7
+            else None
+        )
         yield point, box
 
 
@@ -79,11 +85,16 @@ def test_tokenizer_malformed_ids_give_none():
     body = ids[1:-1]
     for k in range(len(body)):  # every truncation
         assert tok.decode([tok.bos_id] + body[:k] + [tok.eos_id]) is None
-    bad = [[], [tok.bos_id, tok.eos_id], [tok.bos_id, 5000, tok.eos_id], [-1],
-           ids[:4] + [tok.pad_id] + ids[4:],  # pad inside
-           ids[:4] + [ids[3]] + ids[4:],  # two bin tokens in a row spell "223223"-like numbers
-           ids[:1] + body[8:-1] + [ids[2]] + body[1:7] + body[-1:] + ids[-1:],  # box before point
-           [tok.bos_id] + body[:8] + body[:8][1:] + body[-1:] + [tok.eos_id]]  # two points
+    bad = [
+        [],
+        [tok.bos_id, tok.eos_id],
+        [tok.bos_id, 5000, tok.eos_id],
+        [-1],
+        ids[:4] + [tok.pad_id] + ids[4:],  # pad inside
+        ids[:4] + [ids[3]] + ids[4:],  # two bin tokens in a row spell "223223"-like numbers
+        ids[:1] + body[8:-1] + [ids[2]] + body[1:7] + body[-1:] + ids[-1:],  # box before point
+        [tok.bos_id] + body[:8] + body[:8][1:] + body[-1:] + [tok.eos_id],
+    ]  # two points
     for b in bad:
         assert tok.decode(b) is None, b
     rng = np.random.default_rng(1)
@@ -106,10 +117,20 @@ def test_ground_sim_on_a_synthetic_segmentation():
 
 
 COLORS = {  # the shape of 00_world.COLORS; copied so this test needs no simulator
-    "red": (220, 40, 40), "green": (40, 170, 60), "blue": (40, 80, 220), "yellow": (235, 210, 40),
-    "orange": (245, 130, 30), "purple": (130, 50, 180), "pink": (245, 130, 190), "cyan": (40, 200, 220),
-    "brown": (130, 80, 40), "magenta": (220, 40, 200), "lime": (150, 230, 40), "navy": (20, 30, 110),
-    "teal": (20, 130, 130), "olive": (120, 120, 30),
+    "red": (220, 40, 40),
+    "green": (40, 170, 60),
+    "blue": (40, 80, 220),
+    "yellow": (235, 210, 40),
+    "orange": (245, 130, 30),
+    "purple": (130, 50, 180),
+    "pink": (245, 130, 190),
+    "cyan": (40, 200, 220),
+    "brown": (130, 80, 40),
+    "magenta": (220, 40, 200),
+    "lime": (150, 230, 40),
+    "navy": (20, 30, 110),
+    "teal": (20, 130, 130),
+    "olive": (120, 120, 30),
 }
 
 
@@ -122,7 +143,7 @@ def shaded_scene():
     for i, (name, c) in enumerate(COLORS.items()):
         x, y = 10 + (i % 5) * 42, 10 + (i // 5) * 60
         shade = np.linspace(0.6, 0.94, 24)[None, :, None]  # (1, 24, 1): Lambertian-like falloff
-        rgb[y:y + 24, x:x + 24] = np.array(c, np.float32) * shade
+        rgb[y : y + 24, x : x + 24] = np.array(c, np.float32) * shade
         squares[name] = (x, y)
     rgb[200:204, 200:204] = COLORS["red"]
     return np.clip(rgb, 0, 255).astype(np.uint8), squares
@@ -247,19 +268,35 @@ def test_one_phase_gate_decides_what_is_drawn_and_what_is_targeted(phase, decomp
     """Which prompt a phase shows is written once (shown_prompts); the drawing and the JSON
     target both follow it."""
     frame = {"crosshair": (60.0, 70.0), "box": (120, 100, 200, 180), "phase": phase}
-    expected = {(True, "pick"): ((60.0, 70.0), None), (True, "place"): (None, (120, 100, 200, 180)),
-                (True, None): (None, None)}.get((decomposition, phase), ((60.0, 70.0), (120, 100, 200, 180)))
+    expected = {
+        (True, "pick"): ((60.0, 70.0), None),
+        (True, "place"): (None, (120, 100, 200, 180)),
+        (True, None): (None, None),
+    }.get((decomposition, phase), ((60.0, 70.0), (120, 100, 200, 180)))
     assert P.shown_prompts(frame, decomposition) == expected
     img = background(224, seed=3)
-    assert np.array_equal(P.prompt_image(img, frame, decomposition=decomposition), P.draw_prompts(img, *expected))
+    assert np.array_equal(
+        P.prompt_image(img, frame, decomposition=decomposition), P.draw_prompts(img, *expected)
+    )
     assert P.frame_json(frame, decomposition) == P.grounding_json(*expected)
 
 
 def test_sections_follow_the_pipeline_names_masks_prompts_json():
     """The chapter reads in its own pipeline order (names -> masks -> prompts -> JSON targets)."""
     source = inspect.getsource(P)
-    order = [source.index(f"def {name}(") for name in ("ground_sim", "mask_box", "draw_prompts", "prompt_image",
-                                                         "to_bin", "grounding_json", "frame_json", "annotate")]
+    order = [
+        source.index(f"def {name}(")
+        for name in (
+            "ground_sim",
+            "mask_box",
+            "draw_prompts",
+            "prompt_image",
+            "to_bin",
+            "grounding_json",
+            "frame_json",
+            "annotate",
+        )
+    ]
     assert order == sorted(order)
 
 
@@ -267,7 +304,9 @@ def test_the_drawing_and_the_json_target_ask_the_one_phase_gate(monkeypatch):
     """A gate that shows the box even while picking: the prompt image and the JSON target both follow
     it, so neither decides on its own which prompt a phase shows."""
     frame = {"crosshair": (60.0, 70.0), "box": (120, 100, 200, 180), "phase": "pick"}
-    monkeypatch.setattr(P, "shown_prompts", lambda frame_prompts, decomposition=True: (None, frame_prompts["box"]))
+    monkeypatch.setattr(
+        P, "shown_prompts", lambda frame_prompts, decomposition=True: (None, frame_prompts["box"])
+    )
     img = background(224, seed=4)
     assert np.array_equal(P.prompt_image(img, frame), P.draw_prompts(img, None, (120, 100, 200, 180)))
     assert P.frame_json(frame) == P.grounding_json(None, (120, 100, 200, 180))
@@ -288,12 +327,20 @@ def hand_made_episode():
     seg = np.full((T, 224, 224), -1, np.int16)
     for t in range(T):
         dx = 2 * max(0, t - 5)
-        seg[t, 100:110, 40 + dx:50 + dx] = 3  # centroid (44.5 + dx, 104.5)
+        seg[t, 100:110, 40 + dx : 50 + dx] = 3  # centroid (44.5 + dx, 104.5)
         seg[t, 150:180, 120:170] = 4  # box (120, 150, 169, 179)
-    return dict(third=np.full((T, 224, 224, 3), 128, np.uint8), wrist=np.zeros((T, 224, 224, 3), np.uint8),
-                seg=seg, actions=np.zeros((T, 4), np.float32), ee_pos=np.full((T, 3), 0.1, np.float32),
-                gripper_closed=gripper, instruction="pick up the red cube and place it in the blue tray",
-                registry={"red cube": 3, "blue tray": 4}, target_object="red cube", target_location="blue tray")
+    return dict(
+        third=np.full((T, 224, 224, 3), 128, np.uint8),
+        wrist=np.zeros((T, 224, 224, 3), np.uint8),
+        seg=seg,
+        actions=np.zeros((T, 4), np.float32),
+        ee_pos=np.full((T, 3), 0.1, np.float32),
+        gripper_closed=gripper,
+        instruction="pick up the red cube and place it in the blue tray",
+        registry={"red cube": 3, "blue tray": 4},
+        target_object="red cube",
+        target_location="blue tray",
+    )
 
 
 def test_annotate_key_frames_and_phases():
@@ -358,8 +405,9 @@ def test_grounders_land_on_the_projected_object_centre():
 
 # --- the script --------------------------------------------------------------------------------------
 def run(root, *args):
-    return subprocess.run([sys.executable, "02_prompts.py", *args], cwd=root, capture_output=True, text=True,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "02_prompts.py", *args], cwd=root, capture_output=True, text=True, timeout=300
+    )
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@ redirected to a temporary folder, tiny budgets appended: later flags override ea
 and image path exists, the README keeps its outline and its length, the parameter count it quotes is the
 one `python 03_policy.py` prints, and its results tables say what the results files say. `make` lines are what CI itself runs; `torchrun` is covered by the
 DDP test in test_train.py."""
+
 import glob
 import os
 import re
@@ -11,15 +12,21 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import ROOT
 
 README = os.path.join(ROOT, "README.md")
 DOCS = sorted(glob.glob(os.path.join(ROOT, "docs", "*.md")))
 MAX_README_LINES = 300  # one page to read: the details live in docs/ and results/<study>/RESULTS.md
-OUTLINE = ("What VP-VLA is", "Quickstart", "Reading guide", "The world and its tasks",
-           "How this small version differs from the paper", "Results at a glance", "The studies and their cost",
-           "Scaling up")
+OUTLINE = (
+    "What VP-VLA is",
+    "Quickstart",
+    "Reading guide",
+    "The world and its tasks",
+    "How this small version differs from the paper",
+    "Results at a glance",
+    "The studies and their cost",
+    "Scaling up",
+)
 # Wording about the project's past: a reader of the repository has none of that context.
 HISTORY = re.compile(r"(this|last|previous) round|issue\s[0-9]|the speed\sissue|the old\scheck", re.I)
 
@@ -40,7 +47,9 @@ def read(path):
 
 def commands(path):
     blocks = re.findall(r"```bash\n(.*?)```", read(path), flags=re.S)
-    return [line.strip() for block in blocks for line in block.splitlines() if line.strip().startswith("python ")]
+    return [
+        line.strip() for block in blocks for line in block.splitlines() if line.strip().startswith("python ")
+    ]
 
 
 def link_targets(text):
@@ -55,13 +64,16 @@ def run_commands(lines, tmp_path):
     outputs = {}
     for line in lines:
         args = shlex.split(line.split(" #")[0])[1:]
-        args = [a.replace("runs/", f"{tmp_path}/runs/").replace("data/demos", f"{tmp_path}/demos") for a in args]
+        args = [
+            a.replace("runs/", f"{tmp_path}/runs/").replace("data/demos", f"{tmp_path}/demos") for a in args
+        ]
         args = [ROOT if a == "../vp-vla-before" else a for a in args]  # the A/B's other checkout: this one
         extra = list(TINY.get(args[0], []))
         if args[0] == "04_train.py":
             extra += ["--demos-dir", f"{tmp_path}/demos"]
-        proc = subprocess.run([sys.executable, *args, *extra], cwd=ROOT, env=env, capture_output=True,
-                              text=True, timeout=600)
+        proc = subprocess.run(
+            [sys.executable, *args, *extra], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600
+        )
         assert proc.returncode == 0, f"{line}\n{proc.stderr[-2000:]}"
         outputs[args[0]] = proc.stdout
     return outputs
@@ -114,7 +126,7 @@ def table_rows(text, heading):
     lines = text.split(heading, 1)[1].splitlines()
     first = next(i for i, line in enumerate(lines) if line.startswith("|"))
     rows = {}
-    for line in lines[first + 2:]:  # past the header and its |---| line
+    for line in lines[first + 2 :]:  # past the header and its |---| line
         if not line.startswith("|"):
             break
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
@@ -138,7 +150,9 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
     assert said, "the sentence that reads the verdicts out loud was reworded: say here what it now says"
     short = {label: label.split(" (")[0] for label in verdicts}  # "no prompt (QwenOFT-style baseline)"
     assert names(said[1]) == {short[label] for label, c in verdicts.items() if c[-2] == "full better"}
-    assert names(said[2]) == {short[label] for label, c in verdicts.items() if c[-2].startswith("not resolved")}
+    assert names(said[2]) == {
+        short[label] for label, c in verdicts.items() if c[-2].startswith("not resolved")
+    }
     measured = re.search(r"(\d+) of (\d+) cells measured", paper).groups()
     in_progress = re.search(r"in progress \((\d+) of (\d+) cells\)", readme.split("### `make paper`", 1)[1])
     assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured
@@ -168,14 +182,18 @@ def test_the_demo_table_is_copied_from_results_demo_and_names_its_commit_and_cpu
     source = os.path.join(ROOT, "results", "demo", "RESULTS.md")
     records = glob.glob(os.path.join(ROOT, "results", "demo", "records", "*.json"))
     if not records:
-        pytest.skip("results/demo/ has no records yet: the README's demo table is checked once `make demo` has "
-                    "written them")
+        pytest.skip(
+            "results/demo/ has no records yet: the README's demo table is checked once `make demo` has "
+            "written them"
+        )
     report, readme = read(source), read(README)
     section = readme.split("## Quickstart", 1)[1].split("## Reading guide", 1)[0]
     ours = table_rows(section, "run's results")
     theirs = table_rows(report, "Success rate over 50 seeded episodes per cell")
-    for label, source_label in (("VP-VLA (full)", "VP-VLA (full)"), ("no prompt (baseline)",
-                                                                    "no prompt (QwenOFT-style baseline)")):
+    for label, source_label in (
+        ("VP-VLA (full)", "VP-VLA (full)"),
+        ("no prompt (baseline)", "no prompt (QwenOFT-style baseline)"),
+    ):
         assert percentages(ours[label]) == percentages(theirs[source_label][1:]), label
     commit = re.search(r"Records from commits? `([0-9a-f]{7})", report).group(1)
     machine = re.search(r"^Machine: (.*?) \(", report, re.M).group(1)

@@ -2,14 +2,14 @@
 choice reads training seed 0's id cell alone, a near tie goes to the smaller budget, one grid for both arms
 and both tasks, the final phase at fresh seeds, the estimate's arithmetic, the dry run, and the report on fake
 records (nothing is trained)."""
+
 import json
 import os
 import subprocess
 import sys
 
 import pytest
-
-from conftest import flags_of, ROOT, load
+from conftest import ROOT, flags_of, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 recipes, runner = load("recipes"), load("runner")
@@ -19,18 +19,30 @@ STUDIES = {"sort": sort_study.SORT, "hook": hook_study.HOOK}
 
 def fake_record(successes, episodes=60, budget=None, seed=0, failures=None):
     outcomes = [1] * successes + [0] * (episodes - successes)
-    return dict(successes=successes, episodes=episodes, success_rate=successes / episodes, ci95=[0.0, 1.0],
-                outcomes=outcomes, failures=failures or {"timeout": episodes - successes},
-                provenance=dict(commit=None, eval_seed=0,
-                                checkpoint=dict(train_config=dict(budget or {}, seed=seed))))
+    return dict(
+        successes=successes,
+        episodes=episodes,
+        success_rate=successes / episodes,
+        ci95=[0.0, 1.0],
+        outcomes=outcomes,
+        failures=failures or {"timeout": episodes - successes},
+        provenance=dict(
+            commit=None, eval_seed=0, checkpoint=dict(train_config=dict(budget or {}, seed=seed))
+        ),
+    )
 
 
 def grid_records(successes, cells=("id", "ood_object"), seeds=(0, 1)):
     """{(arm, recipe, seed, cell): record}: successes = {recipe name: count}, the same for both arms, every
     cell and seed."""
     names = [c["name"] for c in recipes.recipes(sort_study.SORT_RULE)]
-    return {(arm, name, seed, cell): fake_record(successes[name])
-            for arm in sort_study.ARMS for name in names for seed in seeds for cell in cells}
+    return {
+        (arm, name, seed, cell): fake_record(successes[name])
+        for arm in sort_study.ARMS
+        for name in names
+        for seed in seeds
+        for cell in cells
+    }
 
 
 def chosen(records, arm="no_prompt"):
@@ -55,8 +67,13 @@ def test_the_choice_reads_training_seed_0s_id_cell_alone():
 
 def test_a_tie_within_three_successes_goes_to_the_smaller_budget():
     # smallest first: fewer steps, then fewer demos, then no dropout
-    assert NAMES == ["300demos_6000steps", "1200demos_6000steps", "600demos_12000steps",
-                     "600demos_12000steps_dropout0.3", "1200demos_24000steps"]
+    assert NAMES == [
+        "300demos_6000steps",
+        "1200demos_6000steps",
+        "600demos_12000steps",
+        "600demos_12000steps_dropout0.3",
+        "1200demos_24000steps",
+    ]
     near = grid_records(dict(zip(NAMES, (10, 12, 27, 27, 30))))
     assert recipes.RECIPE_RULE["tie_successes"] == 3
     assert chosen(near) == "600demos_12000steps"  # 27 is within 3 of 30; without dropout comes first
@@ -68,17 +85,23 @@ def test_a_tie_within_three_successes_goes_to_the_smaller_budget():
 
 def multiples(flags, study_rule):
     """A grid training's (demos x, steps x, word dropout) of its study's budget."""
-    (_, demos), = recipes.provenance_lib.demo_mix(study_rule["budget"]).items()
-    return (int(flags["--demos"].split("=")[1]) // demos,
-            int(flags["--steps"]) // study_rule["budget"]["steps"], float(flags["--word-dropout"]))
+    ((_, demos),) = recipes.provenance_lib.demo_mix(study_rule["budget"]).items()
+    return (
+        int(flags["--demos"].split("=")[1]) // demos,
+        int(flags["--steps"]) // study_rule["budget"]["steps"],
+        float(flags["--word-dropout"]),
+    )
 
 
 def test_one_grid_for_both_arms_and_both_tasks_evaluated_on_id_at_seed_0():
     points = {}
     for task, study in STUDIES.items():
         rule, arms, jobs = study.rule, study.trained, recipes.grid_plan(study)
-        own = {k: v for k, v in flags_of(runner.plan(study)[0]["command"]).items()
-               if k not in ("--out", "--variant")}
+        own = {
+            k: v
+            for k, v in flags_of(runner.plan(study)[0]["command"]).items()
+            if k not in ("--out", "--variant")
+        }
         for job in jobs:
             flags = flags_of(job["command"])
             if job["kind"] == "train":
@@ -86,7 +109,8 @@ def test_one_grid_for_both_arms_and_both_tasks_evaluated_on_id_at_seed_0():
                 assert flags["--seed"] == "0" and flags["--out"].startswith(f"runs/{task}_recipes/")
                 # everything but the demos, steps and dropout is the study's own recipe
                 assert {k: v for k, v in flags.items() if k not in ("--out", "--variant")} == dict(
-                    own, **{k: flags[k] for k in ("--demos", "--steps", "--word-dropout")})
+                    own, **{k: flags[k] for k in ("--demos", "--steps", "--word-dropout")}
+                )
             else:
                 assert (flags["--split"], job["key"]["train_seed"], flags.get("--event")) == ("id", 0, None)
                 assert job["result"].startswith(f"results/{task}_recipes/grid/records/")
@@ -113,7 +137,8 @@ def test_the_final_phase_trains_each_arms_choice_at_fresh_seeds_on_every_cell(ta
     evaluated = {a: v for a, (v, _) in hook_study.ARMS.items()} if task == "hook" else {a: a for a in arms}
     evals = [j for j in jobs if j["kind"] == "eval"]
     assert sorted((recipes.arm_of(j), j["key"]["train_seed"], j["key"]["cell"]) for j in evals) == sorted(
-        (a, s, c) for a in evaluated for s in (1, 2, 3) for c in cells)
+        (a, s, c) for a in evaluated for s in (1, 2, 3) for c in cells
+    )
     assert all(pick[evaluated[recipes.arm_of(j)]]["name"] in j["needs"] for j in evals)
     seeds = [j["key"]["train_seed"] if "key" in j else int(flags_of(j["command"])["--seed"]) for j in jobs]
     assert seeds == sorted(seeds)  # seed by seed: a run cut short has both arms at the first seeds
@@ -124,10 +149,14 @@ def test_the_estimate_is_the_arithmetic_of_the_measured_costs_and_the_rule_state
     step = costs["step_s"]["full"] + costs["step_s"]["no_prompt"]  # both arms at each point
     multiples_of_steps = sum(s for _, s, _ in recipes.RECIPE_RULE["grid"])  # 1 + 1 + 2 + 2 + 4
     assert multiples_of_steps == 10
-    by_hand = {"sort": ((10 * 6000 * step + 10 * 60 * 0.55) / 2 + 1200 * 0.8) / 3600,
-               "hook": ((10 * 4000 * step + 10 * 50 * 4.4) / 2 + 480 * 2.8) / 3600}
-    final_by_hand = {"sort": (3 * 24000 * step + 3 * 2 * 3 * 60 * 0.55) / 2 / 3600,  # both arms at x4 / x4
-                     "hook": (3 * 16000 * step + 3 * 3 * 3 * 50 * 4.4) / 2 / 3600}
+    by_hand = {
+        "sort": ((10 * 6000 * step + 10 * 60 * 0.55) / 2 + 1200 * 0.8) / 3600,
+        "hook": ((10 * 4000 * step + 10 * 50 * 4.4) / 2 + 480 * 2.8) / 3600,
+    }
+    final_by_hand = {
+        "sort": (3 * 24000 * step + 3 * 2 * 3 * 60 * 0.55) / 2 / 3600,  # both arms at x4 / x4
+        "hook": (3 * 16000 * step + 3 * 3 * 3 * 50 * 4.4) / 2 / 3600,
+    }
     for task, study in STUDIES.items():
         rule, arms = study.rule, study.trained
         grid = recipes.estimate_hours(recipes.grid_plan(study))
@@ -140,11 +169,17 @@ def test_the_estimate_is_the_arithmetic_of_the_measured_costs_and_the_rule_state
     assert by_hand["sort"] + by_hand["hook"] < 8  # the grid is small enough to run
 
 
+@pytest.mark.slow  # runs the study tool as a subprocess: ~3 s alone, more beside a training
 @pytest.mark.parametrize("task, final_jobs", [("sort", 24), ("hook", 33)])
 def test_the_dry_run_lists_the_grid_and_counts_the_final_phase_and_runs_nothing(tmp_path, task, final_jobs):
     script = os.path.join(ROOT, "tools", f"{task}_study.py")
-    out = subprocess.run([sys.executable, script, "--grid", "--dry-run"], cwd=tmp_path, capture_output=True,
-                         text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, script, "--grid", "--dry-run"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     listed = [line for line in out.stdout.splitlines() if line.startswith("[")]
     assert len(listed) == 20 and all(f"{task}_recipes" in line for line in listed)
@@ -176,8 +211,15 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
     for job in recipes.final_plan(study, pick):
         if job["kind"] == "eval":
             successes = 58 if job["key"]["variant"] == "full" else 20 + job["key"]["train_seed"]
-            write(job["result"], dict(fake_record(successes, budget=pick[job["key"]["variant"]]["budget"],
-                                                  seed=job["key"]["train_seed"]), **job["key"]))
+            write(
+                job["result"],
+                dict(
+                    fake_record(
+                        successes, budget=pick[job["key"]["variant"]]["budget"], seed=job["key"]["train_seed"]
+                    ),
+                    **job["key"],
+                ),
+            )
     assert sort_study.main(sort_study.parse_config(["--grid", "--report"])) == 0
     text = open("results/sort_recipes/RESULTS.md").read()
     assert os.path.getsize("results/sort_recipes/curve.png") > 0
@@ -198,5 +240,7 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
     record["provenance"]["checkpoint"]["train_config"]["steps"] = 100
     write(path, record)
     assert sort_study.main(sort_study.parse_config(["--grid", "--report"])) == 0
-    assert "**Records that break the rule:** full/300demos_6000steps/0/id: steps 100" in open(
-        "results/sort_recipes/RESULTS.md").read()
+    assert (
+        "**Records that break the rule:** full/300demos_6000steps/0/id: steps 100"
+        in open("results/sort_recipes/RESULTS.md").read()
+    )

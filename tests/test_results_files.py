@@ -1,11 +1,11 @@
 """Every committed results file is what its tool writes from the committed records: regenerated here and compared
 whole, so a number edited by hand (or a report whose code changed without a rerun of --report) fails."""
+
 import json
 import os
 import sys
 
 import pytest
-
 from conftest import ROOT
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
@@ -34,32 +34,45 @@ def in_root(monkeypatch):
 def test_make_demo_results_file_is_written_from_its_records():
     records = experiments.load_records("results/demo/records")
     if not records:
-        pytest.skip("results/demo/ has no records yet: `make demo` writes them (the README's demo table is then "
-                    "checked against them by test_readme.py)")
+        pytest.skip(
+            "results/demo/ has no records yet: `make demo` writes them (the README's demo table is then "
+            "checked against them by test_readme.py)"
+        )
     planned = sum(job["kind"] == "eval" for job in experiments.plan("demo", 50, [0]))
-    expected = experiments.demo_markdown(records, provenance.kept_train_stats("results/demo/train_stats.json"),
-                                         wall("results/demo/run.json"), planned=planned)
+    expected = experiments.demo_markdown(
+        records,
+        provenance.kept_train_stats("results/demo/train_stats.json"),
+        wall("results/demo/run.json"),
+        planned=planned,
+    )
     assert committed("results/demo/RESULTS.md") == expected
 
 
 def test_make_paper_results_file_is_written_from_its_records():
-    expected = experiments.paper_markdown(experiments.load_records("results/paper/records"),
-                                          wall_minutes=wall("results/paper/run.json"))
+    expected = experiments.paper_markdown(
+        experiments.load_records("results/paper/records"), wall_minutes=wall("results/paper/run.json")
+    )
     assert committed("results/paper/RESULTS.md") == expected
 
 
 def test_make_sort_results_file_is_written_from_its_records():
-    expected = sort_study.report_markdown(experiments.load_records(sort_study.RECORDS),
-                                          provenance.kept_train_stats("results/sort/train_stats.json"),
-                                          wall("results/sort/run.json"))
+    expected = sort_study.report_markdown(
+        experiments.load_records(sort_study.RECORDS),
+        provenance.kept_train_stats("results/sort/train_stats.json"),
+        wall("results/sort/run.json"),
+    )
     assert committed("results/sort/RESULTS.md") == expected
 
 
 def test_make_hook_results_file_is_written_from_its_records():
     key_frames = json.load(open("results/hook/key_frames.json"))
     records = experiments.load_records(hook_study.RECORDS, key=("arm", "train_seed", "cell"))
-    expected = hook_study.report_markdown(records, provenance.kept_train_stats("results/hook/train_stats.json"),
-                                          wall("results/hook/run.json"), key_frames=key_frames)
+    expected = hook_study.report_markdown(
+        records,
+        provenance.kept_train_stats("results/hook/train_stats.json"),
+        wall("results/hook/run.json"),
+        key_frames=key_frames,
+    )
     assert committed("results/hook/RESULTS.md") == expected
 
 

@@ -1,5 +1,6 @@
 """The waste-sorting task (tasks/sort.py): its scenes, objects, success rule and expert, the planner's category
 knowledge (01_planner), and what System 1's vocabulary can know of a novel object (03_policy)."""
+
 import json
 import os
 import subprocess
@@ -8,7 +9,6 @@ import sys
 import cv2
 import numpy as np
 import pytest
-
 from conftest import ROOT, dsr, load
 
 W = load("00_world")
@@ -30,7 +30,9 @@ def scene(split="id", episode=0, seed=0):
 
 
 # --- Scenes and objects ------------------------------------------------------------------------------
-@pytest.mark.parametrize("split, targets", [("id", S.TRAIN), ("ood_object", S.NOVEL), ("ood_position", S.TRAIN)])
+@pytest.mark.parametrize(
+    "split, targets", [("id", S.TRAIN), ("ood_object", S.NOVEL), ("ood_position", S.TRAIN)]
+)
 def test_scenes_follow_the_split(split, targets):
     for i in range(40):
         s = scene(split, i)
@@ -41,16 +43,22 @@ def test_scenes_follow_the_split(split, targets):
         assert {tuple(o["cell"]) for o in s["objects"]} <= set(S.SPLITS[split]["cells"])
         assert sorted(c["name"] for c in s["containers"]) == ["green bin", "navy bin", "red bin"]
         assert s["target_location"] == f"{S.BIN_COLORS[S.CATEGORY[s['target_object']]]} bin"
-        assert s["target_location"].split()[0] not in s["instruction"]  # the instruction names the object, not the bin
+        assert (
+            s["target_location"].split()[0] not in s["instruction"]
+        )  # the instruction names the object, not the bin
 
 
 def test_every_category_has_four_training_and_two_novel_objects_and_the_traps():
     assert all(len(S.TRAIN_OBJECTS[c]) == 4 and len(S.NOVEL_OBJECTS[c]) == 2 for c in S.BIN_COLORS)
     colour = lambda name: {p[3] for p in S.PARTS[name]}
     shape = lambda name: [(p[0], p[1], p[2]) for p in S.PARTS[name]]
-    assert shape("red shoe") == shape("black shoe") and W.COLORS["red"] in colour("red shoe")  # the red bin's colour
+    assert shape("red shoe") == shape("black shoe") and W.COLORS["red"] in colour(
+        "red shoe"
+    )  # the red bin's colour
     assert S.CATEGORY["red shoe"] != "kitchen waste"  # ... while the red bin takes kitchen waste
-    assert shape("scrambled cube") == shape("puzzle cube") and colour("scrambled cube") != colour("puzzle cube")
+    assert shape("scrambled cube") == shape("puzzle cube") and colour("scrambled cube") != colour(
+        "puzzle cube"
+    )
     assert len({json.dumps(shape(n)) for n in S.PARTS}) >= 14  # shapes differ, not only colours
 
 
@@ -69,8 +77,14 @@ def with_target(s, name, yaw=None):
     target = dict(next(o for o in s["objects"] if o["name"] == s["target_object"]), name=name)
     target["yaw"] = target["yaw"] if yaw is None else yaw
     bin_name = f"{S.BIN_COLORS[S.CATEGORY[name]]} bin"
-    return dict(s, objects=[target] + others, pairs=[[name, bin_name]], target_object=name, target_location=bin_name,
-                instruction=f"sort the {name}")
+    return dict(
+        s,
+        objects=[target] + others,
+        pairs=[[name, bin_name]],
+        target_object=name,
+        target_location=bin_name,
+        instruction=f"sort the {name}",
+    )
 
 
 def test_every_object_is_visible_at_the_policys_64_px(world):
@@ -89,13 +103,16 @@ def put(world, name, xy, z_m=0.03):
     world.lifted.add(name)
 
 
-@pytest.mark.parametrize("case, expected", [
-    ("right object, right bin", (True, True, "success")),
-    ("right object, wrong bin", (True, False, "wrong_container")),
-    ("wrong object, right bin", (True, False, "wrong_object")),
-    ("dropped", "dropped"),
-    ("missed grasp", "missed_grasp"),
-])
+@pytest.mark.parametrize(
+    "case, expected",
+    [
+        ("right object, right bin", (True, True, "success")),
+        ("right object, wrong bin", (True, False, "wrong_container")),
+        ("wrong object, right bin", (True, False, "wrong_object")),
+        ("dropped", "dropped"),
+        ("missed grasp", "missed_grasp"),
+    ],
+)
 def test_success_rule_on_hand_made_cases(world, case, expected):
     s = scene("id", 3)
     world.reset(s, tasks_lib.load)
@@ -133,8 +150,12 @@ def test_a_missed_grasp_closes_on_air_beside_a_long_object(world):
     for i in range(6):
         result = C.run_expert(world, with_target(scene("id", i, seed=5), "banana", yaw=0.3), 120, miss=True)
         closed = result["data"]["gripper_closed"] > 0.5
-        last_closed = int(np.argmax(closed[:-1] & ~closed[1:]))  # the miss's last closed step, before it reopens
-        assert result["data"]["finger_width_m"][last_closed] < P.EMPTY_BELOW_M, i  # the fingers met: nothing held
+        last_closed = int(
+            np.argmax(closed[:-1] & ~closed[1:])
+        )  # the miss's last closed step, before it reopens
+        assert result["data"]["finger_width_m"][last_closed] < P.EMPTY_BELOW_M, (
+            i
+        )  # the fingers met: nothing held
         assert result["success"], i
 
 
@@ -146,7 +167,10 @@ def test_the_stub_names_the_bin_of_every_objects_category(template):
     for name, category in S.CATEGORY.items():
         planner = P.Planner(template.format(obj=name), knowledge=S.TASK.knowledge)
         assert planner.decomposition_source == "vlm"  # the stub answered; no rule-based fallback
-        assert planner.subtasks == [f"pick up the {name}", f"place the {name} in the {S.BIN_COLORS[category]} bin"]
+        assert planner.subtasks == [
+            f"pick up the {name}",
+            f"place the {name} in the {S.BIN_COLORS[category]} bin",
+        ]
 
 
 def test_a_real_vlm_is_asked_for_the_bin_of_the_objects_category():
@@ -161,7 +185,9 @@ def test_a_real_vlm_is_asked_for_the_bin_of_the_objects_category():
 def test_an_object_outside_the_table_is_a_clear_planner_error():
     with pytest.raises(W.UserError, match="cannot sort 'widget': the stub VLM's category table has bottle, "):
         P.Planner("sort the widget", knowledge=S.TASK.knowledge)
-    proc = subprocess.run([sys.executable, "01_planner.py", "sort the widget"], capture_output=True, text=True, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "01_planner.py", "sort the widget"], capture_output=True, text=True, cwd=ROOT
+    )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr  # no task given: no category known
     assert proc.stderr.strip().splitlines()[-1].startswith("error: cannot sort 'widget'")
 
@@ -185,23 +211,57 @@ def test_the_result_counts_successes_and_trials_per_object(world):
     cfg = rollout.Config(task="sort", split="ood_object", episodes=3, seed=0)
     result = rollout.evaluate(cfg, rollout.ExpertAgent(), world)
     targets = [scene("ood_object", i)["target_object"] for i in range(3)]
-    assert result["per_object"] == {n: {"successes": targets.count(n), "trials": targets.count(n)} for n in set(targets)}
+    assert result["per_object"] == {
+        n: {"successes": targets.count(n), "trials": targets.count(n)} for n in set(targets)
+    }
 
 
 def test_sort_demos_train_a_policy_that_never_saw_a_novel_word_and_the_loop_runs(tmp_path):
     """04_train.py on sort demos alone (--demos sort=2), then 05_rollout.py on ood_object with it."""
-    run = lambda *args: subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=600,
-                                       env=dict(os.environ, OMP_NUM_THREADS="1"))
-    done = run("04_train.py", "--demos", "sort=2", "--steps", "2", "--log-every", "1",
-               "--demos-dir", str(tmp_path / "demos"), "--out", str(tmp_path / "run"))
+    run = lambda *args: subprocess.run(
+        [sys.executable, *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
+    done = run(
+        "04_train.py",
+        "--demos",
+        "sort=2",
+        "--steps",
+        "2",
+        "--log-every",
+        "1",
+        "--demos-dir",
+        str(tmp_path / "demos"),
+        "--out",
+        str(tmp_path / "run"),
+    )
     assert done.returncode == 0, done.stderr[-2000:]
-    assert len(list((tmp_path / "demos_sort").glob("episode_*.npz"))) == 2 and not (tmp_path / "demos").exists()
+    assert (
+        len(list((tmp_path / "demos_sort").glob("episode_*.npz"))) == 2 and not (tmp_path / "demos").exists()
+    )
     policy, extra = policy_lib.load_checkpoint(str(tmp_path / "run" / "policy.pt"))
-    novel_words = {w for n in S.NOVEL for w in policy_lib.Vocab.split(n)} - {w for n in S.TRAIN for w in n.split()}
+    novel_words = {w for n in S.NOVEL for w in policy_lib.Vocab.split(n)} - {
+        w for n in S.TRAIN for w in n.split()
+    }
     assert novel_words and not novel_words & set(policy.vocab.words)
     assert extra["demo_families"] == [dict(task="sort", count=2, seed=W.DEMO_SEED + 5)]  # its own seed family
-    done = run("05_rollout.py", "--policy", str(tmp_path / "run" / "policy.pt"), "--task", "sort", "--split",
-               "ood_object", "--episodes", "1", "--max-steps", "10")
+    done = run(
+        "05_rollout.py",
+        "--policy",
+        str(tmp_path / "run" / "policy.pt"),
+        "--task",
+        "sort",
+        "--split",
+        "ood_object",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "10",
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert sum(t["trials"] for t in result["per_object"].values()) == 1 and result["planner_fallbacks"] == 0

@@ -1,10 +1,11 @@
 """Tests of the waste-sorting study (tools/sort_study.py, `make sort`): its plan in a dry run, one budget and three
 training seeds for both arms, and the report and figure on fake records (nothing is trained)."""
+
 import json
 import os
 import sys
 
-from conftest import flags_of, ROOT, load
+from conftest import ROOT, flags_of, load
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 study = load("sort_study")
@@ -16,23 +17,39 @@ def test_both_arms_share_one_budget_and_three_seeds_and_meet_the_same_scenes():
     jobs = runner.plan(study.SORT)
     trainings = [flags_of(j["command"]) for j in jobs if j["kind"] == "train"]
     assert sorted((f["--variant"], f["--seed"]) for f in trainings) == [
-        (arm, seed) for arm in ("full", "no_prompt") for seed in ("0", "1", "2")]
+        (arm, seed) for arm in ("full", "no_prompt") for seed in ("0", "1", "2")
+    ]
     shared = [{k: v for k, v in f.items() if k not in ("--variant", "--out", "--seed")} for f in trainings]
     assert all(s == shared[0] for s in shared) and shared[0]["--demos"] == "sort=300"
-    assert {f["--out"] for f in trainings} == {f"runs/sort/{f['--variant']}_s{f['--seed']}" for f in trainings}
+    assert {f["--out"] for f in trainings} == {
+        f"runs/sort/{f['--variant']}_s{f['--seed']}" for f in trainings
+    }
     evals = [(j, flags_of(j["command"])) for j in jobs if j["kind"] == "eval"]
     assert sorted((j["key"]["variant"], j["key"]["train_seed"], e["--split"]) for j, e in evals) == sorted(
-        (arm, seed, cell) for arm in study.ARMS for seed in (0, 1, 2) for cell in study.CELLS)
-    for job, e in evals:  # each checkpoint on its own seed's scenes... which are the same scenes for every one
+        (arm, seed, cell) for arm in study.ARMS for seed in (0, 1, 2) for cell in study.CELLS
+    )
+    for (
+        job,
+        e,
+    ) in evals:  # each checkpoint on its own seed's scenes... which are the same scenes for every one
         assert e["--policy"] == f"runs/sort/{job['key']['variant']}_s{job['key']['train_seed']}/policy.pt"
         assert job["needs"] == os.path.join(os.path.dirname(e["--policy"]), "train_done.json")
     assert {(e["--task"], e["--seed"]) for _, e in evals} == {("sort", "0")}
-    assert {(e["--split"], e["--episodes"]) for _, e in evals} == {("id", "60"), ("ood_object", "60"),
-                                                                   ("ood_position", "60")}
+    assert {(e["--split"], e["--episodes"]) for _, e in evals} == {
+        ("id", "60"),
+        ("ood_object", "60"),
+        ("ood_position", "60"),
+    }
     gifs = [e["--gif"] for _, e in evals if "--gif" in e]
-    assert sorted(gifs) == ["results/sort/gifs/full_ood_object.gif", "results/sort/gifs/no_prompt_ood_object.gif"]
+    assert sorted(gifs) == [
+        "results/sort/gifs/full_ood_object.gif",
+        "results/sort/gifs/no_prompt_ood_object.gif",
+    ]
     # seed by seed: every job of seed 0 comes before any of seed 1, so a run stopped early has whole seeds
-    order = [int(flags_of(j["command"])["--seed"]) if j["kind"] == "train" else j["key"]["train_seed"] for j in jobs]
+    order = [
+        int(flags_of(j["command"])["--seed"]) if j["kind"] == "train" else j["key"]["train_seed"]
+        for j in jobs
+    ]
     assert order == sorted(order)
 
 
@@ -43,11 +60,20 @@ def fake_record(arm, seed, cell, outcomes, targets, failures):
         tally = per_object.setdefault(target, {"successes": 0, "trials": 0})
         tally["successes"], tally["trials"] = tally["successes"] + outcome, tally["trials"] + 1
     train_config = dict(study.SORT_RULE["budget"], variant=arm, seed=seed)
-    return dict(variant=arm, train_seed=seed, cell=cell, episodes=len(outcomes), successes=sum(outcomes),
-                success_rate=sum(outcomes) / len(outcomes),
-                ci95=list(rollout.wilson_interval(sum(outcomes), len(outcomes))),
-                outcomes=outcomes, per_object=per_object, failures=failures, control_steps_per_s=70.0,
-                provenance=dict(commit=None, eval_seed=0, checkpoint=dict(train_config=train_config)))
+    return dict(
+        variant=arm,
+        train_seed=seed,
+        cell=cell,
+        episodes=len(outcomes),
+        successes=sum(outcomes),
+        success_rate=sum(outcomes) / len(outcomes),
+        ci95=list(rollout.wilson_interval(sum(outcomes), len(outcomes))),
+        outcomes=outcomes,
+        per_object=per_object,
+        failures=failures,
+        control_steps_per_s=70.0,
+        provenance=dict(commit=None, eval_seed=0, checkpoint=dict(train_config=train_config)),
+    )
 
 
 def fake_records(episodes=60, seeds=(0, 1, 2)):
@@ -60,13 +86,17 @@ def fake_records(episodes=60, seeds=(0, 1, 2)):
     baseline = [1 if i % 3 == 0 else 0 for i in range(episodes)]
     trained = ["banana", "towel"] * (episodes // 2)
     for seed in seeds:
-        records[("full", seed, "ood_object")] = fake_record("full", seed, "ood_object", full, novel, {"missed_grasp": 1})
-        records[("no_prompt", seed, "ood_object")] = fake_record("no_prompt", seed, "ood_object", baseline, novel,
-                                                                 {"wrong_object": 30, "wrong_container": 10})
+        records[("full", seed, "ood_object")] = fake_record(
+            "full", seed, "ood_object", full, novel, {"missed_grasp": 1}
+        )
+        records[("no_prompt", seed, "ood_object")] = fake_record(
+            "no_prompt", seed, "ood_object", baseline, novel, {"wrong_object": 30, "wrong_container": 10}
+        )
         records[("full", seed, "id")] = fake_record("full", seed, "id", [1] * episodes, trained, {})
         worse = [0] * 6 + [1] * (episodes - 6) if seed == 1 else [1] * episodes
-        records[("no_prompt", seed, "id")] = fake_record("no_prompt", seed, "id", worse, trained,
-                                                         {"timeout": 6} if seed == 1 else {})
+        records[("no_prompt", seed, "id")] = fake_record(
+            "no_prompt", seed, "id", worse, trained, {"timeout": 6} if seed == 1 else {}
+        )
     return records
 
 
@@ -99,8 +129,10 @@ def test_report_names_a_record_trained_under_another_budget():
     records[("full", 2, "id")]["provenance"]["checkpoint"]["train_config"]["seed"] = 5
     records[("no_prompt", 0, "ood_object")]["episodes"] = 50
     text = study.report_markdown(records)
-    assert ("**Records that break the rule:** full/0/id: steps 4000; full/2/id: seed 5; "
-            "no_prompt/0/ood_object: eval seed 0 / 50 episodes") in text
+    assert (
+        "**Records that break the rule:** full/0/id: steps 4000; full/2/id: seed 5; "
+        "no_prompt/0/ood_object: eval seed 0 / 50 episodes"
+    ) in text
 
 
 def test_figure_and_report_are_written_from_fake_records(tmp_path, monkeypatch):
@@ -112,7 +144,10 @@ def test_figure_and_report_are_written_from_fake_records(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert study.main(study.parse_config(["--report"])) == 0
     assert (tmp_path / "results" / "sort" / "sort.png").read_bytes()[:4] == b"\x89PNG"
-    assert "| ood_object | +65.0 / +65.0 / +65.0 | +65.0 [+45.1, +84.9] |" in (tmp_path / "results" / "sort" / "RESULTS.md").read_text()
+    assert (
+        "| ood_object | +65.0 / +65.0 / +65.0 | +65.0 [+45.1, +84.9] |"
+        in (tmp_path / "results" / "sort" / "RESULTS.md").read_text()
+    )
 
 
 def test_training_stats_are_kept_in_results_once_runs_is_gone(tmp_path, monkeypatch):
@@ -120,14 +155,20 @@ def test_training_stats_are_kept_in_results_once_runs_is_gone(tmp_path, monkeypa
     (tmp_path / "results" / "sort").mkdir(parents=True)
     (tmp_path / "runs" / "sort" / "full_s1").mkdir(parents=True)
     (tmp_path / "runs" / "sort" / "full_s1" / "train_stats.json").write_text(
-        json.dumps(dict(train_minutes=21.5, samples_per_s=190.0, peak_memory_mb=900)))
+        json.dumps(dict(train_minutes=21.5, samples_per_s=190.0, peak_memory_mb=900))
+    )
     assert runner.train_stats(study.SORT) == {"full_s1": dict(train_minutes=21.5, samples_per_s=190.0)}
-    (tmp_path / "runs" / "sort" / "full_s1" / "train_stats.json").unlink()  # runs/ cleaned; another training ends
+    (
+        tmp_path / "runs" / "sort" / "full_s1" / "train_stats.json"
+    ).unlink()  # runs/ cleaned; another training ends
     (tmp_path / "runs" / "sort" / "no_prompt_s0").mkdir()
     (tmp_path / "runs" / "sort" / "no_prompt_s0" / "train_stats.json").write_text(
-        json.dumps(dict(train_minutes=9.0, samples_per_s=400.0)))
-    both = {"full_s1": dict(train_minutes=21.5, samples_per_s=190.0),
-            "no_prompt_s0": dict(train_minutes=9.0, samples_per_s=400.0)}
+        json.dumps(dict(train_minutes=9.0, samples_per_s=400.0))
+    )
+    both = {
+        "full_s1": dict(train_minutes=21.5, samples_per_s=190.0),
+        "no_prompt_s0": dict(train_minutes=9.0, samples_per_s=400.0),
+    }
     assert runner.train_stats(study.SORT) == both
     kept = runner.provenance_lib.kept_train_stats("results/sort/train_stats.json")
     assert kept == both

@@ -6,6 +6,7 @@ ask for the same evaluations, flag for flag; output paths aside). A study whose 
 in results/<study>/same_episodes.json (its report prints it), a later commit whose code gives byte-identical
 episodes (tools/dump.py); the diff then starts there. A commit this clone lacks fails with its name: CI clones
 with the full history, and a table whose code cannot be compared is not a table to trust."""
+
 import glob
 import json
 import os
@@ -13,7 +14,6 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import ROOT
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
@@ -23,25 +23,31 @@ import provenance  # noqa: E402
 import runner  # noqa: E402
 import sort_study  # noqa: E402
 
-STUDIES = {"demo": lambda: experiments.plan("demo", 50, [0]),
-           "paper": lambda: experiments.plan("paper", 50, [0, 1, 2]),
-           "sort": lambda: runner.plan(sort_study.SORT), "hook": lambda: runner.plan(hook_study.HOOK)}
+STUDIES = {
+    "demo": lambda: experiments.plan("demo", 50, [0]),
+    "paper": lambda: experiments.plan("paper", 50, [0, 1, 2]),
+    "sort": lambda: runner.plan(sort_study.SORT),
+    "hook": lambda: runner.plan(hook_study.HOOK),
+}
 OUTPUTS = ("--policy", "--gif", "--gif-episodes")  # where a job reads or writes, not what its episodes are
 
 
 def episode_flags(command):
     """A 05_rollout.py command without its file paths: the flags that decide the episodes."""
-    words = list(command[command.index("05_rollout.py") + 1:])
+    words = list(command[command.index("05_rollout.py") + 1 :])
     for flag in OUTPUTS:
         while flag in words:
             at = words.index(flag)
-            del words[at:at + 2]
+            del words[at : at + 2]
     return tuple(words)
 
 
 @pytest.mark.parametrize("study", sorted(STUDIES))
 def test_no_study_table_is_stale(study):
-    records = [json.load(open(p)) for p in sorted(glob.glob(os.path.join(ROOT, "results", study, "records", "*.json")))]
+    records = [
+        json.load(open(p))
+        for p in sorted(glob.glob(os.path.join(ROOT, "results", study, "records", "*.json")))
+    ]
     if not records:
         pytest.skip(f"results/{study}/ has no records yet")
     commits = [provenance.commit_of(r) for r in records]
@@ -50,16 +56,20 @@ def test_no_study_table_is_stale(study):
     if statement:  # a statement holds only where a committed dump, or unchanged code, vouches for each link
         assert not provenance.unvouched_links(statement), provenance.unvouched_links(statement)
     changed = provenance.stale(commits, statement)
-    assert not changed, (f"results/{study}: the chapters or tasks/ changed since the records' commit: {changed}; "
-                         "rerun the study, or show with tools/dump.py that the episodes are the same and name that "
-                         f"commit in results/{study}/same_episodes.json")
+    assert not changed, (
+        f"results/{study}: the chapters or tasks/ changed since the records' commit: {changed}; "
+        "rerun the study, or show with tools/dump.py that the episodes are the same and name that "
+        f"commit in results/{study}/same_episodes.json"
+    )
     planned = sorted(episode_flags(job["command"]) for job in STUDIES[study]() if job["kind"] == "eval")
     recorded = sorted(episode_flags(r["provenance"]["command"]) for r in records)
     assert recorded == planned, f"results/{study}: the tool now plans other evaluations than its records ran"
 
 
 def git(folder, *args):
-    return subprocess.run(["git", "-C", str(folder), *args], capture_output=True, text=True, check=True).stdout.strip()
+    return subprocess.run(
+        ["git", "-C", str(folder), *args], capture_output=True, text=True, check=True
+    ).stdout.strip()
 
 
 def test_a_chapter_changed_after_the_records_makes_the_table_stale(tmp_path):
@@ -84,7 +94,9 @@ def test_a_chapter_changed_after_the_records_makes_the_table_stale(tmp_path):
     git(tmp_path, "commit", "-qam", "the chapter changes")
     changed = git(tmp_path, "rev-parse", "HEAD")
     assert provenance.stale([recorded], root=str(tmp_path)) == {recorded: ["05_rollout.py"]}
-    statement = dict(records=recorded[:7], same_as=changed, why="a dump at the later commit is byte-identical")
+    statement = dict(
+        records=recorded[:7], same_as=changed, why="a dump at the later commit is byte-identical"
+    )
     assert provenance.stale([recorded], statement, root=str(tmp_path)) == {}
     (tmp_path / "tasks" / "pick.py").write_text("SPLITS = ('id', 'ood')\n")
     git(tmp_path, "commit", "-qam", "a task changes after the dump")

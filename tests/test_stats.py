@@ -1,10 +1,10 @@
 """tools/stats.py, the rule every study's verdict follows: the two-level bootstrap interval against cases whose answer
 is known in closed form, and the rule's false-positive rate on simulated studies with no true gap (a small budget)."""
+
 import os
 import sys
 
 import numpy as np
-
 from conftest import ROOT
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
@@ -19,8 +19,9 @@ def records_of(per_seed_outcomes):
     for seed, cells in per_seed_outcomes.items():
         for c, arms in enumerate(cells):
             for arm, outcomes in zip(("a", "b"), arms):
-                records[(arm, seed, f"c{c}")] = dict(outcomes=list(outcomes), successes=sum(outcomes),
-                                                     episodes=len(outcomes))
+                records[(arm, seed, f"c{c}")] = dict(
+                    outcomes=list(outcomes), successes=sum(outcomes), episodes=len(outcomes)
+                )
     return records
 
 

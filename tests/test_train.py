@@ -5,6 +5,7 @@ variant trains on, and the learning-rate schedule against its formula.
 
 The demos are the session's (tests/conftest.py: 2 one-step and 2 pick demos, recorded once for every test
 file); one module fixture runs the `full` training on a copy that misses one demo, which it records again."""
+
 import csv
 import importlib.util
 import math
@@ -16,7 +17,6 @@ import sys
 import numpy as np
 import pytest
 import torch
-
 from conftest import ROOT, load
 
 train = load("04_train")
@@ -31,8 +31,14 @@ def env():
 
 
 def run_train(*args, timeout=300):
-    return subprocess.run([sys.executable, "04_train.py", *args], cwd=ROOT, env=env(), capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "04_train.py", *args],
+        cwd=ROOT,
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def read_csv(path):
@@ -87,8 +93,20 @@ def test_full_records_demos_trains_and_writes_the_run_folder(full_run):
 
 def test_no_prompt_trains_without_grounding_and_skips_the_curve_for_one_row(full_run, tmp_path):
     out = tmp_path / "no_prompt"
-    done = run_train("--variant", "no_prompt", "--demos", "one_step=2,pick=2", "--steps", "2",
-                     "--log-every", "5", "--demos-dir", str(full_run["demos"]), "--out", str(out))
+    done = run_train(
+        "--variant",
+        "no_prompt",
+        "--demos",
+        "one_step=2,pick=2",
+        "--steps",
+        "2",
+        "--log-every",
+        "5",
+        "--demos-dir",
+        str(full_run["demos"]),
+        "--out",
+        str(out),
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     assert "recording" not in done.stdout  # the demos on disk are enough
     policy, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
@@ -103,9 +121,21 @@ def test_resume_continues_from_the_saved_step_and_keeps_the_history(full_run, tm
     out = tmp_path / "resumed"
     shutil.copytree(full_run["out"], out)
     _, before = policy_lib.load_checkpoint(str(out / "policy.pt"))
-    done = run_train("--variant", "full", "--demos", "one_step=2,pick=2", "--steps", "10", "--log-every", "2",
-                     "--resume",
-                     "--demos-dir", str(full_run["demos"]), "--out", str(out))
+    done = run_train(
+        "--variant",
+        "full",
+        "--demos",
+        "one_step=2,pick=2",
+        "--steps",
+        "10",
+        "--log-every",
+        "2",
+        "--resume",
+        "--demos-dir",
+        str(full_run["demos"]),
+        "--out",
+        str(out),
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     assert "resumed from step 6" in done.stdout
     _, after = policy_lib.load_checkpoint(str(out / "policy.pt"))
@@ -115,6 +145,7 @@ def test_resume_continues_from_the_saved_step_and_keeps_the_history(full_run, tm
     _, rows = read_csv(out / "loss.csv")
     assert [row[0] for row in rows] == [2, 4, 6, 8, 10]
     import json
+
     stats = json.load(open(out / "train_stats.json"))  # the totals of both segments, not the last one's
     assert stats["steps"] == 10 and stats["samples"] == 10 * 32
 
@@ -122,8 +153,9 @@ def test_resume_continues_from_the_saved_step_and_keeps_the_history(full_run, tm
 def test_resume_with_another_variant_is_one_line_not_a_traceback(full_run, tmp_path):
     out = tmp_path / "other"
     shutil.copytree(full_run["out"], out)
-    done = run_train("--variant", "no_prompt", *TINY, "--resume", "--demos-dir", str(full_run["demos"]),
-                     "--out", str(out))
+    done = run_train(
+        "--variant", "no_prompt", *TINY, "--resume", "--demos-dir", str(full_run["demos"]), "--out", str(out)
+    )
     assert done.returncode == 2 and "Traceback" not in done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "'full'" in lines[0] and "--resume" in lines[0]
@@ -139,8 +171,18 @@ def test_a_bad_variant_exits_2_with_one_line():
 
 def test_a_negative_grounding_weight_exits_2_before_recording_anything(tmp_path):
     demos = tmp_path / "demos"
-    done = run_train("--lambda-ground", "-1", "--demos", "one_step=1", "--steps", "1",
-                     "--demos-dir", str(demos), "--out", str(tmp_path / "out"))
+    done = run_train(
+        "--lambda-ground",
+        "-1",
+        "--demos",
+        "one_step=1",
+        "--steps",
+        "1",
+        "--demos-dir",
+        str(demos),
+        "--out",
+        str(tmp_path / "out"),
+    )
     assert done.returncode == 2 and done.stderr == "error: --lambda-ground must be >= 0, got -1\n"
     assert not demos.exists() and not (tmp_path / "out").exists()
 
@@ -151,25 +193,31 @@ def test_a_damaged_demo_file_ends_training_in_one_line_naming_it_and_stays_as_it
     damaged = demos / "episode_00001.npz"
     damaged.write_bytes(damaged.read_bytes()[:5000])  # an interrupted copy, say
     before = {p.name: p.read_bytes() for p in demos.glob("episode_*.npz")}
-    done = run_train("--demos", "one_step=2", "--steps", "1", "--demos-dir", str(demos),
-                     "--out", str(tmp_path / "out"))
+    done = run_train(
+        "--demos", "one_step=2", "--steps", "1", "--demos-dir", str(demos), "--out", str(tmp_path / "out")
+    )
     assert done.returncode == 2 and "Traceback" not in done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {damaged} is not a readable episode")
-    assert {p.name: p.read_bytes() for p in demos.glob("episode_*.npz")} == before  # not rewritten, none added
+    assert {
+        p.name: p.read_bytes() for p in demos.glob("episode_*.npz")
+    } == before  # not rewritten, none added
 
 
 # --- the pieces, against oracles ------------------------------------------------------------------
 def test_chunk_targets_hand_computed_example():
-    actions = np.array([[0.01, 0.00, 0.00, 0.0],
-                        [0.00, 0.02, 0.00, 1.0],
-                        [0.00, 0.00, -0.03, 1.0]], np.float32)
+    actions = np.array(
+        [[0.01, 0.00, 0.00, 0.0], [0.00, 0.02, 0.00, 1.0], [0.00, 0.00, -0.03, 1.0]], np.float32
+    )
     hold = [0.0, 0.0, 0.0, 1.0]  # past the end: no motion, the last grip command
-    expected = np.array([
-        [actions[0], actions[1], actions[2], hold],
-        [actions[1], actions[2], hold, hold],
-        [actions[2], hold, hold, hold],
-    ], np.float32)
+    expected = np.array(
+        [
+            [actions[0], actions[1], actions[2], hold],
+            [actions[1], actions[2], hold, hold],
+            [actions[2], hold, hold, hold],
+        ],
+        np.float32,
+    )
     got = train.chunk_targets(actions, 4)
     assert got.shape == (3, 4, 4)
     np.testing.assert_array_equal(got, expected)
@@ -196,8 +244,9 @@ def test_grounding_term_reaches_omega_only(dataset):
     which must learn to read the prompt) a non-zero one, while the L1 term does reach psi."""
     data, cfg = dataset
     torch.manual_seed(0)
-    policy = policy_lib.VPPolicy(policy_lib.Config(variant="full", resolution=cfg.resolution, chunk=cfg.chunk),
-                                 data["vocab"])
+    policy = policy_lib.VPPolicy(
+        policy_lib.Config(variant="full", resolution=cfg.resolution, chunk=cfg.chunk), data["vocab"]
+    )
     action_idx = torch.arange(8)
     key_idx = torch.nonzero(data["key"])[:, 0]
     action_loss, ground_loss = train.training_step(policy, policy, data, action_idx, key_idx, 0.1)
@@ -206,8 +255,12 @@ def test_grounding_term_reaches_omega_only(dataset):
     assert psi and omega and len(psi) + len(omega) == len(list(policy.parameters()))
     psi_grads = torch.autograd.grad(ground_loss, psi, retain_graph=True, allow_unused=True)
     assert all(g is None or torch.count_nonzero(g) == 0 for g in psi_grads)
-    named = dict(zip([id(p) for p in omega],
-                     torch.autograd.grad(ground_loss, omega, retain_graph=True, allow_unused=True)))
+    named = dict(
+        zip(
+            [id(p) for p in omega],
+            torch.autograd.grad(ground_loss, omega, retain_graph=True, allow_unused=True),
+        )
+    )
     assert id(policy.lm_head.weight) in named and named[id(policy.lm_head.weight)] is not None
     assert torch.count_nonzero(named[id(policy.lm_head.weight)]) > 0
     encoder_grads = [named[id(p)] for p in policy.encoder.parameters()]
@@ -225,28 +278,50 @@ def test_random_shifts_move_all_views_of_a_sample_together_and_never_the_key_fra
     R, moved = cfg.resolution, 0
     for original, new in zip(images, shifted):  # one (dy, dx) per sample explains every view at once
         padded = torch.nn.functional.pad(original.flatten(0, 1).float(), (3,) * 4, mode="replicate")
-        fits = [(dy, dx) for dy in range(7) for dx in range(7)
-                if torch.equal(padded[:, dy:dy + R, dx:dx + R].to(torch.uint8).view_as(new), new)]
+        fits = [
+            (dy, dx)
+            for dy in range(7)
+            for dx in range(7)
+            if torch.equal(padded[:, dy : dy + R, dx : dx + R].to(torch.uint8).view_as(new), new)
+        ]
         assert fits, "a sample's views were not shifted by one common offset"
         moved += fits[0] != (3, 3)
     assert moved >= 4  # 6 samples, 49 offsets: (almost) all of them move
     seen = []
-    policy = policy_lib.VPPolicy(policy_lib.Config(variant="full", resolution=cfg.resolution, chunk=cfg.chunk),
-                                 data["vocab"])
+    policy = policy_lib.VPPolicy(
+        policy_lib.Config(variant="full", resolution=cfg.resolution, chunk=cfg.chunk), data["vocab"]
+    )
     original_forward = policy.forward
 
     def spy(images, *args, **kwargs):
         seen.append((images.clone(), len(args) + len(kwargs) > 2))  # (images, has answer ids)
         return original_forward(images, *args, **kwargs)
+
     policy.forward = spy
     key_idx = torch.nonzero(data["key"])[:, 0]
-    train.training_step(policy, policy, data, torch.arange(4), key_idx, 0.1,
-                        pixels=lambda batch: train.shift_images(batch, 3, torch.Generator().manual_seed(1)))
+    train.training_step(
+        policy,
+        policy,
+        data,
+        torch.arange(4),
+        key_idx,
+        0.1,
+        pixels=lambda batch: train.shift_images(batch, 3, torch.Generator().manual_seed(1)),
+    )
     (action_images, _), (key_images, has_answers) = seen
-    assert has_answers and torch.equal(key_images, data["images"][key_idx])  # JSON answers are unshifted pixels
+    assert has_answers and torch.equal(
+        key_images, data["images"][key_idx]
+    )  # JSON answers are unshifted pixels
     assert not torch.equal(action_images, data["images"][:4])
-    assert subprocess.run([sys.executable, os.path.join(ROOT, "04_train.py"), "--shift-px", "32"],
-                          capture_output=True, text=True, timeout=60).returncode == 2
+    assert (
+        subprocess.run(
+            [sys.executable, os.path.join(ROOT, "04_train.py"), "--shift-px", "32"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        ).returncode
+        == 2
+    )
 
 
 def test_learning_rate_factor_warmup_then_cosine_to_ten_percent():
@@ -271,14 +346,20 @@ def test_learning_rate_factor_warmup_then_cosine_to_ten_percent():
 # How a start-up race of two gloo processes on a busy machine shows: the rendezvous port (torchrun
 # --standalone asks the OS for a free one) or a peer's socket was not ready in time. Such a start is
 # tried again, at most three times; any other failure, or a third race, fails the test.
-STARTUP_RACE = ("Address already in use", "Connection refused", "Connection reset by peer", "RendezvousTimeoutError",
-                "Gloo connectFullMesh failed")
+STARTUP_RACE = (
+    "Address already in use",
+    "Connection refused",
+    "Connection reset by peer",
+    "RendezvousTimeoutError",
+    "Gloo connectFullMesh failed",
+)
 
 
 def torchrun(args, tmp_path):
     """`python -m torch.distributed.run --standalone --nproc_per_node=2 ARGS` -> the finished process; a
     start-up race is tried again (STARTUP_RACE). Skips where this torch has no gloo or no torchrun."""
     import torch.distributed as dist
+
     if not dist.is_available() or not dist.is_gloo_available():
         pytest.skip("this torch build has no gloo backend")
     if importlib.util.find_spec("torch.distributed.run") is None:
@@ -329,15 +410,22 @@ def test_two_ddp_processes_take_the_step_of_one_process_with_twice_the_batch(ses
     half the batch moves them differently: the comparison can tell the two apart."""
     rows = dict(action=list(range(0, 96, 6)), key=[0, 1, 2, 3])  # frames of the 4 demos; key-pool places
     script = tmp_path / "one_step.py"
-    script.write_text(ONE_STEP.format(root=ROOT, rows=rows, demos=str(session_demos["dir"]),
-                                      mix=session_demos["demos"]))
+    script.write_text(
+        ONE_STEP.format(root=ROOT, rows=rows, demos=str(session_demos["dir"]), mix=session_demos["demos"])
+    )
     outs = {name: tmp_path / name for name in ("two", "all", "half")}
     for out in outs.values():
         out.mkdir()
     torchrun([str(script), str(outs["two"]), "2", "split"], tmp_path)
     for share in ("all", "half"):
-        done = subprocess.run([sys.executable, str(script), str(outs[share]), "1", share], cwd=ROOT,
-                              env=env(), capture_output=True, text=True, timeout=300)
+        done = subprocess.run(
+            [sys.executable, str(script), str(outs[share]), "1", share],
+            cwd=ROOT,
+            env=env(),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert done.returncode == 0, done.stderr[-3000:]
     two, one, half = (torch.load(outs[name] / "params.pt") for name in ("two", "all", "half"))
     assert two.keys() == one.keys()
@@ -352,8 +440,24 @@ def test_torchrun_trains_the_baseline_and_only_rank_0_saves(full_run, tmp_path):
     """The script under torchrun, no_prompt: lambda = 0 never uses the LM head, so DDP must be told
     (find_unused_parameters) or the second step waits for its gradients forever."""
     out = tmp_path / "ddp"
-    done = torchrun(["04_train.py", "--variant", "no_prompt", "--demos", "one_step=2,pick=2", "--steps", "4",
-                     "--log-every", "2", "--demos-dir", str(full_run["demos"]), "--out", str(out)], tmp_path)
+    done = torchrun(
+        [
+            "04_train.py",
+            "--variant",
+            "no_prompt",
+            "--demos",
+            "one_step=2,pick=2",
+            "--steps",
+            "4",
+            "--log-every",
+            "2",
+            "--demos-dir",
+            str(full_run["demos"]),
+            "--out",
+            str(out),
+        ],
+        tmp_path,
+    )
     assert done.stdout.count("saved ") == 1  # only rank 0 logs and saves
     _, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
     assert extra["step"] == 4 and [row[0] for row in extra["history"]] == [2, 4]
@@ -382,11 +486,21 @@ def test_demo_mix_records_each_task_family_in_its_own_folder(full_run):
 def ensure_demos_side_by_side(tmp_path, config, printed):
     """Two processes call 04_train.ensure_demos(Config(demos_dir=tmp/demos, **config)) at once, as make demo's
     two trainings do; each prints `printed` (an expression of `files`) last. -> [(stdout, stderr)] of both."""
-    code = ("import importlib, sys; sys.path.insert(0, {root!r}); train = importlib.import_module('04_train');"
-            "files = train.ensure_demos(train.Config(demos_dir={demos!r}, **{config!r})); print({printed})").format(
-        root=ROOT, demos=str(tmp_path / "demos"), config=config, printed=printed)
-    procs = [subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    code = (
+        "import importlib, sys; sys.path.insert(0, {root!r}); train = importlib.import_module('04_train');"
+        "files = train.ensure_demos(train.Config(demos_dir={demos!r}, **{config!r})); print({printed})"
+    ).format(root=ROOT, demos=str(tmp_path / "demos"), config=config, printed=printed)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code],
+            cwd=ROOT,
+            env=env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(2)
+    ]
     outs = [p.communicate(timeout=300) for p in procs]
     assert all(p.returncode == 0 for p in procs), [err for _, err in outs]
     return outs
@@ -401,18 +515,24 @@ def test_two_trainings_started_together_record_each_family_once_and_list_the_sam
     printed = "".join(out for out, _ in outs)
     assert printed.count("demos (one_step)") == 1 and printed.count("demos (pick)") == 1
     for folder in ("demos", "demos_pick"):
-        assert sorted(p.name for p in (tmp_path / folder).glob("episode_*")) == ["episode_00000.npz",
-                                                                                 "episode_00001.npz"], folder
+        assert sorted(p.name for p in (tmp_path / folder).glob("episode_*")) == [
+            "episode_00000.npz",
+            "episode_00001.npz",
+        ], folder
 
 
 # The views each variant trains on (03_policy.VARIANTS), written out by hand: "raw" is the camera frame as it
 # is; "crosshair" and "point" the third-person frame with that prompt while picking and the box while placing;
 # "both" the crosshair and the box on every frame (no decomposition).
-VIEWS = {"full": ("raw third", "crosshair", "raw wrist"), "no_prompt": ("raw third", "raw wrist"),
-         "no_grounding": ("raw third", "crosshair", "raw wrist"),
-         "all_frame_grounding": ("raw third", "crosshair", "raw wrist"),
-         "point": ("raw third", "point", "raw wrist"), "direct_overlay": ("crosshair", "raw wrist"),
-         "no_decomposition": ("raw third", "both", "raw wrist")}
+VIEWS = {
+    "full": ("raw third", "crosshair", "raw wrist"),
+    "no_prompt": ("raw third", "raw wrist"),
+    "no_grounding": ("raw third", "crosshair", "raw wrist"),
+    "all_frame_grounding": ("raw third", "crosshair", "raw wrist"),
+    "point": ("raw third", "point", "raw wrist"),
+    "direct_overlay": ("crosshair", "raw wrist"),
+    "no_decomposition": ("raw third", "both", "raw wrist"),
+}
 
 
 def painted(view, raw):
@@ -444,6 +564,7 @@ def test_each_variant_trains_on_its_own_views_with_its_own_prompts(session_demos
 
     def to_px(v):  # a 224-px coordinate on the R-px image (pixel centres onto pixel centres)
         return round((v + 0.5) * R / 224 - 0.5)
+
     assert data["images"].shape[1] == len(VIEWS[variant])
     phases = set()
     for t, frame in enumerate(frames):
@@ -456,8 +577,8 @@ def test_each_variant_trains_on_its_own_views_with_its_own_prompts(session_demos
             x, y = (to_px(v) for v in frame["crosshair"])
             x1, y1, x2, y2 = (to_px(v) for v in frame["box"])
             on_box = torch.zeros_like(changed)
-            on_box[max(y1 - 2, 0):y2 + 3, max(x1 - 2, 0):x2 + 3] = True
-            on_box[y1 + 3:y2 - 2, x1 + 3:x2 - 2] = False  # the outline's band, 2 px either side
+            on_box[max(y1 - 2, 0) : y2 + 3, max(x1 - 2, 0) : x2 + 3] = True
+            on_box[y1 + 3 : y2 - 2, x1 + 3 : x2 - 2] = False  # the outline's band, 2 px either side
             if kind == "both":
                 assert near(changed & ~on_box, (x, y), 7) and (changed & on_box).any(), t
             elif phase == "pick":
@@ -482,7 +603,9 @@ def test_hook_demos_are_a_family_of_their_own_annotated_with_the_tasks_event(tmp
     episode, frames = train.annotations(files[0])
     assert episode["scene"]["task"] == "hook" and episode["meta"]["seed"] == hook.TASK.demo_seed
     assert sum(f["key_frame"] for f in frames) == 1 + len(hook.RISES) and frames[-1]["phase"] == "place"
-    monkeypatch.setattr(train.common_lib, "planner_event", lambda task: "gripper")  # as if the task's EVENT changed
+    monkeypatch.setattr(
+        train.common_lib, "planner_event", lambda task: "gripper"
+    )  # as if the task's EVENT changed
     _, by_grip = train.annotations(files[0])
     assert sum(f["key_frame"] for f in by_grip) == 2 and by_grip[-1]["phase"] == "pick"
     assert len(list((tmp_path / "demos_hook" / ".annotations").iterdir())) == 2  # one cache per event
@@ -490,9 +613,15 @@ def test_hook_demos_are_a_family_of_their_own_annotated_with_the_tasks_event(tmp
     assert train.annotations(files[0])[1] == frames
 
 
-@pytest.mark.parametrize("demos, message", [("one_step=0", "at least one family"), ("200", "TASK=COUNT"),
-                                            ("one_step=2,pick=x", "TASK=COUNT"),
-                                            ("juggle=3", "unknown task 'juggle'")])
+@pytest.mark.parametrize(
+    "demos, message",
+    [
+        ("one_step=0", "at least one family"),
+        ("200", "TASK=COUNT"),
+        ("one_step=2,pick=x", "TASK=COUNT"),
+        ("juggle=3", "unknown task 'juggle'"),
+    ],
+)
 def test_the_demos_flag_names_registered_tasks_with_counts(demos, message):
     """--demos TASK=COUNT,...: a bad syntax or a task the registry lacks is one line saying what was expected,
     exit code 2, from the command line as from Config."""
@@ -507,7 +636,12 @@ def test_the_demos_flag_takes_each_familys_seed_and_folder_from_its_task():
     """The seeds are each task's TASK.demo_seed (one_step 1000 ... pnp 1006, fixed: a demo folder on disk stays
     valid), the folders demos_dir and demos_dir_<task>, in the registry's order whatever the flag's."""
     cfg = train.Config(demos_dir="d", demos=",".join(f"{name}=1" for name in reversed(load("tasks").TASKS)))
-    assert train.demo_families(cfg) == [("one_step", 1, "d", 1000), ("two_step", 1, "d_two_step", 1001),
-                                        ("grid", 1, "d_grid", 1002), ("pick", 1, "d_pick", 1003),
-                                        ("hook", 1, "d_hook", 1004), ("sort", 1, "d_sort", 1005),
-                                        ("pnp", 1, "d_pnp", 1006)]
+    assert train.demo_families(cfg) == [
+        ("one_step", 1, "d", 1000),
+        ("two_step", 1, "d_two_step", 1001),
+        ("grid", 1, "d_grid", 1002),
+        ("pick", 1, "d_pick", 1003),
+        ("hook", 1, "d_hook", 1004),
+        ("sort", 1, "d_sort", 1005),
+        ("pnp", 1, "d_pnp", 1006),
+    ]

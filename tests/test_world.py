@@ -1,11 +1,11 @@
 """The world of 00_world.py: scenes, cameras, the expert, recording, and the CLI."""
+
 import json
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-
 from conftest import dsr, load
 
 W = load("00_world")
@@ -23,8 +23,10 @@ def world():
 
 @pytest.mark.parametrize("split", list(one_step.SPLITS))
 def test_expert_succeeds_on_each_split(world, split):
-    wins = [C.run_expert(world, tasks_lib.get("one_step").sample(split, W.episode_rng(7, i)), 120)["success"]
-            for i in range(3)]
+    wins = [
+        C.run_expert(world, tasks_lib.get("one_step").sample(split, W.episode_rng(7, i)), 120)["success"]
+        for i in range(3)
+    ]
     assert all(wins)
 
 
@@ -90,14 +92,18 @@ def test_record_and_load_round_trip(tmp_path):
     class NoWorld:  # resuming with every episode on disk must not simulate one more
         def reset(self, scene, load):
             raise AssertionError("record() ran an episode although all were on disk")
-    assert C.record(out, 2, world=NoWorld()) == dict(recorded=2, failed=0, failures={}, out=out, split="id",
-                                                     task="one_step")
+
+    assert C.record(out, 2, world=NoWorld()) == dict(
+        recorded=2, failed=0, failures={}, out=out, split="id", task="one_step"
+    )
     assert {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in files} == on_disk  # nor rewrite one
     assert sorted((tmp_path / "demos").glob("episode_*.npz")) == files and len(files) == 2
     episode = W.load_episode(str(files[0]))
     T = len(episode["actions"])
     assert episode["third"].shape == (T, 224, 224, 3) and episode["seg"].shape == (T, 224, 224)
-    assert episode["target_object"] in episode["registry"] and episode["target_location"] in episode["registry"]
+    assert (
+        episode["target_object"] in episode["registry"] and episode["target_location"] in episode["registry"]
+    )
     assert episode["gripper_closed"].max() == 1.0 and episode["gripper_closed"][0] == 0.0
 
 
@@ -115,8 +121,13 @@ def test_a_damaged_episode_file_is_an_error_that_names_it_and_is_left_alone(tmp_
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "05_rollout.py", *args], capture_output=True, text=True,
-                          cwd=rollout.__file__.rsplit("/", 1)[0], timeout=300)
+    return subprocess.run(
+        [sys.executable, "05_rollout.py", *args],
+        capture_output=True,
+        text=True,
+        cwd=rollout.__file__.rsplit("/", 1)[0],
+        timeout=300,
+    )
 
 
 def test_cli_prints_one_json_line_and_writes_a_gif(tmp_path):
@@ -129,7 +140,9 @@ def test_cli_prints_one_json_line_and_writes_a_gif(tmp_path):
     assert gif.stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("args", [("--colors", "red,chartreuse"), ("--shapes", "sphere"), ("--split", "mars")])
+@pytest.mark.parametrize(
+    "args", [("--colors", "red,chartreuse"), ("--shapes", "sphere"), ("--split", "mars")]
+)
 def test_cli_rejects_unknown_names_with_exit_code_2(args):
     proc = run_cli("--episodes", "1", *args)
     assert proc.returncode == 2
@@ -155,26 +168,38 @@ def test_table_region_inverts_the_projection(world):
     """A pixel box around the projection of a table point covers that point (unproject vs project)."""
     for xy in [(0.5, -0.27), (0.62, 0.12), (0.38, 0.0)]:
         u, v = W.project([*xy, 0.0], world.third_view, world.third_proj)
-        x1, y1, x2, y2 = rollout.table_region((u - 2, v - 2, u + 2, v + 2), world.third_view, world.third_proj)
+        x1, y1, x2, y2 = rollout.table_region(
+            (u - 2, v - 2, u + 2, v + 2), world.third_view, world.third_proj
+        )
         assert x1 < xy[0] < x2 and y1 < xy[1] < y2
         assert x2 - x1 < 0.03 and y2 - y1 < 0.03  # 4 px is about a centimetre at this distance
 
 
 # --- The egg-carton grid task (tasks/grid.py) -----------------------------------------------------
-@pytest.mark.parametrize("cell, target, credit", [
-    ((1, 2), (1, 2), 1.0),  # the target cell
-    ((1, 3), (1, 2), 0.5), ((0, 2), (1, 2), 0.5),  # side neighbours
-    ((2, 1), (1, 2), 0.25), ((0, 3), (1, 2), 0.25),  # diagonal neighbours
-    ((3, 2), (1, 2), 0.0), ((1, 0), (1, 2), 0.0), ((3, 0), (1, 2), 0.0),  # two cells away
-    (None, (1, 2), 0.0),  # off the grid
-])
+@pytest.mark.parametrize(
+    "cell, target, credit",
+    [
+        ((1, 2), (1, 2), 1.0),  # the target cell
+        ((1, 3), (1, 2), 0.5),
+        ((0, 2), (1, 2), 0.5),  # side neighbours
+        ((2, 1), (1, 2), 0.25),
+        ((0, 3), (1, 2), 0.25),  # diagonal neighbours
+        ((3, 2), (1, 2), 0.0),
+        ((1, 0), (1, 2), 0.0),
+        ((3, 0), (1, 2), 0.0),  # two cells away
+        (None, (1, 2), 0.0),  # off the grid
+    ],
+)
 def test_partial_credit_by_hand(cell, target, credit):
     assert grid_task.partial_credit(cell, target) == credit
 
 
 def test_cells_have_names_and_table_positions():
     assert grid_task.cell_name((1, 2)) == "cell at row 2, column 3"
-    assert grid_task.parse_cell("cell at row 2, column 3") == (1, 2) and grid_task.parse_cell("blue tray") is None
+    assert (
+        grid_task.parse_cell("cell at row 2, column 3") == (1, 2)
+        and grid_task.parse_cell("blue tray") is None
+    )
     assert grid_task.cell_of((0.46, 0.04)) == (1, 2)
     assert grid_task.cell_of((0.46 + 0.035, 0.04 - 0.035)) == (1, 2)  # a cube resting off-centre still counts
     assert grid_task.cell_of((0.50, -0.27)) is None  # the left tray is off the grid
@@ -190,8 +215,9 @@ def test_grid_task_expert_places_in_the_named_free_cell(world, split, cells):
         assert scene["instruction"].endswith(grid_task.cell_name(cell))
         obs = world.reset(scene, tasks_lib.load)
         mask, _ = prompts.ground_sim(grid_task.cell_name(cell), obs["seg"], world.registry)  # the cell's box
-        u, v = W.project([one_step.GRID_X_M[cell[0]], one_step.GRID_Y_M[cell[1]], 0.0],
-                               world.third_view, world.third_proj)
+        u, v = W.project(
+            [one_step.GRID_X_M[cell[0]], one_step.GRID_Y_M[cell[1]], 0.0], world.third_view, world.third_proj
+        )
         assert mask[int(v), int(u)] and 200 < mask.sum() < 1200  # around the cell centre, about one cell big
         result = C.run_expert(world, scene, 120)
         assert result["success"] and result["credit"] == 1.0
@@ -247,9 +273,11 @@ def test_pick_expert_solves_every_split(world, split):
 
 def test_pick_splits_follow_the_egg_protocol():
     for i in range(20):
-        for split, colors, cells in (("id", pick_task.PICK_COLORS, pick_task.PICK_CELLS),
-                                     ("ood_color", ("purple", "green"), pick_task.PICK_CELLS),
-                                     ("ood_position", pick_task.PICK_COLORS, pick_task.PICK_OOD_CELLS)):
+        for split, colors, cells in (
+            ("id", pick_task.PICK_COLORS, pick_task.PICK_CELLS),
+            ("ood_color", ("purple", "green"), pick_task.PICK_CELLS),
+            ("ood_position", pick_task.PICK_COLORS, pick_task.PICK_OOD_CELLS),
+        ):
             scene = tasks_lib.get("pick").sample(split, W.episode_rng(0, i))
             target = next(o for o in scene["objects"] if o["name"] == scene["target_object"])
             assert target["color"] in colors and all(tuple(o["cell"]) in cells for o in scene["objects"])
@@ -261,17 +289,23 @@ def lift(world, name, z_m, grasped=True):
     """Put one body at height z_m above its place (a hand-made state for the success rule)."""
     x, y, _ = world.body_pos(name)
     import pybullet
-    pybullet.resetBasePositionAndOrientation(world.registry[name], [x, y, z_m], [0, 0, 0, 1], physicsClientId=world.client)
+
+    pybullet.resetBasePositionAndOrientation(
+        world.registry[name], [x, y, z_m], [0, 0, 0, 1], physicsClientId=world.client
+    )
     if z_m > W.LIFTED_ABOVE_M:
         world.lifted.add(name)
 
 
-@pytest.mark.parametrize("case, expected", [
-    ("right_held_high", (True, True, "success")),
-    ("wrong_lifted", (True, False, "wrong_object")),
-    ("right_held_too_low", (False, False, "")),
-    ("right_dropped", "dropped"),
-])
+@pytest.mark.parametrize(
+    "case, expected",
+    [
+        ("right_held_high", (True, True, "success")),
+        ("wrong_lifted", (True, False, "wrong_object")),
+        ("right_held_too_low", (False, False, "")),
+        ("right_dropped", "dropped"),
+    ],
+)
 def test_pick_success_rule_on_hand_made_cases(world, monkeypatch, case, expected):
     scene = tasks_lib.get("pick").sample("id", W.episode_rng(1, 0))
     world.reset(scene, tasks_lib.load)

@@ -13,6 +13,7 @@ The first line and the last (one JSON object with every number) name the CPU kin
 AVX-512 or AVX2 (ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 give any x86 CPU a laptop's AVX2 kernels).
 This machine's load is noisy: numbers are medians, of fewer calls once a measurement's time budget is spent.
 """
+
 import importlib
 import json
 import os
@@ -63,13 +64,17 @@ def median_ms(fn, repeats, budget_s=1.0):
 def matmul_peak_gflops(dtype, n=2048, repeats=10):
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     a @ b  # warm-up
-    return 2 * n ** 3 / (median_ms(lambda: a @ b, repeats) / 1e3) / 1e9
+    return 2 * n**3 / (median_ms(lambda: a @ b, repeats) / 1e3) / 1e9
 
 
 def render_ms(world):
     world.reset(tasks.get("one_step").sample("id", world_lib.episode_rng(0, 0)), tasks.load)
-    third = median_ms(lambda: world.render(world.third_view, world.third_proj, True, background=world.third_background), 30)
-    wrist = median_ms(lambda: world.render(world.wrist_view(), world.wrist_proj, False, background=world.table_rgb), 30)
+    third = median_ms(
+        lambda: world.render(world.third_view, world.third_proj, True, background=world.third_background), 30
+    )
+    wrist = median_ms(
+        lambda: world.render(world.wrist_view(), world.wrist_proj, False, background=world.table_rgb), 30
+    )
     return round(third, 2), round(wrist, 2)
 
 
@@ -77,7 +82,9 @@ def closed_loop(world, policy, episodes=3):
     """Control steps/s with the expert and with VP-VLA (an untrained policy: speed, not success)."""
     cfg = rollout.parse_config(["--policy", "expert", "--episodes", str(episodes), "--seed", "0"])
     expert = rollout.evaluate(cfg, rollout.ExpertAgent(), world)
-    cfg = rollout.parse_config(["--policy", "expert", "--episodes", str(episodes), "--seed", "0", "--max-steps", "40"])
+    cfg = rollout.parse_config(
+        ["--policy", "expert", "--episodes", str(episodes), "--seed", "0", "--max-steps", "40"]
+    )
     agent = rollout.VPVLAAgent(policy)
     learned = rollout.evaluate(cfg, agent, world)
     return expert["control_steps_per_s"], learned["control_steps_per_s"], learned["policy_ms_per_chunk"]
@@ -98,9 +105,14 @@ def time_planner(planner, frame, n):
 def training_gflop(policy, batch=32, key_batch=8):
     """FLOPs of one training step (forward + backward), counted by torch, in GFLOP."""
     R, n_img, tok = policy.resolution, len(policy.image_names), policy.tokenizer
-    answer = torch.tensor([tok.encode(policy_lib.prompts.grounding_json((100.0, 120.0), (30, 40, 90, 100)))] * key_batch)
-    fake = lambda n: (torch.randint(0, 256, (n, n_img, 3, R, R), dtype=torch.uint8),
-                      torch.randint(2, len(policy.vocab), (n, 16)), torch.rand(n, 4))
+    answer = torch.tensor(
+        [tok.encode(policy_lib.prompts.grounding_json((100.0, 120.0), (30, 40, 90, 100)))] * key_batch
+    )
+    fake = lambda n: (
+        torch.randint(0, 256, (n, n_img, 3, R, R), dtype=torch.uint8),
+        torch.randint(2, len(policy.vocab), (n, 16)),
+        torch.rand(n, 4),
+    )
     with FlopCounterMode(display=False) as counter:
         actions, _ = policy(*fake(batch))
         _, logits = policy(*fake(key_batch), answer_ids=answer)
@@ -111,39 +123,67 @@ def training_gflop(policy, batch=32, key_batch=8):
 def main(cfg):
     torch.manual_seed(0)
     kind, native_bf16 = cpu_kind()
-    print(f"CPU capability {kind} (ATen {torch.backends.cpu.get_cpu_capability()}, native bf16 {native_bf16}), "
-          f"torch {torch.__version__}, {torch.get_num_threads()} threads", flush=True)
+    print(
+        f"CPU capability {kind} (ATen {torch.backends.cpu.get_cpu_capability()}, native bf16 {native_bf16}), "
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads",
+        flush=True,
+    )
     fp32_peak = matmul_peak_gflops(torch.float32)
     bf16_peak = matmul_peak_gflops(torch.bfloat16) if native_bf16 else None  # emulated: ~1 GFLOP/s, no peak
-    print(f"matmul peaks (2048 x 2048): fp32 {fp32_peak:.0f} GFLOP/s, bf16 "
-          f"{'not measured (emulated)' if bf16_peak is None else f'{bf16_peak:.0f} GFLOP/s'}", flush=True)
+    print(
+        f"matmul peaks (2048 x 2048): fp32 {fp32_peak:.0f} GFLOP/s, bf16 "
+        f"{'not measured (emulated)' if bf16_peak is None else f'{bf16_peak:.0f} GFLOP/s'}",
+        flush=True,
+    )
     world = world_lib.World()
     third_ms, wrist_ms = render_ms(world)
     print(f"render: third-person {third_ms} ms per frame, wrist {wrist_ms} ms per frame", flush=True)
     policy = policy_lib.VPPolicy(policy_lib.Config(variant="full"), policy_lib.demo_vocab())
     expert_sps, loop_sps, chunk_ms = closed_loop(world, policy.eval())
-    print(f"closed loop: {expert_sps} control steps/s with the expert, {loop_sps} with VP-VLA; "
-          f"policy {chunk_ms} ms per chunk", flush=True)
+    print(
+        f"closed loop: {expert_sps} control steps/s with the expert, {loop_sps} with VP-VLA; "
+        f"policy {chunk_ms} ms per chunk",
+        flush=True,
+    )
     planner = planner_lib.Planner("put the red cube in the blue tray")
     call_s, quiet_step_s = time_planner(planner, np.zeros((224, 224, 3), np.uint8), 2000)
     planner_ms, quiet_us = round(1e3 * call_s, 3), round(1e6 * quiet_step_s, 2)
-    print(f"planner (stub VLM): {planner_ms} ms per call, {quiet_us} us per step without an event", flush=True)
+    print(
+        f"planner (stub VLM): {planner_ms} ms per call, {quiet_us} us per step without an event", flush=True
+    )
     probe_s, _ = policy_lib.train_step_time(policy, steps=1)  # 3 steps: how many fit in ~8 s
     step_s, _ = policy_lib.train_step_time(policy, steps=int(np.clip(8 / probe_s, 3, 15)))
     gflop = training_gflop(policy)
     bf16_share = "" if bf16_peak is None else f", {100 * gflop / step_s / bf16_peak:.0f}% of bf16's"
-    print(f"training ({'bf16' if policy.bf16 else 'fp32'}): {1e3 * step_s:.0f} ms per step, {32 / step_s:.0f} "
-          f"samples/s, {gflop:.2f} GFLOP per step = {gflop / step_s:.0f} GFLOP/s "
-          f"({100 * gflop / step_s / fp32_peak:.0f}% of the fp32 peak{bf16_share})", flush=True)
-    print(json.dumps(dict(render_third_ms=third_ms, render_wrist_ms=wrist_ms, expert_control_steps_per_s=expert_sps,
-                          vpvla_control_steps_per_s=loop_sps, policy_ms_per_chunk=chunk_ms,
-                          planner_ms_per_call=planner_ms, planner_us_per_quiet_step=quiet_us,
-                          train_ms_per_step=round(1e3 * step_s, 1), train_samples_per_s=round(32 / step_s, 1),
-                          train_gflop_per_step=round(gflop, 2), train_gflops=round(gflop / step_s, 1),
-                          matmul_fp32_gflops=round(fp32_peak),
-                          matmul_bf16_gflops=None if bf16_peak is None else round(bf16_peak),  # null: emulated
-                          cpu_capability=kind, native_bf16=native_bf16, threads=torch.get_num_threads(),
-                          train_precision="bf16" if policy.bf16 else "fp32")))
+    print(
+        f"training ({'bf16' if policy.bf16 else 'fp32'}): {1e3 * step_s:.0f} ms per step, {32 / step_s:.0f} "
+        f"samples/s, {gflop:.2f} GFLOP per step = {gflop / step_s:.0f} GFLOP/s "
+        f"({100 * gflop / step_s / fp32_peak:.0f}% of the fp32 peak{bf16_share})",
+        flush=True,
+    )
+    print(
+        json.dumps(
+            dict(
+                render_third_ms=third_ms,
+                render_wrist_ms=wrist_ms,
+                expert_control_steps_per_s=expert_sps,
+                vpvla_control_steps_per_s=loop_sps,
+                policy_ms_per_chunk=chunk_ms,
+                planner_ms_per_call=planner_ms,
+                planner_us_per_quiet_step=quiet_us,
+                train_ms_per_step=round(1e3 * step_s, 1),
+                train_samples_per_s=round(32 / step_s, 1),
+                train_gflop_per_step=round(gflop, 2),
+                train_gflops=round(gflop / step_s, 1),
+                matmul_fp32_gflops=round(fp32_peak),
+                matmul_bf16_gflops=None if bf16_peak is None else round(bf16_peak),  # null: emulated
+                cpu_capability=kind,
+                native_bf16=native_bf16,
+                threads=torch.get_num_threads(),
+                train_precision="bf16" if policy.bf16 else "fp32",
+            )
+        )
+    )
 
 
 def parse_config(argv):

@@ -19,6 +19,7 @@ The probe below runs inside each worktree and uses only what 04_train.py and 05_
 (the training flags, parse_config, make_agent, evaluate and run_episode); a commit that renames one of them
 needs the probe to follow. Run it again at each new HEAD a study's report relies on (tests/test_stale_tables.py).
 """
+
 import json
 import os
 import subprocess
@@ -38,10 +39,16 @@ import provenance  # noqa: E402  (the machine)
 
 # The studies a dump can vouch for: their cells (05_rollout.py flags) and the demo families they train on, a
 # few demos of each. make paper's are the default; sort and hook add their tasks' cells and demos.
-STUDY_CELLS = {"paper": {c: experiments.CELL_FLAGS[c] for c in experiments.PAPER_CELLS},
-               "sort": {f"sort_{s}": ["--task", "sort", "--split", s] for s in ("id", "ood_object", "ood_position")},
-               "hook": {f"hook_{s}": ["--task", "hook", "--split", s] for s in ("id", "ood_color", "ood_position")}}
-STUDY_DEMOS = {"paper": dict(one_step=3, pick=3, two_step=3, grid=3), "sort": dict(sort=3), "hook": dict(hook=3)}
+STUDY_CELLS = {
+    "paper": {c: experiments.CELL_FLAGS[c] for c in experiments.PAPER_CELLS},
+    "sort": {f"sort_{s}": ["--task", "sort", "--split", s] for s in ("id", "ood_object", "ood_position")},
+    "hook": {f"hook_{s}": ["--task", "hook", "--split", s] for s in ("id", "ood_color", "ood_position")},
+}
+STUDY_DEMOS = {
+    "paper": dict(one_step=3, pick=3, two_step=3, grid=3),
+    "sort": dict(sort=3),
+    "hook": dict(hook=3),
+}
 TRAIN_FLAGS = ["--variant", "full", "--steps", "20", "--log-every", "10", "--seed", "0"]
 EXPERT_EPISODES, POLICY_EPISODES = 3, 2
 
@@ -136,44 +143,77 @@ print(json.dumps(dump))
 
 
 def git(*args, check=True):
-    return subprocess.run(["git", "-C", ROOT, *args], capture_output=True, text=True, check=check).stdout.strip()
+    return subprocess.run(
+        ["git", "-C", ROOT, *args], capture_output=True, text=True, check=check
+    ).stdout.strip()
 
 
 def dump_commit(commit, studies=("paper",)):
     """The probe's JSON for one commit, run in a temporary worktree of it that is removed afterwards."""
-    full = subprocess.run(["git", "-C", ROOT, "rev-parse", "--verify", f"{commit}^{{commit}}"], capture_output=True,
-                          text=True)
+    full = subprocess.run(
+        ["git", "-C", ROOT, "rev-parse", "--verify", f"{commit}^{{commit}}"], capture_output=True, text=True
+    )
     if full.returncode:
-        raise world_lib.UserError(f"--commits: {commit!r} is not a commit of this clone (a shallow clone lacks old "
-                                  "commits: git fetch --unshallow)")
+        raise world_lib.UserError(
+            f"--commits: {commit!r} is not a commit of this clone (a shallow clone lacks old "
+            "commits: git fetch --unshallow)"
+        )
     full = full.stdout.strip()
     folder = tempfile.mkdtemp(prefix=f"dump_{full[:10]}_")
     git("worktree", "add", "--detach", folder, full)
     start = time.time()
     try:
-        args = dict(cells={c: f for s in studies for c, f in STUDY_CELLS[s].items()}, train=TRAIN_FLAGS,
-                    mix={t: n for s in studies for t, n in STUDY_DEMOS[s].items()},
-                    expert_episodes=EXPERT_EPISODES, policy_episodes=POLICY_EPISODES)
+        args = dict(
+            cells={c: f for s in studies for c, f in STUDY_CELLS[s].items()},
+            train=TRAIN_FLAGS,
+            mix={t: n for s in studies for t, n in STUDY_DEMOS[s].items()},
+            expert_episodes=EXPERT_EPISODES,
+            policy_episodes=POLICY_EPISODES,
+        )
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1", PYTHONHASHSEED="0")
-        done = subprocess.run([sys.executable, "-c", PROBE, json.dumps(args)], cwd=folder, env=env,
-                              stdout=subprocess.PIPE, text=True, check=True)
+        done = subprocess.run(
+            [sys.executable, "-c", PROBE, json.dumps(args)],
+            cwd=folder,
+            env=env,
+            stdout=subprocess.PIPE,
+            text=True,
+            check=True,
+        )
     finally:
         git("worktree", "remove", "--force", folder, check=False)
     dump = json.loads(done.stdout.strip().splitlines()[-1])
-    return dict(commit=full, studies=list(studies), wall_s=round(time.time() - start, 1),
-                machine=provenance.machine(), **dump)
+    return dict(
+        commit=full,
+        studies=list(studies),
+        wall_s=round(time.time() - start, 1),
+        machine=provenance.machine(),
+        **dump,
+    )
 
 
 def differences(a, b, path=""):
     """Paths (cell/episode/field, demo file/array, tensor) where two dumps differ."""
     if isinstance(a, dict) and isinstance(b, dict):
         return [d for k in sorted(set(a) | set(b)) for d in differences(a.get(k), b.get(k), f"{path}/{k}")]
-    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b) and any(isinstance(x, dict) for x in a):
+    if (
+        isinstance(a, list)
+        and isinstance(b, list)
+        and len(a) == len(b)
+        and any(isinstance(x, dict) for x in a)
+    ):
         return [d for i, (x, y) in enumerate(zip(a, b)) for d in differences(x, y, f"{path}/{i}")]
     return [] if a == b else [path]
 
 
-COMPARED = ("expert", "demos", "weights", "weights_bf16", "loss", "policy", "guided")  # not commit or wall time
+COMPARED = (
+    "expert",
+    "demos",
+    "weights",
+    "weights_bf16",
+    "loss",
+    "policy",
+    "guided",
+)  # not commit or wall time
 
 
 @dataclass
@@ -184,10 +224,13 @@ class Config:
 
     def __post_init__(self):
         if not set(self.studies.split(",")) <= set(STUDY_CELLS):
-            raise world_lib.UserError(f"--studies must name some of {', '.join(STUDY_CELLS)}, got {self.studies!r}")
+            raise world_lib.UserError(
+                f"--studies must name some of {', '.join(STUDY_CELLS)}, got {self.studies!r}"
+            )
         if len(self.commits.split(",")) < 2:
-            raise world_lib.UserError(f"--commits needs two commits to compare, such as b3038b1,HEAD; got "
-                                      f"{self.commits!r}")
+            raise world_lib.UserError(
+                f"--commits needs two commits to compare, such as b3038b1,HEAD; got {self.commits!r}"
+            )
 
 
 def parse_config(argv):
@@ -225,19 +268,29 @@ def dump_markdown(dumps, commits, studies="paper"):
     for other in dumps[1:]:
         found = differences({k: first[k] for k in COMPARED}, {k: other[k] for k in COMPARED})
         items = sum(len(differences({}, {k: first[k]})) for k in COMPARED)
-        verdict = "identical." if not found else f"{len(found)} of {items} items differ: " + ", ".join(
-            f"`{p}`" for p in found[:20]) + "."
+        verdict = (
+            "identical."
+            if not found
+            else f"{len(found)} of {items} items differ: " + ", ".join(f"`{p}`" for p in found[:20]) + "."
+        )
         lines.append(f"`{first['commit'][:10]}` against `{other['commit'][:10]}`: {verdict}")
     machine = provenance.machine_text(first["machine"]) if "machine" in first else "not recorded"
     flag = "" if studies == "paper" else f" --studies {studies}"
     which = " and ".join(f"make {s}" for s in studies.split(","))
-    covered = ("every make paper cell, make paper's demo mix" if studies == "paper" else
-               f"every cell of {which}, their demo mix")
-    return ("# The same episodes at two commits\n\n" + f"`python tools/dump.py --commits {commits}{flag}` ("
-            + ", ".join(f"`{d['commit'][:10]}` {d['wall_s'] / 60:.1f} min" for d in dumps) + f"; one thread, {machine}): "
-            f"the scenes and expert actions of {covered}, a 20-step training "
-            "(fp32, and bf16), its closed-loop episodes, and the same episodes guided by the expert, as sha256 hashes "
-            "(`<commit>.json`).\n\n" + "\n".join(lines) + "\n")
+    covered = (
+        "every make paper cell, make paper's demo mix"
+        if studies == "paper"
+        else f"every cell of {which}, their demo mix"
+    )
+    return (
+        "# The same episodes at two commits\n\n"
+        + f"`python tools/dump.py --commits {commits}{flag}` ("
+        + ", ".join(f"`{d['commit'][:10]}` {d['wall_s'] / 60:.1f} min" for d in dumps)
+        + f"; one thread, {machine}): "
+        f"the scenes and expert actions of {covered}, a 20-step training "
+        "(fp32, and bf16), its closed-loop episodes, and the same episodes guided by the expert, as sha256 hashes "
+        "(`<commit>.json`).\n\n" + "\n".join(lines) + "\n"
+    )
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ results/hook/RESULTS.md, the figure to results/hook/hook.png, the key frames of 
 results/hook/key_frames.png, a GIF of each arm to results/hook/gifs/; checkpoints stay in runs/hook/ and the
 demos in data/demos_hook/ (neither committed).
 """
+
 import importlib
 import json
 import os
@@ -47,27 +48,51 @@ SHORT = {"full_gripper_events": "gripper events", "no_prompt": "baseline"}  # a 
 # for full and ~5 for no_prompt with one thread; the paper trained 50k steps of 32 on its 106 episodes.
 # Training seeds as make paper's. `claim` is the decision rule the run was fixed with; the report re-analyses
 # by stats.compare and says so.
-HOOK_RULE = dict(budget=dict(demos=0, hook_demos=120, steps=4000, batch=32, key_batch=8, lr_omega=5e-4,
-                             lr_psi=1e-3, word_dropout=0.0, miss_fraction=0.1),
-                 training_seeds=(0, 1, 2), eval_seed=0, episodes=50, alpha=0.05,
-                 claim="full is called better or worse than another arm (on a cell, or over all three) only "
-                       "when every training seed shows it in the same direction and the exact McNemar test "
-                       "stratified by seed (pooled discordant episodes) gives p < 0.05: make paper's rule")
+HOOK_RULE = dict(
+    budget=dict(
+        demos=0,
+        hook_demos=120,
+        steps=4000,
+        batch=32,
+        key_batch=8,
+        lr_omega=5e-4,
+        lr_psi=1e-3,
+        word_dropout=0.0,
+        miss_fraction=0.1,
+    ),
+    training_seeds=(0, 1, 2),
+    eval_seed=0,
+    episodes=50,
+    alpha=0.05,
+    claim="full is called better or worse than another arm (on a cell, or over all three) only "
+    "when every training seed shows it in the same direction and the exact McNemar test "
+    "stratified by seed (pooled discordant episodes) gives p < 0.05: make paper's rule",
+)
 # Seed by seed, both trainings, then each cell of every arm (the gripper-events arm evaluates full's
 # checkpoints); a GIF of each arm on id at the first seed.
-HOOK = runner.Study("hook", arms=ARMS, cells={cell: ["--task", "hook", "--split", cell] for cell in CELLS},
-                    rule=HOOK_RULE, train=("--seed", "{seed}", "--resume", "{budget}"), gif_cells=("id",),
-                    key="arm")
+HOOK = runner.Study(
+    "hook",
+    arms=ARMS,
+    cells={cell: ["--task", "hook", "--split", cell] for cell in CELLS},
+    rule=HOOK_RULE,
+    train=("--seed", "{seed}", "--resume", "{budget}"),
+    gif_cells=("id",),
+    key="arm",
+)
 ROOT, RECORDS, DEMO = "results/hook", "results/hook/records", "data/demos_hook/episode_00000.npz"
 PAPER = {"full": 50, "no_prompt": 30}  # the paper's scoop-beans table: VP-VLA 50%, QwenOFT 30% (real robot)
-LABELS = {"full": "VP-VLA (full), z_rise events", "full_gripper_events": "VP-VLA (full), gripper events only",
-          "no_prompt": "no prompt (baseline)"}
+LABELS = {
+    "full": "VP-VLA (full), z_rise events",
+    "full_gripper_events": "VP-VLA (full), gripper events only",
+    "no_prompt": "no prompt (baseline)",
+}
 
 
 # --- The report ----------------------------------------------------------------------------------------
 def rule_problems(records, rule=HOOK_RULE):
     """Records whose checkpoint was trained, whose scenes were drawn, or whose planner event was chosen
     otherwise than the rule and the arm say."""
+
     def arm_and_task(key, record):
         arm, seed, cell = key
         source = record.get("provenance") or {}
@@ -77,80 +102,144 @@ def rule_problems(records, rule=HOOK_RULE):
             changed.append(f"task {source.get('task')} {source.get('split')}")
         event = runner.flag_value(source.get("command") or [], "--event", "")
         return changed + ([f"--event {event or 'not given'}"] if event != ARMS[arm][1] else [])
+
     return provenance_lib.rule_problems(records, rule, arm_and_task)
 
 
-def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, key_frames=None,
-                    rule=HOOK_RULE):
+def report_markdown(
+    records, train_stats=None, wall_minutes=None, allow_mixed=False, key_frames=None, rule=HOOK_RULE
+):
     """records: {(arm, training seed, cell): record} -> RESULTS.md. key_frames: write_key_frames' rows."""
     seeds = list(rule["training_seeds"])
-    lines = ["# make hook: tool use, with the planner's events at the hand's rises", "",
-             "\"Pick up the hook, then put the yellow basket in the red bin\" (`tasks/hook.py`): the "
-             "gripper closes once, on the hook, and stays closed while the hook lifts a basket of beans into "
-             "one of two bins. The planner's gripper event fires once, at that grasp; the paper's tool-use "
-             "appendix marks the later subtask boundaries by the end effector rising (`01_planner.py`'s "
-             "`z_rise`). `full_gripper_events` runs full's checkpoints with `--event gripper`: its prompts "
-             "never move past the basket.", "",
-             f"The rule, fixed in `tools/hook_study.py` (`HOOK_RULE`) before the run: both trained arms get "
-             f"the same budget ({report_lib.budget_text(rule['budget'])}) at training seeds "
-             f"{', '.join(map(str, seeds))}, and every arm meets the same {rule['episodes']} seeded scenes "
-             f"per cell (evaluation seed {rule['eval_seed']}).", ""]
+    lines = [
+        "# make hook: tool use, with the planner's events at the hand's rises",
+        "",
+        '"Pick up the hook, then put the yellow basket in the red bin" (`tasks/hook.py`): the '
+        "gripper closes once, on the hook, and stays closed while the hook lifts a basket of beans into "
+        "one of two bins. The planner's gripper event fires once, at that grasp; the paper's tool-use "
+        "appendix marks the later subtask boundaries by the end effector rising (`01_planner.py`'s "
+        "`z_rise`). `full_gripper_events` runs full's checkpoints with `--event gripper`: its prompts "
+        "never move past the basket.",
+        "",
+        f"The rule, fixed in `tools/hook_study.py` (`HOOK_RULE`) before the run: both trained arms get "
+        f"the same budget ({report_lib.budget_text(rule['budget'])}) at training seeds "
+        f"{', '.join(map(str, seeds))}, and every arm meets the same {rule['episodes']} seeded scenes "
+        f"per cell (evaluation seed {rule['eval_seed']}).",
+        "",
+    ]
     planned = len(ARMS) * len(seeds) * len(CELLS)
-    lines += report_lib.opening(records, "tools/hook_study.py", allow_mixed, planned, wall_minutes,
-                                provenance_lib.same_episodes(ROOT), rule_problems(records, rule),
-                                "checkpoint, scenes and command")
+    lines += report_lib.opening(
+        records,
+        "tools/hook_study.py",
+        allow_mixed,
+        planned,
+        wall_minutes,
+        provenance_lib.same_episodes(ROOT),
+        rule_problems(records, rule),
+        "checkpoint, scenes and command",
+    )
     if key_frames:
-        lines += ["", "## The key frames of one demo (the annotation the policies train on)", "",
-                  "At t = 0 and at each rise the stub VLM names the next subtask; the crosshair marks the "
-                  "object to act on, the box the place to put it (`02_prompts.annotate`; the JSON is the "
-                  "grounding loss's target):", "", "![key frames of a hook demo](key_frames.png)", "",
-                  *report_lib.head("t", "hand z (m)", "subtask", "target JSON")]
-        lines += [report_lib.row(r["t"], f"{r['z_m']:.3f}", r["subtask"], f"`{r['json']}`")
-                  for r in key_frames]
-    lines += ["", "## Success rate, in %: the mean over seeds (seed 0 / 1 / 2), beside the paper's", "",
-              *report_lib.head("arm", *CELLS, "all cells", "paper (real robot)")]
+        lines += [
+            "",
+            "## The key frames of one demo (the annotation the policies train on)",
+            "",
+            "At t = 0 and at each rise the stub VLM names the next subtask; the crosshair marks the "
+            "object to act on, the box the place to put it (`02_prompts.annotate`; the JSON is the "
+            "grounding loss's target):",
+            "",
+            "![key frames of a hook demo](key_frames.png)",
+            "",
+            *report_lib.head("t", "hand z (m)", "subtask", "target JSON"),
+        ]
+        lines += [
+            report_lib.row(r["t"], f"{r['z_m']:.3f}", r["subtask"], f"`{r['json']}`") for r in key_frames
+        ]
+    lines += [
+        "",
+        "## Success rate, in %: the mean over seeds (seed 0 / 1 / 2), beside the paper's",
+        "",
+        *report_lib.head("arm", *CELLS, "all cells", "paper (real robot)"),
+    ]
     for arm in ARMS:
         every = report_lib.success(records, arm, CELLS, seeds)
         rates = [report_lib.rates_text(records, arm, c, seeds) for c in CELLS]
-        lines.append(report_lib.row(LABELS[arm], *rates, "-" if every is None else f"{every:.1f}",
-                                    PAPER.get(arm, "-")))
-    lines += ["", "Why they fail (failed episodes summed over seeds): tool_dropped, the hook left the hand; "
-              "spilled, beans outside the basket and the bin; wrong_container, the basket in the other bin; "
-              "missed_grasp, the hand closed on nothing; timeout, none of these.", ""]
+        lines.append(
+            report_lib.row(LABELS[arm], *rates, "-" if every is None else f"{every:.1f}", PAPER.get(arm, "-"))
+        )
+    lines += [
+        "",
+        "Why they fail (failed episodes summed over seeds): tool_dropped, the hook left the hand; "
+        "spilled, beans outside the basket and the bin; wrong_container, the basket in the other bin; "
+        "missed_grasp, the hand closed on nothing; timeout, none of these.",
+        "",
+    ]
     lines += report_lib.failures_over_seeds(records, ARMS, CELLS, LABELS)
-    lines += ["", "## Paired on the same scenes: full against each other arm", "", stats.reanalysis(rule), "",
-              "Per seed: full's success minus the other arm's, in points. P(full > other): the chance that a "
-              "random training seed of full scores above one of the other arm (rliable's probability of "
-              "improvement).", "", *report_lib.head("full against", "cells", *stats.VERDICT_COLUMNS)]
+    lines += [
+        "",
+        "## Paired on the same scenes: full against each other arm",
+        "",
+        stats.reanalysis(rule),
+        "",
+        "Per seed: full's success minus the other arm's, in points. P(full > other): the chance that a "
+        "random training seed of full scores above one of the other arm (rliable's probability of "
+        "improvement).",
+        "",
+        *report_lib.head("full against", "cells", *stats.VERDICT_COLUMNS),
+    ]
     for arm in ("full_gripper_events", "no_prompt"):
         for cells in [[c] for c in CELLS] + [list(CELLS)]:
             result = stats.compare(records, "full", arm, cells, seeds)
-            lines.append(report_lib.row(LABELS[arm], ", ".join(cells) if len(cells) == 1 else "all cells",
-                                        *stats.verdict_cells(result, {arm: SHORT[arm]})))
+            lines.append(
+                report_lib.row(
+                    LABELS[arm],
+                    ", ".join(cells) if len(cells) == 1 else "all cells",
+                    *stats.verdict_cells(result, {arm: SHORT[arm]}),
+                )
+            )
     if records:
         lines += ["", "![make hook](hook.png)"]
     gif_cell = HOOK.gif_cells[0]
     lines += report_lib.gif_lines(
-        ROOT, ARMS, LABELS, gif_cell, f"The first {gif_cell} episode of training seed {seeds[0]}, each arm. "
+        ROOT,
+        ARMS,
+        LABELS,
+        gif_cell,
+        f"The first {gif_cell} episode of training seed {seeds[0]}, each arm. "
         "The phase line under the images turns red at a planner event: with z_rise events at each rise, the "
         "prompt moving from the hook to the basket to the bin; with gripper events once, at the grasp, and "
-        "the crosshair stays on the basket while it is carried. The baseline has no prompt panel.")
+        "the crosshair stays on the basket while it is carried. The baseline has no prompt panel.",
+    )
     kept = train_stats or {}
     if kept or records:
-        rows = [(LABELS[arm], kept.get(f"{variant}_s{seeds[0]}", {}),
-                 records.get((arm, seeds[0], "id")) or {}) for arm, (variant, _) in ARMS.items()]
-        lines += ["", f"Costs (training seed {seeds[0]}, the id cell):", "",
-                  *report_lib.cost_table("arm", rows)]
+        rows = [
+            (LABELS[arm], kept.get(f"{variant}_s{seeds[0]}", {}), records.get((arm, seeds[0], "id")) or {})
+            for arm, (variant, _) in ARMS.items()
+        ]
+        lines += [
+            "",
+            f"Costs (training seed {seeds[0]}, the id cell):",
+            "",
+            *report_lib.cost_table("arm", rows),
+        ]
     return "\n".join(lines) + "\n"
 
 
 def write_figure(records, path):
     """Grouped bars: one group per cell, one bar per arm (the mean over seeds), each seed a dot; the paper's
     real-robot numbers as dashed lines."""
-    reference = {arm: (f"paper, {'VP-VLA' if arm == 'full' else 'QwenOFT'}: {value}%", value)
-                 for arm, value in PAPER.items()}
-    report_lib.write_chart(records, list(CELLS), path, list(ARMS), LABELS, reference,
-                            "make hook (tasks/hook.py): bars the mean over training seeds, dots each seed")
+    reference = {
+        arm: (f"paper, {'VP-VLA' if arm == 'full' else 'QwenOFT'}: {value}%", value)
+        for arm, value in PAPER.items()
+    }
+    report_lib.write_chart(
+        records,
+        list(CELLS),
+        path,
+        list(ARMS),
+        LABELS,
+        reference,
+        "make hook (tasks/hook.py): bars the mean over training seeds, dots each seed",
+    )
 
 
 def write_key_frames(demo_path, png_path):
@@ -158,20 +247,30 @@ def write_key_frames(demo_path, png_path):
     strip -> [{"t", "z_m", "subtask", "json"}] of each key frame (02_prompts.annotate picks the task's z_rise
     events)."""
     import cv2
+
     prompts = importlib.import_module("02_prompts")
     episode = world_lib.load_episode(demo_path)
     frames = prompts.annotate(episode)
     rows, panels = [], []
     for t, frame in enumerate(frames):
         if frame["key_frame"]:
-            rows.append(dict(t=t, z_m=float(episode["ee_pos"][t][2]), subtask=frame["subtask"],
-                             json=frame["json"]))
+            rows.append(
+                dict(t=t, z_m=float(episode["ee_pos"][t][2]), subtask=frame["subtask"], json=frame["json"])
+            )
             panel = prompts.prompt_image(episode["third"][t], frame)  # (224, 224, 3), the prompt at full size
             caption = [f"t={t}, hand z {rows[-1]['z_m']:.2f} m", frame["subtask"]]
             panels.append(cv2.copyMakeBorder(panel, 36, 0, 0, 4, cv2.BORDER_CONSTANT, value=(255, 255, 255)))
             for k, text in enumerate(caption):
-                cv2.putText(panels[-1], text, (4, 14 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
-                            cv2.LINE_AA)
+                cv2.putText(
+                    panels[-1],
+                    text,
+                    (4, 14 + 16 * k),
+                    cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4,
+                    (0, 0, 0),
+                    1,
+                    cv2.LINE_AA,
+                )
     os.makedirs(os.path.dirname(os.path.abspath(png_path)), exist_ok=True)
     cv2.imwrite(png_path, cv2.cvtColor(cv2.hconcat(panels), cv2.COLOR_RGB2BGR))
     return rows

@@ -14,6 +14,7 @@ anyway, and the header says so. `stale` says whether the chapters or tasks/ chan
 and HEAD (tests/test_stale_tables.py), unless the study's same_episodes.json names a later commit whose code gives
 byte-identical episodes (tools/dump.py).
 """
+
 import datetime
 import glob
 import hashlib
@@ -38,19 +39,26 @@ class MixedCommits(Exception):
 def machine():
     """The CPU model, torch's CPU capability and whether the CPU has AMX tiles (bf16 training is fast only there)."""
     import torch
+
     model = platform.processor() or platform.machine()
     if os.path.exists("/proc/cpuinfo"):
         with open("/proc/cpuinfo") as f:
             names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
         model = names[0] if names else model
-    return dict(cpu=model, capability=torch.backends.cpu.get_cpu_capability(),
-                amx=bool(torch.cpu._is_amx_tile_supported()), cores=os.cpu_count())
+    return dict(
+        cpu=model,
+        capability=torch.backends.cpu.get_cpu_capability(),
+        amx=bool(torch.cpu._is_amx_tile_supported()),
+        cores=os.cpu_count(),
+    )
 
 
 def machine_text(found):
     """'AMD EPYC (AVX512, no AMX)' from machine(), or from a record that kept only torch's capability."""
     if not found.get("cpu"):
-        return f"a CPU with torch capability {found.get('capability', 'unknown')} (model and AMX not recorded)"
+        return (
+            f"a CPU with torch capability {found.get('capability', 'unknown')} (model and AMX not recorded)"
+        )
     return f"{found['cpu']} ({found['capability']}, {'AMX' if found['amx'] else 'no AMX'})"
 
 
@@ -88,13 +96,24 @@ def complete_training(record, checkpoint, threads):
         policy, extra = policy_lib.load_checkpoint(checkpoint)
     except policy_lib.CheckpointError as error:  # its evaluations will fail on it too; the record says why
         return dict(record, threads=threads, machine=machine(), finished=now(), checkpoint_error=str(error))
-    config = train_lib.Config(**{k: v for k, v in extra["train_config"].items()
-                                 if k in train_lib.Config.__dataclass_fields__})
-    demos = [p for _, count, folder, _ in train_lib.demo_families(config)
-             for p in sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]]
-    return dict(record, precision="bf16" if policy.bf16 else "fp32", threads=threads, machine=machine(),
-                finished=now(), checkpoint_sha256=sha256_file(checkpoint), demo_files=len(demos),
-                demo_set_sha256=sha256_files(demos))
+    config = train_lib.Config(
+        **{k: v for k, v in extra["train_config"].items() if k in train_lib.Config.__dataclass_fields__}
+    )
+    demos = [
+        p
+        for _, count, folder, _ in train_lib.demo_families(config)
+        for p in sorted(glob.glob(os.path.join(folder, "episode_*.npz")))[:count]
+    ]
+    return dict(
+        record,
+        precision="bf16" if policy.bf16 else "fp32",
+        threads=threads,
+        machine=machine(),
+        finished=now(),
+        checkpoint_sha256=sha256_file(checkpoint),
+        demo_files=len(demos),
+        demo_set_sha256=sha256_files(demos),
+    )
 
 
 def complete_evaluation(record, training_path):
@@ -116,7 +135,9 @@ def training_text(records):
     trainings = [(r.get("provenance") or {}).get("training") for r in records]
     kinds = sorted({(t.get("precision"), t.get("threads")) for t in trainings if t})
     if not kinds:
-        said = sorted({str(((r.get("provenance") or {}).get("checkpoint") or {}).get("precision")) for r in records})
+        said = sorted(
+            {str(((r.get("provenance") or {}).get("checkpoint") or {}).get("precision")) for r in records}
+        )
         return f"training precision `{'/'.join(said)}` as configured (the precision it resolved to was not recorded)"
     return "training precision " + "; ".join(f"{p}, {t} thread{'s' * (str(t) != '1')}" for p, t in kinds)
 
@@ -124,8 +145,13 @@ def training_text(records):
 # A study's rule names its demos one field per family (demos = one-step, pick_demos -1 = as many as demos), as
 # do the train_config of older checkpoints; 04_train.py takes one --demos TASK=COUNT,... flag. Both spellings
 # mean one mix of demos, so a rule and a record are compared, and a command is built, by the mix.
-FAMILY_FIELDS = {"pick_demos": "pick", "two_step_demos": "two_step", "grid_demos": "grid", "sort_demos": "sort",
-                 "hook_demos": "hook"}
+FAMILY_FIELDS = {
+    "pick_demos": "pick",
+    "two_step_demos": "two_step",
+    "grid_demos": "grid",
+    "sort_demos": "sort",
+    "hook_demos": "hook",
+}
 
 
 def demo_mix(budget):
@@ -181,10 +207,15 @@ def same_code(commit_a, commit_b, tool, root=ROOT):
     """True when the chapters, tasks/ and the tool are identical at the two commits (`git diff --quiet`)."""
     if commit_a == commit_b:
         return True
-    done = subprocess.run(["git", "-C", root, "diff", "--quiet", commit_a, commit_b, "--", *CODE, tool],
-                          capture_output=True, text=True)
+    done = subprocess.run(
+        ["git", "-C", root, "diff", "--quiet", commit_a, commit_b, "--", *CODE, tool],
+        capture_output=True,
+        text=True,
+    )
     if done.returncode > 1:  # 1 = they differ; more = git could not compare (an unknown commit, say)
-        raise MixedCommits(f"cannot compare commits {commit_a[:10]} and {commit_b[:10]}: {done.stderr.strip()}")
+        raise MixedCommits(
+            f"cannot compare commits {commit_a[:10]} and {commit_b[:10]}: {done.stderr.strip()}"
+        )
     return done.returncode == 0
 
 
@@ -198,31 +229,52 @@ def header(records, tool, allow_mixed=False, root=ROOT, statement=None):
     named = sorted(c for c in counts if c)
     lines = []
     if named:
-        lines.append("Records from commit" + ("s " if len(named) > 1 else " ") + ", ".join(
-            f"`{c[:10]}` ({counts[c]} records)" for c in named) + ".")
+        lines.append(
+            "Records from commit"
+            + ("s " if len(named) > 1 else " ")
+            + ", ".join(f"`{c[:10]}` ({counts[c]} records)" for c in named)
+            + "."
+        )
     if None in counts:
-        lines.append(f"{counts[None]} records name no commit: they were written before records kept their provenance.")
+        lines.append(
+            f"{counts[None]} records name no commit: they were written before records kept their provenance."
+        )
     dirty = sum(1 for r in records if (r.get("provenance") or {}).get("dirty"))
     if dirty:
         lines.append(f"{dirty} records ran with uncommitted changes to .py files (`dirty`).")
-    machines = sorted({machine_text((r.get("provenance") or {}).get("machine")
-                                    or dict(capability=(r.get("provenance") or {}).get("cpu_capability")))
-                       for r in records})
+    machines = sorted(
+        {
+            machine_text(
+                (r.get("provenance") or {}).get("machine")
+                or dict(capability=(r.get("provenance") or {}).get("cpu_capability"))
+            )
+            for r in records
+        }
+    )
     if machines:
         lines.append(f"Machine: {'; '.join(machines)}; {training_text(records)}.")
     if statement:
         lines.append(statement_line(statement))
-    differing = [(a, b) for i, a in enumerate(named) for b in named[i + 1:] if not same_code(a, b, tool, root)]
+    differing = [
+        (a, b) for i, a in enumerate(named) for b in named[i + 1 :] if not same_code(a, b, tool, root)
+    ]
     if differing and not allow_mixed:
         a, b = differing[0]
-        raise MixedCommits(f"records of commits {a[:10]} and {b[:10]} ran different code (the chapters, tasks/ "
-                           f"or {tool} differ); rerun the older cells, or pass --mix-commits to put them in one table marked")
+        raise MixedCommits(
+            f"records of commits {a[:10]} and {b[:10]} ran different code (the chapters, tasks/ "
+            f"or {tool} differ); rerun the older cells, or pass --mix-commits to put them in one table marked"
+        )
     if differing:
-        lines.append("**Mixed code**: " + "; ".join(f"`{a[:10]}` and `{b[:10]}` differ" for a, b in differing)
-                     + " (put in one table on request, `--mix-commits`).")
+        lines.append(
+            "**Mixed code**: "
+            + "; ".join(f"`{a[:10]}` and `{b[:10]}` differ" for a, b in differing)
+            + " (put in one table on request, `--mix-commits`)."
+        )
     elif len(named) > 1:
-        lines.append(f"The chapters, tasks/ and {tool} are the same at these commits (`git diff`), so their "
-                     "records share one table.")
+        lines.append(
+            f"The chapters, tasks/ and {tool} are the same at these commits (`git diff`), so their "
+            "records share one table."
+        )
     return lines
 
 
@@ -242,7 +294,9 @@ def unvouched_links(statement, root=ROOT):
     A link is vouched for by a committed dump comparison (tools/dump.py's RESULTS.md under results/dump/ saying
     the two commits give identical episodes) or by chapters and tasks/ that do not differ between its commits."""
     chain = statement.get("chain") or [statement["records"], statement["same_as"]]
-    if not (statement["records"].startswith(chain[0][:10]) and statement["same_as"].startswith(chain[-1][:10])):
+    if not (
+        statement["records"].startswith(chain[0][:10]) and statement["same_as"].startswith(chain[-1][:10])
+    ):
         return [f"the chain {chain} does not run from the records' commit to same_as"]
     said = ""
     for path in glob.glob(os.path.join(root, "results", "dump", "**", "RESULTS.md"), recursive=True):
@@ -254,14 +308,18 @@ def unvouched_links(statement, root=ROOT):
             continue
         same = subprocess.run(["git", "-C", root, "diff", "--quiet", a, b, "--", *CODE], capture_output=True)
         if same.returncode:
-            problems.append(f"{a[:10]} -> {b[:10]}: no dump says their episodes are identical, and the code differs")
+            problems.append(
+                f"{a[:10]} -> {b[:10]}: no dump says their episodes are identical, and the code differs"
+            )
     return problems
 
 
 def statement_line(statement):
     """The report's line for a same_episodes.json statement."""
-    return (f"The code at `{statement['same_as'][:10]}` gives the same episodes as at `{statement['records'][:10]}`: "
-            f"{statement['why']}")
+    return (
+        f"The code at `{statement['same_as'][:10]}` gives the same episodes as at `{statement['records'][:10]}`: "
+        f"{statement['why']}"
+    )
 
 
 def stale(commits, statement=None, root=ROOT):
@@ -273,12 +331,20 @@ def stale(commits, statement=None, root=ROOT):
     for commit in sorted(set(commits)):
         start = statement["same_as"] if statement and commit.startswith(statement["records"]) else commit
         for name in (commit, start):
-            known = subprocess.run(["git", "-C", root, "cat-file", "-e", f"{name}^{{commit}}"], capture_output=True)
+            known = subprocess.run(
+                ["git", "-C", root, "cat-file", "-e", f"{name}^{{commit}}"], capture_output=True
+            )
             if known.returncode:
-                raise MixedCommits(f"commit {name[:10]} is not in this clone (git fetch --unshallow): cannot tell "
-                                   "whether the code changed since")
-        done = subprocess.run(["git", "-C", root, "diff", "--name-only", start, "--", *CODE],  # to the working tree
-                              capture_output=True, text=True, check=True)
+                raise MixedCommits(
+                    f"commit {name[:10]} is not in this clone (git fetch --unshallow): cannot tell "
+                    "whether the code changed since"
+                )
+        done = subprocess.run(
+            ["git", "-C", root, "diff", "--name-only", start, "--", *CODE],  # to the working tree
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         if done.stdout.split():
             found[commit] = done.stdout.split()
     return found

@@ -17,6 +17,7 @@ One budget fixed for both arms compares them at that budget, which may suit one 
 Records go to results/<task>_recipes/ (grid/records/ and records/), the report and curve.png beside them;
 checkpoints to runs/<task>_recipes/. The study's own results (results/sort, results/hook) stay as they are.
 """
+
 import json
 import math
 import os
@@ -36,8 +37,12 @@ import stats  # noqa: E402  (the seed-level verdict)
 # samples with two one-thread jobs side by side, 284-293 ms (no_prompt ~60% of it); recording one demo, 0.8 s
 # (sort) and 2.8 s (hook); an `id` episode, 0.55 s (sort) and 4.4 s (hook), the wall_s of the committed id
 # records in results/sort and results/hook. The estimate leaves out annotating the demos (cached, once a set).
-COSTS = dict(step_s=dict(full=0.29, no_prompt=0.174), demo_s=dict(sort=0.8, hook=2.8),
-             episode_s=dict(sort=0.55, hook=4.4), workers=2)
+COSTS = dict(
+    step_s=dict(full=0.29, no_prompt=0.174),
+    demo_s=dict(sort=0.8, hook=2.8),
+    episode_s=dict(sort=0.55, hook=4.4),
+    workers=2,
+)
 # The grid, as (demos x, steps x, word dropout) of each study's budget (make sort: 300 demos, 6000 steps; make
 # hook: 120 demos, 4000 steps), the same for both arms and both tasks. The full factorial (demos and steps
 # x1, x2, x4, dropout off and on: 42 base trainings per arm) would take ~29 h for both tasks, so it is a
@@ -51,18 +56,20 @@ COSTS = dict(step_s=dict(full=0.29, no_prompt=0.174), demo_s=dict(sort=0.8, hook
 # in the choice, so its checkpoint is the one most likely to have been lucky. Three, not five: with both arms
 # at the largest point five seeds would take ~14 h after the grid. estimate_hours: estimate_hours() of each
 # phase's jobs (final_at_most: both arms at the largest point); ~16 h for everything at most.
-RECIPE_RULE = dict(grid=((1, 1, 0.0), (4, 1, 0.0), (2, 2, 0.0), (2, 2, 0.3), (4, 4, 0.0)),
-                   selection=dict(training_seed=0, cell="id"), tie_successes=3, final_seeds=(1, 2, 3),
-                   estimate_hours=dict(sort=dict(grid=4.2, final_at_most=4.7),
-                                       hook=dict(grid=3.3, final_at_most=3.9)),
-                   targets=dict(sort={("no_prompt", "id"): 80, ("full", "ood_object"): 85},
-                                hook={("full", "id"): 50}),
-                   costs=COSTS)
+RECIPE_RULE = dict(
+    grid=((1, 1, 0.0), (4, 1, 0.0), (2, 2, 0.0), (2, 2, 0.3), (4, 4, 0.0)),
+    selection=dict(training_seed=0, cell="id"),
+    tie_successes=3,
+    final_seeds=(1, 2, 3),
+    estimate_hours=dict(sort=dict(grid=4.2, final_at_most=4.7), hook=dict(grid=3.3, final_at_most=3.9)),
+    targets=dict(sort={("no_prompt", "id"): 80, ("full", "ood_object"): 85}, hook={("full", "id"): 50}),
+    costs=COSTS,
+)
 
 
 def task_of(study_rule):
     """A study's (task, demos) from its budget: ("sort", 300), ("hook", 120)."""
-    (task, demos), = provenance_lib.demo_mix(study_rule["budget"]).items()
+    ((task, demos),) = provenance_lib.demo_mix(study_rule["budget"]).items()
     return task, demos
 
 
@@ -94,8 +101,14 @@ def grid_plan(study, rule=RECIPE_RULE):
     jobs = []
     for recipe in recipes(study.rule, rule):
         point = dict(study.rule, budget=recipe["budget"], training_seeds=(seed,))
-        for job in runner.plan(study, point, f"results/{task}_recipes/grid", f"runs/{task}_recipes",
-                               f"_{recipe['name']}", gifs=False):
+        for job in runner.plan(
+            study,
+            point,
+            f"results/{task}_recipes/grid",
+            f"runs/{task}_recipes",
+            f"_{recipe['name']}",
+            gifs=False,
+        ):
             if job["kind"] == "train" or (job["key"]["cell"] == cell and arm_of(job) in study.trained):
                 jobs.append(with_recipe(job, recipe["name"]))
     return jobs
@@ -107,12 +120,14 @@ def final_plan(study, chosen, rule=RECIPE_RULE):
     task, jobs = task_of(study.rule)[0], []
     for arm, recipe in chosen.items():
         mine = dict(study.rule, budget=recipe["budget"], training_seeds=rule["final_seeds"])
-        planned = runner.plan(study, mine, f"results/{task}_recipes", f"runs/{task}_recipes",
-                              f"_{recipe['name']}")
+        planned = runner.plan(
+            study, mine, f"results/{task}_recipes", f"runs/{task}_recipes", f"_{recipe['name']}"
+        )
         runs = {j["result"] for j in planned if runner.flag_value(j["command"], "--variant") == arm}
         jobs += [with_recipe(j, recipe["name"]) for j in planned if runs & {j["result"], j.get("needs")}]
-    seed = lambda job: job["key"]["train_seed"] if "key" in job else int(
-        runner.flag_value(job["command"], "--seed"))
+    seed = lambda job: (
+        job["key"]["train_seed"] if "key" in job else int(runner.flag_value(job["command"], "--seed"))
+    )
     return sorted(jobs, key=seed)  # stable: within a seed, each arm's training before its evaluations
 
 
@@ -143,9 +158,11 @@ def choose(records, arm, candidates, rule=RECIPE_RULE):
         return None
     best = max(r["successes"] for r in found.values())
     tied = [c for c in candidates if found[c["name"]]["successes"] >= best - near]
-    why = (f"best {best} successes; within {near} of it: "
-           + ", ".join(f"{c['name']} ({found[c['name']]['successes']})" for c in tied)
-           + f"; the smallest budget of these: {tied[0]['name']}")
+    why = (
+        f"best {best} successes; within {near} of it: "
+        + ", ".join(f"{c['name']} ({found[c['name']]['successes']})" for c in tied)
+        + f"; the smallest budget of these: {tied[0]['name']}"
+    )
     return tied[0], why
 
 
@@ -163,22 +180,30 @@ def trend_line(records, arm, candidates, target, rule=RECIPE_RULE):
         return f"{arm}: {where} not reached; too few grid points for a trend yet."
     design = np.array([[1, math.log2(d), math.log2(s)] for d, s, _ in plain])
     (a, per_demos, per_steps), *_ = np.linalg.lstsq(design, np.array([y for *_, y in plain]), rcond=None)
-    fitted = (f"success = {a:.1f} {per_demos:+.1f} per doubling of demos {per_steps:+.1f} per doubling "
-              "of steps")
+    fitted = (
+        f"success = {a:.1f} {per_demos:+.1f} per doubling of demos {per_steps:+.1f} per doubling of steps"
+    )
     if per_demos + per_steps <= 0:
         return f"{arm}: {where} not reached, and the log-linear trend ({fitted}) does not rise."
     top = max(c["point"][1] for c in candidates)  # the largest multiple, of demos and steps alike
     doublings = (target - (a + (per_demos + per_steps) * math.log2(top))) / (per_demos + per_steps)
-    return (f"{arm}: {where} not reached. A log-linear trend over the points without dropout ({fitted}) "
-            f"puts it at about x{top * 2 ** doublings:.0f} the study's demos and steps together. This is an "
-            "extrapolation beyond the grid, not a measurement.")
+    return (
+        f"{arm}: {where} not reached. A log-linear trend over the points without dropout ({fitted}) "
+        f"puts it at about x{top * 2**doublings:.0f} the study's demos and steps together. This is an "
+        "extrapolation beyond the grid, not a measurement."
+    )
 
 
 def rule_problems(records, study_rule, candidates, seeds):
     """Records whose checkpoint or scenes differ from their recipe's (the record's `recipe`) at seeds."""
-    return [p for c in candidates for p in provenance_lib.rule_problems(
-        {k: r for k, r in records.items() if r.get("recipe") == c["name"]},
-        dict(study_rule, budget=c["budget"], training_seeds=tuple(seeds)))]
+    return [
+        p
+        for c in candidates
+        for p in provenance_lib.rule_problems(
+            {k: r for k, r in records.items() if r.get("recipe") == c["name"]},
+            dict(study_rule, budget=c["budget"], training_seeds=tuple(seeds)),
+        )
+    ]
 
 
 def report_markdown(grid, final, study, wall_minutes=None, allow_mixed=False, rule=RECIPE_RULE):
@@ -188,40 +213,65 @@ def report_markdown(grid, final, study, wall_minutes=None, allow_mixed=False, ru
     seed, cell = rule["selection"]["training_seed"], rule["selection"]["cell"]
     seeds = list(rule["final_seeds"])
     estimate, targets = rule["estimate_hours"][task], rule["targets"][task]
-    problems = (rule_problems(grid, study_rule, candidates, [seed])
-                + rule_problems(final, study_rule, candidates, seeds))
-    lines = [f"# make {task}-recipes: each arm's recipe chosen on {cell}, then trained at fresh seeds", "",
-             f"The rule, fixed in `tools/recipes.py` (`RECIPE_RULE`) before the run: one grid of demos, "
-             f"steps and word dropout around `make {task}`'s budget, the same for both arms, trained at "
-             f"training seed {seed} and evaluated on `{cell}` alone; per arm the most `{cell}` successes, "
-             f"where a point within {rule['tie_successes']} successes of the best ties and a tie goes to the "
-             f"smaller budget (fewer steps, then fewer demos, then no dropout); then the chosen recipe at "
-             f"training seeds {', '.join(map(str, seeds))} on every cell. Estimated before the run: "
-             f"{estimate['grid']} h for the grid, at most {estimate['final_at_most']} h for the final phase.",
-             "",
-             *provenance_lib.header([*grid.values(), *final.values()], "tools/recipes.py", allow_mixed), "",
-             f"{len(grid)} of {len(candidates) * len(arms)} grid cells and {len(final)} final cells measured"
-             + report_lib.wall_text(wall_minutes),
-             *([f"**Records that break the rule:** {'; '.join(problems)}"] if problems else []), "",
-             f"## The grid: `{cell}` successes at training seed {seed} (a learning curve)", "",
-             *report_lib.head("recipe", "demos x", "steps x", "word dropout",
-                              *[f"{a}: {what}" for a in arms for what in (cell, "why it failed")])]
+    problems = rule_problems(grid, study_rule, candidates, [seed]) + rule_problems(
+        final, study_rule, candidates, seeds
+    )
+    lines = [
+        f"# make {task}-recipes: each arm's recipe chosen on {cell}, then trained at fresh seeds",
+        "",
+        f"The rule, fixed in `tools/recipes.py` (`RECIPE_RULE`) before the run: one grid of demos, "
+        f"steps and word dropout around `make {task}`'s budget, the same for both arms, trained at "
+        f"training seed {seed} and evaluated on `{cell}` alone; per arm the most `{cell}` successes, "
+        f"where a point within {rule['tie_successes']} successes of the best ties and a tie goes to the "
+        f"smaller budget (fewer steps, then fewer demos, then no dropout); then the chosen recipe at "
+        f"training seeds {', '.join(map(str, seeds))} on every cell. Estimated before the run: "
+        f"{estimate['grid']} h for the grid, at most {estimate['final_at_most']} h for the final phase.",
+        "",
+        *provenance_lib.header([*grid.values(), *final.values()], "tools/recipes.py", allow_mixed),
+        "",
+        f"{len(grid)} of {len(candidates) * len(arms)} grid cells and {len(final)} final cells measured"
+        + report_lib.wall_text(wall_minutes),
+        *([f"**Records that break the rule:** {'; '.join(problems)}"] if problems else []),
+        "",
+        f"## The grid: `{cell}` successes at training seed {seed} (a learning curve)",
+        "",
+        *report_lib.head(
+            "recipe",
+            "demos x",
+            "steps x",
+            "word dropout",
+            *[f"{a}: {what}" for a in arms for what in (cell, "why it failed")],
+        ),
+    ]
     for c in candidates:
         found = [grid.get((a, c["name"], seed, cell)) for a in arms]
-        measured = [(f"{r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f}%)",
-                     report_lib.failures_text(r)) if r else ("-", "-") for r in found]
+        measured = [
+            (
+                f"{r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f}%)",
+                report_lib.failures_text(r),
+            )
+            if r
+            else ("-", "-")
+            for r in found
+        ]
         lines.append(report_lib.row(c["name"], *c["point"], *[text for pair in measured for text in pair]))
     chosen = {a: choose(grid, a, candidates, rule) for a in arms}
     lines += ["", f"![{cell} success over the grid, each arm](curve.png)"] if grid else []
     lines += ["", "## The choice", ""]
-    lines += [f"- {a}: " + (f"**{got[0]['name']}** ({got[1]})" if got else "waits for the grid")
-              for a, got in chosen.items()]
+    lines += [
+        f"- {a}: " + (f"**{got[0]['name']}** ({got[1]})" if got else "waits for the grid")
+        for a, got in chosen.items()
+    ]
     lines += ["", *[trend_line(grid, a, candidates, t, rule) for (a, c), t in targets.items() if c == cell]]
     if not final:
         return "\n".join(lines) + "\n"
     shown = list(dict.fromkeys(k[0] for k in sorted(final)))
-    lines += ["", "## The chosen recipes on every cell: success in %, the mean over seeds (each seed's)", "",
-              *report_lib.head("arm", *cells)]
+    lines += [
+        "",
+        "## The chosen recipes on every cell: success in %, the mean over seeds (each seed's)",
+        "",
+        *report_lib.head("arm", *cells),
+    ]
     lines += [report_lib.row(a, *(report_lib.rates_text(final, a, c, seeds) for c in cells)) for a in shown]
     lines.append("")
     for (a, c), t in targets.items():
@@ -252,12 +302,20 @@ def records_of(jobs, by_recipe):
 
 def write_curve(grid, candidates, arms, task, path, rule=RECIPE_RULE):
     """The grid's id success per arm as grouped bars (report.write_chart), targets as dashed lines."""
-    labels = {c["name"]: "demos x{}\nsteps x{}".format(*c["point"]) + ("\ndropout" if c["point"][2] else "")
-              for c in candidates}
+    labels = {
+        c["name"]: "demos x{}\nsteps x{}".format(*c["point"]) + ("\ndropout" if c["point"][2] else "")
+        for c in candidates
+    }
     targets = {a: (f"target: {t}%", t) for (a, c), t in rule["targets"][task].items() if c == "id"}
-    report_lib.write_chart({(a, 0, labels[name]): r for (a, name, _, _), r in grid.items()},
-                            list(labels.values()), path, arms, {a: a for a in arms}, targets,
-                            f"make {task}-recipes: id success at training seed 0, per grid point")
+    report_lib.write_chart(
+        {(a, 0, labels[name]): r for (a, name, _, _), r in grid.items()},
+        list(labels.values()),
+        path,
+        arms,
+        {a: a for a in arms},
+        targets,
+        f"make {task}-recipes: id success at training seed 0, per grid point",
+    )
 
 
 def main(args, study, rule=RECIPE_RULE):
@@ -279,12 +337,15 @@ def main(args, study, rule=RECIPE_RULE):
         final_jobs = final_plan(study, {a: got[0] for a, got in chosen.items()}, rule)
     elif args.dry_run:  # as many jobs whatever the choice
         waiting = final_plan(study, {a: candidates[-1] for a in arms}, rule)
-        print(f"final phase: {len(waiting)} jobs (each arm's chosen recipe at training seeds "
-              f"{', '.join(map(str, rule['final_seeds']))} on every cell), listed once the grid has run")
+        print(
+            f"final phase: {len(waiting)} jobs (each arm's chosen recipe at training seeds "
+            f"{', '.join(map(str, rule['final_seeds']))} on every cell), listed once the grid has run"
+        )
 
     def report(wall, allow_mixed):
         grid = records_of(grid_jobs, True)
         if grid:
             write_curve(grid, candidates, arms, task, f"{root}/curve.png", rule)
         return report_markdown(grid, records_of(final_jobs, False), study, wall, allow_mixed, rule)
+
     return runner.run_and_report(args, final_jobs, root, again, report)

@@ -6,6 +6,7 @@ rule and its prose around them:
     write_chart   grouped bars of success per cell, one bar per arm, a dot per training seed
     gif_lines     each arm's GIF of one cell, for the arms that have one
 """
+
 import os
 import sys
 
@@ -37,8 +38,12 @@ def opening(records, tool, allow_mixed, planned, wall_minutes, statement=None, p
     record was checked from) and how many of the planned cells are measured."""
     lines = provenance_lib.header(list(records.values()), tool, allow_mixed, statement=statement)
     if checked:
-        lines += ["", f"Every record was made under this rule (checked from each record's {checked})."
-                  if not problems else "**Records that break the rule:** " + "; ".join(problems)]
+        lines += [
+            "",
+            f"Every record was made under this rule (checked from each record's {checked})."
+            if not problems
+            else "**Records that break the rule:** " + "; ".join(problems),
+        ]
     return lines + ["", f"{len(records)} of {planned} cells measured" + wall_text(wall_minutes)]
 
 
@@ -94,8 +99,12 @@ def cost_table(first, rows, planner_calls=True):
     """rows: [(label, the checkpoint's kept training stats, a record of its evaluation)] -> what each cost."""
     lines = head(first, *COSTS, *(["planner calls per episode"] if planner_calls else []))
     for label, kept, record in rows:
-        values = [kept.get("train_minutes", "-"), kept.get("samples_per_s", "-"),
-                  record.get("policy_ms_per_chunk", "-"), record.get("control_steps_per_s", "-")]
+        values = [
+            kept.get("train_minutes", "-"),
+            kept.get("samples_per_s", "-"),
+            record.get("policy_ms_per_chunk", "-"),
+            record.get("control_steps_per_s", "-"),
+        ]
         if planner_calls:
             values.append(record.get("planner_calls_per_episode", "-"))
         lines.append(row(label, *values))
@@ -115,8 +124,10 @@ def write_chart(records, splits, path, arms, labels, reference=None, title=None)
     several: the mean over seeds, with a dot for each seed (the spread a claim has to beat). reference: {arm:
     (label, %)}, drawn as a dashed line across the plot in the arm's colour (the paper's number)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     seeds = sorted({k[1] for k in records})
     arms = [a for a in arms if any(k[0] == a for k in records) or a in (reference or {})]
     width = 0.8 / max(1, len(arms))
@@ -131,8 +142,15 @@ def write_chart(records, splits, path, arms, labels, reference=None, title=None)
             err = None
             if len(found) == 1:
                 err = [[rates[0] - 100 * found[0]["ci95"][0]], [100 * found[0]["ci95"][1] - rates[0]]]
-            ax.bar(x, sum(rates) / len(rates), width, yerr=err, capsize=2, color=f"C{i}",
-                   label=None if v in labelled else labels[v])
+            ax.bar(
+                x,
+                sum(rates) / len(rates),
+                width,
+                yerr=err,
+                capsize=2,
+                color=f"C{i}",
+                label=None if v in labelled else labels[v],
+            )
             labelled.add(v)
             if len(found) > 1:
                 ax.plot([x] * len(rates), rates, "k.", markersize=3)

@@ -7,6 +7,7 @@ it into jobs; `run_jobs` runs those not done yet, a few at a time, with a live p
 keeps each result as a JSON file with its provenance, so an interrupted study resumes; `run_and_report` is a
 study's main: run, then write RESULTS.md from the records (tools/report.py holds the pieces of a report).
 """
+
 import importlib
 import json
 import os
@@ -23,6 +24,7 @@ world_lib = importlib.import_module("00_world")  # the command line every script
 TRAIN_STEPS = importlib.import_module("04_train").Config.steps  # a training's length when no --steps says
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
 import provenance as provenance_lib  # noqa: E402  (train flags, a finished job's provenance, wall time)
+
 from support.provenance import code_version  # noqa: E402  (the commit a training record names)
 
 PY = sys.executable
@@ -64,23 +66,53 @@ def plan(study, rule=None, root=None, runs=None, tag="", gifs=True):
     for seed in rule["training_seeds"]:
         run = {v: f"{runs}/{v}{tag}_s{seed}" for v in study.trained}
         # policy.pt appears every few minutes and on Ctrl-C: only train_done.json says training finished
-        trainings = [dict(kind="train", result=f"{run[v]}/train_done.json",
-                          command=[PY, "04_train.py", "--variant", v, "--out", run[v],
-                                   *train_words(study.train, seed, rule.get("budget"))])
-                     for v in study.trained]
+        trainings = [
+            dict(
+                kind="train",
+                result=f"{run[v]}/train_done.json",
+                command=[
+                    PY,
+                    "04_train.py",
+                    "--variant",
+                    v,
+                    "--out",
+                    run[v],
+                    *train_words(study.train, seed, rule.get("budget")),
+                ],
+            )
+            for v in study.trained
+        ]
         evaluations = []
         for cell, flags in study.cells.items():
             episodes = rule["episodes"] if isinstance(rule["episodes"], int) else rule["episodes"][cell]
             for arm, (variant, event) in study.arms.items():
-                gif = (["--gif", f"{root}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
-                       if gifs and cell in study.gif_cells and seed == rule["training_seeds"][0] else [])
-                command = [PY, "05_rollout.py", "--policy", f"{run[variant]}/policy.pt", *flags,
-                           "--episodes", str(episodes), "--seed", str(rule["eval_seed"]),
-                           *(["--event", event] if event else []), *gif]
-                evaluations.append(dict(kind="eval", result=f"{root}/records/{arm}{tag}_s{seed}_{cell}.json",
-                                        needs=f"{run[variant]}/train_done.json",
-                                        key={study.key: arm, "train_seed": seed, "cell": cell},
-                                        command=command))
+                gif = (
+                    ["--gif", f"{root}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
+                    if gifs and cell in study.gif_cells and seed == rule["training_seeds"][0]
+                    else []
+                )
+                command = [
+                    PY,
+                    "05_rollout.py",
+                    "--policy",
+                    f"{run[variant]}/policy.pt",
+                    *flags,
+                    "--episodes",
+                    str(episodes),
+                    "--seed",
+                    str(rule["eval_seed"]),
+                    *(["--event", event] if event else []),
+                    *gif,
+                ]
+                evaluations.append(
+                    dict(
+                        kind="eval",
+                        result=f"{root}/records/{arm}{tag}_s{seed}_{cell}.json",
+                        needs=f"{run[variant]}/train_done.json",
+                        key={study.key: arm, "train_seed": seed, "cell": cell},
+                        command=command,
+                    )
+                )
         if study.by_cell:
             jobs += trainings + evaluations
         else:
@@ -93,7 +125,7 @@ def plan(study, rule=None, root=None, runs=None, tag="", gifs=True):
 # An evaluation runs 05_rollout.py as itself (its __main__ block, its argv: the record names the same
 # command), with one line on stderr per finished episode, so that the runner can show the success so far: the
 # chapter stays as a student reads it, and nothing it computes changes.
-EVAL_PROGRESS = r'''
+EVAL_PROGRESS = r"""
 import ast, importlib, os, sys
 sys.argv = sys.argv[1:]
 sys.path.insert(0, os.path.dirname(os.path.abspath(sys.argv[0])))
@@ -109,7 +141,7 @@ with open(rollout.__file__) as f:
     # the last if block: if __name__ == "__main__"
     block = [node for node in ast.parse(f.read()).body if isinstance(node, ast.If)][-1]
 exec(compile(ast.Module(block.body, []), rollout.__file__, "exec"), vars(rollout))
-'''
+"""
 TRAIN_LINE = re.compile(r"^step (\d+) \|.*\| (\d+) samples/s", re.M)  # 04_train.py's log line
 EPISODE_LINE = re.compile(r"^episode (\d+): (\d+) successes", re.M)  # EVAL_PROGRESS's line
 
@@ -160,21 +192,31 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
         return
     env = dict(os.environ, **({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"} if workers > 1 else {}))
     os.makedirs(log_dir, exist_ok=True)
-    bars = dict(file=screen or sys.stderr, disable=None if screen is None or workers == 1 else False,
-                dynamic_ncols=True)
+    bars = dict(
+        file=screen or sys.stderr,
+        disable=None if screen is None or workers == 1 else False,
+        dynamic_ncols=True,
+    )
     overall = tqdm(total=len(todo), desc="jobs", unit=" jobs", position=0, **bars)
     say = lambda line: tqdm.write(line, file=sys.stdout)  # above the bars
     running, finished, t0 = {}, 0, time.time()  # running: job number -> (process, output files, start, bar)
     try:
         while todo or running:
             ready = [i for i in todo if not jobs[i - 1].get("needs") or os.path.exists(jobs[i - 1]["needs"])]
-            for i in ready[:workers - len(running)]:
+            for i in ready[: workers - len(running)]:
                 todo.remove(i)
                 job = jobs[i - 1]
                 # results/paper/records/full_s0_id.json -> full_s0_id.eval;
                 # runs/paper/full_s0/train_done.json -> full_s0.train
-                name = (os.path.splitext(os.path.basename(job["result"]))[0] if job["kind"] == "eval"
-                        else os.path.basename(os.path.dirname(job["result"]))) + "." + job["kind"]
+                name = (
+                    (
+                        os.path.splitext(os.path.basename(job["result"]))[0]
+                        if job["kind"] == "eval"
+                        else os.path.basename(os.path.dirname(job["result"]))
+                    )
+                    + "."
+                    + job["kind"]
+                )
                 out_path = os.path.join(log_dir, name + ".out")  # an evaluation's JSON line is its last line
                 # progress and warnings in a log; with one worker, on the terminal
                 log_path = os.path.join(log_dir, name + ".log") if workers > 1 else None
@@ -215,8 +257,10 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
                 overall.update(1)
                 left = len(todo) + len(running)
                 minutes = (time.time() - t0) / 60
-                say(f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to "
-                    f"go, {minutes:.1f} min)")
+                say(
+                    f"[{i}/{len(jobs)}] finished in {time.time() - start:.0f} s ({finished} done, {left} to "
+                    f"go, {minutes:.1f} min)"
+                )
     finally:
         for _, _, _, bar, _ in running.values():
             if bar is not None:
@@ -233,8 +277,11 @@ def run_study(jobs, dry_run, workers, log_dir, again):
         print(f"\ninterrupted: `{again}` again resumes, skipping finished jobs", file=sys.stderr)
         return 130
     except subprocess.CalledProcessError as error:
-        print(f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in "
-              f"{log_dir}/", file=sys.stderr)
+        print(
+            f"error: a job failed (exit {error.returncode}): {' '.join(error.cmd[1:])}; its log is in "
+            f"{log_dir}/",
+            file=sys.stderr,
+        )
         return 1
     return None
 
@@ -246,8 +293,9 @@ def finish(job, out_path, start, threads):
     os.makedirs(os.path.dirname(result) or ".", exist_ok=True)
     if job["kind"] == "train":
         commit, dirty = code_version()
-        record = dict(command=job["command"][1:], wall_s=round(time.time() - start, 1), commit=commit,
-                      dirty=dirty)
+        record = dict(
+            command=job["command"][1:], wall_s=round(time.time() - start, 1), commit=commit, dirty=dirty
+        )
         checkpoint = os.path.join(os.path.dirname(result), "policy.pt")
         if os.path.exists(checkpoint):
             record = provenance_lib.complete_training(record, checkpoint, threads)
@@ -284,6 +332,7 @@ def load_records(folder, key=("variant", "train_seed", "cell")):
 @dataclass
 class StudyConfig:
     """The flags of a study that is declared in one file (make sort, make hook)."""
+
     dry_run: bool = False  # list the commands, run nothing
     report: bool = False  # run nothing; write RESULTS.md from the records so far
     workers: int = 2  # jobs at a time, one thread each if > 1
@@ -327,5 +376,6 @@ def study_main(study, args, report, again):
     run_and_report."""
     if args.grid:
         import recipes  # tools/recipes.py plans with this module
+
         return recipes.main(args, study)
     return run_and_report(args, plan(study), f"results/{study.name}", again, report)

@@ -22,6 +22,7 @@ known (the false-positive rate at a gap of 0, the power at 2-10 points, for 3 to
     python tools/stats.py                    # ~5 min: results/stats/RESULTS.md and simulation.json
     python tools/stats.py --studies 100      # a quick, rougher check
 """
+
 import importlib
 import json
 import os
@@ -79,7 +80,9 @@ def bootstrap_differences(plus, minus, n, resamples, rng):
     k_plus = rng.binomial(cells_n, p_plus)
     rest = np.where(p_plus < 1, p_minus / np.maximum(1 - p_plus, 1e-12), 0.0)
     k_minus = rng.binomial(cells_n - k_plus, np.clip(rest, 0, 1))
-    per_seed = (k_plus - k_minus).sum(axis=2) / cells_n.sum(axis=2)  # (R, S): every episode of the cells counts once
+    per_seed = (k_plus - k_minus).sum(axis=2) / cells_n.sum(
+        axis=2
+    )  # (R, S): every episode of the cells counts once
     return 100 * per_seed.mean(axis=1)  # step 3, (R,)
 
 
@@ -106,21 +109,28 @@ def compare(records, arm_a, arm_b, cells, seeds):
     """a against b over `cells`, at the seeds both arms have every cell of -> a dict: per-seed differences in
     points, the difference and its interval, P(a > b), and the verdict ("a better", "b better", "not resolved").
     records: {(arm, seed, cell): record with per-episode `outcomes`}; every arm met the same scenes."""
-    pairs = {s: [(records[(arm_a, s, c)]["outcomes"], records[(arm_b, s, c)]["outcomes"]) for c in cells]
-             for s in seeds if all((arm, s, c) in records for arm in (arm_a, arm_b) for c in cells)}
+    pairs = {
+        s: [(records[(arm_a, s, c)]["outcomes"], records[(arm_b, s, c)]["outcomes"]) for c in cells]
+        for s in seeds
+        if all((arm, s, c) in records for arm in (arm_a, arm_b) for c in cells)
+    }
     if not pairs:
         return dict(seeds=0, per_seed=[], verdict="not measured")
     plus, minus, n = paired_counts(pairs)
     per_seed = list(100 * (plus - minus).sum(axis=1) / n.sum(axis=1))
     difference, lo, hi = seed_interval(plus, minus, n)
-    rate = lambda arm, s: sum(records[(arm, s, c)]["successes"] for c in cells) / sum(
-        records[(arm, s, c)]["episodes"] for c in cells)
+    rate = lambda arm, s: (
+        sum(records[(arm, s, c)]["successes"] for c in cells)
+        / sum(records[(arm, s, c)]["episodes"] for c in cells)
+    )
     poi = probability_of_improvement([rate(arm_a, s) for s in pairs], [rate(arm_b, s) for s in pairs])
     if lo is None:
         verdict = "not resolved: one training seed"
     else:
         verdict = f"{arm_a} better" if lo > 0 else f"{arm_b} better" if hi < 0 else "not resolved"
-    return dict(seeds=len(pairs), per_seed=per_seed, difference=difference, lo=lo, hi=hi, poi=poi, verdict=verdict)
+    return dict(
+        seeds=len(pairs), per_seed=per_seed, difference=difference, lo=lo, hi=hi, poi=poi, verdict=verdict
+    )
 
 
 def interval_text(result):
@@ -133,10 +143,17 @@ def interval_text(result):
 
 
 # What a report prints as its decision rule, beside the rule its run was fixed with.
-RULE = ("a difference counts when its 95% interval excludes 0; the interval is over training seeds and scenes (a "
-        "two-level bootstrap: the seeds, then the paired scenes within each seed; `tools/stats.py`, checked on "
-        "simulated studies in results/stats/)")
-VERDICT_COLUMNS = ("full minus the other, per seed", "difference [95% interval], points", "P(full > other)", "verdict")
+RULE = (
+    "a difference counts when its 95% interval excludes 0; the interval is over training seeds and scenes (a "
+    "two-level bootstrap: the seeds, then the paired scenes within each seed; `tools/stats.py`, checked on "
+    "simulated studies in results/stats/)"
+)
+VERDICT_COLUMNS = (
+    "full minus the other, per seed",
+    "difference [95% interval], points",
+    "P(full > other)",
+    "verdict",
+)
 
 
 def reanalysis(rule):
@@ -151,8 +168,12 @@ def verdict_cells(result, labels):
     verdict = result["verdict"]
     for arm, label in sorted(labels.items(), key=lambda kv: -len(kv[0])):  # no_prompt before a shorter name
         verdict = verdict.replace(f"{arm} better", f"{label} better")
-    return [" / ".join(f"{d:+.1f}" for d in result["per_seed"]), interval_text(result),
-            "-" if result.get("lo") is None else f"{result['poi']:.2f}", verdict]
+    return [
+        " / ".join(f"{d:+.1f}" for d in result["per_seed"]),
+        interval_text(result),
+        "-" if result.get("lo") is None else f"{result['poi']:.2f}",
+        verdict,
+    ]
 
 
 def seeds_needed(gap, simulation=None, power=0.8):
@@ -178,13 +199,17 @@ def observed_structure(records, arms, cells):
     """What the simulation copies from make paper's records of the near-ceiling arms: each scene's success
     probability per cell (pooled over every checkpoint, shrunk away from 0 and 1) and the spread of training seeds,
     the sd of a checkpoint's mean success over the cells (pooled within arms, in points)."""
-    outcomes = {c: np.array([records[k]["outcomes"] for k in sorted(records) if k[0] in arms and k[2] == c])
-                for c in cells}
+    outcomes = {
+        c: np.array([records[k]["outcomes"] for k in sorted(records) if k[0] in arms and k[2] == c])
+        for c in cells
+    }
     scene_p = {c: (o.sum(axis=0) + 0.5) / (len(o) + 1) for c, o in outcomes.items()}  # (scenes,) per cell
     seed_sds = []
     for arm in arms:
-        means = [100 * np.mean([np.mean(records[(arm, s, c)]["outcomes"]) for c in cells])
-                 for s in sorted({k[1] for k in records if k[0] == arm})]
+        means = [
+            100 * np.mean([np.mean(records[(arm, s, c)]["outcomes"]) for c in cells])
+            for s in sorted({k[1] for k in records if k[0] == arm})
+        ]
         seed_sds.append(np.var(means, ddof=1))
     return scene_p, float(np.sqrt(np.mean(seed_sds)))
 
@@ -212,8 +237,10 @@ def shift_for_gap(logit_p, sigma, gap):
     effect, bisection on the shift)."""
     nodes, weights = np.polynomial.hermite_e.hermegauss(40)
     weights = weights / weights.sum()
-    mean = lambda shift: 100 * float(weights @ (1 / (1 + np.exp(-(logit_p[None] + shift + sigma * nodes[:, None]))))
-                                     .mean(axis=1))
+    mean = lambda shift: (
+        100
+        * float(weights @ (1 / (1 + np.exp(-(logit_p[None] + shift + sigma * nodes[:, None])))).mean(axis=1))
+    )
     target, lo, hi = mean(0.0) - gap, -10.0, 0.0
     for _ in range(60):
         mid = (lo + hi) / 2
@@ -226,7 +253,9 @@ def simulate(scene_p, seed_sd, seeds_list, gaps, studies, resamples, rng, progre
     resolved either way, the false-positive rate)."""
     cells = list(scene_p)
     sizes = [len(scene_p[c]) for c in cells]
-    logit_p = np.log(np.concatenate([scene_p[c] for c in cells]) / (1 - np.concatenate([scene_p[c] for c in cells])))
+    logit_p = np.log(
+        np.concatenate([scene_p[c] for c in cells]) / (1 - np.concatenate([scene_p[c] for c in cells]))
+    )
     sigma = seed_sigma(logit_p, seed_sd, rng)
     resolved, bounds = {}, np.cumsum([0] + sizes)
     for gap in gaps:
@@ -236,7 +265,9 @@ def simulate(scene_p, seed_sd, seeds_list, gaps, studies, resamples, rng, progre
             for _ in range(studies):
                 a = simulate_checkpoints(logit_p, 0.0, sigma, seeds, rng)
                 b = simulate_checkpoints(logit_p, shift, sigma, seeds, rng)
-                split = lambda x: np.stack([x[:, bounds[i]:bounds[i + 1]].sum(axis=1) for i in range(len(cells))], 1)
+                split = lambda x: np.stack(
+                    [x[:, bounds[i] : bounds[i + 1]].sum(axis=1) for i in range(len(cells))], 1
+                )
                 plus, minus = split(a & (1 - b)), split(b & (1 - a))
                 _, lo, hi = seed_interval(plus, minus, np.tile(sizes, (seeds, 1)), resamples, rng)
                 hits += lo > 0 if gap > 0 else (lo > 0 or hi < 0)
@@ -249,34 +280,45 @@ def simulate(scene_p, seed_sd, seeds_list, gaps, studies, resamples, rng, progre
 def simulation_markdown(result):
     """results/stats/RESULTS.md from the simulation's JSON."""
     table = lambda gap: " | ".join(f"{100 * result['resolved'][f'{s}/{gap}']:.1f}" for s in result["seeds"])
-    lines = ["# The verdict rule, checked on simulated studies with a known gap", "",
-             f"`{result['command']}`: {result['wall_minutes']} min on {result['machine']}, commit "
-             f"`{result['commit'][:10]}`; {result['studies']} simulated studies per row and seed count, "
-             f"{result['resamples']} bootstrap resamples each.", "",
-             "Each simulated study has make paper's structure: two arms, S training seeds each, the "
-             f"{len(result['cells'])} cells of make paper with their {result['episodes']} scenes each, shared by "
-             "both arms. A scene's success probability is the one observed in make paper's records of the "
-             f"near-ceiling arms ({', '.join(result['arms'])}: pooled over their checkpoints, mean "
-             f"{result['mean_success']:.1f}%, sd between scenes {result['scene_sd']:.1f} points); each checkpoint "
-             f"adds its own training-seed effect, sized so that checkpoints spread as those did (sd of a "
-             f"checkpoint's mean success over the cells: {result['seed_sd']:.1f} points observed; logit-scale "
-             f"effect sd {result['sigma']:.2f}). The second arm is shifted to be `gap` points worse on average. "
-             "Each study is decided by `stats.compare`'s rule: resolved when the 95% interval of the two-level "
-             "bootstrap excludes 0.", "",
-             "Share of studies resolved, in % (at a gap of 0 the false-positive rate, which must be at most 5%; "
-             "above 0 the power, resolved in favour of the better arm):", "",
-             "| true gap (points) | " + " | ".join(f"{s} seeds" for s in result["seeds"]) + " |",
-             "|---|" + "---|" * len(result["seeds"])]
+    lines = [
+        "# The verdict rule, checked on simulated studies with a known gap",
+        "",
+        f"`{result['command']}`: {result['wall_minutes']} min on {result['machine']}, commit "
+        f"`{result['commit'][:10]}`; {result['studies']} simulated studies per row and seed count, "
+        f"{result['resamples']} bootstrap resamples each.",
+        "",
+        "Each simulated study has make paper's structure: two arms, S training seeds each, the "
+        f"{len(result['cells'])} cells of make paper with their {result['episodes']} scenes each, shared by "
+        "both arms. A scene's success probability is the one observed in make paper's records of the "
+        f"near-ceiling arms ({', '.join(result['arms'])}: pooled over their checkpoints, mean "
+        f"{result['mean_success']:.1f}%, sd between scenes {result['scene_sd']:.1f} points); each checkpoint "
+        f"adds its own training-seed effect, sized so that checkpoints spread as those did (sd of a "
+        f"checkpoint's mean success over the cells: {result['seed_sd']:.1f} points observed; logit-scale "
+        f"effect sd {result['sigma']:.2f}). The second arm is shifted to be `gap` points worse on average. "
+        "Each study is decided by `stats.compare`'s rule: resolved when the 95% interval of the two-level "
+        "bootstrap excludes 0.",
+        "",
+        "Share of studies resolved, in % (at a gap of 0 the false-positive rate, which must be at most 5%; "
+        "above 0 the power, resolved in favour of the better arm):",
+        "",
+        "| true gap (points) | " + " | ".join(f"{s} seeds" for s in result["seeds"]) + " |",
+        "|---|" + "---|" * len(result["seeds"]),
+    ]
     lines += [f"| {gap} | {table(gap)} |" for gap in result["gaps"]]
-    lines += ["", f"Seeds needed for 80% power at a 5-point gap: {seeds_needed(5, result)}. "
-              "A study's report reads the seeds needed for its own observed gap from this table (at the largest "
-              "simulated gap not above it)."]
+    lines += [
+        "",
+        f"Seeds needed for 80% power at a 5-point gap: {seeds_needed(5, result)}. "
+        "A study's report reads the seeds needed for its own observed gap from this table (at the largest "
+        "simulated gap not above it).",
+    ]
     return "\n".join(lines) + "\n"
 
 
 @dataclass
 class Config:
-    studies: int = 500  # simulated studies per gap and seed count (500: the false-positive rate to about +-1%)
+    studies: int = (
+        500  # simulated studies per gap and seed count (500: the false-positive rate to about +-1%)
+    )
     resamples: int = 500  # bootstrap resamples per simulated study (a report uses 10,000)
     seeds: str = "3,5,10,20"  # training seed counts to simulate, comma-separated
     gaps: str = "0,2,5,10"  # true gaps in points, comma-separated; 0 measures the false-positive rate
@@ -286,11 +328,13 @@ class Config:
         world_lib.check(self, studies=world_lib.at_least(10), resamples=world_lib.at_least(100))
         for name in ("seeds", "gaps"):
             if not re.fullmatch(r"\d+(\.\d+)?(,\d+(\.\d+)?)*", getattr(self, name)):
-                raise world_lib.UserError(f"--{name} must be comma-separated numbers such as 3,5,10, got "
-                                          f"{getattr(self, name)!r}")
+                raise world_lib.UserError(
+                    f"--{name} must be comma-separated numbers such as 3,5,10, got {getattr(self, name)!r}"
+                )
         if any(int(s) < 2 for s in self.seeds.split(",") if s.isdigit()):
-            raise world_lib.UserError(f"--seeds: every count must be at least 2 (one seed has no spread), got "
-                                      f"{self.seeds!r}")
+            raise world_lib.UserError(
+                f"--seeds: every count must be at least 2 (one seed has no spread), got {self.seeds!r}"
+            )
 
 
 def parse_config(argv):
@@ -301,21 +345,42 @@ def main(args):
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import experiments
     import provenance
+
     start = time.time()
     records = experiments.load_records(os.path.join(ROOT, "results", "paper", "records"))
     arms = ("full", "no_grounding", "all_frame_grounding", "point", "direct_overlay")
     scene_p, seed_sd = observed_structure(records, arms, experiments.PAPER_CELLS)
     seeds, gaps = [int(s) for s in args.seeds.split(",")], [float(g) for g in args.gaps.split(",")]
     gaps = [int(g) if g.is_integer() else g for g in gaps]
-    resolved, sigma = simulate(scene_p, seed_sd, seeds, gaps, args.studies, args.resamples,
-                               np.random.default_rng(0), progress=lambda line: print(line, flush=True))
+    resolved, sigma = simulate(
+        scene_p,
+        seed_sd,
+        seeds,
+        gaps,
+        args.studies,
+        args.resamples,
+        np.random.default_rng(0),
+        progress=lambda line: print(line, flush=True),
+    )
     every = np.concatenate(list(scene_p.values()))
-    result = dict(command=" ".join(["python tools/stats.py", *sys.argv[1:]]), commit=provenance.commit_now(),
-                  machine=provenance.machine_text(provenance.machine()), studies=args.studies,
-                  resamples=args.resamples, seeds=seeds, gaps=gaps, arms=list(arms), cells=list(scene_p),
-                  episodes=len(every) // len(scene_p), mean_success=round(100 * float(every.mean()), 1),
-                  scene_sd=round(100 * float(every.std(ddof=1)), 1), seed_sd=round(seed_sd, 2),
-                  sigma=round(sigma, 3), resolved=resolved, wall_minutes=round((time.time() - start) / 60, 1))
+    result = dict(
+        command=" ".join(["python tools/stats.py", *sys.argv[1:]]),
+        commit=provenance.commit_now(),
+        machine=provenance.machine_text(provenance.machine()),
+        studies=args.studies,
+        resamples=args.resamples,
+        seeds=seeds,
+        gaps=gaps,
+        arms=list(arms),
+        cells=list(scene_p),
+        episodes=len(every) // len(scene_p),
+        mean_success=round(100 * float(every.mean()), 1),
+        scene_sd=round(100 * float(every.std(ddof=1)), 1),
+        seed_sd=round(seed_sd, 2),
+        sigma=round(sigma, 3),
+        resolved=resolved,
+        wall_minutes=round((time.time() - start) / 60, 1),
+    )
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "simulation.json"), "w") as f:
         json.dump(result, f, indent=1)

@@ -9,6 +9,7 @@ run in the same process, in alternating rounds whose order flips every round, an
 compared. The default `full` configuration of each checkout is timed; --batch sets the action batch
 (a quarter of it are key frames, as 04_train.py's 32 + 8).
 """
+
 import importlib.util
 import os
 import sys
@@ -30,10 +31,14 @@ class Config:
     batch: int = 32  # action samples per step (+ a quarter of it key frames)
 
     def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
-        world_lib.check(self, rounds=world_lib.at_least(1), steps=world_lib.at_least(1), batch=world_lib.at_least(4))
+        world_lib.check(
+            self, rounds=world_lib.at_least(1), steps=world_lib.at_least(1), batch=world_lib.at_least(4)
+        )
         if not os.path.isfile(os.path.join(self.before, "03_policy.py")):
-            raise world_lib.UserError(f"--before must be a checkout of this repository (git worktree add "
-                                      f"../vp-vla-before <commit>); {self.before!r} has no 03_policy.py")
+            raise world_lib.UserError(
+                f"--before must be a checkout of this repository (git worktree add "
+                f"../vp-vla-before <commit>); {self.before!r} has no 03_policy.py"
+            )
 
 
 def load_policy_module(checkout, name):
@@ -42,7 +47,12 @@ def load_policy_module(checkout, name):
     path = os.path.join(checkout, "03_policy.py")
     sys.path.insert(0, checkout)
     packages = [m for m in sys.modules if m.split(".")[0] in ("tasks", "support")]  # task files, plumbing
-    for chapter in ("00_world", "01_planner", "02_prompts", *packages):  # not the other checkout's, cached by name
+    for chapter in (
+        "00_world",
+        "01_planner",
+        "02_prompts",
+        *packages,
+    ):  # not the other checkout's, cached by name
         sys.modules.pop(chapter, None)
     try:
         spec = importlib.util.spec_from_file_location(name, path)
@@ -64,19 +74,25 @@ def main(args):
     arms = {f"before ({args.before})": before, "after (this checkout)": after}
     policies = {name: module.VPPolicy(module.Config(), module.demo_vocab()) for name, module in arms.items()}
     times = {name: [] for name in arms}
-    print(f"{torch.get_num_threads()} threads, batch {args.batch} + {args.batch // 4} key frames, "
-          f"{args.rounds} rounds x {args.steps} steps per arm", flush=True)
+    print(
+        f"{torch.get_num_threads()} threads, batch {args.batch} + {args.batch // 4} key frames, "
+        f"{args.rounds} rounds x {args.steps} steps per arm",
+        flush=True,
+    )
     for round_ in range(args.rounds):
-        for name in (list(arms) if round_ % 2 == 0 else list(arms)[::-1]):
-            step_s, _ = arms[name].train_step_time(policies[name], steps=args.steps, batch=args.batch,
-                                                   key_batch=args.batch // 4)
+        for name in list(arms) if round_ % 2 == 0 else list(arms)[::-1]:
+            step_s, _ = arms[name].train_step_time(
+                policies[name], steps=args.steps, batch=args.batch, key_batch=args.batch // 4
+            )
             times[name].append(step_s)
             print(f"  round {round_ + 1}: {name}: {1e3 * step_s:.1f} ms per step", flush=True)
     base = float(np.median(times[next(iter(arms))]))
     for name, values in times.items():
         step_s = float(np.median(values))
-        print(f"{name:40s} {1e3 * step_s:6.1f} ms per step {args.batch / step_s:6.0f} samples/s  "
-              f"x{base / step_s:.2f}")
+        print(
+            f"{name:40s} {1e3 * step_s:6.1f} ms per step {args.batch / step_s:6.0f} samples/s  "
+            f"x{base / step_s:.2f}"
+        )
 
 
 if __name__ == "__main__":
