@@ -53,6 +53,15 @@ def test_no_study_table_is_stale(study):
     commits = [provenance.commit_of(r) for r in records]
     assert None not in commits, "every record names its commit"
     statement = provenance.same_episodes(os.path.join(ROOT, "results", study))
+    if statement and "superseded" in statement:  # older code, and the report says so where a reader starts
+        at = statement["superseded"]["at"]
+        assert provenance.stale(commits, None), f"results/{study} is marked superseded, but its code is current"
+        ancestor = subprocess.run(["git", "-C", ROOT, "merge-base", "--is-ancestor", at, "HEAD"])
+        assert ancestor.returncode == 0, f"results/{study}: the superseding commit {at[:10]} is not in HEAD"
+        with open(os.path.join(ROOT, "results", study, "RESULTS.md")) as f:
+            opening = "".join(f.readlines()[:12])
+        assert provenance.statement_line(statement) in opening, f"results/{study}/RESULTS.md hides the notice"
+        return
     if statement:  # a statement holds only where a committed dump, or unchanged code, vouches for each link
         assert not provenance.unvouched_links(statement), provenance.unvouched_links(statement)
     changed = provenance.stale(commits, statement)

@@ -315,7 +315,10 @@ def unvouched_links(statement, root=ROOT):
 
 
 def statement_line(statement):
-    """The report's line for a same_episodes.json statement."""
+    """The report's line for a same_episodes.json statement; a superseded study's line says so first."""
+    if "superseded" in statement:
+        gone = statement["superseded"]
+        return f"**Superseded: these records describe the code before `{gone['at'][:10]}`.** {gone['why']}"
     return (
         f"The code at `{statement['same_as'][:10]}` gives the same episodes as at `{statement['records'][:10]}`: "
         f"{statement['why']}"
