@@ -13,6 +13,8 @@ demo: .venv/.installed
 	$(PY) tools/experiments.py demo --workers 2
 
 test: .venv/.installed
+	$(PY) -m ruff format --check --quiet .
+	$(PY) -m ruff check --quiet .
 	$(PY) -m pytest -q -n 2 --dist loadfile tests
 
 test-fast: .venv/.installed
