@@ -1,8 +1,8 @@
 """00_world.py: chapter zero, the testbed. A pybullet Franka Panda, coloured objects, a scripted expert.
 
 VP-VLA's real-robot experiments (Sec. 4.4 of the paper) use a table-mounted Franka arm with two 224x224 RGB
-cameras, a fixed third-person view and a wrist view. This file builds that world in pybullet, small enough for a
-laptop CPU; every later chapter that needs a robot imports it (02's demo, 04's recording, 05's closed loop).
+cameras, a fixed third-person view and a wrist view. This file builds that world in pybullet, small enough for
+a laptop CPU; every later chapter that needs a robot imports it (02's demo, 04's recording, 05's closed loop).
   * here: what every task shares (robot, cameras, World, Observation), and the recorded episode format.
     It imports no task: World.reset is handed the task's `load`;
   * tasks/: one file per task family (one_step "put the red cube in the blue tray", two_step, grid, pick,
@@ -169,8 +169,9 @@ class World:
         )
         self.third_view = view_matrix(THIRD_EYE, THIRD_TARGET, (0, 0, 1))
         self.third_proj, self.wrist_proj = projection_matrix(THIRD_FOV_DEG), projection_matrix(80.0)
-        # The table fills most pixels (~2/3 of a frame's cost) and never moves: rendered once, pasted behind what the
-        # cameras see (docs/world.md: "Fast rendering"); the wrist camera, looking down at the table, gets its colour.
+        # The table fills most pixels (~2/3 of a frame's cost) and never moves: rendered once, pasted behind
+        # what the cameras see (docs/world.md: "Fast rendering"); the wrist camera, looking down at the table,
+        # gets its colour.
         self.third_background, _ = self.render(self.third_view, self.third_proj, segmentation=False)
         self.table_rgb = np.median(self.third_background[IMAGE_SIZE // 2 :], axis=(0, 1)).astype(np.uint8)
         self.pb.changeVisualShape(self.table, -1, rgbaColor=(0, 0, 0, 0))
@@ -300,8 +301,9 @@ class World:
 
 
 class Observation(dict):
-    """One step's robot state, and its camera views ("third", "wrist", "seg") rendered when first read: rendering
-    is most of a step's cost, and a policy acting in chunks of K reads the views once per chunk (8x fewer frames)."""
+    """One step's robot state, and its camera views ("third", "wrist", "seg") rendered when first read:
+    rendering is most of a step's cost, and a policy acting in chunks of K reads the views once per chunk (8x
+    fewer frames)."""
 
     def __init__(self, world, state):
         super().__init__(state)

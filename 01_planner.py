@@ -1,4 +1,5 @@
-"""Stage 1: the System 2 planner of VP-VLA (paper Sec. 3.2, Eq. 2-3, appendix "System 2 Planner Prompt Details").
+"""Stage 1: the System 2 planner of VP-VLA (paper Sec. 3.2, Eq. 2-3,
+appendix "System 2 Planner Prompt Details").
 
 The planner turns one instruction into an ordered list of atomic subtasks and then, while the robot
 runs, decides when the current subtask is finished and which object / location the next one is about.
@@ -61,7 +62,8 @@ class Config:
 
 
 # --- Data preparation: rule-based decomposition ----------------------------------------------
-# The released code splits on ", and", "," and " and "; so do we, but only before a verb ("salt and pepper" stays).
+# The released code splits on ", and", "," and " and "; so do we, but only before a verb
+# ("salt and pepper" stays).
 PICK_VERBS = r"pick up|pick|grab|grasp|lift up|lift|take|get"
 PLACE_VERBS = r"put|place|set|drop|move|bring|transfer|carry|stack|take"
 OTHER_VERBS = r"open|close|shut|push|pull|turn on|turn off|turn|press|slide|rotate|flip|wipe|pour|scoop|stir"
@@ -245,8 +247,10 @@ Output format (one JSON object, nothing else):
 
 
 # --- Appendix, Table "subtask completion detection": the prompt at every event -----------------
-# One gripper: LEFT; RIGHT is marked absent (the paper's template also serves two arms). We add the finger opening.
-COMPLETION_PROMPT = """Task: {task}
+# One gripper: LEFT; RIGHT is marked absent (the paper's template also serves two arms).
+# We add the finger opening.
+COMPLETION_PROMPT = (
+    """Task: {task}
 Current subtask: {current}
 Next subtask: {next_subtask}
 
@@ -274,14 +278,17 @@ Answer rules:
 - other actions (open, close, push, ...): target_object only.
 
 Output format (one JSON object, nothing else):
-{{"reasoning": "...", "decision": "continue" or "proceed", "target_object": "...", "target_location": "..." or null}}"""
+{{"reasoning": "...", "decision": "continue" or "proceed", "target_object": "...", """
+    '"target_location": "..." or null}}'
+)
 
 
 def completion_prompt(
     task, current, next_subtask, gripper_closed, change=None, rise_m=None, finger_width_m=None
 ) -> str:
-    """change = (previous, current) gripper words if the state changed since the last call ("closed -> closed": the
-    closed hand lost what it held, or gained it); rise_m = the end effector's rise (the tool-use appendix's z_rise)."""
+    """change = (previous, current) gripper words if the state changed since the last call
+    ("closed -> closed": the closed hand lost what it held, or gained it);
+    rise_m = the end effector's rise (the tool-use appendix's z_rise)."""
     notices = ""
     if change is not None:
         notices += (
@@ -308,8 +315,9 @@ def completion_prompt(
 
 
 def rule_based_answer(current, next_subtask, change=None, rose=False, finger_width_m=None) -> dict:
-    """What a good VLM concludes from the gripper alone: a pick ends when the gripper comes to hold something (under
-    z_rise also "closed -> closed": air at the last rise), a place or other action when it opens; else a rise does."""
+    """What a good VLM concludes from the gripper alone: a pick ends when the gripper comes to hold something
+    (under z_rise also "closed -> closed": air at the last rise), a place or other action when it opens; else
+    a rise does."""
     kind = subtask_targets(current)[0]
     if change is not None:
         empty = change[1] == "closed" and gripper_phi(1, finger_width_m) == EMPTY
@@ -513,7 +521,9 @@ class Planner:
         self.decomposition_source = "vlm" if self.subtasks else "rule"
         if not self.subtasks:
             self.subtasks = decompose(instruction, knowledge)  # UserError: bad input, before any rollout
-            warnings.warn(f"planner: {problem} for the decomposition; using the rule-based split")
+            warnings.warn(
+                f"planner: {problem} for the decomposition; using the rule-based split", stacklevel=2
+            )
         self.reset()
 
     def reset(self):
@@ -570,7 +580,9 @@ class Planner:
         answer, problem = self._ask(prompt, [self.image_a, frame], lambda text: parse_completion(text, kinds))
         source = "vlm" if answer else "rule"
         if source == "rule":
-            warnings.warn(f"planner: {problem} at step {self.t - 1}; using the rule-based answer")
+            warnings.warn(
+                f"planner: {problem} at step {self.t - 1}; using the rule-based answer", stacklevel=2
+            )
             answer = rule_based_answer(current, nxt, change, rise_m is not None, finger_width_m)
         advanced = answer["decision"] == "proceed"
         done = advanced and nxt is None
