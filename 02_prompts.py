@@ -9,7 +9,8 @@ grounding targets and data preparation of Sec. 3.3:
       -> interaction anchor C = centroid of the object mask   (drawn as a crosshair)
          spatial constraint B = box of the container mask     (drawn as a box)
       -> the prompt image I_vp, and the JSON target the policy's VLM learns to emit:
-         [{"point_2d": [x, y], "label": "target_object"}, {"bbox_2d": [x1, y1, x2, y2], "label": "target_location"}]
+         [{"point_2d": [x, y], "label": "target_object"},
+          {"bbox_2d": [x1, y1, x2, y2], "label": "target_location"}]
 
 Pixel convention everywhere: x is the column, y the row, pixel centres at integers (OpenCV's);
 geometry is stored in 224-pixel third-person coordinates.
@@ -113,7 +114,8 @@ def ground_color(name, rgb, colors, max_dist=0.3, min_area_px=4):
     highest-scoring SAM3 mask. It needs no training, so it grounds colours the policy never saw.
     Where it fails: keeping one component means that when the arm cuts a tray in two, only the
     bigger half is boxed (seen mid-episode: ~5 px off); a colour the scene's lighting pushes across
-    a midpoint, or two same-coloured entities, would fool it. -> (mask bool (H, W) | None, score in [0, 1])."""
+    a midpoint, or two same-coloured entities, would fool it.
+    -> (mask bool (H, W) | None, score in [0, 1])."""
     word = next((c for c in sorted(colors, key=len, reverse=True) if name.startswith(c + " ")), None)
     if word is None:
         return None, 0.0
@@ -304,7 +306,8 @@ class GroundingTokenizer:
     """Grounding JSON <-> token ids, for the tiny decoder in 03_policy.py.
 
     Whole pieces of JSON syntax are single tokens, so the longest target is 19 ids:
-      <bos> [ {"point_2d": [ x , y ], "label": "target_object"} , {"bbox_2d": [ x1 , y1 , x2 , y2 ], "label": "target_location"} ] <eos>
+      <bos> [ {"point_2d": [ x , y ], "label": "target_object"} ,
+              {"bbox_2d": [ x1 , y1 , x2 , y2 ], "label": "target_location"} ] <eos>
     ids: 0 <pad>, 1 <bos>, 2 <eos>, then the structural tokens, then one token per bin 0..999.
     """
 
@@ -417,7 +420,7 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None, event=N
     widths = episode.get("finger_width_m")  # None (a hand-made episode): a closed gripper counts as holding
     for t in range(len(episode["third"])):
 
-        def ground(name):
+        def ground(name, t=t):  # t=t: the frame of this iteration, bound when ground is defined
             mask, score = (
                 ground_sim(name, episode["seg"][t], episode["registry"])
                 if grounder == "sim"
@@ -426,7 +429,8 @@ def annotate(episode, planner_factory=None, grounder="sim", colors=None, event=N
             if mask is None and name not in warned:  # once per name: a carried object may hide for long
                 warned.add(name)
                 warnings.warn(
-                    f"annotate: could not ground {name!r} (frame {t}); keeping where it was last seen"
+                    f"annotate: could not ground {name!r} (frame {t}); keeping where it was last seen",
+                    stacklevel=2,
                 )
             return mask, score
 
