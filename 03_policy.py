@@ -551,7 +551,8 @@ class DemoFlags:  # switches of this demo only, kept out of the Config that ever
         cli.check(self, latency_calls=cli.at_least(1))
 
 
-def main(cfg, demo=DemoFlags()):
+def main(cfg, demo=None):
+    demo = DemoFlags() if demo is None else demo  # built per call: a default argument is one shared object
     torch.manual_seed(0)
     policy = VPPolicy(cfg, demo_vocab()).eval()
     print(policy)

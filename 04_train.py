@@ -500,7 +500,8 @@ def finish(cfg, policy, optimizer, run, steps_done, minutes, interrupted):
     runs.write_loss_curve(cfg.out, run["history"], title=f"04_train.py --variant {cfg.variant}")
     write_stats(cfg, data_stats, segments)
     print(
-        f"saved {os.path.join(cfg.out, 'policy.pt')} after {run['start_step'] + steps_done} steps ({minutes:.1f} min "
+        f"saved {os.path.join(cfg.out, 'policy.pt')} after {run['start_step'] + steps_done} steps "
+        f"({minutes:.1f} min "
         f"training, {segments['samples_per_s']} samples/s, peak memory {data_stats['peak_memory_mb']} MB"
         f"{', interrupted' if interrupted else ''})",
         flush=True,
@@ -538,7 +539,8 @@ def main(cfg):
     if rank == 0:
         print(
             f"variant {cfg.variant}: {len(files)} demos, {n_frames} frames ({n_key} key frames), images "
-            f"{list(variant['images'])} at {cfg.resolution} px, lambda {lambda_ground}, word dropout {word_dropout}",
+            f"{list(variant['images'])} at {cfg.resolution} px, lambda {lambda_ground}, "
+            f"word dropout {word_dropout}",
             flush=True,
         )
     run = dict(
