@@ -7,8 +7,8 @@ Expert, a base.WaypointExpert; evaluate(world) -> named facts (success, done, re
 Adding a task is adding its file here and one line to TASKS.
 
 Not tasks: base.py (the contract), tabletop.py (the cube tabletop four tasks share), kitchen.py and clutter.py
-(the pnp suite's objects and containers, and how cluttered its scenes are), common.py (the shared failures, one
-expert episode, recording demos) and __main__.py (python -m tasks: the expert's GIF, record).
+(the pnp suite's objects and containers, and how cluttered its scenes are), common.py (the shared failures,
+one expert episode, recording demos) and __main__.py (python -m tasks: the expert's GIF, record).
 
 Imports point one way: a task file imports 00_world (the robot, cameras and World); 00_world imports no task,
 and is handed a task's `load` when it builds a scene (World.reset(scene, load)).
@@ -21,9 +21,12 @@ TASKS = {  # task name -> its module
     "two_step": "tasks.two_step",  # "put the red cube in the blue tray, then put the ... in the ..."
     "grid": "tasks.grid",  # "put the red cube in the cell at row 2, column 3" (egg-carton partial credit)
     "pick": "tasks.pick",  # "pick up the red cube" (the coloured-egg protocol)
-    "hook": "tasks.hook",  # "pick up the hook, then put the yellow basket in the red bin" (tool use, z-rise events)
-    "sort": "tasks.sort",  # "sort the banana": into the bin of its waste category (the paper's categorisation)
-    "pnp": "tasks.pnp",  # "pick up the red mug from the plate and place it in the teal bowl" (cluttered, RoboCasa-style)
+    "hook": "tasks.hook",  # "pick up the hook, then put the yellow basket in the red bin"
+    #                        (tool use, z-rise events)
+    "sort": "tasks.sort",  # "sort the banana": into the bin of its waste category
+    #                        (the paper's categorisation)
+    "pnp": "tasks.pnp",  # "pick up the red mug from the plate and place it in the teal bowl"
+    #                      (cluttered, RoboCasa-style)
 }
 
 

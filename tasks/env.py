@@ -99,7 +99,8 @@ def observation_space():
             "wrist": spaces.Box(0, 255, (size, size, 3), np.uint8),  # the camera on the hand
             "ee_pos": spaces.Box(EE_LOW_M, EE_HIGH_M, (3,), np.float32),  # metres, robot base frame
             "gripper_closed": spaces.Box(0.0, 1.0, (), np.float32),  # 1: fingers under GRIPPER_CLOSED_BELOW_M
-            # float64: 00_world reports the finger opening as a Python float, and the planner compares it as one
+            # float64: 00_world reports the finger opening as a Python float,
+            # and the planner compares it as one
             "finger_width_m": spaces.Box(FINGER_WIDTH_LOW_M, FINGER_WIDTH_HIGH_M, (), np.float64),
         }
     )

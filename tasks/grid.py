@@ -47,7 +47,8 @@ def cell_of(xy):
 
 
 def partial_credit(cell, target):
-    """The paper's egg-carton score: 1 in the target cell, 0.5 in a side neighbour, 0.25 in a diagonal one, else 0."""
+    """The paper's egg-carton score: 1 in the target cell, 0.5 in a side neighbour,
+    0.25 in a diagonal one, else 0."""
     steps = None if cell is None else (abs(cell[0] - target[0]), abs(cell[1] - target[1]))
     return {(0, 0): 1.0, (0, 1): 0.5, (1, 0): 0.5, (1, 1): 0.25}.get(steps, 0.0)
 
@@ -74,8 +75,9 @@ def sample(split, rng, colors=None, shapes=None):
 
 
 def load(world, scene):
-    """The tabletop's bodies and the target cell as a named region: the camera never moves, so the cell's box
-    on the third-person image goes in the registry, and the grounder (02_prompts) finds it as it finds a body."""
+    """The tabletop's bodies and the target cell as a named region: the camera never moves, so the cell's
+    box on the third-person image goes in the registry, and the grounder (02_prompts) finds it as it finds
+    a body."""
     tabletop.load(world, scene)
     row, col = scene["place_cell"]
     corners = [

@@ -1,7 +1,7 @@
 """tasks/pick.py: "pick up the red cube": the paper's coloured-egg protocol, in small.
 
-Four training colours (blue, pink, red, yellow; purple and green held out) on four of the 16 cells (the other 12
-held out). No trays: the task ends with the object held up.
+Four training colours (blue, pink, red, yellow; purple and green held out) on four of the 16 cells
+(the other 12 held out). No trays: the task ends with the object held up.
 """
 
 import importlib
@@ -11,8 +11,9 @@ base = importlib.import_module("tasks.base")
 common = importlib.import_module("tasks.common")  # the shared failures and success checks
 tabletop = importlib.import_module("tasks.tabletop")
 
-# The egg protocol's pools: 4 training colours (purple and green held out) and 4 of the 16 cells in training,
-# 12 held out. These 4 share no edge or corner. Split ood_cell holds out grid targets only: for pick it is `id`.
+# The egg protocol's pools: 4 training colours (purple and green held out) and 4 of the 16 cells in
+# training, 12 held out. These 4 share no edge or corner. Split ood_cell holds out grid targets only:
+# for pick it is `id`.
 PICK_COLORS, PICK_CELLS = ("blue", "pink", "red", "yellow"), ((0, 1), (1, 3), (2, 0), (3, 2))
 PICK_OOD_CELLS = tuple((r, c) for r in range(4) for c in range(4) if (r, c) not in PICK_CELLS)
 SPLITS = {"id": dict(target_colors=PICK_COLORS, cells=PICK_CELLS)}

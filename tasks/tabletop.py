@@ -207,7 +207,8 @@ class PickAndPlaceExpert(base.WaypointExpert):
         return self.RELEASE_Z_M
 
     def plan(self):
-        """The waypoints of the current pair: grasp its object, carry it over its place, lower, open, retreat."""
+        """The waypoints of the current pair: grasp its object, carry it over its place,
+        lower, open, retreat."""
         obj_name, place_name = self.world.scene["pairs"][self.pair]
         steps, (px, py) = self.grasp(obj_name), self.place_xy(place_name)
         release_z = self.release_z(obj_name, place_name)
