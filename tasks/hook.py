@@ -1,17 +1,19 @@
 """tasks/hook.py: "pick up the hook, then put the yellow basket in the red bin": tool use, events by rising.
 
-The paper's tool-use appendix grasps a spoon, scoops beans from one bowl and pours them into another: the gripper
-closes once and stays closed, so its event (Eq. 2) fires once, and the paper marks subtask boundaries by the hand
-rising (01_planner's z_rise). Here the closed hand carries a hook, lifts a basket of beans by its arch, lowers it
-into one of two bins and draws the hook out. 01_planner's rule-based split gives three subtasks, each ended by a rise:
+The paper's tool-use appendix grasps a spoon, scoops beans from one bowl and pours them into another: the
+gripper closes once and stays closed, so its event (Eq. 2) fires once, and the paper marks subtask boundaries
+by the hand rising (01_planner's z_rise). Here the closed hand carries a hook, lifts a basket of beans by its
+arch, lowers it into one of two bins and draws the hook out. 01_planner's rule-based split gives three
+subtasks, each ended by a rise:
 
     hand z:   ^ lift          ^ hook lift                 ^ retreat        (the expert's RISES)
     subtask:  pick up the hook | pick up the yellow basket | place the yellow basket in the red bin
     gripper:  closes once, on the hook, before the first rise, and never opens again
 
-Why not the spoon: pybullet holds a tool in a parallel gripper by a few contact points, so a spoon swept through
-beans 12 cm ahead of the fingers turned in the hand (0.2-0.4 rad) or slid out, and one layer of spheres (a deeper
-pile costs 0.6-1.1 ms per physics step: too slow) was pushed ahead of the spoon, not onto it (0-5 of 9 arrived).
+Why not the spoon: pybullet holds a tool in a parallel gripper by a few contact points, so a spoon swept
+through beans 12 cm ahead of the fingers turned in the hand (0.2-0.4 rad) or slid out, and one layer of
+spheres (a deeper pile costs 0.6-1.1 ms per physics step: too slow) was pushed ahead of the spoon, not onto it
+(0-5 of 9 arrived).
 A hook under an arch carries its load by gravity alone, and the beans still spill if the basket tips.
 """
 
@@ -26,8 +28,9 @@ common = importlib.import_module("tasks.common")  # the shared success helpers
 tabletop = importlib.import_module("tasks.tabletop")  # the training colours
 COLORS, TRAIN_COLORS = world_lib.COLORS, tabletop.TRAIN_COLORS
 
-# --- Splits. id: the baskets stand 5.5-8.5 cm either side of the centre line; ood_position: 11.5-13.5 cm, where no
-# demo put one; ood_color: the named basket and the destination bin take colours no demo showed (purple, green).
+# --- Splits. id: the baskets stand 5.5-8.5 cm either side of the centre line; ood_position: 11.5-13.5 cm,
+# where no demo put one; ood_color: the named basket and the destination bin take colours no demo showed
+# (purple, green).
 SPLITS = {"id": dict(named_colors=TRAIN_COLORS, basket_y_m=(0.055, 0.085))}
 SPLITS["ood_color"] = {**SPLITS["id"], "named_colors": ("purple", "green")}
 SPLITS["ood_position"] = {**SPLITS["id"], "basket_y_m": (0.115, 0.135)}
@@ -139,8 +142,8 @@ def boxes(world, parts, rgb, mass, pos):
 
 
 def open_box(half, wall, arch=0.0, t=0.004):
-    """A floor and four walls standing on it (only the floor touches the table: fewer contacts to solve), and for
-    a basket two posts on its side walls holding a bar along y at height `arch`."""
+    """A floor and four walls standing on it (only the floor touches the table: fewer contacts to solve), and
+    for a basket two posts on its side walls holding a bar along y at height `arch`."""
     z, h = (wall + t) / 2, (wall - t) / 2
     parts = [
         ([0, 0, t / 2], [half, half, t / 2]),
@@ -160,7 +163,8 @@ def open_box(half, wall, arch=0.0, t=0.004):
 
 
 def hook_parts():
-    """Handle (grip at the origin), stem, tine along +x with a notch at its tip, a wide foot so it lies level."""
+    """Handle (grip at the origin), stem, tine along +x with a notch at its tip,
+    a wide foot so it lies level."""
     (hw, hh), tip = HANDLE_HALF_M, -STEM_M + TIP_M / 2
     return [
         ([(HANDLE_M - 0.015) / 2, 0, 0], [(HANDLE_M + 0.015) / 2, hw, hh]),
@@ -173,7 +177,8 @@ def hook_parts():
 
 
 def load(world, scene):
-    """Bins (static), baskets (20 g) with four beans each (1 g), the hook (50 g), each named in the registry."""
+    """Bins (static), baskets (20 g) with four beans each (1 g), the hook (50 g),
+    each named in the registry."""
     (hook, *baskets), bin_parts = scene["objects"], open_box(BIN_HALF_M, BIN_WALL_M)
     for box in scene["containers"]:
         world.registry[box["name"]] = boxes(world, bin_parts, COLORS[box["color"]], 0, [*box["xy"], 0.0])
@@ -277,9 +282,10 @@ def inside(world, xyz, box_name, half, below_m):
 
 
 def evaluate(world):
-    """Success: the basket rests in the named bin, DELIVERED_FRACTION of its beans in that bin, and the hook is
-    carried back up (RAISED_Z_M). Failures: tool_dropped (the hook left the hand after the lift), spilled (too many
-    beans outside the basket and the bin for success), wrong_container (the basket released in the other bin).
+    """Success: the basket rests in the named bin, DELIVERED_FRACTION of its beans in that bin, and the hook
+    is carried back up (RAISED_Z_M). Failures: tool_dropped (the hook left the hand after the lift), spilled
+    (too many beans outside the basket and the bin for success), wrong_container (the basket released in the
+    other bin).
     Facts: beans_delivered (in the named bin), beans_lost (on the table), basket_in_bin, hook_raised."""
     (_, _), (basket, bin_name) = world.scene["pairs"]
     other_bin = next(c["name"] for c in world.scene["containers"] if c["name"] != bin_name)
