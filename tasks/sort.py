@@ -1,17 +1,19 @@
 """tasks/sort.py: "sort the banana": the paper's waste-sorting categorisation (Sec. 4.4, appendix table
 "Categorization results"), in small.
 
-Three bins, one per waste category: green for recyclables, red for kitchen waste, navy for other waste (the paper's
-box is black, but the prompts are drawn in black and white, so no scene entity is). Four to six objects of several
-categories stand on the table; the instruction names one and never its bin: which bin is right is world knowledge.
+Three bins, one per waste category: green for recyclables, red for kitchen waste, navy for other waste (the
+paper's box is black, but the prompts are drawn in black and white, so no scene entity is). Four to six
+objects of several categories stand on the table; the instruction names one and never its bin: which bin is
+right is world knowledge.
 System 2 has it (TASK.knowledge gives 01_planner's stub VLM the category table; a real VLM has its own);
-System 1 sees the object's words, the images and, for VP-VLA, the crosshair on the object and the box on its bin.
+System 1 sees the object's words, the images and, for VP-VLA, the crosshair on the object and the box
+on its bin.
 
-Twelve training objects (4 per category, the paper's) and six novel ones (2 per category) for ood_object, with the
-paper's traps: the red shoe has the black shoe's shape and the red (kitchen waste) bin's colour; the blue cup is the
-beige cup in another colour; the scrambled cube is the puzzle cube with its stickers mixed up (the paper's scrambled
-Rubik's cube); the sponge (other waste) is the yellow of the banana and the corn (kitchen waste), and the pear
-(kitchen waste) is green, the recyclables bin's colour. The carrot is new in shape only.
+Twelve training objects (4 per category, the paper's) and six novel ones (2 per category) for ood_object, with
+the paper's traps: the red shoe has the black shoe's shape and the red (kitchen waste) bin's colour; the blue
+cup is the beige cup in another colour; the scrambled cube is the puzzle cube with its stickers mixed up (the
+paper's scrambled Rubik's cube); the sponge (other waste) is the yellow of the banana and the corn (kitchen
+waste), and the pear (kitchen waste) is green, the recyclables bin's colour. The carrot is new in shape only.
 Splits: id (a training object is the target), ood_object (a novel one is; the others are training objects),
 ood_position (training objects on the grid cells id never uses).
 """
@@ -113,8 +115,9 @@ def shoe(rgb):  # a sole, and the heel's upper
 
 
 def puzzle_cube(scrambled):
-    """A 5 cm cube: a dark core, 2x2 stickers on top and two strips on each side (a compound shape takes at most
-    16 parts). Solved: one colour per face. Scrambled: the same parts, each sticker's colour drawn (seed 3)."""
+    """A 5 cm cube: a dark core, 2x2 stickers on top and two strips on each side (a compound shape takes at
+    most 16 parts). Solved: one colour per face. Scrambled: the same parts, each sticker's colour drawn
+    (seed 3)."""
     h, t, gap, rng = 0.025, 0.002, 0.0015, np.random.default_rng(3)
     parts = [("box", (h - t,) * 3, (0, 0, 0), (30, 30, 30))]
     for face, (axis, sign) in enumerate(((2, 1), (0, 1), (0, -1), (1, 1), (1, -1))):
@@ -195,7 +198,8 @@ SHAPES = {
 
 # --- The scene: the target, 3-5 other training objects, three bins --------------------------------
 def sample(split, rng, colors=None, shapes=None):
-    """4-6 objects of at least two categories on the split's cells, the bins in a random order of the three slots."""
+    """4-6 objects of at least two categories on the split's cells,
+    the bins in a random order of the three slots."""
     if colors or shapes:
         raise world_lib.UserError(
             "--colors and --shapes choose the cubes of the tabletop tasks; the sort task's "
@@ -257,11 +261,12 @@ def part_half_extents(shape, size, yaw):
 
 
 def build_object(world, name, xy, yaw, parts=None, base_z=0.0):
-    """The parts as one visual shape, their bounding box as the one collision shape: a box rests without rolling
-    and costs the physics what a cube does (rolling friction on round parts made a control step ~3x slower). The
-    body's origin is the box's centre, so scoring's heights (lifted, resting) mean what they mean for a cube.
-    parts: PARTS[name] unless given (tasks/kitchen.py's objects); base_z: the height it stands on (a
-    plate's top)."""
+    """The parts as one visual shape, their bounding box as the one collision shape: a box rests without
+    rolling and costs the physics what a cube does (rolling friction on round parts made a control step ~3x
+    slower). The body's origin is the box's centre, so scoring's heights (lifted, resting) mean what they mean
+    for a cube.
+    parts: PARTS[name] unless given (tasks/kitchen.py's objects);
+    base_z: the height it stands on (a plate's top)."""
     parts = [
         (shape, size, np.array(offset, float), rgb, turn[0] if turn else 0.0)
         for shape, size, offset, rgb, *turn in (PARTS[name] if parts is None else parts)
