@@ -1,6 +1,7 @@
 """The tool-use task of tasks/hook.py: its expert, its rise-marked subtasks, its success rule, the destination
 bin in the camera's view, and the re-plan after a dropped hook."""
 
+import contextlib
 import json
 
 import numpy as np
@@ -45,6 +46,7 @@ def test_the_instruction_splits_into_one_subtask_per_rise():
     assert len(hook.RISES) == 3
 
 
+@contextlib.contextmanager
 def expert_phases():
     """Within the context, every hook Expert.act appends its phase name to the list it yields."""
     phases, act = [], hook.Expert.act
@@ -57,20 +59,20 @@ def expert_phases():
 
 @pytest.fixture(scope="module")
 def demo(world, tmp_path_factory):
-    """One recorded demo of the task's own seed family (00_world.record, as 04_train records them), and the expert's
-    phase at each of its frames."""
+    """One recorded demo of the task's own seed family (00_world.record, as 04_train records them), and the
+    expert's phase at each of its frames."""
     folder = tmp_path_factory.mktemp("hook_demo")
-    for phases in expert_phases():
+    with expert_phases() as phases:
         assert C.record(str(folder), 1, seed=hook.TASK.demo_seed, task="hook", world=world)["recorded"] == 1
     return W.load_episode(str(folder / "episode_00000.npz")), phases
 
 
 @pytest.fixture(scope="module")
 def miss_demo(world):
-    """An expert episode whose first grasp closes on air behind the handle, rises, reopens and tries again, as an
-    episode dict with its scene (what a recorded one holds), and the expert's phases."""
+    """An expert episode whose first grasp closes on air behind the handle, rises, reopens and tries again, as
+    an episode dict with its scene (what a recorded one holds), and the expert's phases."""
     scene = tasks_lib.get("hook").sample("id", W.episode_rng(5, 0))
-    for phases in expert_phases():
+    with expert_phases() as phases:
         result = C.run_expert(world, scene, 120, miss=True)
     assert result["success"], result["reason"]
     return dict(
@@ -79,8 +81,9 @@ def miss_demo(world):
 
 
 def test_z_rise_events_fire_at_the_plans_rises_and_the_gripper_only_at_the_grasp(demo):
-    """A recorded demo (the task's own seed family): the z_rise detector fires once in each of the expert's RISES
-    phases, in order, and nowhere else; the gripper detector fires once, while grasping the hook, before them."""
+    """A recorded demo (the task's own seed family): the z_rise detector fires once in each of the expert's
+    RISES phases, in order, and nowhere else; the gripper detector fires once, while grasping the hook, before
+    them."""
     episode, phases = demo
     assert len(phases) == len(episode["ee_pos"]) and episode["meta"]["seed"] == hook.TASK.demo_seed
     rise, grip = planner.EventDetector("z_rise"), planner.EventDetector("gripper")
@@ -97,15 +100,16 @@ def test_z_rise_events_fire_at_the_plans_rises_and_the_gripper_only_at_the_grasp
     )  # the hook is still held
 
 
-# --- The annotation of a demo (02_prompts.annotate, what 04_train trains on) ----------------------------------
+# --- The annotation of a demo (02_prompts.annotate, what 04_train trains on) --------------------------------
 def key_frames(frames):
     return [t for t, f in enumerate(frames) if f["key_frame"]]
 
 
 def test_a_demos_key_frames_are_at_its_rises_and_its_targets_go_hook_basket_bin(demo):
-    """annotate picks the z_rise event from the demo's stored scene: key frames at t = 0 and at the three rises, and
-    the grounding targets (the JSON the policy learns) go: a point on the hook, a point on the basket once the hook
-    is held, the destination bin's box once the basket is lifted, and never the other bin."""
+    """annotate picks the z_rise event from the demo's stored scene: key frames at t = 0 and at the three
+    rises, and the grounding targets (the JSON the policy learns) go: a point on the hook, a point on the
+    basket once the hook is held, the destination bin's box once the basket is lifted, and never the other
+    bin."""
     episode, phases = demo
     frames = prompts.annotate(episode)
     keys = key_frames(frames)
@@ -131,9 +135,10 @@ def test_a_demos_key_frames_are_at_its_rises_and_its_targets_go_hook_basket_bin(
 
 
 def test_a_missed_grasp_rises_too_and_the_hooks_pick_waits_for_the_real_one(miss_demo):
-    """The miss demos (04_train records 10% of them): the hand closes on air, rises, reopens and grasps again. That
-    first rise is a key frame that keeps "pick up the hook" (closed on nothing); the rise after the real grasp ends
-    it, though the gripper read "closed" at both rises; then the basket's two subtasks as in any demo."""
+    """The miss demos (04_train records 10% of them): the hand closes on air, rises, reopens and grasps again.
+    That first rise is a key frame that keeps "pick up the hook" (closed on nothing); the rise after the real
+    grasp ends it, though the gripper read "closed" at both rises; then the basket's two subtasks as in any
+    demo."""
     episode, phases = miss_demo
     frames = prompts.annotate(episode)
     keys = key_frames(frames)
@@ -143,8 +148,8 @@ def test_a_missed_grasp_rises_too_and_the_hooks_pick_waits_for_the_real_one(miss
 
 
 def test_annotate_with_gripper_events_never_moves_past_the_basket(demo):
-    """event="gripper" overrides the task's: one event, at the grasp, so the prompts stay on the basket (what the
-    closed loop's --event gripper does)."""
+    """event="gripper" overrides the task's: one event, at the grasp, so the prompts stay on the basket (what
+    the closed loop's --event gripper does)."""
     episode, _ = demo
     frames = prompts.annotate(episode, event="gripper")
     assert len(key_frames(frames)) == 2 and frames[-1]["subtask_index"] == 1 and frames[-1]["phase"] == "pick"
@@ -215,11 +220,11 @@ def test_the_closed_loop_takes_the_tasks_event_unless_told_otherwise():
         assert agent.planner.detector.mode == expected, (task, event)
 
 
-# --- The closed loop: which event the planner watches decides where the prompts go ---------------------------
+# --- The closed loop: which event the planner watches decides where the prompts go --------------------------
 class ExpertChunks:
-    """Stands in for a trained `full` System 1: each chunk is the scripted expert's next action, so the arm really
-    grasps the hook, lifts the basket and sets it in the bin while 05_rollout's agent runs its planner, grounding and
-    prompt images around it (no training needed). .phases: the expert's phase at each chunk."""
+    """Stands in for a trained `full` System 1: each chunk is the scripted expert's next action, so the arm
+    really grasps the hook, lifts the basket and sets it in the bin while 05_rollout's agent runs its planner,
+    grounding and prompt images around it (no training needed). .phases: the expert's phase at each chunk."""
 
     def __init__(self, world):
         self.world, self.variant, self.resolution = world, load("03_policy").VARIANTS["full"], 64
@@ -235,8 +240,9 @@ class ExpertChunks:
 
 
 def run_loop(world, event):
-    """One hook episode in the agent's loop -> (result, and at each step: the expert's phase, the planner's subtask
-    index, the grounded prompts with "boxes", where the basket and the destination bin are in that step's image)."""
+    """One hook episode in the agent's loop -> (result, and at each step: the expert's phase, the planner's
+    subtask index, the grounded prompts with "boxes", where the basket and the destination bin are in that
+    step's image)."""
     rollout = load("05_rollout")
     scene = tasks_lib.get("hook").sample("id", W.episode_rng(0, 3))
     system1 = ExpertChunks(world)
@@ -265,8 +271,8 @@ def inside(xy, box):
 
 
 def test_the_loop_with_z_rise_events_moves_the_prompt_to_the_bin_once_the_basket_is_lifted(world):
-    """The task's own event (z_rise): the planner proceeds at the hook's lift and at the basket's (the expert's
-    "hook lift"); before that the prompt is a crosshair, from then on the destination bin's box."""
+    """The task's own event (z_rise): the planner proceeds at the hook's lift and at the basket's (the
+    expert's "hook lift"); before that the prompt is a crosshair, from then on the destination bin's box."""
     phases, indices, frames, (basket, bin_name) = run_loop(world, "")
     to_place = indices.index(2)
     assert phases[to_place] == "hook lift" and 0 < indices.index(1) < to_place
@@ -277,8 +283,9 @@ def test_the_loop_with_z_rise_events_moves_the_prompt_to_the_bin_once_the_basket
 
 
 def test_the_loop_with_gripper_events_keeps_the_prompt_on_the_basket(world):
-    """--event gripper on the same scene: the only event is the grasp of the hook, so the planner moves on to the
-    basket once and never again; the crosshair stays on the basket while the expert carries it to the bin."""
+    """--event gripper on the same scene: the only event is the grasp of the hook, so the planner moves on to
+    the basket once and never again; the crosshair stays on the basket while the expert carries it to the
+    bin."""
     phases, indices, frames, (basket, _) = run_loop(world, "gripper")
     assert max(indices) == 1 and phases[indices.index(1)] in ("grasp", "lift")
     assert all(f["phase"] == "pick" for f in frames)
@@ -374,8 +381,8 @@ def test_a_hook_dropped_while_placing_sends_the_planner_back_to_the_hook(world, 
 
 @pytest.mark.parametrize("width_m", [0.0, -2e-8])
 def test_a_hand_shut_on_nothing_at_a_rise_reads_empty_even_a_hair_under_zero(width_m):
-    """Shut on nothing, the fingers measure 0 or a hair under it (the prompt writes -0.000): either way the stub
-    VLM sees an empty hand at the rise and keeps the hook's pick, as after the drop above."""
+    """Shut on nothing, the fingers measure 0 or a hair under it (the prompt writes -0.000): either way the
+    stub VLM sees an empty hand at the rise and keeps the hook's pick, as after the drop above."""
     prompt = planner.completion_prompt(
         "pick up the hook, then put the red basket in the blue bin",
         "pick up the hook",
