@@ -7,8 +7,8 @@ every flag validated, no evaluation on the checkpoint's own demo seeds, and the 
 giving the same episodes.
 
 The checkpoint comes from `04_train.py --demos one_step=2,pick=2 --steps 6` run once per module on the
-session's demos (tests/conftest.py); it does not
-pick anything up, which is fine: these tests check the loop, not the learning (make demo's success table does)."""
+session's demos (tests/conftest.py); it does not pick anything up, which is fine: these tests check the
+loop, not the learning (make demo's success table does)."""
 
 import json
 import os

@@ -39,7 +39,8 @@ DECOMPOSITIONS = [
         PICK_PLACE + ["pick up the pink cylinder", "place the pink cylinder in the navy tray"],
     ),
     (
-        "put the red cube in the blue tray; put the lime cube in the cyan tray. put the brown cube in the gray tray",
+        "put the red cube in the blue tray; put the lime cube in the cyan tray. "
+        "put the brown cube in the gray tray",
         PICK_PLACE
         + [
             "pick up the lime cube",
@@ -349,7 +350,8 @@ def test_messy_but_valid_answers_are_accepted_first_time(messy):
         GOOD.replace('"continue"', '"maybe"'),  # wrong decision word
         '{"decision": continue, "target_object": red cube}',  # invalid JSON
         "I cannot tell from these images.",
-        '{"decision": "proceed", "target_object": "red cube", "target_location": null}',  # place without a location
+        # place without a location
+        '{"decision": "proceed", "target_object": "red cube", "target_location": null}',
     ],
 )
 def test_invalid_answers_are_retried(invalid):
@@ -533,8 +535,9 @@ def test_z_rise_planner_on_a_tool_use_trace():
 
 
 def test_a_rise_prompt_tells_the_vlm_that_a_held_tool_keeps_the_gripper_closed():
-    """Tool use: with a rise as the notice, a real VLM is told to judge progress from the images and the rise, since
-    the gripper stays closed on the tool; the paper's sections stay, and a gripper-event prompt says nothing of it."""
+    """Tool use: with a rise as the notice, a real VLM is told to judge progress from the images and the rise,
+    since the gripper stays closed on the tool; the paper's sections stay, and a gripper-event prompt says
+    nothing of it."""
     rise = P.completion_prompt(
         "t",
         "pick up the yellow basket",
@@ -616,9 +619,9 @@ BASKET_PLACE = "place the yellow basket in the red bin"
     ],
 )
 def test_the_stub_judges_a_held_tools_rises(current, nxt, change, width, decision, obj, loc):
-    """z_rise events on the hook task (tasks/hook.py): the first rise ends the hook's pick if the hand holds it
-    (the gripper closed since the last call, on the hook, not on air); later rises, with the gripper closed on the
-    hook all along (no change), each end a subtask."""
+    """z_rise events on the hook task (tasks/hook.py): the first rise ends the hook's pick if the hand holds
+    it (the gripper closed since the last call, on the hook, not on air); later rises, with the gripper closed
+    on the hook all along (no change), each end a subtask."""
     prompt = P.completion_prompt("some task", current, nxt, True, change, rise_m=0.06, finger_width_m=width)
     answer = json.loads(P.StubVLM()(prompt, []))
     assert (answer["decision"], answer["target_object"], answer["target_location"]) == (decision, obj, loc)

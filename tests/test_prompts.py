@@ -135,8 +135,8 @@ COLORS = {  # the shape of 00_world.COLORS; copied so this test needs no simulat
 
 
 def shaded_scene():
-    """A beige table with shaded squares of every colour (brightness 0.6..0.94 left to right, as the renderer shades faces), and a
-    small red decoy: the grounder must keep the big red square, as SAM3's best mask."""
+    """A beige table with shaded squares of every colour (brightness 0.6..0.94 left to right, as the renderer
+    shades faces), and a small red decoy: the grounder must keep the big red square, as SAM3's best mask."""
     rgb = np.empty((224, 224, 3), np.float32)
     rgb[:] = (175, 160, 140)
     squares = {}

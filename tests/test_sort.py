@@ -1,5 +1,5 @@
-"""The waste-sorting task (tasks/sort.py): its scenes, objects, success rule and expert, the planner's category
-knowledge (01_planner), and what System 1's vocabulary can know of a novel object (03_policy)."""
+"""The waste-sorting task (tasks/sort.py): its scenes, objects, success rule and expert, the planner's
+category knowledge (01_planner), and what System 1's vocabulary can know of a novel object (03_policy)."""
 
 import json
 import os
@@ -72,7 +72,8 @@ def test_every_object_fits_the_gripper_and_a_compound_shape(world):
 
 
 def with_target(s, name, yaw=None):
-    """The scene with its target object replaced by `name` (standing where the target stood), sent to its bin."""
+    """The scene with its target object replaced by `name` (standing where the target stood),
+    sent to its bin."""
     others = [o for o in s["objects"] if o["name"] not in (name, s["target_object"])]
     target = dict(next(o for o in s["objects"] if o["name"] == s["target_object"]), name=name)
     target["yaw"] = target["yaw"] if yaw is None else yaw
@@ -88,7 +89,8 @@ def with_target(s, name, yaw=None):
 
 
 def test_every_object_is_visible_at_the_policys_64_px(world):
-    """Each object covers at least 6 pixels of the policy's 64 x 64 view (its mask, averaged down as the image is)."""
+    """Each object covers at least 6 pixels of the policy's 64 x 64 view
+    (its mask, averaged down as the image is)."""
     for name in S.PARTS:
         obs = world.reset(with_target(scene("id", 0), name), tasks_lib.load)
         mask = (obs["seg"] == world.registry[name]).astype(np.float32)
@@ -145,8 +147,9 @@ def test_expert_sorts_on_every_split(world, split):
 
 
 def test_a_missed_grasp_closes_on_air_beside_a_long_object(world):
-    """The miss goes 8 cm past the object's centre. At one_step's 5.5 cm it lands on the end of a 10 cm banana: of
-    these 6 episodes, one miss holds it and two knock it out of place (wrong_object, wrong_container)."""
+    """The miss goes 8 cm past the object's centre. At one_step's 5.5 cm it lands on the end of a 10 cm
+    banana: of these 6 episodes, one miss holds it and two knock it out of place (wrong_object,
+    wrong_container)."""
     for i in range(6):
         result = C.run_expert(world, with_target(scene("id", i, seed=5), "banana", yaw=0.3), 120, miss=True)
         closed = result["data"]["gripper_closed"] > 0.5
@@ -193,9 +196,9 @@ def test_an_object_outside_the_table_is_a_clear_planner_error():
 
 
 def test_no_novel_objects_word_is_in_system_1s_vocabulary():
-    """The vocabulary of training on id demos (03_policy.Vocab.build over their instructions) lacks every word that
-    makes a novel object novel: "pear", "carrot", "sponge", and "red", "blue", "scrambled" of the shoe, cup and cube
-    whose kind ("shoe", "cup", "cube") the training objects share, as the paper's traps do."""
+    """The vocabulary of training on id demos (03_policy.Vocab.build over their instructions) lacks every word
+    that makes a novel object novel: "pear", "carrot", "sponge", and "red", "blue", "scrambled" of the shoe,
+    cup and cube whose kind ("shoe", "cup", "cube") the training objects share, as the paper's traps do."""
     vocab = policy_lib.Vocab.build([scene("id", i, seed=1000)["instruction"] for i in range(300)])
     training_words = {w for name in S.TRAIN for w in policy_lib.Vocab.split(name)}
     assert training_words <= set(vocab.words)  # 300 demos saw every training object

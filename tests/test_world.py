@@ -252,7 +252,8 @@ def test_a_new_world_prints_nothing_on_stdout(capfd):
 
 @pytest.mark.parametrize("task", ["one_step", "grid", "pick", "hook"])
 def test_an_idle_arm_times_out_with_a_reason_on_every_task(world, task):
-    """A timeout is classified (here: the gripper never closed) on every task, the grid's named cell included."""
+    """A timeout is classified (here: the gripper never closed) on every task,
+    the grid's named cell included."""
     world.reset(tasks_lib.get(task).sample("id", W.episode_rng(0, 0)), tasks_lib.load)
     for _ in range(3):
         world.step([0.0, 0.0, 0.0, 0.0])
