@@ -33,7 +33,7 @@ def parse_listing(stdout):
                 flags[word] = words[i + 1] if has_value else True
         jobs.append((match.group(4), flags, bool(match.group(3))))
     assert jobs and all(
-        int(LINE.match(l).group(2)) == len(jobs) for l in stdout.splitlines() if LINE.match(l)
+        int(LINE.match(line).group(2)) == len(jobs) for line in stdout.splitlines() if LINE.match(line)
     )
     return jobs
 

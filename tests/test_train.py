@@ -364,7 +364,7 @@ def torchrun(args, tmp_path):
         pytest.skip("this torch build has no gloo backend")
     if importlib.util.find_spec("torch.distributed.run") is None:
         pytest.skip("torch.distributed.run (torchrun) is not available")
-    for attempt in range(3):
+    for _attempt in range(3):
         command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", *args]
         done = subprocess.run(command, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
         if done.returncode == 0 or not any(race in done.stdout + done.stderr for race in STARTUP_RACE):
@@ -595,7 +595,7 @@ def test_hook_demos_are_a_family_of_their_own_annotated_with_the_tasks_event(tmp
     """--demos hook=1 records tool-use demos (tasks/hook.py) with that task's seed into demos_dir_hook; their
     annotation runs the planner on the task's z_rise event (key frames at t = 0 and the three rises), and the
     cache is keyed by that event too: a task whose EVENT changed is annotated again, not read from the cache."""
-    hook, world_lib = load("tasks.hook"), load("00_world")
+    hook = load("tasks.hook")
     cfg = train.Config(demos_dir=str(tmp_path / "demos"), demos="hook=1")
     assert train.demo_families(cfg) == [("hook", 1, str(tmp_path / "demos_hook"), hook.TASK.demo_seed)]
     files = train.ensure_demos(cfg)

@@ -1,23 +1,28 @@
-"""tools/dump.py: a fingerprint of the episodes one commit's code gives, so that a study's records from an older
-commit can be shown to hold at a later one, or shown not to.
+"""tools/dump.py: a fingerprint of the episodes one commit's code gives, so that a study's records from an
+older commit can be shown to hold at a later one, or shown not to.
 
-    python tools/dump.py --commits b3038b1,HEAD     # ~10 min: results/dump/<commit>.json each, then the comparison
-    python tools/dump.py --commits 543d67d,HEAD --studies paper,sort,hook --out results/dump/all   # + their cells
+    python tools/dump.py --commits b3038b1,HEAD
+        # ~10 min: results/dump/<commit>.json each, then the comparison
+    python tools/dump.py --commits 543d67d,HEAD --studies paper,sort,hook --out results/dump/all
+        # + their cells
 
-For each commit, in a temporary `git worktree` of it (this checkout is not touched), one process with one thread:
-  - the scene and the expert's actions of 3 episodes of every make paper cell (evaluation seed 0, as the study);
+For each commit, in a temporary `git worktree` of it (this checkout is not touched), one process with one
+thread:
+  - the scene and the expert's actions of 3 episodes of every make paper cell (evaluation seed 0, as the
+    study);
   - a few demo files of each family of make paper's demo mix (04_train.py records them), array by array;
-  - a short training on them (20 steps): the weights, tensor by tensor, and the loss curve; and the same training
-    with --precision bf16 (the precision `auto` picks on a CPU with AMX), its weights;
+  - a short training on them (20 steps): the weights, tensor by tensor, and the loss curve; and the same
+    training with --precision bf16 (the precision `auto` picks on a CPU with AMX), its weights;
   - 2 closed-loop episodes of that checkpoint per cell: the actions, the outcome and its reason;
-  - the same 2 episodes guided: the checkpoint's agent (planner, grounding, prompt image, policy) runs at every
-    step, but the expert's action is executed, so every planner event of a successful episode happens; its
-    actions, phases and prompt images are recorded.
+  - the same 2 episodes guided: the checkpoint's agent (planner, grounding, prompt image, policy) runs at
+    every step, but the expert's action is executed, so every planner event of a successful episode happens;
+    its actions, phases and prompt images are recorded.
 Each item is a sha256, so a difference names the cell, episode, file or tensor where the code parted.
 
-The probe below runs inside each worktree and uses only what 04_train.py and 05_rollout.py have had throughout
-(the training flags, parse_config, make_agent, evaluate and run_episode); a commit that renames one of them
-needs the probe to follow. Run it again at each new HEAD a study's report relies on (tests/test_stale_tables.py).
+The probe below runs inside each worktree and uses only what 04_train.py and 05_rollout.py have had
+throughout (the training flags, parse_config, make_agent, evaluate and run_episode); a commit that renames
+one of them needs the probe to follow. Run it again at each new HEAD a study's report relies on
+(tests/test_stale_tables.py).
 """
 
 import json
@@ -63,9 +68,9 @@ def array_sha(value):
     return sha(str((value.dtype.str, value.shape)).encode() + np.ascontiguousarray(value).tobytes())
 rollout = importlib.import_module("05_rollout")
 def canonical(scene):
-    """A scene as the dump compares it. Since the task contract, a sort object names its colour (None) and its
-    shape (its own name), keys no chapter reads for a sort episode: compared without them, so that a dump of an
-    older commit can match (its actions, prompts, outcomes and weights are hashed as they are)."""
+    """A scene as the dump compares it. Since the task contract, a sort object names its colour (None) and
+    its shape (its own name), keys no chapter reads for a sort episode: compared without them, so that a dump
+    of an older commit can match (its actions, prompts, outcomes and weights are hashed as they are)."""
     if scene.get("task") != "sort":
         return scene
     objects = [{k: v for k, v in o.items() if k not in ("color", "shape")} for o in scene["objects"]]
@@ -104,9 +109,9 @@ def recording_episode(world, scene, agent, max_steps, keep_frames=False):
         del agent.act, agent.reset
     scene_text = json.dumps(canonical(scene), sort_keys=True,
                             default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
-    episodes.append(dict(scene=sha(scene_text.encode()), actions=array_sha(np.array(actions)), steps=len(actions),
-                         prompts=sha("\n".join(prompts).encode()), success=bool(result["success"]),
-                         reason=result["reason"]))
+    episodes.append(dict(scene=sha(scene_text.encode()), actions=array_sha(np.array(actions)),
+                         steps=len(actions), prompts=sha("\n".join(prompts).encode()),
+                         success=bool(result["success"]), reason=result["reason"]))
     return result
 rollout.run_episode = recording_episode
 def cells(policy, n):
@@ -120,20 +125,23 @@ def cells(policy, n):
     return out
 dump = dict(expert=cells("expert", args["expert_episodes"]))
 demos, run = os.path.abspath("probe_demos/demos"), os.path.abspath("probe_run")
-subprocess.run([sys.executable, "04_train.py", *args["train"], "--demos-dir", demos, "--out", run], check=True,
-               stdout=sys.stderr)
+subprocess.run([sys.executable, "04_train.py", *args["train"], "--demos-dir", demos, "--out", run],
+               check=True, stdout=sys.stderr)
 dump["demos"] = {}
 for path in sorted(glob.glob(demos + "*/episode_*.npz")):
     with np.load(path) as npz:
-        dump["demos"][os.path.relpath(path, os.path.dirname(demos))] = {k: demo_array_sha(npz, k) for k in sorted(npz.files)}
+        dump["demos"][os.path.relpath(path, os.path.dirname(demos))] = {
+            k: demo_array_sha(npz, k) for k in sorted(npz.files)}
 state = torch.load(os.path.join(run, "policy.pt"), map_location="cpu", weights_only=True)["state_dict"]
-dump["weights"] = {name: array_sha(t.detach().view(torch.int16).numpy() if t.dtype == torch.bfloat16 else t.numpy())
-                   for name, t in sorted(state.items())}
+dump["weights"] = {
+    name: array_sha(t.detach().view(torch.int16).numpy() if t.dtype == torch.bfloat16 else t.numpy())
+    for name, t in sorted(state.items())}
 with open(os.path.join(run, "loss.csv")) as f:  # step, action_l1, ground_ce (not samples/s: a timing)
     dump["loss"] = [line.split(",")[:3] for line in f.read().split()[1:]]
 subprocess.run([sys.executable, "04_train.py", *args["train"], "--demos-dir", demos, "--out", run + "_bf16",
                 "--precision", "bf16"], check=True, stdout=sys.stderr)
-state = torch.load(os.path.join(run + "_bf16", "policy.pt"), map_location="cpu", weights_only=True)["state_dict"]
+state = torch.load(os.path.join(run + "_bf16", "policy.pt"), map_location="cpu",
+                   weights_only=True)["state_dict"]
 dump["weights_bf16"] = {name: array_sha(t.numpy()) for name, t in sorted(state.items())}
 dump["policy"] = cells(os.path.join(run, "policy.pt"), args["policy_episodes"])
 guide.append(rollout.ExpertAgent())  # the planner's events and prompts along episodes that succeed
@@ -218,7 +226,8 @@ COMPARED = (
 
 @dataclass
 class Config:
-    commits: str = "b3038b1,HEAD"  # two or more commits, comma-separated: each is dumped, then each compared to the first
+    # two or more commits, comma-separated: each is dumped, then each compared to the first
+    commits: str = "b3038b1,HEAD"
     out: str = "results/dump"  # a folder: <commit>.json per commit and RESULTS.md, the comparison
     studies: str = "paper"  # whose cells and demos the dump covers: paper, sort, hook, comma-separated
 
@@ -288,7 +297,8 @@ def dump_markdown(dumps, commits, studies="paper"):
         + ", ".join(f"`{d['commit'][:10]}` {d['wall_s'] / 60:.1f} min" for d in dumps)
         + f"; one thread, {machine}): "
         f"the scenes and expert actions of {covered}, a 20-step training "
-        "(fp32, and bf16), its closed-loop episodes, and the same episodes guided by the expert, as sha256 hashes "
+        "(fp32, and bf16), its closed-loop episodes, and the same episodes guided by the expert, "
+        "as sha256 hashes "
         "(`<commit>.json`).\n\n" + "\n".join(lines) + "\n"
     )
 

@@ -137,7 +137,7 @@ def estimate_hours(jobs, record_demos=True, costs=COSTS):
     files)."""
     job_s, demos, task = 0.0, 0, None
     for job in jobs:
-        flag = lambda name: runner.flag_value(job["command"], name)
+        flag = lambda name, job=job: runner.flag_value(job["command"], name)
         if job["kind"] == "train":
             task, count = flag("--demos").split("=")
             job_s += int(flag("--steps")) * costs["step_s"][flag("--variant")]
