@@ -1,5 +1,5 @@
-"""tools/provenance.py: where a record came from, which code a set of records came from, and whether a table of
-them still describes the current code.
+"""tools/provenance.py: where a record came from, which code a set of records came from, and whether a table
+of them still describes the current code.
 
 Every record that 05_rollout.py writes names its commit (`provenance.commit`, with a `dirty` flag when a .py
 file differed from it), its command, seeds and checkpoint. The job runner (runner.finish) adds what only
@@ -9,10 +9,10 @@ complete_evaluation).
 
 A report prints the commits its records come from and the machine, and refuses to put records of different
 commits in one table unless the code they ran is the same at those commits: the chapters, tasks/ and the tool
-that ran them (checked with `git diff`). `allow_mixed=True` (the reports' `--mix-commits`) puts them in one table
-anyway, and the header says so. `stale` says whether the chapters or tasks/ changed between the records' commit
-and HEAD (tests/test_stale_tables.py), unless the study's same_episodes.json names a later commit whose code gives
-byte-identical episodes (tools/dump.py).
+that ran them (checked with `git diff`). `allow_mixed=True` (the reports' `--mix-commits`) puts them in one
+table anyway, and the header says so. `stale` says whether the chapters or tasks/ changed between the records'
+commit and HEAD (tests/test_stale_tables.py), unless the study's same_episodes.json names a later commit whose
+code gives byte-identical episodes (tools/dump.py).
 """
 
 import datetime
@@ -37,7 +37,8 @@ class MixedCommits(Exception):
 
 # --- What a record keeps beyond 05_rollout.py's own provenance -----------------------------------------
 def machine():
-    """The CPU model, torch's CPU capability and whether the CPU has AMX tiles (bf16 training is fast only there)."""
+    """The CPU model, torch's CPU capability and whether the CPU has AMX tiles (bf16 training is fast only
+    there)."""
     import torch
 
     model = platform.processor() or platform.machine()
@@ -81,15 +82,16 @@ def sha256_file(path):
 
 
 def sha256_files(paths):
-    """One sha256 for a set of files: of the lines "<sha256>  <name>" in the order given (`sha256sum` of each)."""
+    """One sha256 for a set of files: of the lines "<sha256>  <name>" in the order given (`sha256sum` of
+    each)."""
     lines = "".join(f"{sha256_file(p)}  {os.path.basename(p)}\n" for p in paths)
     return hashlib.sha256(lines.encode()).hexdigest()
 
 
 def complete_training(record, checkpoint, threads):
-    """A finished training's train_done.json record, completed: the precision its policy actually trains in on this
-    machine (03_policy resolves `auto` when the policy is built), the checkpoint's and the demo set's sha256, the
-    threads, the machine and a timestamp."""
+    """A finished training's train_done.json record, completed: the precision its policy actually trains in on
+    this machine (03_policy resolves `auto` when the policy is built), the checkpoint's and the demo set's
+    sha256, the threads, the machine and a timestamp."""
     sys.path.insert(0, ROOT)
     policy_lib, train_lib = importlib.import_module("03_policy"), importlib.import_module("04_train")
     try:
@@ -117,8 +119,8 @@ def complete_training(record, checkpoint, threads):
 
 
 def complete_evaluation(record, training_path):
-    """An evaluation record, completed: the machine, a timestamp, the sha256 of the checkpoint it ran (which must
-    be the one its training wrote) and that training's record (train_done.json)."""
+    """An evaluation record, completed: the machine, a timestamp, the sha256 of the checkpoint it ran (which
+    must be the one its training wrote) and that training's record (train_done.json)."""
     source = record.setdefault("provenance", {})
     source.update(machine=machine(), finished=now())
     if training_path and os.path.exists(training_path):
@@ -138,7 +140,10 @@ def training_text(records):
         said = sorted(
             {str(((r.get("provenance") or {}).get("checkpoint") or {}).get("precision")) for r in records}
         )
-        return f"training precision `{'/'.join(said)}` as configured (the precision it resolved to was not recorded)"
+        return (
+            f"training precision `{'/'.join(said)}` as configured "
+            "(the precision it resolved to was not recorded)"
+        )
     return "training precision " + "; ".join(f"{p}, {t} thread{'s' * (str(t) != '1')}" for p, t in kinds)
 
 
@@ -175,8 +180,8 @@ def train_flags(budget):
 
 
 def rule_problems(records, rule, extra=None):
-    """Records whose checkpoint was trained (budget, training seed) or whose scenes were drawn (evaluation seed,
-    episodes) otherwise than `rule` says; `extra(key, record)` -> what else a study checks. Keys end in
+    """Records whose checkpoint was trained (budget, training seed) or whose scenes were drawn (evaluation
+    seed, episodes) otherwise than `rule` says; `extra(key, record)` -> what else a study checks. Keys end in
     (..., training seed, cell); rule["episodes"] is a count, or a count per cell."""
     problems = []
     for key, record in sorted(records.items()):
@@ -220,9 +225,9 @@ def same_code(commit_a, commit_b, tool, root=ROOT):
 
 
 def header(records, tool, allow_mixed=False, root=ROOT, statement=None):
-    """The lines a report opens with: the commits of its records (short hashes, with counts), records that name
-    none, dirty trees, the machine, and the study's same-episodes statement. Raises MixedCommits when two commits
-    ran different code, unless allow_mixed."""
+    """The lines a report opens with: the commits of its records (short hashes, with counts), records that
+    name none, dirty trees, the machine, and the study's same-episodes statement. Raises MixedCommits when two
+    commits ran different code, unless allow_mixed."""
     counts = {}
     for record in records:
         counts[commit_of(record)] = counts.get(commit_of(record), 0) + 1
@@ -290,9 +295,10 @@ def same_episodes(folder):
 
 
 def unvouched_links(statement, root=ROOT):
-    """The links of a statement's chain (records' commit -> ... -> same_as) that nothing vouches for -> [text].
-    A link is vouched for by a committed dump comparison (tools/dump.py's RESULTS.md under results/dump/ saying
-    the two commits give identical episodes) or by chapters and tasks/ that do not differ between its commits."""
+    """The links of a statement's chain (records' commit -> ... -> same_as) that nothing vouches for ->
+    [text]. A link is vouched for by a committed dump comparison (tools/dump.py's RESULTS.md under
+    results/dump/ saying the two commits give identical episodes) or by chapters and tasks/ that do not differ
+    between its commits."""
     chain = statement.get("chain") or [statement["records"], statement["same_as"]]
     if not (
         statement["records"].startswith(chain[0][:10]) and statement["same_as"].startswith(chain[-1][:10])
@@ -317,16 +323,17 @@ def unvouched_links(statement, root=ROOT):
 def statement_line(statement):
     """The report's line for a same_episodes.json statement."""
     return (
-        f"The code at `{statement['same_as'][:10]}` gives the same episodes as at `{statement['records'][:10]}`: "
+        f"The code at `{statement['same_as'][:10]}` gives the same episodes "
+        f"as at `{statement['records'][:10]}`: "
         f"{statement['why']}"
     )
 
 
 def stale(commits, statement=None, root=ROOT):
-    """The files of the chapters and tasks/ that differ between each records' commit and the checkout (HEAD and any
-    uncommitted edit) -> {commit: [paths]},
-    empty when every table is current. A statement (same_episodes) moves the comparison of its records' commit to
-    its later commit. Raises MixedCommits, naming the commit, when this clone lacks one (a shallow clone)."""
+    """The files of the chapters and tasks/ that differ between each records' commit and the checkout (HEAD
+    and any uncommitted edit) -> {commit: [paths]}, empty when every table is current. A statement
+    (same_episodes) moves the comparison of its records' commit to its later commit. Raises MixedCommits,
+    naming the commit, when this clone lacks one (a shallow clone)."""
     found = {}
     for commit in sorted(set(commits)):
         start = statement["same_as"] if statement and commit.startswith(statement["records"]) else commit
@@ -351,7 +358,8 @@ def stale(commits, statement=None, root=ROOT):
 
 
 def run_minutes(minutes, path):
-    """A study's wall time, summed over the invocations that ran jobs (an interrupted run resumes) in `path`."""
+    """A study's wall time, summed over the invocations that ran jobs (an interrupted run resumes) in
+    `path`."""
     total = 0.0
     if os.path.exists(path):
         with open(path) as f:
@@ -364,7 +372,8 @@ def run_minutes(minutes, path):
 
 
 def kept_train_stats(path):
-    """{checkpoint name: {"train_minutes", "samples_per_s"}} as a study keeps them in results/ (see keep_train_stats)."""
+    """{checkpoint name: {"train_minutes", "samples_per_s"}} as a study keeps them in results/ (see
+    keep_train_stats)."""
     if not os.path.exists(path):
         return {}
     with open(path) as f:
@@ -372,9 +381,9 @@ def kept_train_stats(path):
 
 
 def keep_train_stats(runs, names, path):
-    """Each named checkpoint's training time and speed, from runs/<name>/train_stats.json where the training has
-    finished, added to what `path` (in results/) already keeps: runs/ is not committed, and a report must be
-    regenerated from what is. -> kept_train_stats(path)."""
+    """Each named checkpoint's training time and speed, from runs/<name>/train_stats.json where the training
+    has finished, added to what `path` (in results/) already keeps: runs/ is not committed, and a report must
+    be regenerated from what is. -> kept_train_stats(path)."""
     kept = kept_train_stats(path)
     for name in names:
         if os.path.exists(f"{runs}/{name}/train_stats.json"):
