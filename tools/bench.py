@@ -1,4 +1,5 @@
-"""tools/bench.py: every speed number docs/speed.md quotes, measured in one run (`make bench`, < 1 min on any CPU).
+"""tools/bench.py: every speed number docs/speed.md quotes, measured in one run
+(`make bench`, < 1 min on any CPU).
 
     render ms per frame, per camera       00_world.World.render (third-person with its cached table, wrist)
     control steps/s of the closed loop    05_rollout.evaluate: the expert, and VP-VLA with an untrained policy
@@ -36,13 +37,15 @@ rollout = importlib.import_module("05_rollout")
 
 @dataclass
 class Config:
-    """No flags: every number is measured at the budget docs/speed.md quotes (`--help` says what is measured)."""
+    """No flags: every number is measured at the budget docs/speed.md quotes (`--help` says what is
+    measured)."""
 
 
 def cpu_kind():
     """-> (AMX / AVX-512 / AVX2 / ATen's name for others, native bf16?) as the kernels of this process see it.
     The chip flags (torch.cpu._is_*_supported) ignore ATEN_CPU_CAPABILITY and ONEDNN_MAX_CPU_ISA; ATen's
-    capability and oneDNN's bf16 probe obey them, so they go first (support/precision.py asks the same three)."""
+    capability and oneDNN's bf16 probe obey them, so they go first (support/precision.py asks the same
+    three)."""
     aten = torch.backends.cpu.get_cpu_capability()  # "AVX512" on an AMX CPU too
     onednn_bf16 = aten == "AVX512" and torch.ops.mkldnn._is_mkldnn_bf16_supported()
     amx = onednn_bf16 and torch.cpu._is_amx_tile_supported()

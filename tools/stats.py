@@ -1,9 +1,9 @@
 """tools/stats.py: how every study decides whether one arm beats another, and the check that the rule works.
 
-A claim about a method is a claim over training seeds: two trainings of the same recipe differ, and a study that
-trained each arm once compares two checkpoints, not two methods (STYLE.md rule 14; rliable: Agarwal et al.,
-"Deep RL at the Edge of the Statistical Precipice", NeurIPS 2021). So the quantity is the difference in mean
-success between two arms, and its 95% interval comes from a two-level bootstrap:
+A claim about a method is a claim over training seeds: two trainings of the same recipe differ, and a study
+that trained each arm once compares two checkpoints, not two methods (STYLE.md rule 14; rliable: Agarwal et
+al., "Deep RL at the Edge of the Statistical Precipice", NeurIPS 2021). So the quantity is the difference in
+mean success between two arms, and its 95% interval comes from a two-level bootstrap:
 
     1. draw as many training seeds as the study has, with replacement;
     2. within each drawn seed, draw its scenes again, with replacement, cell by cell. Every arm meets the same
@@ -11,13 +11,14 @@ success between two arms, and its 95% interval comes from a two-level bootstrap:
        other's: +1, 0 or -1);
     3. the statistic: the mean over the drawn seeds of the difference over the drawn scenes.
 
-scipy.stats.bootstrap resamples one level only, so the two levels are drawn here (binomial draws of the +1 and -1
-counts, which is what resampling a cell's paired scenes amounts to). With few seeds a percentile interval is too
-narrow: three seeds have only ten distinct resamples, and their spread underestimates the spread of seeds. The
-interval is therefore the difference +- t(S-1) * sqrt(S / (S-1)) * the bootstrap's standard deviation: with many
-seeds, the usual bootstrap interval; with three, as wide as Student's t says three values allow. A difference is
-resolved when the interval excludes 0. `python tools/stats.py` checks this rule on simulated studies whose gap is
-known (the false-positive rate at a gap of 0, the power at 2-10 points, for 3 to 20 seeds): results/stats/.
+scipy.stats.bootstrap resamples one level only, so the two levels are drawn here (binomial draws of the +1 and
+-1 counts, which is what resampling a cell's paired scenes amounts to). With few seeds a percentile interval
+is too narrow: three seeds have only ten distinct resamples, and their spread underestimates the spread of
+seeds. The interval is therefore the difference +- t(S-1) * sqrt(S / (S-1)) * the bootstrap's standard
+deviation: with many seeds, the usual bootstrap interval; with three, as wide as Student's t says three values
+allow. A difference is resolved when the interval excludes 0. `python tools/stats.py` checks this rule on
+simulated studies whose gap is known (the false-positive rate at a gap of 0, the power at 2-10 points, for 3
+to 20 seeds): results/stats/.
 
     python tools/stats.py                    # ~5 min: results/stats/RESULTS.md and simulation.json
     python tools/stats.py --studies 100      # a quick, rougher check
@@ -56,8 +57,8 @@ def wilson(successes, n):
 
 # --- The seed-level difference: two-level bootstrap -----------------------------------------------------
 def paired_counts(pairs):
-    """pairs: {seed: [(outcomes of arm a, outcomes of arm b) of one cell, ...]} -> (plus, minus, n) arrays of shape
-    (seeds, cells): scenes only a solved, scenes only b solved, scenes, per seed and cell."""
+    """pairs: {seed: [(outcomes of arm a, outcomes of arm b) of one cell, ...]} -> (plus, minus, n) arrays of
+    shape (seeds, cells): scenes only a solved, scenes only b solved, scenes, per seed and cell."""
     plus, minus, n = [], [], []
     for cells in pairs.values():
         a = [np.asarray(x, int) for x, _ in cells]
@@ -76,7 +77,8 @@ def bootstrap_differences(plus, minus, n, resamples, rng):
     seeds = len(n)
     drawn = rng.integers(0, seeds, size=(resamples, seeds))  # step 1: seeds with replacement
     p_plus, p_minus, cells_n = plus[drawn] / n[drawn], minus[drawn] / n[drawn], n[drawn]  # (R, S, C)
-    # step 2: a cell's scenes drawn again = multinomial counts of (+1, -1, 0): k+ ~ Bin(n, p+), k- | k+ ~ Bin(n - k+, .)
+    # step 2: a cell's scenes drawn again = multinomial counts of (+1, -1, 0):
+    # k+ ~ Bin(n, p+), k- | k+ ~ Bin(n - k+, .)
     k_plus = rng.binomial(cells_n, p_plus)
     rest = np.where(p_plus < 1, p_minus / np.maximum(1 - p_plus, 1e-12), 0.0)
     k_minus = rng.binomial(cells_n - k_plus, np.clip(rest, 0, 1))
@@ -87,8 +89,9 @@ def bootstrap_differences(plus, minus, n, resamples, rng):
 
 
 def seed_interval(plus, minus, n, resamples=BOOTSTRAP, rng=None):
-    """-> (difference in points, lo, hi) of a's success minus b's, the 95% interval over seeds and scenes (clipped
-    to the -100..100 a difference can take); lo = hi = None with one seed (there is no spread of seeds to measure)."""
+    """-> (difference in points, lo, hi) of a's success minus b's, the 95% interval over seeds and scenes
+    (clipped to the -100..100 a difference can take); lo = hi = None with one seed (there is no spread of
+    seeds to measure)."""
     difference = float(100 * np.mean((plus - minus).sum(axis=1) / n.sum(axis=1)))
     seeds = len(n)
     if seeds < 2:
@@ -99,16 +102,17 @@ def seed_interval(plus, minus, n, resamples=BOOTSTRAP, rng=None):
 
 
 def probability_of_improvement(rates_a, rates_b):
-    """rliable's P(a > b): the chance that a random training seed of a scores above a random seed of b (ties count
-    half), from the per-seed success rates: the Mann-Whitney U statistic over the number of pairs."""
+    """rliable's P(a > b): the chance that a random training seed of a scores above a random seed of b (ties
+    count half), from the per-seed success rates: the Mann-Whitney U statistic over the number of pairs."""
     u = scipy_stats.mannwhitneyu(rates_a, rates_b).statistic
     return float(u / (len(rates_a) * len(rates_b)))
 
 
 def compare(records, arm_a, arm_b, cells, seeds):
     """a against b over `cells`, at the seeds both arms have every cell of -> a dict: per-seed differences in
-    points, the difference and its interval, P(a > b), and the verdict ("a better", "b better", "not resolved").
-    records: {(arm, seed, cell): record with per-episode `outcomes`}; every arm met the same scenes."""
+    points, the difference and its interval, P(a > b), and the verdict ("a better", "b better", "not
+    resolved"). records: {(arm, seed, cell): record with per-episode `outcomes`}; every arm met the same
+    scenes."""
     pairs = {
         s: [(records[(arm_a, s, c)]["outcomes"], records[(arm_b, s, c)]["outcomes"]) for c in cells]
         for s in seeds
@@ -157,7 +161,8 @@ VERDICT_COLUMNS = (
 
 
 def reanalysis(rule):
-    """The sentence a study's report opens its verdicts with: the procedure, and the rule its run was fixed with."""
+    """The sentence a study's report opens its verdicts with: the procedure, and the rule its run was fixed
+    with."""
     return f"Re-analysed with the seed-level procedure: {RULE}. The run's own rule was: {rule['claim']}."
 
 
@@ -177,10 +182,10 @@ def verdict_cells(result, labels):
 
 
 def seeds_needed(gap, simulation=None, power=0.8):
-    """How many training seeds a study of make paper's shape needs for `power` at a gap of |gap| points, read from
-    the simulation (results/stats/simulation.json) at the largest simulated gap not above it, or at the smallest
-    when |gap| is below every one (then a lower bound: a smaller gap needs at least as many) -> text, or None
-    without a simulation."""
+    """How many training seeds a study of make paper's shape needs for `power` at a gap of |gap| points, read
+    from the simulation (results/stats/simulation.json) at the largest simulated gap not above it, or at the
+    smallest when |gap| is below every one (then a lower bound: a smaller gap needs at least as many) -> text,
+    or None without a simulation."""
     if simulation is None:
         if not os.path.exists(SIMULATION):
             return None
@@ -197,8 +202,8 @@ def seeds_needed(gap, simulation=None, power=0.8):
 # --- The check: simulated studies with make paper's structure and a known gap ---------------------------
 def observed_structure(records, arms, cells):
     """What the simulation copies from make paper's records of the near-ceiling arms: each scene's success
-    probability per cell (pooled over every checkpoint, shrunk away from 0 and 1) and the spread of training seeds,
-    the sd of a checkpoint's mean success over the cells (pooled within arms, in points)."""
+    probability per cell (pooled over every checkpoint, shrunk away from 0 and 1) and the spread of training
+    seeds, the sd of a checkpoint's mean success over the cells (pooled within arms, in points)."""
     outcomes = {
         c: np.array([records[k]["outcomes"] for k in sorted(records) if k[0] in arms and k[2] == c])
         for c in cells
@@ -215,15 +220,15 @@ def observed_structure(records, arms, cells):
 
 
 def simulate_checkpoints(logit_p, shift, sigma, count, rng):
-    """Outcomes of `count` checkpoints: each its own training-seed effect ~ N(0, sigma) on the logit scale, added
-    to every scene's logit (and the arm's shift) -> (count, episodes) of 0/1."""
+    """Outcomes of `count` checkpoints: each its own training-seed effect ~ N(0, sigma) on the logit scale,
+    added to every scene's logit (and the arm's shift) -> (count, episodes) of 0/1."""
     effect = rng.normal(0, sigma, size=(count, 1))
     return (rng.random((count, logit_p.size)) < 1 / (1 + np.exp(-(logit_p + shift + effect)))).astype(np.int8)
 
 
 def seed_sigma(logit_p, target_sd, rng, checkpoints=4000):
-    """The logit-scale seed effect whose simulated checkpoints spread as make paper's did (bisection on the sd of
-    a checkpoint's mean success, Bernoulli noise included, in points)."""
+    """The logit-scale seed effect whose simulated checkpoints spread as make paper's did (bisection on the sd
+    of a checkpoint's mean success, Bernoulli noise included, in points)."""
     lo, hi = 0.0, 3.0
     for _ in range(25):
         mid = (lo + hi) / 2
@@ -249,8 +254,8 @@ def shift_for_gap(logit_p, sigma, gap):
 
 
 def simulate(scene_p, seed_sd, seeds_list, gaps, studies, resamples, rng, progress=None):
-    """-> {"S/gap": share of simulated studies the procedure resolved in favour of the better arm} (at a gap of 0:
-    resolved either way, the false-positive rate)."""
+    """-> {"S/gap": share of simulated studies the procedure resolved in favour of the better arm} (at a gap
+    of 0: resolved either way, the false-positive rate)."""
     cells = list(scene_p)
     sizes = [len(scene_p[c]) for c in cells]
     logit_p = np.log(
