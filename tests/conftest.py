@@ -30,7 +30,8 @@ def dsr(facts):
 
 
 def flags_of(command):
-    """[python, script, --flag, value, --switch, ...] -> {"--flag": value, "--switch": True}: a planned job's flags."""
+    """[python, script, --flag, value, --switch, ...] -> {"--flag": value, "--switch": True}: a planned job's
+    flags."""
     words, flags = command[2:], {}
     for i, word in enumerate(words):
         if word.startswith("--"):

@@ -83,7 +83,8 @@ def test_demo_dry_run_lists_train_then_eval_and_runs_nothing(tmp_path):
         ("id", "ood_color", "ood_position", "pick_id", "pick_ood_color", "pick_ood_position"),
     )
     assert "two_step" not in done.stdout  # the two-step task belongs to `make paper`
-    # both arms at 04_train's 4000 steps: at 1500 (tried, from a fresh clone) the baseline fell to 76% in distribution
+    # both arms at 04_train's 4000 steps: at 1500 (tried, from a fresh clone) the baseline fell to 76%
+    # in distribution
     assert not any("--steps" in flags for script, flags, _ in jobs if script == "04_train.py")
     assert os.listdir(tmp_path) == []  # no run folder, no RESULTS.md: nothing ran
 
@@ -353,7 +354,8 @@ def test_main_reports_a_failed_job_in_one_line(tmp_path, monkeypatch, capsys):
 
 # --- make paper's report on fake records: the rule, the commits, the verdicts --------------------------
 def paper_records(commit, rate_of, episodes=50, budget=None, eval_seed=0):
-    """Fake make paper records: rate_of(variant, seed, cell) -> successes out of `episodes`, made at `commit`."""
+    """Fake make paper records: rate_of(variant, seed, cell) -> successes out of `episodes`, made at
+    `commit`."""
     train_config = dict(experiments.PAPER_RULE["budget"], **(budget or {}))
     records = {}
     for variant in ("full", "no_prompt", "point"):
@@ -385,8 +387,9 @@ def head():
 
 def test_paper_report_decides_over_training_seeds_and_keeps_the_runs_own_rule_in_view():
     rates = {"full": 48, "no_prompt": 10}
-    # point beats full on seed 0 and loses clearly on seeds 1 and 2: pooled over seeds, 144 against 18 discordant
-    # episodes; over seeds, +9.3 points with a spread of 11.5, which three seeds cannot tell from zero
+    # point beats full on seed 0 and loses clearly on seeds 1 and 2: pooled over seeds, 144 against 18
+    # discordant episodes; over seeds, +9.3 points with a spread of 11.5, which three seeds cannot tell
+    # from zero
     point = {0: 50, 1: 40, 2: 40}
     records = paper_records(head(), lambda v, s, c: point[s] if v == "point" else rates[v])
     md = experiments.paper_markdown(records)
@@ -421,7 +424,8 @@ def test_paper_report_flags_records_made_under_another_budget_or_scenes():
 
 
 def test_reports_refuse_records_of_different_code_unless_asked(tmp_path):
-    # two commits of this repository whose chapters differ: the first commit that touched 05_rollout.py, and HEAD
+    # two commits of this repository whose chapters differ:
+    # the first commit that touched 05_rollout.py, and HEAD
     history = subprocess.run(
         ["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
         capture_output=True,
@@ -463,8 +467,8 @@ def test_paper_report_compares_a_run_in_progress_over_the_seeds_each_variant_has
     md = experiments.paper_markdown(records)
     assert f"| {experiments.LABELS['full']} | 96.0 (0.0, 3 seeds) |" in md
     assert (
-        f"| {experiments.LABELS['point']} | 90.0 (one seed) | +6.0 | +6.0 (one seed) | - | not resolved: one training seed"
-        in md
+        f"| {experiments.LABELS['point']} | 90.0 (one seed) | +6.0 | +6.0 (one seed) | - | "
+        "not resolved: one training seed" in md
     )
 
 
@@ -482,9 +486,9 @@ print(json.dumps(dict(success_rate=0.5, successes=n // 2, episodes=n, ci95=[0.1,
 
 
 def test_two_workers_show_each_jobs_progress_in_place(tmp_path, capsys):
-    """A fake training (its step lines) and a fake evaluation (its episode lines) run side by side; the screen shows
-    the training's step of its 100 and samples/s, the evaluation's episodes of its 6 and the success so far, and
-    the bar of the jobs done. Off when the screen is not a terminal (tqdm's own rule)."""
+    """A fake training (its step lines) and a fake evaluation (its episode lines) run side by side; the screen
+    shows the training's step of its 100 and samples/s, the evaluation's episodes of its 6 and the success so
+    far, and the bar of the jobs done. Off when the screen is not a terminal (tqdm's own rule)."""
     import io
 
     script = tmp_path / "fake_job.py"
@@ -536,7 +540,10 @@ def test_two_workers_show_each_jobs_progress_in_place(tmp_path, capsys):
 
 def test_job_progress_reads_the_chapters_lines():
     train = dict(kind="train", command=[sys.executable, "04_train.py", "--variant", "full"])
-    text = "variant full: 400 demos\nstep 100 | action_l1 0.2 | ground_ce 1.3 | 412 samples/s\nstep 200 | a | 398 samples/s\n"
+    text = (
+        "variant full: 400 demos\nstep 100 | action_l1 0.2 | ground_ce 1.3 | 412 samples/s\n"
+        "step 200 | a | 398 samples/s\n"
+    )
     assert runner.job_progress(train, text) == (200, runner.TRAIN_STEPS, "398 samples/s")
     assert runner.job_progress(train, "recording 200 expert demos (one_step)\n") == (
         0,

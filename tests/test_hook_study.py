@@ -1,6 +1,6 @@
-"""Tests of the tool-use study (tools/hook_study.py, `make hook`): its plan in a dry run, one budget for both trained
-arms at seeds 0, 1, 2, the gripper-events arm on full's checkpoints, the report and figure on fake records (nothing is
-trained), and the key-frame strip of one recorded demo."""
+"""Tests of the tool-use study (tools/hook_study.py, `make hook`): its plan in a dry run, one budget for both
+trained arms at seeds 0, 1, 2, the gripper-events arm on full's checkpoints, the report and figure on fake
+records (nothing is trained), and the key-frame strip of one recorded demo."""
 
 import json
 import os
@@ -51,8 +51,8 @@ def test_every_arm_meets_the_same_scenes_and_the_gripper_arm_runs_fulls_checkpoi
 
 
 def test_the_verdicts_are_over_training_seeds():
-    """The report decides by stats.compare over HOOK_RULE's three seeds and names the rule the run was fixed with;
-    the same gap at one seed only is no verdict."""
+    """The report decides by stats.compare over HOOK_RULE's three seeds and names the rule the run was fixed
+    with; the same gap at one seed only is no verdict."""
     assert study.HOOK_RULE["training_seeds"] == SEEDS
     text = study.report_markdown(fake_records())
     assert "| full better |" in text and "Re-analysed with the seed-level procedure" in text
@@ -102,8 +102,8 @@ def fake_record(arm, seed, cell, outcomes, failures, **overrides):
 
 
 def fake_records():
-    """Every cell: full solves the first 30 of 50 episodes; with gripper events the first 10; the baseline the first
-    32 at seed 0 (2 more than full) and the first 25 at seeds 1 and 2 (5 fewer)."""
+    """Every cell: full solves the first 30 of 50 episodes; with gripper events the first 10; the baseline the
+    first 32 at seed 0 (2 more than full) and the first 25 at seeds 1 and 2 (5 fewer)."""
     records = {}
     for seed in SEEDS:
         for cell in study.CELLS:
@@ -127,7 +127,8 @@ def test_report_pairs_full_with_each_arm_by_make_papers_rule_and_names_the_failu
     # failures summed over the three seeds, beside the rates
     assert "| VP-VLA (full), gripper events only | wrong_container 75, timeout 45 |" in text
     assert "| VP-VLA (full), z_rise events | timeout 36, spilled 24 |" in text
-    # gripper events: 20 scenes only full solved per seed and cell, every seed alike: the interval is the scenes'
+    # gripper events: 20 scenes only full solved per seed and cell, every seed alike:
+    # the interval is the scenes'
     assert (
         "| VP-VLA (full), gripper events only | id | +40.0 / +40.0 / +40.0 | +40.0 [+19.1, +60.9] | 1.00 | "
         "full better |" in text
@@ -136,7 +137,8 @@ def test_report_pairs_full_with_each_arm_by_make_papers_rule_and_names_the_failu
         "| VP-VLA (full), gripper events only | all cells | +40.0 / +40.0 / +40.0 | +40.0 [+27.8, +52.2] |"
         in text
     )
-    # the baseline: seed 0 goes the other way (-4 points over the three cells): three seeds cannot resolve +5.3
+    # the baseline: seed 0 goes the other way (-4 points over the three cells):
+    # three seeds cannot resolve +5.3
     row = next(line for line in text.splitlines() if line.startswith("| no prompt (baseline) | all cells |"))
     assert "| -4.0 / +10.0 / +10.0 | +5.3 [-15.8, +26.5] | 0.67 | not resolved |" in row
     assert "27 of 27 cells measured" in text and "Every record was made under this rule" in text
@@ -168,8 +170,9 @@ def test_figure_and_report_are_written_from_fake_records(tmp_path, monkeypatch):
 
 
 def test_the_key_frame_strip_of_a_recorded_demo_shows_the_prompt_at_each_rise(tmp_path):
-    """One demo of the task's seed family: a panel at t = 0 and at each of the three rises, with the crosshair on the
-    hook, then on the basket, then the bin's box; the report shows the strip and a row per key frame."""
+    """One demo of the task's seed family: a panel at t = 0 and at each of the three rises, with the crosshair
+    on the hook, then on the basket, then the bin's box; the report shows the strip and a row per key
+    frame."""
     world_lib, hook = load("00_world"), load("tasks.hook")
     load("tasks.common").record(str(tmp_path / "demos_hook"), 1, seed=hook.TASK.demo_seed, task="hook")
     png = str(tmp_path / "key_frames.png")
@@ -188,7 +191,8 @@ def test_the_key_frame_strip_of_a_recorded_demo_shows_the_prompt_at_each_rise(tm
 
 
 def test_key_frames_are_kept_in_results_for_a_checkout_without_demos(tmp_path, monkeypatch):
-    """data/ is not committed: the report of a fresh checkout reads the key-frame rows the run kept in results/."""
+    """data/ is not committed: the report of a fresh checkout reads the key-frame rows the run kept in
+    results/."""
     kept = tmp_path / "key_frames.json"
     monkeypatch.setattr(study, "DEMO", str(tmp_path / "no_demos" / "episode_00000.npz"))
     assert study.kept_key_frames(str(kept)) is None

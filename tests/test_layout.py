@@ -133,7 +133,7 @@ def test_no_python_file_at_the_top_level_but_the_chapters():
     assert sorted(os.path.basename(p) for p in glob.glob(os.path.join(ROOT, "*.py"))) == CHAPTERS
 
 
-# --- A new task family: its file and one registry line ---------------------------------------------------------
+# --- A new task family: its file and one registry line --------------------------------------------------
 # Written only against the contract of tasks/base.py and 00_world's World: one cube, lift it. It builds its
 # own body, gives its own waypoints and scores with its own rule; nothing else in the project changes.
 LIFT_TASK = """
@@ -156,7 +156,8 @@ def sample(split, rng, colors=None, shapes=None):
 def load(world, scene):
     half = [world_lib.CUBE_HALF_M] * 3
     col = world.pb.createCollisionShape(world_lib.pybullet.GEOM_BOX, halfExtents=half)
-    vis = world.pb.createVisualShape(world_lib.pybullet.GEOM_BOX, halfExtents=half, rgbaColor=[0.9, 0.1, 0.1, 1])
+    vis = world.pb.createVisualShape(world_lib.pybullet.GEOM_BOX, halfExtents=half,
+                                     rgbaColor=[0.9, 0.1, 0.1, 1])
     x, y = scene["objects"][0]["xy"]
     body = world.pb.createMultiBody(0.05, col, vis, basePosition=[x, y, world_lib.CUBE_HALF_M + 0.001])
     world.pb.changeDynamics(body, -1, lateralFriction=1.5)
@@ -229,7 +230,8 @@ def test_every_registered_task_meets_the_contract():
 
 # --- Imports point one way: chapter zero knows no task ---------------------------------------------------
 def test_chapter_zero_loads_with_no_task_module_imported():
-    """00_world imported alone leaves `tasks` and every task file unimported; it needs no sys.modules trick."""
+    """00_world imported alone leaves `tasks` and every task file unimported; it needs no sys.modules
+    trick."""
     code = (
         "import importlib, sys; importlib.import_module('00_world'); "
         "print(sorted(m for m in sys.modules if m == 'tasks' or m.startswith('tasks.')))"

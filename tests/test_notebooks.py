@@ -102,7 +102,8 @@ def test_kernel_runs_this_interpreter(tmp_path):
     nb = nbformat.v4.new_notebook(
         cells=[
             nbformat.v4.new_code_cell(
-                "import os, sys, tempfile; print(sys.prefix, os.getcwd(), os.environ['MPLBACKEND'], tempfile.gettempdir())"
+                "import os, sys, tempfile; "
+                "print(sys.prefix, os.getcwd(), os.environ['MPLBACKEND'], tempfile.gettempdir())"
             )
         ]
     )
@@ -118,7 +119,8 @@ def test_guard_records_what_a_notebook_reads_from_runs_and_data(tmp_path):
         "planner = importlib.import_module('01_planner')",
         "checkpoint = os.path.join(os.path.dirname(os.getcwd()), 'runs', 'demo', 'full_s0', 'policy.pt')\n"
         "try:\n    open(checkpoint, 'rb')\nexcept OSError:\n    pass  # 'no checkpoint: train a tiny one'",
-        "import glob\ntry:\n    glob.glob(os.path.join(os.path.dirname(os.getcwd()), 'data', 'demos', '*.npz'))\n"
+        "import glob\ntry:\n"
+        "    glob.glob(os.path.join(os.path.dirname(os.getcwd()), 'data', 'demos', '*.npz'))\n"
         "except OSError:\n    pass",
     ]
     nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(c) for c in cells])

@@ -242,7 +242,8 @@ def test_word_dropout_replaces_exactly_the_listed_words_in_about_p_of_samples():
 
 
 def test_precision_auto_is_bf16_only_where_the_kernels_use_amx(monkeypatch):
-    """ "auto" asks the chip (AMX tiles), ATen (its vector capability) and oneDNN (bf16 allowed): all three."""
+    """ "auto" asks the chip (AMX tiles), ATen (its vector capability) and oneDNN (bf16 allowed): all
+    three."""
     for amx, capability, onednn in itertools.product((False, True), ("AVX2", "AVX512"), (False, True)):
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda amx=amx: amx)
         monkeypatch.setattr(

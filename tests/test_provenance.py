@@ -102,8 +102,8 @@ def test_the_expert_record_has_provenance_without_a_checkpoint():
 
 def test_a_study_record_is_complete(tmp_path, monkeypatch):
     """A tiny training and a 2-episode rollout through the job runner every study uses: the record names the
-    machine, a timestamp, and its training's commit, wall time, threads, the precision it actually trained in and
-    the sha256 of the checkpoint (the one the rollout ran) and of the demo set."""
+    machine, a timestamp, and its training's commit, wall time, threads, the precision it actually trained in
+    and the sha256 of the checkpoint (the one the rollout ran) and of the demo set."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("TQDM_DISABLE", "1")
     run = tmp_path / "run"
@@ -159,7 +159,8 @@ def test_a_study_record_is_complete(tmp_path, monkeypatch):
         and isinstance(source["machine"]["amx"], bool)
     )
     assert source["finished"].endswith("UTC") and len(record["outcomes"]) == 2
-    # the runner's progress wrapper runs the chapter as itself: the same command, one line per episode in its log
+    # the runner's progress wrapper runs the chapter as itself:
+    # the same command, one line per episode in its log
     assert source["command"][0] == "05_rollout.py" and source["command"][1:3] == [
         "--policy",
         str(run / "policy.pt"),

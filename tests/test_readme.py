@@ -1,8 +1,8 @@
 """README.md and docs/ cannot rot: every `python ...` line of their bash blocks runs (in order, outputs
 redirected to a temporary folder, tiny budgets appended: later flags override earlier ones), every link
 and image path exists, the README keeps its outline and its length, the parameter count it quotes is the
-one `python 03_policy.py` prints, and its results tables say what the results files say. `make` lines are what CI itself runs; `torchrun` is covered by the
-DDP test in test_train.py."""
+one `python 03_policy.py` prints, and its results tables say what the results files say. `make` lines are what
+CI itself runs; `torchrun` is covered by the DDP test in test_train.py."""
 
 import glob
 import os

@@ -1,5 +1,6 @@
-"""Every committed results file is what its tool writes from the committed records: regenerated here and compared
-whole, so a number edited by hand (or a report whose code changed without a rerun of --report) fails."""
+"""Every committed results file is what its tool writes from the committed records: regenerated here and
+compared whole, so a number edited by hand (or a report whose code changed without a rerun of --report)
+fails."""
 
 import json
 import os

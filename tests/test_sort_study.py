@@ -1,5 +1,5 @@
-"""Tests of the waste-sorting study (tools/sort_study.py, `make sort`): its plan in a dry run, one budget and three
-training seeds for both arms, and the report and figure on fake records (nothing is trained)."""
+"""Tests of the waste-sorting study (tools/sort_study.py, `make sort`): its plan in a dry run, one budget and
+three training seeds for both arms, and the report and figure on fake records (nothing is trained)."""
 
 import json
 import os
@@ -77,9 +77,9 @@ def fake_record(arm, seed, cell, outcomes, targets, failures):
 
 
 def fake_records(episodes=60, seeds=(0, 1, 2)):
-    """ood_object: full solves every episode but the first, the baseline every third one (0, 3, 6, ...), at every
-    seed; the novel objects take turns as the target. id: both solve everything but the baseline's seed 1, which
-    fails its first 6 episodes and solves the rest."""
+    """ood_object: full solves every episode but the first, the baseline every third one (0, 3, 6, ...), at
+    every seed; the novel objects take turns as the target. id: both solve everything but the baseline's seed
+    1, which fails its first 6 episodes and solves the rest."""
     records = {}
     novel = ["red shoe", "scrambled cube", "pear", "carrot", "blue cup", "sponge"] * (episodes // 6)
     full = [0] + [1] * (episodes - 1)
@@ -102,13 +102,15 @@ def fake_records(episodes=60, seeds=(0, 1, 2)):
 
 def test_report_pairs_the_arms_over_seeds_and_counts_each_object():
     text = study.report_markdown(fake_records())
-    # ood_object: per seed, episode 0 only the baseline solved and the 40 of 1..59 not divisible by 3 only full did
+    # ood_object: per seed, episode 0 only the baseline solved
+    # and the 40 of 1..59 not divisible by 3 only full did
     assert "| ood_object | +65.0 / +65.0 / +65.0 | +65.0 [+45.1, +84.9] | 1.00 | full better |" in text
     # id: only seed 1 differs (6 episodes): over three seeds +3.3 points, an interval that holds 0
     assert "| id | +0.0 / +10.0 / +0.0 | +3.3 [-12.4, +19.1] | 0.67 | not resolved |" in text
     assert "| VP-VLA (full) | 100.0 (100 / 100 / 100) | 98.3 (98 / 98 / 98) | - | 87.5 / 85.0 |" in text
     assert "| no prompt (baseline) | 96.7 (100 / 90 / 100) | 33.3 (33 / 33 / 33) | - | 80.0 / 63.3 |" in text
-    # the red shoe is the target of episodes 0, 6, 12, ...: full misses episode 0, the baseline solves exactly those
+    # the red shoe is the target of episodes 0, 6, 12, ...: full misses episode 0,
+    # the baseline solves exactly those
     assert "| green (recyclables) | red shoe | novel | 27/30 | 30/30 | 9 | 7 |" in text
     assert "| red (kitchen waste) | banana | ID | 90/90 | 87/90 | 8 | 6 |" in text
     assert "| navy (other waste) | scrambled cube | novel | 30/30 | 0/30 | 9 | 3 |" in text

@@ -1,11 +1,12 @@
 """No results table describes code that has changed since its records were made.
 
-A study's episodes depend on the chapters and tasks/ (compared with `git diff` between the records' commit and HEAD)
-and on the commands its tool gives them (compared with the commands the records name: the tool's plan at HEAD must
-ask for the same evaluations, flag for flag; output paths aside). A study whose records predate a change may state,
-in results/<study>/same_episodes.json (its report prints it), a later commit whose code gives byte-identical
-episodes (tools/dump.py); the diff then starts there. A commit this clone lacks fails with its name: CI clones
-with the full history, and a table whose code cannot be compared is not a table to trust."""
+A study's episodes depend on the chapters and tasks/ (compared with `git diff` between the records' commit and
+HEAD) and on the commands its tool gives them (compared with the commands the records name: the tool's plan at
+HEAD must ask for the same evaluations, flag for flag; output paths aside). A study whose records predate a
+change may state, in results/<study>/same_episodes.json (its report prints it), a later commit whose code
+gives byte-identical episodes (tools/dump.py); the diff then starts there. A commit this clone lacks fails
+with its name: CI clones with the full history, and a table whose code cannot be compared is not a table to
+trust."""
 
 import glob
 import json
@@ -74,8 +75,8 @@ def git(folder, *args):
 
 def test_a_chapter_changed_after_the_records_makes_the_table_stale(tmp_path):
     """In a scratch repository: records at one commit, then a chapter edited. The check names the chapter; a
-    statement naming the later commit (as a dump would justify) clears it; a tool or a test edited clears nothing
-    it should not, and an unknown commit fails by name."""
+    statement naming the later commit (as a dump would justify) clears it; a tool or a test edited clears
+    nothing it should not, and an unknown commit fails by name."""
     git(tmp_path, "init", "-q")
     git(tmp_path, "config", "user.email", "t@t")
     git(tmp_path, "config", "user.name", "t")

@@ -1,5 +1,6 @@
-"""tools/stats.py, the rule every study's verdict follows: the two-level bootstrap interval against cases whose answer
-is known in closed form, and the rule's false-positive rate on simulated studies with no true gap (a small budget)."""
+"""tools/stats.py, the rule every study's verdict follows: the two-level bootstrap interval against cases
+whose answer is known in closed form, and the rule's false-positive rate on simulated studies with no true gap
+(a small budget)."""
 
 import os
 import sys
@@ -14,7 +15,8 @@ T_975_2DF = 4.302652729911275  # Student's t, 97.5% quantile, 2 degrees of freed
 
 
 def records_of(per_seed_outcomes):
-    """{seed: [(outcomes of a, outcomes of b) of cell 0, of cell 1, ...]} -> records as the studies keep them."""
+    """{seed: [(outcomes of a, outcomes of b) of cell 0, of cell 1, ...]} -> records as the studies keep
+    them."""
     records = {}
     for seed, cells in per_seed_outcomes.items():
         for c, arms in enumerate(cells):
@@ -26,9 +28,10 @@ def records_of(per_seed_outcomes):
 
 
 def test_arms_that_differ_by_exactly_k_scenes_in_every_seed():
-    """a solves k more of the 50 scenes than b in every seed (the same k scenes): no spread between seeds, so the
-    interval is the scenes' alone. A cell's bootstrap mean of k-out-of-n is binomial: sd sqrt(p (1 - p) / n) per
-    seed, divided by sqrt(3) over three seeds; the interval is the difference +- t(2) sqrt(3/2) sd."""
+    """a solves k more of the 50 scenes than b in every seed (the same k scenes): no spread between seeds, so
+    the interval is the scenes' alone. A cell's bootstrap mean of k-out-of-n is binomial:
+    sd sqrt(p (1 - p) / n) per seed, divided by sqrt(3) over three seeds; the interval is the difference
+    +- t(2) sqrt(3/2) sd."""
     n, k = 50, 10
     b = [1] * 20 + [0] * 30
     a = [1] * (20 + k) + [0] * (30 - k)
@@ -42,8 +45,8 @@ def test_arms_that_differ_by_exactly_k_scenes_in_every_seed():
 
 def test_seeds_that_disagree_give_students_t_interval_and_no_verdict():
     """Within a cell every scene gives the same difference (a solves all, b all or none), so resampling scenes
-    changes nothing, but the seeds differ: a is ahead on 1, 0 and 2 of 4 cells, +25, 0 and +50 points. The interval
-    is then Student's t on the three seed means, 25 +- 4.30 * 25 / sqrt(3), which includes 0."""
+    changes nothing, but the seeds differ: a is ahead on 1, 0 and 2 of 4 cells, +25, 0 and +50 points. The
+    interval is then Student's t on the three seed means, 25 +- 4.30 * 25 / sqrt(3), which includes 0."""
     ahead, level = ([1] * 10, [0] * 10), ([1] * 10, [1] * 10)
     seeds = {0: [ahead, level, level, level], 1: [level] * 4, 2: [ahead, ahead, level, level]}
     result = stats.compare(records_of(seeds), "a", "b", ["c0", "c1", "c2", "c3"], [0, 1, 2])
@@ -56,15 +59,16 @@ def test_seeds_that_disagree_give_students_t_interval_and_no_verdict():
 def test_one_seed_gives_no_interval_and_probability_of_improvement_counts_seed_pairs():
     one = stats.compare(records_of({0: [([1] * 10, [0] * 10)]}), "a", "b", ["c0"], [0])
     assert one["lo"] is None and one["verdict"] == "not resolved: one training seed"
-    # a's seeds 0.9 and 0.5 against b's 0.7 and 0.5: of the 4 pairs a wins 2, ties 1 (half) and loses 1 -> 2.5 / 4
+    # a's seeds 0.9 and 0.5 against b's 0.7 and 0.5: of the 4 pairs a wins 2, ties 1 (half) and loses 1
+    # -> 2.5 / 4
     assert stats.probability_of_improvement([0.9, 0.5], [0.7, 0.5]) == 0.625
     assert stats.wilson(0, 50) == [0.0, 0.0713]  # the Wilson interval 05_rollout.py prints for 0 of 50
 
 
 def test_the_rule_keeps_its_false_positive_rate_without_a_gap_and_finds_a_large_one():
-    """A small simulation (make paper's shape: 9 cells of 50 scenes near the ceiling, a 2.3-point seed spread):
-    with no true gap at most 5% of studies are resolved (allowing for the simulation's own noise), and a 15-point
-    gap is found in most of them."""
+    """A small simulation (make paper's shape: 9 cells of 50 scenes near the ceiling, a 2.3-point seed
+    spread): with no true gap at most 5% of studies are resolved (allowing for the simulation's own noise),
+    and a 15-point gap is found in most of them."""
     rng = np.random.default_rng(1)
     scene_p = {f"cell{i}": np.clip(rng.beta(8, 0.4, size=50), 0.02, 0.98) for i in range(9)}
     resolved, _ = stats.simulate(scene_p, 2.3, [3, 5], [0, 15], studies=150, resamples=300, rng=rng)

@@ -594,7 +594,8 @@ def test_each_variant_trains_on_its_own_views_with_its_own_prompts(session_demos
 def test_hook_demos_are_a_family_of_their_own_annotated_with_the_tasks_event(tmp_path, monkeypatch):
     """--demos hook=1 records tool-use demos (tasks/hook.py) with that task's seed into demos_dir_hook; their
     annotation runs the planner on the task's z_rise event (key frames at t = 0 and the three rises), and the
-    cache is keyed by that event too: a task whose EVENT changed is annotated again, not read from the cache."""
+    cache is keyed by that event too: a task whose EVENT changed is annotated again, not read from the
+    cache."""
     hook = load("tasks.hook")
     cfg = train.Config(demos_dir=str(tmp_path / "demos"), demos="hook=1")
     assert train.demo_families(cfg) == [("hook", 1, str(tmp_path / "demos_hook"), hook.TASK.demo_seed)]
@@ -633,8 +634,8 @@ def test_the_demos_flag_names_registered_tasks_with_counts(demos, message):
 
 
 def test_the_demos_flag_takes_each_familys_seed_and_folder_from_its_task():
-    """The seeds are each task's TASK.demo_seed (one_step 1000 ... pnp 1006, fixed: a demo folder on disk stays
-    valid), the folders demos_dir and demos_dir_<task>, in the registry's order whatever the flag's."""
+    """The seeds are each task's TASK.demo_seed (one_step 1000 ... pnp 1006, fixed: a demo folder on disk
+    stays valid), the folders demos_dir and demos_dir_<task>, in the registry's order whatever the flag's."""
     cfg = train.Config(demos_dir="d", demos=",".join(f"{name}=1" for name in reversed(load("tasks").TASKS)))
     assert train.demo_families(cfg) == [
         ("one_step", 1, "d", 1000),
