@@ -56,7 +56,8 @@ def test_no_study_table_is_stale(study):
     statement = provenance.same_episodes(os.path.join(ROOT, "results", study))
     if statement and "superseded" in statement:  # older code, and the report says so where a reader starts
         at = statement["superseded"]["at"]
-        assert provenance.stale(commits, None), f"results/{study} is marked superseded, but its code is current"
+        current = not provenance.stale(commits, None)
+        assert not current, f"results/{study} is marked superseded, but its code is current"
         ancestor = subprocess.run(["git", "-C", ROOT, "merge-base", "--is-ancestor", at, "HEAD"])
         assert ancestor.returncode == 0, f"results/{study}: the superseding commit {at[:10]} is not in HEAD"
         with open(os.path.join(ROOT, "results", study, "RESULTS.md")) as f:
