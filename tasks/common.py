@@ -82,7 +82,8 @@ def timeout_reason(world):
     if obj in world.lifted and not touching(world, obj):
         return "dropped"
     if obj not in world.lifted and world.closings > 0:
-        return "missed_grasp"
+        # a task may tell a close on the object from one elsewhere (pnp: missed_target); else missed_grasp
+        return getattr(tasks.get(world.scene["task"]), "missed_reason", lambda world: "missed_grasp")(world)
     return "timeout"
 
 

@@ -127,7 +127,12 @@ def sample_variant(variant, split, rng, knobs=None):
                 instruction=template.format(obj=target, src=kitchen.spoken(source_kind), loc=goal))
 
 
-load = kitchen.load  # the containers (static), then the objects (50 g) on them or on the table
+def load(world, scene):
+    """kitchen.load's bodies (the containers, static, then the objects, 50 g, on them or on the table), and
+    this episode's closes of the gripper cleared: evaluate notes them on the world, which World.reset loads
+    anew."""
+    kitchen.load(world, scene)
+    world.pnp_closes = []  # one dict per close: where the hand was (note_closes)
 
 
 # --- The scripted expert: the tabletop's pick and place, grasping at the object's centre ----------------
@@ -181,16 +186,50 @@ def resting_in(world, obj_name):
         np.abs(obj[:2] - world.body_pos(box["name"])[:2]) < INNER_HALF_M - INSIDE_MARGIN_M)), None)
 
 
+# The expert still grasps (every episode) when it closes 2 cm off the target's centre along x or along y
+# (results/pnp/GRASP_TOLERANCE.md). A hand that closed farther from it and never lifted it aimed elsewhere: a
+# failure to find or follow the target, not of the grasp's physics.
+GRASP_TOLERANCE_M = 0.02
+
+
+def note_closes(world):
+    """Each close of the gripper since the last call (00_world counts them in world.closings): the hand's
+    horizontal position then, its distance to the target's centre and to the nearest other object's."""
+    target = world.scene["target_object"]
+    while len(world.pnp_closes) < world.closings:
+        hand = world.ee_pos()[:2]
+        away = lambda name: float(np.linalg.norm(hand - world.body_pos(name)[:2]))
+        nearest = min(away(o["name"]) for o in world.scene["objects"] if o["name"] != target)
+        world.pnp_closes.append(dict(xy=[float(v) for v in hand], to_target_m=away(target),
+                                     to_nearest_other_m=nearest))
+
+
+def missed_reason(world):
+    """common.timeout_reason's name for a close that never lifted the target: missed_grasp if some close came
+    within GRASP_TOLERANCE_M of its centre (the grasp's physics failed), else missed_target."""
+    note_closes(world)
+    near = min((c["to_target_m"] for c in world.pnp_closes), default=0.0)
+    return "missed_grasp" if near <= GRASP_TOLERANCE_M else "missed_target"
+
+
 def evaluate(world):
     """Once the target has been lifted and let go (the gripper open, no finger on it), resting: in the goal,
     success; in another destination, wrong_container; anywhere else (the table, a source), misplaced. Lifting
     another object is wrong_object (tasks/common.py's shared failures, asked first); at a timeout,
-    common.timeout_reason tells missed_grasp (closed, never lifted) and dropped (lifted, not held) apart.
-    Facts: target_lifted, target_released, target_in (the destination it rests in, or None)."""
+    common.timeout_reason tells dropped (lifted, not held) from a close that never lifted it: missed_grasp
+    (on the target) or missed_target (elsewhere; missed_reason). Facts: target_lifted, target_released,
+    target_in (the destination it rests in, or None); where the hand first closed (close_xy,
+    close_to_target_m, close_to_nearest_other_m) and its nearest close to the target
+    (nearest_close_to_target_m), each None before a close."""
     target, goal = world.scene["target_object"], world.scene["target_location"]
     let_go = world.finger_width_m() > world_lib.GRIPPER_CLOSED_BELOW_M and not common.touching(world, target)
     lifted, rests_in = target in world.lifted, resting_in(world, target)
-    facts = dict(target_lifted=lifted, target_released=let_go, target_in=rests_in)
+    note_closes(world)
+    none = dict(xy=None, to_target_m=None, to_nearest_other_m=None)
+    first = world.pnp_closes[0] if world.pnp_closes else none
+    facts = dict(target_lifted=lifted, target_released=let_go, target_in=rests_in, close_xy=first["xy"],
+                 close_to_target_m=first["to_target_m"], close_to_nearest_other_m=first["to_nearest_other_m"],
+                 nearest_close_to_target_m=min((c["to_target_m"] for c in world.pnp_closes), default=None))
     if not (lifted and let_go and world.body_pos(target)[2] < RESTING_BELOW_M):
         return base.facts(**facts)
     reason = "success" if rests_in == goal else "wrong_container" if rests_in else "misplaced"

@@ -44,7 +44,7 @@ RESULT_KEYS = {"policy", "variant", "split", "episodes", "successes", "success_r
 
 # the failure reasons of tasks/common.py (episode_status, timeout_reason) and the agent's own (run_episode)
 FAILURE_REASONS = {"wrong_object", "wrong_container", "wrong_cell", "misplaced", "dropped_off_table", "arm_stuck",
-                   "dropped", "missed_grasp", "timeout", "grounding_failed"}
+                   "dropped", "missed_grasp", "missed_target", "timeout", "grounding_failed"}
 
 
 def env():

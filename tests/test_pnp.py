@@ -94,6 +94,40 @@ def test_the_target_untouched_is_not_done(world):
     assert dsr(C.episode_status(world)) == (False, False, "")
 
 
+def test_a_close_far_from_the_target_is_missed_target(world):
+    """The hand closes at home, above the table: farther than GRASP_TOLERANCE_M from the target's centre."""
+    s = scene()
+    world.reset(s, T.load)
+    settle(world, 1.0, 4)
+    facts = P.evaluate(world)
+    far = np.linalg.norm(world.ee_pos()[:2] - world.body_pos(s["target_object"])[:2])
+    assert far > P.GRASP_TOLERANCE_M and facts["close_to_target_m"] == pytest.approx(far, abs=1e-3)
+    assert facts["close_to_nearest_other_m"] > 0 and len(world.pnp_closes) == 1
+    assert not facts["done"] and C.timeout_reason(world) == "missed_target"
+
+
+def test_a_close_on_the_target_that_never_lifts_it_is_missed_grasp(world):
+    """The hand goes to 1 cm beside the target's centre, high above it, and closes there: the grasp failed."""
+    s = scene()
+    world.reset(s, T.load)
+    aim = world.body_pos(s["target_object"])[:2] + [0.01, 0.0]
+    for _ in range(80):
+        world.step([*np.clip(aim - world.ee_target[:2], -W.MAX_STEP_M, W.MAX_STEP_M), 0.0, 0.0])
+    settle(world, 1.0, 4)
+    facts = P.evaluate(world)
+    assert facts["close_to_target_m"] < P.GRASP_TOLERANCE_M and not facts["target_lifted"]
+    assert C.timeout_reason(world) == "missed_grasp"
+    world.reset(s, T.load)  # a new episode forgets the last one's closes
+    assert P.evaluate(world)["close_to_target_m"] is None and world.pnp_closes == []
+
+
+@pytest.mark.parametrize("task", ["one_step", "sort"])
+def test_other_tasks_still_call_a_close_on_air_missed_grasp(world, task):
+    world.reset(T.get(task).sample("id", W.episode_rng(0, 0)), T.load)
+    settle(world, 1.0, 4)  # at home, far from every object
+    assert C.timeout_reason(world) == "missed_grasp"
+
+
 # --- Scenes: look-alikes, unique names, instructions that single out the target -----------------------------
 def test_every_instruction_singles_out_its_target_and_needs_both_words():
     for split in SPLITS:
@@ -285,6 +319,11 @@ def test_the_expert_recovers_from_a_missed_grasp(world):
     for i, variant in enumerate(P.VARIANTS):
         result = C.run_expert(world, scene(variant, "id", 200 + i), 120, miss=True, keep_data=False)
         assert result["success"] and world.closings == 2, (variant, result["reason"])
+        # its first close is MISS_OFFSET_M off the target, its second on it
+        facts = P.evaluate(world)
+        first = facts["close_to_target_m"]
+        assert facts["success"] and first == pytest.approx(P.Expert.MISS_OFFSET_M, abs=0.01), facts
+        assert facts["nearest_close_to_target_m"] < P.GRASP_TOLERANCE_M / 2, facts
 
 
 def test_the_closed_loop_runs_it_from_the_command_line():

@@ -93,7 +93,11 @@ CALIBRATION = dict(
     band=(0.45, 0.75),  # full's mean success over the cells
     max_grasp_failure_share=1 / 3,
     grasp_failures=("missed_grasp", "dropped"),  # difficulty is not grasp physics
-    finding_failures=("wrong_object", "wrong_container", "misplaced"),  # but finding and following (reported)
+    # but finding and following (reported). missed_target: the hand closed more than tasks/pnp.py's
+    # GRASP_TOLERANCE_M (2 cm) from the target's centre and never lifted it; the expert's grasp survives 2 cm
+    # (results/pnp/GRASP_TOLERANCE.md), so that close aimed elsewhere. Split from missed_grasp after K0-K7's
+    # records, before K8's evaluation records and before any variant record; K0-K7's missed_grasp count both.
+    finding_failures=("wrong_object", "wrong_container", "misplaced", "missed_target"),
     baseline=dict(variant="no_prompt", cell="id", above=0.20),  # checked once, at the chosen point
 )
 OUT, RUNS, DATA = "results/pnp_calibration", "runs/pnp_calibration", "data/pnp_calibration"
@@ -204,7 +208,9 @@ def report(rule=CALIBRATION, write=True):
              f"calibration seed {rule['seed']} (evaluation never uses it); target band {rule['band'][0]:.0%}-"
              f"{rule['band'][1]:.0%} for the mean over {len(cells)} cells; at most "
              f"{rule['max_grasp_failure_share']:.0%} of the failures missed_grasp or dropped. Finding "
-             f"failures: {', '.join(rule['finding_failures'])} (the rest of the failures are timeouts).", "",
+             f"failures: {', '.join(rule['finding_failures'])} (the rest of the failures are timeouts).",
+             "", "K0-K7's records predate missed_target (a close more than 2 cm from the target's centre): "
+             "their missed_grasp counts both a close on the target and one elsewhere.", "",
              "| point | knobs | " + " | ".join(cells) + " | mean [95% CI] | grasp failures | "
              "finding failures | verdict |", "|---|---|" + "---|" * (len(cells) + 4)]
     summaries, failure_rows = {}, []
