@@ -14,10 +14,13 @@ and writes a GIF of the first episodes. The world, the splits and the expert are
 (00_world.py). A checkpoint is never scored on the scenes it was trained on (its demo seeds).
 
 Run it (inside the venv):
-    python 05_rollout.py --policy runs/full/policy.pt --split ood_color --episodes 50 --seed 0 --gif runs/full.gif
-    python 05_rollout.py --policy runs/full/policy.pt --grounder color    # ground from pixels, no simulator oracle
+    python 05_rollout.py --policy runs/full/policy.pt --split ood_color --episodes 50 --seed 0 \
+        --gif runs/full.gif
+    # ground from pixels, no simulator oracle:
+    python 05_rollout.py --policy runs/full/policy.pt --grounder color
     python 05_rollout.py --policy expert --task grid --split ood_cell --episodes 10 --seed 0
 """
+
 import importlib
 import json
 import math
@@ -59,10 +62,15 @@ class Config:
     """write the first episodes as an animated GIF here ("" = no GIF)"""
     gif_episodes: int = 2
     """how many episodes go into the GIF (each frame costs memory)"""
-    colors: cli.helped(str, "comma-separated colours of the objects, target first, overriding the split's "
-                       "(of " + ", ".join(world_lib.COLORS) + ")") = ""
-    shapes: cli.helped(str, "comma-separated shapes of the objects (of " + ", ".join(world_lib.SHAPES)
-                       + "); unset: all cubes") = ""
+    colors: cli.helped(
+        str,
+        "comma-separated colours of the objects, target first, overriding the split's "
+        "(of " + ", ".join(world_lib.COLORS) + ")",
+    ) = ""
+    shapes: cli.helped(
+        str,
+        "comma-separated shapes of the objects (of " + ", ".join(world_lib.SHAPES) + "); unset: all cubes",
+    ) = ""
     max_steps: int = 120
     """control steps per (object, tray) pair before a timeout (the expert needs ~35)"""
     gui: bool = False
@@ -89,8 +97,15 @@ class Config:
 
     def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
         at_least = cli.at_least
-        cli.check(self, episodes=at_least(1), seed=at_least(0), gif_episodes=at_least(0),
-                  max_steps=at_least(1), retries=at_least(0), timeout_s=at_least(0.1))
+        cli.check(
+            self,
+            episodes=at_least(1),
+            seed=at_least(0),
+            gif_episodes=at_least(0),
+            max_steps=at_least(1),
+            retries=at_least(0),
+            timeout_s=at_least(0.1),
+        )
         cli.check(self, split=cli.one_of(list(tasks.get(self.task).TASK.splits)))  # this --task's splits
 
 
@@ -108,14 +123,22 @@ class VPVLAAgent:
     An object dropped while carried sends the planner back to its pick.
     """
 
-    checkpoint_extra = None  # what 04_train stored beside the weights (make_agent sets it): the record's provenance
+    checkpoint_extra = (
+        None  # what 04_train stored beside the weights (make_agent sets it): the record's provenance
+    )
 
-    def __init__(self, policy, vlm=None, user_box=None, name="policy", grounder="sim", completion="finger", event=""):
+    def __init__(
+        self, policy, vlm=None, user_box=None, name="policy", grounder="sim", completion="finger", event=""
+    ):
         if grounder not in ("sim", "color"):
             raise ValueError(f'grounder must be "sim" or "color", got {grounder!r}')
         self.policy, self.vlm, self.user_box, self.name, self.grounder = policy, vlm, user_box, name, grounder
-        self.completion = completion  # "gripper": the planner is not told the finger opening (blind to a grasp on air)
-        self.event = event  # "" = each scene's task says (tool use: z_rise, the gripper stays closed on the tool)
+        self.completion = (
+            completion  # "gripper": the planner is not told the finger opening (blind to a grasp on air)
+        )
+        self.event = (
+            event  # "" = each scene's task says (tool use: z_rise, the gripper stays closed on the tool)
+        )
         self.variant = policy.variant
         self.planner_calls = 0
         self.chunk_seconds = []
@@ -124,8 +147,9 @@ class VPVLAAgent:
         self.world, self.chunk, self.last_seen, self.last_prompt = world, [], {}, None
         event = self.event or common_lib.planner_event(world.scene["task"])
         knowledge = common_lib.planner_knowledge(world.scene["task"])  # sort: its categories; else none
-        self.planner = planner_lib.Planner(world.scene["instruction"], vlm=self.vlm, event=event,
-                                           knowledge=knowledge)
+        self.planner = planner_lib.Planner(
+            world.scene["instruction"], vlm=self.vlm, event=event, knowledge=knowledge
+        )
         self.policy.reset()
 
     def ground_name(self, name, obs):
@@ -150,8 +174,12 @@ class VPVLAAgent:
         out = self.planner.step(lambda: obs["third"], obs["gripper_closed"], float(obs["ee_pos"][2]), width)
         plan, event = self.planner.current, out is not None
         self.planner_calls += event
-        info = {"phase": f"{plan.subtask_index + 1}/{len(self.planner.subtasks)} {plan.subtask}"
-                         + (" (done)" if plan.done else ""), "event": event, "prompt_image": None}
+        info = {
+            "phase": f"{plan.subtask_index + 1}/{len(self.planner.subtasks)} {plan.subtask}"
+            + (" (done)" if plan.done else ""),
+            "event": event,
+            "prompt_image": None,
+        }
         if event:
             self.chunk = []
         if not self.chunk:
@@ -163,8 +191,12 @@ class VPVLAAgent:
                     info["failure"] = "grounding_failed"
                     return np.zeros(4, np.float32), info
                 prompt_image = prompts_lib.prompt_image(
-                    obs["third"], frame, variant_style=self.variant["style"],
-                    decomposition=self.variant["decomposition"], size=self.policy.resolution)
+                    obs["third"],
+                    frame,
+                    variant_style=self.variant["style"],
+                    decomposition=self.variant["decomposition"],
+                    size=self.policy.resolution,
+                )
             start = time.perf_counter()
             self.chunk = list(self.policy.predict_chunk(obs, obs["instruction"], prompt_image))
             self.chunk_seconds.append(time.perf_counter() - start)
@@ -206,14 +238,26 @@ def run_episode(world, scene, agent, max_steps, keep_frames=False):
             break
     reason = reason if done else common_lib.timeout_reason(world)
     two_step = len(scene["pairs"]) > 1
-    return dict(success=success, reason=reason, steps=world.t, credit=credit, frames=frames,
-                retried=bool(world.closings > len(scene["pairs"])),  # closed more often than there are objects to pick
-                first_half=success or (two_step and common_lib.placed(world, *scene["pairs"][0])))
+    return dict(
+        success=success,
+        reason=reason,
+        steps=world.t,
+        credit=credit,
+        frames=frames,
+        retried=bool(
+            world.closings > len(scene["pairs"])
+        ),  # closed more often than there are objects to pick
+        first_half=success or (two_step and common_lib.placed(world, *scene["pairs"][0])),
+    )
 
 
 def gif_frame(obs, info, instruction):
     """Third-person | prompt image (if any) | wrist, with the instruction and phase written below."""
-    panels = [obs["third"]] + ([info["prompt_image"]] if info.get("prompt_image") is not None else []) + [obs["wrist"]]
+    panels = (
+        [obs["third"]]
+        + ([info["prompt_image"]] if info.get("prompt_image") is not None else [])
+        + [obs["wrist"]]
+    )
     panels = [cv2.resize(p, (IMAGE_SIZE, IMAGE_SIZE), interpolation=cv2.INTER_NEAREST) for p in panels]
     strip = np.concatenate(panels, axis=1)
     caption = np.full((36, strip.shape[1], 3), 255, np.uint8)
@@ -243,6 +287,7 @@ def parse_names(text, known, what):
     if what == "colour" and len(set(names)) < len(names):
         raise UserError(f"--colors names a colour twice ({text}); each object needs its own colour")
     return names
+
 
 def scene_names(cfg):
     """--colors / --shapes -> lists (None when not given); an unknown name is a UserError naming its flag."""
@@ -289,21 +334,32 @@ def evaluate(cfg, agent, world=None):
     seconds = time.perf_counter() - start
     if cfg.gif and frames:
         world_lib.write_gif(cfg.gif, frames)
-    result = dict(policy=cfg.policy, variant=agent.policy.cfg.variant if learned else None,
-                  split=cfg.split, episodes=cfg.episodes, successes=successes,
-                  success_rate=round(successes / max(cfg.episodes, 1), 4),
-                  ci95=wilson_interval(successes, cfg.episodes), control_steps_per_s=round(steps / seconds, 1),
-                  failures=failures, grounder=agent.grounder if learned else None, outcomes=outcomes,
-                  retried=sum(retried), retried_successes=sum(r and o for r, o in zip(retried, outcomes)),
-                  per_object=dict(sorted(per_object.items())))
+    result = dict(
+        policy=cfg.policy,
+        variant=agent.policy.cfg.variant if learned else None,
+        split=cfg.split,
+        episodes=cfg.episodes,
+        successes=successes,
+        success_rate=round(successes / max(cfg.episodes, 1), 4),
+        ci95=wilson_interval(successes, cfg.episodes),
+        control_steps_per_s=round(steps / seconds, 1),
+        failures=failures,
+        grounder=agent.grounder if learned else None,
+        outcomes=outcomes,
+        retried=sum(retried),
+        retried_successes=sum(r and o for r, o in zip(retried, outcomes)),
+        per_object=dict(sorted(per_object.items())),
+    )
     if cfg.task == "two_step":
         result["first_half_rate"] = round(first_halves / max(cfg.episodes, 1), 4)
     if cfg.task == "grid":  # the paper's egg-carton score: 1 / 0.5 / 0.25 for target / side / diagonal cell
         result["mean_credit"] = round(credit / max(cfg.episodes, 1), 4)
     if learned:
-        result.update(planner_calls_per_episode=round(agent.planner_calls / max(cfg.episodes, 1), 2),
-                      planner_fallbacks=fallbacks,
-                      policy_ms_per_chunk=round(1e3 * float(np.median(agent.chunk_seconds or [0])), 2))
+        result.update(
+            planner_calls_per_episode=round(agent.planner_calls / max(cfg.episodes, 1), 2),
+            planner_fallbacks=fallbacks,
+            policy_ms_per_chunk=round(1e3 * float(np.median(agent.chunk_seconds or [0])), 2),
+        )
     result["provenance"] = provenance(cfg, agent.checkpoint_extra if learned else None)
     return result
 
@@ -315,18 +371,30 @@ def parse_config(argv):
     scene_names(cfg)
     user_box(cfg)
     defaults = Config()
-    for_learned = [flag for flag, given in (("--user-box", cfg.user_box), ("--vlm openai", cfg.vlm != "stub"),
-                                            ("--grounder color", cfg.grounder != "sim"),
-                                            ("--completion gripper", cfg.completion != "finger"),
-                                            ("--event", cfg.event)) if given]
+    for_learned = [
+        flag
+        for flag, given in (
+            ("--user-box", cfg.user_box),
+            ("--vlm openai", cfg.vlm != "stub"),
+            ("--grounder color", cfg.grounder != "sim"),
+            ("--completion gripper", cfg.completion != "finger"),
+            ("--event", cfg.event),
+        )
+        if given
+    ]
     if cfg.policy == "expert" and for_learned:  # the expert has no planner, grounder or prompts
-        raise UserError(f"{' and '.join(for_learned)} only {'apply' if len(for_learned) > 1 else 'applies'} to a "
-                        "checkpoint's VP-VLA agent; --policy expert has no planner, grounder or prompt")
+        raise UserError(
+            f"{' and '.join(for_learned)} only {'apply' if len(for_learned) > 1 else 'applies'} to a "
+            "checkpoint's VP-VLA agent; --policy expert has no planner, grounder or prompt"
+        )
     refused = tasks.get(cfg.task).TASK.no_color_grounder  # sort: "banana" has no colour word; pnp: twins
     if cfg.grounder == "color" and refused:
         raise UserError(f"--grounder color finds an object by the colour word in its name; {refused}")
-    server = [f"--{name.replace('_', '-')}" for name in ("base_url", "model", "retries", "timeout_s")
-              if getattr(cfg, name) != getattr(defaults, name)]
+    server = [
+        f"--{name.replace('_', '-')}"
+        for name in ("base_url", "model", "retries", "timeout_s")
+        if getattr(cfg, name) != getattr(defaults, name)
+    ]
     if cfg.vlm != "openai" and server:
         raise UserError(f"{', '.join(server)}: flags of --vlm openai's server; add --vlm openai or drop them")
     if not cfg.gif and cfg.gif_episodes != defaults.gif_episodes:
@@ -341,17 +409,22 @@ def user_box(cfg):
     try:
         return prompts_lib.user_box(*[int(v) for v in cli.split_list(cfg.user_box)])
     except (TypeError, ValueError) as error:
-        raise UserError(f"--user-box wants four integers x1,y1,x2,y2 in pixels of the 224x224 image ({error})") from None
+        raise UserError(
+            f"--user-box wants four integers x1,y1,x2,y2 in pixels of the 224x224 image ({error})"
+        ) from None
 
 
 def table_region(box, view, proj, size=IMAGE_SIZE):
     """A user's pixel box (x1, y1, x2, y2) -> the table area (x1, y1, x2, y2 metres) it covers, where the
-    episode scores the placement: each corner's viewing ray is cut with the table (00_world.project inverted)."""
+    episode scores the placement: each corner's viewing ray is cut with the table (00_world.project
+    inverted)."""
     unproject, corners = np.linalg.inv(proj @ view), []
     for u, v in [(box[0], box[1]), (box[2], box[1]), (box[0], box[3]), (box[2], box[3])]:
         near, far = (unproject @ [2 * u / size - 1, 1 - 2 * v / size, d, 1.0] for d in (-1.0, 1.0))  # the ray
         near, far = near[:3] / near[3], far[:3] / far[3]
-        corners.append(near + (0.0 - near[2]) / (far[2] - near[2]) * (far - near))  # cut with the table, z = 0
+        corners.append(
+            near + (0.0 - near[2]) / (far[2] - near[2]) * (far - near)
+        )  # cut with the table, z = 0
     corners = np.array(corners)[:, :2]  # (4, 2)
     return [*corners.min(0).round(4).tolist(), *corners.max(0).round(4).tolist()]
 
@@ -362,11 +435,15 @@ def refuse_training_scenes(seed, extra):
     00_world.DEMO_SEED on counts as a demo seed."""
     demo_seeds = extra.get("demo_seeds")
     if demo_seeds is None and seed >= world_lib.DEMO_SEED:
-        raise UserError(f"--seed {seed} may build training scenes: demos use seeds from {world_lib.DEMO_SEED} on "
-                        f"(this checkpoint does not list its own); evaluate with a seed below {world_lib.DEMO_SEED}")
+        raise UserError(
+            f"--seed {seed} may build training scenes: demos use seeds from {world_lib.DEMO_SEED} on "
+            f"(this checkpoint does not list its own); evaluate with a seed below {world_lib.DEMO_SEED}"
+        )
     if demo_seeds is not None and seed in demo_seeds:
-        raise UserError(f"--seed {seed} builds the scenes this checkpoint was trained on (demo seeds "
-                        f"{sorted(demo_seeds)}); evaluate with another seed, e.g. --seed 0")
+        raise UserError(
+            f"--seed {seed} builds the scenes this checkpoint was trained on (demo seeds "
+            f"{sorted(demo_seeds)}); evaluate with another seed, e.g. --seed 0"
+        )
 
 
 def make_agent(cfg):
@@ -378,11 +455,25 @@ def make_agent(cfg):
     except policy_lib.CheckpointError as error:
         raise UserError(str(error)) from None
     refuse_training_scenes(cfg.seed, extra)
-    vlm = (planner_lib.OpenAIVLM(base_url=cfg.base_url, model=cfg.model, timeout_s=cfg.timeout_s,
-                                 retries=cfg.retries) if cfg.vlm == "openai" else None)
-    agent = VPVLAAgent(policy, vlm=vlm, user_box=user_box(cfg), name=cfg.policy, grounder=cfg.grounder,
-                       completion=cfg.completion, event=cfg.event)
-    agent.checkpoint_extra = {k: v for k, v in extra.items() if k not in ("optimizer", "history")}  # provenance
+    vlm = (
+        planner_lib.OpenAIVLM(
+            base_url=cfg.base_url, model=cfg.model, timeout_s=cfg.timeout_s, retries=cfg.retries
+        )
+        if cfg.vlm == "openai"
+        else None
+    )
+    agent = VPVLAAgent(
+        policy,
+        vlm=vlm,
+        user_box=user_box(cfg),
+        name=cfg.policy,
+        grounder=cfg.grounder,
+        completion=cfg.completion,
+        event=cfg.event,
+    )
+    agent.checkpoint_extra = {
+        k: v for k, v in extra.items() if k not in ("optimizer", "history")
+    }  # provenance
     return agent
 
 

@@ -64,6 +64,7 @@ FAILURE_REASONS = {
     "arm_stuck",
     "dropped",
     "missed_grasp",
+    "missed_target",
     "timeout",
     "grounding_failed",
 }

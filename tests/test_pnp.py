@@ -11,7 +11,6 @@ import sys
 
 import numpy as np
 import pytest
-
 from conftest import ROOT, dsr, load
 
 W = load("00_world")
@@ -94,6 +93,40 @@ def test_the_target_untouched_is_not_done(world):
     assert dsr(C.episode_status(world)) == (False, False, "")
 
 
+def test_a_close_far_from_the_target_is_missed_target(world):
+    """The hand closes at home, above the table: farther than GRASP_TOLERANCE_M from the target's centre."""
+    s = scene()
+    world.reset(s, T.load)
+    settle(world, 1.0, 4)
+    facts = P.evaluate(world)
+    far = np.linalg.norm(world.ee_pos()[:2] - world.body_pos(s["target_object"])[:2])
+    assert far > P.GRASP_TOLERANCE_M and facts["close_to_target_m"] == pytest.approx(far, abs=1e-3)
+    assert facts["close_to_nearest_other_m"] > 0 and len(world.pnp_closes) == 1
+    assert not facts["done"] and C.timeout_reason(world) == "missed_target"
+
+
+def test_a_close_on_the_target_that_never_lifts_it_is_missed_grasp(world):
+    """The hand goes to 1 cm beside the target's centre, high above it, and closes there: the grasp failed."""
+    s = scene()
+    world.reset(s, T.load)
+    aim = world.body_pos(s["target_object"])[:2] + [0.01, 0.0]
+    for _ in range(80):
+        world.step([*np.clip(aim - world.ee_target[:2], -W.MAX_STEP_M, W.MAX_STEP_M), 0.0, 0.0])
+    settle(world, 1.0, 4)
+    facts = P.evaluate(world)
+    assert facts["close_to_target_m"] < P.GRASP_TOLERANCE_M and not facts["target_lifted"]
+    assert C.timeout_reason(world) == "missed_grasp"
+    world.reset(s, T.load)  # a new episode forgets the last one's closes
+    assert P.evaluate(world)["close_to_target_m"] is None and world.pnp_closes == []
+
+
+@pytest.mark.parametrize("task", ["one_step", "sort"])
+def test_other_tasks_still_call_a_close_on_air_missed_grasp(world, task):
+    world.reset(T.get(task).sample("id", W.episode_rng(0, 0)), T.load)
+    settle(world, 1.0, 4)  # at home, far from every object
+    assert C.timeout_reason(world) == "missed_grasp"
+
+
 # --- Scenes: look-alikes, unique names, instructions that single out the target -----------------------------
 def test_every_instruction_singles_out_its_target_and_needs_both_words():
     for split in SPLITS:
@@ -140,9 +173,9 @@ def test_splits_hold_their_pools_apart():
         id_slots = [(r, c) for r in P.ID_ROWS_M for c in P.ID_COLS_M]
         assert all(min(np.hypot(x - r, y - c) for r, c in id_slots) > 0.04 for x, y in oods), rows
         assert all(min(np.hypot(x - r, y - c) for r, c in id_slots) < 0.02 for x, y in ids)
-    assert {
-        P.sample(v, W.episode_rng(0, i))["variant"] for v in P.VARIANTS for i in range(3)
-    } == set(P.VARIANTS)  # each variant's split samples that variant
+    assert {P.sample(v, W.episode_rng(0, i))["variant"] for v in P.VARIANTS for i in range(3)} == set(
+        P.VARIANTS
+    )  # each variant's split samples that variant
 
 
 def test_every_shape_fits_the_open_fingers(world):
@@ -285,6 +318,11 @@ def test_the_expert_recovers_from_a_missed_grasp(world):
     for i, variant in enumerate(P.VARIANTS):
         result = C.run_expert(world, scene(variant, "id", 200 + i), 120, miss=True, keep_data=False)
         assert result["success"] and world.closings == 2, (variant, result["reason"])
+        # its first close is MISS_OFFSET_M off the target, its second on it
+        facts = P.evaluate(world)
+        first = facts["close_to_target_m"]
+        assert facts["success"] and first == pytest.approx(P.Expert.MISS_OFFSET_M, abs=0.01), facts
+        assert facts["nearest_close_to_target_m"] < P.GRASP_TOLERANCE_M / 2, facts
 
 
 def test_the_closed_loop_runs_it_from_the_command_line():
@@ -326,13 +364,16 @@ def test_the_calibration_refuses_evaluation_and_demo_seeds():
     assert all(c[c.index("--seed") + 1] == str(calibration.CALIBRATION_SEED) for c in commands[1:])
     assert commands[0][commands[0].index("--demos") + 1] == f"pnp={calibration.CALIBRATION['demos'][2]}"
     fewer = calibration.jobs(calibration.CALIBRATION, 6, "full", ["id"])[0]["command"]  # the data axis
-    assert fewer[fewer.index("--demos") + 1] == "pnp=100" and len(calibration.DEMOS) == len(calibration.LADDER)
+    assert fewer[fewer.index("--demos") + 1] == "pnp=100" and len(calibration.DEMOS) == len(
+        calibration.LADDER
+    )
     for index in range(len(calibration.LADDER)):  # every point, the second walk's too
         with pytest.raises(W.UserError):
             calibration.jobs(rule, index, "full", ["id"])
         evals = calibration.jobs(calibration.CALIBRATION, index, "full", P.EVAL_SPLITS)[1:]
-        assert all(e["command"][e["command"].index("--seed") + 1] == str(calibration.CALIBRATION_SEED)
-                   for e in evals)
+        assert all(
+            e["command"][e["command"].index("--seed") + 1] == str(calibration.CALIBRATION_SEED) for e in evals
+        )
 
 
 def test_the_ladder_is_valid_and_each_walk_runs_easy_to_hard(monkeypatch):
@@ -389,8 +430,14 @@ def test_a_calibration_record_of_other_knobs_or_demos_is_refused(tmp_path, monke
     records = tmp_path / calibration.OUT / "records"
     records.mkdir(parents=True)
     rule = calibration.CALIBRATION
-    record = dict(point="K5", variant="full", train_seed=0, cell="id", knobs=rule["ladder"][5],
-                  provenance=dict(checkpoint=dict(train_config=dict(demos=f"pnp={rule['demos'][5]}"))))
+    record = dict(
+        point="K5",
+        variant="full",
+        train_seed=0,
+        cell="id",
+        knobs=rule["ladder"][5],
+        provenance=dict(checkpoint=dict(train_config=dict(demos=f"pnp={rule['demos'][5]}"))),
+    )
     (records / "K5_full_s0_id.json").write_text(json.dumps(record))
     assert list(calibration.records_of(5)) == [("full", 0, "id")]
     (records / "K5_full_s0_id.json").write_text(json.dumps(dict(record, knobs=rule["ladder"][2])))

@@ -30,6 +30,7 @@ tasks/clutter.py's PNP_DIFFICULTY variable. Records (05_rollout's JSON line, wit
 time) go to results/pnp_calibration/records/; demos and checkpoints to data/pnp_calibration/ and
 runs/pnp_calibration/ (neither committed).
 """
+
 import dataclasses
 import importlib
 import json
@@ -62,10 +63,12 @@ LADDER = (  # knob points, easy -> hard: more objects, more look-alikes, more an
     # ^ the default (tasks/clutter.py's DIFFICULTY)
     dict(objects=(6, 8), lookalike_share=0.75, goal_distractors=2, container_gap_m=0.02, other_sources=2),
     dict(objects=(7, 8), lookalike_share=1.0, goal_distractors=3, container_gap_m=0.01, other_sources=2),
-    # K5-K7: K4's scene with fewer demos to learn from. Added after K2 and K3 both put full at 95.6%, before any
-    # record of another variant: with the target marked by the prompt, clutter alone does not make it hard to
-    # find; with less data, learning to find and follow the prompt among look-alikes is what gets harder.
-    *[dict(objects=(7, 8), lookalike_share=1.0, goal_distractors=3, container_gap_m=0.01, other_sources=2)] * 3,
+    # K5-K7: K4's scene with fewer demos to learn from. Added after K2 and K3 both put full at 95.6%, before
+    # any record of another variant: with the target marked by the prompt, clutter alone does not make it
+    # hard to find; with less data, learning to find and follow the prompt among look-alikes is what gets
+    # harder.
+    *[dict(objects=(7, 8), lookalike_share=1.0, goal_distractors=3, container_gap_m=0.01, other_sources=2)]
+    * 3,
     # K8: K4's scene with 75 demos. Added after the first walk (K0-K7) ended with no point, the band between
     # K6 (100 demos, 76.9%) and K7 (50 demos, 28.7%), before any record of another variant. 81% and 53% of
     # their failures were missed grasps or drops; smaller objects were measured first and do not help: the
@@ -73,8 +76,17 @@ LADDER = (  # knob points, easy -> hard: more objects, more look-alikes, more an
     # less, not more (results/pnp/GRASP_TOLERANCE.md). So the objects stay, and K8 halves the data step.
     dict(objects=(7, 8), lookalike_share=1.0, goal_distractors=3, container_gap_m=0.01, other_sources=2),
 )
-DEMOS = (400, 400, 400, 400, 400, 200, 100, 50,  # per knob point: ~67 demos per task variant, then fewer
-         75)
+DEMOS = (
+    400,
+    400,
+    400,
+    400,
+    400,
+    200,
+    100,
+    50,  # per knob point: ~67 demos per task variant, then fewer
+    75,
+)
 WALKS = (  # (points easy -> hard, start); a walk that ends with no point hands over to the next
     (range(0, 8), 2),  # tasks/clutter.py's DIFFICULTY is the first walk's middle point
     (range(8, 9), 8),
@@ -93,7 +105,11 @@ CALIBRATION = dict(
     band=(0.45, 0.75),  # full's mean success over the cells
     max_grasp_failure_share=1 / 3,
     grasp_failures=("missed_grasp", "dropped"),  # difficulty is not grasp physics
-    finding_failures=("wrong_object", "wrong_container", "misplaced"),  # but finding and following (reported)
+    # but finding and following (reported). missed_target: the hand closed more than tasks/pnp.py's
+    # GRASP_TOLERANCE_M (2 cm) from the target's centre and never lifted it; the expert's grasp survives 2 cm
+    # (results/pnp/GRASP_TOLERANCE.md), so that close aimed elsewhere. Split from missed_grasp after K0-K7's
+    # records, before K8's evaluation records and before any variant record; K0-K7's missed_grasp count both.
+    finding_failures=("wrong_object", "wrong_container", "misplaced", "missed_target"),
     baseline=dict(variant="no_prompt", cell="id", above=0.20),  # checked once, at the chosen point
 )
 OUT, RUNS, DATA = "results/pnp_calibration", "runs/pnp_calibration", "data/pnp_calibration"
@@ -102,11 +118,15 @@ OUT, RUNS, DATA = "results/pnp_calibration", "runs/pnp_calibration", "data/pnp_c
 def check_calibration_seed(seed):
     """A calibration seed must build scenes that neither evaluation nor any demo family ever builds."""
     if seed < world_lib.DEMO_SEED:
-        raise world_lib.UserError(f"seed {seed} is an evaluation seed (evaluation uses seeds below "
-                                  f"{world_lib.DEMO_SEED}); calibrate on seed {CALIBRATION_SEED}")
+        raise world_lib.UserError(
+            f"seed {seed} is an evaluation seed (evaluation uses seeds below "
+            f"{world_lib.DEMO_SEED}); calibrate on seed {CALIBRATION_SEED}"
+        )
     if seed in DEMO_FAMILY_SEEDS:
-        raise world_lib.UserError(f"seed {seed} is reserved for demos (seeds {DEMO_FAMILY_SEEDS.start}-"
-                                  f"{DEMO_FAMILY_SEEDS.stop - 1}); calibrate on seed {CALIBRATION_SEED}")
+        raise world_lib.UserError(
+            f"seed {seed} is reserved for demos (seeds {DEMO_FAMILY_SEEDS.start}-"
+            f"{DEMO_FAMILY_SEEDS.stop - 1}); calibrate on seed {CALIBRATION_SEED}"
+        )
     return seed
 
 
@@ -115,24 +135,66 @@ def jobs(rule, index, variant, cells):
     """The training (its own demo folder: points never share demos), then one evaluation per cell."""
     point, seed = f"K{index}", rule["train_seed"]
     run = f"{RUNS}/{point}/{variant}_s{seed}"
-    train = dict(kind="train", result=f"{run}/train_done.json", command=[
-        PY, "04_train.py", "--variant", variant, "--seed", str(seed), "--out", run, "--resume",
-        "--steps", str(rule["steps"]), "--miss-fraction", str(rule["miss_fraction"]),
-        "--demos-dir", f"{DATA}/{point}/demos", "--demos", f"pnp={rule['demos'][index]}"])
-    evals = [dict(kind="eval", result=f"{OUT}/records/{point}_{variant}_s{seed}_{cell}.json",
-                  needs=train["result"], command=[
-                      PY, "05_rollout.py", "--policy", f"{run}/policy.pt", "--task", "pnp", "--split", cell,
-                      "--episodes", str(rule["episodes"]),
-                      "--seed", str(check_calibration_seed(rule["seed"]))],
-                  key=dict(variant=variant, train_seed=seed, cell=cell, point=point,
-                           knobs=rule["ladder"][index], demos=rule["demos"][index], calibration=True))
-             for cell in cells]
+    train = dict(
+        kind="train",
+        result=f"{run}/train_done.json",
+        command=[
+            PY,
+            "04_train.py",
+            "--variant",
+            variant,
+            "--seed",
+            str(seed),
+            "--out",
+            run,
+            "--resume",
+            "--steps",
+            str(rule["steps"]),
+            "--miss-fraction",
+            str(rule["miss_fraction"]),
+            "--demos-dir",
+            f"{DATA}/{point}/demos",
+            "--demos",
+            f"pnp={rule['demos'][index]}",
+        ],
+    )
+    evals = [
+        dict(
+            kind="eval",
+            result=f"{OUT}/records/{point}_{variant}_s{seed}_{cell}.json",
+            needs=train["result"],
+            command=[
+                PY,
+                "05_rollout.py",
+                "--policy",
+                f"{run}/policy.pt",
+                "--task",
+                "pnp",
+                "--split",
+                cell,
+                "--episodes",
+                str(rule["episodes"]),
+                "--seed",
+                str(check_calibration_seed(rule["seed"])),
+            ],
+            key=dict(
+                variant=variant,
+                train_seed=seed,
+                cell=cell,
+                point=point,
+                knobs=rule["ladder"][index],
+                demos=rule["demos"][index],
+                calibration=True,
+            ),
+        )
+        for cell in cells
+    ]
     return [train] + evals
 
 
 def records_of(index, rule=CALIBRATION):
-    """{(variant, training seed, cell): record} of one knob point; a record made with other knobs or demos than
-    the rule's point is refused (a ladder edited after a run never borrows the old point's records)."""
+    """{(variant, training seed, cell): record} of one knob point; a record made with other knobs or demos
+    than the rule's point is refused (a ladder edited after a run never borrows the old point's records)."""
     found = experiments.load_records(f"{OUT}/records", key=("point", "variant", "train_seed", "cell"))
     kept = {key[1:]: r for key, r in found.items() if key[0] == f"K{index}"}
     for r in kept.values():
@@ -140,8 +202,10 @@ def records_of(index, rule=CALIBRATION):
         made = (json.loads(json.dumps(r["knobs"])), config.get("demos"))
         wanted = (json.loads(json.dumps(rule["ladder"][index])), f"pnp={rule['demos'][index]}")
         if made != wanted:
-            raise world_lib.UserError(f"K{index}'s record {r['cell']} was made with {made}, the rule says {wanted}:"
-                                      f" move {OUT}/records/K{index}_* aside and run again")
+            raise world_lib.UserError(
+                f"K{index}'s record {r['cell']} was made with {made}, the rule says {wanted}:"
+                f" move {OUT}/records/K{index}_* aside and run again"
+            )
     return kept
 
 
@@ -156,10 +220,15 @@ def point_summary(records, rule):
             failures[reason] = failures.get(reason, 0) + n
     share = lambda kinds: sum(failures.get(k, 0) for k in kinds) / max(sum(failures.values()), 1)
     grasp, mean, (low, high) = share(rule["grasp_failures"]), successes / episodes, rule["band"]
-    return dict(mean=mean, ci95=stats.wilson(successes, episodes), grasp_share=grasp,
-                finding_share=share(rule["finding_failures"]), failures=failures,
-                where="below" if mean < low else "above" if mean > high else "in",
-                grasp_ok=grasp <= rule["max_grasp_failure_share"])
+    return dict(
+        mean=mean,
+        ci95=stats.wilson(successes, episodes),
+        grasp_share=grasp,
+        finding_share=share(rule["finding_failures"]),
+        failures=failures,
+        where="below" if mean < low else "above" if mean > high else "in",
+        grasp_ok=grasp <= rule["max_grasp_failure_share"],
+    )
 
 
 def next_step(summaries, rule):
@@ -182,12 +251,16 @@ def walk(summaries, rule, points, start):
         if summary["where"] == "in" and summary["grasp_ok"]:
             return "chosen", index
         if summary["where"] == "in":
-            return "none", (f"K{index} is in the band, but {summary['grasp_share']:.0%} of its failures are "
-                            f"grasp failures (at most {rule['max_grasp_failure_share']:.0%})")
+            return "none", (
+                f"K{index} is in the band, but {summary['grasp_share']:.0%} of its failures are "
+                f"grasp failures (at most {rule['max_grasp_failure_share']:.0%})"
+            )
         step = 1 if summary["where"] == "above" else -1
         if direction and step != direction:
-            return "none", (f"no knob point puts full in {rule['band']}: the band lies between "
-                            f"K{index - direction} and K{index}")
+            return "none", (
+                f"no knob point puts full in {rule['band']}: the band lies between "
+                f"K{index - direction} and K{index}"
+            )
         direction, index = step, index + step
         if index not in points:
             return "none", f"no knob point puts full in {rule['band']}: the band lies beyond the walk"
@@ -198,15 +271,23 @@ def walk(summaries, rule, points, start):
 def report(rule=CALIBRATION, write=True):
     """RESULTS.md from the records (printed; written unless write=False) -> the walk's next step."""
     variant, seed, cells = rule["variant"], rule["train_seed"], list(rule["cells"])
-    lines = ["# The pnp suite's calibration", "",
-             f"Rule (`tools/pnp_calibration.py`, `CALIBRATION`): `{variant}` at training seed {seed} only, "
-             f"the demos of each point, {rule['steps']} steps; {rule['episodes']} episodes per cell on "
-             f"calibration seed {rule['seed']} (evaluation never uses it); target band {rule['band'][0]:.0%}-"
-             f"{rule['band'][1]:.0%} for the mean over {len(cells)} cells; at most "
-             f"{rule['max_grasp_failure_share']:.0%} of the failures missed_grasp or dropped. Finding "
-             f"failures: {', '.join(rule['finding_failures'])} (the rest of the failures are timeouts).", "",
-             "| point | knobs | " + " | ".join(cells) + " | mean [95% CI] | grasp failures | "
-             "finding failures | verdict |", "|---|---|" + "---|" * (len(cells) + 4)]
+    lines = [
+        "# The pnp suite's calibration",
+        "",
+        f"Rule (`tools/pnp_calibration.py`, `CALIBRATION`): `{variant}` at training seed {seed} only, "
+        f"the demos of each point, {rule['steps']} steps; {rule['episodes']} episodes per cell on "
+        f"calibration seed {rule['seed']} (evaluation never uses it); target band {rule['band'][0]:.0%}-"
+        f"{rule['band'][1]:.0%} for the mean over {len(cells)} cells; at most "
+        f"{rule['max_grasp_failure_share']:.0%} of the failures missed_grasp or dropped. Finding "
+        f"failures: {', '.join(rule['finding_failures'])} (the rest of the failures are timeouts).",
+        "",
+        "K0-K7's records predate missed_target (a close more than 2 cm from the target's centre): "
+        "their missed_grasp counts both a close on the target and one elsewhere.",
+        "",
+        "| point | knobs | " + " | ".join(cells) + " | mean [95% CI] | grasp failures | "
+        "finding failures | verdict |",
+        "|---|---|" + "---|" * (len(cells) + 4),
+    ]
     summaries, failure_rows = {}, []
     for index, point in enumerate(rule["ladder"]):
         records = records_of(index)
@@ -216,9 +297,11 @@ def report(rule=CALIBRATION, write=True):
         summaries[index] = s = point_summary(found, rule)
         knobs = ", ".join(f"{k} {v}" for k, v in point.items()) + f"; {rule['demos'][index]} demos"
         rates = " | ".join(f"{100 * r['success_rate']:.0f}" for r in found)
-        lines.append(f"| K{index} | {knobs} | {rates} | {100 * s['mean']:.1f} [{100 * s['ci95'][0]:.0f}, "
-                     f"{100 * s['ci95'][1]:.0f}] | {100 * s['grasp_share']:.0f}% | "
-                     f"{100 * s['finding_share']:.0f}% | {s['where']} the band |")
+        lines.append(
+            f"| K{index} | {knobs} | {rates} | {100 * s['mean']:.1f} [{100 * s['ci95'][0]:.0f}, "
+            f"{100 * s['ci95'][1]:.0f}] | {100 * s['grasp_share']:.0f}% | "
+            f"{100 * s['finding_share']:.0f}% | {s['where']} the band |"
+        )
         failure_rows.append((f"K{index}", {c: records[(variant, seed, c)] for c in cells}))
     verdict, value = next_step(summaries, rule)
     if failure_rows:
@@ -228,15 +311,24 @@ def report(rule=CALIBRATION, write=True):
     for points, start in rule["walks"]:  # the walks that ended with no point, and why
         if (ended := walk(summaries, rule, points, start))[0] == "none":
             lines.append(f"Walk K{points[0]}-K{points[-1]} (from K{start}) ended with no point: {ended[1]}.")
-    lines += [{"chosen": f"Chosen: K{value} ({rule['ladder'][value] if verdict == 'chosen' else ''}).",
-                   "train": f"Not finished: K{value} is the next point to train.",
-                   "none": f"No point fits: {value}."}[verdict]]
+    lines += [
+        {
+            "chosen": f"Chosen: K{value} ({rule['ladder'][value] if verdict == 'chosen' else ''}).",
+            "train": f"Not finished: K{value} is the next point to train.",
+            "none": f"No point fits: {value}.",
+        }[verdict]
+    ]
     if verdict == "chosen":
         base = rule["baseline"]
         record = records_of(value).get((base["variant"], seed, base["cell"]))
-        check = "not run yet." if record is None else (
-            f"{base['variant']} {100 * record['success_rate']:.0f}% in {base['cell']} "
-            f"({'above' if record['success_rate'] > base['above'] else 'NOT above'} {base['above']:.0%}).")
+        check = (
+            "not run yet."
+            if record is None
+            else (
+                f"{base['variant']} {100 * record['success_rate']:.0f}% in {base['cell']} "
+                f"({'above' if record['success_rate'] > base['above'] else 'NOT above'} {base['above']:.0%})."
+            )
+        )
         lines.append("Baseline check: " + check)
     if write:
         os.makedirs(OUT, exist_ok=True)
@@ -253,12 +345,18 @@ def run(rule=CALIBRATION, dry_run=False, workers=1):
         if verdict == "none":
             return 1
         base = rule["baseline"]
-        variant, cells = (base["variant"], [base["cell"]]) if verdict == "chosen" else (rule["variant"],
-                                                                                       rule["cells"])
+        variant, cells = (
+            (base["variant"], [base["cell"]]) if verdict == "chosen" else (rule["variant"], rule["cells"])
+        )
         os.environ[clutter.DIFFICULTY_ENV] = json.dumps(rule["ladder"][index])  # the subprocesses' knob point
         print(f"K{index}: {clutter.DIFFICULTY_ENV}={os.environ[clutter.DIFFICULTY_ENV]}", flush=True)
-        failed = experiments.run_study(jobs(rule, index, variant, cells), dry_run, workers,
-                                       f"{RUNS}/logs", "python tools/pnp_calibration.py run")
+        failed = experiments.run_study(
+            jobs(rule, index, variant, cells),
+            dry_run,
+            workers,
+            f"{RUNS}/logs",
+            "python tools/pnp_calibration.py run",
+        )
         if failed is not None or dry_run:
             return failed or 0
         if verdict == "chosen":
@@ -287,12 +385,16 @@ def cost(episodes=20, max_steps=80, policy_ms=6.0, chunk=8):
     step_s, success_steps, cells = seconds / steps, steps / episodes, len(pnp.EVAL_SPLITS)
     episode_s = lambda n: n * step_s + np.ceil(n / chunk) * policy_ms / 1e3
     mean_s = (episode_s(success_steps) + episode_s(max_steps)) / 2
-    print(f"world with chunked rendering: {1 / step_s:.1f} control steps/s, {success_steps:.0f} steps an "
-          f"expert episode, {seconds / episodes:.2f} s an episode (with its reset)")
-    print(f"a policy episode: ~{episode_s(success_steps):.2f} s (success), ~{episode_s(max_steps):.2f} s "
-          f"(timeout at {max_steps} steps); {cells} cells x 50 episodes at 50% success: "
-          f"~{cells * 50 * mean_s / 60:.1f} min of one core a checkpoint; 35 checkpoints: "
-          f"~{35 * cells * 50 * mean_s / 3600:.1f} h")
+    print(
+        f"world with chunked rendering: {1 / step_s:.1f} control steps/s, {success_steps:.0f} steps an "
+        f"expert episode, {seconds / episodes:.2f} s an episode (with its reset)"
+    )
+    print(
+        f"a policy episode: ~{episode_s(success_steps):.2f} s (success), ~{episode_s(max_steps):.2f} s "
+        f"(timeout at {max_steps} steps); {cells} cells x 50 episodes at 50% success: "
+        f"~{cells * 50 * mean_s / 60:.1f} min of one core a checkpoint; 35 checkpoints: "
+        f"~{35 * cells * 50 * mean_s / 3600:.1f} h"
+    )
     return 0
 
 
@@ -306,29 +408,42 @@ def expert(episodes, out="results/pnp/EXPERT"):
         for variant in pnp.VARIANTS:
             reasons, steps, misses = [], 0, []
             for i in range(episodes):
-                scene = dict(pnp.sample_variant(variant, split, world_lib.episode_rng(0, i), dict(knobs)),
-                             split=split)
+                scene = dict(
+                    pnp.sample_variant(variant, split, world_lib.episode_rng(0, i), dict(knobs)), split=split
+                )
                 result = common.run_expert(world, scene, 120, keep_data=False)
                 reasons.append(result["reason"])
                 steps += result["steps"]
                 if i < episodes // 4:
                     misses.append(common.run_expert(world, scene, 120, miss=True, keep_data=False)["reason"])
             cells[f"{variant}/{split}"] = dict(reasons=reasons, miss_reasons=misses)
-            rows.append(f"| {variant} | {split} | {reasons.count('success')}/{episodes} | "
-                        f"{misses.count('success')}/{len(misses)} | {steps / episodes:.0f} |")
+            rows.append(
+                f"| {variant} | {split} | {reasons.count('success')}/{episodes} | "
+                f"{misses.count('success')}/{len(misses)} | {steps / episodes:.0f} |"
+            )
             print(rows[-1], flush=True)
     total = sum(c["reasons"].count("success") for c in cells.values())
-    lines = ["# The pnp suite's expert", "",
-             f"`{f'{clutter.DIFFICULTY_ENV}={env!r} ' if env else ''}python tools/pnp_calibration.py expert "
-             f"--episodes {episodes}{'' if out == 'results/pnp/EXPERT' else f' --out {out}'}`: the scripted "
-             "expert (tasks/pnp.py) at "
-             + ("the default DIFFICULTY" if knobs == clutter.DIFFICULTY else
-                "knobs " + ", ".join(f"{k} {v}" for k, v in knobs.items()))
-             + f", episodes 0-{episodes - 1} of seed 0 per cell; the miss column replays the first quarter "
-             "with a missed first grasp and its retry.", "",
-             "| variant | split | success | with a miss | steps / episode |", "|---|---|---|---|---|",
-             *rows, "",
-             f"All cells: {total}/{episodes * len(cells)}."]
+    lines = [
+        "# The pnp suite's expert",
+        "",
+        f"`{f'{clutter.DIFFICULTY_ENV}={env!r} ' if env else ''}python tools/pnp_calibration.py expert "
+        f"--episodes {episodes}{'' if out == 'results/pnp/EXPERT' else f' --expert-report {out}'}`: "
+        "the scripted "
+        "expert (tasks/pnp.py) at "
+        + (
+            "the default DIFFICULTY"
+            if knobs == clutter.DIFFICULTY
+            else "knobs " + ", ".join(f"{k} {v}" for k, v in knobs.items())
+        )
+        + f", episodes 0-{episodes - 1} of seed 0 per cell; the miss column replays the first quarter "
+        "with a missed first grasp and its retry.",
+        "",
+        "| variant | split | success | with a miss | steps / episode |",
+        "|---|---|---|---|---|",
+        *rows,
+        "",
+        f"All cells: {total}/{episodes * len(cells)}.",
+    ]
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     with open(f"{out}.md", "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -347,8 +462,13 @@ DIRECTIONS = dict(x=((1, 0, 0), (-1, 0, 0)), y=((0, 1, 0), (0, -1, 0)), up=((0, 
 def tolerance_scenes(count, knobs):
     """`count` fixed scenes: episode i of seed 0, variant i mod 6, split i // 6 mod 3 (every target shape)."""
     splits, variants = ("id", "ood_object", "ood_position"), list(pnp.VARIANTS)
-    return [dict(pnp.sample_variant(variants[i % 6], splits[i // 6 % 3], world_lib.episode_rng(0, i), knobs),
-                 split=splits[i // 6 % 3]) for i in range(count)]
+    return [
+        dict(
+            pnp.sample_variant(variants[i % 6], splits[i // 6 % 3], world_lib.episode_rng(0, i), knobs),
+            split=splits[i // 6 % 3],
+        )
+        for i in range(count)
+    ]
 
 
 def offset_episode(world, scene, offset_m, max_steps=120):
@@ -373,8 +493,11 @@ def grasp_tolerance(scales, offsets_cm, axes, count, out="results/pnp"):
         for d in offsets_cm:
             found = {}
             for axis in axes[:1] if d == 0 else axes:
-                found[axis] = [offset_episode(world, s, tuple(v * d / 100 for v in sign))
-                               for sign in DIRECTIONS[axis] for s in scenes]
+                found[axis] = [
+                    offset_episode(world, s, tuple(v * d / 100 for v in sign))
+                    for sign in DIRECTIONS[axis]
+                    for s in scenes
+                ]
                 episodes += len(found[axis])
             if d == 0:
                 found = dict.fromkeys(DIRECTIONS, found[axes[0]])  # no offset: one run stands for every axis
@@ -382,11 +505,17 @@ def grasp_tolerance(scales, offsets_cm, axes, count, out="results/pnp"):
             print(tolerance_row(cells[-1]), flush=True)
     listed = lambda values: ",".join(f"{v:g}" for v in values)
     env = os.environ.get(clutter.DIFFICULTY_ENV)
-    command = (f"{f'{clutter.DIFFICULTY_ENV}={env!r} ' if env else ''}python tools/pnp_calibration.py "
-               f"grasp-tolerance --scales {listed(scales)} --offsets-cm {listed(offsets_cm)} "
-               f"--axes {','.join(axes)} --scenes {count}")
-    run = dict(command=command, seconds=time.perf_counter() - start, episodes=episodes,
-               machine=experiments.provenance_lib.machine())
+    command = (
+        f"{f'{clutter.DIFFICULTY_ENV}={env!r} ' if env else ''}python tools/pnp_calibration.py "
+        f"grasp-tolerance --scales {listed(scales)} --offsets-cm {listed(offsets_cm)} "
+        f"--axes {','.join(axes)} --scenes {count}"
+    )
+    run = dict(
+        command=command,
+        seconds=time.perf_counter() - start,
+        episodes=episodes,
+        machine=experiments.provenance_lib.machine(),
+    )
     knobs = {k: v for k, v in clutter.difficulty().items() if k != "object_scale"}
     path, earlier = f"{out}/grasp_tolerance.json", dict(cells=[], runs=[])
     if os.path.exists(path):
@@ -420,46 +549,63 @@ def tolerance_row(cell):
 def tolerance_report(found):
     """GRASP_TOLERANCE.md's lines from grasp_tolerance.json."""
     count, knobs = found["scenes"], found["knobs"]
-    return ["# Grasp tolerance of the pnp suite's objects", "",
-            f"The scripted expert (tasks/pnp.py, offset_m) on {count} fixed scenes (episode i of seed 0, "
-            "every variant in every split, so every target shape), its grasp waypoints d cm off the target's "
-            "centre: along +x and -x (along the fingers' width, toward and away from the robot), along +y "
-            f"and -y (across the fingers, which close along y), each 2 x {count} episodes; up and down "
-            f"(closing above or below the centre; the hand stops 1.5 cm above the table), {count} each; "
-            f"{count} in all at d = 0. Success is the whole episode's (grasped, carried and placed); the "
-            "failures name what went wrong. Clutter knobs: "
-            f"{', '.join(f'{k} {v}' for k, v in knobs.items())}.", "",
-            "| object_scale | d (cm) | success, offset along x | along y | up | down | failures |",
-            "|---|---|---|---|---|---|---|", *map(tolerance_row, found["cells"]), "", "Runs:", "",
-            *[f"- `{r['command']}`: {r['seconds'] / 60:.1f} min for {r['episodes']} episodes on "
-              f"{experiments.provenance_lib.machine_text(r['machine'])}, {r['machine']['cores']} cores "
-              "(shared with training runs; nice -n 10)" for r in found["runs"]]]
+    return [
+        "# Grasp tolerance of the pnp suite's objects",
+        "",
+        f"The scripted expert (tasks/pnp.py, offset_m) on {count} fixed scenes (episode i of seed 0, "
+        "every variant in every split, so every target shape), its grasp waypoints d cm off the target's "
+        "centre: along +x and -x (along the fingers' width, toward and away from the robot), along +y "
+        f"and -y (across the fingers, which close along y), each 2 x {count} episodes; up and down "
+        f"(closing above or below the centre; the hand stops 1.5 cm above the table), {count} each; "
+        f"{count} in all at d = 0. Success is the whole episode's (grasped, carried and placed); the "
+        "failures name what went wrong. Clutter knobs: "
+        f"{', '.join(f'{k} {v}' for k, v in knobs.items())}.",
+        "",
+        "| object_scale | d (cm) | success, offset along x | along y | up | down | failures |",
+        "|---|---|---|---|---|---|---|",
+        *map(tolerance_row, found["cells"]),
+        "",
+        "Runs:",
+        "",
+        *[
+            f"- `{r['command']}`: {r['seconds'] / 60:.1f} min for {r['episodes']} episodes on "
+            f"{experiments.provenance_lib.machine_text(r['machine'])}, {r['machine']['cores']} cores "
+            "(shared with training runs; nice -n 10)"
+            for r in found["runs"]
+        ],
+    ]
 
 
 def picture(scales, episode=0):
     """One scene (episode `episode` of seed 0, id) at each object scale, third-person view, as the camera
     gives it (224 px) above what the policy reads (64 px, shown 3.5x) -> results/pnp/objects_at_scales.png."""
     import cv2
+
     world, policy_px, panels = world_lib.World(), 64, []
     for scale in scales:
         knobs = {**clutter.difficulty(), "object_scale": scale}
-        scene = dict(pnp.sample_variant("plate_to_bowl", "id", world_lib.episode_rng(0, episode), knobs),
-                     split="id")
+        scene = dict(
+            pnp.sample_variant("plate_to_bowl", "id", world_lib.episode_rng(0, episode), knobs), split="id"
+        )
         third = world.reset(scene, tasks.load)["third"]
-        small = cv2.resize(cv2.resize(third, (policy_px, policy_px), interpolation=cv2.INTER_AREA),
-                           third.shape[:2][::-1], interpolation=cv2.INTER_NEAREST)
+        small = cv2.resize(
+            cv2.resize(third, (policy_px, policy_px), interpolation=cv2.INTER_AREA),
+            third.shape[:2][::-1],
+            interpolation=cv2.INTER_NEAREST,
+        )
         panel = np.concatenate([third, small], axis=0)
         cv2.putText(panel, f"object_scale {scale:g}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255))
         panels.append(panel)
         print(f"object_scale {scale:g}: {scene['instruction']}")
     os.makedirs("results/pnp", exist_ok=True)
-    cv2.imwrite("results/pnp/objects_at_scales.png", cv2.cvtColor(np.concatenate(panels, axis=1),
-                                                                  cv2.COLOR_RGB2BGR))
+    cv2.imwrite(
+        "results/pnp/objects_at_scales.png", cv2.cvtColor(np.concatenate(panels, axis=1), cv2.COLOR_RGB2BGR)
+    )
     return 0
 
 
 def numbers(text, flag):
-    """"1,0.8" -> (1.0, 0.8); anything else is a UserError naming the flag."""
+    """ "1,0.8" -> (1.0, 0.8); anything else is a UserError naming the flag."""
     try:
         return tuple(float(v) for v in text.split(","))
     except ValueError:
@@ -471,7 +617,7 @@ class Config:
     command: str = "run"  # run: walk the ladder (resumable) | plan: its next jobs | report | cost | expert |
     #   grasp-tolerance | picture
     episodes: int = 40  # `expert`: episodes per variant x split
-    out: str = "results/pnp/EXPERT"  # `expert`: its report, out.md (and its episodes' reasons as json)
+    expert_report: str = "results/pnp/EXPERT"  # `expert`: its report, <this>.md (its reasons: .json)
     workers: int = 1  # `run`: jobs at a time, one thread each if > 1 (tools/experiments.py's run_jobs)
     scales: str = "1"  # `grasp-tolerance`, `picture`: object scales, comma-separated (clutter's object_scale)
     offsets_cm: str = "0,1,2,3"  # `grasp-tolerance`: grasp offsets d, comma-separated
@@ -480,10 +626,15 @@ class Config:
     POSITIONAL = ("command",)
 
     def __post_init__(self):
-        world_lib.check(self, command=world_lib.one_of(("run", "plan", "report", "cost", "expert",
-                                                         "grasp-tolerance", "picture")),
-                        episodes=world_lib.at_least(1), workers=world_lib.at_least(1),
-                        scenes=world_lib.at_least(1))
+        world_lib.check(
+            self,
+            command=world_lib.one_of(
+                ("run", "plan", "report", "cost", "expert", "grasp-tolerance", "picture")
+            ),
+            episodes=world_lib.at_least(1),
+            workers=world_lib.at_least(1),
+            scenes=world_lib.at_least(1),
+        )
         low, high = clutter.KNOB_RANGES["object_scale"]
         if not all(low <= v <= high for v in numbers(self.scales, "--scales")):
             raise world_lib.UserError(f"--scales must lie in [{low}, {high}], got {self.scales}")
@@ -501,7 +652,7 @@ def main(cfg):
     if cfg.command == "cost":
         return cost()
     if cfg.command == "expert":
-        return expert(cfg.episodes, cfg.out)
+        return expert(cfg.episodes, cfg.expert_report)
     if cfg.command == "picture":
         return picture(numbers(cfg.scales, "--scales"))
     if cfg.command == "grasp-tolerance":
