@@ -157,7 +157,14 @@ def demo_markdown(records, train_stats=None, wall_minutes=None, planned=None):
     lines = [
         "# make demo: VP-VLA and the no-prompt baseline",
         "",
-        *report_lib.opening(records, "tools/experiments.py", True, planned, wall_minutes),
+        *report_lib.opening(
+            records,
+            "tools/experiments.py",
+            True,
+            planned,
+            wall_minutes,
+            provenance_lib.same_episodes("results/demo"),
+        ),
         "",
         "Success rate over 50 seeded episodes per cell (evaluation seed 0), with its 95% Wilson "
         "interval. One training seed per arm: these are two checkpoints, not yet a claim about the "
