@@ -3,6 +3,7 @@ of the suite; the expert demos every training test shares, recorded once per ses
 
 import importlib
 import os
+import resource
 import sys
 import time
 
@@ -50,8 +51,10 @@ def root():
 # after each edit; the guard below makes a wrong default loud instead of slow. In every run, a test that is
 # not marked slow fails if it connects pybullet (a simulator episode). In `make test-fast`, one also fails if
 # it takes more than FAST_TEST_LIMIT_S to set up and run (a training, a notebook, a script started as a
-# subprocess), and the tier as a whole fails past FAST_TIER_BUDGET_S. (`make test` runs the fast tests beside
-# slow ones, two files at a time: their times there say little about a test.)
+# subprocess), and the tier as a whole fails past FAST_TIER_BUDGET_S. Both count CPU seconds (this process
+# and the processes it started), not wall time: a training beside the tests must not fail them, and a heavy
+# test cannot hide behind an idle machine either. (`make test` runs the fast tests beside slow ones, two
+# files at a time: their times there say little about a test.)
 SLOW_MODULES = {  # every test of these runs episodes, trains, or executes notebooks
     "test_closed_loop",
     "test_experiments",
@@ -67,8 +70,14 @@ SLOW_MODULES = {  # every test of these runs episodes, trains, or executes noteb
     "test_train",
     "test_world",
 }
-FAST_TEST_LIMIT_S = 5.0  # the slowest fast test takes ~1.4 s on a busy 2-core machine: room for a busier one
-FAST_TIER_BUDGET_S = 60.0  # the whole fast tier, collection included
+FAST_TEST_LIMIT_S = 5.0  # CPU seconds; the slowest fast tests (a script's --help) take ~3
+FAST_TIER_BUDGET_S = 60.0  # CPU seconds for the whole fast tier, collection included
+
+
+def cpu_seconds():
+    """User and system CPU time of this process and of the finished processes it started."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def pytest_configure(config):
@@ -78,6 +87,7 @@ def pytest_configure(config):
         "left out by make test-fast (-m 'not slow')",
     )
     config._fast_tier_start = time.time()
+    config._fast_tier_cpu = cpu_seconds()
 
 
 def pytest_collection_modifyitems(items):
@@ -121,6 +131,7 @@ class fast_tier_guard:
     def __enter__(self):
         if not is_fast(self.item):
             return
+        self.cpu = cpu_seconds()
         import pybullet
 
         self.pybullet, self.connect = pybullet, pybullet.connect
@@ -134,6 +145,7 @@ class fast_tier_guard:
     def __exit__(self, *exc):
         if is_fast(self.item):
             self.pybullet.connect = self.connect
+            self.item._fast_cpu = getattr(self.item, "_fast_cpu", 0.0) + cpu_seconds() - self.cpu
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -142,13 +154,16 @@ def pytest_runtest_makereport(item, call):
     report = outcome.get_result()
     if not is_fast(item) or call.when == "teardown":
         return
-    item._fast_seconds = getattr(item, "_fast_seconds", 0.0) + report.duration
     problem = None
     if getattr(item, "_connected_pybullet", False):
         problem = "connected pybullet (a simulator episode)"
-    elif call.when == "call" and item._fast_seconds > FAST_TEST_LIMIT_S and in_fast_tier(item.config):
+    elif (
+        call.when == "call"
+        and getattr(item, "_fast_cpu", 0.0) > FAST_TEST_LIMIT_S
+        and in_fast_tier(item.config)
+    ):
         problem = (
-            f"took {item._fast_seconds:.1f} s to set up and run (a fast test's limit: {FAST_TEST_LIMIT_S} s)"
+            f"took {item._fast_cpu:.1f} CPU s to set up and run (a fast test's limit: {FAST_TEST_LIMIT_S} s)"
         )
     if problem and report.outcome != "skipped":
         report.outcome = "failed"
@@ -157,18 +172,20 @@ def pytest_runtest_makereport(item, call):
 
 def pytest_sessionfinish(session, exitstatus):
     """The fast tier's budget: `make test-fast` fails, saying so, when the whole run took longer."""
-    seconds = time.time() - session.config._fast_tier_start
+    seconds = cpu_seconds() - session.config._fast_tier_cpu
     if in_fast_tier(session.config) and seconds > FAST_TIER_BUDGET_S and exitstatus == 0:
         session.exitstatus = 1
 
 
 def pytest_terminal_summary(terminalreporter, config):
     if in_fast_tier(config):
-        seconds = time.time() - config._fast_tier_start
+        seconds = cpu_seconds() - config._fast_tier_cpu
+        wall = time.time() - config._fast_tier_start
         over = seconds > FAST_TIER_BUDGET_S
         verdict = "OVER BUDGET: a slow test is in the fast tier" if over else "within budget"
         terminalreporter.write_line(
-            f"fast tier: {seconds:.0f} s of a {FAST_TIER_BUDGET_S:.0f} s budget ({verdict})"
+            f"fast tier: {seconds:.0f} CPU s of a {FAST_TIER_BUDGET_S:.0f} s budget ({verdict}); "
+            f"{wall:.0f} s wall"
         )
 
 
