@@ -326,7 +326,11 @@ def report(rule=CALIBRATION, write=True):
             if record is None
             else (
                 f"{base['variant']} {100 * record['success_rate']:.0f}% in {base['cell']} "
-                f"({'above' if record['success_rate'] > base['above'] else 'NOT above'} {base['above']:.0%})."
+                f"({'above' if record['success_rate'] > base['above'] else 'NOT above'} "
+                f"{base['above']:.0%}); "
+                f"{record['episodes']} episodes, failures: "
+                + (", ".join(f"{k} {v}" for k, v in sorted(record["failures"].items())) or "none")
+                + "."
             )
         )
         lines.append("Baseline check: " + check)
