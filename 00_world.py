@@ -51,9 +51,8 @@ class Config:
         check(self, steps=at_least(1))
 
 
-# The command line every script shares (support/cli.py); the tools and tasks/ reach it here too.
+# The rules every Config checks its values by (support/cli.py); tasks/ raise UserError through here too.
 UserError, check, at_least, between, one_of = cli.UserError, cli.check, cli.at_least, cli.between, cli.one_of
-parse_flags, run = cli.parse_flags, cli.run
 
 
 # --- The colour table -----------------------------------------------------------------------------

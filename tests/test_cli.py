@@ -514,8 +514,8 @@ class Commented:  # tools/ still write help as comments, and name positional fie
 
 
 def test_parse_flags_reads_positional_names_and_comments_for_tools(capsys):
-    assert W.parse_flags(["demo", "--seeds", "0,1"], Commented) == Commented(plan="demo", seeds="0,1")
-    entries = help_entries(help_text(lambda argv: W.parse_flags(argv, Commented), capsys))
+    assert cli.parse_flags(["demo", "--seeds", "0,1"], Commented) == Commented(plan="demo", seeds="0,1")
+    entries = help_entries(help_text(lambda argv: cli.parse_flags(argv, Commented), capsys))
     assert entries["--seeds"] == "--seeds STR training seeds, comma-separated (default: 0)"
     assert entries["PLAN"] == "[PLAN] which plan (default: '')"
 

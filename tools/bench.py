@@ -29,6 +29,8 @@ from torch.utils.flop_counter import FlopCounterMode
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 world_lib = importlib.import_module("00_world")
+from support import cli  # noqa: E402  (the command line every script shares)
+
 tasks = importlib.import_module("tasks")
 planner_lib = importlib.import_module("01_planner")
 policy_lib = importlib.import_module("03_policy")
@@ -190,8 +192,8 @@ def main(cfg):
 
 
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+    return cli.parse_flags(argv, Config)
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

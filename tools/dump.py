@@ -38,9 +38,11 @@ sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import importlib  # noqa: E402
 
-world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
+world_lib = importlib.import_module("00_world")
 import experiments  # noqa: E402  (make paper's cells)
 import provenance  # noqa: E402  (the machine)
+
+from support import cli  # noqa: E402  (the command line every script shares)
 
 # The studies a dump can vouch for: their cells (05_rollout.py flags) and the demo families they train on, a
 # few demos of each. make paper's are the default; sort and hook add their tasks' cells and demos.
@@ -243,7 +245,7 @@ class Config:
 
 
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+    return cli.parse_flags(argv, Config)
 
 
 def main(args):
@@ -304,4 +306,4 @@ def dump_markdown(dumps, commits, studies="paper"):
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

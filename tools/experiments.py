@@ -21,7 +21,9 @@ import report as report_lib  # noqa: E402  (the tables, the chart)
 import runner  # noqa: E402  (the plan, the job runner, the record loader)
 import stats  # noqa: E402  (the seed-level verdict)
 
-world_lib = runner.world_lib  # the command line every script shares (parse_flags, run)
+world_lib = runner.world_lib
+from support import cli  # noqa: E402  (the command line every script shares)
+
 # tools/pnp_calibration.py reaches the record loader, the runner and the failure table through this module
 load_records, run_study, failure_table = runner.load_records, runner.run_study, report_lib.failure_table
 
@@ -360,7 +362,7 @@ class Config:
 
 
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+    return cli.parse_flags(argv, Config)
 
 
 def plan(name, episodes, seeds):
@@ -394,4 +396,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

@@ -35,7 +35,8 @@ import report as report_lib  # noqa: E402  (the tables, the chart)
 import runner  # noqa: E402  (the plan, the job runner, the record loader)
 import stats  # noqa: E402  (the seed-level verdict)
 
-world_lib = runner.world_lib  # the command line every script shares (parse_flags, run)
+world_lib = runner.world_lib
+from support import cli  # noqa: E402  (the command line every script shares)
 
 CELLS = ("id", "ood_color", "ood_position")  # tasks/hook.py's SPLITS
 # arm -> (its checkpoint's variant, 05_rollout's --event: "" = the task's own, z_rise): the gripper arm runs
@@ -305,4 +306,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

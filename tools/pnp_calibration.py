@@ -44,7 +44,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (the job runner, the record loader, the failure table)
 import stats  # noqa: E402  (the Wilson interval)
 
-world_lib = experiments.world_lib  # the command line every script shares (parse_flags, run)
+world_lib = experiments.world_lib
+from support import cli  # noqa: E402  (the command line every script shares)
+
 tasks = importlib.import_module("tasks")
 clutter = importlib.import_module("tasks.clutter")
 pnp = tasks.get("pnp")
@@ -649,7 +651,7 @@ class Config:
 
 
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+    return cli.parse_flags(argv, Config)
 
 
 def main(cfg):
@@ -669,4 +671,4 @@ def main(cfg):
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

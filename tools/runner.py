@@ -20,7 +20,9 @@ from dataclasses import dataclass
 from tqdm import tqdm
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the chapters
-world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
+world_lib = importlib.import_module("00_world")
+from support import cli  # noqa: E402  (the command line every script shares)
+
 TRAIN_STEPS = importlib.import_module("04_train").Config.steps  # a training's length when no --steps says
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the other tools
 import provenance as provenance_lib  # noqa: E402  (train flags, a finished job's provenance, wall time)
@@ -368,7 +370,7 @@ def run_and_report(args, jobs, root, again, report):
 
 
 def parse_study_config(argv):
-    return world_lib.parse_flags(argv, StudyConfig)
+    return cli.parse_flags(argv, StudyConfig)
 
 
 def study_main(study, args, report, again):

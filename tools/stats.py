@@ -37,7 +37,9 @@ from scipy import stats as scipy_stats
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
+world_lib = importlib.import_module("00_world")
+from support import cli  # noqa: E402  (the command line every script shares)
+
 SIMULATION = os.path.join(ROOT, "results", "stats", "simulation.json")
 BOOTSTRAP = 10_000  # resamples per interval in a report; fixed generator seed: a report is reproducible
 
@@ -343,7 +345,7 @@ class Config:
 
 
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+    return cli.parse_flags(argv, Config)
 
 
 def main(args):
@@ -396,4 +398,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))

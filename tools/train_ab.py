@@ -20,7 +20,8 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-world_lib = importlib.import_module("00_world")  # the command line every script shares (parse_flags, run)
+world_lib = importlib.import_module("00_world")
+from support import cli  # noqa: E402  (the command line every script shares)
 
 
 @dataclass
@@ -64,7 +65,7 @@ def load_policy_module(checkout, name):
 
 
 def parse_config(argv):
-    return world_lib.parse_flags(argv, Config)
+    return cli.parse_flags(argv, Config)
 
 
 def main(args):
@@ -96,4 +97,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    sys.exit(world_lib.run(main, parse_config))
+    sys.exit(cli.run(main, parse_config))
