@@ -526,7 +526,8 @@ def test_run_prints_one_line_for_a_users_mistake_in_main_and_returns_0_for_help(
 
     assert cli.run(main, Tiny, []) == 2 and capsys.readouterr().err == "error: no such file: x.pt\n"
     assert cli.run(main, Tiny, ["--help"]) == 0 and "what to do" in capsys.readouterr().out
-    assert W.UserError is cli.UserError and W.run is cli.run  # tools/ and tasks/ reach them through 00_world
+    assert W.UserError is cli.UserError  # tasks/ raise it through 00_world
+    assert not hasattr(W, "run") and not hasattr(W, "parse_flags")  # the command line lives in support/ only
 
 
 def test_the_checkpointed_config_holds_no_demo_switch_and_older_checkpoints_still_load(tmp_path):

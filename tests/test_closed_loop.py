@@ -25,6 +25,7 @@ from PIL import Image
 
 rollout = load("05_rollout")
 W = load("00_world")
+cli = load("support.cli")
 tasks_lib = load("tasks")
 C = load("tasks.common")
 policy_lib = load("03_policy")
@@ -34,7 +35,7 @@ prompts_lib = load("02_prompts")
 
 def exit_code(argv):
     """What `python 05_rollout.py ARGV` exits with, in this process (00_world.run, as the script runs it)."""
-    return W.run(rollout.main, rollout.parse_config, argv)
+    return cli.run(rollout.main, rollout.parse_config, argv)
 
 
 RESULT_KEYS = {
