@@ -398,15 +398,27 @@ def test_the_calibration_walk():
     assert calibration.next_step({}, rule) == ("train", 2)
     assert calibration.next_step({2: s("above")}, rule) == ("train", 3)  # too easy: one step harder
     assert calibration.next_step({2: s("below")}, rule) == ("train", 1)
-    assert calibration.next_step({2: s("above"), 3: s("in")}, rule) == ("chosen", 3)
+    # a point in the band is chosen once the baseline passes there; a failed check ends the walk
+    assert calibration.next_step({2: s("above"), 3: s("in")}, rule) == ("check", 3)
+    assert calibration.next_step({2: s("above"), 3: s("in")}, rule, {3: 0.25}) == ("chosen", 3)
+    assert calibration.next_step({2: s("above"), 3: s("in")}, rule, {3: 0.2}) == ("train", 8)
     # the first walk ends with no point (the band between two points, or hard by grasp physics): the second
     # walk begins at its start, and walks as the first did
     first = {2: s("above"), 3: s("below")}
     assert calibration.next_step(first, rule) == ("train", 8)
     assert calibration.next_step({2: s("in", grasp_ok=False)}, rule) == ("train", 8)
-    assert calibration.next_step({**first, 8: s("in")}, rule) == ("chosen", 8)
-    verdict, why = calibration.next_step({**first, 8: s("above")}, rule)
-    assert verdict == "none" and "K2 and K3" in why and "beyond the walk" in why  # every walk ended
+    assert calibration.next_step({**first, 8: s("in")}, rule) == ("check", 8)
+    assert calibration.next_step({**first, 8: s("in")}, rule, {8: 0.0}) == ("train", 10)
+    assert calibration.next_step({**first, 8: s("above")}, rule) == ("train", 10)
+    third = {**first, 8: s("in"), 10: s("above"), 11: s("in")}
+    assert calibration.next_step(third, rule, {8: 0.0}) == ("check", 11)
+    assert calibration.next_step(third, rule, {8: 0.0, 11: 0.3}) == ("chosen", 11)
+    # every walk ended: the last chosen point stands, its failed check reported; with none chosen, none
+    assert calibration.next_step(third, rule, {8: 0.0, 11: 0.1}) == ("chosen", 11)
+    assert calibration.next_step({**third, 8: s("above")}, rule, {11: 0.1}) == ("chosen", 11)
+    last = {**first, 8: s("above"), 10: s("above"), 11: s("above"), 12: s("above")}
+    verdict, why = calibration.next_step(last, rule)
+    assert verdict == "none" and "K2 and K3" in why and "beyond the walk" in why
     # a longer second walk steps as the first does
     longer = dict(rule, walks=(rule["walks"][0], (range(8, 12), 9)))
     assert calibration.next_step({**first, 9: s("above")}, longer) == ("train", 10)
