@@ -296,6 +296,19 @@ def walk(summaries, rule, points, start):
     return "train", index
 
 
+def choice(rule=CALIBRATION):
+    """The rule's verdict on the committed records, without a report: ("chosen", index) once the suite is
+    set; tools/pnp_study.py checks that tasks/clutter.py holds that point before it runs anything."""
+    variant, seed, base, summaries, checks = rule["variant"], rule["train_seed"], rule["baseline"], {}, {}
+    for index in range(len(rule["ladder"])):
+        records = records_of(index, rule)
+        if all((variant, seed, c) in records for c in rule["cells"]):
+            summaries[index] = point_summary([records[(variant, seed, c)] for c in rule["cells"]], rule)
+        if (check := records.get((base["variant"], seed, base["cell"]))) is not None:
+            checks[index] = check["success_rate"]
+    return next_step(summaries, rule, checks)
+
+
 # --- The report ----------------------------------------------------------------------------------------
 def report(rule=CALIBRATION, write=True):
     """RESULTS.md from the records (printed; written unless write=False) -> the walk's next step."""

@@ -41,6 +41,7 @@ class Study:
     rule: dict  # budget, training_seeds, eval_seed, episodes (a count, or one per cell), claim
     train: tuple  # 04_train.py's flags after --variant and --out; "{seed}", "{budget}": the seed, the rule's
     gif_cells: tuple = ()  # cells whose first episode each arm keeps as a GIF, at the first training seed
+    gif_arms: tuple = ()  # the arms that keep those GIFs (empty: every arm)
     key: str = "variant"  # the record field that names the arm
     by_cell: bool = True  # a seed's trainings, then its evaluations cell by cell; else each training's next
 
@@ -90,7 +91,10 @@ def plan(study, rule=None, root=None, runs=None, tag="", gifs=True):
             for arm, (variant, event) in study.arms.items():
                 gif = (
                     ["--gif", f"{root}/gifs/{arm}_{cell}.gif", "--gif-episodes", "1"]
-                    if gifs and cell in study.gif_cells and seed == rule["training_seeds"][0]
+                    if gifs
+                    and cell in study.gif_cells
+                    and arm in (study.gif_arms or study.arms)
+                    and seed == rule["training_seeds"][0]
                     else []
                 )
                 command = [
