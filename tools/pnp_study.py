@@ -37,9 +37,10 @@ CELLS = pnp.EVAL_SPLITS  # six "from A to B" task variants (id), then ood_object
 # The rule of this study, fixed in code before its run; the report prints it and checks each record against
 # it. The budget is the calibration's (make paper's 4000 steps, the chosen point's demos); five training
 # seeds, because at 45-75% one seed moves a variant by ten points or more. 50 episodes per cell, as the
-# paper's 50 trials per task. Estimated wall time, two one-thread jobs at a time on a 2-core AMD EPYC (AVX2):
-# 35 trainings of ~15 min (~4.4 h) and 35 x 8 x 50 episodes of ~1.8 s (the calibration's K8 records: ~3.5 h),
-# about 8 h in all, run in parts (each part keeps its finished seeds).
+# paper's 50 trials per task. Estimated wall time, two one-thread jobs at a time on a 2-core AMD EPYC (AVX2),
+# from the calibration's K8 (full 34 min, no_prompt 16 min of training beside other jobs; ~1.8 s an episode):
+# 30 prompted trainings of ~25 min and 5 of no_prompt of ~13 min (~6.8 h), 35 x 8 x 50 episodes (~3.5 h);
+# about 10 h in all, run in parts (each part keeps its finished seeds).
 PNP_RULE = dict(
     budget=dict(
         demos="pnp=100",
@@ -57,7 +58,7 @@ PNP_RULE = dict(
     claim="each variant against full over all eight cells (tools/stats.py's compare): a difference counts "
     "when its 95% interval excludes 0, the interval over training seeds and scenes (a two-level bootstrap: "
     "the seeds, then the paired scenes within each seed)",
-    estimate_hours=8.0,
+    estimate_hours=10.0,
 )
 # The two GIFs: full and w/o grounding on the first ood_position episode (novel positions: the suite's
 # hardest cell for full in calibration), both at the first training seed.
