@@ -474,7 +474,8 @@ def save(cfg, policy, optimizer, step, history, data_stats):
 
 
 def write_stats(cfg, data_stats, segments):
-    with open(os.path.join(cfg.out, "train_stats.json"), "w") as f:  # read by tools/experiments.py's tables
+    # read by the studies' cost tables (tools/runner.py)
+    with open(os.path.join(cfg.out, "train_stats.json"), "w") as f:
         json.dump(dict(data_stats, **segments, variant=cfg.variant), f)
 
 

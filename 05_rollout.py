@@ -220,10 +220,11 @@ class ExpertAgent:
 
 
 def run_episode(world, scene, agent, max_steps, keep_frames=False):
-    """One closed-loop episode -> dict(success, reason, steps, first_half, credit, frames)."""
+    """One closed-loop episode -> dict(success, reason, steps, first_half, credit, frames, facts: the task's own
+    facts at the last step)."""
     obs = world.reset(scene, tasks.load)
     agent.reset(world)
-    frames, done, success, reason, credit = [], False, False, "timeout", 0.0
+    frames, done, success, reason, credit, verdict = [], False, False, "timeout", 0.0, {}
     for _ in range(max_steps * len(scene["pairs"])):
         action, info = agent.act(obs)
         if info.get("failure"):  # a piece of the agent gave up (grounding, planner): a failure, not a crash
@@ -248,7 +249,19 @@ def run_episode(world, scene, agent, max_steps, keep_frames=False):
             world.closings > len(scene["pairs"])
         ),  # closed more often than there are objects to pick
         first_half=success or (two_step and common_lib.placed(world, *scene["pairs"][0])),
+        facts=plain({k: v for k, v in verdict.items() if k not in ("success", "done", "reason", "credit")}),
     )
+
+
+def plain(value):
+    """A task's facts as JSON keeps them: tuples and arrays as lists, floats to 0.1 mm or 1e-4."""
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [plain(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return round(float(value), 4)
+    return value.item() if isinstance(value, np.generic) else value
 
 
 def gif_frame(obs, info, instruction):
@@ -309,7 +322,8 @@ def evaluate(cfg, agent, world=None):
     colors, shapes = scene_names(cfg)
     learned = isinstance(agent, VPVLAAgent)
     successes, first_halves, credit, steps, frames, failures, fallbacks = 0, 0, 0.0, 0, [], {}, 0
-    outcomes, retried = [], []  # per episode: 1 = success (paired comparisons need them), and retries
+    # per episode: 1 = success (paired comparisons need them), retries, the reason and the task's own facts
+    outcomes, retried, reasons, episode_facts = [], [], [], []
     per_object = {}  # target name -> {"successes", "trials"}: the paper's per-object table (its sorting task)
     start = time.perf_counter()
     for episode in tqdm(range(cfg.episodes), desc=f"{agent.name} {cfg.split}", file=sys.stderr, disable=None):
@@ -321,6 +335,8 @@ def evaluate(cfg, agent, world=None):
         result = run_episode(world, scene, agent, cfg.max_steps, keep_frames=keep)
         successes += result["success"]
         outcomes.append(int(result["success"]))
+        reasons.append(result["reason"])
+        episode_facts.append(result["facts"])
         tally = per_object.setdefault(scene["target_object"], {"successes": 0, "trials": 0})
         tally["successes"], tally["trials"] = tally["successes"] + result["success"], tally["trials"] + 1
         retried.append(result["retried"])
@@ -349,7 +365,10 @@ def evaluate(cfg, agent, world=None):
         retried=sum(retried),
         retried_successes=sum(r and o for r, o in zip(retried, outcomes)),
         per_object=dict(sorted(per_object.items())),
+        reasons=reasons,
     )
+    if any(episode_facts):  # the task's own facts, e.g. where the hand closed (tasks/pnp.py)
+        result["episode_facts"] = episode_facts
     if cfg.task == "two_step":
         result["first_half_rate"] = round(first_halves / max(cfg.episodes, 1), 4)
     if cfg.task == "grid":  # the paper's egg-carton score: 1 / 0.5 / 0.25 for target / side / diagonal cell

@@ -220,6 +220,7 @@ def test_evaluate_counts_the_episodes_the_world_scored_a_success():
     cfg = rollout.parse_config(["--policy", "expert", "--episodes", "3", "--seed", "0", "--max-steps", "60"])
     result = rollout.evaluate(cfg, IdleOnOddEpisodes())
     assert result["outcomes"] == [1, 0, 1] and result["successes"] == 2
+    assert result["reasons"] == ["success", "timeout", "success"]
     assert result["success_rate"] == 0.6667 and result["failures"] == {"timeout": 1}
     lo, hi = result["ci95"]
     assert lo == pytest.approx(0.2077, abs=1e-3) and hi == pytest.approx(0.9385, abs=1e-3)  # Wilson, by hand

@@ -459,3 +459,22 @@ def test_a_calibration_record_of_other_knobs_or_demos_is_refused(tmp_path, monke
     (records / "K5_full_s0_id.json").write_text(json.dumps(other_demos))
     with pytest.raises(W.UserError):
         calibration.records_of(5)
+
+
+def test_a_record_keeps_each_episodes_reason_and_where_the_hand_closed():
+    """05_rollout's record: per episode, the reason and the task's facts, so that a report can tell a close
+    beside the target from one on another object."""
+    rollout = load("05_rollout")
+    cfg = rollout.parse_config(
+        ["--policy", "expert", "--task", "pnp", "--episodes", "2", "--max-steps", "120"]
+    )
+    result = rollout.evaluate(cfg, rollout.make_agent(cfg))
+    assert result["reasons"] == [
+        "success" if o else result["reasons"][i] for i, o in enumerate(result["outcomes"])
+    ]
+    assert len(result["episode_facts"]) == 2
+    for facts, reason in zip(result["episode_facts"], result["reasons"]):
+        assert facts["target_lifted"] == (reason == "success")
+        assert 0 <= facts["close_to_target_m"] < P.GRASP_TOLERANCE_M  # the expert closes on its target
+        assert facts["close_to_nearest_other_m"] > facts["close_to_target_m"]
+    json.dumps(result)  # every fact as JSON keeps it
