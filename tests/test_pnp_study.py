@@ -92,6 +92,12 @@ def fake_records(seeds=(0, 1, 2, 3, 4)):
                 records[(variant, seed, cell)] = fake_record(
                     variant, seed, cell, outcomes, {"missed_target": 50 - solved}
                 )
+    for seed in seeds:  # where w/ point's hand first closed: 30 failures a cell, four kinds of close
+        for cell in study.CELLS:
+            closes = [(0.005, 0.1)] * 20 + [(0.01, 0.03)] * 20 + [(0.05, 0.01)] * 5 + [(0.05, 0.04)] * 3
+            facts = [dict(close_to_target_m=t, close_to_nearest_other_m=o) for t, o in closes]
+            facts += [dict(close_to_target_m=None, close_to_nearest_other_m=None)] * 2
+            records[("point", seed, cell)]["episode_facts"] = facts
     return records
 
 
@@ -113,4 +119,6 @@ def test_report_sets_table_3_beside_ours_and_decides_over_seeds(monkeypatch):
     assert "+20.0 / +20.0 / +20.0 / +20.0 / +20.0" in point_row and "full better" in point_row
     failures = next(line for line in text.splitlines() if line.startswith("| w/ point | missed_target"))
     assert failures.count("missed_target 150") == 8  # 30 failures a cell, summed over five seeds
+    # the failures are episodes 20-49: 20 closes on the target, 5 on another object, 3 between, 2 never
+    assert "| w/ point | 800 | 200 | 120 | 80 |" in text
     assert "Every record was made under this rule" in text

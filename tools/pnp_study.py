@@ -134,6 +134,32 @@ def mean_text(records, variant, cells, seeds):
     return f"{stats.mean_sd(values)[0]:.1f}" if values else "-"
 
 
+CLOSES = ("on the target", "on another object", "between objects", "never closed")
+
+
+def first_closes(records, variant):
+    """{CLOSES: count} over a variant's failed episodes: where its hand first closed (05_rollout's facts)."""
+    counts, tolerance = dict.fromkeys(CLOSES, 0), pnp.GRASP_TOLERANCE_M
+    for (v, _, _), record in records.items():
+        if v != variant:
+            continue
+        for outcome, facts in zip(record["outcomes"], record.get("episode_facts", ())):
+            if outcome:
+                continue
+            target, other = facts.get("close_to_target_m"), facts.get("close_to_nearest_other_m")
+            where = (
+                "never closed"
+                if target is None
+                else "on the target"
+                if target <= tolerance
+                else "on another object"
+                if other is not None and other <= tolerance
+                else "between objects"
+            )
+            counts[where] += 1
+    return counts
+
+
 def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, rule=PNP_RULE):
     """records: {(variant, training seed, cell): record} -> RESULTS.md."""
     seeds = sorted({k[1] for k in records})
@@ -257,6 +283,20 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
         "",
         *report_lib.failures_over_seeds(records, variants, CELLS, LABELS),
     ]
+    if any("episode_facts" in r for r in records.values()):
+        lines += [
+            "",
+            "## Where the hand first closed, in failed episodes (summed over seeds and cells)",
+            "",
+            f"On the target: within {100 * pnp.GRASP_TOLERANCE_M:.0f} cm of its centre (tasks/pnp.py's "
+            "grasp tolerance); on another object: within that distance of another object's centre; "
+            "between objects: neither.",
+            "",
+            *report_lib.head("variant", *CLOSES),
+        ]
+        for v in variants:
+            counts = first_closes(records, v)
+            lines.append(report_lib.row(LABELS[v], *(counts[k] for k in CLOSES)))
     intro = f"The first {GIF_CELL} episode (the same scene), at training seed {rule['training_seeds'][0]}:"
     lines += report_lib.gif_lines(ROOT, GIF_ARMS, LABELS, GIF_CELL, intro, "{arm} on " + GIF_CELL)
     kept = train_stats or {}
