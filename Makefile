@@ -2,7 +2,7 @@
 # prompts and the shapes, under a minute) and `make test` (the whole suite); the rest are studies.
 PY := .venv/bin/python
 
-.PHONY: demo test test-fast paper sort hook sort-recipes hook-recipes stats bench clean
+.PHONY: demo test test-fast paper paper-pnp pnp-calibration sort hook sort-recipes hook-recipes stats bench clean
 
 .venv/.installed: requirements.txt
 	test -d .venv || python3 -m venv .venv
@@ -22,6 +22,13 @@ test-fast: .venv/.installed
 
 paper: .venv/.installed
 	$(PY) tools/experiments.py paper --seeds 0,1,2 --workers 2
+
+# Table 3 on the cluttered pick-and-place suite; its difficulty is set first, by full alone
+pnp-calibration: .venv/.installed
+	$(PY) tools/pnp_calibration.py run
+
+paper-pnp: .venv/.installed
+	$(PY) tools/pnp_study.py --workers 2
 
 sort: .venv/.installed
 	$(PY) tools/sort_study.py --workers 2
