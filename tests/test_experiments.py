@@ -6,6 +6,7 @@ training)."""
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 
@@ -288,6 +289,30 @@ def test_an_interrupted_training_is_not_skipped_on_resume(tmp_path, monkeypatch)
     marker = tmp_path / "trained"
     runner.run_jobs([dict(train, command=fake_command(f"open({str(marker)!r}, 'w')"))], dry_run=False)
     assert marker.exists()
+
+
+def test_a_training_whose_evaluations_are_all_recorded_is_not_run_again(tmp_path, monkeypatch):
+    """runs/ is not kept: a resumed study must not retrain a checkpoint whose every cell is recorded."""
+    monkeypatch.chdir(tmp_path)
+    marker = tmp_path / "trained"
+    train = dict(
+        kind="train",
+        result="runs/study/full_s0/train_done.json",
+        command=fake_command(f"open({str(marker)!r}, 'w')"),
+    )
+    cells = [
+        dict(fake_eval(f"results/study/records/full_s0_{cell}.json", "full", 0.5), needs=train["result"])
+        for cell in ("id", "ood")
+    ]
+    runner.run_jobs([train, cells[0]], dry_run=False)  # one of the two cells recorded
+    marker.unlink()
+    shutil.rmtree("runs")  # the checkpoint is gone with runs/
+    runner.run_jobs([train, *cells], dry_run=False)
+    assert marker.exists()  # the other cell still needs the checkpoint: retrained
+    marker.unlink()
+    shutil.rmtree("runs")
+    runner.run_jobs([train, *cells], dry_run=False)
+    assert not marker.exists()  # every cell recorded: nothing to train
 
 
 def test_chart_is_written_from_the_records(tmp_path):

@@ -188,9 +188,18 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
     `screen`, off when it is not a terminal): a training's step and samples/s, an evaluation's episodes and
     success so far, each with its ETA, under one bar of the jobs done. Each start and finish is printed.
     Evaluation is mostly rendering, one core, so an evaluation beside a training costs the training little."""
+    # A training is done when its result is there, or when every evaluation that needs it is recorded:
+    # runs/ (checkpoints, train_done.json) is not committed and may be gone, the records are kept.
+    evaluations = {}
+    for job in jobs:
+        if job.get("needs"):
+            evaluations.setdefault(job["needs"], []).append(job["result"])
     todo = []
     for i, job in enumerate(jobs, 1):
-        done = os.path.exists(job["result"])
+        needed_by = evaluations.get(job["result"], [])
+        done = os.path.exists(job["result"]) or (
+            job["kind"] == "train" and bool(needed_by) and all(os.path.exists(r) for r in needed_by)
+        )
         print(f"[{i}/{len(jobs)}] {'done ' if done else ''}{' '.join(job['command'][1:])}", flush=True)
         if not done:
             todo.append(i)
