@@ -38,10 +38,10 @@ hook: .venv/.installed
 
 # each arm's recipe chosen on id from one grid (tools/recipes.py), then trained at fresh seeds
 sort-recipes: .venv/.installed
-	$(PY) tools/sort_study.py --grid --workers 2
+	$(PY) tools/sort_study.py --recipes --workers 2
 
 hook-recipes: .venv/.installed
-	$(PY) tools/hook_study.py --grid --workers 2
+	$(PY) tools/hook_study.py --recipes --workers 2
 
 stats: .venv/.installed
 	nice -n 10 $(PY) tools/stats.py

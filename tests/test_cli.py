@@ -45,6 +45,7 @@ TOOLS = {
         "stats",
         "train_ab",
         "pnp_calibration",
+        "pnp_study",
     )
 }
 SCRIPTS = {**CHAPTERS, **TOOLS}  # every script with a command line, and the dataclasses its flags come from
@@ -113,16 +114,22 @@ BAD_VALUES = {
     ],
     "tools/hook_study.py": [(["--workers", "0"], "--workers")],
     "tools/sort_study.py": [(["--workers", "0"], "--workers")],
+    "tools/pnp_study.py": [(["--workers", "0"], "--workers")],
     "tools/stats.py": [
-        (["--studies", "0"], "--studies"),
-        (["--seeds", "3,x"], "--seeds"),
-        (["--seeds", "1,3"], "--seeds"),
+        (["--simulations", "0"], "--simulations"),
+        (["--seed-counts", "3,x"], "--seed-counts"),
+        (["--seed-counts", "1,3"], "--seed-counts"),
     ],
     "tools/train_ab.py": [
         (["--before", "/nonexistent"], "--before"),
         (["--before", ROOT, "--batch", "2"], "--batch"),
     ],
-    "tools/pnp_calibration.py": [(["--episodes", "0"], "--episodes"), (["walk"], "command")],
+    "tools/pnp_calibration.py": [
+        (["--episodes", "0"], "--episodes"),
+        (["walk"], "subcommand"),
+        (["grasp-tolerance", "--axes", "left"], "--axes"),
+        (["picture", "--scales", "9"], "--scales"),
+    ],
 }
 
 
@@ -141,10 +148,7 @@ def configs_of(script, module=None):
 
 
 def is_positional(cls, name):
-    return (
-        name in getattr(cls, "POSITIONAL", ())
-        or cli.Positional in typing.get_args(typing.get_type_hints(cls, include_extras=True)[name])[1:]
-    )
+    return cli.Positional in typing.get_args(typing.get_type_hints(cls, include_extras=True)[name])[1:]
 
 
 def flag_of(cls, name):
@@ -242,10 +246,10 @@ def test_help_exits_0_and_shows_every_field_with_its_default(script, capsys):
             assert entry.replace(" ", "").endswith(f"(default:{default})".replace(" ", "")), entry  # wraps
 
 
-@pytest.mark.parametrize("script", CHAPTERS)
+@pytest.mark.parametrize("script", SCRIPTS)
 def test_the_help_of_each_flag_is_the_docstring_under_its_field(script, capsys):
-    """Every field of a chapter has its help: the docstring under it (read here with ast), or a help its type
-    builds from a registry (cli.helped); a trailing comment is no help."""
+    """Every field of a chapter or tool has its help: the docstring under it (read here with ast), or a help
+    its type builds from a registry (cli.helped); a trailing comment is no help."""
     entries = entries_of(script, capsys)
     for cls in configs_of(script):
         docs = field_docstrings(cls)
@@ -407,10 +411,6 @@ def test_every_script_itself_exits_2_with_one_line_and_no_traceback():
 
 
 # --- One meaning per flag name ----------------------------------------------------------------------------
-TOOLS_TO_CONVERT = {"command", "grid", "studies"}  # tools/ flags that mean other things than a chapter's (or
-# another tool's) flag of the same name; they go when tools/ moves to the conventions of support/cli.py
-
-
 def without_none(kind):
     args = typing.get_args(kind)
     rest = [k for k in args if k is not type(None)] if type(None) in args else []
@@ -424,7 +424,7 @@ def test_a_flag_name_has_one_type_and_one_set_of_choices_in_every_script():
     for script in SCRIPTS:
         for cls in configs_of(script):
             for name, kind in typing.get_type_hints(cls).items():
-                if name in {f.name for f in dataclasses.fields(cls)} and name not in TOOLS_TO_CONVERT:
+                if name in {f.name for f in dataclasses.fields(cls)}:
                     kinds.setdefault(name, {}).setdefault(str(without_none(kind)), []).append(script)
     assert not {name: k for name, k in kinds.items() if len(k) > 1}
 
@@ -543,3 +543,108 @@ def test_the_checkpointed_config_holds_no_demo_switch_and_older_checkpoints_stil
     torch.save(ckpt, path)
     loaded, _ = policy_lib.load_checkpoint(path)
     assert loaded.cfg == policy.cfg
+
+
+# --- Every tools command written down in the repository still means what it says ----------------------------
+QUOTED = re.compile(r"(?:\$\(PY\)|python) (tools/\w+\.py)([^\n`'\"|;(){}#\\]*)")
+# The Makefile's targets, as the Configs their tools command must build (make paper: three seeds, two jobs).
+MAKE_TARGETS = {
+    "demo": ("tools/experiments.py", dict(plan="demo", workers=2)),
+    "paper": ("tools/experiments.py", dict(plan="paper", seeds="0,1,2", workers=2)),
+    "sort": ("tools/sort_study.py", dict(workers=2)),
+    "hook": ("tools/hook_study.py", dict(workers=2)),
+    "pnp-calibration": ("tools/pnp_calibration.py", dict(subcommand="run")),
+    "paper-pnp": ("tools/pnp_study.py", dict(workers=2)),
+    "sort-recipes": ("tools/sort_study.py", dict(recipes=True, workers=2)),
+    "hook-recipes": ("tools/hook_study.py", dict(recipes=True, workers=2)),
+    "stats": ("tools/stats.py", {}),
+    "bench": ("tools/bench.py", {}),
+}
+
+
+def make_targets():
+    """{target: (tools script, argv)} of every Makefile recipe line that runs a tool."""
+    found, target = {}, None
+    with open(os.path.join(ROOT, "Makefile")) as f:
+        for line in f:
+            if re.match(r"^[\w-]+:", line):
+                target = line.split(":")[0]
+            elif line.startswith("\t") and (match := QUOTED.search(line)):
+                found[target] = (match[1], match[2].split())
+    return found
+
+
+def quoted_tool_commands():
+    """(file, script, argv) of each tools command that the Makefile, README, docs, notebooks, results/ and the
+    tools' own docstrings write down (python tools/x.py ..., up to a quote, a bracket or a comment)."""
+    paths = ["Makefile", "README.md", *glob.glob("docs/*.md", root_dir=ROOT)]
+    paths += glob.glob("notebooks/*.ipynb", root_dir=ROOT)
+    paths += glob.glob("results/**/*.md", root_dir=ROOT, recursive=True)
+    paths += glob.glob("results/**/*.json", root_dir=ROOT, recursive=True)
+    found = []
+    for path in paths:
+        with open(os.path.join(ROOT, path)) as f:
+            found += [(path, m[1], m[2].split()) for m in QUOTED.finditer(f.read())]
+    for path in glob.glob("tools/*.py", root_dir=ROOT):
+        with open(os.path.join(ROOT, path)) as f:
+            doc = ast.get_docstring(ast.parse(f.read())) or ""
+        found += [(path, m[1], m[2].split()) for m in QUOTED.finditer(doc)]
+    return found
+
+
+def meant(cls, argv, spellings):
+    """{field: value} that argv says, read word by word here (not by tyro): --x-y v sets x_y to v (as its
+    field's type), --x and --no-x a switch, a word after none of them the positional field."""
+    hints, said, i = typing.get_type_hints(cls), {}, 0
+    positional = [f.name for f in dataclasses.fields(cls) if is_positional(cls, f.name)]
+    while i < len(argv):
+        word = spellings.get(argv[i], argv[i])
+        name = word[2:].replace("-", "_")
+        if not word.startswith("--"):
+            said[positional[0]], i = word, i + 1
+        elif name.startswith("no_") and hints.get(name[3:]) is bool:
+            said[name[3:]], i = False, i + 1
+        elif hints[name] is bool:
+            said[name], i = True, i + 1
+        else:
+            kind = hints[name] if hints[name] in (int, float) else str
+            said[name], i = kind(argv[i + 1]), i + 2
+    return said
+
+
+def test_the_makefile_targets_run_the_tools_commands_they_say():
+    assert {target: script for target, (script, _) in make_targets().items()} == {
+        target: script for target, (script, _) in MAKE_TARGETS.items()
+    }
+    for target, (script, argv) in make_targets().items():
+        cls = configs_of(script)[0]
+        assert module_of(script).parse_config(argv) == cls(**MAKE_TARGETS[target][1]), (target, argv)
+
+
+def test_every_tools_command_written_down_parses_to_what_its_words_say(tmp_path, monkeypatch):
+    """The commands the records, reports, README and docstrings quote (`python tools/sort_study.py --grid
+    --workers 2`, `tools/dump.py --commits A,B --studies paper,sort --out DIR`, ...) parse, and each word sets
+    the field it names. Run from a folder beside a checkout called vp-vla-before, as train_ab's are."""
+    runner = importlib.import_module("runner")
+    (tmp_path / "vp-vla-before").mkdir()
+    (tmp_path / "vp-vla-before" / "03_policy.py").write_text("")
+    (tmp_path / "here").mkdir()
+    monkeypatch.chdir(tmp_path / "here")
+    commands = quoted_tool_commands() + [
+        ("brief", script, argv.split())  # spellings used outside the repository's files
+        for script, argv in (
+            ("tools/sort_study.py", "--grid --workers 2"),
+            ("tools/hook_study.py", "--grid --report"),
+            ("tools/experiments.py", "paper --seeds 0,1,2 --report"),
+            ("tools/dump.py", "--commits A,B --studies paper,sort --out DIR"),
+        )
+    ]
+    quoted = {script for _, script, _ in commands}
+    named = ("experiments", "dump", "pnp_calibration", "pnp_study", "stats")
+    assert {f"tools/{name}.py" for name in named} <= quoted
+    for path, script, argv in commands:
+        cls = configs_of(script)[0]
+        spellings = runner.SPELLINGS if cls is runner.StudyConfig else {}
+        parsed = module_of(script).parse_config(argv)
+        expected = cls(**meant(cls, argv, spellings))
+        assert parsed == expected, (path, script, argv)

@@ -174,7 +174,7 @@ def test_the_estimate_is_the_arithmetic_of_the_measured_costs_and_the_rule_state
 def test_the_dry_run_lists_the_grid_and_counts_the_final_phase_and_runs_nothing(tmp_path, task, final_jobs):
     script = os.path.join(ROOT, "tools", f"{task}_study.py")
     out = subprocess.run(
-        [sys.executable, script, "--grid", "--dry-run"],
+        [sys.executable, script, "--recipes", "--dry-run"],
         cwd=tmp_path,
         capture_output=True,
         text=True,
@@ -220,7 +220,7 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
                     **job["key"],
                 ),
             )
-    assert sort_study.main(sort_study.parse_config(["--grid", "--report"])) == 0
+    assert sort_study.main(sort_study.parse_config(["--recipes", "--report"])) == 0
     text = open("results/sort_recipes/RESULTS.md").read()
     assert os.path.getsize("results/sort_recipes/curve.png") > 0
     row = "| 1200demos_24000steps | 4 | 4 | 0.0 | 50/60 (83%) | timeout 10 | 30/60 (50%) | timeout 30 |"
@@ -239,7 +239,7 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
     record = json.load(open(path))
     record["provenance"]["checkpoint"]["train_config"]["steps"] = 100
     write(path, record)
-    assert sort_study.main(sort_study.parse_config(["--grid", "--report"])) == 0
+    assert sort_study.main(sort_study.parse_config(["--recipes", "--report"])) == 0
     assert (
         "**Records that break the rule:** full/300demos_6000steps/0/id: steps 100"
         in open("results/sort_recipes/RESULTS.md").read()

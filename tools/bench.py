@@ -192,7 +192,7 @@ def main(cfg):
 
 
 def parse_config(argv):
-    return cli.parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 
 if __name__ == "__main__":

@@ -36,9 +36,6 @@ from dataclasses import dataclass
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import importlib  # noqa: E402
-
-world_lib = importlib.import_module("00_world")
 import experiments  # noqa: E402  (make paper's cells)
 import provenance  # noqa: E402  (the machine)
 
@@ -164,7 +161,7 @@ def dump_commit(commit, studies=("paper",)):
         ["git", "-C", ROOT, "rev-parse", "--verify", f"{commit}^{{commit}}"], capture_output=True, text=True
     )
     if full.returncode:
-        raise world_lib.UserError(
+        raise cli.UserError(
             f"--commits: {commit!r} is not a commit of this clone (a shallow clone lacks old "
             "commits: git fetch --unshallow)"
         )
@@ -228,24 +225,25 @@ COMPARED = (
 
 @dataclass
 class Config:
-    # two or more commits, comma-separated: each is dumped, then each compared to the first
     commits: str = "b3038b1,HEAD"
-    out: str = "results/dump"  # a folder: <commit>.json per commit and RESULTS.md, the comparison
-    studies: str = "paper"  # whose cells and demos the dump covers: paper, sort, hook, comma-separated
+    """two or more commits, comma-separated: each is dumped, then each compared to the first"""
+    out: str = "results/dump"
+    """a folder: <commit>.json per commit and RESULTS.md, the comparison"""
+    studies: cli.helped(
+        str, "whose cells and demos the dump covers, comma-separated: " + ", ".join(STUDY_CELLS)
+    ) = "paper"
 
-    def __post_init__(self):
+    def __post_init__(self):  # each value against what it means (a UserError naming the flag)
         if not set(self.studies.split(",")) <= set(STUDY_CELLS):
-            raise world_lib.UserError(
-                f"--studies must name some of {', '.join(STUDY_CELLS)}, got {self.studies!r}"
-            )
+            raise cli.UserError(f"--studies must name some of {', '.join(STUDY_CELLS)}, got {self.studies!r}")
         if len(self.commits.split(",")) < 2:
-            raise world_lib.UserError(
+            raise cli.UserError(
                 f"--commits needs two commits to compare, such as b3038b1,HEAD; got {self.commits!r}"
             )
 
 
 def parse_config(argv):
-    return cli.parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 
 def main(args):

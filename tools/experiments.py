@@ -338,31 +338,32 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
 
 @dataclass
 class Config:
-    plan: str = ""  # demo (full + no_prompt, the headline cells) | paper (every ablation, three seeds)
-    dry_run: bool = False  # list the commands, run nothing
-    report: bool = False  # run nothing; write RESULTS.md from finished runs
-    episodes: int = 50  # evaluation episodes per cell
-    seeds: str = "0"  # training seeds, comma-separated (paper: 0,1,2)
-    workers: int = 1  # jobs at a time, one thread each if > 1 (paper: 2)
-    mix_commits: bool = False  # put records of commits whose code differs in one table (marked)
-    # instead of refusing
-    POSITIONAL = ("plan",)  # `python tools/experiments.py demo`
+    plan: cli.Positional[cli.choices(("demo", "paper")) | None] = None
+    """demo: full + no_prompt on the headline cells (make demo); paper: every ablation, three seeds (make
+    paper)"""
+    dry_run: bool = False
+    """list the commands, run nothing"""
+    report: bool = False
+    """run nothing; write RESULTS.md from finished runs"""
+    episodes: int = 50
+    """evaluation episodes per cell"""
+    seeds: str = "0"
+    """training seeds, comma-separated (paper: 0,1,2)"""
+    workers: int = 1
+    """jobs at a time, one thread each if > 1 (paper: 2)"""
+    mix_commits: bool = False
+    """put records of commits whose code differs in one table (marked) instead of refusing"""
 
-    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
-        world_lib.check(
-            self,
-            plan=world_lib.one_of(("demo", "paper")),
-            episodes=world_lib.at_least(1),
-            workers=world_lib.at_least(1),
-        )
+    def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
+        cli.check(self, episodes=cli.at_least(1), workers=cli.at_least(1))
+        if self.plan is None:
+            raise cli.UserError("plan must be one of demo, paper: `python tools/experiments.py demo`")
         if not re.fullmatch(r"\d+(,\d+)*", self.seeds):
-            raise world_lib.UserError(
-                f"--seeds must be comma-separated integers such as 0,1,2, got {self.seeds!r}"
-            )
+            raise cli.UserError(f"--seeds must be comma-separated integers such as 0,1,2, got {self.seeds!r}")
 
 
 def parse_config(argv):
-    return cli.parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 
 def plan(name, episodes, seeds):

@@ -138,12 +138,12 @@ OUT, RUNS, DATA = "results/pnp_calibration", "runs/pnp_calibration", "data/pnp_c
 def check_calibration_seed(seed):
     """A calibration seed must build scenes that neither evaluation nor any demo family ever builds."""
     if seed < world_lib.DEMO_SEED:
-        raise world_lib.UserError(
+        raise cli.UserError(
             f"seed {seed} is an evaluation seed (evaluation uses seeds below "
             f"{world_lib.DEMO_SEED}); calibrate on seed {CALIBRATION_SEED}"
         )
     if seed in DEMO_FAMILY_SEEDS:
-        raise world_lib.UserError(
+        raise cli.UserError(
             f"seed {seed} is reserved for demos (seeds {DEMO_FAMILY_SEEDS.start}-"
             f"{DEMO_FAMILY_SEEDS.stop - 1}); calibrate on seed {CALIBRATION_SEED}"
         )
@@ -222,7 +222,7 @@ def records_of(index, rule=CALIBRATION):
         made = (json.loads(json.dumps(r["knobs"])), config.get("demos"))
         wanted = (json.loads(json.dumps(rule["ladder"][index])), f"pnp={rule['demos'][index]}")
         if made != wanted:
-            raise world_lib.UserError(
+            raise cli.UserError(
                 f"K{index}'s record {r['cell']} was made with {made}, the rule says {wanted}:"
                 f" move {OUT}/records/K{index}_* aside and run again"
             )
@@ -659,59 +659,62 @@ def numbers(text, flag):
     try:
         return tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise world_lib.UserError(f"{flag} must be comma-separated numbers, got {text!r}") from None
+        raise cli.UserError(f"{flag} must be comma-separated numbers, got {text!r}") from None
+
+
+SUBCOMMANDS = ("run", "plan", "report", "cost", "expert", "grasp-tolerance", "picture")
 
 
 @dataclasses.dataclass
 class Config:
-    command: str = "run"  # run: walk the ladder (resumable) | plan: its next jobs | report | cost | expert |
-    #   grasp-tolerance | picture
-    episodes: int = 40  # `expert`: episodes per variant x split
-    expert_report: str = "results/pnp/EXPERT"  # `expert`: its report, <this>.md (its reasons: .json)
-    workers: int = 1  # `run`: jobs at a time, one thread each if > 1 (tools/experiments.py's run_jobs)
-    scales: str = "1"  # `grasp-tolerance`, `picture`: object scales, comma-separated (clutter's object_scale)
-    offsets_cm: str = "0,1,2,3"  # `grasp-tolerance`: grasp offsets d, comma-separated
-    axes: str = "x,y,up,down"  # `grasp-tolerance`: the directions of the offsets, comma-separated
-    scenes: int = 18  # `grasp-tolerance`: fixed scenes per scale (18: every variant in every split once)
-    POSITIONAL = ("command",)
+    subcommand: cli.Positional[cli.choices(SUBCOMMANDS)] = "run"
+    """run: walk the ladder (resumable); plan: its next jobs, run nothing; report: RESULTS.md from the
+    records; cost: the closed loop's cost; expert: the expert on every cell; grasp-tolerance; picture (the
+    module's docstring says what each does)"""
+    episodes: int = 40
+    """`expert`: episodes per variant x split"""
+    expert_report: str = "results/pnp/EXPERT"
+    """`expert`: its report, <this>.md (its reasons: .json)"""
+    workers: int = 1
+    """`run`: jobs at a time, one thread each if > 1 (tools/runner.py's run_jobs)"""
+    scales: str = "1"
+    """`grasp-tolerance`, `picture`: object scales, comma-separated (clutter's object_scale)"""
+    offsets_cm: str = "0,1,2,3"
+    """`grasp-tolerance`: grasp offsets d, comma-separated"""
+    axes: str = "x,y,up,down"
+    """`grasp-tolerance`: the directions of the offsets, comma-separated"""
+    scenes: int = 18
+    """`grasp-tolerance`: fixed scenes per scale (18: every variant in every split once)"""
 
-    def __post_init__(self):
-        world_lib.check(
-            self,
-            command=world_lib.one_of(
-                ("run", "plan", "report", "cost", "expert", "grasp-tolerance", "picture")
-            ),
-            episodes=world_lib.at_least(1),
-            workers=world_lib.at_least(1),
-            scenes=world_lib.at_least(1),
-        )
+    def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
+        cli.check(self, episodes=cli.at_least(1), workers=cli.at_least(1), scenes=cli.at_least(1))
         low, high = clutter.KNOB_RANGES["object_scale"]
         if not all(low <= v <= high for v in numbers(self.scales, "--scales")):
-            raise world_lib.UserError(f"--scales must lie in [{low}, {high}], got {self.scales}")
+            raise cli.UserError(f"--scales must lie in [{low}, {high}], got {self.scales}")
         if not set(self.axes.split(",")) <= set(DIRECTIONS):
-            raise world_lib.UserError(f"--axes must be some of {','.join(DIRECTIONS)}, got {self.axes}")
+            raise cli.UserError(f"--axes must be some of {','.join(DIRECTIONS)}, got {self.axes}")
         if not all(0 <= v <= 10 for v in numbers(self.offsets_cm, "--offsets-cm")):
-            raise world_lib.UserError(f"--offsets-cm must lie in [0, 10], got {self.offsets_cm}")
+            raise cli.UserError(f"--offsets-cm must lie in [0, 10], got {self.offsets_cm}")
 
 
 def parse_config(argv):
-    return cli.parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 
 def main(cfg):
-    if cfg.command == "cost":
+    if cfg.subcommand == "cost":
         return cost()
-    if cfg.command == "expert":
+    if cfg.subcommand == "expert":
         return expert(cfg.episodes, cfg.expert_report)
-    if cfg.command == "picture":
+    if cfg.subcommand == "picture":
         return picture(numbers(cfg.scales, "--scales"))
-    if cfg.command == "grasp-tolerance":
+    if cfg.subcommand == "grasp-tolerance":
         offsets, axes = numbers(cfg.offsets_cm, "--offsets-cm"), tuple(cfg.axes.split(","))
         return grasp_tolerance(numbers(cfg.scales, "--scales"), offsets, axes, cfg.scenes)
-    if cfg.command == "report":
+    if cfg.subcommand == "report":
         report()
         return 0
-    return run(dry_run=cfg.command == "plan", workers=cfg.workers)
+    return run(dry_run=cfg.subcommand == "plan", workers=cfg.workers)
 
 
 if __name__ == "__main__":

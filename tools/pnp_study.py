@@ -27,7 +27,6 @@ import report as report_lib  # noqa: E402  (the tables, the chart)
 import runner  # noqa: E402  (the plan, the job runner, the record loader)
 import stats  # noqa: E402  (the seed-level verdict)
 
-world_lib = runner.world_lib
 from support import cli  # noqa: E402  (the command line every script shares)
 
 clutter, pnp = pnp_calibration.clutter, pnp_calibration.pnp
@@ -107,7 +106,7 @@ def check_frozen(rule=PNP_RULE, calibration=pnp_calibration.CALIBRATION):
     point, and the budget its demos and steps. A UserError says what is missing, before anything runs."""
     verdict, index = pnp_calibration.choice(calibration)
     if verdict != "chosen":
-        raise world_lib.UserError(
+        raise cli.UserError(
             f"the pnp suite is not calibrated yet (the calibration's next step: {verdict} K{index}); run "
             "python tools/pnp_calibration.py run first"
         )
@@ -115,7 +114,7 @@ def check_frozen(rule=PNP_RULE, calibration=pnp_calibration.CALIBRATION):
     wanted = (point, calibration["demos"][index], calibration["steps"])
     found = (clutter.DIFFICULTY, provenance_lib.demo_mix(rule["budget"]).get("pnp"), rule["budget"]["steps"])
     if found != wanted:
-        raise world_lib.UserError(
+        raise cli.UserError(
             f"the calibration chose K{index} ({calibration['ladder'][index]}, {wanted[1]} demos, {wanted[2]} "
             f"steps), but tasks/clutter.py's DIFFICULTY and PNP_RULE hold {found}: freeze that point first"
         )
@@ -326,8 +325,8 @@ Config, parse_config = runner.StudyConfig, runner.parse_study_config  # the flag
 
 
 def main(args):
-    if args.grid:
-        raise world_lib.UserError("the pnp study has no recipe grid: its budget is the calibration's")
+    if args.recipes:
+        raise cli.UserError("--recipes: the pnp study has no recipe grid, its budget is the calibration's")
     if not (args.report or args.dry_run):
         check_frozen()
     again = "python tools/pnp_study.py"

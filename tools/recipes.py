@@ -10,9 +10,9 @@ One budget fixed for both arms compares them at that budget, which may suit one 
     final phase  each arm's chosen recipe trained at fresh training seeds, evaluated on every cell of the
                  study; the arms compared by stats.compare (the seed-level verdict).
 
-    python tools/sort_study.py --grid --workers 2    # both phases (resumable), then the report
-    python tools/sort_study.py --grid --dry-run      # the grid's jobs, and the final phase's once chosen
-    python tools/hook_study.py --grid --report       # run nothing; the report from the records so far
+    python tools/sort_study.py --recipes --workers 2 # both phases (resumable), then the report
+    python tools/sort_study.py --recipes --dry-run   # the grid's jobs, and the final phase's once chosen
+    python tools/hook_study.py --recipes --report    # run nothing; the report from the records so far
 
 Records go to results/<task>_recipes/ (grid/records/ and records/), the report and curve.png beside them;
 checkpoints to runs/<task>_recipes/. The study's own results (results/sort, results/hook) stay as they are.
@@ -319,7 +319,7 @@ def write_curve(grid, candidates, arms, task, path, rule=RECIPE_RULE):
 
 
 def main(args, study, rule=RECIPE_RULE):
-    """A study's --grid: run (or resume) the grid, choose, run the final phase, write the report -> exit
+    """A study's --recipes: run (or resume) the grid, choose, run the final phase, write the report -> exit
     code."""
     task, candidates, start = task_of(study.rule)[0], recipes(study.rule, rule), time.time()
     root, again, arms = f"results/{task}_recipes", f"make {task}-recipes", study.trained

@@ -348,15 +348,20 @@ def load_records(folder, key=("variant", "train_seed", "cell")):
 class StudyConfig:
     """The flags of a study that is declared in one file (make sort, make hook)."""
 
-    dry_run: bool = False  # list the commands, run nothing
-    report: bool = False  # run nothing; write RESULTS.md from the records so far
-    workers: int = 2  # jobs at a time, one thread each if > 1
-    mix_commits: bool = False  # put records of commits whose code differs in one table (marked)
-    # instead of refusing
-    grid: bool = False  # each arm's recipe chosen on id (tools/recipes.py), then trained at fresh seeds
+    dry_run: bool = False
+    """list the commands, run nothing"""
+    report: bool = False
+    """run nothing; write RESULTS.md from the records so far"""
+    workers: int = 2
+    """jobs at a time, one thread each if > 1"""
+    mix_commits: bool = False
+    """put records of commits whose code differs in one table (marked) instead of refusing"""
+    recipes: bool = False
+    """each arm's recipe chosen on id from a grid (tools/recipes.py), then trained at fresh seeds (make
+    sort-recipes, make hook-recipes; --grid is the same switch)"""
 
     def __post_init__(self):
-        world_lib.check(self, workers=world_lib.at_least(1))
+        cli.check(self, workers=cli.at_least(1))
 
 
 def run_and_report(args, jobs, root, again, report):
@@ -382,14 +387,20 @@ def run_and_report(args, jobs, root, again, report):
     return 0
 
 
+# --grid: another spelling of --recipes, which commands written down in the repository use. The field is not
+# named grid, because 03_policy's --grid (the size of its pooled colour map) means something else.
+SPELLINGS = {"--grid": "--recipes", "--no-grid": "--no-recipes"}
+
+
 def parse_study_config(argv):
-    return cli.parse_flags(argv, StudyConfig)
+    argv = sys.argv[1:] if argv is None else argv
+    return cli.parse([SPELLINGS.get(word, word) for word in argv], StudyConfig)
 
 
 def study_main(study, args, report, again):
-    """A declared study's main (make sort, make hook): --grid hands it to tools/recipes.py, else
+    """A declared study's main (make sort, make hook): --recipes hands it to tools/recipes.py, else
     run_and_report."""
-    if args.grid:
+    if args.recipes:
         import recipes  # tools/recipes.py plans with this module
 
         return recipes.main(args, study)

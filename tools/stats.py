@@ -21,10 +21,9 @@ simulated studies whose gap is known (the false-positive rate at a gap of 0, the
 to 20 seeds): results/stats/.
 
     python tools/stats.py                    # ~5 min: results/stats/RESULTS.md and simulation.json
-    python tools/stats.py --studies 100      # a quick, rougher check
+    python tools/stats.py --simulations 100  # a quick, rougher check
 """
 
-import importlib
 import json
 import os
 import re
@@ -37,7 +36,6 @@ from scipy import stats as scipy_stats
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-world_lib = importlib.import_module("00_world")
 from support import cli  # noqa: E402  (the command line every script shares)
 
 SIMULATION = os.path.join(ROOT, "results", "stats", "simulation.json")
@@ -323,29 +321,34 @@ def simulation_markdown(result):
 
 @dataclass
 class Config:
-    studies: int = (
-        500  # simulated studies per gap and seed count (500: the false-positive rate to about +-1%)
-    )
-    resamples: int = 500  # bootstrap resamples per simulated study (a report uses 10,000)
-    seeds: str = "3,5,10,20"  # training seed counts to simulate, comma-separated
-    gaps: str = "0,2,5,10"  # true gaps in points, comma-separated; 0 measures the false-positive rate
-    out: str = "results/stats"  # a folder: RESULTS.md and simulation.json
+    simulations: int = 500
+    """simulated studies per gap and seed count (500: the false-positive rate to about +-1%)"""
+    resamples: int = 500
+    """bootstrap resamples per simulated study (an interval in a report uses 10000)"""
+    seed_counts: str = "3,5,10,20"
+    """how many training seeds a simulated study has, comma-separated: each count is simulated"""
+    gaps: str = "0,2,5,10"
+    """true gaps in points, comma-separated; 0 measures the false-positive rate"""
+    out: str = "results/stats"
+    """a folder: RESULTS.md and simulation.json"""
 
-    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
-        world_lib.check(self, studies=world_lib.at_least(10), resamples=world_lib.at_least(100))
-        for name in ("seeds", "gaps"):
+    def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
+        cli.check(self, simulations=cli.at_least(10), resamples=cli.at_least(100))
+        for name in ("seed_counts", "gaps"):
             if not re.fullmatch(r"\d+(\.\d+)?(,\d+(\.\d+)?)*", getattr(self, name)):
-                raise world_lib.UserError(
-                    f"--{name} must be comma-separated numbers such as 3,5,10, got {getattr(self, name)!r}"
+                raise cli.UserError(
+                    f"{cli.flag_name(self, name)} must be comma-separated numbers such as 3,5,10, got "
+                    f"{getattr(self, name)!r}"
                 )
-        if any(int(s) < 2 for s in self.seeds.split(",") if s.isdigit()):
-            raise world_lib.UserError(
-                f"--seeds: every count must be at least 2 (one seed has no spread), got {self.seeds!r}"
+        if any(int(s) < 2 for s in self.seed_counts.split(",") if s.isdigit()):
+            raise cli.UserError(
+                "--seed-counts: every count must be at least 2 (one seed has no spread), got "
+                f"{self.seed_counts!r}"
             )
 
 
 def parse_config(argv):
-    return cli.parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 
 def main(args):
@@ -357,14 +360,14 @@ def main(args):
     records = experiments.load_records(os.path.join(ROOT, "results", "paper", "records"))
     arms = ("full", "no_grounding", "all_frame_grounding", "point", "direct_overlay")
     scene_p, seed_sd = observed_structure(records, arms, experiments.PAPER_CELLS)
-    seeds, gaps = [int(s) for s in args.seeds.split(",")], [float(g) for g in args.gaps.split(",")]
+    seeds, gaps = [int(s) for s in args.seed_counts.split(",")], [float(g) for g in args.gaps.split(",")]
     gaps = [int(g) if g.is_integer() else g for g in gaps]
     resolved, sigma = simulate(
         scene_p,
         seed_sd,
         seeds,
         gaps,
-        args.studies,
+        args.simulations,
         args.resamples,
         np.random.default_rng(0),
         progress=lambda line: print(line, flush=True),
@@ -374,7 +377,7 @@ def main(args):
         command=" ".join(["python tools/stats.py", *sys.argv[1:]]),
         commit=provenance.commit_now(),
         machine=provenance.machine_text(provenance.machine()),
-        studies=args.studies,
+        studies=args.simulations,
         resamples=args.resamples,
         seeds=seeds,
         gaps=gaps,

@@ -20,23 +20,24 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-world_lib = importlib.import_module("00_world")
 from support import cli  # noqa: E402  (the command line every script shares)
 
 
 @dataclass
 class Config:
-    before: str = ""  # a checkout of the commit to compare with (git worktree add ../vp-vla-before <commit>)
-    rounds: int = 4  # alternating rounds (the order of the arms flips every round)
-    steps: int = 8  # timed training steps per round and arm
-    batch: int = 32  # action samples per step (+ a quarter of it key frames)
+    before: str = ""
+    """a checkout of the commit to compare with (git worktree add ../vp-vla-before <commit>)"""
+    rounds: int = 4
+    """alternating rounds (the order of the arms flips every round)"""
+    steps: int = 8
+    """timed training steps per round and arm"""
+    batch: int = 32
+    """action samples per step (+ a quarter of it key frames)"""
 
-    def __post_init__(self):  # each value against what it means (00_world.check: a UserError naming the flag)
-        world_lib.check(
-            self, rounds=world_lib.at_least(1), steps=world_lib.at_least(1), batch=world_lib.at_least(4)
-        )
+    def __post_init__(self):  # each value against what it means (cli.check: a UserError naming the flag)
+        cli.check(self, rounds=cli.at_least(1), steps=cli.at_least(1), batch=cli.at_least(4))
         if not os.path.isfile(os.path.join(self.before, "03_policy.py")):
-            raise world_lib.UserError(
+            raise cli.UserError(
                 f"--before must be a checkout of this repository (git worktree add "
                 f"../vp-vla-before <commit>); {self.before!r} has no 03_policy.py"
             )
@@ -65,7 +66,7 @@ def load_policy_module(checkout, name):
 
 
 def parse_config(argv):
-    return cli.parse_flags(argv, Config)
+    return cli.parse(argv, Config)
 
 
 def main(args):
