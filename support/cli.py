@@ -69,10 +69,7 @@ def type_hints(cls, extras=False):
 
 # --- Rules between values: each a (test, what it expects) pair ------------------------------------------
 def flag_name(cfg, name):
-    positional = (
-        name in getattr(cfg, "POSITIONAL", ())
-        or Positional in typing.get_args(type_hints(type(cfg), extras=True).get(name, object))[1:]
-    )
+    positional = Positional in typing.get_args(type_hints(type(cfg), extras=True).get(name, object))[1:]
     return name if positional else "--" + name.replace("_", "-")
 
 
@@ -159,18 +156,18 @@ def raise_one_line(event, argv):
         raise Rejected(message)
 
 
-def parse(argv, *configs, comments=False):
+def parse(argv, *configs):
     """argv -> an instance of each Config class (just the one if one is given; several share one flag space,
     as 03_policy's Config and DemoFlags). Help: the module docstring's first paragraph, then a line per flag
-    from the fields' docstrings (and their comments when `comments`, as tools/ still write them). --help
-    prints it and raises SystemExit(0); a bad command line raises UserError with one line."""
+    from the fields' docstrings. --help prints it and raises SystemExit(0); a bad command line raises
+    UserError with one line."""
     doc = " ".join((sys.modules[configs[0].__module__].__doc__ or "").strip().split("\n\n")[0].split())
 
     def build(**values):  # tyro fills the flags in; the Configs' own rules (__post_init__) run here
         return tuple(cls(**{f.name: values[f.name] for f in dataclasses.fields(cls)}) for cls in configs)
 
     fields = [(cls, f) for cls in configs for f in dataclasses.fields(cls)]
-    build.__annotations__ = {f.name: flag_type(cls, f.name, comments) for cls, f in fields}
+    build.__annotations__ = {f.name: flag_type(cls, f.name) for cls, f in fields}
     build.__signature__ = inspect.Signature(
         [
             inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=default_of(f), annotation=kind)
@@ -210,24 +207,18 @@ def program():
     return f"python -m {os.path.basename(os.path.dirname(path))}" if name == "__main__.py" else name
 
 
-def parse_flags(argv, *configs):
-    """parse() for Configs that write their help as comments after the fields (tools/)."""
-    return parse(argv, *configs, comments=True)
-
-
 def default_of(field):
     return field.default_factory() if field.default is dataclasses.MISSING else field.default
 
 
-def flag_type(cls, name, comments):
-    """A field's type as tyro reads it: with its help (the docstring under the field, whitespace collapsed;
-    or its comment), and Positional if the class lists it in POSITIONAL (tools/)."""
+def flag_type(cls, name):
+    """A field's type as tyro reads it, with its help: the docstring under the field, whitespace collapsed (a
+    trailing comment is no help), unless the type carries one (helped)."""
     kind = type_hints(cls, extras=True)[name]
     if not any(getattr(extra, "help", None) for extra in getattr(kind, "__metadata__", ())):
-        markers = () if comments else (tyro.conf.HelptextFromCommentsOff,)
-        text = tyro_docstrings.get_field_docstring(cls, name, markers) or ""
+        text = tyro_docstrings.get_field_docstring(cls, name, (tyro.conf.HelptextFromCommentsOff,)) or ""
         kind = Annotated[kind, tyro.conf.arg(help=" ".join(text.split()))]
-    return Positional[kind] if name in getattr(cls, "POSITIONAL", ()) else kind
+    return kind
 
 
 def run(main, parse_config, argv=None):

@@ -506,20 +506,6 @@ def test_flags_of_a_small_config_parse_types_switches_positionals_and_choices(ca
     assert entries["COMMAND"] == "[COMMAND] what to do (default: go)"
 
 
-@dataclasses.dataclass
-class Commented:  # tools/ still write help as comments, and name positional fields in POSITIONAL
-    plan: str = ""  # which plan
-    seeds: str = "0"  # training seeds, comma-separated
-    POSITIONAL = ("plan",)
-
-
-def test_parse_flags_reads_positional_names_and_comments_for_tools(capsys):
-    assert cli.parse_flags(["demo", "--seeds", "0,1"], Commented) == Commented(plan="demo", seeds="0,1")
-    entries = help_entries(help_text(lambda argv: cli.parse_flags(argv, Commented), capsys))
-    assert entries["--seeds"] == "--seeds STR training seeds, comma-separated (default: 0)"
-    assert entries["PLAN"] == "[PLAN] which plan (default: '')"
-
-
 def test_run_prints_one_line_for_a_users_mistake_in_main_and_returns_0_for_help(capsys):
     def main(cfg):
         raise cli.UserError("no such file: x.pt")
@@ -528,6 +514,7 @@ def test_run_prints_one_line_for_a_users_mistake_in_main_and_returns_0_for_help(
     assert cli.run(main, Tiny, ["--help"]) == 0 and "what to do" in capsys.readouterr().out
     assert W.UserError is cli.UserError  # tasks/ raise it through 00_world
     assert not hasattr(W, "run") and not hasattr(W, "parse_flags")  # the command line lives in support/ only
+    assert not hasattr(cli, "parse_flags")  # one parser: help from docstrings, positionals typed Positional
 
 
 def test_the_checkpointed_config_holds_no_demo_switch_and_older_checkpoints_still_load(tmp_path):
