@@ -149,25 +149,16 @@ print(json.dumps(dump))
 '''
 
 
-def git(*args, check=True):
-    return subprocess.run(
-        ["git", "-C", ROOT, *args], capture_output=True, text=True, check=check
-    ).stdout.strip()
-
-
 def dump_commit(commit, studies=("paper",)):
     """The probe's JSON for one commit, run in a temporary worktree of it that is removed afterwards."""
-    full = subprocess.run(
-        ["git", "-C", ROOT, "rev-parse", "--verify", f"{commit}^{{commit}}"], capture_output=True, text=True
-    )
-    if full.returncode:
+    full = provenance.commit_id(commit)
+    if full is None:
         raise cli.UserError(
             f"--commits: {commit!r} is not a commit of this clone (a shallow clone lacks old "
             "commits: git fetch --unshallow)"
         )
-    full = full.stdout.strip()
     folder = tempfile.mkdtemp(prefix=f"dump_{full[:10]}_")
-    git("worktree", "add", "--detach", folder, full)
+    provenance.git("worktree", "add", "--detach", folder, full, check=True)
     start = time.time()
     try:
         args = dict(
@@ -187,7 +178,7 @@ def dump_commit(commit, studies=("paper",)):
             check=True,
         )
     finally:
-        git("worktree", "remove", "--force", folder, check=False)
+        provenance.git("worktree", "remove", "--force", folder)
     dump = json.loads(done.stdout.strip().splitlines()[-1])
     return dict(
         commit=full,
@@ -250,7 +241,7 @@ def main(args):
     os.makedirs(args.out, exist_ok=True)
     dumps = []
     for commit in args.commits.split(","):
-        full = git("rev-parse", "--verify", f"{commit}^{{commit}}", check=False)
+        full = provenance.commit_id(commit) or commit  # not a commit: dump_commit says so
         path = os.path.join(args.out, f"{full[:10]}.json")
         if os.path.exists(path):  # a commit's dump does not change: an interrupted comparison resumes
             with open(path) as f:

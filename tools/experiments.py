@@ -11,7 +11,6 @@ and skips what is already done (so an interrupted run resumes); the report is wr
 import ast
 import os
 import re
-import subprocess
 import sys
 from dataclasses import dataclass
 
@@ -220,15 +219,10 @@ def rule_source(commit=None, root=ROOT):
         with open(os.path.abspath(__file__)) as f:
             source = f.read()
     else:
-        done = subprocess.run(
-            ["git", "-C", root, "show", f"{commit}:tools/experiments.py"], capture_output=True, text=True
-        )
+        done = provenance_lib.git("show", f"{commit}:tools/experiments.py", root=root)
         # no such file at a known commit: no rule there; an unknown commit: nothing to compare
         if done.returncode:
-            known = subprocess.run(
-                ["git", "-C", root, "cat-file", "-e", f"{commit}^{{commit}}"], capture_output=True
-            )
-            return "" if known.returncode == 0 else None
+            return "" if provenance_lib.commit_id(commit, root) else None
         source = done.stdout
     for node in ast.parse(source).body:
         if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", None) == "PAPER_RULE":

@@ -67,9 +67,15 @@ def now():
     return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
-def commit_now(root=ROOT):
-    done = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True)
-    return done.stdout.strip() or None
+def git(*args, root=ROOT, check=False):
+    """`git -C root ...` -> its CompletedProcess (output as text); a non-zero exit raises only with check."""
+    return subprocess.run(["git", "-C", root, *args], capture_output=True, text=True, check=check)
+
+
+def commit_id(name, root=ROOT):
+    """The full hash of commit `name` (HEAD, a short hash), or None when this clone lacks it (a shallow clone
+    lacks old commits)."""
+    return git("rev-parse", "--verify", "--quiet", f"{name}^{{commit}}", root=root).stdout.strip() or None
 
 
 def sha256_file(path):
@@ -212,11 +218,7 @@ def same_code(commit_a, commit_b, tool, root=ROOT):
     """True when the chapters, tasks/ and the tool are identical at the two commits (`git diff --quiet`)."""
     if commit_a == commit_b:
         return True
-    done = subprocess.run(
-        ["git", "-C", root, "diff", "--quiet", commit_a, commit_b, "--", *CODE, tool],
-        capture_output=True,
-        text=True,
-    )
+    done = git("diff", "--quiet", commit_a, commit_b, "--", *CODE, tool, root=root)
     if done.returncode > 1:  # 1 = they differ; more = git could not compare (an unknown commit, say)
         raise MixedCommits(
             f"cannot compare commits {commit_a[:10]} and {commit_b[:10]}: {done.stderr.strip()}"
@@ -312,8 +314,7 @@ def unvouched_links(statement, root=ROOT):
     for a, b in zip(chain, chain[1:]):
         if f"`{a[:10]}` against `{b[:10]}`: identical." in said:
             continue
-        same = subprocess.run(["git", "-C", root, "diff", "--quiet", a, b, "--", *CODE], capture_output=True)
-        if same.returncode:
+        if git("diff", "--quiet", a, b, "--", *CODE, root=root).returncode:
             problems.append(
                 f"{a[:10]} -> {b[:10]}: no dump says their episodes are identical, and the code differs"
             )
@@ -341,20 +342,12 @@ def stale(commits, statement=None, root=ROOT):
     for commit in sorted(set(commits)):
         start = statement["same_as"] if statement and commit.startswith(statement["records"]) else commit
         for name in (commit, start):
-            known = subprocess.run(
-                ["git", "-C", root, "cat-file", "-e", f"{name}^{{commit}}"], capture_output=True
-            )
-            if known.returncode:
+            if commit_id(name, root) is None:
                 raise MixedCommits(
                     f"commit {name[:10]} is not in this clone (git fetch --unshallow): cannot tell "
                     "whether the code changed since"
                 )
-        done = subprocess.run(
-            ["git", "-C", root, "diff", "--name-only", start, "--", *CODE],  # to the working tree
-            capture_output=True,
-            text=True,
-            check=True,
-        )
+        done = git("diff", "--name-only", start, "--", *CODE, root=root, check=True)  # to the working tree
         if done.stdout.split():
             found[commit] = done.stdout.split()
     return found

@@ -375,7 +375,7 @@ def main(args):
     every = np.concatenate(list(scene_p.values()))
     result = dict(
         command=" ".join(["python tools/stats.py", *sys.argv[1:]]),
-        commit=provenance.commit_now(),
+        commit=provenance.commit_id("HEAD"),
         machine=provenance.machine_text(provenance.machine()),
         studies=args.simulations,
         resamples=args.resamples,
