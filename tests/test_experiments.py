@@ -16,6 +16,7 @@ from conftest import ROOT, load
 sys.path.insert(0, os.path.join(ROOT, "tools"))  # the experiment driver is plumbing, not a chapter
 experiments = load("experiments")
 runner = load("runner")
+provenance = load("provenance")
 
 LINE = re.compile(r"^\[(\d+)/(\d+)\] (done )?(\S+)(.*)$")
 
@@ -116,7 +117,7 @@ def test_paper_dry_run_lists_every_variant_split_and_seed_and_runs_nothing(tmp_p
     def no_subprocess(*args, **kwargs):
         raise AssertionError(f"a dry run started {args[0]}")
 
-    monkeypatch.setattr(experiments.subprocess, "run", no_subprocess)
+    monkeypatch.setattr(runner.subprocess, "run", no_subprocess)
     monkeypatch.chdir(tmp_path)
     assert experiments.main(experiments.parse_config(["paper", "--dry-run", "--seeds", "0,1,2"])) == 0
     jobs = parse_listing(capsys.readouterr().out)
@@ -461,11 +462,11 @@ def test_reports_refuse_records_of_different_code_unless_asked(tmp_path):
     first = history[0]
     records = paper_records(head(), lambda v, s, c: 40)
     records[("full", 0, "id")]["provenance"]["commit"] = first
-    with pytest.raises(experiments.provenance_lib.MixedCommits):
+    with pytest.raises(provenance.MixedCommits):
         experiments.paper_markdown(records)
     assert "**Mixed code**" in experiments.paper_markdown(records, allow_mixed=True)
     # the same code at two commits (this test file is not code a record depends on): one table, said so
-    assert experiments.provenance_lib.same_code(head(), head(), "tools/experiments.py")
+    assert provenance.same_code(head(), head(), "tools/experiments.py")
 
 
 def test_a_record_from_a_commit_without_the_rule_breaks_it():

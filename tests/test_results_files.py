@@ -14,6 +14,7 @@ import dump  # noqa: E402
 import experiments  # noqa: E402
 import hook_study  # noqa: E402
 import provenance  # noqa: E402
+import runner  # noqa: E402
 import sort_study  # noqa: E402
 import stats  # noqa: E402
 
@@ -33,7 +34,7 @@ def in_root(monkeypatch):
 
 
 def test_make_demo_results_file_is_written_from_its_records():
-    records = experiments.load_records("results/demo/records")
+    records = runner.load_records("results/demo/records")
     if not records:
         pytest.skip(
             "results/demo/ has no records yet: `make demo` writes them (the README's demo table is then "
@@ -51,14 +52,14 @@ def test_make_demo_results_file_is_written_from_its_records():
 
 def test_make_paper_results_file_is_written_from_its_records():
     expected = experiments.paper_markdown(
-        experiments.load_records("results/paper/records"), wall_minutes=wall("results/paper/run.json")
+        runner.load_records("results/paper/records"), wall_minutes=wall("results/paper/run.json")
     )
     assert committed("results/paper/RESULTS.md") == expected
 
 
 def test_make_sort_results_file_is_written_from_its_records():
     expected = sort_study.report_markdown(
-        experiments.load_records(sort_study.RECORDS),
+        runner.load_records(sort_study.RECORDS),
         provenance.kept_train_stats("results/sort/train_stats.json"),
         wall("results/sort/run.json"),
     )
@@ -67,7 +68,7 @@ def test_make_sort_results_file_is_written_from_its_records():
 
 def test_make_hook_results_file_is_written_from_its_records():
     key_frames = json.load(open("results/hook/key_frames.json"))
-    records = experiments.load_records(hook_study.RECORDS, key=("arm", "train_seed", "cell"))
+    records = runner.load_records(hook_study.RECORDS, key=("arm", "train_seed", "cell"))
     expected = hook_study.report_markdown(
         records,
         provenance.kept_train_stats("results/hook/train_stats.json"),
@@ -90,7 +91,7 @@ def test_the_simulation_and_the_dump_reports_are_written_from_their_json():
 @pytest.mark.parametrize("study", ["demo", "paper", "sort", "hook"])
 def test_every_results_file_names_its_records_commit_and_machine(study):
     text = committed(f"results/{study}/RESULTS.md") if os.path.exists(f"results/{study}/RESULTS.md") else None
-    records = experiments.load_records(f"results/{study}/records", key=("policy", "cell", "wall_s"))
+    records = runner.load_records(f"results/{study}/records", key=("policy", "cell", "wall_s"))
     if not records:
         pytest.skip(f"results/{study}/ has no records yet")
     for commit in {provenance.commit_of(r) for r in records.values()}:

@@ -20,11 +20,7 @@ import report as report_lib  # noqa: E402  (the tables, the chart)
 import runner  # noqa: E402  (the plan, the job runner, the record loader)
 import stats  # noqa: E402  (the seed-level verdict)
 
-world_lib = runner.world_lib
 from support import cli  # noqa: E402  (the command line every script shares)
-
-# tools/pnp_calibration.py reaches the record loader, the runner and the failure table through this module
-load_records, run_study, failure_table = runner.load_records, runner.run_study, report_lib.failure_table
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SPLITS = ("id", "ood_color", "ood_position")

@@ -28,7 +28,7 @@ evaluation uses:
     python tools/pnp_calibration.py grasp-tolerance --scales 1,0.7   # what position error a grasp survives
     python tools/pnp_calibration.py picture --scales 1,0.7   # one scene at each scale, as the camera sees it
 
-The chapters run as subprocesses (tools/experiments.py's run_jobs); a knob point reaches them through
+The chapters run as subprocesses (tools/runner.py's run_jobs); a knob point reaches them through
 tasks/clutter.py's PNP_DIFFICULTY variable. Records (05_rollout's JSON line, with the knob point and the wall
 time) go to results/pnp_calibration/records/; demos and checkpoints to data/pnp_calibration/ and
 runs/pnp_calibration/ (neither committed).
@@ -44,10 +44,12 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import experiments  # noqa: E402  (the job runner, the record loader, the failure table)
+import provenance as provenance_lib  # noqa: E402  (the machine)
+import report as report_lib  # noqa: E402  (the failure table)
+import runner  # noqa: E402  (the job runner, the record loader)
 import stats  # noqa: E402  (the Wilson interval)
 
-world_lib = experiments.world_lib
+world_lib = runner.world_lib
 from support import cli  # noqa: E402  (the command line every script shares)
 
 tasks = importlib.import_module("tasks")
@@ -150,7 +152,7 @@ def check_calibration_seed(seed):
     return seed
 
 
-# --- The jobs of one knob point, in experiments.run_jobs' format ------------------------------------------
+# --- The jobs of one knob point, in runner.run_jobs' format ----------------------------------------------
 def jobs(rule, index, variant, cells):
     """The training (its own demo folder: points never share demos), then one evaluation per cell."""
     point, seed = f"K{index}", rule["train_seed"]
@@ -215,7 +217,7 @@ def jobs(rule, index, variant, cells):
 def records_of(index, rule=CALIBRATION):
     """{(variant, training seed, cell): record} of one knob point; a record made with other knobs or demos
     than the rule's point is refused (a ladder edited after a run never borrows the old point's records)."""
-    found = experiments.load_records(f"{OUT}/records", key=("point", "variant", "train_seed", "cell"))
+    found = runner.load_records(f"{OUT}/records", key=("point", "variant", "train_seed", "cell"))
     kept = {key[1:]: r for key, r in found.items() if key[0] == f"K{index}"}
     for r in kept.values():
         config = ((r.get("provenance") or {}).get("checkpoint") or {}).get("train_config") or {}
@@ -351,7 +353,7 @@ def report(rule=CALIBRATION, write=True):
     verdict, value = next_step(summaries, rule, {i: r["success_rate"] for i, r in checked.items()})
     if failure_rows:
         lines += ["", f"Why `{variant}` fails, per point and cell:", ""]
-        lines += experiments.failure_table(failure_rows, cells)
+        lines += report_lib.failure_table(failure_rows, cells)
     lines.append("")
     for points, start in rule["walks"]:  # each walk: where it ended, and its baseline check
         ended, name = walk(summaries, rule, points, start), f"Walk K{points[0]}-K{points[-1]} (from K{start})"
@@ -403,7 +405,7 @@ def run(rule=CALIBRATION, dry_run=False, workers=1):
         )
         os.environ[clutter.DIFFICULTY_ENV] = json.dumps(rule["ladder"][index])  # the subprocesses' knob point
         print(f"K{index}: {clutter.DIFFICULTY_ENV}={os.environ[clutter.DIFFICULTY_ENV]}", flush=True)
-        failed = experiments.run_study(
+        failed = runner.run_study(
             jobs(rule, index, variant, cells),
             dry_run,
             workers,
@@ -564,7 +566,7 @@ def grasp_tolerance(scales, offsets_cm, axes, count, out="results/pnp"):
         command=command,
         seconds=time.perf_counter() - start,
         episodes=episodes,
-        machine=experiments.provenance_lib.machine(),
+        machine=provenance_lib.machine(),
     )
     knobs = {k: v for k, v in clutter.difficulty().items() if k != "object_scale"}
     path, earlier = f"{out}/grasp_tolerance.json", dict(cells=[], runs=[])
@@ -619,7 +621,7 @@ def tolerance_report(found):
         "",
         *[
             f"- `{r['command']}`: {r['seconds'] / 60:.1f} min for {r['episodes']} episodes on "
-            f"{experiments.provenance_lib.machine_text(r['machine'])}, {r['machine']['cores']} cores "
+            f"{provenance_lib.machine_text(r['machine'])}, {r['machine']['cores']} cores "
             "(shared with training runs; nice -n 10)"
             for r in found["runs"]
         ],

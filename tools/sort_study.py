@@ -29,7 +29,6 @@ import report as report_lib  # noqa: E402  (the tables, the chart)
 import runner  # noqa: E402  (the plan, the job runner, the record loader)
 import stats  # noqa: E402  (the seed-level verdict)
 
-world_lib = runner.world_lib
 from support import cli  # noqa: E402  (the command line every script shares)
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tasks/ (no simulator)

@@ -355,9 +355,10 @@ def main(args):
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import experiments
     import provenance
+    import runner
 
     start = time.time()
-    records = experiments.load_records(os.path.join(ROOT, "results", "paper", "records"))
+    records = runner.load_records(os.path.join(ROOT, "results", "paper", "records"))
     arms = ("full", "no_grounding", "all_frame_grounding", "point", "direct_overlay")
     scene_p, seed_sd = observed_structure(records, arms, experiments.PAPER_CELLS)
     seeds, gaps = [int(s) for s in args.seed_counts.split(",")], [float(g) for g in args.gaps.split(",")]
