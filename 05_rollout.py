@@ -220,8 +220,8 @@ class ExpertAgent:
 
 
 def run_episode(world, scene, agent, max_steps, keep_frames=False):
-    """One closed-loop episode -> dict(success, reason, steps, first_half, credit, frames, facts: the task's own
-    facts at the last step)."""
+    """One closed-loop episode -> dict(success, reason, steps, first_half, credit, frames, facts: the task's
+    own facts at the last step)."""
     obs = world.reset(scene, tasks.load)
     agent.reset(world)
     frames, done, success, reason, credit, verdict = [], False, False, "timeout", 0.0, {}
