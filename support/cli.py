@@ -156,12 +156,13 @@ def raise_one_line(event, argv):
         raise Rejected(message)
 
 
-def parse(argv, *configs):
+def parse(argv, *configs, about=None):
     """argv -> an instance of each Config class (just the one if one is given; several share one flag space,
-    as 03_policy's Config and DemoFlags). Help: the module docstring's first paragraph, then a line per flag
-    from the fields' docstrings. --help prints it and raises SystemExit(0); a bad command line raises
-    UserError with one line."""
-    doc = " ".join((sys.modules[configs[0].__module__].__doc__ or "").strip().split("\n\n")[0].split())
+    as 03_policy's Config and DemoFlags). Help: the first paragraph of `about` (by default the docstring of
+    the first Config's module), then a line per flag from the fields' docstrings. --help prints it and raises
+    SystemExit(0); a bad command line raises UserError with one line."""
+    about = sys.modules[configs[0].__module__].__doc__ if about is None else about
+    doc = " ".join((about or "").strip().split("\n\n")[0].split())
 
     def build(**values):  # tyro fills the flags in; the Configs' own rules (__post_init__) run here
         return tuple(cls(**{f.name: values[f.name] for f in dataclasses.fields(cls)}) for cls in configs)

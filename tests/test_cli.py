@@ -178,6 +178,14 @@ def help_text(parse_config, capsys):
     return out.out
 
 
+@pytest.mark.parametrize("script", [s for s in SCRIPTS if s.startswith("tools/")])
+def test_each_tools_help_opens_with_its_own_docstring(script, capsys):
+    """Three studies share one Config (tools/runner.py's); each one's help still says what that study is."""
+    module = module_of(script)
+    opening = " ".join(module.__doc__.strip().split("\n\n")[0].split())[:60]
+    assert opening in " ".join(help_text(module.parse_config, capsys).split())
+
+
 def help_entries(text):
     """{flag or positional name: its help entry, whitespace collapsed}, from tyro's help (boxed on a terminal,
     plain otherwise): an entry starts on a line that starts with a flag (or a [POSITIONAL]); the lines under

@@ -321,7 +321,11 @@ def report(wall, allow_mixed):
     return report_markdown(records, runner.train_stats(PNP), wall, allow_mixed)
 
 
-Config, parse_config = runner.StudyConfig, runner.parse_study_config  # the flags every declared study shares
+Config = runner.StudyConfig  # the flags every declared study shares
+
+
+def parse_config(argv):
+    return runner.parse_study_config(argv, about=__doc__)
 
 
 def main(args):

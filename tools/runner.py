@@ -392,9 +392,10 @@ def run_and_report(args, jobs, root, again, report):
 SPELLINGS = {"--grid": "--recipes", "--no-grid": "--no-recipes"}
 
 
-def parse_study_config(argv):
+def parse_study_config(argv, about=None):
+    """A study's command line; `about` is the study file's docstring, the opening of its --help."""
     argv = sys.argv[1:] if argv is None else argv
-    return cli.parse([SPELLINGS.get(word, word) for word in argv], StudyConfig)
+    return cli.parse([SPELLINGS.get(word, word) for word in argv], StudyConfig, about=about)
 
 
 def study_main(study, args, report, again):
