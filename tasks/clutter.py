@@ -17,15 +17,18 @@ INNER_HALF_M, WALL_T_M = kitchen.INNER_HALF_M, kitchen.WALL_T_M
 
 # --- Difficulty: the knobs a rule in code sets (tools/pnp_calibration.py) -----------------------------
 # Every knob but object_scale changes what must be found, never how hard a grasp is (the objects' sizes and
-# spacing stay).
+# spacing stay). Frozen at the point the calibration's rule chose, K8 (results/pnp_calibration/RESULTS.md):
+# every object beside the target shares its colour or its shape, and the goal stands among three look-alike
+# containers 1 cm apart. Before the freeze the default was K2: 5-8 objects, half of them look-alikes, two
+# goal distractors 3 cm apart.
 DIFFICULTY = dict(
-    objects=(5, 8),  # objects per scene, drawn uniformly in [low, high] (the lattice holds at most 8)
-    lookalike_share=0.5,  # share of distractors that share the target's colour or its shape (at least one
+    objects=(7, 8),  # objects per scene, drawn uniformly in [low, high] (the lattice holds at most 8)
+    lookalike_share=1.0,  # share of distractors that share the target's colour or its shape (at least one
     #   each)
-    goal_distractors=2,  # containers beside the goal: its kind in another colour, its colour in another kind,
+    goal_distractors=3,  # containers beside the goal: its kind in another colour, its colour in another kind,
     #   then any other
-    container_gap_m=0.03,  # free space between neighbouring containers of the goal row
-    other_sources=1,  # sources besides the target's (with objects of their own)
+    container_gap_m=0.01,  # free space between neighbouring containers of the goal row
+    other_sources=2,  # sources besides the target's (with objects of their own)
     object_scale=1.0,  # every object's size, all three axes (the same shape, smaller). Measured, not used by
     #   the calibration: a smaller object forgives no larger error across the fingers (they push an object
     #   into their gap either way) and a smaller one along them and above its centre (results/pnp/

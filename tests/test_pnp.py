@@ -205,11 +205,17 @@ def test_difficulty_knobs_come_from_the_environment(monkeypatch):
 
 
 # --- object_scale: the default changes nothing; smaller objects still fit ----------------------------------
-DEFAULT_SCENES_SHA256 = "d951143ba8fddb57949f63a0011dfa9f0c0fe6a35133379eb6bafb4ac4bc722a"  # before the knob
+# tasks/clutter.py's DIFFICULTY when the first walk was written (K2), before the rule froze K8
+PRE_FREEZE_DEFAULT = dict(
+    objects=(5, 8), lookalike_share=0.5, goal_distractors=2, container_gap_m=0.03, other_sources=1
+)
+DEFAULT_SCENES_SHA256 = (
+    "d951143ba8fddb57949f63a0011dfa9f0c0fe6a35133379eb6bafb4ac4bc722a"  # before the knob, at K2
+)
 
 
 def test_the_default_object_scale_leaves_every_scene_as_it_was(monkeypatch):
-    monkeypatch.delenv(D.DIFFICULTY_ENV, raising=False)
+    monkeypatch.setenv(D.DIFFICULTY_ENV, json.dumps(PRE_FREEZE_DEFAULT))  # the knobs the digest was taken at
     digest = hashlib.sha256()
     for split in SPLITS:
         for variant in P.VARIANTS:
@@ -218,7 +224,8 @@ def test_the_default_object_scale_leaves_every_scene_as_it_was(monkeypatch):
                 digest.update(json.dumps(drawn, sort_keys=True).encode())
     assert digest.hexdigest() == DEFAULT_SCENES_SHA256
     unset = P.sample("id", W.episode_rng(0, 1))
-    monkeypatch.setenv(D.DIFFICULTY_ENV, json.dumps(dict(object_scale=1.0)))  # said out loud: the same scene
+    said_out_loud = dict(PRE_FREEZE_DEFAULT, object_scale=1.0)
+    monkeypatch.setenv(D.DIFFICULTY_ENV, json.dumps(said_out_loud))  # the same scene
     assert P.sample("id", W.episode_rng(0, 1)) == unset and "object_scale" not in unset["knobs"]
     monkeypatch.setenv(D.DIFFICULTY_ENV, json.dumps(dict(object_scale=0.7)))
     assert P.sample("id", W.episode_rng(0, 1))["knobs"]["object_scale"] == 0.7  # a scene says what it holds
@@ -381,7 +388,9 @@ def test_the_ladder_is_valid_and_each_walk_runs_easy_to_hard(monkeypatch):
     for point in ladder:
         monkeypatch.setenv(D.DIFFICULTY_ENV, json.dumps(point))
         assert D.difficulty() == {**D.DIFFICULTY, **point}
-    assert {**D.DIFFICULTY, **ladder[walks[0][1]]} == D.DIFFICULTY  # the first walk starts at the default
+    assert ladder[walks[0][1]] == PRE_FREEZE_DEFAULT  # the first walk starts at the default of its time
+    assert calibration.choice() == ("chosen", 8)  # the committed records' verdict: K8 ...
+    assert D.DIFFICULTY == {**D.DIFFICULTY, **ladder[8]}  # ... which tasks/clutter.py now holds
     every = sorted(i for points, _ in walks for i in points)
     assert every == list(range(len(ladder))) == list(range(len(demos)))  # each point in one walk
     for points, start in walks:

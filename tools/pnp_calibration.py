@@ -67,7 +67,7 @@ LADDER = (  # knob points, easy -> hard: more objects, more look-alikes, more an
     dict(objects=(5, 6), lookalike_share=0.25, goal_distractors=1, container_gap_m=0.05, other_sources=1),
     dict(objects=(5, 7), lookalike_share=0.4, goal_distractors=2, container_gap_m=0.04, other_sources=1),
     dict(objects=(5, 8), lookalike_share=0.5, goal_distractors=2, container_gap_m=0.03, other_sources=1),
-    # ^ the default (tasks/clutter.py's DIFFICULTY)
+    # ^ tasks/clutter.py's DIFFICULTY until the freeze (it then became K8, the point the rule chose)
     dict(objects=(6, 8), lookalike_share=0.75, goal_distractors=2, container_gap_m=0.02, other_sources=2),
     dict(objects=(7, 8), lookalike_share=1.0, goal_distractors=3, container_gap_m=0.01, other_sources=2),
     # K5-K7: K4's scene with fewer demos to learn from. Added after K2 and K3 both put full at 95.6%, before
@@ -106,7 +106,7 @@ DEMOS = (
     60,
 )
 WALKS = (  # (points easy -> hard, start); a walk that ends with no point hands over to the next
-    (range(0, 8), 2),  # tasks/clutter.py's DIFFICULTY is the first walk's middle point
+    (range(0, 8), 2),  # the first walk starts at the middle point, the default of the time
     (range(8, 9), 8),
     (range(9, 13), 10),
 )

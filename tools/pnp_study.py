@@ -42,7 +42,7 @@ CELLS = pnp.EVAL_SPLITS  # six "from A to B" task variants (id), then ood_object
 # about 10 h in all, run in parts (each part keeps its finished seeds).
 PNP_RULE = dict(
     budget=dict(
-        demos="pnp=100",
+        demos="pnp=75",
         steps=4000,
         batch=32,
         key_batch=8,
