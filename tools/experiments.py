@@ -271,8 +271,7 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
         *report_lib.head("variant", *PAPER_CELLS),
     ]
     for v in variants:
-        rates = [report_lib.rates_text(records, v, c, seeds) for c in PAPER_CELLS]
-        lines.append(report_lib.row(LABELS[v], *rates))
+        lines.append(report_lib.rates_row(records, v, LABELS[v], PAPER_CELLS, seeds))
     if records:
         lines += ["", "![make paper: every cell, bars the mean over seeds, dots each seed](results.png)"]
     # the cells every variant has at every seed it has so far (a run in progress has more seeds of some)

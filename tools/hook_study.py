@@ -163,9 +163,9 @@ def report_markdown(
     ]
     for arm in ARMS:
         every = report_lib.success(records, arm, CELLS, seeds)
-        rates = [report_lib.rates_text(records, arm, c, seeds) for c in CELLS]
+        all_cells = "-" if every is None else f"{every:.1f}"
         lines.append(
-            report_lib.row(LABELS[arm], *rates, "-" if every is None else f"{every:.1f}", PAPER.get(arm, "-"))
+            report_lib.rates_row(records, arm, LABELS[arm], CELLS, seeds, all_cells, PAPER.get(arm, "-"))
         )
     lines += [
         "",

@@ -202,8 +202,8 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
         *report_lib.head("variant", *CELLS, "suite mean"),
     ]
     for v in variants:
-        rates = [report_lib.rates_text(records, v, c, seeds) for c in CELLS]
-        lines.append(report_lib.row(LABELS[v], *rates, mean_text(records, v, list(CELLS), seeds)))
+        suite_mean = mean_text(records, v, list(CELLS), seeds)
+        lines.append(report_lib.rates_row(records, v, LABELS[v], CELLS, seeds, suite_mean))
     if records:
         lines += ["", "![pnp suite: every cell, bars the mean over seeds, dots each seed](pnp.png)"]
     ablations = [v for v in TABLE3_VARIANTS if v in variants]

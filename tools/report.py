@@ -53,6 +53,11 @@ def rates_text(records, arm, cell, seeds):
     return f"{stats.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
 
 
+def rates_row(records, arm, label, cells, seeds, *more):
+    """One arm's row of a success table: its label, rates_text on each cell, then the `more` columns."""
+    return row(label, *(rates_text(records, arm, c, seeds) for c in cells), *more)
+
+
 def success(records, arm, cells, seeds):
     """Success over every episode of these cells and seeds, in % (None while one of them is not measured)."""
     found = [records.get((arm, s, c)) for s in seeds for c in cells]

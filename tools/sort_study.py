@@ -147,8 +147,8 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
         *report_lib.head("method", *CELLS, "paper: ID / OOD"),
     ]
     for arm in ARMS:
-        rates = [report_lib.rates_text(records, arm, c, seeds) for c in CELLS]
-        lines.append(report_lib.row(LABELS[arm], *rates, "{} / {}".format(*PAPER_TOTALS[arm])))
+        paper = "{} / {}".format(*PAPER_TOTALS[arm])
+        lines.append(report_lib.rates_row(records, arm, LABELS[arm], CELLS, seeds, paper))
     lines += [
         "",
         "## Paired on the same scenes, over training seeds",
