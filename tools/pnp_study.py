@@ -298,19 +298,9 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
             lines.append(report_lib.row(LABELS[v], *(counts[k] for k in CLOSES)))
     intro = f"The first {GIF_CELL} episode (the same scene), at training seed {rule['training_seeds'][0]}:"
     lines += report_lib.gif_lines(ROOT, GIF_ARMS, LABELS, GIF_CELL, intro, "{arm} on " + GIF_CELL)
-    kept = train_stats or {}
-    if kept or records:
-        rows = [
-            (
-                f"{LABELS[v]}, seed {seed}",
-                kept.get(f"{v}_s{seed}", {}),
-                records.get((v, seed, CELLS[0])) or {},
-            )
-            for v in VARIANTS
-            for seed in rule["training_seeds"]
-        ]
-        rows = [r for r in rows if r[1] or r[2]]
-        lines += ["", *report_lib.cost_table("checkpoint", rows, planner_calls=False)]
+    lines += report_lib.checkpoint_costs(
+        records, train_stats, VARIANTS, LABELS, rule["training_seeds"], CELLS[0]
+    )
     return "\n".join(lines) + "\n"
 
 

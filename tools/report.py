@@ -116,6 +116,21 @@ def cost_table(first, rows, planner_calls=True):
     return lines
 
 
+def checkpoint_costs(records, kept, arms, labels, seeds, cell):
+    """cost_table of every checkpoint (each arm at each training seed) with kept training stats or a record of
+    `cell`, after a blank line; nothing while there are neither. kept: {"<arm>_s<seed>": stats} or None."""
+    kept = kept or {}
+    if not (kept or records):
+        return []
+    rows = [
+        (f"{labels[arm]}, seed {seed}", kept.get(f"{arm}_s{seed}", {}), records.get((arm, seed, cell)) or {})
+        for arm in arms
+        for seed in seeds
+    ]
+    rows = [r for r in rows if r[1] or r[2]]
+    return ["", *cost_table("checkpoint", rows, planner_calls=False)]
+
+
 def gif_lines(root, arms, labels, cell, intro, alt="{arm}"):
     """The intro and each arm's GIF of `cell` (root/gifs/<arm>_<cell>.gif), for the arms that have one."""
     found = [a for a in arms if os.path.exists(f"{root}/gifs/{a}_{cell}.gif")]

@@ -198,19 +198,7 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
         "checkpoint:"
     )
     lines += report_lib.gif_lines(ROOT, ARMS, LABELS, "ood_object", intro, "{arm} on a novel object")
-    kept = train_stats or {}
-    if kept or records:
-        rows = [
-            (
-                f"{LABELS[arm]}, seed {seed}",
-                kept.get(f"{arm}_s{seed}", {}),
-                records.get((arm, seed, "id")) or {},
-            )
-            for arm in ARMS
-            for seed in rule["training_seeds"]
-        ]
-        rows = [r for r in rows if r[1] or r[2]]
-        lines += ["", *report_lib.cost_table("checkpoint", rows, planner_calls=False)]
+    lines += report_lib.checkpoint_costs(records, train_stats, ARMS, LABELS, rule["training_seeds"], "id")
     return "\n".join(lines) + "\n"
 
 
