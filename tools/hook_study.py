@@ -225,7 +225,7 @@ def report_markdown(
     return "\n".join(lines) + "\n"
 
 
-def write_figure(records, path):
+def write_figure(records, path=f"{ROOT}/hook.png"):
     """Grouped bars: one group per cell, one bar per arm (the mean over seeds), each seed a dot; the paper's
     real-robot numbers as dashed lines."""
     reference = {
@@ -291,11 +291,9 @@ def kept_key_frames(path=f"{ROOT}/key_frames.json"):
         return json.load(f)
 
 
-def report(wall, allow_mixed):
-    records = runner.load_records(RECORDS, key=("arm", "train_seed", "cell"))
-    if records:
-        write_figure(records, os.path.join(ROOT, "hook.png"))
-    return report_markdown(records, runner.train_stats(HOOK), wall, allow_mixed, kept_key_frames())
+def report_with_key_frames(records, train_stats, wall_minutes, allow_mixed):
+    """report_markdown with the key frames of the first hook demo (kept_key_frames)."""
+    return report_markdown(records, train_stats, wall_minutes, allow_mixed, kept_key_frames())
 
 
 Config = runner.StudyConfig  # the flags every declared study shares
@@ -306,7 +304,7 @@ def parse_config(argv):
 
 
 def main(args):
-    return runner.study_main(HOOK, args, report, "make hook")
+    return runner.study_main(HOOK, args, report_with_key_frames, write_figure, "make hook")
 
 
 if __name__ == "__main__":

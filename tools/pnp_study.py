@@ -71,7 +71,7 @@ PNP = runner.Study(
     gif_cells=(GIF_CELL,),
     gif_arms=GIF_ARMS,
 )
-ROOT, RECORDS = "results/pnp_paper", "results/pnp_paper/records"
+ROOT = "results/pnp_paper"
 
 # The paper's ablation (Table 3 and its per-task appendix table), in the order of TABLE3_VARIANTS. Our task
 # variants by the source they pick from, as Table 3 groups RoboCasa's; three of ours have a task of the same
@@ -304,11 +304,9 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     return "\n".join(lines) + "\n"
 
 
-def report(wall, allow_mixed):
-    records = runner.load_records(RECORDS)
-    if records:
-        report_lib.write_chart(records, list(CELLS), os.path.join(ROOT, "pnp.png"), VARIANTS, LABELS)
-    return report_markdown(records, runner.train_stats(PNP), wall, allow_mixed)
+def write_figure(records, path=f"{ROOT}/pnp.png"):
+    """Grouped bars: one group per cell, one bar per variant (the mean over seeds), each seed a dot."""
+    report_lib.write_chart(records, list(CELLS), path, VARIANTS, LABELS)
 
 
 Config = runner.StudyConfig  # the flags every declared study shares
@@ -323,8 +321,7 @@ def main(args):
         raise cli.UserError("--recipes: the pnp study has no recipe grid, its budget is the calibration's")
     if not (args.report or args.dry_run):
         check_frozen()
-    again = "python tools/pnp_study.py"
-    return runner.run_and_report(args, runner.plan(PNP), ROOT, again, report)
+    return runner.study_main(PNP, args, report_markdown, write_figure, "python tools/pnp_study.py")
 
 
 if __name__ == "__main__":

@@ -398,11 +398,21 @@ def parse_study_config(argv, about=None):
     return cli.parse([SPELLINGS.get(word, word) for word in argv], StudyConfig, about=about)
 
 
-def study_main(study, args, report, again):
-    """A declared study's main (make sort, make hook): --recipes hands it to tools/recipes.py, else
-    run_and_report."""
+def study_main(study, args, markdown, figure, again):
+    """A declared study's main (make sort, make hook, the pnp study): --recipes hands it to tools/recipes.py,
+    else run_and_report. Its report reads the records in results/<name>/records/ (keyed by study.key), draws
+    figure(records) where there are any, and is markdown(records, train_stats(study), wall minutes,
+    allow_mixed)."""
     if args.recipes:
         import recipes  # tools/recipes.py plans with this module
 
         return recipes.main(args, study)
-    return run_and_report(args, plan(study), f"results/{study.name}", again, report)
+    root = f"results/{study.name}"
+
+    def report(wall, allow_mixed):
+        records = load_records(f"{root}/records", key=(study.key, "train_seed", "cell"))
+        if records:
+            figure(records)
+        return markdown(records, train_stats(study), wall, allow_mixed)
+
+    return run_and_report(args, plan(study), root, again, report)

@@ -202,11 +202,9 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
     return "\n".join(lines) + "\n"
 
 
-def report(wall, allow_mixed):
-    records = runner.load_records(RECORDS)
-    if records:
-        report_lib.write_chart(records, list(CELLS), os.path.join(ROOT, "sort.png"), ARMS, experiments.LABELS)
-    return report_markdown(records, runner.train_stats(SORT), wall, allow_mixed)
+def write_figure(records, path=f"{ROOT}/sort.png"):
+    """Grouped bars: one group per cell, one bar per arm (the mean over seeds), each seed a dot."""
+    report_lib.write_chart(records, list(CELLS), path, ARMS, experiments.LABELS)
 
 
 Config = runner.StudyConfig  # the flags every declared study shares
@@ -217,7 +215,7 @@ def parse_config(argv):
 
 
 def main(args):
-    return runner.study_main(SORT, args, report, "make sort")
+    return runner.study_main(SORT, args, report_markdown, write_figure, "make sort")
 
 
 if __name__ == "__main__":
