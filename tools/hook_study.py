@@ -38,6 +38,13 @@ import stats  # noqa: E402  (the seed-level verdict)
 world_lib = runner.world_lib
 from support import cli  # noqa: E402  (the command line every script shares)
 
+Config = runner.StudyConfig  # the flags every declared study shares: tools/runner.py's StudyConfig
+
+
+def parse_config(argv):
+    return runner.parse_study_config(argv, about=__doc__)  # --help opens with this file's docstring
+
+
 CELLS = ("id", "ood_color", "ood_position")  # tasks/hook.py's SPLITS
 # arm -> (its checkpoint's variant, 05_rollout's --event: "" = the task's own, z_rise): the gripper arm runs
 # full's checkpoints
@@ -294,13 +301,6 @@ def kept_key_frames(path=f"{ROOT}/key_frames.json"):
 def report_with_key_frames(records, train_stats, wall_minutes, allow_mixed):
     """report_markdown with the key frames of the first hook demo (kept_key_frames)."""
     return report_markdown(records, train_stats, wall_minutes, allow_mixed, kept_key_frames())
-
-
-Config = runner.StudyConfig  # the flags every declared study shares
-
-
-def parse_config(argv):
-    return runner.parse_study_config(argv, about=__doc__)
 
 
 def main(args):

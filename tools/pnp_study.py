@@ -29,6 +29,13 @@ import stats  # noqa: E402  (the seed-level verdict)
 
 from support import cli  # noqa: E402  (the command line every script shares)
 
+Config = runner.StudyConfig  # the flags every declared study shares: tools/runner.py's StudyConfig
+
+
+def parse_config(argv):
+    return runner.parse_study_config(argv, about=__doc__)  # --help opens with this file's docstring
+
+
 clutter, pnp = pnp_calibration.clutter, pnp_calibration.pnp
 VARIANTS, LABELS = experiments.PAPER_VARIANTS, experiments.LABELS
 CELLS = pnp.EVAL_SPLITS  # six "from A to B" task variants (id), then ood_object and ood_position
@@ -307,13 +314,6 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
 def write_figure(records, path=f"{ROOT}/pnp.png"):
     """Grouped bars: one group per cell, one bar per variant (the mean over seeds), each seed a dot."""
     report_lib.write_chart(records, list(CELLS), path, VARIANTS, LABELS)
-
-
-Config = runner.StudyConfig  # the flags every declared study shares
-
-
-def parse_config(argv):
-    return runner.parse_study_config(argv, about=__doc__)
 
 
 def main(args):

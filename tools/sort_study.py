@@ -34,6 +34,13 @@ from support import cli  # noqa: E402  (the command line every script shares)
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tasks/ (no simulator)
 sort_task = importlib.import_module("tasks.sort")
 
+Config = runner.StudyConfig  # the flags every declared study shares: tools/runner.py's StudyConfig
+
+
+def parse_config(argv):
+    return runner.parse_study_config(argv, about=__doc__)  # --help opens with this file's docstring
+
+
 ARMS, CELLS = ("full", "no_prompt"), ("id", "ood_object", "ood_position")
 # The rule of this study, fixed in code before its run; the report prints it and checks each record's
 # checkpoint against it. 300 demos are ~25 per training object (the paper recorded 50 per object); 6000 steps
@@ -205,13 +212,6 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
 def write_figure(records, path=f"{ROOT}/sort.png"):
     """Grouped bars: one group per cell, one bar per arm (the mean over seeds), each seed a dot."""
     report_lib.write_chart(records, list(CELLS), path, ARMS, experiments.LABELS)
-
-
-Config = runner.StudyConfig  # the flags every declared study shares
-
-
-def parse_config(argv):
-    return runner.parse_study_config(argv, about=__doc__)
 
 
 def main(args):
