@@ -4,6 +4,7 @@ of the suite; the expert demos every training test shares, recorded once per ses
 import importlib
 import os
 import resource
+import subprocess
 import sys
 import time
 
@@ -38,6 +39,20 @@ def flags_of(command):
         if word.startswith("--"):
             flags[word] = words[i + 1] if i + 1 < len(words) and not words[i + 1].startswith("--") else True
     return flags
+
+
+def one_thread_env():
+    """The environment of a script a test starts: one torch thread and no progress bars, whatever the caller
+    set (the machine has 2 cores, `make test` runs two workers, and DDP starts two processes)."""
+    return dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1")
+
+
+def run_script(script, *args, cwd=ROOT, env=None, timeout=300):
+    """`python SCRIPT ARGS` in `cwd`, as a user runs it -> the finished process, its output as text. env None:
+    this process's (one thread and no progress bars, unless the caller of pytest said otherwise: above)."""
+    return subprocess.run(
+        [sys.executable, script, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+    )
 
 
 @pytest.fixture(scope="session")

@@ -11,16 +11,13 @@ session's demos (tests/conftest.py); it does not pick anything up, which is fine
 loop, not the learning (make demo's success table does)."""
 
 import json
-import os
-import subprocess
-import sys
 import urllib.error
 
 import numpy as np
 import pybullet as pb
 import pytest
 import torch
-from conftest import ROOT, load
+from conftest import load, one_thread_env, run_script
 from PIL import Image
 
 rollout = load("05_rollout")
@@ -71,47 +68,29 @@ FAILURE_REASONS = {
 }
 
 
-def env():
-    return dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1")
-
-
-def run_rollout(*args, timeout=300):
-    return subprocess.run(
-        [sys.executable, "05_rollout.py", *args],
-        cwd=ROOT,
-        env=env(),
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+def run_rollout(*args):
+    return run_script("05_rollout.py", *args, env=one_thread_env())
 
 
 @pytest.fixture(scope="module")
 def trained(session_demos, tmp_path_factory):
     """A tiny `full` checkpoint and the session's demos it was trained on (tests/conftest.py)."""
     base = tmp_path_factory.mktemp("closed_loop")
-    done = subprocess.run(
-        [
-            sys.executable,
-            "04_train.py",
-            "--variant",
-            "full",
-            "--demos",
-            session_demos["demos"],
-            "--steps",
-            "6",
-            "--log-every",
-            "3",
-            "--demos-dir",
-            str(session_demos["dir"]),
-            "--out",
-            str(base / "run"),
-        ],
-        cwd=ROOT,
-        env=env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
+    done = run_script(
+        "04_train.py",
+        "--variant",
+        "full",
+        "--demos",
+        session_demos["demos"],
+        "--steps",
+        "6",
+        "--log-every",
+        "3",
+        "--demos-dir",
+        str(session_demos["dir"]),
+        "--out",
+        str(base / "run"),
+        env=one_thread_env(),
     )
     assert done.returncode == 0, done.stderr[-3000:]
     one_step = sorted(session_demos["dir"].glob("*.npz"))

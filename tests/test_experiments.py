@@ -11,7 +11,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import ROOT, load
+from conftest import ROOT, load, run_script
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))  # the experiment driver is plumbing, not a chapter
 experiments = load("experiments")
@@ -67,12 +67,8 @@ def check_plan(jobs, name, variants, seeds_of, cells, extra=()):
 
 
 def test_demo_dry_run_lists_train_then_eval_and_runs_nothing(tmp_path):
-    done = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "tools", "experiments.py"), "demo", "--dry-run"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=60,
+    done = run_script(
+        os.path.join(ROOT, "tools", "experiments.py"), "demo", "--dry-run", cwd=tmp_path, timeout=60
     )
     assert done.returncode == 0, done.stderr
     jobs = parse_listing(done.stdout)
@@ -99,13 +95,7 @@ def test_a_studys_dry_run_lists_every_training_and_cell_and_runs_nothing(
 ):
     """make sort and make hook: three training seeds, each with its trainings and every arm on every cell."""
     study = load(script)
-    out = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "tools", f"{script}.py"), "--dry-run"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    out = run_script(os.path.join(ROOT, "tools", f"{script}.py"), "--dry-run", cwd=tmp_path, timeout=120)
     assert out.returncode == 0, out.stderr
     listed = [line for line in out.stdout.splitlines() if line.startswith("[")]
     planned = runner.plan(getattr(study, name))

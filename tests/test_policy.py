@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import load
+from conftest import load, run_script
 
 policy_mod = load("03_policy")
 prompts = load("02_prompts")
@@ -459,19 +459,11 @@ def test_a_checkpoint_from_before_film_loads_as_the_old_encoder(tmp_path):
 @pytest.mark.slow
 def test_script_runs_and_rejects_a_bad_variant(root):
     script = os.path.join(root, "03_policy.py")
-    done = subprocess.run(
-        [sys.executable, script, "--latency-calls", "3"],
-        cwd=root,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    done = run_script(script, "--latency-calls", "3", cwd=root, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "omega (VLM)" in done.stdout and "ms per chunk" in done.stdout
     for flags in (["--variant", "nope"], ["--precision", "fp16"]):
-        bad = subprocess.run(
-            [sys.executable, script, *flags], cwd=root, capture_output=True, text=True, timeout=120
-        )
+        bad = run_script(script, *flags, cwd=root, timeout=120)
         assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, flags
 
 
@@ -501,12 +493,8 @@ def test_train_ab_finds_the_slower_checkout_and_refuses_a_folder_that_is_not_one
             text = text.replace(timed, "        times.append(2.0)\n    return float(np.median(times[2:]))")
         (before / chapter).write_text(text)
     script = os.path.join(root, "tools", "train_ab.py")
-    done = subprocess.run(
-        [sys.executable, script, "--before", str(before), "--rounds", "1", "--steps", "1", "--batch", "4"],
-        cwd=root,
-        capture_output=True,
-        text=True,
-        timeout=300,
+    done = run_script(
+        script, "--before", str(before), "--rounds", "1", "--steps", "1", "--batch", "4", cwd=root
     )
     assert done.returncode == 0, done.stderr
     before_line, after_line = done.stdout.strip().splitlines()[-2:]
@@ -518,11 +506,5 @@ def test_train_ab_finds_the_slower_checkout_and_refuses_a_folder_that_is_not_one
     assert before_ms == 2000.0 and after_ms != 2000.0  # each arm timed its own training step
     ratio = float(after_line.rsplit("x", 1)[1])  # how many times faster than the before arm
     assert ratio == pytest.approx(before_ms / after_ms, rel=0.02)
-    bad = subprocess.run(
-        [sys.executable, script, "--before", str(tmp_path)],
-        cwd=root,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    bad = run_script(script, "--before", str(tmp_path), cwd=root, timeout=60)
     assert bad.returncode == 2 and "no 03_policy.py" in bad.stderr and "Traceback" not in bad.stderr

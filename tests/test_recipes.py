@@ -5,11 +5,10 @@ records (nothing is trained)."""
 
 import json
 import os
-import subprocess
 import sys
 
 import pytest
-from conftest import ROOT, flags_of, load
+from conftest import ROOT, flags_of, load, run_script
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 recipes, runner = load("recipes"), load("runner")
@@ -173,13 +172,7 @@ def test_the_estimate_is_the_arithmetic_of_the_measured_costs_and_the_rule_state
 @pytest.mark.parametrize("task, final_jobs", [("sort", 24), ("hook", 33)])
 def test_the_dry_run_lists_the_grid_and_counts_the_final_phase_and_runs_nothing(tmp_path, task, final_jobs):
     script = os.path.join(ROOT, "tools", f"{task}_study.py")
-    out = subprocess.run(
-        [sys.executable, script, "--recipes", "--dry-run"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    out = run_script(script, "--recipes", "--dry-run", cwd=tmp_path, timeout=120)
     assert out.returncode == 0, out.stderr
     listed = [line for line in out.stdout.splitlines() if line.startswith("[")]
     assert len(listed) == 20 and all(f"{task}_recipes" in line for line in listed)

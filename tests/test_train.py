@@ -9,7 +9,6 @@ file); one module fixture runs the `full` training on a copy that misses one dem
 import csv
 import importlib.util
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -17,28 +16,21 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, load
+from conftest import ROOT, load, one_thread_env, run_script
 
 train = load("04_train")
 policy_lib = load("03_policy")
 
-TINY = ["--demos", "one_step=2,pick=2", "--steps", "6", "--log-every", "2"]
+TINY = ["--steps", "6", "--log-every", "2"]
 
 
-def env():
-    """One thread per process: the machine has 2 cores, and DDP starts two processes."""
-    return dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1")
+def run_train(*args):
+    return run_script("04_train.py", *args, env=one_thread_env())
 
 
-def run_train(*args, timeout=300):
-    return subprocess.run(
-        [sys.executable, "04_train.py", *args],
-        cwd=ROOT,
-        env=env(),
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+def train_on(demos, out, *args):
+    """04_train.py ARGS on the session's demo mix (2 one-step, 2 pick) in the folder `demos`, into `out`."""
+    return run_train(*args, "--demos", "one_step=2,pick=2", "--demos-dir", str(demos), "--out", str(out))
 
 
 def read_csv(path):
@@ -56,7 +48,7 @@ def full_run(session_demos, tmp_path_factory):
         shutil.copytree(folder, base / folder.name)
     demos, out = base / session_demos["dir"].name, base / "full"
     sorted(demos.glob("episode_*.npz"))[-1].unlink()
-    done = run_train("--variant", "full", *TINY, "--demos-dir", str(demos), "--out", str(out))
+    done = train_on(demos, out, "--variant", "full", *TINY)
     assert done.returncode == 0, done.stderr[-3000:]
     return dict(demos=demos, out=out, stdout=done.stdout)
 
@@ -93,20 +85,7 @@ def test_full_records_demos_trains_and_writes_the_run_folder(full_run):
 
 def test_no_prompt_trains_without_grounding_and_skips_the_curve_for_one_row(full_run, tmp_path):
     out = tmp_path / "no_prompt"
-    done = run_train(
-        "--variant",
-        "no_prompt",
-        "--demos",
-        "one_step=2,pick=2",
-        "--steps",
-        "2",
-        "--log-every",
-        "5",
-        "--demos-dir",
-        str(full_run["demos"]),
-        "--out",
-        str(out),
-    )
+    done = train_on(full_run["demos"], out, "--variant", "no_prompt", "--steps", "2", "--log-every", "5")
     assert done.returncode == 0, done.stderr[-3000:]
     assert "recording" not in done.stdout  # the demos on disk are enough
     policy, extra = policy_lib.load_checkpoint(str(out / "policy.pt"))
@@ -121,20 +100,8 @@ def test_resume_continues_from_the_saved_step_and_keeps_the_history(full_run, tm
     out = tmp_path / "resumed"
     shutil.copytree(full_run["out"], out)
     _, before = policy_lib.load_checkpoint(str(out / "policy.pt"))
-    done = run_train(
-        "--variant",
-        "full",
-        "--demos",
-        "one_step=2,pick=2",
-        "--steps",
-        "10",
-        "--log-every",
-        "2",
-        "--resume",
-        "--demos-dir",
-        str(full_run["demos"]),
-        "--out",
-        str(out),
+    done = train_on(
+        full_run["demos"], out, "--variant", "full", "--steps", "10", "--log-every", "2", "--resume"
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert "resumed from step 6" in done.stdout
@@ -153,9 +120,7 @@ def test_resume_continues_from_the_saved_step_and_keeps_the_history(full_run, tm
 def test_resume_with_another_variant_is_one_line_not_a_traceback(full_run, tmp_path):
     out = tmp_path / "other"
     shutil.copytree(full_run["out"], out)
-    done = run_train(
-        "--variant", "no_prompt", *TINY, "--resume", "--demos-dir", str(full_run["demos"]), "--out", str(out)
-    )
+    done = train_on(full_run["demos"], out, "--variant", "no_prompt", *TINY, "--resume")
     assert done.returncode == 2 and "Traceback" not in done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "'full'" in lines[0] and "--resume" in lines[0]
@@ -313,15 +278,7 @@ def test_random_shifts_move_all_views_of_a_sample_together_and_never_the_key_fra
         key_images, data["images"][key_idx]
     )  # JSON answers are unshifted pixels
     assert not torch.equal(action_images, data["images"][:4])
-    assert (
-        subprocess.run(
-            [sys.executable, os.path.join(ROOT, "04_train.py"), "--shift-px", "32"],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        ).returncode
-        == 2
-    )
+    assert run_train("--shift-px", "32").returncode == 2
 
 
 def test_learning_rate_factor_warmup_then_cosine_to_ten_percent():
@@ -366,7 +323,9 @@ def torchrun(args, tmp_path):
         pytest.skip("torch.distributed.run (torchrun) is not available")
     for _attempt in range(3):
         command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", *args]
-        done = subprocess.run(command, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
+        done = subprocess.run(
+            command, cwd=ROOT, env=one_thread_env(), capture_output=True, text=True, timeout=300
+        )
         if done.returncode == 0 or not any(race in done.stdout + done.stderr for race in STARTUP_RACE):
             break
     assert done.returncode == 0, (done.stdout + done.stderr)[-4000:]
@@ -418,14 +377,7 @@ def test_two_ddp_processes_take_the_step_of_one_process_with_twice_the_batch(ses
         out.mkdir()
     torchrun([str(script), str(outs["two"]), "2", "split"], tmp_path)
     for share in ("all", "half"):
-        done = subprocess.run(
-            [sys.executable, str(script), str(outs[share]), "1", share],
-            cwd=ROOT,
-            env=env(),
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
+        done = run_script(str(script), str(outs[share]), "1", share, env=one_thread_env())
         assert done.returncode == 0, done.stderr[-3000:]
     two, one, half = (torch.load(outs[name] / "params.pt") for name in ("two", "all", "half"))
     assert two.keys() == one.keys()
@@ -494,7 +446,7 @@ def ensure_demos_side_by_side(tmp_path, config, printed):
         subprocess.Popen(
             [sys.executable, "-c", code],
             cwd=ROOT,
-            env=env(),
+            env=one_thread_env(),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
