@@ -401,6 +401,19 @@ def head():
     ).stdout.strip()
 
 
+def first_rollout_commit(missing):
+    """The first commit that touched 05_rollout.py: its chapters differ from HEAD's, and it is older than
+    PAPER_RULE. A shallow clone with fewer than two such commits skips the test, saying what it lacks."""
+    history = subprocess.run(
+        ["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
+        capture_output=True,
+        text=True,
+    ).stdout.split()
+    if len(history) < 2:
+        pytest.skip(f"a shallow clone: {missing}")
+    return history[0]
+
+
 def test_paper_report_decides_over_training_seeds_and_keeps_the_runs_own_rule_in_view():
     rates = {"full": 48, "no_prompt": 10}
     # point beats full on seed 0 and loses clearly on seeds 1 and 2: pooled over seeds, 144 against 18
@@ -442,14 +455,7 @@ def test_paper_report_flags_records_made_under_another_budget_or_scenes():
 def test_reports_refuse_records_of_different_code_unless_asked(tmp_path):
     # two commits of this repository whose chapters differ:
     # the first commit that touched 05_rollout.py, and HEAD
-    history = subprocess.run(
-        ["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
-        capture_output=True,
-        text=True,
-    ).stdout.split()
-    if len(history) < 2:
-        pytest.skip("a shallow clone: no second commit of 05_rollout.py to compare with")
-    first = history[0]
+    first = first_rollout_commit("no second commit of 05_rollout.py to compare with")
     records = paper_records(head(), lambda v, s, c: 40)
     records[("full", 0, "id")]["provenance"]["commit"] = first
     with pytest.raises(provenance.MixedCommits):
@@ -460,18 +466,10 @@ def test_reports_refuse_records_of_different_code_unless_asked(tmp_path):
 
 
 def test_a_record_from_a_commit_without_the_rule_breaks_it():
-    history = subprocess.run(
-        ["git", "-C", ROOT, "log", "--format=%H", "--reverse", "--", "05_rollout.py"],
-        capture_output=True,
-        text=True,
-    ).stdout.split()
-    if len(history) < 2:
-        pytest.skip("a shallow clone: no commit from before PAPER_RULE")
+    first = first_rollout_commit("no commit from before PAPER_RULE")
     records = paper_records(head(), lambda v, s, c: 40)
-    records[("point", 1, "id")]["provenance"]["commit"] = history[0]  # long before the rule was written
-    assert experiments.rule_problems(records) == [
-        f"point/1/id: PAPER_RULE read differently at {history[0][:10]}"
-    ]
+    records[("point", 1, "id")]["provenance"]["commit"] = first  # long before the rule was written
+    assert experiments.rule_problems(records) == [f"point/1/id: PAPER_RULE read differently at {first[:10]}"]
     records[("point", 1, "id")]["provenance"]["commit"] = "f" * 40  # a commit this clone does not know
     assert experiments.rule_problems(records) == []
 
