@@ -166,6 +166,19 @@ def test_gripper_phi_tells_holding_from_closed_on_nothing():
 
 
 # --- Prompts and the stub VLM ------------------------------------------------------------------
+def grasp_prompt(**measured):
+    """The completion prompt of "put the red cube in the blue tray" just after the gripper closed, during the
+    pick; `measured`: completion_prompt's rise_m or finger_width_m."""
+    return P.completion_prompt(
+        "put the red cube in the blue tray",
+        "pick up the red cube",
+        "place the red cube in the blue tray",
+        True,
+        ("open", "closed"),
+        **measured,
+    )
+
+
 def test_prompts_carry_the_sections_of_the_paper_tables():
     d = P.decomposition_prompt("close the drawer")
     assert "close the drawer" in d and '"subtasks"' in d and "pick" in d and "manipulation" in d
@@ -457,14 +470,7 @@ def test_after_done_a_place_ignores_later_events_that_lose_nothing():
 
 @pytest.mark.parametrize("width,decision", [(0.001, "continue"), (0.045, "proceed"), (None, "proceed")])
 def test_stub_judges_a_grasp_by_the_finger_opening(width, decision):
-    prompt = P.completion_prompt(
-        "put the red cube in the blue tray",
-        "pick up the red cube",
-        "place the red cube in the blue tray",
-        True,
-        ("open", "closed"),
-        finger_width_m=width,
-    )
+    prompt = grasp_prompt(finger_width_m=width)
     assert ("LEFT_FINGER_OPENING = " in prompt) == (width is not None)
     assert json.loads(P.StubVLM()(prompt, []))["decision"] == decision
 
@@ -717,13 +723,7 @@ def test_openai_request_has_the_chat_completions_shape(server, monkeypatch):
     monkeypatch.setenv("VP_VLA_API_KEY", "sk-test")
     rng = np.random.default_rng(0)
     image_a, image_b = (rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for _ in range(2))
-    prompt = P.completion_prompt(
-        "put the red cube in the blue tray",
-        "pick up the red cube",
-        "place the red cube in the blue tray",
-        True,
-        ("open", "closed"),
-    )
+    prompt = grasp_prompt()
     answer = P.OpenAIVLM(server.url, model="test-model", retries=0)(prompt, [image_a, image_b])
     assert (
         P.parse_completion(answer, {"continue": "pick", "proceed": "place"})["target_location"] == "blue tray"
