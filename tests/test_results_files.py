@@ -28,6 +28,11 @@ def wall(path):
     return json.load(open(path))["wall_minutes"] if os.path.exists(path) else None
 
 
+def kept(study):
+    """What results/<study>/ keeps beside its records, as --report reads it: (training stats, wall time)."""
+    return provenance.kept_train_stats(f"results/{study}/train_stats.json"), wall(f"results/{study}/run.json")
+
+
 @pytest.fixture(autouse=True)
 def in_root(monkeypatch):
     monkeypatch.chdir(ROOT)  # the tools read their records by paths relative to the checkout
@@ -41,12 +46,7 @@ def test_make_demo_results_file_is_written_from_its_records():
             "checked against them by test_readme.py)"
         )
     planned = sum(job["kind"] == "eval" for job in experiments.plan("demo", 50, [0]))
-    expected = experiments.demo_markdown(
-        records,
-        provenance.kept_train_stats("results/demo/train_stats.json"),
-        wall("results/demo/run.json"),
-        planned=planned,
-    )
+    expected = experiments.demo_markdown(records, *kept("demo"), planned=planned)
     assert committed("results/demo/RESULTS.md") == expected
 
 
@@ -58,23 +58,14 @@ def test_make_paper_results_file_is_written_from_its_records():
 
 
 def test_make_sort_results_file_is_written_from_its_records():
-    expected = sort_study.report_markdown(
-        runner.load_records(sort_study.RECORDS),
-        provenance.kept_train_stats("results/sort/train_stats.json"),
-        wall("results/sort/run.json"),
-    )
+    expected = sort_study.report_markdown(runner.load_records(sort_study.RECORDS), *kept("sort"))
     assert committed("results/sort/RESULTS.md") == expected
 
 
 def test_make_hook_results_file_is_written_from_its_records():
     key_frames = json.load(open("results/hook/key_frames.json"))
     records = runner.load_records(hook_study.RECORDS, key=("arm", "train_seed", "cell"))
-    expected = hook_study.report_markdown(
-        records,
-        provenance.kept_train_stats("results/hook/train_stats.json"),
-        wall("results/hook/run.json"),
-        key_frames=key_frames,
-    )
+    expected = hook_study.report_markdown(records, *kept("hook"), key_frames=key_frames)
     assert committed("results/hook/RESULTS.md") == expected
 
 
