@@ -60,6 +60,12 @@ def root():
     return ROOT
 
 
+@pytest.fixture(scope="module")
+def world():
+    """One simulated world (00_world.World) for the tests of a module that run episodes in it."""
+    return load("00_world").World()
+
+
 # --- Two tiers: `make test-fast` (pytest -m "not slow") and `make test` (everything) ----------------------
 # A test is in the fast tier unless it is marked slow: the modules below as a whole, or one test with
 # @pytest.mark.slow. Fast is the default so that a new test of the maths lands in the tier a student runs

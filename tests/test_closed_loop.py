@@ -97,11 +97,6 @@ def trained(session_demos, tmp_path_factory):
     return dict(base=base, ckpt=str(base / "run" / "policy.pt"), demos=one_step)
 
 
-@pytest.fixture(scope="module")
-def world():
-    return W.World()
-
-
 @pytest.fixture(scope="module", autouse=True)
 def one_torch_thread():
     """Chunks of one observation are tiny: a second thread only fights pybullet for the 2 cores

@@ -16,11 +16,6 @@ hook = load("tasks.hook")
 prompts = load("02_prompts")
 
 
-@pytest.fixture(scope="module")
-def world():
-    return W.World()
-
-
 @pytest.mark.parametrize("split", list(hook.SPLITS))
 def test_expert_solves_every_split(world, split):
     """>= 95% on every split (50/50 each with 05_rollout --episodes 50); here 4 episodes, one of them with the

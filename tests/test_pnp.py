@@ -27,11 +27,6 @@ calibration = load("pnp_calibration")
 SPLITS = ("id", "ood_object", "ood_position")
 
 
-@pytest.fixture(scope="module")
-def world():
-    return W.World()
-
-
 def scene(variant="plate_to_bowl", split="id", episode=0, knobs=None):
     return dict(P.sample_variant(variant, split, W.episode_rng(0, episode), knobs), split=split)
 

@@ -20,11 +20,6 @@ S = load("tasks.sort")
 C = load("tasks.common")  # the failures every task shares, the expert episode
 
 
-@pytest.fixture(scope="module")
-def world():
-    return W.World()
-
-
 def scene(split="id", episode=0, seed=0):
     return tasks_lib.get("sort").sample(split, W.episode_rng(seed, episode))
 

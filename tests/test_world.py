@@ -16,11 +16,6 @@ grid_task, pick_task = load("tasks.grid"), load("tasks.pick")
 rollout = load("05_rollout")
 
 
-@pytest.fixture(scope="module")
-def world():
-    return W.World()
-
-
 @pytest.mark.parametrize("split", list(one_step.SPLITS))
 def test_expert_succeeds_on_each_split(world, split):
     wins = [
