@@ -55,6 +55,33 @@ def run_script(script, *args, cwd=ROOT, env=None, timeout=300):
     )
 
 
+def study_record(rule, variant, seed, cell, outcomes, failures, provenance=None, **fields):
+    """A fake evaluation record of a study, as 05_rollout.py writes it and tools/runner.py keys it: of a
+    checkpoint trained under `rule` (its budget, at training seed `seed`), on the rule's scenes, with
+    per-episode `outcomes` (1: a success) and failure counts; `provenance` and `fields` add what a study's
+    records hold besides."""
+    successes, episodes = sum(outcomes), len(outcomes)
+    train_config = dict(rule["budget"], variant=variant, seed=seed)
+    return dict(
+        variant=variant,
+        train_seed=seed,
+        cell=cell,
+        episodes=episodes,
+        successes=successes,
+        success_rate=successes / episodes,
+        ci95=list(load("05_rollout").wilson_interval(successes, episodes)),
+        outcomes=outcomes,
+        failures=failures,
+        **fields,
+        provenance=dict(
+            commit=None,
+            eval_seed=rule["eval_seed"],
+            **(provenance or {}),
+            checkpoint=dict(train_config=train_config),
+        ),
+    )
+
+
 @pytest.fixture(scope="session")
 def root():
     return ROOT

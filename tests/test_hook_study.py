@@ -7,13 +7,12 @@ import os
 import sys
 
 import cv2
-from conftest import ROOT, flags_of, load
+from conftest import ROOT, flags_of, load, study_record
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 study = load("hook_study")
 runner = load("runner")
 experiments = load("experiments")
-rollout = load("05_rollout")
 SEEDS = (0, 1, 2)
 
 
@@ -62,7 +61,7 @@ def test_the_verdicts_are_over_training_seeds():
 
 
 # --- The report from fake records --------------------------------------------------------------------------
-def fake_record(arm, seed, cell, outcomes, failures, **overrides):
+def fake_record(arm, seed, cell, outcomes, failures):
     """A record as 05_rollout.py writes it (with the job's key), made under HOOK_RULE."""
     variant = "no_prompt" if arm == "no_prompt" else "full"
     command = [
@@ -75,30 +74,18 @@ def fake_record(arm, seed, cell, outcomes, failures, **overrides):
         cell,
     ]
     command += ["--event", "gripper"] if arm == "full_gripper_events" else []
-    train_config = dict(study.HOOK_RULE["budget"], variant=variant, seed=seed)
-    record = dict(
+    return study_record(
+        study.HOOK_RULE,
+        variant,
+        seed,
+        cell,
+        outcomes,
+        failures,
+        provenance=dict(task="hook", split=cell, command=command),
         arm=arm,
-        variant=variant,
-        train_seed=seed,
-        cell=cell,
-        episodes=len(outcomes),
-        successes=sum(outcomes),
-        success_rate=sum(outcomes) / len(outcomes),
-        ci95=list(rollout.wilson_interval(sum(outcomes), len(outcomes))),
-        outcomes=outcomes,
-        failures=failures,
         control_steps_per_s=120.0,
         planner_calls_per_episode=4.0,
-        provenance=dict(
-            commit=None,
-            eval_seed=0,
-            task="hook",
-            split=cell,
-            command=command,
-            checkpoint=dict(train_config=train_config),
-        ),
     )
-    return dict(record, **overrides)
 
 
 def fake_records():

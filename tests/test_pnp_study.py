@@ -6,12 +6,11 @@ import os
 import sys
 
 import pytest
-from conftest import ROOT, flags_of, load
+from conftest import ROOT, flags_of, load, study_record
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 study = load("pnp_study")
 runner = load("runner")
-rollout = load("05_rollout")
 W = load("00_world")
 
 
@@ -63,20 +62,8 @@ def test_it_refuses_to_run_before_the_suite_is_frozen(monkeypatch):
 
 
 def fake_record(variant, seed, cell, outcomes, failures):
-    train_config = dict(study.PNP_RULE["budget"], variant=variant, seed=seed)
-    return dict(
-        variant=variant,
-        train_seed=seed,
-        cell=cell,
-        episodes=len(outcomes),
-        successes=sum(outcomes),
-        success_rate=sum(outcomes) / len(outcomes),
-        ci95=list(rollout.wilson_interval(sum(outcomes), len(outcomes))),
-        outcomes=outcomes,
-        failures=failures,
-        control_steps_per_s=50.0,
-        provenance=dict(commit=None, eval_seed=0, checkpoint=dict(train_config=train_config)),
-    )
+    """A record as 05_rollout.py writes it, made under PNP_RULE."""
+    return study_record(study.PNP_RULE, variant, seed, cell, outcomes, failures, control_steps_per_s=50.0)
 
 
 def fake_records(seeds=(0, 1, 2, 3, 4)):

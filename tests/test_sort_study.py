@@ -5,12 +5,11 @@ import json
 import os
 import sys
 
-from conftest import ROOT, flags_of, load
+from conftest import ROOT, flags_of, load, study_record
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 study = load("sort_study")
 runner = load("runner")
-rollout = load("05_rollout")
 
 
 def test_both_arms_share_one_budget_and_three_seeds_and_meet_the_same_scenes():
@@ -59,20 +58,8 @@ def fake_record(arm, seed, cell, outcomes, targets, failures):
     for target, outcome in zip(targets, outcomes):
         tally = per_object.setdefault(target, {"successes": 0, "trials": 0})
         tally["successes"], tally["trials"] = tally["successes"] + outcome, tally["trials"] + 1
-    train_config = dict(study.SORT_RULE["budget"], variant=arm, seed=seed)
-    return dict(
-        variant=arm,
-        train_seed=seed,
-        cell=cell,
-        episodes=len(outcomes),
-        successes=sum(outcomes),
-        success_rate=sum(outcomes) / len(outcomes),
-        ci95=list(rollout.wilson_interval(sum(outcomes), len(outcomes))),
-        outcomes=outcomes,
-        per_object=per_object,
-        failures=failures,
-        control_steps_per_s=70.0,
-        provenance=dict(commit=None, eval_seed=0, checkpoint=dict(train_config=train_config)),
+    return study_record(
+        study.SORT_RULE, arm, seed, cell, outcomes, failures, per_object=per_object, control_steps_per_s=70.0
     )
 
 
