@@ -4,6 +4,7 @@ of the suite; the expert demos every training test shares, recorded once per ses
 import importlib
 import os
 import resource
+import subprocess
 import sys
 import time
 
@@ -40,9 +41,56 @@ def flags_of(command):
     return flags
 
 
+def one_thread_env():
+    """The environment of a script a test starts: one torch thread and no progress bars, whatever the caller
+    set (the machine has 2 cores, `make test` runs two workers, and DDP starts two processes)."""
+    return dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TQDM_DISABLE="1")
+
+
+def run_script(script, *args, cwd=ROOT, env=None, timeout=300):
+    """`python SCRIPT ARGS` in `cwd`, as a user runs it -> the finished process, its output as text. env None:
+    this process's (one thread and no progress bars, unless the caller of pytest said otherwise: above)."""
+    return subprocess.run(
+        [sys.executable, script, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def study_record(rule, variant, seed, cell, outcomes, failures, provenance=None, **fields):
+    """A fake evaluation record of a study, as 05_rollout.py writes it and tools/runner.py keys it: of a
+    checkpoint trained under `rule` (its budget, at training seed `seed`), on the rule's scenes, with
+    per-episode `outcomes` (1: a success) and failure counts; `provenance` and `fields` add what a study's
+    records hold besides."""
+    successes, episodes = sum(outcomes), len(outcomes)
+    train_config = dict(rule["budget"], variant=variant, seed=seed)
+    return dict(
+        variant=variant,
+        train_seed=seed,
+        cell=cell,
+        episodes=episodes,
+        successes=successes,
+        success_rate=successes / episodes,
+        ci95=list(load("05_rollout").wilson_interval(successes, episodes)),
+        outcomes=outcomes,
+        failures=failures,
+        **fields,
+        provenance=dict(
+            commit=None,
+            eval_seed=rule["eval_seed"],
+            **(provenance or {}),
+            checkpoint=dict(train_config=train_config),
+        ),
+    )
+
+
 @pytest.fixture(scope="session")
 def root():
     return ROOT
+
+
+@pytest.fixture(scope="module")
+def world():
+    """One simulated world (00_world.World) for the tests of a module that run episodes in it."""
+    return load("00_world").World()
 
 
 # --- Two tiers: `make test-fast` (pytest -m "not slow") and `make test` (everything) ----------------------

@@ -38,6 +38,13 @@ import stats  # noqa: E402  (the seed-level verdict)
 world_lib = runner.world_lib
 from support import cli  # noqa: E402  (the command line every script shares)
 
+Config = runner.StudyConfig  # the flags every declared study shares: tools/runner.py's StudyConfig
+
+
+def parse_config(argv):
+    return runner.parse_study_config(argv, about=__doc__)  # --help opens with this file's docstring
+
+
 CELLS = ("id", "ood_color", "ood_position")  # tasks/hook.py's SPLITS
 # arm -> (its checkpoint's variant, 05_rollout's --event: "" = the task's own, z_rise): the gripper arm runs
 # full's checkpoints
@@ -163,9 +170,9 @@ def report_markdown(
     ]
     for arm in ARMS:
         every = report_lib.success(records, arm, CELLS, seeds)
-        rates = [report_lib.rates_text(records, arm, c, seeds) for c in CELLS]
+        all_cells = "-" if every is None else f"{every:.1f}"
         lines.append(
-            report_lib.row(LABELS[arm], *rates, "-" if every is None else f"{every:.1f}", PAPER.get(arm, "-"))
+            report_lib.rates_row(records, arm, LABELS[arm], CELLS, seeds, all_cells, PAPER.get(arm, "-"))
         )
     lines += [
         "",
@@ -225,7 +232,7 @@ def report_markdown(
     return "\n".join(lines) + "\n"
 
 
-def write_figure(records, path):
+def write_figure(records, path=f"{ROOT}/hook.png"):
     """Grouped bars: one group per cell, one bar per arm (the mean over seeds), each seed a dot; the paper's
     real-robot numbers as dashed lines."""
     reference = {
@@ -291,22 +298,13 @@ def kept_key_frames(path=f"{ROOT}/key_frames.json"):
         return json.load(f)
 
 
-def report(wall, allow_mixed):
-    records = runner.load_records(RECORDS, key=("arm", "train_seed", "cell"))
-    if records:
-        write_figure(records, os.path.join(ROOT, "hook.png"))
-    return report_markdown(records, runner.train_stats(HOOK), wall, allow_mixed, kept_key_frames())
-
-
-Config = runner.StudyConfig  # the flags every declared study shares
-
-
-def parse_config(argv):
-    return runner.parse_study_config(argv, about=__doc__)
+def report_with_key_frames(records, train_stats, wall_minutes, allow_mixed):
+    """report_markdown with the key frames of the first hook demo (kept_key_frames)."""
+    return report_markdown(records, train_stats, wall_minutes, allow_mixed, kept_key_frames())
 
 
 def main(args):
-    return runner.study_main(HOOK, args, report, "make hook")
+    return runner.study_main(HOOK, args, report_with_key_frames, write_figure, "make hook")
 
 
 if __name__ == "__main__":

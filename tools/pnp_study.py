@@ -29,6 +29,13 @@ import stats  # noqa: E402  (the seed-level verdict)
 
 from support import cli  # noqa: E402  (the command line every script shares)
 
+Config = runner.StudyConfig  # the flags every declared study shares: tools/runner.py's StudyConfig
+
+
+def parse_config(argv):
+    return runner.parse_study_config(argv, about=__doc__)  # --help opens with this file's docstring
+
+
 clutter, pnp = pnp_calibration.clutter, pnp_calibration.pnp
 VARIANTS, LABELS = experiments.PAPER_VARIANTS, experiments.LABELS
 CELLS = pnp.EVAL_SPLITS  # six "from A to B" task variants (id), then ood_object and ood_position
@@ -71,7 +78,7 @@ PNP = runner.Study(
     gif_cells=(GIF_CELL,),
     gif_arms=GIF_ARMS,
 )
-ROOT, RECORDS = "results/pnp_paper", "results/pnp_paper/records"
+ROOT = "results/pnp_paper"
 
 # The paper's ablation (Table 3 and its per-task appendix table), in the order of TABLE3_VARIANTS. Our task
 # variants by the source they pick from, as Table 3 groups RoboCasa's; three of ours have a task of the same
@@ -202,8 +209,8 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
         *report_lib.head("variant", *CELLS, "suite mean"),
     ]
     for v in variants:
-        rates = [report_lib.rates_text(records, v, c, seeds) for c in CELLS]
-        lines.append(report_lib.row(LABELS[v], *rates, mean_text(records, v, list(CELLS), seeds)))
+        suite_mean = mean_text(records, v, list(CELLS), seeds)
+        lines.append(report_lib.rates_row(records, v, LABELS[v], CELLS, seeds, suite_mean))
     if records:
         lines += ["", "![pnp suite: every cell, bars the mean over seeds, dots each seed](pnp.png)"]
     ablations = [v for v in TABLE3_VARIANTS if v in variants]
@@ -298,34 +305,15 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
             lines.append(report_lib.row(LABELS[v], *(counts[k] for k in CLOSES)))
     intro = f"The first {GIF_CELL} episode (the same scene), at training seed {rule['training_seeds'][0]}:"
     lines += report_lib.gif_lines(ROOT, GIF_ARMS, LABELS, GIF_CELL, intro, "{arm} on " + GIF_CELL)
-    kept = train_stats or {}
-    if kept or records:
-        rows = [
-            (
-                f"{LABELS[v]}, seed {seed}",
-                kept.get(f"{v}_s{seed}", {}),
-                records.get((v, seed, CELLS[0])) or {},
-            )
-            for v in VARIANTS
-            for seed in rule["training_seeds"]
-        ]
-        rows = [r for r in rows if r[1] or r[2]]
-        lines += ["", *report_lib.cost_table("checkpoint", rows, planner_calls=False)]
+    lines += report_lib.checkpoint_costs(
+        records, train_stats, VARIANTS, LABELS, rule["training_seeds"], CELLS[0]
+    )
     return "\n".join(lines) + "\n"
 
 
-def report(wall, allow_mixed):
-    records = runner.load_records(RECORDS)
-    if records:
-        report_lib.write_chart(records, list(CELLS), os.path.join(ROOT, "pnp.png"), VARIANTS, LABELS)
-    return report_markdown(records, runner.train_stats(PNP), wall, allow_mixed)
-
-
-Config = runner.StudyConfig  # the flags every declared study shares
-
-
-def parse_config(argv):
-    return runner.parse_study_config(argv, about=__doc__)
+def write_figure(records, path=f"{ROOT}/pnp.png"):
+    """Grouped bars: one group per cell, one bar per variant (the mean over seeds), each seed a dot."""
+    report_lib.write_chart(records, list(CELLS), path, VARIANTS, LABELS)
 
 
 def main(args):
@@ -333,8 +321,7 @@ def main(args):
         raise cli.UserError("--recipes: the pnp study has no recipe grid, its budget is the calibration's")
     if not (args.report or args.dry_run):
         check_frozen()
-    again = "python tools/pnp_study.py"
-    return runner.run_and_report(args, runner.plan(PNP), ROOT, again, report)
+    return runner.study_main(PNP, args, report_markdown, write_figure, "python tools/pnp_study.py")
 
 
 if __name__ == "__main__":

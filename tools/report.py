@@ -53,6 +53,11 @@ def rates_text(records, arm, cell, seeds):
     return f"{stats.mean_sd(values)[0]:.1f} ({' / '.join(f'{v:.0f}' for v in values)})" if values else "-"
 
 
+def rates_row(records, arm, label, cells, seeds, *more):
+    """One arm's row of a success table: its label, rates_text on each cell, then the `more` columns."""
+    return row(label, *(rates_text(records, arm, c, seeds) for c in cells), *more)
+
+
 def success(records, arm, cells, seeds):
     """Success over every episode of these cells and seeds, in % (None while one of them is not measured)."""
     found = [records.get((arm, s, c)) for s in seeds for c in cells]
@@ -109,6 +114,21 @@ def cost_table(first, rows, planner_calls=True):
             values.append(record.get("planner_calls_per_episode", "-"))
         lines.append(row(label, *values))
     return lines
+
+
+def checkpoint_costs(records, kept, arms, labels, seeds, cell):
+    """cost_table of every checkpoint (each arm at each training seed) with kept training stats or a record of
+    `cell`, after a blank line; nothing while there are neither. kept: {"<arm>_s<seed>": stats} or None."""
+    kept = kept or {}
+    if not (kept or records):
+        return []
+    rows = [
+        (f"{labels[arm]}, seed {seed}", kept.get(f"{arm}_s{seed}", {}), records.get((arm, seed, cell)) or {})
+        for arm in arms
+        for seed in seeds
+    ]
+    rows = [r for r in rows if r[1] or r[2]]
+    return ["", *cost_table("checkpoint", rows, planner_calls=False)]
 
 
 def gif_lines(root, arms, labels, cell, intro, alt="{arm}"):

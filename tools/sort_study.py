@@ -34,6 +34,13 @@ from support import cli  # noqa: E402  (the command line every script shares)
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tasks/ (no simulator)
 sort_task = importlib.import_module("tasks.sort")
 
+Config = runner.StudyConfig  # the flags every declared study shares: tools/runner.py's StudyConfig
+
+
+def parse_config(argv):
+    return runner.parse_study_config(argv, about=__doc__)  # --help opens with this file's docstring
+
+
 ARMS, CELLS = ("full", "no_prompt"), ("id", "ood_object", "ood_position")
 # The rule of this study, fixed in code before its run; the report prints it and checks each record's
 # checkpoint against it. 300 demos are ~25 per training object (the paper recorded 50 per object); 6000 steps
@@ -147,8 +154,8 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
         *report_lib.head("method", *CELLS, "paper: ID / OOD"),
     ]
     for arm in ARMS:
-        rates = [report_lib.rates_text(records, arm, c, seeds) for c in CELLS]
-        lines.append(report_lib.row(LABELS[arm], *rates, "{} / {}".format(*PAPER_TOTALS[arm])))
+        paper = "{} / {}".format(*PAPER_TOTALS[arm])
+        lines.append(report_lib.rates_row(records, arm, LABELS[arm], CELLS, seeds, paper))
     lines += [
         "",
         "## Paired on the same scenes, over training seeds",
@@ -198,38 +205,17 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
         "checkpoint:"
     )
     lines += report_lib.gif_lines(ROOT, ARMS, LABELS, "ood_object", intro, "{arm} on a novel object")
-    kept = train_stats or {}
-    if kept or records:
-        rows = [
-            (
-                f"{LABELS[arm]}, seed {seed}",
-                kept.get(f"{arm}_s{seed}", {}),
-                records.get((arm, seed, "id")) or {},
-            )
-            for arm in ARMS
-            for seed in rule["training_seeds"]
-        ]
-        rows = [r for r in rows if r[1] or r[2]]
-        lines += ["", *report_lib.cost_table("checkpoint", rows, planner_calls=False)]
+    lines += report_lib.checkpoint_costs(records, train_stats, ARMS, LABELS, rule["training_seeds"], "id")
     return "\n".join(lines) + "\n"
 
 
-def report(wall, allow_mixed):
-    records = runner.load_records(RECORDS)
-    if records:
-        report_lib.write_chart(records, list(CELLS), os.path.join(ROOT, "sort.png"), ARMS, experiments.LABELS)
-    return report_markdown(records, runner.train_stats(SORT), wall, allow_mixed)
-
-
-Config = runner.StudyConfig  # the flags every declared study shares
-
-
-def parse_config(argv):
-    return runner.parse_study_config(argv, about=__doc__)
+def write_figure(records, path=f"{ROOT}/sort.png"):
+    """Grouped bars: one group per cell, one bar per arm (the mean over seeds), each seed a dot."""
+    report_lib.write_chart(records, list(CELLS), path, ARMS, experiments.LABELS)
 
 
 def main(args):
-    return runner.study_main(SORT, args, report, "make sort")
+    return runner.study_main(SORT, args, report_markdown, write_figure, "make sort")
 
 
 if __name__ == "__main__":
