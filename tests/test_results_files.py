@@ -88,3 +88,13 @@ def test_every_results_file_names_its_records_commit_and_machine(study):
     for commit in {provenance.commit_of(r) for r in records.values()}:
         assert f"`{commit[:10]}`" in text
     assert "Machine: " in text
+
+
+def test_a_kept_dump_is_reused_only_for_the_same_studies_on_the_same_kernels():
+    here = dict(cpu="AMD EPYC", capability="AVX512", amx=False, cores=2)
+    kept = dict(studies=["paper", "sort"], machine=dict(here, cpu="another model", cores=8))
+    assert dump.reusable(kept, ["paper", "sort"], here)  # the model's name and the cores do not matter
+    assert not dump.reusable(kept, ["paper"], here)
+    assert not dump.reusable(dict(kept, machine=dict(here, capability="AVX2")), ["paper", "sort"], here)
+    assert not dump.reusable(dict(kept, machine=dict(here, amx=True)), ["paper", "sort"], here)
+    assert not dump.reusable(dict(studies=["paper", "sort"]), ["paper", "sort"], here)  # machine unknown

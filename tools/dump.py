@@ -237,6 +237,13 @@ def parse_config(argv):
     return cli.parse(argv, Config)
 
 
+def reusable(kept, studies, here):
+    """A kept dump stands in for a new one only for the same studies and the same kernels: another CPU's
+    capability (AVX2 against AVX-512, AMX or not) gives other weights from the same code."""
+    same_kernels = all(kept.get("machine", {}).get(k) == here[k] for k in ("capability", "amx"))
+    return kept.get("studies", ["paper"]) == studies and same_kernels
+
+
 def main(args):
     os.makedirs(args.out, exist_ok=True)
     dumps = []
@@ -246,7 +253,7 @@ def main(args):
         if os.path.exists(path):  # a commit's dump does not change: an interrupted comparison resumes
             with open(path) as f:
                 kept = json.load(f)
-            if kept.get("studies", ["paper"]) == args.studies.split(","):
+            if reusable(kept, args.studies.split(","), provenance.machine()):
                 print(f"{commit}: kept {path}", flush=True)
                 dumps.append(kept)
                 continue
