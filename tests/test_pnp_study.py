@@ -109,3 +109,18 @@ def test_report_sets_table_3_beside_ours_and_decides_over_seeds(monkeypatch):
     # the failures are episodes 20-49: 20 closes on the target, 5 on another object, 3 between, 2 never
     assert "| w/ point | 800 | 200 | 120 | 80 |" in text
     assert "Every record was made under this rule" in text
+    # the row of a resolved gap has no power reading; the opening says what the calibration measured
+    assert point_row.endswith("| full better | - |")
+    low, high = study.clutter.DIFFICULTY["objects"]
+    assert f"Each scene holds {low}-{high} objects" in text
+    assert study.calibration_sentence(2) in text
+
+
+def test_the_report_says_what_the_calibration_measured_at_the_frozen_point():
+    """From the committed calibration records: full's mean there and the words-only baseline's check."""
+    chosen = study.pnp_calibration.choice()[1]
+    sentence = study.calibration_sentence(chosen)
+    summary = open(os.path.join(ROOT, "results", "pnp_calibration", "RESULTS.md")).read()
+    row = next(line for line in summary.splitlines() if line.startswith(f"| K{chosen} |"))
+    assert f"full scored {row.split('|')[-5].strip().split(' ')[0]}% on the calibration scenes" in sentence
+    assert "baseline (no_prompt) 0% in id, not above the 20%" in sentence

@@ -166,24 +166,47 @@ def first_closes(records, variant):
     return counts
 
 
+def calibration_sentence(index, calibration=pnp_calibration.CALIBRATION):
+    """What the calibration measured at the frozen point: full's mean and the words-only baseline's check."""
+    records = pnp_calibration.records_of(index, calibration)
+    full = [records.get((calibration["variant"], calibration["train_seed"], c)) for c in calibration["cells"]]
+    if None in full:
+        return ""
+    mean = pnp_calibration.point_summary(full, calibration)["mean"]
+    base = calibration["baseline"]
+    text = f"There, full scored {100 * mean:.1f}% on the calibration scenes"
+    check = records.get((base["variant"], calibration["train_seed"], base["cell"]))
+    if check is None:
+        return text + "."
+    rate = f"{100 * check['success_rate']:.0f}% in {base['cell']}"
+    if check["success_rate"] > base["above"]:
+        return text + f", and the words-only baseline ({base['variant']}) {rate}."
+    return text + (
+        f", and the words-only baseline ({base['variant']}) {rate}, not above the "
+        f"{100 * base['above']:.0f}% the rule asks for: no other point of the ladder put full in the band."
+    )
+
+
 def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=False, rule=PNP_RULE):
     """records: {(variant, training seed, cell): record} -> RESULTS.md."""
     seeds = sorted({k[1] for k in records})
     variants = [v for v in VARIANTS if any(k[0] == v for k in records)]
     index = pnp_calibration.choice()[1]
     knobs = ", ".join(f"{k} {v}" for k, v in clutter.DIFFICULTY.items())
+    low, high = clutter.DIFFICULTY["objects"]
     lines = [
         "# make paper on the pnp suite: the paper's Table 3 ablations, five training seeds",
         "",
-        "Each scene holds 5-8 objects among look-alikes (the target's colour or its shape) on several "
-        "containers; the instruction names the object by colour and shape, its source and its "
+        f"Each scene holds {low}-{high} objects among look-alikes (the target's colour or its shape) on "
+        "several containers; the instruction names the object by colour and shape, its source and its "
         'destination (tasks/pnp.py). The six task variants are RoboCasa-style "from A to B" pick-and-'
         "place tasks on training objects; ood_object asks for shapes no demo showed, ood_position puts "
         "the containers where no demo had them.",
         "",
         f"The suite's difficulty: calibration point K{index} ({knobs}), chosen by the rule in "
         "`tools/pnp_calibration.py` with `full` alone at training seed 0 on calibration scenes "
-        "(results/pnp_calibration/RESULTS.md), before any other variant ran on it.",
+        "(results/pnp_calibration/RESULTS.md), before any other variant ran on it. "
+        + calibration_sentence(index),
         "",
         f"The rule, fixed in `tools/pnp_study.py` (`PNP_RULE`) before the run: every variant gets the "
         f"same budget ({report_lib.budget_text(rule['budget'])}), training seeds "
@@ -265,19 +288,26 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
             "",
             "Per seed: full's success minus the variant's, in points, over all episodes of the suite. "
             "P(full > other): the chance that a random training seed of full scores above one of the "
-            "variant (rliable's probability of improvement).",
+            "variant (rliable's probability of improvement). Seeds for 80% power: how many training seeds "
+            "a study of make paper's structure (50 episodes a cell) needs to resolve a gap of the observed "
+            "size, from the simulation in [results/stats/RESULTS.md](../stats/RESULTS.md); this suite has "
+            "eight cells, not nine, so read it as a guide.",
             "",
-            *report_lib.head("variant", "mean % (sd)", *stats.VERDICT_COLUMNS),
+            *report_lib.head(
+                "variant", "mean % (sd)", *stats.VERDICT_COLUMNS, "seeds for 80% power at this gap"
+            ),
         ]
         for v in variants:
             per_seed = seed_means(records, v, list(CELLS), seeds)
             mean, sd = stats.mean_sd(per_seed) if per_seed else (0.0, 0.0)
             spread = f"{mean:.1f} ({sd:.1f}, {len(per_seed)} seeds)" if per_seed else "-"
             if v == "full":
-                lines.append(report_lib.row(LABELS[v], spread, *["-"] * len(stats.VERDICT_COLUMNS)))
+                lines.append(report_lib.row(LABELS[v], spread, *["-"] * (len(stats.VERDICT_COLUMNS) + 1)))
                 continue
             result = stats.compare(records, "full", v, list(CELLS), seeds)
-            lines.append(report_lib.row(LABELS[v], spread, *stats.verdict_cells(result, {})))
+            unresolved = result["verdict"].startswith("not resolved") and result["seeds"]
+            needed = (stats.seeds_needed(result["difference"]) or "-") if unresolved else "-"
+            lines.append(report_lib.row(LABELS[v], spread, *stats.verdict_cells(result, {}), needed))
     lines += [
         "",
         "## Why they fail (failed episodes summed over seeds, by reason)",
