@@ -328,6 +328,23 @@ def test_report_runs_nothing_and_marks_a_partial_run(tmp_path, monkeypatch):
     assert "75% [10, 90]" in md and "1 of 2 cells measured" in md
 
 
+def test_a_finished_trainings_evaluations_run_before_the_next_training(tmp_path):
+    """A plan lists every training first; a checkpoint is still evaluated as soon as it exists, so that a
+    session that ends mid-study leaves records, not checkpoints that the next machine does not have."""
+    log = tmp_path / "order.txt"
+    note = lambda word: fake_command(f"open({str(log)!r}, 'a').write({word!r} + ' ')")
+    trainings = [
+        dict(kind="train", result=str(tmp_path / name / "train_done.json"), command=note(name))
+        for name in ("a", "b")
+    ]
+    evaluation = dict(fake_eval(tmp_path / "eval" / "a.json", "full", 0.5), needs=trainings[0]["result"])
+    evaluation["command"] = fake_command(
+        f"open({str(log)!r}, 'a').write('eval-a '); print('{{\"success_rate\": 0.5}}')"
+    )
+    runner.run_jobs([*trainings, evaluation], dry_run=False, log_dir=str(tmp_path / "logs"))
+    assert log.read_text().split() == ["a", "eval-a", "b"]
+
+
 def test_two_workers_run_side_by_side_and_an_evaluation_waits_for_its_training(tmp_path, capsys):
     trained = tmp_path / "run" / "train_done.json"
     log = tmp_path / "order.txt"

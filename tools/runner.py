@@ -218,6 +218,9 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
     try:
         while todo or running:
             ready = [i for i in todo if not jobs[i - 1].get("needs") or os.path.exists(jobs[i - 1]["needs"])]
+            # an evaluation whose checkpoint is ready goes before the next training: runs/ may be gone by
+            # the next session, and a checkpoint evaluated is a result kept, one not yet evaluated is lost
+            ready.sort(key=lambda i: jobs[i - 1]["kind"] != "eval")
             for i in ready[: workers - len(running)]:
                 todo.remove(i)
                 job = jobs[i - 1]
