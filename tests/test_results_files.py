@@ -13,6 +13,7 @@ sys.path.insert(0, os.path.join(ROOT, "tools"))
 import dump  # noqa: E402
 import experiments  # noqa: E402
 import hook_study  # noqa: E402
+import pnp_study  # noqa: E402
 import provenance  # noqa: E402
 import runner  # noqa: E402
 import sort_study  # noqa: E402
@@ -67,6 +68,14 @@ def test_make_hook_results_file_is_written_from_its_records():
     records = runner.load_records(hook_study.RECORDS, key=("arm", "train_seed", "cell"))
     expected = hook_study.report_markdown(records, *kept("hook"), key_frames=key_frames)
     assert committed("results/hook/RESULTS.md") == expected
+
+
+def test_make_paper_pnp_results_file_is_written_from_its_records():
+    records = runner.load_records("results/pnp_paper/records")
+    if not records:
+        pytest.skip("results/pnp_paper/ has no records yet: `make paper-pnp` writes them")
+    expected = pnp_study.report_markdown(records, *kept("pnp_paper"))
+    assert committed("results/pnp_paper/RESULTS.md") == expected
 
 
 def test_the_simulation_and_the_dump_reports_are_written_from_their_json():
