@@ -134,28 +134,38 @@ def table_rows(text, heading):
     return rows
 
 
-def test_results_at_a_glance_are_copied_from_the_results_files():
-    """The README's tables of make paper and make sort say what their results files say (which
-    test_results_files.py regenerates from the committed records)."""
-    readme = read(README)
-    paper = read(os.path.join(ROOT, "results", "paper", "RESULTS.md"))
-    verdicts = table_rows(paper, "## Each variant against full")
-    readme_paper = table_rows(readme, "### `make paper`")
-    assert {label for label in readme_paper if not label.startswith("*")} == set(verdicts)
+def check_verdict_section(readme, heading, results):
+    """A README section whose table is the verdict table of a results file: the same rows, the sentence that
+    reads the verdicts out loud, and the cells measured if the study is still running."""
+    report = read(os.path.join(ROOT, "results", results, "RESULTS.md"))
+    verdicts = table_rows(report, "## Each variant against full")
+    ours = table_rows(readme, heading)
+    assert {label for label in ours if not label.startswith("*")} == set(verdicts), heading
     for label, cells in verdicts.items():
-        assert readme_paper[label] == cells, label
-    # the sentence that reads the verdict column out loud names each variant under its verdict
-    section = " ".join(readme.split("### `make paper`", 1)[1].split("###", 1)[0].split())
+        assert ours[label] == cells, (heading, label)
+    section = " ".join(readme.split(heading, 1)[1].split("###", 1)[0].split())
     said = re.search(r'the verdict is "full better" against: (.*?)\. Not resolved: (.*?) \(', section)
-    assert said, "the sentence that reads the verdicts out loud was reworded: say here what it now says"
+    assert said, (
+        f"{heading}: the sentence that reads the verdicts out loud was reworded: say here what it says"
+    )
     short = {label: label.split(" (")[0] for label in verdicts}  # "no prompt (QwenOFT-style baseline)"
     assert names(said[1]) == {short[label] for label, c in verdicts.items() if c[-2] == "full better"}
     assert names(said[2]) == {
         short[label] for label, c in verdicts.items() if c[-2].startswith("not resolved")
     }
-    measured = re.search(r"(\d+) of (\d+) cells measured", paper).groups()
-    in_progress = re.search(r"in progress \((\d+) of (\d+) cells\)", readme.split("### `make paper`", 1)[1])
-    assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured
+    measured = re.search(r"(\d+) of (\d+) cells measured", report).groups()
+    in_progress = re.search(r"in progress \((\d+) of (\d+) cells\)", section)
+    assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured, heading
+    commit = re.search(r"Records from commit `([0-9a-f]{7})", report).group(1)
+    assert re.search(rf"[Rr]ecords from commit `{commit}`", section), f"{heading}: not the records' commit"
+
+
+def test_results_at_a_glance_are_copied_from_the_results_files():
+    """The README's tables of make paper-pnp, make paper and make sort say what their results files say
+    (which test_results_files.py regenerates from the committed records)."""
+    readme = read(README)
+    check_verdict_section(readme, "### `make paper-pnp`", "pnp_paper")
+    check_verdict_section(readme, "### `make paper`", "paper")
     # make sort: one row per cell, both arms' rates and the paired verdict, as RESULTS.md has them
     assert "### `make sort`" in readme, "the README's make sort section was renamed or removed"
     sort = read(os.path.join(ROOT, "results", "sort", "RESULTS.md"))
