@@ -9,6 +9,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
 from conftest import ROOT, load, run_script
@@ -587,3 +588,41 @@ def test_job_progress_reads_the_chapters_lines():
         50,
         "success 1/2",
     )
+
+
+def test_a_killed_part_of_a_study_keeps_its_wall_time(tmp_path, monkeypatch):
+    """The clock writes run.json while the jobs run, not only at the end: a session that ends mid-run
+    (the process killed, no `finally`) keeps the minutes it ran, and the next part adds its own."""
+    clock_now = [1000.0]
+    monkeypatch.setattr(runner.time, "time", lambda: clock_now[0])
+    path = tmp_path / "results" / "study" / "run.json"
+    killed = runner.WallClock(str(path), every_s=3600).__enter__()
+    clock_now[0] += 5 * 60
+    killed.tick()  # what its thread does each every_s
+    clock_now[0] += 30  # then the process is killed: no __exit__
+    killed.stopped.set()
+    assert json.loads(path.read_text())["wall_minutes"] == 5.0
+    with runner.WallClock(str(path), every_s=3600):  # the next session's part
+        clock_now[0] += 2 * 60
+    assert json.loads(path.read_text())["wall_minutes"] == 7.0
+    ticking = runner.WallClock(str(tmp_path / "other.json"), every_s=0.01).__enter__()  # its own thread
+    clock_now[0] += 60
+    deadline = time.monotonic() + 5
+    while not (tmp_path / "other.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    ticking.stopped.set()
+    assert json.loads((tmp_path / "other.json").read_text())["wall_minutes"] == 1.0
+
+
+def test_busy_minutes_is_the_union_of_the_records_job_intervals():
+    """Two jobs side by side count once; a gap between sessions does not count."""
+    provenance = load("provenance")
+    training = dict(finished="2026-01-01 10:20:00 UTC", wall_s=20 * 60)  # 10:00-10:20
+    records = [
+        dict(
+            wall_s=60, provenance=dict(finished="2026-01-01 10:21:00 UTC", training=training)
+        ),  # 10:20-10:21
+        dict(wall_s=10 * 60, provenance=dict(finished="2026-01-01 10:15:00 UTC")),  # 10:05-10:15, inside
+        dict(wall_s=5 * 60, provenance=dict(finished="2026-01-02 09:05:00 UTC")),  # the next day: 5 min
+    ]
+    assert provenance.busy_minutes(records) == pytest.approx(26.0)

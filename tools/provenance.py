@@ -367,6 +367,24 @@ def run_minutes(minutes, path):
     return total or None
 
 
+def busy_minutes(records):
+    """The wall time in which at least one of the records' jobs ran: the union of each evaluation's
+    interval and its training's (`finished` minus `wall_s`), in minutes. The time of a study whose parts
+    were killed before run.json kept it; a training resumed from a checkpoint counts from its last start."""
+    parse = lambda text: datetime.datetime.strptime(text, "%Y-%m-%d %H:%M:%S UTC").timestamp()
+    intervals = set()
+    for record in records:
+        for job in (record, record["provenance"].get("training") or {}):
+            finished = job.get("finished") or job.get("provenance", {}).get("finished")
+            if finished and job.get("wall_s"):
+                intervals.add((parse(finished) - job["wall_s"], parse(finished)))
+    total, reached = 0.0, float("-inf")
+    for start, end in sorted(intervals):
+        total += max(0.0, end - max(start, reached))
+        reached = max(reached, end)
+    return total / 60
+
+
 def kept_train_stats(path):
     """{checkpoint name: {"train_minutes", "samples_per_s"}} as a study keeps them in results/ (see
     keep_train_stats)."""

@@ -22,7 +22,6 @@ import json
 import math
 import os
 import sys
-import time
 
 import numpy as np
 
@@ -321,16 +320,14 @@ def write_curve(grid, candidates, arms, task, path, rule=RECIPE_RULE):
 def main(args, study, rule=RECIPE_RULE):
     """A study's --recipes: run (or resume) the grid, choose, run the final phase, write the report -> exit
     code."""
-    task, candidates, start = task_of(study.rule)[0], recipes(study.rule, rule), time.time()
+    task, candidates = task_of(study.rule)[0], recipes(study.rule, rule)
     root, again, arms = f"results/{task}_recipes", f"make {task}-recipes", study.trained
     grid_jobs = grid_plan(study, rule)
     if not args.report:
-        failed = runner.run_study(grid_jobs, args.dry_run, args.workers, f"runs/{task}_recipes/logs", again)
+        log_dir, wall_path = f"runs/{task}_recipes/logs", f"{root}/run.json"  # one wall time, both phases
+        failed = runner.run_study(grid_jobs, args.dry_run, args.workers, log_dir, again, wall_path)
         if failed is not None:
             return failed
-        if not args.dry_run:  # the grid's minutes; run_and_report adds the final phase's
-            os.makedirs(root, exist_ok=True)
-            provenance_lib.run_minutes((time.time() - start) / 60, f"{root}/run.json")
     chosen = {a: choose(records_of(grid_jobs, True), a, candidates, rule) for a in arms}
     final_jobs = []
     if all(chosen.values()):

@@ -44,7 +44,15 @@ def opening(records, tool, allow_mixed, planned, wall_minutes, statement=None, p
             if not problems
             else "**Records that break the rule:** " + "; ".join(problems),
         ]
-    return lines + ["", f"{len(records)} of {planned} cells measured" + wall_text(wall_minutes)]
+    measured = f"{len(records)} of {planned} cells measured"
+    busy = None if wall_minutes else provenance_lib.busy_minutes(records.values())
+    if busy:  # no run.json kept the time: the parts were killed before it had a clock
+        return lines + [
+            "",
+            f"{measured}; wall time {busy:.0f} min, the time in which at least one of the "
+            "records' jobs ran (from their finish times and durations).",
+        ]
+    return lines + ["", measured + wall_text(wall_minutes)]
 
 
 def rates_text(records, arm, cell, seeds):

@@ -14,6 +14,7 @@ import os
 import re
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -286,11 +287,47 @@ def run_jobs(jobs, dry_run, workers=1, log_dir="runs/logs", screen=None):
         overall.close()
 
 
-def run_study(jobs, dry_run, workers, log_dir, again):
+class WallClock:
+    """Adds the minutes a study spends running jobs to `path` (provenance.run_minutes) every `every_s`
+    seconds and at the end, so a study run in parts keeps its wall time even when a part is killed: it
+    loses at most `every_s` seconds of it."""
+
+    def __init__(self, path, every_s=60.0):
+        self.path, self.every_s, self.stopped = path, every_s, threading.Event()
+
+    def tick(self):
+        elapsed = (time.time() - self.last) / 60
+        if elapsed > 0.1:  # run_minutes keeps nothing shorter
+            provenance_lib.run_minutes(elapsed, self.path)
+            self.last += elapsed * 60
+
+    def __enter__(self):
+        os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)
+        self.last = time.time()
+        self.thread = threading.Thread(target=self.keep, daemon=True)
+        self.thread.start()
+        return self
+
+    def keep(self):
+        while not self.stopped.wait(self.every_s):
+            self.tick()
+
+    def __exit__(self, *exc):
+        self.stopped.set()
+        self.thread.join()
+        self.tick()
+
+
+def run_study(jobs, dry_run, workers, log_dir, again, wall_path=None):
     """run_jobs for a study's main -> None when every job ran, else its exit code: 130 on Ctrl-C (the jobs
-    save what they have: 04_train.py checkpoints), 1 when a job failed. `again`: the command that resumes."""
+    save what they have: 04_train.py checkpoints), 1 when a job failed. `again`: the command that resumes.
+    `wall_path`: the run.json that keeps the study's wall time (WallClock)."""
     try:
-        run_jobs(jobs, dry_run, workers, log_dir)
+        if dry_run or not wall_path:
+            run_jobs(jobs, dry_run, workers, log_dir)
+        else:
+            with WallClock(wall_path):
+                run_jobs(jobs, dry_run, workers, log_dir)
     except KeyboardInterrupt:
         print(f"\ninterrupted: `{again}` again resumes, skipping finished jobs", file=sys.stderr)
         return 130
@@ -372,13 +409,14 @@ def run_and_report(args, jobs, root, again, report):
     report(wall_minutes, allow_mixed) -> the report's text (it draws its figure too) -> exit code."""
     start = time.time()
     log_dir = f"runs/{os.path.basename(root)}/logs"
-    failed = None if args.report else run_study(jobs, args.dry_run, args.workers, log_dir, again)
+    wall_path = f"{root}/run.json"
+    failed = None if args.report else run_study(jobs, args.dry_run, args.workers, log_dir, again, wall_path)
     if failed is not None:  # a dry run lists the plan; a report only reads the records
         return failed
     if args.dry_run:
         return 0
     os.makedirs(root, exist_ok=True)
-    wall = provenance_lib.run_minutes(0.0 if args.report else (time.time() - start) / 60, f"{root}/run.json")
+    wall = provenance_lib.run_minutes(0.0, wall_path)  # what run_study's WallClock kept, over every part
     try:
         text = report(wall, args.mix_commits)
     except provenance_lib.MixedCommits as error:
