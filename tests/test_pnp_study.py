@@ -124,3 +124,24 @@ def test_the_report_says_what_the_calibration_measured_at_the_frozen_point():
     row = next(line for line in summary.splitlines() if line.startswith(f"| K{chosen} |"))
     assert f"full scored {row.split('|')[-5].strip().split(' ')[0]}% on the calibration scenes" in sentence
     assert "baseline (no_prompt) 0% in id, not above the 20%" in sentence
+
+
+def test_where_the_hand_first_closed_tells_a_near_miss_from_a_wrong_aim():
+    """Failed episodes only, by the first close's distance to the target and to the nearest other object
+    (tasks/pnp.py's grasp tolerance), with the medians of both distances."""
+    near_miss = dict(close_to_target_m=0.04, close_to_nearest_other_m=0.10)
+    on_other = dict(close_to_target_m=0.12, close_to_nearest_other_m=0.01)
+    on_target = dict(close_to_target_m=0.01, close_to_nearest_other_m=0.09)
+    never = dict(close_to_target_m=None, close_to_nearest_other_m=None)
+    record = dict(
+        outcomes=[0, 0, 0, 0, 0, 1],
+        episode_facts=[near_miss, near_miss, on_other, on_target, never, on_target],  # the success: left out
+    )
+    records = {("point", 0, "ood_object"): record, ("full", 0, "ood_object"): dict(record, outcomes=[1] * 6)}
+    counts = study.first_closes(records, "point")
+    assert counts == {"on the target": 1, "on another object": 1, "between objects": 2, "never closed": 1}
+    assert study.close_distances(records, "point") == pytest.approx(
+        (4.0, 9.5)
+    )  # of 4, 4, 12, 1 / 10, 10, 1, 9
+    assert study.close_distances(records, "full") is None  # no failure closed
+    assert study.first_closes(records, "full") == dict.fromkeys(study.CLOSES, 0)

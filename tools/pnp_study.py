@@ -19,6 +19,8 @@ committed).
 import os
 import sys
 
+import numpy as np
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments  # noqa: E402  (make paper's variants, labels and the paper's Table 3 averages)
 import pnp_calibration  # noqa: E402  (the point the calibration chose)
@@ -164,6 +166,22 @@ def first_closes(records, variant):
             )
             counts[where] += 1
     return counts
+
+
+def close_distances(records, variant):
+    """The median distance, in cm, from where the hand first closed to the target's centre and to the
+    nearest other object's, over a variant's failed episodes that closed: a near miss of the right target
+    is close to the one and far from the other, a wrong aim the reverse -> (target, other) or None."""
+    target, other = [], []
+    for (v, _, _), record in records.items():
+        for outcome, facts in zip(record["outcomes"], record.get("episode_facts", ())):
+            if v == variant and not outcome and facts.get("close_to_target_m") is not None:
+                target.append(100 * facts["close_to_target_m"])
+                if facts.get("close_to_nearest_other_m") is not None:
+                    other.append(100 * facts["close_to_nearest_other_m"])
+    if not target:
+        return None
+    return float(np.median(target)), float(np.median(other)) if other else None
 
 
 def calibration_sentence(index, calibration=pnp_calibration.CALIBRATION):
@@ -326,13 +344,17 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
             "",
             f"On the target: within {100 * pnp.GRASP_TOLERANCE_M:.0f} cm of its centre (tasks/pnp.py's "
             "grasp tolerance); on another object: within that distance of another object's centre; "
-            "between objects: neither.",
+            "between objects: neither. The medians, over the failed episodes whose hand closed, tell a near "
+            "miss of the right target (close to it, far from the others) from an aim at the wrong place.",
             "",
-            *report_lib.head("variant", *CLOSES),
+            *report_lib.head(
+                "variant", *CLOSES, "median cm to the target", "median cm to the nearest other object"
+            ),
         ]
         for v in variants:
-            counts = first_closes(records, v)
-            lines.append(report_lib.row(LABELS[v], *(counts[k] for k in CLOSES)))
+            counts, medians = first_closes(records, v), close_distances(records, v)
+            cm = [("-" if m is None else f"{m:.1f}") for m in (medians or (None, None))]
+            lines.append(report_lib.row(LABELS[v], *(counts[k] for k in CLOSES), *cm))
     intro = f"The first {GIF_CELL} episode (the same scene), at training seed {rule['training_seeds'][0]}:"
     lines += report_lib.gif_lines(ROOT, GIF_ARMS, LABELS, GIF_CELL, intro, "{arm} on " + GIF_CELL)
     lines += report_lib.checkpoint_costs(
