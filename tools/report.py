@@ -184,7 +184,8 @@ def write_chart(records, splits, path, arms, labels, reference=None, title=None)
                 ax.plot([x] * len(rates), rates, "k.", markersize=3)
     for arm, (label, value) in (reference or {}).items():
         ax.axhline(value, color=f"C{arms.index(arm)}", linestyle="--", linewidth=0.8, label=label)
-    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(splits))], splits)
+    names = [s.replace("_to_", "_to\n") for s in splits]  # "cutting_board_to_tray": two lines, not a clash
+    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(splits))], names)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
     if title or len(seeds) > 1:
