@@ -619,9 +619,8 @@ def test_busy_minutes_is_the_union_of_the_records_job_intervals():
     provenance = load("provenance")
     training = dict(finished="2026-01-01 10:20:00 UTC", wall_s=20 * 60)  # 10:00-10:20
     records = [
-        dict(
-            wall_s=60, provenance=dict(finished="2026-01-01 10:21:00 UTC", training=training)
-        ),  # 10:20-10:21
+        # 10:20-10:21, after its training
+        dict(wall_s=60, provenance=dict(finished="2026-01-01 10:21:00 UTC", training=training)),
         dict(wall_s=10 * 60, provenance=dict(finished="2026-01-01 10:15:00 UTC")),  # 10:05-10:15, inside
         dict(wall_s=5 * 60, provenance=dict(finished="2026-01-02 09:05:00 UTC")),  # the next day: 5 min
     ]

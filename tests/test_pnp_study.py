@@ -140,8 +140,7 @@ def test_where_the_hand_first_closed_tells_a_near_miss_from_a_wrong_aim():
     records = {("point", 0, "ood_object"): record, ("full", 0, "ood_object"): dict(record, outcomes=[1] * 6)}
     counts = study.first_closes(records, "point")
     assert counts == {"on the target": 1, "on another object": 1, "between objects": 2, "never closed": 1}
-    assert study.close_distances(records, "point") == pytest.approx(
-        (4.0, 9.5)
-    )  # of 4, 4, 12, 1 / 10, 10, 1, 9
+    # the medians of 4, 4, 12, 1 cm (to the target) and of 10, 10, 1, 9 cm (to the nearest other)
+    assert study.close_distances(records, "point") == pytest.approx((4.0, 9.5))
     assert study.close_distances(records, "full") is None  # no failure closed
     assert study.first_closes(records, "full") == dict.fromkeys(study.CLOSES, 0)

@@ -145,26 +145,29 @@ def mean_text(records, variant, cells, seeds):
 CLOSES = ("on the target", "on another object", "between objects", "never closed")
 
 
-def first_closes(records, variant):
-    """{CLOSES: count} over a variant's failed episodes: where its hand first closed (05_rollout's facts)."""
-    counts, tolerance = dict.fromkeys(CLOSES, 0), pnp.GRASP_TOLERANCE_M
+def failed_closes(records, variant):
+    """(metres from the target's centre, metres from the nearest other object's) where the hand first
+    closed, for each of a variant's failed episodes (05_rollout's facts; None, None: it never closed)."""
     for (v, _, _), record in records.items():
-        if v != variant:
-            continue
         for outcome, facts in zip(record["outcomes"], record.get("episode_facts", ())):
-            if outcome:
-                continue
-            target, other = facts.get("close_to_target_m"), facts.get("close_to_nearest_other_m")
-            where = (
-                "never closed"
-                if target is None
-                else "on the target"
-                if target <= tolerance
-                else "on another object"
-                if other is not None and other <= tolerance
-                else "between objects"
-            )
-            counts[where] += 1
+            if v == variant and not outcome:
+                yield facts.get("close_to_target_m"), facts.get("close_to_nearest_other_m")
+
+
+def first_closes(records, variant):
+    """{CLOSES: count} over a variant's failed episodes: where its hand first closed."""
+    counts, tolerance = dict.fromkeys(CLOSES, 0), pnp.GRASP_TOLERANCE_M
+    for target, other in failed_closes(records, variant):
+        where = (
+            "never closed"
+            if target is None
+            else "on the target"
+            if target <= tolerance
+            else "on another object"
+            if other is not None and other <= tolerance
+            else "between objects"
+        )
+        counts[where] += 1
     return counts
 
 
@@ -172,16 +175,11 @@ def close_distances(records, variant):
     """The median distance, in cm, from where the hand first closed to the target's centre and to the
     nearest other object's, over a variant's failed episodes that closed: a near miss of the right target
     is close to the one and far from the other, a wrong aim the reverse -> (target, other) or None."""
-    target, other = [], []
-    for (v, _, _), record in records.items():
-        for outcome, facts in zip(record["outcomes"], record.get("episode_facts", ())):
-            if v == variant and not outcome and facts.get("close_to_target_m") is not None:
-                target.append(100 * facts["close_to_target_m"])
-                if facts.get("close_to_nearest_other_m") is not None:
-                    other.append(100 * facts["close_to_nearest_other_m"])
-    if not target:
+    closed = [(t, o) for t, o in failed_closes(records, variant) if t is not None]
+    if not closed:
         return None
-    return float(np.median(target)), float(np.median(other)) if other else None
+    others = [100 * o for _, o in closed if o is not None]
+    return float(np.median([100 * t for t, _ in closed])), (float(np.median(others)) if others else None)
 
 
 def calibration_sentence(index, calibration=pnp_calibration.CALIBRATION):
