@@ -144,13 +144,21 @@ def check_verdict_section(readme, heading, results):
     for label, cells in verdicts.items():
         assert ours[label] == cells, (heading, label)
     section = " ".join(readme.split(heading, 1)[1].split("###", 1)[0].split())
-    said = re.search(r'the verdict is "full better" against: (.*?)\. Not resolved: (.*?) \(', section)
+    said = re.search(
+        r'the verdict is "full better" against: (.*?)\.(?: "Full worse" against: (.*?)\.)? Not resolved: '
+        r"(.*?) \(",
+        section,
+    )
     assert said, (
         f"{heading}: the sentence that reads the verdicts out loud was reworded: say here what it says"
     )
     short = {label: label.split(" (")[0] for label in verdicts}  # "no prompt (QwenOFT-style baseline)"
     assert names(said[1]) == {short[label] for label, c in verdicts.items() if c[-2] == "full better"}
-    assert names(said[2]) == {
+    # a variant that beats full is named in a clause of its own, and only then is the clause there
+    assert names(said[2] or "") == {
+        short[label] for label, c in verdicts.items() if c[-2] == f"{short[label]} better"
+    }
+    assert names(said[3]) == {
         short[label] for label, c in verdicts.items() if c[-2].startswith("not resolved")
     }
     measured = re.search(r"(\d+) of (\d+) cells measured", report).groups()

@@ -308,7 +308,11 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
             result = stats.compare(records, "full", v, common, seeds)
             unresolved = result["verdict"].startswith("not resolved") and result["seeds"]
             needed = (stats.seeds_needed(result["difference"]) or "-") if unresolved else "-"
-            lines.append(report_lib.row(LABELS[v], spread, *stats.verdict_cells(result, {}), needed))
+            lines.append(
+                report_lib.row(
+                    LABELS[v], spread, *stats.verdict_cells(result, {v: LABELS[v].split(" (")[0]}), needed
+                )
+            )
         ablations = [v for v in ABLATION_ORDER if v in variants]
         lines += [
             "",
