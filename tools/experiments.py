@@ -107,6 +107,9 @@ LABELS = {
     "direct_overlay": "w/ direct overlay",
     "no_decomposition": "w/o decomposition",
 }
+# How a verdict names a variant that beats full: "w/o grounding better", not its arm's "no_grounding better".
+SHORT_LABELS = {v: label.split(" (")[0] for v, label in LABELS.items()}
+
 # Each variant trained seed by seed, each training's evaluations right after it, a GIF of every cell at the
 # first seed. make demo: full and the baseline on the one-step and pick cells; make paper: every variant on
 # every cell, on PAPER_DEMO_MIX. The command line sets the training seeds and the episodes of both.
@@ -309,9 +312,7 @@ def paper_markdown(records, allow_mixed=False, wall_minutes=None):
             unresolved = result["verdict"].startswith("not resolved") and result["seeds"]
             needed = (stats.seeds_needed(result["difference"]) or "-") if unresolved else "-"
             lines.append(
-                report_lib.row(
-                    LABELS[v], spread, *stats.verdict_cells(result, {v: LABELS[v].split(" (")[0]}), needed
-                )
+                report_lib.row(LABELS[v], spread, *stats.verdict_cells(result, {v: SHORT_LABELS[v]}), needed)
             )
         ablations = [v for v in ABLATION_ORDER if v in variants]
         lines += [

@@ -323,11 +323,8 @@ def report_markdown(records, train_stats=None, wall_minutes=None, allow_mixed=Fa
             result = stats.compare(records, "full", v, list(CELLS), seeds)
             unresolved = result["verdict"].startswith("not resolved") and result["seeds"]
             needed = (stats.seeds_needed(result["difference"]) or "-") if unresolved else "-"
-            lines.append(
-                report_lib.row(
-                    LABELS[v], spread, *stats.verdict_cells(result, {v: LABELS[v].split(" (")[0]}), needed
-                )
-            )
+            names = {v: experiments.SHORT_LABELS[v]}
+            lines.append(report_lib.row(LABELS[v], spread, *stats.verdict_cells(result, names), needed))
     lines += [
         "",
         "## Why they fail (failed episodes summed over seeds, by reason)",
