@@ -23,8 +23,20 @@ import experiments  # noqa: E402
 import hook_study  # noqa: E402
 import pnp_study  # noqa: E402
 import provenance  # noqa: E402
+import recipes  # noqa: E402
 import runner  # noqa: E402
 import sort_study  # noqa: E402
+
+
+def recipe_plan(study):
+    """make <task>-recipes: its grid, and (once the grid has chosen) the chosen recipes' final phase."""
+    grid = recipes.grid_plan(study)
+    found = recipes.records_of(grid, by_recipe=True)
+    chosen = {arm: recipes.choose(found, arm, recipes.recipes(study.rule)) for arm in study.trained}
+    if not all(chosen.values()):
+        return grid
+    return grid + recipes.final_plan(study, {arm: got[0] for arm, got in chosen.items()})
+
 
 STUDIES = {
     "demo": lambda: experiments.plan("demo", 50, [0]),
@@ -32,6 +44,8 @@ STUDIES = {
     "sort": lambda: runner.plan(sort_study.SORT),
     "hook": lambda: runner.plan(hook_study.HOOK),
     "pnp_paper": lambda: runner.plan(pnp_study.PNP),
+    "sort_recipes": lambda: recipe_plan(sort_study.SORT),
+    "hook_recipes": lambda: recipe_plan(hook_study.HOOK),
 }
 OUTPUTS = ("--policy", "--gif", "--gif-episodes")  # where a job reads or writes, not what its episodes are
 
@@ -47,11 +61,10 @@ def episode_flags(command):
 
 
 @pytest.mark.parametrize("study", sorted(STUDIES))
-def test_no_study_table_is_stale(study):
-    records = [
-        json.load(open(p))
-        for p in sorted(glob.glob(os.path.join(ROOT, "results", study, "records", "*.json")))
-    ]
+def test_no_study_table_is_stale(study, monkeypatch):
+    monkeypatch.chdir(ROOT)  # a plan names its records by paths from the repository's root
+    folders = [os.path.join("results", study, "records"), os.path.join("results", study, "grid", "records")]
+    records = [json.load(open(p)) for f in folders for p in sorted(glob.glob(os.path.join(f, "*.json")))]
     if not records:
         pytest.skip(f"results/{study}/ has no records yet")
     commits = [provenance.commit_of(r) for r in records]
