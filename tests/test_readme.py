@@ -143,7 +143,7 @@ def check_verdict_section(readme, heading, results):
     assert {label for label in ours if not label.startswith("*")} == set(verdicts), heading
     for label, cells in verdicts.items():
         assert ours[label] == cells, (heading, label)
-    section = " ".join(readme.split(heading, 1)[1].split("###", 1)[0].split())
+    section = " ".join(readme.split(heading, 1)[1].split("\n#", 1)[0].split())
     said = re.search(
         r'the verdict is "full better" against: (.*?)\.(?: "Full worse" against: (.*?)\.)? Not resolved: '
         r"(.*?) \(",
@@ -169,11 +169,20 @@ def check_verdict_section(readme, heading, results):
 
 
 def test_results_at_a_glance_are_copied_from_the_results_files():
-    """The README's tables of make paper-pnp, make paper and make sort say what their results files say
-    (which test_results_files.py regenerates from the committed records)."""
+    """The README's tables of make paper-pnp and make sort, and docs/results.md's of make paper, say what
+    their results files say (which test_results_files.py regenerates from the committed records)."""
     readme = read(README)
     check_verdict_section(readme, "### `make paper-pnp`", "pnp_paper")
-    check_verdict_section(readme, "### `make paper`", "paper")
+    easy = read(os.path.join(ROOT, "docs", "results.md"))
+    check_verdict_section(easy, "## `make paper`", "paper")
+    # the README's pointer to it gives the prompt variants' range of means, as that table has them
+    prompt_forms = sorted(
+        float(cells[0].split()[0])
+        for label, cells in table_rows(easy, "## `make paper`").items()
+        if not label.startswith(("no prompt", "w/o decomposition"))
+    )
+    pointer = " ".join(readme.split("### `make paper`:", 1)[1].split("\n#", 1)[0].split())
+    assert f"sits at {prompt_forms[0]:.0f}-{prompt_forms[-1]:.0f}%" in pointer, pointer
     # make sort: one row per cell, both arms' rates and the paired verdict, as RESULTS.md has them
     assert "### `make sort`" in readme, "the README's make sort section was renamed or removed"
     sort = read(os.path.join(ROOT, "results", "sort", "RESULTS.md"))
