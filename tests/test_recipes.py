@@ -224,6 +224,9 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
     assert "+10.0 per doubling of demos +5.0 per doubling of steps" in text
     assert "- Target no_prompt >= 80% on id: 36.7%, not met." in text  # 22 of 60 on average at seeds 1-3
     assert "- Target full >= 85% on ood_object: 96.7%, met." in text
+    final_table = text.split("## The chosen recipes on every cell", 1)[1].split("\n\n")[1].splitlines()
+    assert final_table[0].endswith("| paper (real robot): ID / OOD |"), final_table[0]
+    assert [row.rsplit("|", 2)[1].strip() for row in final_table[2:]] == ["87.5 / 85.0", "80.0 / 63.3"]
     assert "| no_prompt | ood_object | " in text and "full better |" in text
     assert "Records that break the rule" not in text
     assert "10 of 10 grid cells and 18 final cells measured" in text

@@ -76,6 +76,7 @@ HOOK_RULE = dict(
     "when every training seed shows it in the same direction and the exact McNemar test "
     "stratified by seed (pooled discordant episodes) gives p < 0.05: make paper's rule",
 )
+PAPER = {"full": 50, "no_prompt": 30}  # the paper's scoop-beans table: VP-VLA 50%, QwenOFT 30% (real robot)
 # Seed by seed, both trainings, then each cell of every arm (the gripper-events arm evaluates full's
 # checkpoints); a GIF of each arm on id at the first seed.
 HOOK = runner.Study(
@@ -86,9 +87,9 @@ HOOK = runner.Study(
     train=("--seed", "{seed}", "--resume", "{budget}"),
     gif_cells=("id",),
     key="arm",
+    paper=("paper (real robot)", PAPER),
 )
 ROOT, RECORDS, DEMO = "results/hook", "results/hook/records", "data/demos_hook/episode_00000.npz"
-PAPER = {"full": 50, "no_prompt": 30}  # the paper's scoop-beans table: VP-VLA 50%, QwenOFT 30% (real robot)
 LABELS = {
     "full": "VP-VLA (full), z_rise events",
     "full_gripper_events": "VP-VLA (full), gripper events only",

@@ -269,9 +269,13 @@ def report_markdown(grid, final, study, wall_minutes=None, allow_mixed=False, ru
         "",
         "## The chosen recipes on every cell: success in %, the mean over seeds (each seed's)",
         "",
-        *report_lib.head("arm", *cells),
+        *report_lib.head("arm", *cells, *study.paper[:1]),
     ]
-    lines += [report_lib.row(a, *(report_lib.rates_text(final, a, c, seeds) for c in cells)) for a in shown]
+    paper = [[study.paper[1].get(a, "-")] if study.paper else [] for a in shown]
+    lines += [
+        report_lib.row(a, *(report_lib.rates_text(final, a, c, seeds) for c in cells), *beside)
+        for a, beside in zip(shown, paper)
+    ]
     lines.append("")
     for (a, c), t in targets.items():
         values = [100 * final[(a, s, c)]["success_rate"] for s in seeds if (a, s, c) in final]

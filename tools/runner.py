@@ -45,6 +45,7 @@ class Study:
     gif_arms: tuple = ()  # the arms that keep those GIFs (empty: every arm)
     key: str = "variant"  # the record field that names the arm
     by_cell: bool = True  # a seed's trainings, then its evaluations cell by cell; else each training's next
+    paper: tuple = ()  # (a column's heading, {arm: the paper's success in %}): printed beside a final table
 
     @property
     def trained(self):

@@ -68,6 +68,7 @@ SORT_RULE = dict(
     "direction and the exact McNemar test stratified by seed (pooled discordant episodes) "
     "gives p < 0.05",
 )
+PAPER_TOTALS = {"full": (87.5, 85.0), "no_prompt": (80.0, 63.3)}  # the paper's real-robot totals, ID / OOD
 # Seed by seed, both trainings (they share the demos), then each cell of both arms; a GIF of each arm on a
 # novel object at the first seed.
 SORT = runner.Study(
@@ -77,10 +78,11 @@ SORT = runner.Study(
     rule=SORT_RULE,
     train=("--resume", "{budget}", "--seed", "{seed}"),
     gif_cells=("ood_object",),
+    paper=("paper (real robot): ID / OOD", {arm: "{} / {}".format(*v) for arm, v in PAPER_TOTALS.items()}),
 )
 ROOT, RECORDS = "results/sort", "results/sort/records"
 # The paper's appendix table (10k steps, successes out of 10 trials): (VP-VLA, QwenOFT) per object, by our
-# names (its Rubik's cube is our puzzle cube), and its totals in % (ID, OOD).
+# names (its Rubik's cube is our puzzle cube).
 PAPER_OBJECTS = {
     "bottle": (7, 7),
     "beige cup": (9, 8),
@@ -101,7 +103,6 @@ PAPER_OBJECTS = {
     "scrambled cube": (9, 3),
     "sponge": (8, 5),
 }
-PAPER_TOTALS = {"full": (87.5, 85.0), "no_prompt": (80.0, 63.3)}
 LABELS = {"full": "VP-VLA (full)", "no_prompt": "no prompt (baseline)"}
 
 
