@@ -228,6 +228,7 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
     assert final_table[0].endswith("| paper (real robot): ID / OOD |"), final_table[0]
     assert [row.rsplit("|", 2)[1].strip() for row in final_table[2:]] == ["87.5 / 85.0", "80.0 / 63.3"]
     assert "| no_prompt | ood_object | " in text and "full better |" in text
+    assert "| no_prompt | all cells | " in text
     assert "Records that break the rule" not in text
     assert "10 of 10 grid cells and 18 final cells measured" in text
     # a grid checkpoint trained otherwise than its recipe says is named

@@ -282,10 +282,17 @@ def report_markdown(grid, final, study, wall_minutes=None, allow_mixed=False, ru
         if values:
             mean = stats.mean_sd(values)[0]
             lines.append(f"- Target {a} >= {t}% on {c}: {mean:.1f}%, {'met' if mean >= t else 'not met'}.")
-    lines += ["", *report_lib.head("full against", "cell", *stats.VERDICT_COLUMNS)]
-    for a, c in [(a, c) for a in shown if a != "full" for c in cells]:
-        result = stats.compare(final, "full", a, [c], seeds)
-        lines.append(report_lib.row(a, c, *stats.verdict_cells(result, {})))
+    lines += [
+        "",
+        f"Full against each other arm on the same scenes, by the seed-level procedure: {stats.RULE}.",
+        "",
+        *report_lib.head("full against", "cells", *stats.VERDICT_COLUMNS),
+    ]
+    for a in [a for a in shown if a != "full"]:
+        for some in [[c] for c in cells] + [list(cells)]:  # each cell, then all of them (the README's)
+            result = stats.compare(final, "full", a, some, seeds)
+            name = some[0] if len(some) == 1 else "all cells"
+            lines.append(report_lib.row(a, name, *stats.verdict_cells(result, {})))
     lines += ["", "Why they fail (failed episodes summed over seeds):", ""]
     lines += report_lib.failures_over_seeds(final, shown, cells)
     return "\n".join(lines) + "\n"
