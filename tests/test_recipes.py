@@ -230,7 +230,7 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
     assert "| no_prompt | ood_object | " in text and "full better |" in text
     assert "| no_prompt | all cells | " in text
     assert "Records that break the rule" not in text
-    assert "10 of 10 grid cells and 18 final cells measured" in text
+    assert "10 of 10 grid cells and 18 of 18 final cells measured" in text
     # a grid checkpoint trained otherwise than its recipe says is named
     path = next(j["result"] for j in recipes.grid_plan(study) if j["kind"] == "eval")
     record = json.load(open(path))

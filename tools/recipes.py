@@ -228,7 +228,8 @@ def report_markdown(grid, final, study, wall_minutes=None, allow_mixed=False, ru
         "",
         *provenance_lib.header([*grid.values(), *final.values()], "tools/recipes.py", allow_mixed),
         "",
-        f"{len(grid)} of {len(candidates) * len(arms)} grid cells and {len(final)} final cells measured"
+        f"{len(grid)} of {len(candidates) * len(arms)} grid cells and {len(final)} of "
+        f"{len(study.arms) * len(seeds) * len(cells)} final cells measured"
         + report_lib.wall_text(wall_minutes),
         *([f"**Records that break the rule:** {'; '.join(problems)}"] if problems else []),
         "",
