@@ -15,6 +15,7 @@ import experiments  # noqa: E402
 import hook_study  # noqa: E402
 import pnp_study  # noqa: E402
 import provenance  # noqa: E402
+import recipes  # noqa: E402
 import runner  # noqa: E402
 import sort_study  # noqa: E402
 import stats  # noqa: E402
@@ -76,6 +77,15 @@ def test_make_paper_pnp_results_file_is_written_from_its_records():
         pytest.skip("results/pnp_paper/ has no records yet: `make paper-pnp` writes them")
     expected = pnp_study.report_markdown(records, *kept("pnp_paper"))
     assert committed("results/pnp_paper/RESULTS.md") == expected
+
+
+@pytest.mark.parametrize("study", [sort_study.SORT, hook_study.HOOK], ids=lambda s: f"{s.name}_recipes")
+def test_the_recipe_results_files_are_written_from_their_records(study):
+    root = f"results/{study.name}_recipes"
+    if not os.path.exists(f"{root}/RESULTS.md"):
+        pytest.skip(f"{root}/ has no report yet: `make {study.name}-recipes` writes it")
+    expected = recipes.report_text(study, wall(f"{root}/run.json"))
+    assert committed(f"{root}/RESULTS.md") == expected
 
 
 def test_the_simulation_and_the_dump_reports_are_written_from_their_json():

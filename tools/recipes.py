@@ -329,22 +329,35 @@ def write_curve(grid, candidates, arms, task, path, rule=RECIPE_RULE):
     )
 
 
+def plans(study, rule=RECIPE_RULE):
+    """(the grid's jobs, the final phase's jobs): the final phase is empty until every arm has chosen."""
+    grid_jobs, candidates = grid_plan(study, rule), recipes(study.rule, rule)
+    chosen = {a: choose(records_of(grid_jobs, True), a, candidates, rule) for a in study.trained}
+    if not all(chosen.values()):
+        return grid_jobs, []
+    return grid_jobs, final_plan(study, {a: got[0] for a, got in chosen.items()}, rule)
+
+
+def report_text(study, wall_minutes=None, allow_mixed=False, rule=RECIPE_RULE):
+    """RESULTS.md of make <task>-recipes from the records written so far (the curve is write_curve's)."""
+    grid_jobs, final_jobs = plans(study, rule)
+    grid, final = records_of(grid_jobs, True), records_of(final_jobs, False)
+    return report_markdown(grid, final, study, wall_minutes, allow_mixed, rule)
+
+
 def main(args, study, rule=RECIPE_RULE):
     """A study's --recipes: run (or resume) the grid, choose, run the final phase, write the report -> exit
     code."""
     task, candidates = task_of(study.rule)[0], recipes(study.rule, rule)
     root, again, arms = f"results/{task}_recipes", f"make {task}-recipes", study.trained
-    grid_jobs = grid_plan(study, rule)
+    grid_jobs, final_jobs = plans(study, rule)
     if not args.report:
         log_dir, wall_path = f"runs/{task}_recipes/logs", f"{root}/run.json"  # one wall time, both phases
         failed = runner.run_study(grid_jobs, args.dry_run, args.workers, log_dir, again, wall_path)
         if failed is not None:
             return failed
-    chosen = {a: choose(records_of(grid_jobs, True), a, candidates, rule) for a in arms}
-    final_jobs = []
-    if all(chosen.values()):
-        final_jobs = final_plan(study, {a: got[0] for a, got in chosen.items()}, rule)
-    elif args.dry_run:  # as many jobs whatever the choice
+        grid_jobs, final_jobs = plans(study, rule)  # the grid has run: the choice can be made
+    if not final_jobs and args.dry_run:  # as many jobs whatever the choice
         waiting = final_plan(study, {a: candidates[-1] for a in arms}, rule)
         print(
             f"final phase: {len(waiting)} jobs (each arm's chosen recipe at training seeds "
@@ -355,6 +368,6 @@ def main(args, study, rule=RECIPE_RULE):
         grid = records_of(grid_jobs, True)
         if grid:
             write_curve(grid, candidates, arms, task, f"{root}/curve.png", rule)
-        return report_markdown(grid, records_of(final_jobs, False), study, wall, allow_mixed, rule)
+        return report_text(study, wall, allow_mixed, rule)
 
     return runner.run_and_report(args, final_jobs, root, again, report)
