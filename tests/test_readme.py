@@ -14,6 +14,9 @@ import sys
 import pytest
 from conftest import ROOT
 
+sys.path.insert(0, os.path.join(ROOT, "tools"))
+import hook_study  # noqa: E402
+
 README = os.path.join(ROOT, "README.md")
 DOCS = sorted(glob.glob(os.path.join(ROOT, "docs", "*.md")))
 MAX_README_LINES = 300  # one page to read: the details live in docs/ and results/<study>/RESULTS.md
@@ -168,6 +171,33 @@ def check_verdict_section(readme, heading, results):
     assert re.search(rf"[Rr]ecords from commit `{commit}`", section), f"{heading}: not the records' commit"
 
 
+def check_recipe_section(readme, heading, study, labels):
+    """A README section of make <task>-recipes: each arm's chosen recipe (and its id rate on the grid), then
+    the final table, one row per arm (its rates, the paper's, and the all-cells verdict against full), as
+    results/<task>_recipes/RESULTS.md has them; "in progress" while the final phase runs."""
+    report = read(os.path.join(ROOT, "results", f"{study}_recipes", "RESULTS.md"))
+    section = " ".join(readme.split(heading, 1)[1].split("\n#", 1)[0].split())
+    grid = table_rows(report, "## The grid")
+    for arm, recipe in re.findall(r"^- (\w+): \*\*([\w.]+)\*\*", report, flags=re.M):
+        rate = re.search(r"\((\d+%)\)", grid[recipe][[3, 5][arm != "full"]]).group(1)
+        assert f"`{recipe}` ({rate} on `id`" in section, (heading, arm, recipe, rate)
+    final = table_rows(report, "## The chosen recipes on every cell")
+    verdicts = {}
+    for line in report.split("## The chosen recipes on every cell", 1)[1].splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) > 2 and cells[1] == "all cells":
+            verdicts[cells[0]] = [cells[3], cells[5]]  # the difference [95% interval], the verdict
+    ours = table_rows(readme, heading)
+    assert set(ours) == {labels[arm] for arm in final}, heading
+    for arm, cells in final.items():
+        assert ours[labels[arm]] == [*cells, *verdicts.get(arm, ["-", "-"])], (heading, arm)
+    measured = re.search(r"(\d+) of (\d+) final cells measured", report).groups()
+    in_progress = re.search(r"in progress \((\d+) of (\d+) final cells\)", section)
+    assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured, heading
+    commit = re.search(r"Records from commit `([0-9a-f]{7})", report).group(1)
+    assert re.search(rf"[Rr]ecords from commit `{commit}`", section), f"{heading}: not the records' commit"
+
+
 def test_results_at_a_glance_are_copied_from_the_results_files():
     """The README's tables of make paper-pnp and make sort, and docs/results.md's of make paper, say what
     their results files say (which test_results_files.py regenerates from the committed records)."""
@@ -183,6 +213,7 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
     )
     pointer = " ".join(readme.split("### `make paper`:", 1)[1].split("\n#", 1)[0].split())
     assert f"sits at {prompt_forms[0]:.0f}-{prompt_forms[-1]:.0f}%" in pointer, pointer
+    check_recipe_section(readme, "### `make hook-recipes`", "hook", hook_study.LABELS)
     # make sort: one row per cell, both arms' rates and the paired verdict, as RESULTS.md has them
     assert "### `make sort`" in readme, "the README's make sort section was renamed or removed"
     sort = read(os.path.join(ROOT, "results", "sort", "RESULTS.md"))
