@@ -213,9 +213,12 @@ def test_the_report_shows_the_curve_the_choice_the_trend_and_the_final_verdicts(
                     **job["key"],
                 ),
             )
+    os.makedirs("results/sort_recipes/gifs")
+    open("results/sort_recipes/gifs/full_ood_object.gif", "wb").close()  # the final phase's GIF job writes it
     assert sort_study.main(sort_study.parse_config(["--recipes", "--report"])) == 0
     text = open("results/sort_recipes/RESULTS.md").read()
     assert os.path.getsize("results/sort_recipes/curve.png") > 0
+    assert "full: ![full](gifs/full_ood_object.gif)" in text and "no_prompt: ![" not in text
     row = "| 1200demos_24000steps | 4 | 4 | 0.0 | 50/60 (83%) | timeout 10 | 30/60 (50%) | timeout 30 |"
     assert row in text
     assert "- full: **300demos_6000steps** (best 50 successes;" in text

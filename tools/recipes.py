@@ -296,6 +296,9 @@ def report_markdown(grid, final, study, wall_minutes=None, allow_mixed=False, ru
             lines.append(report_lib.row(a, name, *stats.verdict_cells(result, {})))
     lines += ["", "Why they fail (failed episodes summed over seeds):", ""]
     lines += report_lib.failures_over_seeds(final, shown, cells)
+    for cell in study.gif_cells:
+        intro = f"The first `{cell}` episode of training seed {seeds[0]}, each arm on its chosen recipe:"
+        lines += report_lib.gif_lines(f"results/{task}_recipes", shown, {a: a for a in shown}, cell, intro)
     return "\n".join(lines) + "\n"
 
 
