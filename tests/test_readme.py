@@ -178,8 +178,10 @@ def check_recipe_section(readme, heading, study, labels):
     report = read(os.path.join(ROOT, "results", f"{study}_recipes", "RESULTS.md"))
     section = " ".join(readme.split(heading, 1)[1].split("\n#", 1)[0].split())
     grid = table_rows(report, "## The grid")
+    header = next(line for line in report.split("## The grid", 1)[1].splitlines() if line.startswith("|"))
+    columns = [c.strip() for c in header.strip().strip("|").split("|")][1:]  # past the recipe's name
     for arm, recipe in re.findall(r"^- (\w+): \*\*([\w.]+)\*\*", report, flags=re.M):
-        rate = re.search(r"\((\d+%)\)", grid[recipe][[3, 5][arm != "full"]]).group(1)
+        rate = re.search(r"\((\d+%)\)", grid[recipe][columns.index(f"{arm}: id")]).group(1)
         assert f"`{recipe}` ({rate} on `id`" in section, (heading, arm, recipe, rate)
     final = table_rows(report, "## The chosen recipes on every cell")
     verdicts = {}
@@ -199,8 +201,8 @@ def check_recipe_section(readme, heading, study, labels):
 
 
 def test_results_at_a_glance_are_copied_from_the_results_files():
-    """The README's tables of make paper-pnp and make sort, and docs/results.md's of make paper, say what
-    their results files say (which test_results_files.py regenerates from the committed records)."""
+    """The README's tables of make paper-pnp, make hook-recipes and make sort, and docs/results.md's of make
+    paper, say what their results files say (which test_results_files.py regenerates from the records)."""
     readme = read(README)
     check_verdict_section(readme, "### `make paper-pnp`", "pnp_paper")
     easy = read(os.path.join(ROOT, "docs", "results.md"))

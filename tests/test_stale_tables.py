@@ -27,25 +27,14 @@ import recipes  # noqa: E402
 import runner  # noqa: E402
 import sort_study  # noqa: E402
 
-
-def recipe_plan(study):
-    """make <task>-recipes: its grid, and (once the grid has chosen) the chosen recipes' final phase."""
-    grid = recipes.grid_plan(study)
-    found = recipes.records_of(grid, by_recipe=True)
-    chosen = {arm: recipes.choose(found, arm, recipes.recipes(study.rule)) for arm in study.trained}
-    if not all(chosen.values()):
-        return grid
-    return grid + recipes.final_plan(study, {arm: got[0] for arm, got in chosen.items()})
-
-
 STUDIES = {
     "demo": lambda: experiments.plan("demo", 50, [0]),
     "paper": lambda: experiments.plan("paper", 50, [0, 1, 2]),
     "sort": lambda: runner.plan(sort_study.SORT),
     "hook": lambda: runner.plan(hook_study.HOOK),
     "pnp_paper": lambda: runner.plan(pnp_study.PNP),
-    "sort_recipes": lambda: recipe_plan(sort_study.SORT),
-    "hook_recipes": lambda: recipe_plan(hook_study.HOOK),
+    "sort_recipes": lambda: sum(recipes.plans(sort_study.SORT), []),  # the grid, then the final phase
+    "hook_recipes": lambda: sum(recipes.plans(hook_study.HOOK), []),
 }
 OUTPUTS = ("--policy", "--gif", "--gif-episodes")  # where a job reads or writes, not what its episodes are
 
