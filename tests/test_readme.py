@@ -198,6 +198,12 @@ def check_recipe_section(readme, heading, study, labels):
     assert (in_progress is None and measured[0] == measured[1]) or in_progress.groups() == measured, heading
     commit = re.search(r"Records from commit `([0-9a-f]{7})", report).group(1)
     assert re.search(rf"[Rr]ecords from commit `{commit}`", section), f"{heading}: not the records' commit"
+    # an interval the prose quotes is one of the report's verdicts
+    prose = " ".join(
+        line for line in readme.split(heading, 1)[1].split("\n#", 1)[0].splitlines() if "|" not in line
+    )
+    for quoted in re.findall(r"[+-]\d+\.\d \[[+-]\d+\.\d, [+-]\d+\.\d\]", prose):
+        assert f"| {quoted} |" in report, (heading, quoted)
 
 
 def test_results_at_a_glance_are_copied_from_the_results_files():
