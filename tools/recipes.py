@@ -188,7 +188,7 @@ def trend_line(records, arm, candidates, target, rule=RECIPE_RULE):
     doublings = (target - (a + (per_demos + per_steps) * math.log2(top))) / (per_demos + per_steps)
     return (
         f"{arm}: {where} not reached. A log-linear trend over the points without dropout ({fitted}) "
-        f"puts it at about x{top * 2**doublings:.0f} the study's demos and steps together. This is an "
+        f"puts it at about x{top * 2**doublings:,.0f} the study's demos and steps together. This is an "
         "extrapolation beyond the grid, not a measurement."
     )
 
