@@ -176,7 +176,8 @@ def check_recipe_section(readme, heading, study, labels):
     the final table, one row per arm (its rates, the paper's, and the all-cells verdict against full), as
     results/<task>_recipes/RESULTS.md has them; "in progress" while the final phase runs."""
     report = read(os.path.join(ROOT, "results", f"{study}_recipes", "RESULTS.md"))
-    section = " ".join(readme.split(heading, 1)[1].split("\n#", 1)[0].split())
+    body = readme.split(heading, 1)[1].split("\n#", 1)[0]
+    section = " ".join(body.split())
     grid = table_rows(report, "## The grid")
     header = next(line for line in report.split("## The grid", 1)[1].splitlines() if line.startswith("|"))
     columns = [c.strip() for c in header.strip().strip("|").split("|")][1:]  # past the recipe's name
@@ -199,9 +200,7 @@ def check_recipe_section(readme, heading, study, labels):
     commit = re.search(r"Records from commit `([0-9a-f]{7})", report).group(1)
     assert re.search(rf"[Rr]ecords from commit `{commit}`", section), f"{heading}: not the records' commit"
     # an interval the prose quotes is one of the report's verdicts
-    prose = " ".join(
-        line for line in readme.split(heading, 1)[1].split("\n#", 1)[0].splitlines() if "|" not in line
-    )
+    prose = " ".join(line for line in body.splitlines() if "|" not in line)
     for quoted in re.findall(r"[+-]\d+\.\d \[[+-]\d+\.\d, [+-]\d+\.\d\]", prose):
         assert f"| {quoted} |" in report, (heading, quoted)
 
