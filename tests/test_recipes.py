@@ -5,6 +5,7 @@ records (nothing is trained)."""
 
 import json
 import os
+import re
 import sys
 
 import pytest
@@ -80,6 +81,21 @@ def test_a_tie_within_three_successes_goes_to_the_smaller_budget():
     assert "best 30 successes" in why and why.endswith("the smallest budget of these: 600demos_12000steps")
     assert chosen(grid_records(dict(zip(NAMES, (10, 12, 26, 27, 30))))) == "600demos_12000steps_dropout0.3"
     assert chosen(grid_records(dict(zip(NAMES, (10, 12, 26, 26, 30))))) == "1200demos_24000steps"
+
+
+def test_a_nearly_flat_trend_gives_its_doublings_and_a_power_of_ten_not_a_row_of_digits():
+    """6, 8 and 8 of 60 at x1, x4 demos and x4 both: the fit rises ~1.7 points per doubling of both, so 80%
+    lies ~37 doublings past the grid: a multiple of ~10^12."""
+    candidates = recipes.recipes(sort_study.SORT_RULE)
+    records = grid_records(dict(zip(NAMES, (6, 8, 8, 10, 8))), cells=("id",), seeds=(0,))
+    line = recipes.trend_line(records, "no_prompt", candidates, 80)
+    assert "not reached" in line and "an extrapolation" in line, line
+    doublings, mantissa, exponent = re.search(
+        r"puts it (\d+\.\d) doublings .* about x(\d\.\d)e(\d+) ", line
+    ).groups()
+    assert 30 < float(doublings) < 45 and int(exponent) >= 9, line
+    flat = grid_records(dict(zip(NAMES, (8, 8, 8, 8, 8))), cells=("id",), seeds=(0,))
+    assert "does not rise" in recipes.trend_line(flat, "no_prompt", candidates, 80)
 
 
 def multiples(flags, study_rule):

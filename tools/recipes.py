@@ -182,14 +182,18 @@ def trend_line(records, arm, candidates, target, rule=RECIPE_RULE):
     fitted = (
         f"success = {a:.1f} {per_demos:+.1f} per doubling of demos {per_steps:+.1f} per doubling of steps"
     )
-    if per_demos + per_steps <= 0:
+    if round(per_demos + per_steps, 1) <= 0:  # flat at the precision the fit is printed with
         return f"{arm}: {where} not reached, and the log-linear trend ({fitted}) does not rise."
     top = max(c["point"][1] for c in candidates)  # the largest multiple, of demos and steps alike
     doublings = (target - (a + (per_demos + per_steps) * math.log2(top))) / (per_demos + per_steps)
+    multiple = top * 2**doublings
+    exponent = math.floor(math.log10(multiple))
+    # a multiple past a million reads better as a power of ten than as a row of digits
+    shown = f"x{multiple:,.0f}" if multiple < 1e6 else f"x{multiple / 10**exponent:.1f}e{exponent}"
     return (
         f"{arm}: {where} not reached. A log-linear trend over the points without dropout ({fitted}) "
-        f"puts it at about x{top * 2**doublings:,.0f} the study's demos and steps together. This is an "
-        "extrapolation beyond the grid, not a measurement."
+        f"puts it {doublings:.1f} doublings of both past the grid's largest point, at about {shown} the "
+        "study's demos and steps together. This is an extrapolation beyond the grid, not a measurement."
     )
 
 
