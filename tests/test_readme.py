@@ -16,6 +16,7 @@ from conftest import ROOT
 
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 import hook_study  # noqa: E402
+import sort_study  # noqa: E402
 
 README = os.path.join(ROOT, "README.md")
 DOCS = sorted(glob.glob(os.path.join(ROOT, "docs", "*.md")))
@@ -206,8 +207,8 @@ def check_recipe_section(readme, heading, study, labels):
 
 
 def test_results_at_a_glance_are_copied_from_the_results_files():
-    """The README's tables of make paper-pnp, make hook-recipes and make sort, and docs/results.md's of make
-    paper, say what their results files say (which test_results_files.py regenerates from the records)."""
+    """The README's tables of make paper-pnp, make hook-recipes and make sort-recipes, and docs/results.md's
+    of make paper, say what their results files say (which test_results_files.py regenerates from them)."""
     readme = read(README)
     check_verdict_section(readme, "### `make paper-pnp`", "pnp_paper")
     easy = read(os.path.join(ROOT, "docs", "results.md"))
@@ -221,24 +222,7 @@ def test_results_at_a_glance_are_copied_from_the_results_files():
     pointer = " ".join(readme.split("### `make paper`:", 1)[1].split("\n#", 1)[0].split())
     assert f"sits at {prompt_forms[0]:.0f}-{prompt_forms[-1]:.0f}%" in pointer, pointer
     check_recipe_section(readme, "### `make hook-recipes`", "hook", hook_study.LABELS)
-    # make sort: one row per cell, both arms' rates and the paired verdict, as RESULTS.md has them
-    assert "### `make sort`" in readme, "the README's make sort section was renamed or removed"
-    sort = read(os.path.join(ROOT, "results", "sort", "RESULTS.md"))
-    rates, paired = table_rows(sort, "## Success rate in %"), table_rows(sort, "## Paired on the same scenes")
-    readme_sort = table_rows(readme, "### `make sort`")
-    cells = ("id", "ood_object", "ood_position")
-    for i, cell in enumerate(cells):
-        both = [rates["VP-VLA (full)"][i], rates["no prompt (baseline)"][i]]
-        assert readme_sort[cell] == [*both, *paired[cell]], cell
-    measured = re.search(r"(\d+) of (\d+) cells measured", sort).groups()
-    section = readme.split("### `make sort`", 1)[1].split("###", 1)[0]
-    said = " ".join(section.split())  # a sentence may wrap anywhere
-    assert re.search(r"\((\d+) of (\d+) cells\)", said).groups() == measured
-    # the sentence that reads the sort verdicts out loud: "on every cell", or the cells by name
-    verdict = re.search(r'the verdict is "full better" on (.*?)\.', said)
-    assert verdict, "the sentence reading the sort verdicts out loud was reworded: say here what it now says"
-    better = {cell for cell in cells if paired[cell][-1] == "full better"}
-    assert (set(cells) if verdict[1] == "every cell" else names(verdict[1])) == better, verdict[0]
+    check_recipe_section(readme, "### `make sort-recipes`", "sort", sort_study.LABELS)
 
 
 def test_the_demo_table_is_copied_from_results_demo_and_names_its_commit_and_cpu():
