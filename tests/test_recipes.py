@@ -84,18 +84,25 @@ def test_a_tie_within_three_successes_goes_to_the_smaller_budget():
 
 
 def test_a_nearly_flat_trend_gives_its_doublings_and_a_power_of_ten_not_a_row_of_digits():
-    """6, 8 and 8 of 60 at x1, x4 demos and x4 both: the fit rises ~1.7 points per doubling of both, so 80%
-    lies ~37 doublings past the grid: a multiple of ~10^12."""
+    """6, 8, 8 and 8 of 60 at x1, x4 demos, x2 and x4 both (the dropout point stays out of the fit): the fit
+    rises ~1.7 points per doubling of both, so 80% lies ~37 doublings past the grid, a multiple of ~10^12.
+    A fit that prints as +0.0 per doubling does not rise, and its thousand doublings are not computed."""
     candidates = recipes.recipes(sort_study.SORT_RULE)
     records = grid_records(dict(zip(NAMES, (6, 8, 8, 10, 8))), cells=("id",), seeds=(0,))
     line = recipes.trend_line(records, "no_prompt", candidates, 80)
     assert "not reached" in line and "an extrapolation" in line, line
-    doublings, mantissa, exponent = re.search(
+    doublings, _, exponent = re.search(
         r"puts it (\d+\.\d) doublings .* about x(\d\.\d)e(\d+) ", line
     ).groups()
     assert 30 < float(doublings) < 45 and int(exponent) >= 9, line
-    flat = grid_records(dict(zip(NAMES, (8, 8, 8, 8, 8))), cells=("id",), seeds=(0,))
-    assert "does not rise" in recipes.trend_line(flat, "no_prompt", candidates, 80)
+    shallow = grid_records(dict(zip(NAMES, (8, 8, 8, 8, 9))), cells=("id",), seeds=(0,))
+    assert "doublings of both past" in recipes.trend_line(shallow, "no_prompt", candidates, 80)
+    nearly_flat = {
+        ("no_prompt", name, 0, "id"): fake_record(successes, episodes=1000)
+        for name, successes in zip(NAMES, (100, 100, 100, 100, 101))
+    }
+    for flat in [grid_records(dict(zip(NAMES, (8, 8, 8, 8, 8))), cells=("id",), seeds=(0,)), nearly_flat]:
+        assert "does not rise" in recipes.trend_line(flat, "no_prompt", candidates, 80)
 
 
 def multiples(flags, study_rule):

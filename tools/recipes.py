@@ -182,14 +182,18 @@ def trend_line(records, arm, candidates, target, rule=RECIPE_RULE):
     fitted = (
         f"success = {a:.1f} {per_demos:+.1f} per doubling of demos {per_steps:+.1f} per doubling of steps"
     )
-    if round(per_demos + per_steps, 1) <= 0:  # flat at the precision the fit is printed with
+    if round(per_demos, 1) + round(per_steps, 1) <= 0:  # flat as the fit is printed
         return f"{arm}: {where} not reached, and the log-linear trend ({fitted}) does not rise."
     top = max(c["point"][1] for c in candidates)  # the largest multiple, of demos and steps alike
     doublings = (target - (a + (per_demos + per_steps) * math.log2(top))) / (per_demos + per_steps)
-    multiple = top * 2**doublings
-    exponent = math.floor(math.log10(multiple))
-    # a multiple past a million reads better as a power of ten than as a row of digits
-    shown = f"x{multiple:,.0f}" if multiple < 1e6 else f"x{multiple / 10**exponent:.1f}e{exponent}"
+    # in log space, where a shallow slope cannot overflow; past a million, a power of ten reads better than a
+    # row of digits
+    log10_multiple = math.log10(top) + doublings * math.log10(2)
+    exponent = math.floor(log10_multiple)
+    if log10_multiple < 6:
+        shown = f"x{10**log10_multiple:,.0f}"
+    else:
+        shown = f"x{10 ** (log10_multiple - exponent):.1f}e{exponent}"
     return (
         f"{arm}: {where} not reached. A log-linear trend over the points without dropout ({fitted}) "
         f"puts it {doublings:.1f} doublings of both past the grid's largest point, at about {shown} the "
