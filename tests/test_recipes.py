@@ -91,9 +91,7 @@ def test_a_nearly_flat_trend_gives_its_doublings_and_a_power_of_ten_not_a_row_of
     records = grid_records(dict(zip(NAMES, (6, 8, 8, 10, 8))), cells=("id",), seeds=(0,))
     line = recipes.trend_line(records, "no_prompt", candidates, 80)
     assert "not reached" in line and "an extrapolation" in line, line
-    doublings, _, exponent = re.search(
-        r"puts it (\d+\.\d) doublings .* about x(\d\.\d)e(\d+) ", line
-    ).groups()
+    doublings, exponent = re.search(r"puts it (\d+\.\d) doublings .* about x\d\.\de(\d+) ", line).groups()
     assert 30 < float(doublings) < 45 and int(exponent) >= 9, line
     shallow = grid_records(dict(zip(NAMES, (8, 8, 8, 8, 9))), cells=("id",), seeds=(0,))
     assert "doublings of both past" in recipes.trend_line(shallow, "no_prompt", candidates, 80)

@@ -190,10 +190,10 @@ def trend_line(records, arm, candidates, target, rule=RECIPE_RULE):
     # row of digits
     log10_multiple = math.log10(top) + doublings * math.log10(2)
     exponent = math.floor(log10_multiple)
-    if log10_multiple < 6:
-        shown = f"x{10**log10_multiple:,.0f}"
-    else:
-        shown = f"x{10 ** (log10_multiple - exponent):.1f}e{exponent}"
+    mantissa = round(10 ** (log10_multiple - exponent), 1)
+    if mantissa == 10:  # 9.96 rounds up: 1.0 of the next power
+        mantissa, exponent = 1.0, exponent + 1
+    shown = f"x{10**log10_multiple:,.0f}" if log10_multiple < 6 else f"x{mantissa:.1f}e{exponent}"
     return (
         f"{arm}: {where} not reached. A log-linear trend over the points without dropout ({fitted}) "
         f"puts it {doublings:.1f} doublings of both past the grid's largest point, at about {shown} the "
